@@ -1,0 +1,212 @@
+"""One control tick's computation: MPC -> fallback ladder -> safety filter. No I/O.
+
+The runtime hands this a snapshot (own state, neighbours, reference) and gets back the
+command to send. It reads time only through the injected clock, to time its stages and
+to enforce the MPC's budget: an MPC answer that arrives after its budget is discarded in
+favour of the next rung of the ladder *in the same tick* (shifted previous plan, then the
+consensus law), and every path ends in the safety filter. Without a fresh own state there
+is nothing to filter, so the answer is hold (zero velocity), never a repeat.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.control.formation import consensus_velocity
+from agent.control.mpc import DistributedMpc, MpcResult
+from agent.control.safety import SafetyCertificate, SafetyFilter
+from agent.runtime.clock import Clock
+
+ZERO3 = np.zeros(3)
+
+
+@dataclass(frozen=True, slots=True)
+class NeighbourInput:
+    drone_id: int
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    #: The neighbour's broadcast plan: positions at t_sent + (m+1) * plan_dt_s.
+    plan_pos_ned_m: np.ndarray
+    plan_dt_s: float
+    #: Receipt age of the data (local clock), used to align the plan and grow the safety radius.
+    age_s: float
+    #: True: coupled in the formation (graph neighbour). False: only avoided.
+    formation_neighbour: bool
+
+
+@dataclass(frozen=True, slots=True)
+class StepInput:
+    now_s: float
+    own_pos_ned_m: np.ndarray | None  # None: no fresh own state
+    own_vel_ned_m_s: np.ndarray | None
+    reference_ned_m: np.ndarray  # (H, 3) own slot trajectory
+    #: Formation offsets delta_ij for each neighbour with formation_neighbour=True, in order.
+    offsets_ned_m: np.ndarray  # (k, 3)
+    neighbours: tuple[NeighbourInput, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class StepOutput:
+    command_vel_ned_m_s: np.ndarray
+    requested_vel_ned_m_s: np.ndarray
+    plan_pos_ned_m: np.ndarray  # (H, 3), empty when holding
+    source: str  # "mpc" | "shifted" | "consensus" | "hold"
+    mpc_status: str
+    mpc_iterations: int
+    mpc_over_budget: bool
+    certificate: SafetyCertificate | None
+    mpc_s: float
+    filter_s: float
+
+
+def hold_output() -> StepOutput:
+    """Zero velocity: what is sent whenever no fresh, filtered command exists."""
+    return StepOutput(ZERO3.copy(), ZERO3.copy(), np.empty((0, 3)), "hold", "none", 0, False, None, 0.0, 0.0)
+
+
+def align_plan(nb: NeighbourInput, dt_s: float, steps: int) -> np.ndarray:
+    """The neighbour's positions at my horizon times now + (k+1)*dt, from its (aged) plan.
+
+    Its plan point m is at t_sent + (m+1)*plan_dt and t_sent = now - age, so my step k sits
+    at fractional index (age + (k+1)dt)/plan_dt - 1. Past the plan's end (or without a
+    plan) the neighbour is extrapolated at its last known velocity.
+    """
+    times = nb.age_s + dt_s * np.arange(1, steps + 1)
+    plan = nb.plan_pos_ned_m
+    if plan.size == 0 or nb.plan_dt_s <= 0:
+        return nb.pos_ned_m + np.outer(times, nb.vel_ned_m_s)
+    m = plan.shape[0]
+    plan_times = nb.plan_dt_s * np.arange(1, m + 1)
+    out = np.empty((steps, 3))
+    for axis in range(3):
+        out[:, axis] = np.interp(times, plan_times, plan[:, axis])
+    beyond = times > plan_times[-1]
+    if np.any(beyond):
+        out[beyond] = plan[-1] + np.outer(times[beyond] - plan_times[-1], nb.vel_ned_m_s)
+    before = times < plan_times[0]
+    if np.any(before):
+        # Between its send time and its first plan point: interpolate from its reported position.
+        frac = (times[before] / plan_times[0])[:, None]
+        out[before] = nb.pos_ned_m + frac * (plan[0] - nb.pos_ned_m)
+    return out
+
+
+class ControlStep:
+    def __init__(
+        self,
+        mpc: DistributedMpc,
+        safety: SafetyFilter,
+        clock: Clock,
+        *,
+        horizon_steps: int,
+        dt_s: float,
+        max_neighbours: int,
+        consensus_gain: float,
+        max_speed_m_s: float,
+        mpc_budget_s: float,
+    ) -> None:
+        self._mpc = mpc
+        self._safety = safety
+        self._clock = clock
+        self._steps = horizon_steps
+        self._dt_s = dt_s
+        self._max_neighbours = max_neighbours
+        self._gain = consensus_gain
+        self._max_speed = max_speed_m_s
+        self._mpc_budget_s = mpc_budget_s
+        self._prev_plan_vel: np.ndarray | None = None
+        self._prev_plan_pos: np.ndarray | None = None
+        self._prev_plan_stamp_s = 0.0
+        self._last_command = ZERO3.copy()
+
+    def hold(self) -> StepOutput:
+        """Hold, and forget the previous plan: after a gap it is no longer a valid fallback."""
+        self._prev_plan_vel = None
+        self._prev_plan_pos = None
+        self._last_command = ZERO3.copy()
+        return hold_output()
+
+    def run(self, inp: StepInput) -> StepOutput:
+        if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
+            return self.hold()
+        pos, vel = inp.own_pos_ned_m, inp.own_vel_ned_m_s
+        coupled = [nb for nb in inp.neighbours if nb.formation_neighbour]
+        if len(coupled) > self._max_neighbours:
+            order = np.argsort([np.linalg.norm(nb.pos_ned_m - pos) for nb in coupled])
+            keep = order[: self._max_neighbours]
+            offsets = inp.offsets_ned_m[keep]
+            coupled = [coupled[i] for i in keep]
+        else:
+            offsets = inp.offsets_ned_m
+        plans = (
+            np.stack([align_plan(nb, self._dt_s, self._steps) for nb in coupled])
+            if coupled
+            else np.empty((0, self._steps, 3))
+        )
+
+        t0 = self._clock.now()
+        result: MpcResult = self._mpc.solve(
+            pos, vel, inp.reference_ned_m, plans, offsets, None, last_command_ned_m_s=self._last_command
+        )
+        t1 = self._clock.now()
+        mpc_s = t1 - t0
+        over_budget = mpc_s > self._mpc_budget_s
+        if over_budget:
+            requested, plan, source = self._fallback(inp, pos, coupled, offsets)
+        else:
+            requested, plan, source = result.command_vel_ned_m_s, result.plan_pos_ned_m, result.source
+            self._prev_plan_vel = result.plan_vel_ned_m_s
+            self._prev_plan_pos = result.plan_pos_ned_m
+            self._prev_plan_stamp_s = inp.now_s
+
+        nb_ids = [nb.drone_id for nb in inp.neighbours]
+        if inp.neighbours:
+            nb_pos = np.stack([nb.pos_ned_m for nb in inp.neighbours])
+            nb_vel = np.stack([nb.vel_ned_m_s for nb in inp.neighbours])
+            nb_age = np.array([nb.age_s for nb in inp.neighbours])
+        else:
+            nb_pos = nb_vel = np.empty((0, 3))
+            nb_age = np.empty(0)
+        filtered = self._safety.filter(pos, vel, requested, nb_ids, nb_pos, nb_vel, nb_age)
+        t2 = self._clock.now()
+        command = np.asarray(filtered.vel_ned_m_s, dtype=float)
+        self._last_command = command
+        return StepOutput(
+            command_vel_ned_m_s=command,
+            requested_vel_ned_m_s=np.asarray(requested, dtype=float),
+            plan_pos_ned_m=np.asarray(plan, dtype=float),
+            source=source,
+            mpc_status=result.status,
+            mpc_iterations=result.iterations,
+            mpc_over_budget=over_budget,
+            certificate=filtered.certificate,
+            mpc_s=mpc_s,
+            filter_s=t2 - t1,
+        )
+
+    def _fallback(
+        self, inp: StepInput, pos: np.ndarray, coupled: list[NeighbourInput], offsets: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, str]:
+        """Next rung after a late MPC: the previous plan shifted to now, else consensus."""
+        if self._prev_plan_vel is not None and self._prev_plan_pos is not None:
+            shift = int(round((inp.now_s - self._prev_plan_stamp_s) / self._dt_s))
+            if 0 <= shift < len(self._prev_plan_vel):
+                vel_cmd = self._prev_plan_vel[shift]
+                plan = np.concatenate(
+                    [self._prev_plan_pos[shift:], np.repeat(self._prev_plan_pos[-1:], shift, axis=0)]
+                )
+                return np.asarray(vel_cmd, dtype=float), plan, "shifted"
+        # Consensus toward the reference's first point plus the neighbour offsets.
+        if coupled:
+            x_nb = np.stack([nb.pos_ned_m for nb in coupled])
+            u = consensus_velocity(pos, x_nb, offsets, self._gain, self._max_speed)
+        else:
+            u = np.zeros(3)
+        u = u + self._gain * (inp.reference_ned_m[0] - pos)
+        speed = float(np.linalg.norm(u))
+        if speed > self._max_speed:
+            u = u * (self._max_speed / speed)
+        plan = pos + np.outer(self._dt_s * np.arange(1, self._steps + 1), u)
+        return u, plan, "consensus"

@@ -1,0 +1,166 @@
+"""The fixed-rate control loop: absolute deadlines, a compute worker, hold on any gap.
+
+Per tick: snapshot (event-loop thread, cheap), compute (MPC + filter, in one worker
+thread so a stalled solver can never stop the heartbeat, MAVLink reception or health
+publication, which are other tasks on the event loop), send, publish, record.
+
+If the compute does not come back by the tick's deadline, the tick is counted as missed
+and the drone is sent hold (zero velocity) in that same tick; while the worker stays
+busy, every tick holds. A late result is thrown away, never sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+from agent.runtime.clock import Clock, DeadlineExceeded
+from agent.runtime.control_step import StepInput, StepOutput
+from agent.runtime.schedule import DeadlineSchedule, TickSlot
+from agent.runtime.stats import LoopStats, TickTiming
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class TickPlan:
+    """What the handler wants this tick: 'off' (send nothing), 'hold' or 'control' (with input)."""
+
+    mode: str
+    inp: StepInput | None = None
+
+
+class TickHandler(Protocol):
+    def plan(self, now_s: float) -> TickPlan: ...
+
+    def compute(self, inp: StepInput) -> StepOutput: ...
+
+    def hold_output(self) -> StepOutput: ...
+
+    def send(self, out: StepOutput, now_s: float) -> None: ...
+
+    def publish(self, out: StepOutput | None, now_s: float, tick: int) -> None: ...
+
+
+Runner = Callable[[Callable[[StepInput], StepOutput], StepInput], "asyncio.Future[StepOutput]"]
+
+
+def thread_runner() -> tuple[Runner, Callable[[], None]]:
+    """A one-thread executor for the compute stage, and its shutdown."""
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="control")
+
+    def run(fn: Callable[[StepInput], StepOutput], inp: StepInput) -> asyncio.Future[StepOutput]:
+        return asyncio.get_running_loop().run_in_executor(pool, fn, inp)
+
+    return run, lambda: pool.shutdown(wait=False, cancel_futures=True)
+
+
+def inline_runner(fn: Callable[[StepInput], StepOutput], inp: StepInput) -> asyncio.Future[StepOutput]:
+    """Runs the compute synchronously (deterministic tests with a virtual clock)."""
+    fut: asyncio.Future[StepOutput] = asyncio.get_running_loop().create_future()
+    try:
+        fut.set_result(fn(inp))
+    except Exception as exc:  # surfaced to the loop like a worker-thread failure
+        fut.set_exception(exc)
+    return fut
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        handler: TickHandler,
+        clock: Clock,
+        period_s: float,
+        runner: Runner,
+        stats: LoopStats | None = None,
+        on_tick: Callable[[TickTiming, str], None] | None = None,
+    ) -> None:
+        self._handler = handler
+        self._clock = clock
+        self._period_s = period_s
+        self._runner = runner
+        self.stats = stats or LoopStats()
+        self._on_tick = on_tick
+        self._busy: asyncio.Future[StepOutput] | None = None
+        self.schedule: DeadlineSchedule | None = None
+
+    async def run(self, stop: asyncio.Event) -> None:
+        self.schedule = DeadlineSchedule(self._period_s, self._clock.now())
+        while not stop.is_set():
+            slot = self.schedule.next_slot(self._clock.now())
+            self.stats.skipped_ticks = self.schedule.skipped
+            await self._clock.sleep_until(slot.start_s)
+            if stop.is_set():
+                break
+            await self.run_tick(slot)
+
+    async def run_tick(self, slot: TickSlot) -> None:
+        clock, handler = self._clock, self._handler
+        start = clock.now()
+        plan = handler.plan(start)
+        t_snap = clock.now()
+        out: StepOutput | None = None
+        source = plan.mode
+        if plan.mode == "control" and plan.inp is not None:
+            out = await self._compute(plan.inp, slot)
+            source = out.source
+        elif plan.mode in ("control", "hold"):
+            out = handler.hold_output()
+            source = "hold"
+        t_comp = clock.now()
+        if out is not None:
+            try:
+                handler.send(out, t_comp)
+            except Exception:  # a send failure must not end the loop; the FC failsafe covers us
+                log.exception("sending the setpoint failed")
+        t_send = clock.now()
+        try:
+            handler.publish(out, t_send, slot.index)
+        except Exception:
+            log.exception("publishing state failed")
+        end = clock.now()
+        mpc_s = out.mpc_s if out is not None else 0.0
+        filter_s = out.filter_s if out is not None else 0.0
+        timing = TickTiming(
+            index=slot.index,
+            lateness_s=start - slot.start_s,
+            compute_s=end - start,
+            stages_s=(t_snap - start, mpc_s, filter_s, t_send - t_comp, end - t_send),
+            deadline_missed=end > slot.deadline_s,
+        )
+        if timing.deadline_missed:
+            log.debug("tick %d missed its deadline by %.2f ms", slot.index, (end - slot.deadline_s) * 1e3)
+        self.stats.record(timing, source)
+        if self._on_tick is not None:
+            self._on_tick(timing, source)
+
+    async def _compute(self, inp: StepInput, slot: TickSlot) -> StepOutput:
+        """Compute in the worker; hold if it is busy, fails, or misses the tick's send deadline."""
+        if self._busy is not None and not self._busy.done():
+            return self._handler.hold_output()
+        self._busy = None
+        fut = self._runner(self._handler.compute, inp)
+        # Leave a sliver of the period for send and publish.
+        send_deadline = slot.deadline_s - 0.1 * self._period_s
+        try:
+            out = await self._clock.wait_until(fut, send_deadline)
+        except DeadlineExceeded:
+            self._busy = fut
+            fut.add_done_callback(_swallow)
+            log.warning("tick %d: control compute still running at its deadline; holding", slot.index)
+            return self._handler.hold_output()
+        except Exception:
+            log.exception("tick %d: control compute failed; holding", slot.index)
+            return self._handler.hold_output()
+        if self._clock.now() > send_deadline:
+            log.warning("tick %d: control compute finished past its deadline; holding", slot.index)
+            return self._handler.hold_output()
+        return out
+
+
+def _swallow(fut: asyncio.Future) -> None:
+    if not fut.cancelled():
+        fut.exception()

@@ -1,0 +1,97 @@
+"""Loop figures: stage times, lateness, deadline misses, fallbacks. Pure bookkeeping."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+STAGES = ("snapshot", "mpc", "filter", "send", "publish")
+
+
+@dataclass(frozen=True, slots=True)
+class TickTiming:
+    index: int
+    lateness_s: float  # actual start - scheduled start
+    compute_s: float  # start to end of the tick's work
+    stages_s: tuple[float, ...]  # per STAGES
+    deadline_missed: bool
+
+
+class RingBuffer:
+    """Fixed-size float ring buffer: percentiles over the last `size` samples, O(1) append."""
+
+    def __init__(self, size: int) -> None:
+        self._data = np.zeros(size)
+        self._count = 0
+
+    def append(self, value: float) -> None:
+        self._data[self._count % self._data.size] = value
+        self._count += 1
+
+    def values(self) -> np.ndarray:
+        return self._data[: min(self._count, self._data.size)]
+
+    def percentile(self, q: float) -> float:
+        values = self.values()
+        return float(np.percentile(values, q)) if values.size else 0.0
+
+    def max(self) -> float:
+        values = self.values()
+        return float(values.max()) if values.size else 0.0
+
+
+class LoopStats:
+    def __init__(self, window: int = 60_000) -> None:
+        self.ticks = 0
+        self.deadline_misses = 0
+        self.skipped_ticks = 0
+        self.holds = 0
+        self.fallbacks: Counter[str] = Counter()
+        self.lateness_s = RingBuffer(window)
+        self.compute_s = RingBuffer(window)
+        self.neighbour_age_s = RingBuffer(window)
+        self.stage_s = {name: RingBuffer(window) for name in STAGES}
+        self.last_timing: TickTiming | None = None
+
+    def record(self, timing: TickTiming, source: str) -> None:
+        self.ticks += 1
+        self.deadline_misses += int(timing.deadline_missed)
+        self.lateness_s.append(timing.lateness_s)
+        self.compute_s.append(timing.compute_s)
+        for name, seconds in zip(STAGES, timing.stages_s):
+            self.stage_s[name].append(seconds)
+        self.fallbacks[source] += 1
+        if source == "hold":
+            self.holds += 1
+        self.last_timing = timing
+
+    def record_neighbour_ages(self, ages_s: np.ndarray) -> None:
+        for age in ages_s:
+            self.neighbour_age_s.append(float(age))
+
+    @property
+    def deadline_miss_ratio(self) -> float:
+        scheduled = self.ticks + self.skipped_ticks
+        return (self.deadline_misses + self.skipped_ticks) / scheduled if scheduled else 0.0
+
+    def summary(self) -> dict[str, object]:
+        ms = 1e3
+        return {
+            "ticks": self.ticks,
+            "deadline_misses": self.deadline_misses,
+            "skipped_ticks": self.skipped_ticks,
+            "deadline_miss_ratio": self.deadline_miss_ratio,
+            "holds": self.holds,
+            "fallbacks": dict(self.fallbacks),
+            "tick_p50_ms": self.compute_s.percentile(50) * ms,
+            "tick_p99_ms": self.compute_s.percentile(99) * ms,
+            "tick_max_ms": self.compute_s.max() * ms,
+            "lateness_p50_ms": self.lateness_s.percentile(50) * ms,
+            "lateness_p99_ms": self.lateness_s.percentile(99) * ms,
+            "lateness_max_ms": self.lateness_s.max() * ms,
+            "neighbour_age_p50_ms": self.neighbour_age_s.percentile(50) * ms,
+            "neighbour_age_p99_ms": self.neighbour_age_s.percentile(99) * ms,
+            "stage_p99_ms": {name: buf.percentile(99) * ms for name, buf in self.stage_s.items()},
+        }
