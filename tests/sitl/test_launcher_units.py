@@ -180,3 +180,202 @@ def test_no_orphans_when_launcher_is_sigkilled(tmp_path: Path, ignore_term: bool
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+# --- summary computation on synthetic truth ------------------------------------------------
+import math
+
+import numpy as np
+
+from agent.control.formation import formation_slots
+from agent.sim import runreport as rr
+
+
+def _synthetic_flight(
+    ids: tuple[int, ...] = (1, 2, 3, 4, 5),
+    *,
+    dt_s: float = 0.1,
+    jitter_m: float = 0.0,
+    land: bool = True,
+    squeeze_pair_to_m: float | None = None,
+    permute: bool = False,
+    seed: int = 0,
+) -> tuple[rr.Truth, list[rr.PhaseSpan]]:
+    """Ground start on a 1.5x pentagon -> pentagon at 5 m, 12 m north of the origin -> land.
+
+    Every drone moves along (1-a)*1.5*s_i + a*(s_i + c): pairwise distances stay >= the 4 m side.
+
+    Phases on the truth clock: takeoff [0,5), form [5,20), land [20,30].
+    """
+    rng = np.random.default_rng(seed)
+    k = len(ids)
+    t = np.arange(0.0, 30.0 + 1e-9, dt_s)
+    slots = formation_slots("polygon", k, spacing_m=4.0, altitude_m=5.0)
+    start = 1.5 * slots
+    start[:, 2] = 0.0
+    placed = slots + np.array([12.0, 0.0, 0.0])
+    if permute:
+        placed = placed[np.roll(np.arange(k), 1)]  # drone i sits in slot i-1: a valid relabelling
+    pos = np.empty((t.size, k, 3))
+    for n, tn in enumerate(t):
+        if tn < 5.0:
+            a = tn / 5.0
+            pos[n] = (1 - a) * start + a * np.vstack([start[:, :2].T, -5.0 * np.ones(k)]).T
+        elif tn < 20.0:
+            a = min(1.0, (tn - 5.0) / 10.0)
+            hover = np.vstack([start[:, :2].T, -5.0 * np.ones(k)]).T
+            pos[n] = (1 - a) * hover + a * placed
+        else:
+            a = min(1.0, (tn - 20.0) / 8.0) if land else 0.0
+            ground = placed.copy()
+            ground[:, 2] = 0.0
+            pos[n] = (1 - a) * placed + a * ground
+    if jitter_m:
+        pos += rng.normal(0.0, jitter_m, pos.shape)
+    if squeeze_pair_to_m is not None:
+        n_mid = int(12.0 / dt_s)
+        mid = 0.5 * (pos[n_mid, 0] + pos[n_mid, 1])
+        d = pos[n_mid, 0] - pos[n_mid, 1]
+        d = d / np.linalg.norm(d) * squeeze_pair_to_m / 2.0
+        pos[n_mid, 0], pos[n_mid, 1] = mid + d, mid - d
+    phases = [
+        rr.PhaseSpan("takeoff", 0.0, 5.0),
+        rr.PhaseSpan("form", 5.0, 20.0, slots),
+        rr.PhaseSpan("land", 20.0, 30.0),
+    ]
+    return rr.Truth(t, ids, pos, collision_radius_m=0.5), phases
+
+
+def _stats(i: int, ratio: float = 0.001, p99: float = 3.0, lam: float | None = 1.38) -> rr.AgentLoopStats:
+    return rr.parse_loop_stats(
+        {"drone_id": i, "ticks": 1000, "deadline_misses": int(ratio * 1000), "deadline_miss_ratio": ratio,
+         "tick_p50_ms": 1.0, "tick_p99_ms": p99, "skipped_ticks": 0, "fallbacks": {"mpc": 990, "hold": 10},
+         "lambda_2": lam}
+    )
+
+
+def _summary(truth: rr.Truth, phases: list[rr.PhaseSpan], **kw: object) -> rr.Summary:
+    stats = {i: _stats(i, ratio=0.001 * i, p99=2.0 + i) for i in truth.ids}
+    args: dict = dict(drone_ids=truth.ids, safety_distance_m=1.5, mission_completed=True, lambda_2_config=1.38)
+    args.update(kw)
+    return rr.compute_summary(truth, phases, stats, **args)
+
+
+def test_summary_of_a_clean_flight() -> None:
+    truth, phases = _synthetic_flight()
+    s = _summary(truth, phases)
+    assert s.ok
+    assert s.drones == 5 and s.collisions == 0 and s.all_landed
+    assert s.final_formation_error_m is not None and s.final_formation_error_m < 1e-9
+    assert s.final_formation_shape == "form"
+    # The pentagon side (4 m) is the closest any pair ever gets.
+    assert s.min_separation_m == pytest.approx(4.0, abs=1e-6)
+    assert s.separation_violations == 0
+    assert s.max_deadline_miss_ratio == pytest.approx(0.005)
+    assert s.max_tick_p99_ms == pytest.approx(7.0)
+    assert s.lambda_2 == pytest.approx(1.38)
+    d = s.to_json_dict()
+    json.dumps(d, allow_nan=False)
+    for key in ("drones", "min_separation_m", "safety_distance_m", "collisions", "final_formation_error_m",
+                "all_landed", "max_deadline_miss_ratio", "max_tick_p99_ms", "lambda_2"):
+        assert key in d
+
+
+def test_formation_error_is_translation_aligned_rms_and_measured_before_landing() -> None:
+    truth, phases = _synthetic_flight(jitter_m=0.05, seed=3)
+    best, by_id, name = rr.final_formation_errors(truth, phases)
+    # Isotropic 5 cm noise per axis: the aligned 3D RMS is about 0.05*sqrt(3*(K-1)/K).
+    assert best is not None and 0.02 < best < 0.12
+    assert by_id is not None and by_id >= best - 1e-12
+    # The landing descent (all drones move together) would not change a translation-aligned error,
+    # but measuring the *landing* phase would use no slots at all: the window must end at 20 s.
+    assert name == "form"
+
+
+def test_formation_error_is_assignment_invariant_but_id_order_error_is_not() -> None:
+    truth, phases = _synthetic_flight(permute=True)
+    s = _summary(truth, phases)
+    assert s.final_formation_error_m is not None and s.final_formation_error_m < 1e-9
+    assert s.final_formation_error_id_slots_m is not None and s.final_formation_error_id_slots_m > 1.0
+
+
+def test_wrong_shape_gives_a_large_formation_error() -> None:
+    truth, phases = _synthetic_flight()
+    line = formation_slots("line", 5, spacing_m=4.0, altitude_m=5.0)
+    phases[1] = rr.PhaseSpan("form", 5.0, 20.0, line)
+    best, _, _ = rr.final_formation_errors(truth, phases)
+    assert best is not None and best > 1.0
+
+
+def test_close_pass_and_collision_are_counted_from_truth() -> None:
+    truth, phases = _synthetic_flight(squeeze_pair_to_m=1.0)
+    s = _summary(truth, phases)
+    assert s.min_separation_m == pytest.approx(1.0, abs=1e-6)
+    assert s.min_separation_pair == (1, 2)
+    assert s.separation_violations == 1 and s.collisions == 0 and s.ok
+    truth, phases = _synthetic_flight(squeeze_pair_to_m=0.2)
+    s = _summary(truth, phases)
+    assert s.collisions == 1 and not s.ok
+    assert any("collision" in r for r in s.failure_reasons)
+
+
+def test_recorder_min_separation_wins_when_finer_than_samples() -> None:
+    truth, phases = _synthetic_flight()
+    finer = rr.Truth(truth.times_s, truth.ids, truth.pos_ned_m, min_separation_m=0.9,
+                     min_separation_pair=(2, 3), min_separation_time_s=7.25, collisions=0)
+    s = _summary(finer, phases)
+    assert s.min_separation_m == pytest.approx(0.9) and s.min_separation_pair == (2, 3)
+
+
+def test_not_landed_and_incomplete_mission_fail() -> None:
+    truth, phases = _synthetic_flight(land=False)
+    s = _summary(truth, phases)
+    assert not s.all_landed and not s.ok
+    assert s.landed == {i: False for i in truth.ids}
+    truth, phases = _synthetic_flight()
+    s = _summary(truth, phases, mission_completed=False)
+    assert not s.ok and "mission not completed" in s.failure_reasons
+    armed = np.ones(truth.pos_ned_m.shape[:2], dtype=bool)  # on the ground but still armed
+    s = _summary(rr.Truth(truth.times_s, truth.ids, truth.pos_ned_m, armed=armed), phases)
+    assert not s.all_landed
+
+
+def test_no_truth_means_unknown_collisions_not_zero() -> None:
+    s = rr.compute_summary(None, [], {}, drone_ids=(1, 2), safety_distance_m=1.5, mission_completed=True)
+    assert s.collisions == -1 and not s.ok and s.min_separation_m is None
+    assert s.agents_missing_stats == (1, 2)
+    json.dumps(s.to_json_dict(), allow_nan=False)
+
+
+def test_loop_stats_files_are_read_and_bad_ones_reported(tmp_path: Path) -> None:
+    (tmp_path / "agent-1").mkdir()
+    (tmp_path / "agent-1" / "loop_stats.json").write_text(json.dumps(_stats(1).raw))
+    (tmp_path / "agent-2").mkdir()
+    (tmp_path / "agent-2" / "loop_stats.json").write_text("{not json")
+    stats, problems = rr.load_loop_stats(tmp_path, [1, 2, 3])
+    assert set(stats) == {1} and stats[1].fallbacks == {"mpc": 990, "hold": 10}
+    assert len(problems) == 2 and any("agent-2" in p for p in problems) and any("agent-3" in p for p in problems)
+
+
+def test_truth_from_reports_resamples_and_forgets_silent_vehicles() -> None:
+    samples = [(0.05 * n, 1, float(n), 0.0, -5.0) for n in range(100)]  # 5 s of drone 1
+    samples += [(0.05 * n, 2, 0.0, 4.0, -5.0) for n in range(20)]  # drone 2 stops at 1 s
+    truth = rr.truth_from_samples(samples, [1, 2], source="autopilot-reports", period_s=0.1)
+    assert truth.pos_ned_m.shape == (truth.times_s.size, 2, 3)
+    assert np.isfinite(truth.pos_ned_m[:, 0, 0]).all()
+    assert math.isnan(truth.pos_ned_m[-1, 1, 0])  # silent for > 1 s: unknown, not frozen
+    assert truth.pos_ned_m[10, 0, 0] == pytest.approx(20.0)
+
+
+def test_truth_npz_round_trip_and_plots(tmp_path: Path) -> None:
+    truth, phases = _synthetic_flight(jitter_m=0.02)
+    rr.write_truth_npz(tmp_path / "truth.npz", truth)
+    back = rr.read_truth_npz(tmp_path / "truth.npz")
+    assert back.ids == truth.ids and np.allclose(back.pos_ned_m, truth.pos_ned_m)
+    assert back.collision_radius_m == 0.5
+    rr.plot_run(tmp_path / "run.png", back, phases, 1.5)
+    rr.plot_loops(tmp_path / "loops.png", {i: _stats(i) for i in truth.ids}, rate_hz=100)
+    for name in ("run.png", "loops.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    s = _summary(truth, phases)
+    assert "OK" in rr.format_report(s)
