@@ -1,0 +1,639 @@
+"""`FlightController`: the high-level, asyncio flight-controller API the agent flies with.
+
+Why it is shaped like this:
+
+* Everything PX4/ArduPilot-specific comes from an `AutopilotProfile` (mode numbers, how
+  DO_SET_MODE carries them, the takeoff procedure, type masks); this module has no
+  ``if px4`` branches, only profile fields.
+* Link-keeping (heartbeat, reception, link-loss) is in `MavlinkLink` tasks; nothing here can
+  stop them. Commands await their ACKs on futures fed from the receive callback.
+* Commands are retried with an incrementing ``confirmation`` field; MAV_RESULT_IN_PROGRESS
+  means "keep waiting, do not resend". A mode change or an arm counts as done only once
+  the autopilot's own HEARTBEATs show it (ArduPilot may ACK GUIDED and silently revert).
+* Setpoints are fire-and-forget. After offboard starts, a keep-alive sends *zero* velocity
+  whenever the caller has been silent for a moment (never the last, stale command), for a
+  bounded time, after which the autopilot's own offboard-loss failsafe takes over.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from agent.fc import profiles as pf
+from agent.fc.link import MavlinkLink, mavlink
+from agent.fc.telemetry import OwnState, Readiness, TelemetryTracker, predict
+from agent.fc.transport import Transport
+from agent.geo import GeoPoint
+
+log = logging.getLogger(__name__)
+
+MAV_RESULT_NAMES = {
+    mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
+    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
+    mavlink.MAV_RESULT_DENIED: "DENIED",
+    mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
+    mavlink.MAV_RESULT_FAILED: "FAILED",
+    mavlink.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS",
+    6: "CANCELLED",
+}
+_FORCE_ARM_MAGIC = 21196.0
+
+
+def result_name(result: int) -> str:
+    return MAV_RESULT_NAMES.get(result, f"MAV_RESULT({result})")
+
+
+class FlightControllerError(RuntimeError):
+    """A flight-controller operation failed; the message says which and why."""
+
+
+class CommandError(FlightControllerError):
+    def __init__(self, message: str, command: int, result: int | None) -> None:
+        super().__init__(message)
+        self.command = command
+        self.result = result
+
+
+class CommandTimeout(CommandError, TimeoutError):
+    pass
+
+
+class NotReadyError(FlightControllerError):
+    pass
+
+
+class FlightController:
+    """One autopilot, driven over MAVLink (see module docstring)."""
+
+    #: Messages the agent needs and the rate asked for each (None: telemetry_rate_hz).
+    TELEMETRY_RATES_HZ: dict[str, float | None] = {
+        "GLOBAL_POSITION_INT": None,
+        "LOCAL_POSITION_NED": None,
+        "ATTITUDE": None,
+        "EXTENDED_SYS_STATE": 5.0,
+        "SYS_STATUS": 2.0,
+        "GPS_RAW_INT": 5.0,
+        "HOME_POSITION": 1.0,
+    }
+
+    def __init__(
+        self,
+        url: str,
+        profile: str = "auto",
+        origin: GeoPoint | None = None,
+        heartbeat_timeout_s: float = 3.0,
+        command_timeout_s: float = 1.0,
+        command_retries: int = 5,
+        telemetry_rate_hz: float = 50.0,
+        own_system_id: int | None = None,
+        signing_key: bytes | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        *,
+        heartbeat_period_s: float = 1.0,
+        in_progress_timeout_s: float = 10.0,
+        mode_confirm_heartbeats: int = 2,
+        max_prediction_s: float = 0.5,
+        offboard_prime_s: float = 0.5,
+        keepalive_rate_hz: float = 20.0,
+        keepalive_gap_s: float = 0.1,
+        keepalive_max_s: float | None = 5.0,
+        takeoff_timeout_s: float = 60.0,
+        wait_log_period_s: float = 5.0,
+        transport: Transport | None = None,
+    ) -> None:
+        if command_retries < 0 or command_timeout_s <= 0 or telemetry_rate_hz <= 0:
+            raise ValueError("command_retries >= 0, command_timeout_s > 0 and telemetry_rate_hz > 0 required")
+        if mode_confirm_heartbeats < 1:
+            raise ValueError("mode_confirm_heartbeats must be at least 1")
+        self.url = url
+        self._profile_request = profile
+        self.profile: pf.AutopilotProfile | None = None if profile == "auto" else pf.profile_named(profile)
+        self._clock = clock
+        self.link = MavlinkLink(
+            transport if transport is not None else url,
+            own_system_id=own_system_id,
+            heartbeat_period_s=heartbeat_period_s,
+            heartbeat_timeout_s=heartbeat_timeout_s,
+            signing_key=signing_key,
+            clock=clock,
+        )
+        self.telemetry = TelemetryTracker(origin=origin, profile=self.profile)
+        self.command_timeout_s = command_timeout_s
+        self.command_retries = command_retries
+        self.in_progress_timeout_s = in_progress_timeout_s
+        self.telemetry_rate_hz = telemetry_rate_hz
+        self.mode_confirm_heartbeats = mode_confirm_heartbeats
+        self.max_prediction_s = max_prediction_s
+        self.offboard_prime_s = offboard_prime_s
+        self.keepalive_period_s = 1.0 / keepalive_rate_hz
+        self.keepalive_gap_s = keepalive_gap_s
+        self.keepalive_max_s = keepalive_max_s
+        self.takeoff_timeout_s = takeoff_timeout_s
+        self.wait_log_period_s = wait_log_period_s
+        self._counters: dict[str, int] = {
+            "cmd_sent": 0,
+            "cmd_retries": 0,
+            "cmd_timeouts": 0,
+            "cmd_in_progress": 0,
+            "acks_unexpected": 0,
+            "mode_retries": 0,
+            "setpoints_sent": 0,
+            "setpoints_keepalive": 0,
+            "setpoints_dropped": 0,
+        }
+        self._ack_queues: dict[int, asyncio.Queue] = {}
+        self._cmd_locks: dict[int, asyncio.Lock] = {}
+        self._heartbeat_queues: set[asyncio.Queue] = set()
+        self._profile_error: str | None = None
+        self._t0_s = clock()
+        self._last_setpoint_s: float | None = None
+        self._keepalive_task: asyncio.Task | None = None
+        self._keepalive_since_s = 0.0
+        self.link.subscribe(self._on_message)
+
+    # --- properties ----------------------------------------------------------------------
+    @property
+    def link_up(self) -> bool:
+        return self.link.link_up
+
+    @property
+    def connected(self) -> bool:
+        return self.link.connected and self.profile is not None
+
+    @property
+    def counters(self) -> dict[str, int]:
+        merged = dict(self.link.counters)
+        merged.update(self._counters)
+        return merged
+
+    def readiness(self) -> Readiness:
+        return self.telemetry.readiness(self._clock())
+
+    @property
+    def ready(self) -> bool:
+        return self.link_up and self.readiness().ready
+
+    @property
+    def armed(self) -> bool:
+        return self.telemetry.armed
+
+    @property
+    def mode(self) -> str | None:
+        return self.telemetry.mode
+
+    def state(self) -> OwnState | None:
+        """The latest measured sample (shared NED frame), or None before the first one."""
+        return self.telemetry.state()
+
+    def predicted_state(self, now_s: float) -> OwnState | None:
+        """The latest sample moved forward to `now_s` (constant velocity, bounded horizon)."""
+        s = self.telemetry.state()
+        return None if s is None else predict(s, now_s, self.max_prediction_s)
+
+    # --- lifecycle -----------------------------------------------------------------------
+    async def start(self) -> None:
+        """Open the link; heartbeat and reception run from now on. Returns at once."""
+        await self.link.start()
+
+    async def close(self) -> None:
+        await self._stop_keepalive()
+        await self.link.close()
+
+    async def wait_connected(self, timeout_s: float | None = None) -> None:
+        """Wait for the autopilot's first HEARTBEAT and resolve the profile; logs while waiting."""
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        while not self.link.connected:
+            waited = loop.time() - start
+            step = self.wait_log_period_s
+            if timeout_s is not None:
+                if waited >= timeout_s:
+                    raise FlightControllerError(
+                        f"no heartbeat from a flight controller at {self.url} within {timeout_s:.1f} s"
+                    )
+                step = min(step, timeout_s - waited)
+            try:
+                await asyncio.wait_for(self.link.wait_connected(), step)
+            except asyncio.TimeoutError:
+                log.warning(
+                    "waiting for flight controller at %s (%.0f s so far; still retrying)",
+                    self.url,
+                    loop.time() - start,
+                )
+        if self._profile_error is not None:
+            raise FlightControllerError(self._profile_error)
+
+    async def wait_ready(self, timeout_s: float | None = None) -> None:
+        """Wait for a position estimate, a 3D GPS fix, a home position and pre-arm health."""
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        last_log = start
+        last_home_request = -math.inf
+        while True:
+            r = self.readiness()
+            if r.ready and self.link_up:
+                log.info("flight controller at %s is ready", self.url)
+                return
+            now = loop.time()
+            if not r.home and now - last_home_request >= 2.0:
+                last_home_request = now
+                self._send_command_nowait(mavlink.MAV_CMD_REQUEST_MESSAGE, (mavlink.MAVLINK_MSG_ID_HOME_POSITION,))
+            if timeout_s is not None and now - start >= timeout_s:
+                raise NotReadyError(
+                    f"flight controller at {self.url} not ready after {timeout_s:.1f} s: waiting for "
+                    + ", ".join(r.missing() or ["link"])
+                )
+            if now - last_log >= self.wait_log_period_s:
+                last_log = now
+                log.info("flight controller at %s not ready yet: %s", self.url, ", ".join(r.missing() or ["link"]))
+            await asyncio.sleep(0.05)
+
+    # --- commands ------------------------------------------------------------------------
+    def _require_target(self) -> int:
+        if self.link.target_system is None:
+            raise FlightControllerError(f"no flight controller at {self.url} yet (call wait_connected)")
+        return self.link.target_system
+
+    def _require_profile(self) -> pf.AutopilotProfile:
+        self._require_target()
+        if self.profile is None:
+            raise FlightControllerError(self._profile_error or "autopilot profile not resolved yet")
+        return self.profile
+
+    def _send_command_nowait(self, command: int, params: Sequence[float], confirmation: int = 0) -> None:
+        target = self.link.target_system
+        if target is None:
+            return
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        self.link.send(
+            self.link.mav.command_long_encode(target, self.link.target_component, command, confirmation, *p)
+        )
+        self._counters["cmd_sent"] += 1
+
+    async def command_long(
+        self,
+        command: int,
+        params: Sequence[float] = (),
+        *,
+        timeout_s: float | None = None,
+        retries: int | None = None,
+    ) -> int:
+        """Send COMMAND_LONG until ACKed; returns the final MAV_RESULT.
+
+        Retries (``confirmation`` 1, 2, ...) after `timeout_s` without any ACK; an IN_PROGRESS
+        ACK stops the resending and extends the wait by `in_progress_timeout_s` per update.
+        Raises CommandTimeout when no final ACK arrives.
+        """
+        if len(params) > 7:
+            raise ValueError("COMMAND_LONG has at most 7 params")
+        self._require_target()
+        timeout_s = self.command_timeout_s if timeout_s is None else timeout_s
+        retries = self.command_retries if retries is None else retries
+        lock = self._cmd_locks.setdefault(command, asyncio.Lock())
+        loop = asyncio.get_running_loop()
+        async with lock:  # ACKs carry only the command id: one outstanding per id
+            queue: asyncio.Queue = asyncio.Queue()
+            self._ack_queues[command] = queue
+            try:
+                in_progress = False
+                for confirmation in range(retries + 1):
+                    if confirmation:
+                        self._counters["cmd_retries"] += 1
+                        log.debug("command %d: no ACK, retry %d", command, confirmation)
+                    self._send_command_nowait(command, params, confirmation)
+                    deadline = loop.time() + timeout_s
+                    while True:
+                        remaining = deadline - loop.time()
+                        if remaining <= 0:
+                            break
+                        try:
+                            ack = await asyncio.wait_for(queue.get(), remaining)
+                        except asyncio.TimeoutError:
+                            break
+                        if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                            in_progress = True
+                            self._counters["cmd_in_progress"] += 1
+                            deadline = loop.time() + self.in_progress_timeout_s
+                            continue
+                        return int(ack.result)
+                    if in_progress:
+                        break  # resending would restart a running command
+                self._counters["cmd_timeouts"] += 1
+                what = "no final ACK after IN_PROGRESS" if in_progress else f"no ACK after {retries + 1} tries"
+                raise CommandTimeout(f"command {command} to {self.url}: {what}", command, None)
+            finally:
+                self._ack_queues.pop(command, None)
+
+    async def _watch_heartbeats(
+        self, predicate: Callable[[bool, str | None], bool], needed: int, max_beats: int, timeout_s: float
+    ) -> bool:
+        """True once `needed` consecutive autopilot HEARTBEATs satisfy predicate(armed, mode)."""
+        queue: asyncio.Queue = asyncio.Queue()
+        self._heartbeat_queues.add(queue)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        run = beats = 0
+        try:
+            while beats < max_beats:
+                remaining = deadline - loop.time()
+                if remaining <= 0:
+                    return False
+                try:
+                    armed, mode = await asyncio.wait_for(queue.get(), remaining)
+                except asyncio.TimeoutError:
+                    return False
+                beats += 1
+                run = run + 1 if predicate(armed, mode) else 0
+                if run >= needed:
+                    return True
+            return False
+        finally:
+            self._heartbeat_queues.discard(queue)
+
+    def _confirm_timeout_s(self, beats: int) -> float:
+        return self.link.heartbeat_timeout_s * (beats + 1)
+
+    async def set_mode(self, mode: str) -> None:
+        """DO_SET_MODE for `mode`, confirmed by the next HEARTBEATs, retried if not."""
+        profile = self._require_profile()
+        params = profile.set_mode_params(mode)  # ValueError for a mode this stack lacks
+        needed = self.mode_confirm_heartbeats
+        for attempt in range(self.command_retries + 1):
+            if attempt:
+                self._counters["mode_retries"] += 1
+            result = await self.command_long(mavlink.MAV_CMD_DO_SET_MODE, params)
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                ok = await self._watch_heartbeats(
+                    lambda _armed, m: m == mode, needed, needed + 2, self._confirm_timeout_s(needed + 2)
+                )
+                if ok:
+                    log.info("%s: mode %s confirmed", self.url, mode)
+                    return
+                log.warning("%s: mode %s ACCEPTED but heartbeats show %s; retrying", self.url, mode, self.mode)
+            elif result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED:
+                log.info("%s: mode %s temporarily rejected; retrying", self.url, mode)
+                await asyncio.sleep(self.command_timeout_s)
+            else:
+                raise CommandError(
+                    f"{self.url}: mode {mode} refused ({result_name(result)})", mavlink.MAV_CMD_DO_SET_MODE, result
+                )
+        raise FlightControllerError(f"{self.url}: mode {mode} not confirmed after {self.command_retries + 1} tries")
+
+    async def _arm_disarm(self, arm: bool, force: bool) -> None:
+        what = "arm" if arm else "disarm"
+        params = (1.0 if arm else 0.0, _FORCE_ARM_MAGIC if force else 0.0)
+        for attempt in range(self.command_retries + 1):
+            result = await self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, params)
+            if result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED:
+                await asyncio.sleep(self.command_timeout_s)
+                continue
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                raise CommandError(
+                    f"{self.url}: {what} refused ({result_name(result)})", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, result
+                )
+            ok = await self._watch_heartbeats(lambda a, _m: a == arm, 1, 3, self._confirm_timeout_s(3))
+            if ok:
+                log.info("%s: %sed", self.url, what)
+                return
+            log.warning("%s: %s ACCEPTED but heartbeats disagree; retrying", self.url, what)
+        raise FlightControllerError(f"{self.url}: {what} not confirmed after {self.command_retries + 1} tries")
+
+    async def arm(self, force: bool = False) -> None:
+        """Arm, refusing (unless `force`) while the vehicle is not ready; confirmed by HEARTBEAT."""
+        self._require_profile()
+        if not force:
+            r = self.readiness()
+            if not r.ready:
+                raise NotReadyError(f"{self.url}: not arming, vehicle not ready: {', '.join(r.missing())}")
+        await self._arm_disarm(True, force)
+
+    async def disarm(self, force: bool = False) -> None:
+        self._require_profile()
+        await self._arm_disarm(False, force)
+
+    async def takeoff(self, altitude_rel_m: float) -> None:
+        """Arm and climb to `altitude_rel_m` above home, each profile's way; returns near altitude."""
+        if not (math.isfinite(altitude_rel_m) and altitude_rel_m > 0):
+            raise ValueError(f"takeoff altitude must be a positive number of metres, got {altitude_rel_m!r}")
+        profile = self._require_profile()
+        home = self.telemetry.latest_home or self.telemetry.home
+        if home is None:
+            raise NotReadyError(f"{self.url}: no home position yet; cannot take off")
+        if profile.takeoff_in_offboard_mode:
+            await self.set_mode(profile.offboard_mode)
+        if not self.telemetry.armed:
+            await self.arm()
+        params = profile.takeoff_command_params(altitude_rel_m, home.alt_m)
+        result = await self.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, params)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            log.error("%s: takeoff refused (%s); disarming", self.url, result_name(result))
+            try:
+                await self.disarm()
+            except FlightControllerError:
+                log.exception("%s: disarm after refused takeoff failed", self.url)
+            raise CommandError(f"{self.url}: takeoff refused ({result_name(result)})", mavlink.MAV_CMD_NAV_TAKEOFF, result)
+        tolerance_m = min(0.5, 0.2 * altitude_rel_m)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.takeoff_timeout_s
+        while True:
+            s = self.state()
+            if s is not None and s.relative_alt_m >= altitude_rel_m - tolerance_m:
+                log.info("%s: airborne at %.1f m", self.url, s.relative_alt_m)
+                return
+            if not self.telemetry.armed:
+                raise FlightControllerError(f"{self.url}: disarmed during takeoff")
+            if loop.time() > deadline:
+                alt = "unknown" if s is None else f"{s.relative_alt_m:.1f} m"
+                raise FlightControllerError(
+                    f"{self.url}: takeoff to {altitude_rel_m:.1f} m not reached in {self.takeoff_timeout_s:.0f} s (at {alt})"
+                )
+            await asyncio.sleep(0.05)
+
+    async def start_offboard(self) -> None:
+        """Enter the mode in which velocity setpoints act (PX4 OFFBOARD after priming; ArduPilot GUIDED)."""
+        profile = self._require_profile()
+        self._start_keepalive()
+        if profile.offboard_needs_stream:
+            await asyncio.sleep(self.offboard_prime_s)  # the keep-alive streams zero velocity meanwhile
+        try:
+            await self.set_mode(profile.offboard_mode)
+        except BaseException:
+            await self._stop_keepalive()
+            raise
+
+    def send_velocity_ned(self, vel_ned_m_s: Iterable[float]) -> None:
+        """Send one velocity setpoint (NED, m/s, LOCAL_NED frame). Never blocks; raises on NaN/inf."""
+        v = np.asarray(vel_ned_m_s, dtype=float).reshape(-1)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"velocity setpoint must be 3 finite numbers (NED m/s), got {vel_ned_m_s!r}")
+        self._last_setpoint_s = self._clock()
+        self._send_velocity(v)
+        self._counters["setpoints_sent"] += 1
+
+    def _send_velocity(self, v: np.ndarray) -> None:
+        target = self.link.target_system
+        profile = self.profile
+        if target is None or profile is None:
+            self._counters["setpoints_dropped"] += 1
+            return
+        time_boot_ms = int((self._clock() - self._t0_s) * 1000.0) & 0xFFFFFFFF
+        msg = self.link.mav.set_position_target_local_ned_encode(
+            time_boot_ms,
+            target,
+            self.link.target_component,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            profile.velocity_type_mask,
+            0.0,
+            0.0,
+            0.0,
+            float(v[0]),
+            float(v[1]),
+            float(v[2]),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+        if not self.link.send(msg):
+            self._counters["setpoints_dropped"] += 1
+
+    def _start_keepalive(self) -> None:
+        if self._keepalive_task is None or self._keepalive_task.done():
+            self._keepalive_since_s = self._clock()
+            self._keepalive_task = asyncio.get_running_loop().create_task(
+                self._keepalive_loop(), name=f"setpoint keep-alive {self.url}"
+            )
+
+    async def _stop_keepalive(self) -> None:
+        task, self._keepalive_task = self._keepalive_task, None
+        if task is not None:
+            task.cancel()
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+
+    async def _keepalive_loop(self) -> None:
+        zero = np.zeros(3)
+        warned = False
+        while True:
+            now = self._clock()
+            last = self._last_setpoint_s
+            quiet_since = self._keepalive_since_s if last is None or last < self._keepalive_since_s else last
+            silent_s = now - quiet_since
+            if silent_s >= self.keepalive_gap_s:
+                if self.keepalive_max_s is None or silent_s <= self.keepalive_max_s:
+                    self._send_velocity(zero)
+                    self._counters["setpoints_keepalive"] += 1
+                    warned = False
+                elif not warned:
+                    warned = True
+                    log.error(
+                        "%s: no setpoint from the agent for %.1f s; stopped zero-velocity keep-alive, "
+                        "the autopilot's offboard-loss failsafe takes over",
+                        self.url,
+                        silent_s,
+                    )
+            await asyncio.sleep(self.keepalive_period_s)
+
+    async def land(self) -> None:
+        """Switch to the profile's land mode (confirmed). Use wait_landed() to wait for touchdown."""
+        profile = self._require_profile()
+        await self._stop_keepalive()
+        await self.set_mode(profile.land_mode)
+
+    async def return_to_launch(self) -> None:
+        profile = self._require_profile()
+        await self._stop_keepalive()
+        await self.set_mode(profile.rtl_mode)
+
+    async def hold(self) -> None:
+        """Position hold by the autopilot itself (no companion input needed)."""
+        profile = self._require_profile()
+        await self._stop_keepalive()
+        await self.set_mode(profile.hold_mode)
+
+    async def wait_landed(self, timeout_s: float, disarmed: bool = True) -> None:
+        """Wait until on the ground (and, by default, disarmed); raises FlightControllerError on timeout."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while True:
+            s = self.state()
+            if s is not None and s.landed and (not disarmed or not s.armed):
+                return
+            if loop.time() > deadline:
+                raise FlightControllerError(f"{self.url}: not landed{' and disarmed' if disarmed else ''} after {timeout_s:.0f} s")
+            await asyncio.sleep(0.05)
+
+    async def request_telemetry_rates(self, rates_hz: dict[str, float] | None = None) -> dict[str, int]:
+        """SET_MESSAGE_INTERVAL for every message the agent needs; returns name -> MAV_RESULT (-1: no ACK).
+
+        Refusals are logged, not raised: an autopilot that streams at its own rate still flies.
+        """
+        self._require_target()
+        wanted = dict(rates_hz) if rates_hz is not None else {
+            name: (self.telemetry_rate_hz if hz is None else hz) for name, hz in self.TELEMETRY_RATES_HZ.items()
+        }
+        results: dict[str, int] = {}
+        for name, hz in wanted.items():
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+            if msg_id is None:
+                raise ValueError(f"unknown MAVLink message {name!r}")
+            interval_us = -1.0 if hz <= 0 else 1e6 / hz
+            try:
+                result = await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
+            except CommandTimeout:
+                result = -1
+            results[name] = result
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                log.warning("%s: SET_MESSAGE_INTERVAL %s at %.1f Hz: %s", self.url, name, hz, result_name(result))
+        return results
+
+    # --- reception (runs in the transport callback: keep it short) -----------------------------
+    def _on_message(self, msg: object, stamp_s: float) -> None:
+        if msg.get_srcComponent() != self.link.target_component:
+            return  # another component of the vehicle (gimbal, camera): not the autopilot's state
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT" and self.telemetry.heartbeat_count == 0:
+            self._resolve_profile(msg.autopilot)
+        self.telemetry.update(msg, stamp_s)
+        if mtype == "HEARTBEAT":
+            item = (self.telemetry.armed, self.telemetry.mode)
+            for q in self._heartbeat_queues:
+                q.put_nowait(item)
+        elif mtype == "COMMAND_ACK":
+            own = self.link.mav.srcSystem
+            if msg.target_system not in (0, own):
+                return  # an ACK for another GCS
+            q = self._ack_queues.get(msg.command)
+            if q is None:
+                self._counters["acks_unexpected"] += 1
+            else:
+                q.put_nowait(msg)
+
+    def _resolve_profile(self, mav_autopilot: int) -> None:
+        found = pf.profile_for_autopilot(mav_autopilot)
+        if self.profile is not None:
+            if found is not self.profile:
+                log.warning(
+                    "%s: profile %s was requested but the autopilot reports type %d; using %s as asked",
+                    self.url, self.profile.name, mav_autopilot, self.profile.name,
+                )
+            return
+        if found is None:
+            self._profile_error = (
+                f"flight controller at {self.url} reports autopilot type {mav_autopilot}, which has no profile; "
+                f"pass --profile {'|'.join(sorted(pf.PROFILES))}"
+            )
+            log.error(self._profile_error)
+            return
+        self.profile = found
+        self.telemetry.profile = found
+        log.info("%s: autopilot profile %s", self.url, found.name)

@@ -1,0 +1,331 @@
+"""MAVLink 2 link to one autopilot: pymavlink's codec over an `agent.fc.transport`.
+
+Why this layer exists: link-keeping must never depend on anything else in the agent. It owns
+three things and nothing more:
+
+* reception: every received chunk goes straight into ``MAVLink.parse_buffer`` in the
+  transport callback; malformed, corrupt or wrongly signed frames are dropped, counted and
+  logged (rate-limited), never raised;
+* our own 1 Hz HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, component 191)
+  from its own task, so a slow planner or a command waiting for its ACK cannot stop it;
+* link health: the autopilot's system id is latched from its first HEARTBEAT (component 1);
+  no autopilot HEARTBEAT for ``heartbeat_timeout_s`` marks the link down (logged, counted),
+  and the next HEARTBEAT brings it back.
+
+Higher layers (`agent.fc.client`) subscribe to decoded messages from the latched autopilot.
+Time for link-loss decisions comes from the injected `clock`, so the 3 s rule is tested
+exactly; the periodic tasks only decide *when to look*, with asyncio sleeps.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import time
+from typing import Callable
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from agent.fc.transport import Transport, make_transport  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+OWN_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
+
+MessageCallback = Callable[[object, float], None]
+
+
+class _RateLimitedLog:
+    """At most one log line per `period_s` per key, with the number suppressed in between."""
+
+    def __init__(self, period_s: float, clock: Callable[[], float]) -> None:
+        self._period_s = period_s
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, key: str, level: int, msg: str, *args: object) -> None:
+        now = self._clock()
+        last = self._last.get(key)
+        if last is not None and now - last < self._period_s:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return
+        self._last[key] = now
+        n = self._suppressed.pop(key, 0)
+        if n:
+            log.log(level, msg + " (%d more since last report)", *args, n)
+        else:
+            log.log(level, msg, *args)
+
+
+class _TransportWriter:
+    """The `file` pymavlink's MAVLink.send writes packed frames to."""
+
+    def __init__(self, link: "MavlinkLink") -> None:
+        self._link = link
+
+    def write(self, buf: bytes) -> None:
+        self._link._write(buf)
+
+
+class MavlinkLink:
+    """One MAVLink 2 link to one autopilot (see module docstring)."""
+
+    def __init__(
+        self,
+        transport: Transport | str,
+        *,
+        own_system_id: int | None = None,
+        own_component_id: int = OWN_COMPONENT_ID,
+        heartbeat_period_s: float = 1.0,
+        heartbeat_timeout_s: float = 3.0,
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        clock: Callable[[], float] = time.monotonic,
+        bad_frame_log_period_s: float = 5.0,
+    ) -> None:
+        if heartbeat_period_s <= 0 or heartbeat_timeout_s <= 0:
+            raise ValueError("heartbeat_period_s and heartbeat_timeout_s must be positive")
+        if own_system_id is not None and not 1 <= own_system_id <= 255:
+            raise ValueError(f"own_system_id must be in 1..255, got {own_system_id}")
+        self.transport = make_transport(transport) if isinstance(transport, str) else transport
+        self.url = str(self.transport.endpoint)
+        self._clock = clock
+        self._own_system_id_fixed = own_system_id
+        # Before the autopilot is known and without a configured id we speak as system 1.
+        self.mav = mavlink.MAVLink(
+            _TransportWriter(self), srcSystem=own_system_id or 1, srcComponent=own_component_id
+        )
+        self.mav.robust_parsing = True
+        self.heartbeat_period_s = heartbeat_period_s
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.target_system: int | None = None
+        self.target_component: int = AUTOPILOT_COMPONENT_ID
+        self.last_autopilot_heartbeat = None
+        self.last_heartbeat_s: float | None = None
+        self.link_up = False
+        self._signing_guard = None
+        self._counters: dict[str, int] = {
+            "rx_frames": 0,
+            "rx_bad": 0,
+            "rx_foreign": 0,
+            "tx": 0,
+            "tx_dropped": 0,
+            "heartbeats_sent": 0,
+            "autopilot_heartbeats": 0,
+            "link_losses": 0,
+        }
+        self._subscribers: list[MessageCallback] = []
+        self._tasks: list[asyncio.Task] = []
+        self._connected = asyncio.Event()
+        self._bad_log = _RateLimitedLog(bad_frame_log_period_s, clock)
+        self._closed = False
+        if signing_key is not None:
+            self.enable_signing(signing_key, link_id=signing_link_id)
+
+    # --- signing (key loading lives in agent.fc.signing; this is the hook) ---------------
+    def enable_signing(self, key: bytes, link_id: int = 0) -> None:
+        """Sign every outgoing frame with `key` (32 bytes) and refuse unsigned or forged incoming ones.
+
+        Refused frames come out of the parser as BAD_DATA and are counted in rx_bad as well as
+        in rx_bad_signature / rx_unsigned_rejected.
+        """
+        from agent.fc.signing import enable_signing
+
+        self._signing_guard = enable_signing(self.mav, key, link_id)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        merged = dict(self._counters)
+        guard = self._signing_guard
+        if guard is not None:
+            merged["rx_bad_signature"] = guard.bad_signature_rejected
+            merged["rx_unsigned_rejected"] = guard.unsigned_rejected
+        return merged
+
+    @property
+    def signing(self) -> bool:
+        return self.mav.signing.secret_key is not None
+
+    # --- lifecycle --------------------------------------------------------------------------
+    async def start(self) -> None:
+        """Open the transport and start the heartbeat and link-watch tasks; returns at once."""
+        await self.transport.open(self._on_data)
+        loop = asyncio.get_running_loop()
+        self._tasks = [
+            loop.create_task(self._heartbeat_loop(), name=f"mavlink heartbeat {self.url}"),
+            loop.create_task(self._watch_loop(), name=f"mavlink link watch {self.url}"),
+        ]
+
+    async def close(self) -> None:
+        self._closed = True
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+        self._tasks = []
+        await self.transport.close()
+
+    def subscribe(self, callback: MessageCallback) -> None:
+        """`callback(msg, stamp_s)` for every valid message from the latched autopilot system."""
+        self._subscribers.append(callback)
+
+    async def wait_connected(self) -> None:
+        await self._connected.wait()
+
+    @property
+    def connected(self) -> bool:
+        """True once an autopilot HEARTBEAT has been seen (the target is latched)."""
+        return self._connected.is_set()
+
+    # --- transmit ---------------------------------------------------------------------------
+    def send(self, msg: object) -> bool:
+        """Pack and send one message without blocking; False if the transport dropped it."""
+        before = self.transport.tx_dropped
+        try:
+            self.mav.send(msg)
+        except Exception:  # a bad field value from a caller must not kill a task silently
+            log.exception("cannot pack %s", getattr(msg, "get_type", lambda: msg)())
+            self._counters["tx_dropped"] += 1
+            return False
+        ok = self.transport.tx_dropped == before
+        if ok:
+            self._counters["tx"] += 1
+        else:
+            self._counters["tx_dropped"] += 1
+        return ok
+
+    def _write(self, buf: bytes) -> None:
+        self.transport.send(buf)
+
+    def send_heartbeat(self) -> None:
+        self.send(
+            self.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                mavlink.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mavlink.MAV_STATE_ACTIVE,
+            )
+        )
+        self._counters["heartbeats_sent"] += 1
+
+    async def _heartbeat_loop(self) -> None:
+        """Own heartbeat on an absolute schedule (no drift, no catch-up burst after a stall)."""
+        loop = asyncio.get_running_loop()
+        next_s = loop.time()
+        while True:
+            try:
+                self.send_heartbeat()
+            except Exception:  # never let the heartbeat die
+                log.exception("heartbeat send failed")
+            next_s += self.heartbeat_period_s
+            now = loop.time()
+            if next_s < now:  # we were stalled: skip the missed beats
+                next_s = now + self.heartbeat_period_s
+            await asyncio.sleep(next_s - now)
+
+    async def _watch_loop(self) -> None:
+        period_s = min(0.1, self.heartbeat_timeout_s / 10.0)
+        while True:
+            self.check_link(self._clock())
+            await asyncio.sleep(period_s)
+
+    def check_link(self, now_s: float) -> bool:
+        """Apply the heartbeat-timeout rule at `now_s`; returns link_up."""
+        if self.link_up and self.last_heartbeat_s is not None:
+            silence_s = now_s - self.last_heartbeat_s
+            if silence_s > self.heartbeat_timeout_s:
+                self.link_up = False
+                self._counters["link_losses"] += 1
+                log.warning(
+                    "flight-controller link %s LOST: no autopilot heartbeat for %.1f s", self.url, silence_s
+                )
+        return self.link_up
+
+    # --- receive ----------------------------------------------------------------------------
+    def _on_data(self, data: bytes, boundary: bool) -> None:
+        now_s = self._clock()
+        if boundary and self.mav.buf_len() > 0:
+            # A datagram ended mid-frame: drop the fragment so it cannot eat the next datagram.
+            self._bad("truncated", "dropped a truncated MAVLink frame (%d bytes)", self.mav.buf_len())
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        try:
+            msgs = self.mav.parse_buffer(data)
+        except Exception as exc:  # robust_parsing should prevent this; never let it escape
+            self._bad("parser", "MAVLink parser error: %s", exc)
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            return
+        if boundary and self.mav.buf_len() > 0:
+            self._bad("truncated", "dropped a truncated MAVLink frame (%d bytes)", self.mav.buf_len())
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        if not msgs:
+            return
+        for msg in msgs:
+            self._handle(msg, now_s)
+
+    def _bad(self, key: str, fmt: str, *args: object) -> None:
+        self._counters["rx_bad"] += 1
+        self._bad_log(key, logging.WARNING, "%s: " + fmt, self.url, *args)
+
+    def _handle(self, msg: object, now_s: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            reason = getattr(msg, "reason", "")
+            self._bad(reason.split(" ")[0] if reason else "bad", "dropped malformed MAVLink data: %s", reason)
+            return
+        if mtype.startswith("UNKNOWN_"):
+            self._counters["rx_frames"] += 1
+            return
+        self._counters["rx_frames"] += 1
+        src_system = msg.get_srcSystem()
+        src_component = msg.get_srcComponent()
+        if mtype == "HEARTBEAT":
+            self._on_heartbeat(msg, src_system, src_component, now_s)
+        if self.target_system is None or src_system != self.target_system:
+            self._counters["rx_foreign"] += 1
+            return
+        for callback in self._subscribers:
+            try:
+                callback(msg, now_s)
+            except Exception:
+                self._bad_log("subscriber", logging.ERROR, "subscriber failed on %s", mtype)
+                log.debug("subscriber traceback", exc_info=True)
+
+    def _on_heartbeat(self, msg: object, src_system: int, src_component: int, now_s: float) -> None:
+        if src_component != AUTOPILOT_COMPONENT_ID or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            return  # a GCS, a camera, another companion computer
+        if self.target_system is None:
+            self.target_system = src_system
+            self.target_component = src_component
+            if self._own_system_id_fixed is None:
+                self.mav.srcSystem = src_system  # an onboard computer shares its vehicle's id
+            log.info(
+                "flight controller at %s: system %d, autopilot type %d, vehicle type %d",
+                self.url,
+                src_system,
+                msg.autopilot,
+                msg.type,
+            )
+        elif src_system != self.target_system:
+            return
+        self._counters["autopilot_heartbeats"] += 1
+        self.last_autopilot_heartbeat = msg
+        self.last_heartbeat_s = now_s
+        if not self.link_up:
+            if self._connected.is_set():
+                log.warning("flight-controller link %s RECOVERED", self.url)
+            self.link_up = True
+        self._connected.set()

@@ -1,0 +1,368 @@
+"""Byte transports for the flight-controller link, chosen by a URL string.
+
+Why its own module: pymavlink's `mavutil` mixes sockets, blocking reads and global state.
+Here a transport only moves bytes, never blocks the event loop, and reports every chunk it
+receives to one callback; the MAVLink codec sits on top (`agent.fc.link`). The URL forms are
+the ones pymavlink, MAVSDK and QGroundControl users already write:
+
+- ``udpin:HOST:PORT``   bind HOST:PORT, answer whoever last sent to us (PX4 SITL, sitl-mock)
+- ``udpout:HOST:PORT``  send to HOST:PORT from an ephemeral port (telemetry radios, routers)
+- ``tcp:HOST:PORT``     connect; reconnect with back-off when the peer goes away (ArduPilot SITL)
+- ``serial:DEVICE:BAUD`` a UART (hardware); needs pyserial, otherwise a clear error
+
+Sends are fire-and-forget: if there is no peer yet, or the kernel/peer is not keeping up,
+the datagram is dropped and counted rather than queued, because a stale setpoint delivered
+late is worse than one not delivered.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import socket
+from dataclasses import dataclass
+from typing import Callable
+
+log = logging.getLogger(__name__)
+
+#: Called with each received chunk (a whole datagram for UDP, any slice of the stream otherwise).
+#: `boundary` is True when the chunk is a self-contained datagram (the parser may discard a
+#: partial frame left over from the previous chunk), False for byte streams.
+DataCallback = Callable[[bytes, bool], None]
+
+_SCHEMES = ("udpin", "udpout", "tcp", "serial")
+_MAX_TCP_WRITE_BUFFER_BYTES = 64 * 1024
+
+
+class TransportUrlError(ValueError):
+    """The flight-controller URL cannot be understood (message says what was expected)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Endpoint:
+    """A parsed flight-controller URL."""
+
+    scheme: str  # one of _SCHEMES
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 0
+
+    def __str__(self) -> str:
+        if self.scheme == "serial":
+            return f"serial:{self.device}:{self.baud}"
+        return f"{self.scheme}:{self.host}:{self.port}"
+
+
+def parse_url(url: str) -> Endpoint:
+    """Parse `udpin:H:P`, `udpout:H:P`, `tcp:H:P` or `serial:/dev/X:BAUD` (clear error otherwise)."""
+    expected = "expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or serial:DEVICE:BAUD"
+    if not isinstance(url, str) or not url.strip():
+        raise TransportUrlError(f"empty flight-controller URL; {expected}")
+    text = url.strip()
+    scheme, sep, rest = text.partition(":")
+    scheme = scheme.lower()
+    if not sep or scheme not in _SCHEMES:
+        raise TransportUrlError(f"flight-controller URL {url!r}: unknown scheme {scheme!r}; {expected}")
+    rest = rest.removeprefix("//")  # tolerate udpin://0.0.0.0:14540 as MAVSDK writes it
+    head, sep, tail = rest.rpartition(":")
+    if not sep or not head or not tail:
+        what = "DEVICE:BAUD" if scheme == "serial" else "HOST:PORT"
+        raise TransportUrlError(f"flight-controller URL {url!r}: expected {scheme}:{what}")
+    try:
+        number = int(tail)
+    except ValueError:
+        raise TransportUrlError(f"flight-controller URL {url!r}: {tail!r} is not a number") from None
+    if scheme == "serial":
+        if number <= 0:
+            raise TransportUrlError(f"flight-controller URL {url!r}: baud rate must be positive")
+        return Endpoint(scheme, device=head, baud=number)
+    # udpin port 0 binds an ephemeral port (tests read it back); elsewhere 0 is meaningless.
+    if not (0 if scheme == "udpin" else 1) <= number < 65536:
+        raise TransportUrlError(f"flight-controller URL {url!r}: port {number} outside 1..65535")
+    host = head.strip("[]")
+    return Endpoint(scheme, host=host, port=number)
+
+
+class Transport:
+    """Base: open once, deliver chunks to `on_data`, send without blocking, close."""
+
+    def __init__(self, endpoint: Endpoint) -> None:
+        self.endpoint = endpoint
+        self.on_data: DataCallback | None = None
+        self.tx_bytes = 0
+        self.tx_dropped = 0
+        self.rx_bytes = 0
+
+    @property
+    def connected(self) -> bool:
+        """True when `send` has somewhere to go."""
+        raise NotImplementedError
+
+    async def open(self, on_data: DataCallback) -> None:
+        raise NotImplementedError
+
+    def send(self, data: bytes) -> bool:
+        """Queue `data` for sending; False (and counted) if it had to be dropped."""
+        raise NotImplementedError
+
+    async def close(self) -> None:
+        raise NotImplementedError
+
+    def _deliver(self, data: bytes, boundary: bool) -> None:
+        self.rx_bytes += len(data)
+        if self.on_data is not None:
+            self.on_data(data, boundary)
+
+
+class _DatagramProtocol(asyncio.DatagramProtocol):
+    def __init__(self, owner: "_UdpTransport") -> None:
+        self._owner = owner
+
+    def datagram_received(self, data: bytes, addr: tuple) -> None:
+        self._owner._datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable on loopback when the autopilot is not up yet: expected, not fatal.
+        log.debug("udp error on %s: %s", self._owner.endpoint, exc)
+
+
+class _UdpTransport(Transport):
+    def __init__(self, endpoint: Endpoint) -> None:
+        super().__init__(endpoint)
+        self._transport: asyncio.DatagramTransport | None = None
+        self._peer: tuple | None = None
+
+    @property
+    def connected(self) -> bool:
+        return self._transport is not None and self._peer is not None
+
+    @property
+    def local_address(self) -> tuple | None:
+        if self._transport is None:
+            return None
+        return self._transport.get_extra_info("sockname")
+
+    @property
+    def peer(self) -> tuple | None:
+        return self._peer
+
+    def _datagram(self, data: bytes, addr: tuple) -> None:
+        self._on_sender(addr)
+        self._deliver(data, True)
+
+    def _on_sender(self, addr: tuple) -> None:
+        pass
+
+    def send(self, data: bytes) -> bool:
+        if self._transport is None or self._peer is None or self._transport.is_closing():
+            self.tx_dropped += 1
+            return False
+        try:
+            self._transport.sendto(data, self._peer)
+        except OSError as exc:  # pragma: no cover - kernel refused, e.g. ENOBUFS
+            log.debug("udp send failed on %s: %s", self.endpoint, exc)
+            self.tx_dropped += 1
+            return False
+        self.tx_bytes += len(data)
+        return True
+
+    async def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+
+class UdpInTransport(_UdpTransport):
+    """Bind HOST:PORT; replies go to the address the last datagram came from."""
+
+    def _on_sender(self, addr: tuple) -> None:
+        if addr != self._peer:
+            if self._peer is not None:
+                log.info("flight controller at %s now sends from %s", self.endpoint, addr)
+            self._peer = addr
+
+    async def open(self, on_data: DataCallback) -> None:
+        self.on_data = on_data
+        loop = asyncio.get_running_loop()
+        try:
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _DatagramProtocol(self),
+                local_addr=(self.endpoint.host or "0.0.0.0", self.endpoint.port),
+                family=socket.AF_INET6 if ":" in self.endpoint.host else socket.AF_INET,
+            )
+        except OSError as exc:
+            raise OSError(exc.errno, f"cannot bind {self.endpoint}: {exc.strerror}") from exc
+
+
+class UdpOutTransport(_UdpTransport):
+    """Send to HOST:PORT from an ephemeral local port; accept replies from that address only."""
+
+    async def open(self, on_data: DataCallback) -> None:
+        self.on_data = on_data
+        loop = asyncio.get_running_loop()
+        infos = await loop.getaddrinfo(self.endpoint.host, self.endpoint.port, type=socket.SOCK_DGRAM)
+        if not infos:  # pragma: no cover - getaddrinfo raises instead
+            raise OSError(f"cannot resolve {self.endpoint}")
+        family, _, _, _, addr = infos[0]
+        self._transport, _ = await loop.create_datagram_endpoint(
+            lambda: _DatagramProtocol(self),
+            local_addr=("::" if family == socket.AF_INET6 else "0.0.0.0", 0),
+            family=family,
+        )
+        self._peer = addr
+
+    def _datagram(self, data: bytes, addr: tuple) -> None:
+        if self._peer is not None and addr[:2] != self._peer[:2]:
+            return  # not from the autopilot we talk to
+        self._deliver(data, True)
+
+
+class _StreamProtocol(asyncio.Protocol):
+    def __init__(self, owner: "TcpTransport") -> None:
+        self._owner = owner
+        self.lost = asyncio.get_running_loop().create_future()
+
+    def data_received(self, data: bytes) -> None:
+        self._owner._deliver(data, False)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.lost.done():
+            self.lost.set_result(exc)
+
+
+class TcpTransport(Transport):
+    """Connect to HOST:PORT and keep reconnecting (with back-off) while open."""
+
+    def __init__(self, endpoint: Endpoint, retry_min_s: float = 0.2, retry_max_s: float = 2.0) -> None:
+        super().__init__(endpoint)
+        self._retry_min_s = retry_min_s
+        self._retry_max_s = retry_max_s
+        self._transport: asyncio.Transport | None = None
+        self._task: asyncio.Task | None = None
+        self.connects = 0
+
+    @property
+    def connected(self) -> bool:
+        return self._transport is not None and not self._transport.is_closing()
+
+    async def open(self, on_data: DataCallback) -> None:
+        self.on_data = on_data
+        self._task = asyncio.get_running_loop().create_task(self._run(), name=f"tcp {self.endpoint}")
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        delay_s = self._retry_min_s
+        while True:
+            try:
+                transport, protocol = await loop.create_connection(
+                    lambda: _StreamProtocol(self), self.endpoint.host, self.endpoint.port
+                )
+            except OSError as exc:
+                log.debug("tcp connect to %s failed: %s (retry in %.1f s)", self.endpoint, exc, delay_s)
+                await asyncio.sleep(delay_s)
+                delay_s = min(self._retry_max_s, delay_s * 2)
+                continue
+            sock = transport.get_extra_info("socket")
+            if sock is not None:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._transport = transport
+            self.connects += 1
+            delay_s = self._retry_min_s
+            log.info("tcp connected to %s", self.endpoint)
+            exc = await protocol.lost
+            self._transport = None
+            log.warning("tcp connection to %s lost (%s); reconnecting", self.endpoint, exc or "closed by peer")
+
+    def send(self, data: bytes) -> bool:
+        t = self._transport
+        if t is None or t.is_closing() or t.get_write_buffer_size() > _MAX_TCP_WRITE_BUFFER_BYTES:
+            self.tx_dropped += 1
+            return False
+        t.write(data)
+        self.tx_bytes += len(data)
+        return True
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+            self._task = None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+
+class SerialTransport(Transport):
+    """A UART via pyserial, read through the event loop's reader (no blocking reads)."""
+
+    def __init__(self, endpoint: Endpoint) -> None:
+        super().__init__(endpoint)
+        self._serial = None
+
+    @property
+    def connected(self) -> bool:
+        return self._serial is not None
+
+    async def open(self, on_data: DataCallback) -> None:
+        try:
+            import serial  # type: ignore[import-not-found]
+        except ImportError:
+            raise TransportUrlError(
+                f"{self.endpoint}: serial links need pyserial (pip install pyserial)"
+            ) from None
+        self.on_data = on_data
+        self._serial = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0, write_timeout=0)
+        asyncio.get_running_loop().add_reader(self._serial.fileno(), self._readable)
+
+    def _readable(self) -> None:
+        try:
+            data = os.read(self._serial.fileno(), 4096)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            log.error("serial read failed on %s: %s", self.endpoint, exc)
+            return
+        if data:
+            self._deliver(data, False)
+
+    def send(self, data: bytes) -> bool:
+        if self._serial is None:
+            self.tx_dropped += 1
+            return False
+        try:
+            written = os.write(self._serial.fileno(), data)
+        except (BlockingIOError, OSError):
+            self.tx_dropped += 1
+            return False
+        if written < len(data):
+            self.tx_dropped += 1
+            return False
+        self.tx_bytes += written
+        return True
+
+    async def close(self) -> None:
+        if self._serial is not None:
+            asyncio.get_running_loop().remove_reader(self._serial.fileno())
+            self._serial.close()
+            self._serial = None
+
+
+def make_transport(url: str) -> Transport:
+    """The transport for a flight-controller URL (not opened yet)."""
+    endpoint = parse_url(url)
+    if endpoint.scheme == "udpin":
+        return UdpInTransport(endpoint)
+    if endpoint.scheme == "udpout":
+        return UdpOutTransport(endpoint)
+    if endpoint.scheme == "tcp":
+        return TcpTransport(endpoint)
+    try:
+        import serial  # type: ignore[import-not-found]  # noqa: F401
+    except ImportError:
+        raise TransportUrlError(f"{url!r}: serial links need pyserial (pip install pyserial)") from None
+    return SerialTransport(endpoint)
