@@ -33,6 +33,7 @@ class MissionStep:
     east_m: float = 0.0
     speed_m_s: float | None = None
     duration_s: float | None = None
+    points: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.kind not in STEP_KINDS:
@@ -153,6 +154,8 @@ class MissionCoordinator:
                 spacing_m=step.spacing_m if step.spacing_m is not None else ref.spacing_m,
                 heading_rad=math.radians(step.heading_deg) if step.heading_deg is not None else ref.heading_rad,
                 altitude_m=step.altitude_m if step.altitude_m is not None else ref.altitude_m,
+                points_ned_m=step.points if step.shape == "points" else ref.points_ned_m,
+                slot_of=(),
                 centre_vel_ne_m_s=(0.0, 0.0),
                 centre_goal_ne_m=None,
             )

@@ -1,0 +1,505 @@
+"""One drone's agent: wires the flight controller, the swarm bus and the control core.
+
+Tasks on one event loop, none of which can stop another:
+  * the control loop (fixed rate; compute in a worker thread),
+  * the mission task (connect, wait ready, coordinated start, take off, fly, land),
+  * health publication at 1 Hz (also systemd STATUS),
+  * the flight controller's own heartbeat / reception tasks (inside `FlightController`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from agent.control import graph as graphs
+from agent.control.formation import formation_slots
+from agent.control.mpc import DistributedMpc, MpcConfig
+from agent.control.safety import SafetyConfig, make_safety_filter
+from agent.coordinator import DroneView, MissionCoordinator
+from agent.runtime.clock import Clock
+from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, StepOutput, hold_output
+from agent.runtime.loop import ControlLoop, Runner, TickPlan
+from agent.runtime.mission import Phase, initial_reference, mission_steps
+from agent.runtime.reference import FormationGeometry, FormationReference
+from agent.runtime.stats import LoopStats, TickTiming
+
+log = logging.getLogger(__name__)
+
+#: Own state older than this (since the last real telemetry sample) is not fresh: hold.
+OWN_STATE_TIMEOUT_S = 0.3
+MISSION_PERIOD_S = 0.1
+
+
+def build_adjacency(cfg: Any) -> np.ndarray:
+    """The configured neighbour graph over the swarm's ids (index = position in sorted ids)."""
+    ids = sorted(cfg.swarm.ids)
+    n = len(ids)
+    kind = cfg.graph.kind
+    if kind == "ring":
+        return graphs.ring(n)
+    if kind == "path":
+        return graphs.path(n)
+    if kind == "complete":
+        return graphs.complete(n)
+    if kind == "edges":
+        index = {drone_id: k for k, drone_id in enumerate(ids)}
+        return graphs.from_edges(n, [(index[a], index[b]) for a, b in cfg.graph.edges])
+    if kind == "k_nearest":
+        slots = formation_slots(
+            cfg.formation.shape, n, cfg.formation.spacing_m, math.radians(cfg.formation.heading_deg),
+            cfg.formation.altitude_m, np.array(cfg.formation.points) if cfg.formation.points else None,
+        )
+        return graphs.k_nearest(slots, cfg.graph.k)
+    if kind == "proximity":
+        slots = formation_slots(
+            cfg.formation.shape, n, cfg.formation.spacing_m, math.radians(cfg.formation.heading_deg),
+            cfg.formation.altitude_m, np.array(cfg.formation.points) if cfg.formation.points else None,
+        )
+        return graphs.proximity(slots, cfg.graph.radius_m)
+    raise ValueError(f"graph.kind {kind!r} is not supported")
+
+
+@dataclass
+class SharedView:
+    """What the mission task and the tick share (both on the event-loop thread)."""
+
+    phase: Phase = Phase.CONNECT
+    reference: FormationReference | None = None
+    mission_step: int = -1
+    command: str = "wait"
+    coordinator_seen: bool = False
+    alive: frozenset[int] = frozenset()
+    lambda_2: float = math.nan
+    graph_split: bool = False
+    last_output: StepOutput | None = None
+    events: list[str] = field(default_factory=list)
+
+
+class Agent:
+    def __init__(
+        self,
+        cfg: Any,
+        fc: Any,
+        bus: Any,
+        clock: Clock,
+        runner: Runner,
+        *,
+        notifier: Any = None,
+        flightlog: Any = None,
+        stats_path: Path | None = None,
+        watchdog_gate: Any = None,
+    ) -> None:
+        self.cfg = cfg
+        self.id = cfg.drone_id
+        self.fc = fc
+        self.bus = bus
+        self.clock = clock
+        self.notifier = notifier
+        self.flightlog = flightlog
+        self.stats_path = stats_path
+        self.watchdog_gate = watchdog_gate
+        ids = tuple(sorted(cfg.swarm.ids))
+        self.ids = ids
+        self.geometry = FormationGeometry(ids)
+        self.adjacency = build_adjacency(cfg)
+        me = ids.index(self.id)
+        self.graph_neighbours = [ids[j] for j in graphs.neighbours(self.adjacency, me)]
+        self.view = SharedView(reference=initial_reference(cfg.formation))
+        steps = mission_steps(cfg.mission.steps, cfg.formation.altitude_m)
+        self.takeoff_altitude_m = next(
+            (s.altitude_m for s in steps if s.kind == "takeoff" and s.altitude_m), cfg.formation.altitude_m
+        )
+        self.local_mission = MissionCoordinator(
+            steps,
+            ids,
+            self.view.reference,
+            settle_error_m=cfg.mission.step_settle_error_m,
+            step_timeout_s=cfg.mission.step_timeout_s,
+        )
+        c, s = cfg.control, cfg.safety
+        self.mpc_dt_s = c.mpc_dt_s
+        self.horizon = c.horizon_steps
+        mpc = DistributedMpc(
+            MpcConfig(
+                horizon_steps=c.horizon_steps,
+                dt_s=c.mpc_dt_s,
+                max_neighbours=max(1, len(self.graph_neighbours)),
+                tracking_weight=c.tracking_weight,
+                formation_weight_rho=c.formation_weight_rho,
+                smoothness_weight=c.smoothness_weight,
+                max_speed_xy_m_s=c.max_speed_xy_m_s,
+                max_speed_z_m_s=c.max_speed_z_m_s,
+                max_accel_m_s2=c.max_accel_m_s2,
+                min_altitude_m=s.min_altitude_m,
+                max_altitude_m=s.max_altitude_m,
+                fc_tau_xy_s=c.fc_tau_xy_s,
+                fc_tau_z_s=c.fc_tau_z_s,
+                max_iter=c.mpc_max_iter,
+                time_limit_s=c.mpc_time_limit_s,
+            )
+        )
+        safety = make_safety_filter(
+            SafetyConfig(
+                safety_distance_m=s.safety_distance_m,
+                max_speed_xy_m_s=c.max_speed_xy_m_s,
+                max_speed_z_m_s=c.max_speed_z_m_s,
+                cbf_rate_1_s=s.cbf_rate_1_s,
+                fc_tau_s=c.fc_tau_xy_s,
+                neighbour_max_speed_m_s=s.neighbour_max_speed_m_s,
+                min_altitude_m=s.min_altitude_m,
+                max_altitude_m=s.max_altitude_m,
+                geofence_ned_m=s.geofence_ned_m,
+                kind=s.filter,
+            )
+        )
+        self.step = ControlStep(
+            mpc,
+            safety,
+            clock,
+            horizon_steps=c.horizon_steps,
+            dt_s=c.mpc_dt_s,
+            max_neighbours=max(1, len(self.graph_neighbours)),
+            consensus_gain=c.consensus_gain,
+            max_speed_m_s=c.max_speed_xy_m_s,
+            mpc_budget_s=c.stage_budget_s.mpc,
+        )
+        self.period_s = 1.0 / c.rate_hz
+        self.loop = ControlLoop(self, clock, self.period_s, runner, LoopStats(), on_tick=self._on_tick)
+        self.subscribed: frozenset[int] = frozenset()
+        self._stop = asyncio.Event()
+        self._loop_stop = asyncio.Event()
+        self._publish_count = 0
+
+    # --- TickHandler -----------------------------------------------------------------------
+    def plan(self, now_s: float) -> TickPlan:
+        view = self.view
+        if view.phase not in (Phase.FLY,):
+            return TickPlan("off")
+        own = self.fc.predicted_state(now_s) if self.fc.link_up else None
+        if own is None or own.horizon_s > OWN_STATE_TIMEOUT_S:
+            return TickPlan("hold")
+        ref = view.reference
+        assert ref is not None
+        snapshot = self.bus.snapshot(now_s)
+        neighbours: list[NeighbourInput] = []
+        coupled_ids: list[int] = []
+        ages = []
+        for nb in snapshot.neighbours.values():
+            if nb.status == "lost" or nb.state is None:
+                continue
+            st = nb.state
+            is_formation = nb.drone_id in self.graph_neighbours
+            neighbours.append(
+                NeighbourInput(
+                    drone_id=nb.drone_id,
+                    pos_ned_m=np.asarray(st.pos_ned_m, dtype=float),
+                    vel_ned_m_s=np.asarray(st.vel_ned_m_s, dtype=float),
+                    plan_pos_ned_m=np.asarray(st.plan_pos_ned_m, dtype=float).reshape(-1, 3),
+                    plan_dt_s=float(st.plan_dt_s),
+                    age_s=float(nb.age_s),
+                    formation_neighbour=is_formation,
+                )
+            )
+            ages.append(nb.age_s)
+            if is_formation:
+                coupled_ids.append(nb.drone_id)
+        # formation neighbours first, in the order the offsets are built
+        neighbours.sort(key=lambda n: (not n.formation_neighbour, coupled_ids.index(n.drone_id) if n.formation_neighbour else 0))
+        self.loop.stats.record_neighbour_ages(np.asarray(ages))
+        self._check_graph(frozenset(n.drone_id for n in neighbours if n.formation_neighbour))
+        reference = self.geometry.slot_trajectory(ref, self.id, now_s, self.mpc_dt_s, self.horizon)
+        offsets = self.geometry.offsets_ned_m(ref, self.id, coupled_ids)
+        inp = StepInput(
+            now_s=now_s,
+            own_pos_ned_m=np.asarray(own.pos_ned_m, dtype=float),
+            own_vel_ned_m_s=np.asarray(own.vel_ned_m_s, dtype=float),
+            reference_ned_m=reference,
+            offsets_ned_m=offsets,
+            neighbours=tuple(neighbours),
+        )
+        return TickPlan("control", inp)
+
+    def compute(self, inp: StepInput) -> StepOutput:
+        return self.step.run(inp)
+
+    def hold_output(self) -> StepOutput:
+        return hold_output()
+
+    def send(self, out: StepOutput, now_s: float) -> None:
+        self.fc.send_velocity_ned(out.command_vel_ned_m_s)
+        self.view.last_output = out
+
+    def publish(self, out: StepOutput | None, now_s: float, tick: int) -> None:
+        self._publish_count += 1
+        if self._publish_count % self.cfg.control.publish_divisor:
+            return
+        own = self.fc.predicted_state(now_s)
+        if own is None:
+            return
+        plan = out.plan_pos_ned_m if out is not None and out.plan_pos_ned_m.size else np.empty((0, 3))
+        self.bus.publish_state(
+            pos_ned_m=own.pos_ned_m,
+            vel_ned_m_s=own.vel_ned_m_s,
+            plan_dt_s=self.mpc_dt_s,
+            plan_pos_ned_m=plan,
+            phase=self.view.phase.code,
+            mission_step=max(0, self.view.mission_step),
+            stamp_s=now_s,
+        )
+        if self.flightlog is not None:
+            self.flightlog.log_tick(now_s, own, out, self.view)
+
+    def _on_tick(self, timing: TickTiming, source: str) -> None:
+        if self.watchdog_gate is not None:
+            self.watchdog_gate.tick(timing)
+
+    # --- graph certificate -----------------------------------------------------------------
+    def _check_graph(self, alive_neighbours: frozenset[int]) -> None:
+        if alive_neighbours == self.view.alive:
+            return
+        self.view.alive = alive_neighbours
+        present = [self.id, *alive_neighbours]
+        # The certificate over what this drone can see: itself and its live graph neighbours,
+        # plus every other drone assumed alive (it cannot see them; they are not its concern).
+        lost = set(self.graph_neighbours) - alive_neighbours
+        alive_ids = [i for i in self.ids if i not in lost]
+        index = {d: k for k, d in enumerate(self.ids)}
+        cert = graphs.certify_subset(self.adjacency, [index[i] for i in alive_ids], self.cfg.control.consensus_gain)
+        self.view.lambda_2 = cert.lambda_2
+        was_split = self.view.graph_split
+        self.view.graph_split = not cert.connected
+        if cert.connected:
+            level = logging.INFO if not was_split else logging.WARNING
+            log.log(level, "neighbour set %s (lost %s): lambda_2 = %.3f", sorted(present), sorted(lost), cert.lambda_2)
+        else:
+            log.error(
+                "GRAPH SPLIT: lost neighbours %s, components %s; lambda_2 = %.3f: formation is not certified",
+                sorted(lost), cert.components, cert.lambda_2,
+            )
+
+    # --- mission ----------------------------------------------------------------------------
+    def _drone_views(self, now_s: float) -> dict[int, DroneView]:
+        views: dict[int, DroneView] = {}
+        own = self.fc.predicted_state(now_s)
+        if own is not None:
+            views[self.id] = DroneView(np.asarray(own.pos_ned_m), self.view.phase.airborne, own.landed)
+        for nb in self.bus.snapshot(now_s).neighbours.values():
+            if nb.status == "lost" or nb.state is None:
+                continue
+            phase = Phase.from_code(int(nb.state.phase)) or Phase.CONNECT
+            views[nb.drone_id] = DroneView(
+                np.asarray(nb.state.pos_ned_m), phase.airborne, phase in (Phase.LANDED, Phase.WAIT_START, Phase.WAIT_READY)
+            )
+        return views
+
+    def _update_mission(self, now_s: float) -> None:
+        """Follow the coordinator if one speaks; otherwise run the mission locally."""
+        ref_msg = self.bus.latest_reference()
+        cmd = self.bus.latest_mission_cmd()
+        if ref_msg is not None or cmd is not None:
+            if not self.view.coordinator_seen:
+                log.info("coordinator present: following its reference and commands")
+            self.view.coordinator_seen = True
+        if self.view.coordinator_seen:
+            if ref_msg is not None:
+                self.view.reference = ref_msg
+            if cmd is not None:
+                self.view.command = cmd
+            return
+        status = self.local_mission.update(now_s, self._drone_views(now_s))
+        if status.step_index != self.view.mission_step:
+            log.info("mission step %d: %s", status.step_index, status.step.kind)
+        self.view.mission_step = status.step_index
+        self.view.reference = status.reference
+        self.view.command = status.command
+
+    async def _mission(self) -> None:
+        fc, cfg, view = self.fc, self.cfg, self.view
+        self._set_phase(Phase.CONNECT)
+        await fc.wait_connected(None)
+        self._set_phase(Phase.WAIT_READY)
+        await fc.wait_ready(None)
+        try:
+            await fc.request_telemetry_rates()
+        except Exception:
+            log.exception("requesting telemetry rates failed; flying with the autopilot's own rates")
+        self._set_phase(Phase.WAIT_START)
+        while view.command not in ("takeoff", "fly"):
+            self._update_mission(self.clock.now())
+            if view.command == "land":
+                self._set_phase(Phase.LANDED)
+                return
+            await asyncio.sleep(MISSION_PERIOD_S)
+        await self._coordinated_start()
+        self._set_phase(Phase.TAKEOFF)
+        await fc.takeoff(self.takeoff_altitude_m)
+        await fc.start_offboard()
+        self._set_phase(Phase.FLY)
+        while True:
+            self._update_mission(self.clock.now())
+            if view.command == "land":
+                break
+            await self._watch_offboard()
+            await asyncio.sleep(MISSION_PERIOD_S)
+        await self._land()
+
+    async def _coordinated_start(self) -> None:
+        """Wait (bounded) until every formation neighbour is alive, so the swarm leaves together."""
+        timeout = self.cfg.mission.coordinated_start_timeout_s
+        deadline = self.clock.now() + timeout
+        while True:
+            snap = self.bus.snapshot(self.clock.now())
+            ready = [
+                nb.drone_id
+                for nb in snap.neighbours.values()
+                if nb.status != "lost" and nb.state is not None and nb.drone_id in self.graph_neighbours
+            ]
+            missing = sorted(set(self.graph_neighbours) - set(ready))
+            if not missing:
+                return
+            if self.clock.now() > deadline:
+                log.warning("coordinated start: neighbours %s not seen after %.0f s; taking off anyway", missing, timeout)
+                return
+            await asyncio.sleep(MISSION_PERIOD_S)
+
+    async def _watch_offboard(self) -> None:
+        """If the autopilot left the offboard mode for its hold mode (link loss failsafe), re-enter it."""
+        fc = self.fc
+        profile = fc.profile
+        if profile is None or not fc.link_up:
+            return
+        mode = fc.mode
+        if mode == profile.offboard_mode or mode is None:
+            return
+        if mode == profile.hold_mode and fc.armed:
+            log.warning("autopilot is in %s (failsafe?); re-entering %s", mode, profile.offboard_mode)
+            try:
+                await fc.start_offboard()
+            except Exception:
+                log.exception("re-entering offboard failed; will retry")
+        elif mode in (profile.land_mode, profile.rtl_mode):
+            log.error("autopilot switched to %s by itself; the mission ends here", mode)
+            self.view.command = "land"
+
+    async def _land(self) -> None:
+        self._set_phase(Phase.LANDING)
+        try:
+            await self.fc.land()
+            await self.fc.wait_landed(120.0, disarmed=False)
+            if self.fc.armed:
+                try:
+                    await self.fc.disarm()
+                except Exception:
+                    log.warning("disarm after landing failed; relying on the autopilot's auto-disarm")
+        except Exception:
+            log.exception("landing did not complete cleanly")
+        self._set_phase(Phase.LANDED)
+
+    def _set_phase(self, phase: Phase) -> None:
+        if phase != self.view.phase:
+            log.info("phase %s -> %s", self.view.phase.value, phase.value)
+        self.view.phase = phase
+        if self.notifier is not None:
+            self.notifier.status(f"drone {self.id}: {phase.value}")
+
+    # --- health ----------------------------------------------------------------------------
+    async def _health(self) -> None:
+        while True:
+            await asyncio.sleep(1.0)
+            stats = self.loop.stats
+            try:
+                self.bus.publish_health(
+                    tick_rate_hz=1.0 / self.period_s,
+                    deadline_miss_ratio=stats.deadline_miss_ratio,
+                    tick_p99_ms=stats.compute_s.percentile(99) * 1e3,
+                    neighbours_fresh=len(self.view.alive),
+                    lambda_2=self.view.lambda_2 if math.isfinite(self.view.lambda_2) else 0.0,
+                    fc_link_up=bool(self.fc.link_up),
+                    armed=bool(self.fc.armed),
+                    mission_phase=self.view.phase.code,
+                )
+            except Exception:
+                log.exception("health publication failed")
+            if self.notifier is not None:
+                self.notifier.status(
+                    f"drone {self.id}: {self.view.phase.value}, fc {'up' if self.fc.link_up else 'DOWN'}, "
+                    f"{len(self.view.alive)} neighbours, miss {stats.deadline_miss_ratio:.2%}"
+                )
+
+    # --- lifecycle -------------------------------------------------------------------------
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    async def run(self) -> int:
+        """Fly until the mission ends or a stop is requested; then the configured safe ending."""
+        await self.fc.start()
+        loop_task = asyncio.create_task(self.loop.run(self._loop_stop), name="control loop")
+        health_task = asyncio.create_task(self._health(), name="health")
+        mission_task = asyncio.create_task(self._mission(), name="mission")
+        stop_task = asyncio.create_task(self._stop.wait(), name="stop")
+        code = 0
+        try:
+            done, _ = await asyncio.wait({mission_task, stop_task, loop_task}, return_when=asyncio.FIRST_COMPLETED)
+            if mission_task in done and mission_task.exception() is not None:
+                log.error("mission failed: %s", mission_task.exception())
+                code = 1
+            if loop_task in done and loop_task.exception() is not None:
+                log.error("control loop failed: %s", loop_task.exception())
+                code = 1
+            if stop_task in done and not mission_task.done():
+                mission_task.cancel()
+                await asyncio.gather(mission_task, return_exceptions=True)
+                await self._safe_ending()
+            elif mission_task in done and code == 0:
+                # mission ended (landed): wait for a stop request, keep publishing state
+                await self._stop.wait()
+        finally:
+            self._loop_stop.set()
+            health_task.cancel()
+            stop_task.cancel()
+            await asyncio.gather(loop_task, health_task, stop_task, return_exceptions=True)
+            self.write_stats()
+        return code
+
+    async def _safe_ending(self) -> None:
+        phase = self.view.phase
+        if phase in (Phase.TAKEOFF, Phase.FLY, Phase.HOLD, Phase.LANDING):
+            if self.cfg.mission.on_signal == "hold":
+                log.warning("stop requested in flight: autopilot hold (%s)", phase.value)
+                try:
+                    await self.fc.hold()
+                except Exception:
+                    log.exception("could not switch the autopilot to hold")
+                self._set_phase(Phase.HOLD)
+            else:
+                log.warning("stop requested in flight: landing")
+                await self._land()
+
+    def write_stats(self) -> None:
+        if self.stats_path is None:
+            return
+        summary = self.loop.stats.summary()
+        summary.update(
+            {
+                "drone_id": self.id,
+                "lambda_2": self.view.lambda_2 if math.isfinite(self.view.lambda_2) else None,
+                "graph_split": self.view.graph_split,
+                "phase": self.view.phase.value,
+                "period_s": self.period_s,
+                "fc_counters": dict(getattr(self.fc, "counters", {}) or {}),
+                "bus_counters": dict(getattr(self.bus, "counters", {}) or {}),
+            }
+        )
+        self.stats_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.stats_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(summary, indent=2, default=str))
+        os.replace(tmp, self.stats_path)
