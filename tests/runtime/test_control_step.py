@@ -1,0 +1,107 @@
+"""The control step's fallback ladder with the real MPC and the real safety filter.
+
+The only fake is time: the MPC is wrapped so that it "takes" a scripted amount of virtual
+time, which is how an over-budget solve is produced deterministically.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.control.mpc import DistributedMpc, MpcConfig
+from agent.control.safety import SafetyConfig, make_safety_filter
+from agent.runtime.clock import VirtualClock
+from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, align_plan
+
+H, DT = 20, 0.05
+
+
+class SlowMpc:
+    def __init__(self, mpc: DistributedMpc, clock: VirtualClock) -> None:
+        self.mpc, self.clock, self.delay_s = mpc, clock, 0.0
+
+    def solve(self, *args, **kwargs):
+        result = self.mpc.solve(*args, **kwargs)
+        self.clock.advance(self.delay_s)
+        return result
+
+
+def _step(clock: VirtualClock) -> tuple[ControlStep, SlowMpc]:
+    mpc = SlowMpc(DistributedMpc(MpcConfig(horizon_steps=H, dt_s=DT, max_neighbours=2, max_speed_xy_m_s=3.0, max_iter=4000, time_limit_s=0.5)), clock)
+    safety = make_safety_filter(SafetyConfig(safety_distance_m=1.5, max_speed_xy_m_s=3.0, min_altitude_m=1.0))
+    step = ControlStep(mpc, safety, clock, horizon_steps=H, dt_s=DT, max_neighbours=2,
+                       consensus_gain=1.0, max_speed_m_s=3.0, mpc_budget_s=0.004)
+    return step, mpc
+
+
+def _input(now: float, pos, neighbours=()) -> StepInput:
+    ref = np.tile([10.0, 0.0, -5.0], (H, 1))
+    coupled = [nb for nb in neighbours if nb.formation_neighbour]
+    offsets = np.array([[0.0, -4.0, 0.0]] * len(coupled)).reshape(-1, 3)
+    return StepInput(now, np.asarray(pos, float), np.zeros(3), ref, offsets, tuple(neighbours))
+
+
+def test_on_budget_mpc_command_is_used_and_filtered() -> None:
+    clock = VirtualClock()
+    step, mpc = _step(clock)
+    out = step.run(_input(clock.now(), [0.0, 0.0, -5.0]))
+    assert out.source == "mpc" and not out.mpc_over_budget
+    assert out.command_vel_ned_m_s[0] > 0.5  # toward the reference, north
+    assert out.plan_pos_ned_m.shape == (H, 3)
+    assert out.certificate is not None and out.certificate.feasible
+
+
+def test_over_budget_mpc_falls_back_in_the_same_tick() -> None:
+    clock = VirtualClock()
+    step, mpc = _step(clock)
+    # first tick without a previous plan: the fallback is the consensus law
+    mpc.delay_s = 0.010
+    out = step.run(_input(clock.now(), [0.0, 0.0, -5.0]))
+    assert out.mpc_over_budget and out.source == "consensus"
+    assert np.linalg.norm(out.command_vel_ned_m_s) <= 3.0 * np.sqrt(3) + 1e-9
+    # a good tick, then a late one: the previous plan, shifted, is used
+    mpc.delay_s = 0.0
+    good = step.run(_input(clock.now(), [0.0, 0.0, -5.0]))
+    assert good.source == "mpc"
+    clock.advance(DT)
+    mpc.delay_s = 0.010
+    late = step.run(_input(clock.now(), [0.1, 0.0, -5.0]))
+    assert late.source == "shifted"
+    # the shifted command is the good plan's next velocity, still passed through the filter
+    assert late.certificate is not None
+
+
+def test_no_own_state_holds_with_zero_velocity() -> None:
+    clock = VirtualClock()
+    step, _ = _step(clock)
+    inp = StepInput(clock.now(), None, None, np.zeros((H, 3)), np.empty((0, 3)), ())
+    out = step.run(inp)
+    assert out.source == "hold" and np.array_equal(out.command_vel_ned_m_s, np.zeros(3))
+
+
+def test_filter_overrides_an_mpc_command_toward_a_neighbour() -> None:
+    clock = VirtualClock()
+    step, _ = _step(clock)
+    # a drone sits 2 m north, right on our path to the reference, and is not a formation neighbour
+    blocker = NeighbourInput(9, np.array([2.0, 0.0, -5.0]), np.zeros(3), np.empty((0, 3)), DT, 0.0, False)
+    pos = np.array([0.0, 0.0, -5.0])
+    for _ in range(3):
+        out = step.run(_input(clock.now(), pos, [blocker]))
+        clock.advance(0.01)
+    assert out.certificate is not None
+    assert "neighbour:9" in out.certificate.active or out.certificate.correction_m_s > 0
+    # the filtered closing speed toward the blocker is below what the MPC asked for
+    to_blocker = (blocker.pos_ned_m - pos) / 2.0
+    assert out.command_vel_ned_m_s @ to_blocker < out.requested_vel_ned_m_s @ to_blocker
+
+
+def test_align_plan_shifts_by_age_and_extrapolates() -> None:
+    plan = np.array([[float(k + 1), 0.0, 0.0] for k in range(H)])  # 1 m per plan step of 0.05 s
+    nb = NeighbourInput(2, np.zeros(3), np.array([20.0, 0.0, 0.0]), plan, DT, 0.1, True)
+    aligned = align_plan(nb, DT, H)
+    # my step 0 is at age + dt = 0.15 s after its send time: its plan index 2 (3 m)
+    assert aligned[0, 0] == pytest.approx(3.0)
+    assert aligned[-1, 0] == pytest.approx(plan[-1, 0] + 20.0 * 0.1)
+    no_plan = NeighbourInput(2, np.zeros(3), np.array([1.0, 0.0, 0.0]), np.empty((0, 3)), DT, 0.0, True)
+    assert align_plan(no_plan, DT, H)[0, 0] == pytest.approx(DT)
