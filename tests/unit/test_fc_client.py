@@ -1,0 +1,199 @@
+"""FlightController against a pymavlink fake autopilot on a real UDP socket (the unit-test boundary)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import numpy as np
+import pytest
+from _fc_fake_autopilot import FakeAutopilot, async_test, mavlink, until
+
+from agent.fc import profiles as pf
+from agent.fc.client import CommandError, CommandTimeout, FlightController, FlightControllerError, NotReadyError
+
+
+async def _connect(profile=pf.PX4, **kw) -> tuple[FlightController, FakeAutopilot]:
+    kw.setdefault("command_timeout_s", 0.1)
+    kw.setdefault("command_retries", 3)
+    fc = FlightController("udpin:127.0.0.1:0", **kw)
+    await fc.start()
+    ap = FakeAutopilot(profile, sysid=4, hb_period_s=0.03)
+    await ap.start(fc.link.transport.local_address[1])
+    await fc.wait_connected(timeout_s=2.0)
+    return fc, ap
+
+
+async def _done(fc: FlightController, ap: FakeAutopilot) -> None:
+    ap.close()
+    await fc.close()
+
+
+@async_test
+async def test_profile_resolved_from_heartbeat() -> None:
+    for profile in (pf.PX4, pf.ARDUPILOT):
+        fc, ap = await _connect(profile)
+        assert fc.profile is profile
+        await until(lambda: fc.mode == ap.mode, what="mode decoded")
+        await _done(fc, ap)
+
+
+@async_test
+async def test_wait_connected_times_out_with_a_clear_message_and_logs_while_waiting(caplog) -> None:
+    fc = FlightController("udpin:127.0.0.1:0", wait_log_period_s=0.05)
+    await fc.start()
+    with caplog.at_level(logging.WARNING, logger="agent.fc.client"):
+        with pytest.raises(FlightControllerError, match="no heartbeat from a flight controller at udpin"):
+            await fc.wait_connected(timeout_s=0.3)
+    assert any("waiting for flight controller at udpin:127.0.0.1:0" in r.getMessage() for r in caplog.records)
+    await fc.close()
+
+
+@async_test
+async def test_command_retried_with_confirmation_counting() -> None:
+    fc, ap = await _connect()
+    ap.ignore_first_n[mavlink.MAV_CMD_DO_SET_HOME] = 2
+    result = await fc.command_long(mavlink.MAV_CMD_DO_SET_HOME, (1,))
+    assert result == mavlink.MAV_RESULT_ACCEPTED
+    assert [m.confirmation for m in ap.commands(mavlink.MAV_CMD_DO_SET_HOME)] == [0, 1, 2]
+    assert fc.counters["cmd_retries"] == 2
+    await _done(fc, ap)
+
+
+@async_test
+async def test_command_without_ack_times_out_after_all_retries() -> None:
+    fc, ap = await _connect(command_retries=2)
+    ap.never_ack.add(mavlink.MAV_CMD_DO_SET_HOME)
+    with pytest.raises(CommandTimeout, match="no ACK after 3 tries"):
+        await fc.command_long(mavlink.MAV_CMD_DO_SET_HOME, (1,))
+    assert len(ap.commands(mavlink.MAV_CMD_DO_SET_HOME)) == 3
+    assert fc.counters["cmd_timeouts"] == 1
+    await _done(fc, ap)
+
+
+@async_test
+async def test_in_progress_keeps_waiting_without_resending() -> None:
+    # Final ACK comes 0.25 s after the first, well past the 0.1 s per-try timeout.
+    fc, ap = await _connect()
+    ap.in_progress_first.add(mavlink.MAV_CMD_DO_SET_HOME)
+    result = await fc.command_long(mavlink.MAV_CMD_DO_SET_HOME, (1,))
+    assert result == mavlink.MAV_RESULT_ACCEPTED
+    assert len(ap.commands(mavlink.MAV_CMD_DO_SET_HOME)) == 1
+    assert fc.counters["cmd_in_progress"] >= 2
+    await _done(fc, ap)
+
+
+@async_test
+async def test_denied_result_is_returned_not_retried() -> None:
+    fc, ap = await _connect()
+    ap.results[mavlink.MAV_CMD_DO_SET_HOME] = mavlink.MAV_RESULT_DENIED
+    assert await fc.command_long(mavlink.MAV_CMD_DO_SET_HOME, (1,)) == mavlink.MAV_RESULT_DENIED
+    assert len(ap.commands(mavlink.MAV_CMD_DO_SET_HOME)) == 1
+    await _done(fc, ap)
+
+
+@async_test
+async def test_set_mode_confirmed_from_heartbeats_and_retried_after_silent_revert() -> None:
+    fc, ap = await _connect(pf.ARDUPILOT)
+    ap.revert_mode_times = 1  # ACK GUIDED once but stay in STABILIZE (ArduPilot early boot)
+    await fc.set_mode("GUIDED")
+    assert ap.mode == "GUIDED" and fc.mode == "GUIDED"
+    sent = ap.commands(mavlink.MAV_CMD_DO_SET_MODE)
+    assert len(sent) == 2
+    assert (sent[-1].param1, sent[-1].param2) == pf.ARDUPILOT.set_mode_params("GUIDED")[:2]
+    assert fc.counters["mode_retries"] == 1
+    await _done(fc, ap)
+
+
+@async_test
+async def test_set_mode_refused_raises_with_the_result() -> None:
+    fc, ap = await _connect()
+    ap.results[mavlink.MAV_CMD_DO_SET_MODE] = mavlink.MAV_RESULT_DENIED
+    with pytest.raises(CommandError, match="DENIED"):
+        await fc.set_mode("OFFBOARD")
+    with pytest.raises(ValueError, match="unknown flight mode"):
+        await fc.set_mode("GUIDED")  # not a PX4 mode
+    await _done(fc, ap)
+
+
+@async_test
+async def test_arm_waits_for_readiness_and_is_confirmed() -> None:
+    fc, ap = await _connect()
+    with pytest.raises(NotReadyError, match="3D GPS fix"):
+        await fc.arm()
+    assert not ap.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    with pytest.raises(NotReadyError, match="not ready after"):
+        await fc.wait_ready(timeout_s=0.2)
+    assert ap.commands(mavlink.MAV_CMD_REQUEST_MESSAGE)  # asked for HOME_POSITION
+    ap.send_telemetry()
+    await fc.wait_ready(timeout_s=2.0)
+    assert fc.ready
+    await fc.arm()
+    assert ap.armed and fc.armed
+    await fc.disarm()
+    assert not ap.armed and not fc.armed
+    await _done(fc, ap)
+
+
+@async_test
+async def test_velocity_setpoint_frame_mask_and_bad_input() -> None:
+    fc, ap = await _connect(pf.ARDUPILOT)
+    fc.send_velocity_ned([1.0, -2.0, 0.5])
+    await until(lambda: any(m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for m in ap.received))
+    sp = [m for m in ap.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"][-1]
+    assert sp.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+    assert sp.type_mask == pf.ARDUPILOT.velocity_type_mask
+    assert (sp.vx, sp.vy, sp.vz) == (1.0, -2.0, 0.5)
+    assert (sp.target_system, sp.target_component) == (4, 1)
+    with pytest.raises(ValueError, match="finite"):
+        fc.send_velocity_ned([np.nan, 0, 0])
+    with pytest.raises(ValueError, match="3 finite"):
+        fc.send_velocity_ned([1.0, 2.0])
+    await _done(fc, ap)
+
+
+@async_test
+async def test_offboard_keepalive_sends_zero_never_the_stale_command_and_stops_after_max() -> None:
+    fc, ap = await _connect(pf.PX4, offboard_prime_s=0.2, keepalive_max_s=0.6)
+    await fc.start_offboard()
+    assert ap.mode == "OFFBOARD"
+    first = [m for m in ap.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert len(first) >= 2  # primed before the mode switch, as PX4 requires
+    fc.send_velocity_ned([2.0, 0.0, 0.0])
+    n_before = len(ap.received)
+    await asyncio.sleep(0.3)
+    later = [m for m in ap.received[n_before:] if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    # our one command, then only zero-velocity keep-alives: the 2 m/s is never repeated
+    assert [(m.vx, m.vy, m.vz) for m in later[:1]] == [(2.0, 0.0, 0.0)]
+    assert len(later) >= 3 and all((m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0) for m in later[1:])
+    await asyncio.sleep(0.6)  # past keepalive_max_s of silence: the autopilot's failsafe's turn
+    n_quiet = len([m for m in ap.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"])
+    await asyncio.sleep(0.2)
+    assert len([m for m in ap.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]) == n_quiet
+    await _done(fc, ap)
+
+
+@async_test
+async def test_telemetry_rates_requested_for_each_needed_message() -> None:
+    fc, ap = await _connect(telemetry_rate_hz=40.0)
+    results = await fc.request_telemetry_rates()
+    assert set(results) >= {"GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE",
+                            "SYS_STATUS", "HOME_POSITION"}
+    assert all(r == mavlink.MAV_RESULT_ACCEPTED for r in results.values())
+    by_id = {int(m.param1): m.param2 for m in ap.commands(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)}
+    assert by_id[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(25_000)
+    await _done(fc, ap)
+
+
+@async_test
+async def test_state_in_shared_frame_and_prediction_moves_forward() -> None:
+    fc, ap = await _connect()
+    ap.send_telemetry(rel_alt_m=5.0, vel=(1.0, 0.0, 0.0))
+    await until(lambda: fc.state() is not None, what="first state")
+    s = fc.state()
+    # No configured origin: the home position is the origin, so the drone is 5 m up at (0, 0).
+    assert np.allclose(s.pos_ned_m, [0.0, 0.0, -5.0], atol=0.02)
+    p = fc.predicted_state(s.stamp_s + 0.2)
+    assert p.pos_ned_m[0] == pytest.approx(s.pos_ned_m[0] + 0.2, abs=1e-9)
+    assert p.horizon_s == pytest.approx(0.2)
+    await _done(fc, ap)
