@@ -51,7 +51,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator, Mapping
 
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -223,6 +223,7 @@ class _McapFile:
             self.channel_ids[group] = self.writer.register_channel(
                 topic=topic, message_encoding="json", schema_id=schema_ids[schema], metadata=chan_meta)
         self.sequence: dict[str, int] = {g: 0 for g in self.channel_ids}
+        self.stream.flush()  # header and metadata on disk at once: the file is MCAP from the start
 
     def add(self, group: str, stamp_ns: int, data: bytes) -> None:
         self.sequence[group] += 1
@@ -534,13 +535,15 @@ def read_flight_log(path: str | os.PathLike[str]) -> FlightLogData:
 
     A file whose writer was killed has no footer and may end inside a record or chunk;
     everything before the last complete chunk is returned, `complete` is False and `error`
-    says what stopped reading. Undecodable JSON messages are skipped.
+    says what stopped reading. Undecodable JSON messages are skipped. Raises ValueError
+    when the file is not MCAP at all (no header).
     """
     channels: dict[int, Channel] = {}
     messages: list[LoggedMessage] = []
     metadata: dict[str, str] = {}
     complete = False
     error: str | None = None
+    saw_header = False
     with open(path, "rb") as f:
         reader = StreamReader(f, skip_magic=False)
         it: Iterator[Any] = iter(reader.records)
@@ -553,7 +556,9 @@ def read_flight_log(path: str | os.PathLike[str]) -> FlightLogData:
             except Exception as exc:  # noqa: BLE001 - truncated record/chunk, bad zstd frame, short read
                 error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
                 break
-            if isinstance(rec, Channel):
+            if isinstance(rec, Header):
+                saw_header = True
+            elif isinstance(rec, Channel):
                 channels[rec.id] = rec
             elif isinstance(rec, Metadata) and rec.name == "swarm-agent":
                 metadata.update(rec.metadata)
@@ -568,6 +573,8 @@ def read_flight_log(path: str | os.PathLike[str]) -> FlightLogData:
                 messages.append(LoggedMessage(ch.topic, rec.log_time, data))
             elif isinstance(rec, Schema):
                 pass
+    if not saw_header:
+        raise ValueError(f"{path}: not an MCAP file ({error or 'no header'})")
     messages.sort(key=lambda m: m.log_time_ns)
     return FlightLogData(str(path), metadata, tuple(messages), complete, error)
 
