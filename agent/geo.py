@@ -15,8 +15,11 @@ Consequences:
   * two vehicles at the same AMSL altitude have the same ``down`` however far
     apart they are (the tangent plane itself would put a point 3 km away 0.7 m
     lower), which is what altitude floors and vertical separation need.
+  * the price: horizontal coordinates are scaled for the origin's altitude, so
+    at dh above it true horizontal distances are longer by a factor 1 + dh/R
+    (1.6 cm per km at 100 m), a deliberate trade for "climbing changes only down".
 The inverse is solved by a short fixed-point iteration and round-trips to
-below a micrometre.
+below a micrometre. Cost: ~1 us (to_ned) / ~5 us (to_geodetic) per point.
 """
 
 from __future__ import annotations
