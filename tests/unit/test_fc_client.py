@@ -197,3 +197,24 @@ async def test_state_in_shared_frame_and_prediction_moves_forward() -> None:
     assert p.pos_ned_m[0] == pytest.approx(s.pos_ned_m[0] + 0.2, abs=1e-9)
     assert p.horizon_s == pytest.approx(0.2)
     await _done(fc, ap)
+
+
+@async_test
+async def test_heartbeat_rate_independent_of_a_blocked_command() -> None:
+    fc, ap = await _connect(heartbeat_period_s=0.05)
+    ap.never_ack.add(mavlink.MAV_CMD_DO_SET_HOME)
+    blocked = asyncio.get_running_loop().create_task(
+        fc.command_long(mavlink.MAV_CMD_DO_SET_HOME, (1,), timeout_s=5.0, retries=0)
+    )
+    await asyncio.sleep(0.05)
+    n0 = len([m for m in ap.received if m.get_type() == "HEARTBEAT"])
+    t0 = asyncio.get_running_loop().time()
+    await asyncio.sleep(1.0)
+    elapsed = asyncio.get_running_loop().time() - t0
+    n1 = len([m for m in ap.received if m.get_type() == "HEARTBEAT"])
+    assert not blocked.done()  # the command is still waiting for its ACK ...
+    assert n1 - n0 >= 0.6 * elapsed / 0.05  # ... and the heartbeat never paused (20 expected)
+    assert fc.state() is None or fc.link_up  # reception kept running too
+    assert fc.counters["autopilot_heartbeats"] > 20
+    blocked.cancel()
+    await _done(fc, ap)

@@ -134,3 +134,31 @@ async def test_signed_link_refuses_unsigned_frames_and_accepts_signed_ones() -> 
     assert ap.received[-1]._header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED
     ap.close()
     await link.close()
+
+
+@async_test
+async def test_tcp_stream_frames_split_across_reads_are_reassembled() -> None:
+    ap_mav = mavlink.MAVLink(None, srcSystem=9, srcComponent=1)
+    hb = ap_mav.heartbeat_encode(2, pf.ARDUPILOT.mav_autopilot, 0, 0, 3).pack(ap_mav)
+    received: list[bytes] = []
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(b"\x01\x02junk" + hb[:5])
+        await writer.drain()
+        await asyncio.sleep(0.05)
+        writer.write(hb[5:] + hb)
+        await writer.drain()
+        received.append(await reader.read(1000))
+
+    server = await asyncio.start_server(handle, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    link = MavlinkLink(f"tcp:127.0.0.1:{port}")
+    await link.start()
+    await asyncio.wait_for(link.wait_connected(), 3.0)
+    await until(lambda: link.counters["autopilot_heartbeats"] == 2, what="both heartbeats")
+    assert link.target_system == 9
+    assert link.counters["rx_bad"] >= 1  # the junk prefix
+    await until(lambda: received, what="our heartbeat over tcp")
+    await link.close()
+    server.close()
+    await server.wait_closed()

@@ -1,0 +1,157 @@
+"""FlightController against a real `sitl-mock` process over real UDP, PX4 and ArduPilot profiles.
+
+Connect, wait ready (the mock's start-up delay must be honoured), change a stream rate and see
+it change, take off, enter offboard, fly north for 2 s and see the vehicle go north, land,
+disarmed. The mock runs with --speedup so this takes seconds; ports are free ports (our udpin
+socket binds port 0 and the mock is told to stream there).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.fc.client import FlightController
+
+pytestmark = pytest.mark.protocol
+
+SPEEDUP = 3.0
+STARTUP_DELAY_S = 3.0  # simulation seconds
+VEHICLE_ID = 1
+TAKEOFF_ALT_M = 3.0
+
+
+def _sitl_mock_cmd() -> list[str]:
+    exe = shutil.which("sitl-mock", path=str(Path(sys.executable).parent))
+    return [exe] if exe else [sys.executable, "-m", "sitl_mock.cli"]
+
+
+def _have_sitl_mock() -> bool:
+    try:
+        import sitl_mock.cli  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 120.0))
+
+
+async def _rate_hz(fc: FlightController, name: str, wall_s: float) -> float:
+    before = fc.telemetry.counts.get(name, 0)
+    t0 = time.monotonic()
+    await asyncio.sleep(wall_s)
+    return (fc.telemetry.counts.get(name, 0) - before) / (time.monotonic() - t0)
+
+
+async def _fly(profile: str, tmp_path: Path) -> None:
+    fc = FlightController(
+        "udpin:127.0.0.1:0",
+        profile="auto",
+        command_timeout_s=0.5,
+        telemetry_rate_hz=10.0,
+        takeoff_timeout_s=40.0,
+    )
+    await fc.start()
+    port = fc.link.transport.local_address[1]
+    ready_file = tmp_path / f"ready-{profile}.json"
+    cmd = _sitl_mock_cmd() + [
+        "--id", str(VEHICLE_ID),
+        "--profile", profile,
+        "--remote-port-base", str(port - VEHICLE_ID),
+        "--local-port-base", "0",
+        "--startup-delay-s", str(STARTUP_DELAY_S),
+        "--speedup", str(SPEEDUP),
+        "--ready-file", str(ready_file),
+    ]
+    log_path = tmp_path / f"sitl-mock-{profile}.log"
+    with open(log_path, "wb") as log_fh:
+        proc = subprocess.Popen(cmd, stdout=log_fh, stderr=subprocess.STDOUT, start_new_session=True)
+    t_spawn = time.monotonic()
+    try:
+        await fc.wait_connected(timeout_s=20.0)
+        t_connected = time.monotonic()
+        assert fc.profile is not None and fc.profile.name == profile
+        assert fc.link.target_system == VEHICLE_ID
+        info = json.loads(ready_file.read_text())
+        speedup = float(info.get("speedup", SPEEDUP))
+
+        # -- ready only after the start-up delay (no position before then) --------------------
+        assert not fc.ready
+        await fc.wait_ready(timeout_s=30.0)
+        t_ready = time.monotonic()
+        assert t_ready - t_spawn >= 0.8 * STARTUP_DELAY_S / speedup, (t_spawn, t_connected, t_ready)
+        s = fc.state()
+        assert s is not None and s.landed and not s.armed and s.gps_fix_type >= 3
+
+        # -- SET_MESSAGE_INTERVAL measurably changes the stream -----------------------------
+        rate_before = await _rate_hz(fc, "GLOBAL_POSITION_INT", 1.0)
+        results = await fc.request_telemetry_rates()
+        assert results["GLOBAL_POSITION_INT"] == 0, results  # MAV_RESULT_ACCEPTED
+        await asyncio.sleep(0.2)
+        rate_after = await _rate_hz(fc, "GLOBAL_POSITION_INT", 1.5)
+        expected = 10.0 * speedup  # the mock paces its streams in simulation time
+        assert rate_after == pytest.approx(expected, rel=0.35), (rate_before, rate_after)
+        assert abs(rate_after - rate_before) > 0.3 * rate_before, (rate_before, rate_after)
+
+        # -- take off, the profile's way --------------------------------------------------------
+        await fc.takeoff(TAKEOFF_ALT_M)
+        s = fc.state()
+        assert s.armed and s.in_air and s.relative_alt_m == pytest.approx(TAKEOFF_ALT_M, abs=0.6)
+
+        # -- offboard, 2 s north at 1 m/s -------------------------------------------------------
+        await fc.start_offboard()
+        assert fc.mode == fc.profile.offboard_mode
+        start = fc.state().pos_ned_m.copy()
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            fc.send_velocity_ned([1.0, 0.0, 0.0])
+            await asyncio.sleep(0.02)
+        moved = fc.state().pos_ned_m - start
+        sim_s = 2.0 * speedup
+        assert moved[0] > 0.4 * sim_s, moved  # north, most of the commanded 1 m/s
+        assert abs(moved[1]) < 0.2 * moved[0], moved
+        assert abs(moved[2]) < 0.5, moved
+        p = fc.predicted_state(time.monotonic())
+        assert p is not None and p.horizon_s < 0.5  # telemetry keeps arriving
+
+        # -- land and disarm ------------------------------------------------------------------
+        await fc.land()
+        await fc.wait_landed(timeout_s=60.0, disarmed=False)
+        try:
+            await fc.wait_landed(timeout_s=20.0 / speedup + 5.0, disarmed=True)  # auto-disarm
+        except Exception:
+            await fc.disarm()
+        assert not fc.armed and fc.state().landed
+
+        c = fc.counters
+        assert c["rx_bad"] == 0 and c["link_losses"] == 0, c
+        assert c["heartbeats_sent"] >= 1 and c["rx_frames"] > 100, c
+    finally:
+        await fc.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5.0)
+        if sys.exc_info()[0] is not None:
+            print(log_path.read_text(errors="replace")[-4000:])
+
+
+@pytest.mark.skipif(not _have_sitl_mock(), reason="sitl_mock.cli not available")
+@pytest.mark.parametrize("profile", ["px4", "ardupilot"])
+def test_fly_against_sitl_mock(profile: str, tmp_path: Path) -> None:
+    run(_fly(profile, tmp_path))
