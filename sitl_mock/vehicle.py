@@ -246,7 +246,7 @@ class Vehicle:
         "_lim_xy", "_lim_up", "_lim_down",
         "_consumed_mah", "_current_a", "_batt_sag_v", "_drain_factor",
         "_faults", "_glitch", "_err_n", "_err_e", "_err_d", "_err_vn", "_err_ve", "_err_vd",
-        "_gps_next_s", "_wind_n", "_wind_e", "_wind_d", "_gust_n", "_gust_e", "_gust_d",
+        "_gps_next_s", "_gps_prev_s", "_noise_prev", "_noise_next", "_wind_n", "_wind_e", "_wind_d", "_gust_n", "_gust_e", "_gust_d",
         "_wind_next_s", "_dhat_n", "_dhat_e", "_dhat_d", "_noise_on", "_wind_on",
     )  # fmt: skip
 
@@ -311,6 +311,9 @@ class Vehicle:
         self._err_n = self._err_e = self._err_d = 0.0
         self._err_vn = self._err_ve = self._err_vd = 0.0
         self._gps_next_s = 0.0
+        self._gps_prev_s = 0.0
+        self._noise_prev = (0.0,) * 6
+        self._noise_next = (0.0,) * 6
         self._wind_n, self._wind_e, self._wind_d = self._p.wind_mean_ned_m_s
         self._gust_n = self._gust_e = self._gust_d = 0.0
         self._wind_next_s = 0.0
@@ -327,6 +330,7 @@ class Vehicle:
         if not self._noise_on:
             self._err_n = self._err_e = self._err_d = 0.0
             self._err_vn = self._err_ve = self._err_vd = 0.0
+            self._noise_prev = self._noise_next = (0.0,) * 6
 
     @property
     def params(self) -> VehicleParams:
@@ -585,18 +589,37 @@ class Vehicle:
 
     # ------------------------------------------------------------------- noise
     def _update_noise(self) -> None:
+        """Next sample of the estimate error (Gauss-Markov position error, white velocity
+        error) at gps_update_hz; ``_apply_noise`` interpolates between samples, so the
+        reported estimate is continuous like an EKF output rather than stepping at 10 Hz."""
         p = self._p
         dt = 1.0 / p.gps_update_hz
         phi = math.exp(-dt / p.gps_noise_tau_s)
         k = math.sqrt(max(0.0, 1.0 - phi * phi))
         w = self._rng.standard_normal(6)
-        self._err_n = phi * self._err_n + k * p.gps_noise_std_xy_m * float(w[0])
-        self._err_e = phi * self._err_e + k * p.gps_noise_std_xy_m * float(w[1])
-        self._err_d = phi * self._err_d + k * p.gps_noise_std_z_m * float(w[2])
-        self._err_vn = p.vel_noise_std_m_s * float(w[3])
-        self._err_ve = p.vel_noise_std_m_s * float(w[4])
-        self._err_vd = p.vel_noise_std_m_s * float(w[5])
+        n = self._noise_next
+        self._noise_prev = n
+        self._noise_next = (
+            phi * n[0] + k * p.gps_noise_std_xy_m * float(w[0]),
+            phi * n[1] + k * p.gps_noise_std_xy_m * float(w[1]),
+            phi * n[2] + k * p.gps_noise_std_z_m * float(w[2]),
+            p.vel_noise_std_m_s * float(w[3]),
+            p.vel_noise_std_m_s * float(w[4]),
+            p.vel_noise_std_m_s * float(w[5]),
+        )
+        self._gps_prev_s = self._gps_next_s
         self._gps_next_s += dt
+
+    def _apply_noise(self) -> None:
+        f = (self._t - self._gps_prev_s) * self._p.gps_update_hz
+        f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+        a, b = self._noise_prev, self._noise_next
+        self._err_n = a[0] + (b[0] - a[0]) * f
+        self._err_e = a[1] + (b[1] - a[1]) * f
+        self._err_d = a[2] + (b[2] - a[2]) * f
+        self._err_vn = a[3] + (b[3] - a[3]) * f
+        self._err_ve = a[4] + (b[4] - a[4]) * f
+        self._err_vd = a[5] + (b[5] - a[5]) * f
 
     def _update_wind(self) -> None:
         p = self._p
@@ -627,8 +650,10 @@ class Vehicle:
         self._t += dt_s
         if self._faults:
             self._update_faults()
-        if self._noise_on and self._t >= self._gps_next_s:
-            self._update_noise()
+        if self._noise_on:
+            while self._t >= self._gps_next_s:
+                self._update_noise()
+            self._apply_noise()
         if self._wind_on and self._t >= self._wind_next_s:
             self._update_wind()
 
