@@ -1,0 +1,252 @@
+"""The launcher's own Zenoh peer session: watch every drone, publish the coordinator's messages.
+
+A peer on loopback with multicast scouting off (never traffic off the machine), listening
+on its own free port and connecting to every agent's endpoint. Zenoh callbacks only decode
+and write into latest-value slots under a lock (they run on Zenoh's threads); the launcher
+reads `snapshot()` at its own pace. Every payload goes through `agent.wire.decode`, so
+garbage on the keys is dropped and counted, never trusted. With external autopilots the
+decoded states are also the run's "ground truth" (see docs/sim.md for the caveat), so they
+are recorded, decimated to `record_period_s` per drone.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from agent import wire
+from agent.sim import runreport as rr
+
+log = logging.getLogger(__name__)
+
+
+def keys(swarm: str) -> dict[str, str]:
+    """Key expressions; taken from agent.swarm_bus when it defines them, so both sides agree."""
+    out = {
+        "state": f"swarm/{swarm}/agent/*/state",
+        "health": f"swarm/{swarm}/agent/*/health",
+        "alive": f"swarm/{swarm}/agent/*/alive",
+        "reference": f"swarm/{swarm}/cmd/reference",
+        "mission": f"swarm/{swarm}/cmd/mission",
+    }
+    try:
+        from agent import swarm_bus as sb  # type: ignore[attr-defined]
+    except ImportError:
+        return out
+    for name, attr in (("reference", "reference_key"), ("mission", "mission_cmd_key")):
+        fn = getattr(sb, attr, None)
+        if callable(fn):
+            try:
+                out[name] = str(fn(swarm))
+            except TypeError:
+                pass
+    return out
+
+
+def _id_from_key(key: str) -> int | None:
+    parts = key.split("/")
+    try:
+        return int(parts[3])
+    except (IndexError, ValueError):
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class DroneObs:
+    """The launcher's latest view of one drone (shared NED frame)."""
+
+    drone_id: int
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray | None
+    phase: str
+    airborne: bool
+    landed: bool
+    armed: bool
+    rx_mono_s: float
+    alive: bool
+    miss_ratio: float | None = None
+    tick_p99_ms: float | None = None
+    lambda_2: float | None = None
+    mode: str = ""
+
+    @property
+    def state(self) -> str:
+        return self.phase
+
+
+def zenoh_config(listen: Sequence[str], connect: Sequence[str], lease_s: float = 1.0) -> Any:
+    """Loopback peer config (agent.zenoh_config, the same builder the agents use): explicit
+    endpoints, multicast scouting off, gossip on, short lease, fast reconnect."""
+    from agent.config import ZenohSection
+    from agent.zenoh_config import build_zenoh_config
+
+    section = ZenohSection(mode="peer", listen=tuple(listen), connect=tuple(connect), multicast_scouting=False,
+                           gossip_scouting=True, lease_s=lease_s)
+    return build_zenoh_config(section)
+
+
+class SwarmObserver:
+    def __init__(
+        self,
+        swarm: str,
+        ids: Sequence[int],
+        *,
+        listen: str,
+        connect: Sequence[str],
+        lease_s: float = 1.0,
+        record_period_s: float = 0.05,
+        clock: Any = time.monotonic,
+    ) -> None:
+        import zenoh
+
+        self.ids = tuple(ids)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._state: dict[int, tuple[wire.StateMsg, float]] = {}
+        self._health: dict[int, wire.HealthMsg] = {}
+        self._alive: dict[int, bool] = {}
+        self._guard = wire.SequenceGuard()
+        self.drops: Counter[str] = Counter()
+        self._record_period_s = record_period_s
+        self._last_rec: dict[int, float] = {}
+        self.samples: list[tuple[float, int, float, float, float]] = []
+        self.armed_samples: list[tuple[float, int, bool]] = []
+        self._keys = keys(swarm)
+        self._boot = wire.new_boot_id()
+        self._seq: Counter[str] = Counter()
+        self.session = zenoh.open(zenoh_config([listen], connect, lease_s))
+        self._subs = [
+            self.session.declare_subscriber(self._keys["state"], self._on_state),
+            self.session.declare_subscriber(self._keys["health"], self._on_health),
+            self.session.liveliness().declare_subscriber(self._keys["alive"], self._on_alive, history=True),
+        ]
+        self._pubs = {
+            name: self.session.declare_publisher(self._keys[name]) for name in ("reference", "mission")
+        }
+        self._closed = False
+
+    # --- callbacks (Zenoh threads): decode, store, nothing else --------------------------
+    def _decode(self, sample: Any, expect: wire.MsgType) -> tuple[int, Any] | None:
+        key = str(sample.key_expr)
+        key_id = _id_from_key(key)
+        try:
+            msg = wire.decode(key_id, sample.payload.to_bytes(), self.ids, expect=expect)
+        except wire.WireError as e:
+            with self._lock:
+                self.drops[e.reason] += 1
+            return None
+        with self._lock:
+            why = self._guard.admit((key_id, int(expect)), msg.boot_id, msg.seq)
+            if why is not None:
+                self.drops[why] += 1
+                return None
+        assert key_id is not None
+        return key_id, msg
+
+    def _on_state(self, sample: Any) -> None:
+        got = self._decode(sample, wire.MsgType.STATE)
+        if got is None:
+            return
+        drone_id, msg = got
+        now = self._clock()
+        with self._lock:
+            self._state[drone_id] = (msg, now)
+            self._alive.setdefault(drone_id, True)
+            if now - self._last_rec.get(drone_id, -1e9) >= self._record_period_s:
+                self._last_rec[drone_id] = now
+                self.samples.append((now, drone_id, *map(float, msg.pos_ned_m)))
+                self.armed_samples.append((now, drone_id, msg.has_flag(wire.StateFlag.ARMED)))
+
+    def _on_health(self, sample: Any) -> None:
+        got = self._decode(sample, wire.MsgType.HEALTH)
+        if got is None:
+            return
+        with self._lock:
+            self._health[got[0]] = got[1]
+
+    def _on_alive(self, sample: Any) -> None:
+        drone_id = _id_from_key(str(sample.key_expr))
+        if drone_id is None or drone_id not in self.ids:
+            with self._lock:
+                self.drops["unknown_id"] += 1
+            return
+        import zenoh
+
+        with self._lock:
+            self._alive[drone_id] = sample.kind == zenoh.SampleKind.PUT
+
+    # --- reading --------------------------------------------------------------------------
+    def snapshot(self, now: float, lost_after_s: float = 1.0) -> dict[int, DroneObs]:
+        """Latest view of every drone heard from; `alive` is false once its liveliness token
+        is gone or nothing arrived for `lost_after_s`."""
+        with self._lock:
+            states = dict(self._state)
+            health = dict(self._health)
+            alive = dict(self._alive)
+        out = {}
+        for i, (msg, rx) in states.items():
+            try:
+                phase = wire.WirePhase(int(msg.phase))
+            except ValueError:
+                phase = wire.WirePhase.UNKNOWN
+            h = health.get(i)
+            armed = msg.has_flag(wire.StateFlag.ARMED)
+            landed = phase == wire.WirePhase.LANDED or (msg.has_flag(wire.StateFlag.LANDED) and not armed
+                                                         and phase not in (wire.WirePhase.TAKEOFF,))
+            try:
+                mode = wire.ControlMode(int(msg.mode)).name.lower()
+            except ValueError:
+                mode = ""
+            out[i] = DroneObs(
+                drone_id=i,
+                pos_ned_m=np.asarray(msg.pos_ned_m, dtype=float),
+                vel_ned_m_s=np.asarray(msg.vel_ned_m_s, dtype=float),
+                phase=phase.name.lower(),
+                airborne=phase in (wire.WirePhase.FLY, wire.WirePhase.HOLD),
+                landed=landed,
+                armed=armed,
+                rx_mono_s=rx,
+                alive=alive.get(i, True) and now - rx <= lost_after_s,
+                miss_ratio=None if h is None else h.deadline_miss_ratio,
+                tick_p99_ms=None if h is None else h.tick_p99_ms,
+                lambda_2=None if h is None else h.lambda_2,
+                mode=mode,
+            )
+        return out
+
+    def truth_from_reports(self) -> rr.Truth:
+        with self._lock:
+            samples = list(self.samples)
+            armed = list(self.armed_samples)
+        return rr.truth_from_samples(samples, self.ids, source="autopilot-reports", period_s=self._record_period_s,
+                                     armed_samples=armed)
+
+    # --- publishing (the coordinator) -----------------------------------------------------
+    def publish(self, msg: wire.ReferenceMsg | wire.MissionCmdMsg) -> None:
+        name = "reference" if isinstance(msg, wire.ReferenceMsg) else "mission"
+        self._seq[name] += 1
+        payload = wire.encode(msg, sender_id=wire.COORDINATOR_ID, boot_id=self._boot, seq=self._seq[name])
+        self._pubs[name].put(payload)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            for s in self._subs:
+                s.undeclare()
+            for p in self._pubs.values():
+                p.undeclare()
+            self.session.close()
+        except Exception as e:  # closing must never hide the run's result
+            log.warning("closing the Zenoh session: %s", e)
+
+    def counters(self) -> Mapping[str, int]:
+        with self._lock:
+            return dict(self.drops)

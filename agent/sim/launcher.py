@@ -1,0 +1,743 @@
+"""`swarm-sim`: fly a SITL swarm with one command.
+
+Starts K mock vehicles (`sitl-mock --count K`, one process) or uses K external autopilots
+(`--fc-urls`), K agent processes with a generated run config (loopback Zenoh on free ports,
+multicast scouting off), opens its own Zenoh peer session to watch every drone and to act
+as the mission coordinator, shows live progress, and at the end writes a run folder with
+`summary.json`, plots and every child's log. `run_sim(SimOptions(...)) -> Summary` is the
+same thing as a function, for tests. Exit code 0 only if the mission completed, there was
+no collision and every drone landed.
+
+Shutdown order matters: the agents are stopped first (SIGTERM: their safe ending), then the
+mock (SIGTERM: it writes its ground truth), then the report is computed from those files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import yaml
+
+from agent.sim import ports as ports_mod
+from agent.sim import runreport as rr
+from agent.sim.display import DisplayFrame, DroneRow, LiveDisplay
+from agent.sim.processes import Child, Supervisor
+
+log = logging.getLogger("swarm-sim")
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CONFIG = REPO_ROOT / "config" / "swarm.yaml"
+DEFAULT_MISSION = REPO_ROOT / "config" / "missions" / "demo.yaml"
+#: The mock's default home when no origin is given (any fixed point works: the frame is local).
+DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
+COORDINATOR_RATE_HZ = 5.0
+START_SPACING_M = 3.0
+
+
+class SimError(Exception):
+    """A clear, user-facing failure (bad option, bad config, a child that would not start)."""
+
+
+# ----------------------------------------------------------------------------- options
+@dataclass(frozen=True, slots=True)
+class SimOptions:
+    drones: int | None = None  # None: as many as the config's swarm.ids (or --fc-urls)
+    mission: Path | None = None  # None: config/missions/demo.yaml
+    config: Path | None = None  # None: config/swarm.yaml
+    headless: bool = False
+    summary: Path | None = None  # extra copy of summary.json
+    run_dir: Path | None = None  # None: runs/<UTC time>-<K>drones under the current directory
+    profile: str = "px4"
+    speedup: float = 1.0
+    fc_urls: tuple[str, ...] = ()
+    origin: tuple[float, float, float] | None = None  # lat_deg, lon_deg, alt_m
+    timeout_s: float = 600.0
+    seed: int = 0
+    startup_delay_s: float | None = None  # mock's "estimate not ready" period; None: its default
+    coordinator: bool = True  # act as the mission coordinator (else the agents fly the config mission alone)
+    landing_timeout_s: float = 60.0
+    stop_timeout_s: float = 10.0
+    ready_timeout_s: float = 60.0
+    mock_args: tuple[str, ...] = ()
+    agent_args: tuple[str, ...] = ()
+    python: str = sys.executable
+
+    @property
+    def external(self) -> bool:
+        return bool(self.fc_urls)
+
+
+def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
+    p = argparse.ArgumentParser(
+        prog="swarm-sim",
+        description="Fly a SITL swarm with one command: K mock vehicles (or external autopilots) + K agents, "
+        "a mission, live progress, and a run folder with summary.json and plots.",
+    )
+    p.add_argument("--drones", type=int, help="number of drones (default: the config's swarm.ids, 5)")
+    p.add_argument("--mission", type=Path, help=f"mission file (default: {DEFAULT_MISSION.relative_to(REPO_ROOT)})")
+    p.add_argument("--config", type=Path, help=f"base swarm config (default: {DEFAULT_CONFIG.relative_to(REPO_ROOT)})")
+    p.add_argument("--headless", action="store_true", help="no live display (also off when stdout is not a TTY)")
+    p.add_argument("--summary", type=Path, help="also write summary.json to this file")
+    p.add_argument("--run-dir", type=Path, help="run folder (default: runs/<time>-<K>drones)")
+    p.add_argument("--profile", choices=("px4", "ardupilot"), default="px4", help="autopilot profile (default px4)")
+    p.add_argument("--speedup", type=float, default=1.0, help="mock physics speed-up (default 1)")
+    p.add_argument("--fc-urls", help="comma-separated MAVLink URLs of external autopilots (drone i uses the i-th); no mock")
+    p.add_argument("--origin", help="shared frame origin LAT,LON,ALT (default: mock: a fixed home; external: first drone's home)")
+    p.add_argument("--timeout-s", type=float, default=600.0, help="give up (land, stop, fail) after this long (default 600)")
+    p.add_argument("--seed", type=int, default=0, help="mock random seed (default 0)")
+    p.add_argument("--startup-delay-s", type=float, help="mock: seconds until the position estimate is ready")
+    p.add_argument("--no-coordinator", action="store_true", help="do not coordinate; agents fly the config mission alone")
+    a = p.parse_args(argv)
+    fc_urls = tuple(u.strip() for u in a.fc_urls.split(",") if u.strip()) if a.fc_urls else ()
+    if a.fc_urls is not None and not fc_urls:
+        p.error("--fc-urls: no URL given")
+    origin = None
+    if a.origin:
+        try:
+            parts = tuple(float(x) for x in a.origin.split(","))
+        except ValueError:
+            p.error(f"--origin: expected LAT,LON,ALT numbers, got {a.origin!r}")
+        if len(parts) != 3 or not all(math.isfinite(x) for x in parts):
+            p.error(f"--origin: expected LAT,LON,ALT, got {a.origin!r}")
+        if not (-90 <= parts[0] <= 90 and -180 <= parts[1] <= 180):
+            p.error(f"--origin: latitude/longitude out of range: {a.origin!r}")
+        origin = parts  # type: ignore[assignment]
+    if a.drones is not None and a.drones < 1:
+        p.error("--drones must be >= 1")
+    if fc_urls and a.drones is not None and a.drones != len(fc_urls):
+        p.error(f"--drones {a.drones} but {len(fc_urls)} --fc-urls")
+    if not (a.speedup > 0 and math.isfinite(a.speedup)):
+        p.error("--speedup must be > 0")
+    if not a.timeout_s > 0:
+        p.error("--timeout-s must be > 0")
+    return SimOptions(
+        drones=a.drones,
+        mission=a.mission,
+        config=a.config,
+        headless=a.headless,
+        summary=a.summary,
+        run_dir=a.run_dir,
+        profile=a.profile,
+        speedup=a.speedup,
+        fc_urls=fc_urls,
+        origin=origin,
+        timeout_s=a.timeout_s,
+        seed=a.seed,
+        startup_delay_s=a.startup_delay_s,
+        coordinator=not a.no_coordinator,
+    )
+
+
+# ----------------------------------------------------------------------------- run plan
+@dataclass(frozen=True, slots=True)
+class RunPlan:
+    """Everything decided before a process starts: folder, ids, ports, generated files."""
+
+    run_dir: Path
+    ids: tuple[int, ...]
+    config_path: Path  # the generated run config the agents read
+    world_path: Path | None  # the mock's world file (None with external autopilots)
+    mavlink_port_base: int | None  # vehicle N streams to 127.0.0.1:(base+N)
+    agent_endpoints: Mapping[int, str]  # drone id -> its Zenoh listen endpoint
+    launcher_endpoint: str
+    fc_urls: Mapping[int, str]
+    swarm_name: str
+    safety_distance_m: float
+    rate_hz: float
+    origin: tuple[float, float, float] | None
+    start_ne_m: Mapping[int, tuple[float, float]]
+    truth_prefix: Path
+    ready_file: Path
+    agent_log_dir: Path
+    reservation: ports_mod.PortReservation = field(repr=False)
+    launcher_reservation: ports_mod.PortReservation = field(repr=False)
+
+
+def _load_yaml_mapping(path: Path, what: str) -> dict[str, Any]:
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise SimError(f"{path}: cannot read {what}: {e.strerror}") from None
+    except yaml.YAMLError as e:
+        raise SimError(f"{path}: not valid YAML: {e}") from None
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise SimError(f"{path}: the top level of the {what} must be a mapping")
+    return raw
+
+
+def start_positions_ne_m(ids: Sequence[int], spacing_m: float, centre_ne_m: Sequence[float] = (0.0, 0.0)) -> dict[int, tuple[float, float]]:
+    """Ground start positions: a grid (ceil(sqrt K) columns along east, rows to the south),
+    `spacing_m` apart, centred on the formation centre, so no two vehicles start closer than
+    the spacing and the first formation is a short hop away."""
+    k = len(ids)
+    cols = max(1, math.ceil(math.sqrt(k)))
+    rows = math.ceil(k / cols)
+    out = {}
+    for idx, drone_id in enumerate(sorted(ids)):
+        r, c = divmod(idx, cols)
+        north = centre_ne_m[0] - (r - (rows - 1) / 2.0) * spacing_m
+        east = centre_ne_m[1] + (c - (cols - 1) / 2.0) * spacing_m
+        out[drone_id] = (round(north, 6), round(east, 6))
+    return out
+
+
+def _default_run_dir(k: int) -> Path:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    base = Path.cwd() / "runs" / f"{stamp}-{k}drones"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return path
+
+
+def prepare_run(options: SimOptions) -> RunPlan:
+    """Validate the inputs, pick ports, and write the generated run config (+ the mock's world).
+
+    Errors name the user's file and key (the base config and the mission are validated on
+    their own first, so a mistake is never reported against the generated file).
+    """
+    from agent.config import ConfigError, load_config, load_mission
+
+    config_path = (options.config or DEFAULT_CONFIG).resolve()
+    mission_path = (options.mission or DEFAULT_MISSION).resolve()
+    try:
+        base_cfg = load_config(config_path)
+    except ConfigError as e:
+        raise SimError(str(e)) from None
+    raw = _load_yaml_mapping(config_path, "swarm config")
+
+    k = options.drones or (len(options.fc_urls) if options.fc_urls else len(base_cfg.swarm.ids))
+    if options.fc_urls and len(options.fc_urls) != k:
+        raise SimError(f"--drones {k} but {len(options.fc_urls)} --fc-urls")
+    ids = tuple(range(1, k + 1))
+
+    # The swarm-wide part: ids, origin, mission. Validate the mission against it on its own.
+    raw.setdefault("swarm", {})
+    raw["swarm"] = dict(raw["swarm"] or {})
+    raw["swarm"]["ids"] = list(ids)
+    origin: tuple[float, float, float] | None
+    if options.origin is not None:
+        origin = options.origin
+    elif options.external:
+        origin = None  # the first drone's home
+    elif raw["swarm"].get("origin"):
+        o = raw["swarm"]["origin"]
+        origin = (float(o["lat_deg"]), float(o["lon_deg"]), float(o.get("alt_m", 0.0)))
+    else:
+        origin = DEFAULT_ORIGIN
+    raw["swarm"]["origin"] = (
+        None if origin is None else {"lat_deg": origin[0], "lon_deg": origin[1], "alt_m": origin[2]}
+    )
+    # Per-drone overrides of ids no longer in the swarm would be errors: drop them.
+    overrides = {int(i): dict(v or {}) for i, v in (raw.get("drones") or {}).items() if int(i) in ids}
+    try:
+        swarm_cfg = load_config_text_checked(raw, config_path, overrides)
+        mission = load_mission(mission_path, swarm_cfg)
+    except ConfigError as e:
+        raise SimError(str(e)) from None
+    raw["mission"] = _load_yaml_mapping(mission_path, "mission")
+
+    run_dir = (options.run_dir or _default_run_dir(k)).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    agent_log_dir = run_dir / "agents"
+    agent_log_dir.mkdir(exist_ok=True)
+    (run_dir / "truth").mkdir(exist_ok=True)
+
+    # Ports: MAVLink UDP block (mock only) + one Zenoh TCP port per agent + one for us.
+    mav_base: int | None = None
+    if options.external:
+        res = ports_mod.reserve_tcp_ports(k)
+        fc_urls = {i: options.fc_urls[n] for n, i in enumerate(ids)}
+    else:
+        mav_base, res = ports_mod.reserve_udp_block(k)
+        zres = ports_mod.reserve_tcp_ports(k)
+        res.tcp.extend(zres.tcp)
+        res._socks.extend(zres._socks)
+        fc_urls = {i: f"udpin:127.0.0.1:{mav_base + i}" for i in ids}
+    launcher_res = ports_mod.reserve_tcp_ports(1)
+    launcher_ep = f"tcp/127.0.0.1:{launcher_res.tcp[0]}"
+    endpoints = {i: f"tcp/127.0.0.1:{p}" for i, p in zip(ids, res.tcp[-k:])}
+
+    # Generated config: base + mission + loopback Zenoh + per-drone FC URL and endpoints.
+    zen = dict(raw.get("zenoh") or {})
+    for key in ("port_base", "config_file", "multicast_interface", "listen", "connect"):
+        zen.pop(key, None)
+    zen.update({"mode": "peer", "multicast_scouting": False, "gossip_scouting": True})
+    raw["zenoh"] = zen
+    fc = dict(raw.get("fc") or {})
+    fc["profile"] = options.profile
+    fc.pop("url", None)
+    raw["fc"] = fc
+    logging_section = dict(raw.get("logging") or {})
+    logging_section["dir"] = str(agent_log_dir)
+    raw["logging"] = logging_section
+    for i in ids:
+        over = overrides.setdefault(i, {})
+        over["fc"] = {**dict(over.get("fc") or {}), "url": fc_urls[i]}
+        over["zenoh"] = {
+            **dict(over.get("zenoh") or {}),
+            "listen": [endpoints[i]],
+            "connect": [endpoints[j] for j in ids if j != i] + [launcher_ep],
+        }
+    raw["drones"] = {i: overrides[i] for i in ids}
+    run_config = run_dir / "swarm.yaml"
+    header = (
+        f"# GENERATED by swarm-sim for this run from {config_path} + {mission_path}.\n"
+        "# Loopback Zenoh on free ports (multicast scouting off); fc.url per drone.\n"
+    )
+    run_config.write_text(header + yaml.safe_dump(raw, sort_keys=False), encoding="utf-8")
+    try:
+        final_cfg = load_config(run_config)
+    except ConfigError as e:  # should not happen after the checks above; say where it came from
+        res.release()
+        launcher_res.release()
+        raise SimError(f"generated run config is invalid (from {config_path}): {e}") from None
+
+    starts = start_positions_ne_m(ids, max(START_SPACING_M, 2.0 * final_cfg.safety.safety_distance_m),
+                                  final_cfg.formation.centre_ned_m)
+    world_path: Path | None = None
+    if not options.external:
+        assert origin is not None
+        world_path = run_dir / "world.yaml"
+        world = {
+            "origin": {"lat_deg": origin[0], "lon_deg": origin[1], "alt_m": origin[2]},
+            "vehicles": [{"id": i, "north_m": starts[i][0], "east_m": starts[i][1]} for i in ids],
+        }
+        world_path.write_text(yaml.safe_dump(world, sort_keys=False), encoding="utf-8")
+
+    return RunPlan(
+        run_dir=run_dir,
+        ids=ids,
+        config_path=run_config,
+        world_path=world_path,
+        mavlink_port_base=mav_base,
+        agent_endpoints=endpoints,
+        launcher_endpoint=launcher_ep,
+        fc_urls=fc_urls,
+        swarm_name=final_cfg.swarm.name,
+        safety_distance_m=final_cfg.safety.safety_distance_m,
+        rate_hz=final_cfg.control.rate_hz,
+        origin=origin,
+        start_ne_m=starts,
+        truth_prefix=run_dir / "truth" / "truth",
+        ready_file=run_dir / "mock.ready.json",
+        agent_log_dir=agent_log_dir,
+        reservation=res,
+        launcher_reservation=launcher_res,
+    )
+
+
+def load_config_text_checked(raw: Mapping[str, Any], source: Path, overrides: Mapping[int, Any]) -> Any:
+    """Validate the swarm-wide edits (ids, origin) before the mission is checked against them."""
+    from agent.config import load_config_text
+
+    text = yaml.safe_dump({**raw, "drones": dict(overrides)}, sort_keys=False)
+    return load_config_text(text, str(source), base_dir=source.parent)
+
+
+# ----------------------------------------------------------------------------- the run
+def _python_entry(python: str, module: str, func: str = "main") -> list[str]:
+    """Run a package's console-script entry point with this interpreter (no install needed)."""
+    return [python, "-c", f"import sys; from {module} import {func}; sys.exit({func}())"]
+
+
+def _child_env() -> dict[str, str]:
+    pp = os.environ.get("PYTHONPATH", "")
+    return {
+        "PYTHONPATH": str(REPO_ROOT) + (os.pathsep + pp if pp else ""),
+        "PYTHONUNBUFFERED": "1",
+        "MAVLINK20": "1",
+    }
+
+
+def mock_argv(options: SimOptions, plan: RunPlan) -> list[str]:
+    assert plan.world_path is not None and plan.mavlink_port_base is not None
+    argv = _python_entry(options.python, "sitl_mock.cli") + [
+        "--count", str(len(plan.ids)),
+        "--profile", options.profile,
+        "--speedup", f"{options.speedup:g}",
+        "--world", str(plan.world_path),
+        "--remote-port-base", str(plan.mavlink_port_base),
+        "--local-port-base", "0",
+        "--truth-out", str(plan.truth_prefix),
+        "--seed", str(options.seed),
+        "--ready-file", str(plan.ready_file),
+    ]
+    if options.startup_delay_s is not None:
+        argv += ["--startup-delay-s", f"{options.startup_delay_s:g}"]
+    return argv + list(options.mock_args)
+
+
+def agent_argv(options: SimOptions, plan: RunPlan, drone_id: int) -> list[str]:
+    return _python_entry(options.python, "agent.cli") + [
+        "--id", str(drone_id),
+        "--config", str(plan.config_path),
+        "--profile", options.profile,
+        "--log-dir", str(plan.agent_log_dir),
+    ] + list(options.agent_args)
+
+
+def _wait_ready_file(path: Path, mock: Child, timeout_s: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if mock.poll() is not None:
+            raise SimError(f"sitl-mock exited (rc {mock.poll()}) before it was ready:\n{mock.log_tail()}")
+        if path.exists():
+            try:
+                return json.loads(path.read_text())
+            except ValueError:
+                pass  # being written
+        time.sleep(0.05)
+    raise SimError(f"sitl-mock not ready after {timeout_s:g} s (no {path}):\n{mock.log_tail()}")
+
+
+@dataclass
+class _PhaseRecord:
+    name: str
+    step_index: int
+    start_mono_s: float
+    slots_ned_m: np.ndarray | None
+
+
+class _Run:
+    """State of one run; `execute()` does it and always cleans up."""
+
+    def __init__(self, options: SimOptions, plan: RunPlan) -> None:
+        self.o = options
+        self.plan = plan
+        self.display = LiveDisplay(enabled=not options.headless)
+        self.sup: Supervisor | None = None
+        self.mock: Child | None = None
+        self.agents: dict[int, Child] = {}
+        self.bus: Any = None
+        self.phases: list[_PhaseRecord] = []
+        self.reasons: list[str] = []
+        self.mission_completed = False
+        self.t0 = time.monotonic()
+        self.mock_ready_mono: float | None = None
+        self.stop_requested = threading.Event()
+        self.abort_requested = threading.Event()
+        self.exited_agents: dict[int, int] = {}
+        self._snapshot_requested: tuple[float, int] | None = None
+        self._anchor: tuple[float, float] | None = None
+
+    # --- signals ---------------------------------------------------------------------------
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        if self.stop_requested.is_set():
+            self.abort_requested.set()  # second Ctrl-C: stop everything now
+        self.stop_requested.set()
+
+    # --- main ------------------------------------------------------------------------------
+    def execute(self) -> rr.Summary:
+        from agent.sim import bus as bus_mod  # zenoh: imported only when a run really starts
+
+        old_handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+                old_handlers[s] = signal.signal(s, self._on_signal)
+        try:
+            self.sup = Supervisor()
+            self.plan.launcher_reservation.release()
+            self.bus = bus_mod.SwarmObserver(
+                self.plan.swarm_name,
+                self.plan.ids,
+                listen=self.plan.launcher_endpoint,
+                connect=list(self.plan.agent_endpoints.values()),
+            )
+            self.plan.reservation.release()
+            self._start_children()
+            self._fly()
+        except SimError as e:
+            self.reasons.append(str(e))
+            self.display.note(f"error: {e}")
+        finally:
+            self._shutdown()
+            for s, h in old_handlers.items():
+                signal.signal(s, h)
+        return self._report()
+
+    def _start_children(self) -> None:
+        assert self.sup is not None
+        logs = self.plan.run_dir / "logs"
+        env = _child_env()
+        for i in self.plan.ids:
+            self.agents[i] = self.sup.start(f"agent-{i}", agent_argv(self.o, self.plan, i),
+                                            log_path=logs / f"agent-{i}.log", env=env)
+        if not self.o.external:
+            self.mock = self.sup.start("sitl-mock", mock_argv(self.o, self.plan),
+                                       log_path=logs / "sitl-mock.log", env=env)
+            info = _wait_ready_file(self.plan.ready_file, self.mock, self.o.ready_timeout_s)
+            self.mock_ready_mono = time.monotonic()
+            self.display.note(f"sitl-mock ready: {len(self.plan.ids)} vehicles ({self.o.profile}); {_short(info)}")
+        self.display.note(f"{len(self.agents)} agents started; run folder {self.plan.run_dir}")
+
+    def _check_children(self) -> None:
+        if self.mock is not None and self.mock.poll() is not None:
+            raise SimError(f"sitl-mock exited unexpectedly (rc {self.mock.poll()}):\n{self.mock.log_tail()}")
+        for i, c in self.agents.items():
+            rc = c.poll()
+            if rc is not None and i not in self.exited_agents:
+                self.exited_agents[i] = rc
+                self.display.note(f"agent {i} exited (rc {rc}); last log lines:\n{_indent(c.log_tail(600))}")
+
+    def _fly(self) -> None:
+        from agent.sim import mission_driver
+
+        driver = mission_driver.make_driver(self.plan.config_path, self.plan.ids, enabled=self.o.coordinator)
+        deadline = self.t0 + self.o.timeout_s
+        period = 1.0 / COORDINATOR_RATE_HZ
+        next_tick = time.monotonic()
+        landing_since: float | None = None
+        while True:
+            now = time.monotonic()
+            if self.abort_requested.is_set():
+                self.reasons.append("aborted by a second signal")
+                return
+            self._check_children()
+            views = self.bus.snapshot(now)
+            status = driver.tick(now, views, self.bus)
+            self._record_phase(now, status)
+            self._poll_snapshot()
+            self.display.update(self._frame(now, status, views))
+            if status.finished:
+                self.mission_completed = True
+                self.display.note("mission complete: every drone landed")
+                return
+            if len(self.exited_agents) == len(self.agents):
+                self.reasons.append("every agent exited before the mission completed")
+                return
+            if landing_since is None and (now >= deadline or self.stop_requested.is_set()):
+                why = "timeout" if now >= deadline else "signal"
+                self.reasons.append(f"stopped early ({why}): landing the swarm")
+                self.display.note(f"{why}: commanding every drone to land")
+                driver.command_land(now, self.bus)
+                landing_since = now
+            if landing_since is not None and (
+                now - landing_since > self.o.landing_timeout_s or all(v.landed for v in views.values())
+            ):
+                return
+            next_tick += period
+            time.sleep(max(0.0, next_tick - time.monotonic()))
+            if time.monotonic() - next_tick > period:  # fell behind (e.g. suspended): resync, no burst
+                next_tick = time.monotonic()
+
+    def _record_phase(self, now: float, status: Any) -> None:
+        if status.step_index < 0:
+            return
+        if self.phases and self.phases[-1].step_index == status.step_index:
+            return
+        slots = status.slots_ned_m
+        self.phases.append(_PhaseRecord(status.phase, status.step_index, now, slots))
+        self.display.note(f"step {status.step_index + 1}/{status.step_count}: {status.phase}")
+        if status.phase == "land" and self.mock is not None and self._snapshot_requested is None:
+            # A ground-truth snapshot at the end of the last formation phase: its last sample
+            # ties the mock's physics clock to ours exactly where the final formation is judged.
+            path = mock_truth_path(self.plan.truth_prefix)
+            before = path.stat().st_mtime_ns if path.exists() else 0
+            self.mock.send_signal(signal.SIGUSR1)
+            self._snapshot_requested = (now, before)
+
+    def _poll_snapshot(self) -> None:
+        """Once the SIGUSR1 snapshot is on disk, read its last time as the clock anchor."""
+        if self._snapshot_requested is None or self._anchor is not None:
+            return
+        mono, before = self._snapshot_requested
+        path = mock_truth_path(self.plan.truth_prefix)
+        try:
+            if not path.exists() or path.stat().st_mtime_ns <= before:
+                return
+            snap = rr.read_truth_npz(path)
+        except (OSError, ValueError, KeyError):
+            return  # not complete yet; next tick
+        if snap.times_s.size:
+            self._anchor = (mono, float(snap.times_s[-1]))
+            self._snapshot_requested = (mono, 1 << 62)  # done
+
+    def _frame(self, now: float, status: Any, views: Mapping[int, Any]) -> DisplayFrame:
+        rows = []
+        for i in self.plan.ids:
+            v = views.get(i)
+            if v is None:
+                rows.append(DroneRow(i, "exited" if i in self.exited_agents else "no data", alive=i not in self.exited_agents))
+                continue
+            rows.append(DroneRow(
+                i, v.state, tuple(float(x) for x in v.pos_ned_m),
+                float(np.linalg.norm(v.vel_ned_m_s[:2])) if v.vel_ned_m_s is not None else None,
+                now - v.rx_mono_s, v.miss_ratio, v.tick_p99_ms, alive=v.alive and i not in self.exited_agents,
+            ))
+        positions = [v.pos_ned_m for v in views.values() if v.alive]
+        min_sep = None
+        if len(positions) >= 2:
+            p = np.array(positions)
+            d = np.linalg.norm(p[:, None] - p[None], axis=2)
+            min_sep = float(d[np.triu_indices(len(p), 1)].min())
+        return DisplayFrame(now - self.t0, status.phase, status.step_index, status.step_count, tuple(rows),
+                            status.formation_error_m, min_sep, self.plan.safety_distance_m, self.display.messages)
+
+    # --- shutdown and report ---------------------------------------------------------------
+    def _shutdown(self) -> None:
+        if self.sup is None:
+            return
+        agents = [c for c in self.agents.values()]
+        if agents:
+            rcs = self.sup.stop_many(agents, timeout_s=self.o.stop_timeout_s)
+            for i, c in self.agents.items():
+                self.exited_agents.setdefault(i, rcs.get(c.name, c.popen.returncode))
+        if self.mock is not None:
+            self.sup.stop(self.mock, timeout_s=self.o.stop_timeout_s)
+        if self.bus is not None:
+            self.bus.close()
+        self.sup.stop_all(timeout_s=self.o.stop_timeout_s)
+        self.display.close()
+
+    def _truth(self) -> rr.Truth | None:
+        if self.o.external:
+            if self.bus is None:
+                return None
+            truth = self.bus.truth_from_reports()
+            rr.write_truth_npz(self.plan.truth_prefix.with_suffix(".npz"), truth)
+            return truth
+        path = mock_truth_path(self.plan.truth_prefix)
+        try:
+            return rr.read_truth_npz(path)
+        except (OSError, ValueError, KeyError) as e:
+            self.reasons.append(f"cannot read the mock's ground truth {path}: {e}")
+            return None
+
+    def _phase_spans(self, truth: rr.Truth | None) -> list[rr.PhaseSpan]:
+        """Our phase timeline on the truth clock."""
+        to_truth = self._clock_map(truth)
+        spans = []
+        end_mono = time.monotonic()
+        for n, ph in enumerate(self.phases):
+            stop = self.phases[n + 1].start_mono_s if n + 1 < len(self.phases) else end_mono
+            spans.append(rr.PhaseSpan(ph.name, to_truth(ph.start_mono_s), to_truth(stop), ph.slots_ned_m))
+        return spans
+
+    def _clock_map(self, truth: rr.Truth | None) -> Callable[[float], float]:
+        if self.o.external or truth is None or truth.times_s.size == 0:
+            return lambda t: t
+        if self._anchor is not None:  # (our monotonic time, truth time) from the SIGUSR1 snapshot
+            mono_a, truth_a = self._anchor
+            return lambda t: truth_a + self.o.speedup * (t - mono_a)
+        ready = self.mock_ready_mono or self.t0
+        t_first = float(truth.times_s[0])
+        return lambda t: t_first + self.o.speedup * (t - ready)
+
+    def _report(self) -> rr.Summary:
+        truth = self._truth()
+        spans = self._phase_spans(truth)
+        stats, problems = rr.load_loop_stats(self.plan.agent_log_dir, self.plan.ids)
+        for p in problems:
+            log.warning("loop stats: %s", p)
+        lam_cfg = _config_lambda_2(self.plan.config_path)
+        summary = rr.compute_summary(
+            truth, spans, stats,
+            drone_ids=self.plan.ids,
+            safety_distance_m=self.plan.safety_distance_m,
+            mission_completed=self.mission_completed,
+            lambda_2_config=lam_cfg,
+            agent_exit_codes=self.exited_agents,
+            failure_reasons=self.reasons,
+            duration_s=time.monotonic() - self.t0,
+            run_dir=str(self.plan.run_dir),
+        )
+        out = self.plan.run_dir / "summary.json"
+        text = json.dumps(summary.to_json_dict(), indent=2, allow_nan=False)
+        out.write_text(text + "\n")
+        if self.o.summary is not None:
+            self.o.summary.parent.mkdir(parents=True, exist_ok=True)
+            self.o.summary.write_text(text + "\n")
+        try:
+            if truth is not None and truth.times_s.size:
+                rr.plot_run(self.plan.run_dir / "run.png", truth, spans, self.plan.safety_distance_m,
+                            title=f"swarm-sim: {len(self.plan.ids)} drones ({truth.source})")
+            if stats:
+                rr.plot_loops(self.plan.run_dir / "loops.png", stats, self.plan.rate_hz)
+        except Exception as e:  # a plotting failure must not lose the summary
+            log.warning("plotting failed: %s", e)
+        return summary
+
+
+def mock_truth_path(prefix: Path) -> Path:
+    """Where sitl-mock writes its ground truth for --truth-out PREFIX (sitl_mock.world.World.write)."""
+    return prefix.with_name(prefix.name + ".truth.npz")
+
+
+def _config_lambda_2(config_path: Path) -> float | None:
+    """lambda_2 of the configured graph on the configured formation (None if not computable)."""
+    try:
+        from agent.config import load_config
+        from agent.control import graph as g
+        from agent.control.formation import formation_slots
+
+        cfg = load_config(config_path)
+        n = len(cfg.swarm.ids)
+        kind = cfg.graph.kind
+        if kind == "ring":
+            a = g.ring(n)
+        elif kind == "path":
+            a = g.path(n)
+        elif kind == "complete":
+            a = g.complete(n)
+        elif kind == "edges":
+            index = {i: k for k, i in enumerate(cfg.swarm.ids)}
+            a = g.from_edges(n, [(index[x], index[y]) for x, y in cfg.graph.edges])
+        else:
+            f = cfg.formation
+            slots = formation_slots(f.shape, n, f.spacing_m, math.radians(f.heading_deg), f.altitude_m,
+                                    points=np.array(f.points) if f.points else None)
+            a = g.k_nearest(slots, cfg.graph.k) if kind == "k_nearest" else g.proximity(slots, cfg.graph.radius_m)
+        return float(g.algebraic_connectivity(a))
+    except Exception as e:  # informative only
+        log.debug("lambda_2 from config failed: %s", e)
+        return None
+
+
+def _short(info: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in list(info.items())[:4])
+
+
+def _indent(text: str) -> str:
+    return "\n".join("    " + line for line in text.splitlines()[-6:])
+
+
+def run_sim(options: SimOptions) -> rr.Summary:
+    """Fly one run and return its summary (also written to the run folder). Raises SimError
+    for problems found before anything starts (bad config, bad mission, no ports)."""
+    plan = prepare_run(options)
+    return _Run(options, plan).execute()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    options = parse_args(argv)
+    try:
+        summary = run_sim(options)
+    except SimError as e:
+        print(f"swarm-sim: {e}", file=sys.stderr)
+        return 2
+    except ports_mod.PortAllocationError as e:
+        print(f"swarm-sim: {e}", file=sys.stderr)
+        return 2
+    print(rr.format_report(summary))
+    return 0 if summary.ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
