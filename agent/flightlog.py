@@ -58,6 +58,7 @@ from mcap.writer import CompressionType, Writer
 __all__ = [
     "FlightLog",
     "FlightLogStats",
+    "snapshot_tick",
     "FlightLogData",
     "LoggedMessage",
     "TICK_CHANNELS",
@@ -319,6 +320,13 @@ class FlightLog:
         """Queue (or write) one tick record; see the module docstring for its groups."""
         self._submit(("tick", int(stamp_ns), record))
 
+    def log_step(self, stamp_ns: int, own: Any, out: Any = None, view: Any = None, **extra: Any) -> None:
+        """The runtime's hook: snapshot its objects now (in the loop thread), log the copy.
+
+        See `snapshot_tick` for what is read from own/out/view and the keyword extras.
+        """
+        self.log_tick(stamp_ns, snapshot_tick(own, out, view, drone_id=self.drone_id, **extra))
+
     def log_event(self, stamp_ns: int, kind: str, text: str = "", **data: Any) -> None:
         """A mode change (kind='mode'), mission step (kind='mission'), fault, ... with free data."""
         self._submit(("event", int(stamp_ns), {"kind": kind, "text": text, "data": data}))
@@ -500,6 +508,117 @@ def _location_fix(stamp_ns: int, drone_id: int, own: Mapping[str, Any]) -> dict[
         "position_covariance": [0.0] * 9,
         "position_covariance_type": 0,  # unknown
     }
+
+
+def _vec(x: Any) -> list[float] | None:
+    if x is None:
+        return None
+    try:
+        return [float(v) for v in x]
+    except (TypeError, ValueError):
+        return None
+
+
+def _num(x: Any) -> float | None:
+    try:
+        return None if x is None else float(x)
+    except (TypeError, ValueError):
+        return None
+
+
+def snapshot_tick(
+    own: Any,
+    out: Any = None,
+    view: Any = None,
+    *,
+    drone_id: int | None = None,
+    timing: Any = None,
+    neighbours: Any = None,
+    origin: Any = None,
+    formation_error_m: float | None = None,
+    ref_pos_ned_m: Any = None,
+    period_s: float | None = None,
+    deadline_misses_total: int | None = None,
+    stage_names: tuple[str, ...] = ("snapshot", "mpc", "filter", "send", "publish"),
+) -> dict[str, Any]:
+    """Copy what one tick produced into a plain dict of the channel groups. Pure, duck-typed.
+
+    own: has pos_ned_m, vel_ned_m_s (NED, swarm frame), optional yaw_rad, mode, armed.
+    out: has requested_vel_ned_m_s, command_vel_ned_m_s, source, mpc_status,
+         mpc_iterations, mpc_s, certificate (min_barrier, active, feasible, braking,
+         correction_m_s, clearances_m).
+    view: optional phase (.value), mission_step, lambda_2.
+    timing: optional index, lateness_s, compute_s, stages_s (per stage_names), deadline_missed.
+    neighbours: optional iterable of objects/mappings with id, age_s, state, used.
+    origin: optional agent.geo.GeoPoint; with it the /location fix is derived from pos_ned_m.
+    Everything is converted to lists/floats here, so later mutation by the caller cannot
+    change what is logged.
+    """
+    rec: dict[str, Any] = {}
+    if own is not None:
+        pos = _vec(getattr(own, "pos_ned_m", None))
+        st: dict[str, Any] = {
+            "drone_id": drone_id, "pos_ned_m": pos, "vel_ned_m_s": _vec(getattr(own, "vel_ned_m_s", None)),
+            "mode": getattr(own, "mode", None), "armed": getattr(own, "armed", None),
+        }
+        yaw = _num(getattr(own, "yaw_rad", None))
+        if yaw is not None:
+            st["yaw_deg"] = math.degrees(yaw)
+        if view is not None:
+            phase = getattr(view, "phase", None)
+            st["phase"] = getattr(phase, "value", phase if phase is None else str(phase))
+            st["mission_step"] = getattr(view, "mission_step", None)
+        if formation_error_m is not None:
+            st["formation_error_m"] = float(formation_error_m)
+        if ref_pos_ned_m is not None:
+            st["ref_pos_ned_m"] = _vec(ref_pos_ned_m)
+        if origin is not None and pos is not None:
+            from agent.geo import ned_to_geodetic
+
+            g = ned_to_geodetic(origin, pos)
+            st["lat_deg"], st["lon_deg"], st["alt_m"] = g.lat_deg, g.lon_deg, g.alt_m
+        rec["own_state"] = st
+    if out is not None:
+        rec["command"] = {
+            "requested_vel_ned_m_s": _vec(getattr(out, "requested_vel_ned_m_s", None)),
+            "filtered_vel_ned_m_s": _vec(getattr(out, "command_vel_ned_m_s", None)),
+            "hold": getattr(out, "source", None) == "hold",
+        }
+        rec["solver"] = {
+            "status": str(getattr(out, "mpc_status", "")), "iterations": getattr(out, "mpc_iterations", None),
+            "solve_time_s": _num(getattr(out, "mpc_s", None)), "source": str(getattr(out, "source", "")),
+            "over_budget": bool(getattr(out, "mpc_over_budget", False)),
+            "filter_time_s": _num(getattr(out, "filter_s", None)),
+        }
+        cert = getattr(out, "certificate", None)
+        if cert is not None:
+            rec["safety"] = {
+                "feasible": bool(getattr(cert, "feasible", True)), "braking": bool(getattr(cert, "braking", False)),
+                "min_barrier": _num(getattr(cert, "min_barrier", None)),
+                "correction_m_s": _num(getattr(cert, "correction_m_s", None)),
+                "active": [str(a) for a in getattr(cert, "active", ())],
+                "clearances_m": [[int(i), float(c)] for i, c in getattr(cert, "clearances_m", ())],
+            }
+    if neighbours is not None:
+        items = []
+        for n in neighbours:
+            get = n.get if isinstance(n, Mapping) else (lambda k, _n=n: getattr(_n, k, None))
+            state = get("state")
+            items.append({"id": get("id"), "age_s": _num(get("age_s")),
+                          "state": getattr(state, "value", state), "used": bool(get("used"))})
+        rec["neighbours"] = {"neighbours": items,
+                             "lambda2": _num(getattr(view, "lambda_2", None)) if view is not None else None}
+    if timing is not None:
+        stages = tuple(getattr(timing, "stages_s", ()) or ())
+        rec["timing"] = {
+            "tick": getattr(timing, "index", None), "period_s": period_s,
+            "tick_time_s": _num(getattr(timing, "compute_s", None)),
+            "lateness_s": _num(getattr(timing, "lateness_s", None)),
+            "stage_times_s": {name: float(v) for name, v in zip(stage_names, stages)},
+            "deadline_missed": bool(getattr(timing, "deadline_missed", False)),
+            "deadline_misses_total": deadline_misses_total,
+        }
+    return rec
 
 
 # ---- reading (used by `agent report` and tests) ---------------------------------------------------

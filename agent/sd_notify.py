@@ -20,9 +20,10 @@ import os
 import socket
 from collections import deque
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Callable, Mapping
 
-__all__ = ["Notifier", "WatchdogGate", "WatchdogPolicy", "watchdog_interval_s", "notify_socket_address"]
+__all__ = ["Notifier", "SystemdWatchdog", "WatchdogGate", "WatchdogPolicy", "watchdog_interval_s",
+           "notify_socket_address"]
 
 
 def notify_socket_address(value: str | None) -> str | bytes | None:
@@ -235,3 +236,41 @@ class WatchdogGate:
         self._last_ping_s = now_s
         self.pings += 1
         return True
+
+
+class SystemdWatchdog:
+    """Notifier + WatchdogGate + clock in one object the control loop calls once per tick.
+
+    `tick(timing)` takes the runtime's per-tick timing (anything with a boolean
+    `deadline_missed`) and sends WATCHDOG=1 when the gate allows. Build it with
+    `from_env(...)`, which returns None when systemd asked for no watchdog (then the
+    loop has nothing to call).
+    """
+
+    def __init__(self, notifier: Notifier, gate: WatchdogGate, clock: Callable[[], float]) -> None:
+        self.notifier = notifier
+        self.gate = gate
+        self._clock = clock
+
+    @classmethod
+    def from_env(cls, notifier: Notifier, clock: Callable[[], float], tick_period_s: float,
+                 environ: Mapping[str, str] | None = None) -> "SystemdWatchdog | None":
+        if not notifier.enabled:
+            return None
+        interval = watchdog_interval_s(environ)
+        if interval is None:
+            return None
+        return cls(notifier, WatchdogGate(WatchdogPolicy.for_watchdog(interval, tick_period_s)), clock)
+
+    def tick(self, timing: object) -> bool:
+        """Feed one finished tick; True if WATCHDOG=1 was sent."""
+        on_time = not bool(getattr(timing, "deadline_missed", False))
+        if self.gate.feed(self._clock(), on_time):
+            return self.notifier.watchdog()
+        return False
+
+    def poll(self) -> bool:
+        """From a side task: ping only if the loop's recent ticks are healthy and recent."""
+        if self.gate.poll(self._clock()):
+            return self.notifier.watchdog()
+        return False

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -214,3 +215,35 @@ def test_kill_minus_9_loses_at_most_about_a_second(tmp_path):
         except Exception:  # noqa: BLE001 - the truncated tail
             pass
     assert n == len(own)
+
+
+def test_log_step_snapshots_runtime_objects(tmp_path):
+    """The runtime hands over its own objects; they are copied at once (later mutation is not logged)."""
+    from types import SimpleNamespace
+
+    from agent.geo import GeoPoint
+
+    pos = np.array([1.0, 2.0, -3.0])
+    own = SimpleNamespace(pos_ned_m=pos, vel_ned_m_s=np.zeros(3), yaw_rad=math.pi / 2, mode="OFFBOARD", armed=True)
+    cert = SimpleNamespace(min_barrier=0.2, active=("neighbour:2",), correction_m_s=0.4, feasible=True,
+                           braking=False, clearances_m=((2, 0.5),))
+    out = SimpleNamespace(requested_vel_ned_m_s=np.array([1.0, 0, 0]), command_vel_ned_m_s=np.array([0.6, 0, 0]),
+                          source="mpc", mpc_status="solved", mpc_iterations=12, mpc_over_budget=False,
+                          mpc_s=0.002, filter_s=0.0003, certificate=cert)
+    view = SimpleNamespace(phase=SimpleNamespace(value="fly"), mission_step=2, lambda_2=1.38)
+    timing = SimpleNamespace(index=7, lateness_s=1e-4, compute_s=0.003, stages_s=(1e-5, 2e-3, 3e-4, 1e-4, 2e-4),
+                             deadline_missed=False)
+    with FlightLog(tmp_path, 2, background=False) as log:
+        log.log_step(10, own, out, view, timing=timing, period_s=0.01, origin=GeoPoint(47.0, 8.0, 400.0),
+                     neighbours=[{"id": 3, "age_s": 0.03, "state": "fresh", "used": True}])
+        pos[0] = 99.0  # mutated after the call: must not show up
+        path = log.current_path
+    d = read_flight_log(path)
+    st = d.topic("/own_state")[0].data
+    assert st["pos_ned_m"] == [1.0, 2.0, -3.0] and st["yaw_deg"] == pytest.approx(90.0) and st["phase"] == "fly"
+    assert d.topic("/command")[0].data["filtered_vel_ned_m_s"] == [0.6, 0.0, 0.0]
+    assert d.topic("/safety")[0].data["clearances_m"] == [[2, 0.5]]
+    assert d.topic("/timing")[0].data["stage_times_s"]["mpc"] == 2e-3
+    assert d.topic("/neighbours")[0].data["lambda2"] == 1.38
+    fix = d.topic("/location")[0].data
+    assert fix["latitude"] == pytest.approx(47.0 + 1.0 / 111_200, abs=1e-6) and fix["altitude"] == pytest.approx(403.0, abs=0.01)

@@ -173,3 +173,40 @@ def test_gate_never_pings_after_a_gap_or_faster_than_interval(steps):
             last_ping = t
         # a poll beyond stall_after_s since the last tick is always refused
         assert gate.poll(t + 0.1 + 1e-6) is False
+
+
+# ---- SystemdWatchdog: what the runtime calls once per tick ---------------------------------------
+
+class _Timing:
+    def __init__(self, missed: bool) -> None:
+        self.deadline_missed = missed
+
+
+def test_systemd_watchdog_sends_over_the_socket_and_stops_on_stall(path_socket):
+    from agent.sd_notify import SystemdWatchdog
+
+    path, server = path_socket
+    now = [0.0]
+    env = {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())}
+    wd = SystemdWatchdog.from_env(Notifier(env), clock=lambda: now[0], tick_period_s=PERIOD, environ=env)
+    assert wd is not None
+    sent = 0
+    for i in range(300):  # 3 s of healthy ticks -> pings at 0, 1, 2 s
+        now[0] = i * PERIOD
+        sent += wd.tick(_Timing(False))
+    assert sent == 3 and _recv_all(server) == [{"WATCHDOG": "1"}] * 3
+    last_tick_s = now[0]
+    for k in range(1, 30):  # the loop stalls; a side task keeps polling
+        now[0] = last_tick_s + k * 0.1
+        if wd.poll():
+            assert now[0] - last_tick_s <= wd.gate.policy.stall_after_s  # only within the stall allowance
+    assert len(_recv_all(server)) <= 1
+    assert wd.gate.withheld > 0
+
+
+def test_systemd_watchdog_absent_without_env():
+    from agent.sd_notify import SystemdWatchdog
+
+    assert SystemdWatchdog.from_env(Notifier({}), clock=lambda: 0.0, tick_period_s=0.01, environ={}) is None
+    env = {"NOTIFY_SOCKET": "/run/x"}
+    assert SystemdWatchdog.from_env(Notifier(env), clock=lambda: 0.0, tick_period_s=0.01, environ=env) is None
