@@ -120,6 +120,8 @@ async def _fly(profile: str, tmp_path: Path) -> None:
             await asyncio.sleep(0.02)
         moved = fc.state().pos_ned_m - start
         sim_s = 2.0 * speedup
+        print(f"{profile}: connect {t_connected - t_spawn:.2f} s, ready {t_ready - t_spawn:.2f} s, "
+              f"GPI {rate_before:.1f} -> {rate_after:.1f} Hz, moved {np.round(moved, 2)} in {sim_s:.0f} sim s")
         assert moved[0] > 0.4 * sim_s, moved  # north, most of the commanded 1 m/s
         assert abs(moved[1]) < 0.2 * moved[0], moved
         assert abs(moved[2]) < 0.5, moved
