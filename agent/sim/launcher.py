@@ -249,7 +249,11 @@ def prepare_run(options: SimOptions) -> RunPlan:
         swarm_cfg = load_config_text_checked(raw, config_path, overrides)
         mission = load_mission(mission_path, swarm_cfg)
     except ConfigError as e:
-        raise SimError(str(e)) from None
+        hint = ""
+        if options.drones is not None and len(ids) != len(base_cfg.swarm.ids):
+            hint = (f" (with --drones {len(ids)}: pass a --config/--mission whose graph and shapes fit "
+                    f"{len(ids)} drones)")
+        raise SimError(str(e) + hint) from None
     raw["mission"] = _load_yaml_mapping(mission_path, "mission")
 
     run_dir = (options.run_dir or _default_run_dir(k)).resolve()

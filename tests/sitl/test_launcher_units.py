@@ -379,3 +379,238 @@ def test_truth_npz_round_trip_and_plots(tmp_path: Path) -> None:
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     s = _summary(truth, phases)
     assert "OK" in rr.format_report(s)
+
+
+# --- launcher: options, run plan, display, mission driver, observer ----------------------
+from agent.sim import launcher as L
+from agent.sim.display import DisplayFrame, DroneRow, LiveDisplay, render
+
+
+def test_parse_args_defaults_and_errors(capsys: pytest.CaptureFixture[str]) -> None:
+    o = L.parse_args([])
+    assert o.drones is None and o.profile == "px4" and not o.headless and o.fc_urls == ()
+    o = L.parse_args(["--drones", "3", "--headless", "--fc-urls", "udpin:0.0.0.0:14541, tcp:127.0.0.1:5760,x:1",
+                      "--drones", "3", "--origin", "47.1,8.2,400", "--profile", "ardupilot"])
+    assert o.fc_urls == ("udpin:0.0.0.0:14541", "tcp:127.0.0.1:5760", "x:1") and o.origin == (47.1, 8.2, 400.0)
+    for bad in (["--origin", "1,2"], ["--origin", "a,b,c"], ["--drones", "0"], ["--speedup", "0"],
+                ["--drones", "2", "--fc-urls", "a,b,c"], ["--profile", "inav"]):
+        with pytest.raises(SystemExit) as e:
+            L.parse_args(bad)
+        assert e.value.code == 2
+
+
+def _plan(tmp_path: Path, **kw: object) -> L.RunPlan:
+    plan = L.prepare_run(L.SimOptions(run_dir=tmp_path / "run", **kw))  # type: ignore[arg-type]
+    plan.reservation.release()
+    plan.launcher_reservation.release()
+    return plan
+
+
+def test_run_plan_generates_a_valid_loopback_config(tmp_path: Path) -> None:
+    from agent.config import load_config
+
+    plan = _plan(tmp_path, drones=4)
+    cfg = load_config(plan.config_path)
+    assert cfg.swarm.ids == (1, 2, 3, 4) == plan.ids
+    listen = {i: cfg.resolved[i].zenoh.listen for i in plan.ids}
+    assert all(len(v) == 1 and v[0].startswith("tcp/127.0.0.1:") for v in listen.values())
+    assert len({v[0] for v in listen.values()}) == 4 and plan.launcher_endpoint not in {v[0] for v in listen.values()}
+    for i in plan.ids:
+        z = cfg.resolved[i].zenoh
+        assert not z.multicast_scouting and z.gossip_scouting and z.port_base is None
+        assert set(z.connect) == {listen[j][0] for j in plan.ids if j != i} | {plan.launcher_endpoint}
+        assert cfg.resolved[i].fc.url == f"udpin:127.0.0.1:{plan.mavlink_port_base + i}"
+    assert cfg.logging.dir == str(plan.agent_log_dir)
+    # The mission file's steps, not the base config's.
+    assert [type(s).__name__ for s in cfg.mission.steps][-1] == "LandStep"
+    # The mock's world: one start per id, well apart, readable by sitl_mock.
+    from sitl_mock.world import load_world_config
+
+    world = load_world_config(plan.world_path)
+    assert sorted(v.id for v in world.vehicles) == [1, 2, 3, 4]
+    starts = np.array([[v.north_m, v.east_m] for v in world.vehicles])
+    d = np.linalg.norm(starts[:, None] - starts[None], axis=2)[np.triu_indices(4, 1)]
+    assert d.min() >= 2 * cfg.safety.safety_distance_m
+    # The child command lines carry what the contracts say.
+    mock = L.mock_argv(L.SimOptions(), plan)
+    assert mock[mock.index("--remote-port-base") + 1] == str(plan.mavlink_port_base)
+    assert mock[mock.index("--local-port-base") + 1] == "0"
+    agent = L.agent_argv(L.SimOptions(), plan, 3)
+    assert agent[agent.index("--id") + 1] == "3" and agent[agent.index("--config") + 1] == str(plan.config_path)
+
+
+def test_run_plan_external_autopilots(tmp_path: Path) -> None:
+    from agent.config import load_config
+
+    urls = ("udpin:127.0.0.1:14541", "tcp:127.0.0.1:5760", "serial:/dev/ttyUSB0:921600")
+    plan = _plan(tmp_path, fc_urls=urls, profile="ardupilot")
+    cfg = load_config(plan.config_path)
+    assert plan.world_path is None and plan.mavlink_port_base is None and plan.ids == (1, 2, 3)
+    assert [cfg.resolved[i].fc.url for i in (1, 2, 3)] == list(urls)
+    assert cfg.swarm.origin is None  # the first drone's home
+    assert cfg.resolved[1].fc.profile == "ardupilot"
+
+
+def test_bad_config_or_mission_is_a_clear_error_naming_the_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("control:\n  rate_hz: 500\n")
+    with pytest.raises(L.SimError, match=r"bad\.yaml: control\.rate_hz"):
+        L.prepare_run(L.SimOptions(config=bad, run_dir=tmp_path / "r1"))
+    mission = tmp_path / "m.yaml"
+    mission.write_text("steps:\n  - takeoff: {}\n  - form: {shape: polygon, spacing_m: 1.0}\n  - land: {}\n")
+    with pytest.raises(L.SimError, match=r"m\.yaml: .*steps\[1\]"):
+        L.prepare_run(L.SimOptions(mission=mission, run_dir=tmp_path / "r2"))
+    # 2 drones cannot fly the default ring/pentagon: said against the config, with a hint.
+    with pytest.raises(L.SimError, match=r"swarm\.yaml: graph\.kind: a ring.*--drones 2"):
+        L.prepare_run(L.SimOptions(drones=2, run_dir=tmp_path / "r3"))
+
+
+def test_main_returns_2_on_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert L.main(["--config", str(tmp_path / "nope.yaml"), "--run-dir", str(tmp_path / "r")]) == 2
+    assert "nope.yaml" in capsys.readouterr().err
+
+
+def test_start_positions_are_spaced_and_centred() -> None:
+    pos = L.start_positions_ne_m(range(1, 8), 3.0, (10.0, -4.0))
+    p = np.array(list(pos.values()))
+    assert len(pos) == 7
+    assert np.linalg.norm(p[:, None] - p[None], axis=2)[np.triu_indices(7, 1)].min() == pytest.approx(3.0)
+    assert abs(p[:, 0].mean() - 10.0) < 3.0 and abs(p[:, 1].mean() + 4.0) < 3.0
+
+
+def test_display_render_and_headless_notes() -> None:
+    import io
+
+    frame = DisplayFrame(12.3, "form polygon", 1, 6, (
+        DroneRow(1, "fly", (1.0, 2.0, -5.0), 0.5, 0.01, 0.001, 2.5),
+        DroneRow(2, "no data"),
+        DroneRow(3, "fly", (0.0, 0.0, -5.0), alive=False),
+    ), formation_error_m=0.42, min_separation_m=1.2, safety_distance_m=1.5, messages=("step 2/6",))
+    lines = render(frame)
+    text = "\n".join(lines)
+    assert "form polygon" in text and "step 2/6" in text and "0.42" in text and "1.20 m" in text
+    assert any(line.split()[:2] == ["3", "lost"] for line in lines[3:])
+    assert any(line.split()[:2] == ["1", "fly"] and "5.0" in line for line in lines[3:])
+    out = io.StringIO()  # not a TTY: no redraw, notes as plain lines
+    d = LiveDisplay(enabled=True, stream=out)
+    assert not d.enabled
+    d.update(frame, force=True)
+    d.note("hello")
+    assert out.getvalue() == "[swarm-sim] hello\n"
+
+
+class _FakeBus:
+    def __init__(self) -> None:
+        self.sent: list = []
+
+    def publish(self, msg: object) -> None:
+        self.sent.append(msg)
+
+
+def _obs(i: int, pos: tuple[float, float, float], airborne: bool, landed: bool) -> object:
+    from agent.sim.bus import DroneObs
+
+    return DroneObs(i, np.array(pos), np.zeros(3), "fly" if airborne else "landed", airborne, landed,
+                    airborne, 0.0, True)
+
+
+def test_mission_driver_commands_takeoff_then_references_then_land() -> None:
+    from agent import wire
+    from agent.config import load_config, load_mission, with_mission
+    from agent.sim.mission_driver import MissionDriver
+
+    cfg = load_config(L.DEFAULT_CONFIG)
+    cfg = with_mission(cfg, load_mission(REPO / "config/missions/short.yaml", cfg))
+    ids = cfg.swarm.ids
+    bus = _FakeBus()
+    drv = MissionDriver(cfg, ids)
+    ground = {i: _obs(i, (0.0, 3.0 * i, 0.0), False, True) for i in ids}
+    st = drv.tick(0.0, ground, bus)
+    assert st.phase == "takeoff" and st.step_index == 0 and st.slots_ned_m is None
+    cmds = [m for m in bus.sent if isinstance(m, wire.MissionCmdMsg)]
+    assert [c.cmd for c in cmds] == ["takeoff"]
+    drv.tick(0.2, ground, bus)  # not re-sent within resend_s
+    assert len([m for m in bus.sent if isinstance(m, wire.MissionCmdMsg)]) == 1
+    slots_seen = None
+    for n in range(1, 200):  # fly: every drone exactly on its slot, until the land step
+        t = 0.2 * n
+        if slots_seen is None:
+            views = {i: _obs(i, (0.0, 3.0 * i, -5.0), True, False) for i in ids}
+        else:
+            views = {i: _obs(i, tuple(slots_seen[k]), True, False) for k, i in enumerate(ids)}
+        st = drv.tick(t, views, bus)
+        if st.slots_ned_m is not None:
+            slots_seen = st.slots_ned_m
+        if st.phase == "land":
+            break
+    assert st.phase == "land", st
+    assert [c.cmd for c in bus.sent if isinstance(c, wire.MissionCmdMsg)][-1] == "land"
+    refs = [m for m in bus.sent if isinstance(m, wire.ReferenceMsg)]
+    assert {r.shape for r in refs} >= {"polygon", "line"}
+    assert all(wire.decode(None, wire.encode(r), {0}) is not None for r in refs)  # valid on the wire
+    st = drv.tick(100.0, {i: _obs(i, (0.0, 3.0 * i, 0.0), False, True) for i in ids}, bus)
+    assert st.finished
+
+
+def test_shadow_driver_publishes_nothing_but_an_abort() -> None:
+    from agent import wire
+    from agent.config import load_config
+    from agent.sim.mission_driver import MissionDriver
+
+    cfg = load_config(L.DEFAULT_CONFIG)
+    bus = _FakeBus()
+    drv = MissionDriver(cfg, cfg.swarm.ids, enabled=False)
+    drv.tick(0.0, {i: _obs(i, (0.0, 3.0 * i, 0.0), False, True) for i in cfg.swarm.ids}, bus)
+    assert bus.sent == []
+    drv.command_land(1.0, bus)
+    assert [m.cmd for m in bus.sent if isinstance(m, wire.MissionCmdMsg)] == ["land"]
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_observer_over_real_zenoh_drops_garbage_and_tracks_liveliness() -> None:
+    import zenoh
+
+    from agent import wire
+    from agent.sim.bus import SwarmObserver, zenoh_config
+
+    with ports.reserve_tcp_ports(2) as r:
+        a, b = r.tcp
+    obs = SwarmObserver("t", (1, 2), listen=f"tcp/127.0.0.1:{a}", connect=[f"tcp/127.0.0.1:{b}"])
+    peer = zenoh.open(zenoh_config([f"tcp/127.0.0.1:{b}"], [f"tcp/127.0.0.1:{a}"]))
+    try:
+        token = peer.liveliness().declare_token("t/agent/2/alive".replace("t/", "swarm/t/", 1))
+        got: list = []
+        peer.declare_subscriber("swarm/t/cmd/**", lambda s: got.append(s.payload.to_bytes()))
+        pub = peer.declare_publisher("swarm/t/agent/2/state")
+        deadline = time.monotonic() + 10
+        seq = 0
+        while 2 not in obs.snapshot(time.monotonic()) and time.monotonic() < deadline:
+            seq += 1
+            pub.put(wire.encode(wire.StateMsg(2, seq, 0.0, (1.0, 2.0, -5.0), (0.0, 0.0, 0.0), 0.05,
+                                              phase=wire.WirePhase.FLY, boot_id=9)))
+            time.sleep(0.05)
+        view = obs.snapshot(time.monotonic())[2]
+        assert view.airborne and view.alive and tuple(view.pos_ned_m) == (1.0, 2.0, -5.0)
+        pub.put(b"\x00garbage")
+        pub.put(wire.encode(wire.StateMsg(2, 1, 0.0, (9.0, 9.0, -5.0), (0.0, 0.0, 0.0), 0.05, boot_id=9)))  # replay
+        peer.put("swarm/t/agent/7/state", wire.encode(wire.StateMsg(7, 1, 0.0, (0, 0, 0), (0, 0, 0), 0.05)))
+        time.sleep(0.5)
+        c = obs.counters()
+        assert c.get("bad_magic") == 1 and c.get("replayed") == 1 and c.get("unknown_id") == 1
+        assert tuple(obs.snapshot(time.monotonic())[2].pos_ned_m) == (1.0, 2.0, -5.0)  # the replay changed nothing
+        obs.publish(wire.MissionCmdMsg(0, 1, 0.0, "land"))
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert wire.decode(None, got[0], {0}).cmd == "land"
+        token.undeclare()
+        deadline = time.monotonic() + 5
+        while obs.snapshot(time.monotonic())[2].alive and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not obs.snapshot(time.monotonic())[2].alive
+        assert len(obs.truth_from_reports().ids) == 2
+    finally:
+        obs.close()
+        peer.close()
