@@ -36,14 +36,6 @@ def _sitl_mock_cmd() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "sitl_mock.cli"]
 
 
-def _have_sitl_mock() -> bool:
-    try:
-        import sitl_mock.cli  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def run(coro):
     return asyncio.run(asyncio.wait_for(coro, 120.0))
 
@@ -55,6 +47,48 @@ async def _rate_hz(fc: FlightController, name: str, wall_s: float) -> float:
     return (fc.telemetry.counts.get(name, 0) - before) / (time.monotonic() - t0)
 
 
+def _fc(**kw) -> FlightController:
+    kw.setdefault("command_timeout_s", 0.5)
+    kw.setdefault("takeoff_timeout_s", 40.0)
+    return FlightController("udpin:127.0.0.1:0", **kw)
+
+
+class SitlMock:
+    """One `sitl-mock --id 1` process streaming to our (already bound) udpin port."""
+
+    def __init__(self, fc: FlightController, profile: str, tmp_path: Path, *extra: str) -> None:
+        port = fc.link.transport.local_address[1]
+        self.ready_file = tmp_path / f"ready-{profile}.json"
+        self.log_path = tmp_path / f"sitl-mock-{profile}.log"
+        cmd = _sitl_mock_cmd() + [
+            "--id", str(VEHICLE_ID),
+            "--profile", profile,
+            "--remote-port-base", str(port - VEHICLE_ID),
+            "--local-port-base", "0",
+            "--startup-delay-s", str(STARTUP_DELAY_S),
+            "--speedup", str(SPEEDUP),
+            "--ready-file", str(self.ready_file),
+            *extra,
+        ]
+        with open(self.log_path, "wb") as log_fh:
+            self.proc = subprocess.Popen(cmd, stdout=log_fh, stderr=subprocess.STDOUT, start_new_session=True)
+        self.t_spawn = time.monotonic()
+
+    def speedup(self) -> float:
+        return float(json.loads(self.ready_file.read_text()).get("speedup", SPEEDUP))
+
+    def stop(self, failed: bool) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5.0)
+        if failed:
+            print(self.log_path.read_text(errors="replace")[-4000:])
+
+
 async def _fly(profile: str, tmp_path: Path) -> None:
     fc = FlightController(
         "udpin:127.0.0.1:0",
@@ -64,28 +98,15 @@ async def _fly(profile: str, tmp_path: Path) -> None:
         takeoff_timeout_s=40.0,
     )
     await fc.start()
-    port = fc.link.transport.local_address[1]
-    ready_file = tmp_path / f"ready-{profile}.json"
-    cmd = _sitl_mock_cmd() + [
-        "--id", str(VEHICLE_ID),
-        "--profile", profile,
-        "--remote-port-base", str(port - VEHICLE_ID),
-        "--local-port-base", "0",
-        "--startup-delay-s", str(STARTUP_DELAY_S),
-        "--speedup", str(SPEEDUP),
-        "--ready-file", str(ready_file),
-    ]
-    log_path = tmp_path / f"sitl-mock-{profile}.log"
-    with open(log_path, "wb") as log_fh:
-        proc = subprocess.Popen(cmd, stdout=log_fh, stderr=subprocess.STDOUT, start_new_session=True)
-    t_spawn = time.monotonic()
+    mock = SitlMock(fc, profile, tmp_path)
+    t_spawn = mock.t_spawn
+    failed = True
     try:
         await fc.wait_connected(timeout_s=20.0)
         t_connected = time.monotonic()
         assert fc.profile is not None and fc.profile.name == profile
         assert fc.link.target_system == VEHICLE_ID
-        info = json.loads(ready_file.read_text())
-        speedup = float(info.get("speedup", SPEEDUP))
+        speedup = mock.speedup()
 
         # -- ready only after the start-up delay (no position before then) --------------------
         assert not fc.ready
@@ -140,20 +161,111 @@ async def _fly(profile: str, tmp_path: Path) -> None:
         c = fc.counters
         assert c["rx_bad"] == 0 and c["link_losses"] == 0, c
         assert c["heartbeats_sent"] >= 1 and c["rx_frames"] > 100, c
+        failed = False
     finally:
         await fc.close()
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5.0)
-        if sys.exc_info()[0] is not None:
-            print(log_path.read_text(errors="replace")[-4000:])
+        mock.stop(failed)
 
 
-@pytest.mark.skipif(not _have_sitl_mock(), reason="sitl_mock.cli not available")
 @pytest.mark.parametrize("profile", ["px4", "ardupilot"])
 def test_fly_against_sitl_mock(profile: str, tmp_path: Path) -> None:
     run(_fly(profile, tmp_path))
+
+
+async def _link_drop(tmp_path: Path) -> None:
+    # Link down for 18 simulation seconds = 6 wall seconds, starting 2 wall seconds in.
+    fc = _fc()
+    await fc.start()
+    mock = SitlMock(fc, "px4", tmp_path, "--fault-link-drop", f"{2.0 * SPEEDUP}:{6.0 * SPEEDUP}")
+    failed = True
+    try:
+        await fc.wait_connected(timeout_s=20.0)
+        assert fc.link_up
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + 15.0
+        while fc.link_up and loop.time() < deadline:
+            await asyncio.sleep(0.02)
+        assert not fc.link_up, "link loss not detected"
+        t_lost = time.monotonic()
+        silence_s = t_lost - fc.link.last_heartbeat_s
+        assert 3.0 <= silence_s < 3.5, silence_s  # detected right after the 3 s timeout
+        hb_sent = fc.counters["heartbeats_sent"]
+        while not fc.link_up and loop.time() < deadline:
+            await asyncio.sleep(0.02)
+        assert fc.link_up, "link did not recover"
+        assert fc.counters["heartbeats_sent"] > hb_sent  # we kept beating through the outage
+        assert fc.counters["link_losses"] == 1
+        # and the link is usable again
+        await fc.wait_ready(timeout_s=10.0)
+        assert (await fc.request_telemetry_rates({"GLOBAL_POSITION_INT": 20.0}))["GLOBAL_POSITION_INT"] == 0
+        failed = False
+    finally:
+        await fc.close()
+        mock.stop(failed)
+
+
+def test_link_drop_detected_after_3_s_and_recovered(tmp_path: Path) -> None:
+    run(_link_drop(tmp_path))
+
+
+async def _lossy_flight(tmp_path: Path) -> None:
+    fc = _fc()
+    await fc.start()
+    mock = SitlMock(fc, "ardupilot", tmp_path, "--fault-loss-up", "0.2", "--fault-loss-down", "0.2", "--seed", "3")
+    failed = True
+    try:
+        await fc.wait_connected(timeout_s=20.0)
+        await fc.wait_ready(timeout_s=30.0)
+        await fc.takeoff(TAKEOFF_ALT_M)
+        await fc.start_offboard()
+        await fc.land()
+        await fc.wait_landed(timeout_s=60.0, disarmed=False)
+        c = fc.counters
+        assert c["cmd_retries"] + c["mode_retries"] > 0, c  # the loss was real and was retried through
+        failed = False
+    finally:
+        await fc.close()
+        mock.stop(failed)
+
+
+def test_commands_complete_through_20_percent_packet_loss(tmp_path: Path) -> None:
+    run(_lossy_flight(tmp_path))
+
+
+async def _signed(tmp_path: Path) -> None:
+    from agent.fc.signing import load_signing_key
+
+    key_path = tmp_path / "fc.key"
+    key_path.write_text(bytes(range(32)).hex())
+    key_path.chmod(0o600)
+    key = load_signing_key(key_path)
+    wrong = _fc(signing_key=bytes(32))
+    await wrong.start()
+    mock = SitlMock(wrong, "px4", tmp_path, "--signing-key-file", str(key_path))
+    failed = True
+    try:
+        with pytest.raises(Exception, match="no heartbeat"):
+            await wrong.wait_connected(timeout_s=1.5)
+        assert wrong.counters["rx_bad_signature"] > 0
+        failed = False
+    finally:
+        await wrong.close()
+        mock.stop(failed)
+    fc = _fc(signing_key=key)
+    await fc.start()
+    mock = SitlMock(fc, "px4", tmp_path, "--signing-key-file", str(key_path))
+    failed = True
+    try:
+        await fc.wait_connected(timeout_s=20.0)
+        await fc.wait_ready(timeout_s=30.0)
+        await fc.arm()  # a signed command is obeyed
+        await fc.disarm()
+        assert fc.counters["rx_bad"] == 0
+        failed = False
+    finally:
+        await fc.close()
+        mock.stop(failed)
+
+
+def test_signed_link_flies_and_a_wrong_key_is_refused(tmp_path: Path) -> None:
+    run(_signed(tmp_path))
