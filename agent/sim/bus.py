@@ -15,7 +15,7 @@ import logging
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -24,6 +24,9 @@ from agent import wire
 from agent.sim import runreport as rr
 
 log = logging.getLogger(__name__)
+
+#: Collision radius applied to autopilot-reported positions (the mock's default radius).
+REPORTS_COLLISION_RADIUS_M = 0.5
 
 
 def keys(swarm: str) -> dict[str, str]:
@@ -39,7 +42,7 @@ def keys(swarm: str) -> dict[str, str]:
         from agent import swarm_bus as sb  # type: ignore[attr-defined]
     except ImportError:
         return out
-    for name, attr in (("reference", "reference_key"), ("mission", "mission_cmd_key")):
+    for name, attr in (("reference", "reference_key"), ("mission", "mission_key")):
         fn = getattr(sb, attr, None)
         if callable(fn):
             try:
@@ -224,8 +227,9 @@ class SwarmObserver:
         with self._lock:
             samples = list(self.samples)
             armed = list(self.armed_samples)
-        return rr.truth_from_samples(samples, self.ids, source="autopilot-reports", period_s=self._record_period_s,
-                                     armed_samples=armed)
+        truth = rr.truth_from_samples(samples, self.ids, source="autopilot-reports",
+                                      period_s=self._record_period_s, armed_samples=armed)
+        return replace(truth, collision_radius_m=REPORTS_COLLISION_RADIUS_M)
 
     # --- publishing (the coordinator) -----------------------------------------------------
     def publish(self, msg: wire.ReferenceMsg | wire.MissionCmdMsg) -> None:
