@@ -1,0 +1,1242 @@
+"""The per-vehicle MAVLink autopilot of the mock: modes, commands + ACKs, setpoints, params,
+telemetry streams, failsafes and the start-up readiness period.
+
+Pure-ish by design: `Autopilot.handle(msg, now_s)` takes one decoded MAVLink message and the
+simulation time and returns the messages to send back; `Autopilot.tick(now_s)` (called after
+every physics step) runs the timers (failsafes, auto-disarm, takeoff completion, streams) and
+returns the messages due. No sockets, no asyncio, no clock: the server does the I/O, so every
+behaviour here is unit-testable with a hand-driven time.
+
+Frames: the vehicle model works in the *world* NED frame (origin `world_origin`). Like a real
+autopilot, each vehicle reports LOCAL_POSITION_NED relative to its own EKF origin (where it
+booted), and GLOBAL_POSITION_INT as WGS84 computed from the world frame with `agent.geo`.
+Every PX4/ArduPilot difference comes from `agent.fc.profiles` (wire conventions) or
+`sitl_mock.params` (behaviour tables); nothing here branches on the stack's name.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from agent.fc import profiles as pf
+from agent.geo import GeoPoint, local_frame
+from sitl_mock import params as tbl
+
+log = logging.getLogger("sitl_mock.autopilot")
+
+Msg = Any  # a pymavlink MAVLink_message
+
+# MAV_CMD values handled.
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_DO_CHANGE_SPEED = 178
+CMD_DO_REPOSITION = 192
+CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_GET_HOME_POSITION = 410
+CMD_GET_MESSAGE_INTERVAL = 510
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+CMD_REQUEST_PROTOCOL_VERSION = 519
+CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+
+#: Commands whose only effect is to send something: re-running them on a retry is harmless
+#: and is what the client needs when the reply was lost, so they are never deduplicated.
+_IDEMPOTENT_COMMANDS = frozenset(
+    {CMD_REQUEST_MESSAGE, CMD_REQUEST_AUTOPILOT_CAPABILITIES, CMD_GET_HOME_POSITION, CMD_GET_MESSAGE_INTERVAL}
+)
+ARM_FORCE_MAGIC = 21196.0
+COMMAND_RETRY_WINDOW_S = 2.0
+REBOOT_DURATION_S = 1.0
+MAV_DO_REPOSITION_FLAGS_CHANGE_MODE = 1
+
+# MAV_STATE, MAV_LANDED_STATE, MAV_SEVERITY
+MAV_STATE_BOOT = 1
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_STATE_CRITICAL = 5
+LANDED_ON_GROUND = 1
+LANDED_IN_AIR = 2
+LANDED_TAKEOFF = 3
+LANDED_LANDING = 4
+SEV_CRITICAL = 2
+SEV_WARNING = 4
+SEV_NOTICE = 5
+SEV_INFO = 6
+
+# SYS_STATUS sensor bits.
+S_GYRO = 0x1
+S_ACCEL = 0x2
+S_MAG = 0x4
+S_BARO = 0x8
+S_GPS = 0x20
+S_RATE_CTRL = 0x400
+S_ATT_STAB = 0x800
+S_YAW_POS = 0x1000
+S_Z_ALT = 0x2000
+S_XY_POS = 0x4000
+S_MOTORS = 0x8000
+S_AHRS = 0x200000
+S_BATTERY = 0x2000000
+S_PREARM = 0x10000000
+_SENSORS_PRESENT = (
+    S_GYRO | S_ACCEL | S_MAG | S_BARO | S_GPS | S_RATE_CTRL | S_ATT_STAB | S_YAW_POS | S_Z_ALT | S_XY_POS
+    | S_MOTORS | S_AHRS | S_BATTERY | S_PREARM
+)
+_NEEDS_POSITION = S_GPS | S_XY_POS | S_PREARM
+
+#: Streamable message name -> id.
+STREAM_IDS: Mapping[str, int] = {
+    "HEARTBEAT": mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+    "SYS_STATUS": mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
+    "SYSTEM_TIME": mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME,
+    "GPS_RAW_INT": mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT,
+    "GLOBAL_POSITION_INT": mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "LOCAL_POSITION_NED": mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "ATTITUDE": mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+    "ATTITUDE_QUATERNION": mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    "EXTENDED_SYS_STATE": mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    "HOME_POSITION": mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+    "BATTERY_STATUS": mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS,
+    "VFR_HUD": mavlink2.MAVLINK_MSG_ID_VFR_HUD,
+}
+_STREAM_BY_ID = {v: k for k, v in STREAM_IDS.items()}
+#: Messages that exist only once the position estimate is valid (PX4 and ArduPilot send no
+#: position before the EKF has one).
+_POSITION_STREAMS = frozenset({"GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HOME_POSITION"})
+
+
+@dataclass(frozen=True, slots=True)
+class AutopilotConfig:
+    """Static configuration of one mock autopilot."""
+
+    system_id: int
+    profile: pf.AutopilotProfile
+    world_origin: GeoPoint
+    startup_delay_s: float = 3.0
+    #: Unix time at sim time 0 (SYSTEM_TIME); the server passes the wall clock at start.
+    unix_time_at_zero_s: float = 1.7e9
+    stream_rates_hz: Mapping[str, float] = field(default_factory=lambda: dict(tbl.DEFAULT_STREAM_RATES_HZ))
+    #: Parameter overrides at boot (name -> value), e.g. from a world config.
+    param_overrides: Mapping[str, float] = field(default_factory=dict)
+    #: AUTOPILOT_VERSION.uid; 0 -> derived from the system id (unique within a process).
+    uid: int = 0
+    #: Battery remaining (0..1) at or below which the vehicle lands (a battery failsafe).
+    battery_critical_fraction: float = 0.10
+
+
+@dataclass(slots=True)
+class AutopilotCounters:
+    """What the autopilot received and refused; the server adds its transport counters."""
+
+    messages_in: int = 0
+    ignored_other_target: int = 0
+    ignored_unhandled: int = 0
+    ignored_rebooting: int = 0
+    invalid_fields: int = 0
+    commands_in: int = 0
+    commands_retried: int = 0
+    commands_refused: int = 0
+    commands_unsupported: int = 0
+    setpoints_in: int = 0
+    setpoints_inactive: int = 0
+    setpoints_rejected: int = 0
+    failsafes: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """A decoded companion setpoint, in the world NED frame."""
+
+    stamp_s: float
+    pos_ned_m: np.ndarray | None
+    vel_ned_m_s: np.ndarray | None
+    accel_ned_m_s2: np.ndarray | None
+    yaw_rad: float | None
+    yaw_rate_rad_s: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class _Command:
+    command: int
+    confirmation: int
+    params: tuple[float, float, float, float, float, float, float]
+    frame: int | None  # COMMAND_INT only
+    is_int: bool
+    src: tuple[int, int]
+
+
+@dataclass(slots=True)
+class _Stream:
+    interval_s: float | None  # None = off
+    next_due_s: float
+
+
+@dataclass(slots=True)
+class _Retry:
+    params_key: bytes
+    confirmation: int
+    result: int
+    stamp_s: float
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _text(s: str) -> bytes:
+    return s.encode("ascii", errors="replace")[:50]
+
+
+def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def _yaw_rotate(vec: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """Body-yaw frame (forward, right, down) -> NED."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([c * vec[0] - s * vec[1], s * vec[0] + c * vec[1], vec[2]])
+
+
+def _attr(obj: Any, *names: str, default: Any = None) -> Any:
+    for name in names:
+        if hasattr(obj, name):
+            return getattr(obj, name)
+    return default
+
+
+class Autopilot:
+    """One vehicle's autopilot. Drive it with `handle` (per received message) and `tick` (per physics step)."""
+
+    def __init__(self, config: AutopilotConfig, vehicle: Any, now_s: float = 0.0) -> None:
+        if not 1 <= config.system_id <= 255:
+            raise ValueError(f"system id must be 1..255, got {config.system_id}")
+        self.config = config
+        self.profile = config.profile
+        self.tables = tbl.tables_for(config.profile)
+        self.vehicle = vehicle
+        self.counters = AutopilotCounters()
+        self._frame = local_frame(config.world_origin)
+        self._names = self.profile.params
+        # Parameters persist across reboots (they are the vehicle's EEPROM).
+        self._params: dict[str, float] = {spec.name: float(spec.default) for spec in self.tables.params}
+        self._params[self._names.system_id] = float(config.system_id)
+        for name, value in config.param_overrides.items():
+            spec = self.tables.param_spec(name)
+            if spec is None or not spec.accepts(float(value)):
+                raise ValueError(f"invalid parameter override {name}={value!r}")
+            self._params[name] = float(value)
+        self.system_id = config.system_id
+        self.uid = config.uid or (0x534D4F434B000000 | (hash(self.profile.name) & 0xFF) << 16 | config.system_id)
+        #: Outgoing text queue, drained into the next returned batch.
+        self._out: list[Msg] = []
+        self._boot(now_s)
+
+    # ------------------------------------------------------------------ boot / reboot
+    def _boot(self, now_s: float) -> None:
+        self.boot_time_s = now_s
+        self.ready_at_s = now_s + max(0.0, self.config.startup_delay_s)
+        self._ready = False
+        self.mode = self.tables.boot_mode
+        self.armed = False
+        self._armed_at_s = 0.0
+        self._airborne_since_arm = False
+        self._landed_since_s: float | None = None
+        self._takeoff_pending = False
+        self._failsafe = False
+        self._setpoint: Setpoint | None = None
+        self._setpoint_applied: Setpoint | None = None
+        self._guided_braked = False
+        self._retries: dict[tuple[int, int, int], _Retry] = {}
+        self._rebooting_until_s = -math.inf
+        self._last_hb_state: tuple[str, bool] | None = None
+        self.ekf_origin_ned_m = np.array(self.vehicle.pos_ned_m, dtype=float)
+        self.home_ned_m = self.ekf_origin_ned_m.copy()  # world NED; reset on arming
+        self._streams: dict[str, _Stream] = {}
+        for name in STREAM_IDS:
+            rate = self.config.stream_rates_hz.get(name, 0.0)
+            self._streams[name] = _Stream(1.0 / rate if rate > 0 else None, now_s)
+        self._apply_speed_params()
+
+    @property
+    def rebooting(self) -> bool:
+        return self._rebooting_until_s > -math.inf
+
+    def is_ready(self, now_s: float) -> bool:
+        return now_s >= self.ready_at_s
+
+    def param(self, name: str) -> float:
+        return self._params[name]
+
+    # ------------------------------------------------------------------ frames
+    def _world_to_geo(self, ned_m: Sequence[float]) -> tuple[float, float, float]:
+        return self._frame.to_geodetic(float(ned_m[0]), float(ned_m[1]), float(ned_m[2]))
+
+    def _geo_to_world(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> np.ndarray:
+        return np.array(self._frame.to_ned(lat_deg, lon_deg, alt_amsl_m))
+
+    @property
+    def home_amsl_m(self) -> float:
+        return self.config.world_origin.alt_m - float(self.home_ned_m[2])
+
+    # ------------------------------------------------------------------ entry points
+    def handle(self, msg: Msg, now_s: float) -> list[Msg]:
+        """React to one received message; returns the replies (and any state-change heartbeat)."""
+        self.counters.messages_in += 1
+        if self.rebooting:
+            self.counters.ignored_rebooting += 1
+            return []
+        if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == 1:
+            self.counters.ignored_other_target += 1  # our own echo (a loop in the network)
+            return []
+        target = getattr(msg, "target_system", None)
+        if target is not None and target not in (0, self.system_id):
+            self.counters.ignored_other_target += 1
+            return []
+        target_comp = getattr(msg, "target_component", None)
+        if target_comp is not None and target_comp not in (0, 1) and msg.get_msgId() != mavlink2.MAVLINK_MSG_ID_PING:
+            self.counters.ignored_other_target += 1
+            return []
+        handler = self._HANDLERS.get(msg.get_msgId())
+        if handler is None:
+            self.counters.ignored_unhandled += 1
+            return self._drain(now_s)
+        try:
+            out = handler(self, msg, now_s) or []
+        except (ValueError, OverflowError, struct.error) as exc:  # a field the codec let through but we cannot use
+            self.counters.invalid_fields += 1
+            log.debug("sys %d: refused %s: %s", self.system_id, msg.get_type(), exc)
+            out = []
+        return out + self._drain(now_s)
+
+    def tick(self, now_s: float) -> list[Msg]:
+        """Run timers after a physics step; returns the messages due now."""
+        if self.rebooting:
+            if now_s < self._rebooting_until_s:
+                return []
+            self._finish_reboot(now_s)
+        if not self._ready and self.is_ready(now_s):
+            self._ready = True
+            self.home_ned_m = np.array(self.vehicle.estimate().pos_ned_m, dtype=float)
+            self._stream_now("HOME_POSITION", now_s)
+            self._say(SEV_INFO, self.tables.text_ready)
+        self._run_failsafes(now_s)
+        out = self._drain(now_s)
+        est = None
+        for name, stream in self._streams.items():
+            if stream.interval_s is None or now_s < stream.next_due_s:
+                continue
+            stream.next_due_s += stream.interval_s
+            if stream.next_due_s <= now_s:  # fell behind (a long pause): re-phase, no catch-up burst
+                stream.next_due_s = now_s + stream.interval_s
+            if name in _POSITION_STREAMS and not self._ready:
+                continue
+            if est is None:
+                est = self.vehicle.estimate()
+            out.append(self._BUILDERS[name](self, now_s, est))
+        return out
+
+    # ------------------------------------------------------------------ output helpers
+    def _say(self, severity: int, text: str) -> None:
+        log.info("sys %d: %s", self.system_id, text)
+        self._out.append(mavlink2.MAVLink_statustext_message(severity, _text(text)))
+
+    def _drain(self, now_s: float) -> list[Msg]:
+        out = self._out
+        self._out = []
+        state = (self.mode, self.armed)
+        if state != self._last_hb_state and self._last_hb_state is not None:
+            out.append(self._msg_heartbeat(now_s, None))
+        self._last_hb_state = state
+        return out
+
+    def _stream_now(self, name: str, now_s: float) -> None:
+        if name in _POSITION_STREAMS and not self._ready:
+            return
+        self._out.append(self._BUILDERS[name](self, now_s, self.vehicle.estimate()))
+
+    def _ack(self, cmd: _Command, result: int, progress: int = 0) -> Msg:
+        if result not in (tbl.MAV_RESULT_ACCEPTED, tbl.MAV_RESULT_IN_PROGRESS):
+            if result == tbl.MAV_RESULT_UNSUPPORTED:
+                self.counters.commands_unsupported += 1
+            else:
+                self.counters.commands_refused += 1
+        return mavlink2.MAVLink_command_ack_message(cmd.command, result, progress, 0, cmd.src[0], cmd.src[1])
+
+    # ------------------------------------------------------------------ modes and arming
+    def _behaviour(self, mode: str | None = None) -> str:
+        return self.tables.mode_behaviour[mode or self.mode]
+
+    def _set_mode(self, mode: str, now_s: float) -> tuple[int, str | None]:
+        """Try to enter `mode`. Returns (MAV_RESULT, refusal text or None)."""
+        behaviour = self._behaviour(mode)
+        t = self.tables
+        if behaviour == tbl.BEHAVIOUR_NEEDS_RC:
+            return t.result_mode_refused, f"Switching to {mode} is currently not possible: no manual control input"
+        if behaviour == tbl.BEHAVIOUR_NEEDS_MISSION:
+            return t.result_mode_refused, f"Switching to {mode} is currently not possible: no mission"
+        if behaviour in (tbl.BEHAVIOUR_RTL, tbl.BEHAVIOUR_LAND, tbl.BEHAVIOUR_HOLD) and not self._ready:
+            return t.result_mode_refused, self.tables.text_not_ready
+        if behaviour == tbl.BEHAVIOUR_OFFBOARD and self.profile.offboard_needs_stream and not self._stream_fresh(now_s):
+            return t.result_mode_refused, t.text_offboard_no_stream
+        if behaviour == tbl.BEHAVIOUR_TAKEOFF and self.armed and self.vehicle.on_ground:
+            if not self._ready:
+                return t.result_not_ready, t.text_not_ready
+        self._enter_mode(mode, now_s)
+        return tbl.MAV_RESULT_ACCEPTED, None
+
+    def _enter_mode(self, mode: str, now_s: float) -> None:
+        """Switch mode and make the vehicle do what the mode means. No checks: callers check."""
+        previous = self.mode
+        self.mode = mode
+        behaviour = self._behaviour(mode)
+        self._failsafe = False if behaviour == tbl.BEHAVIOUR_OFFBOARD else self._failsafe
+        if mode != previous:
+            log.info("sys %d: mode %s -> %s", self.system_id, previous, mode)
+        if behaviour != tbl.BEHAVIOUR_TAKEOFF:
+            self._takeoff_pending = False
+        if not self.armed and behaviour != tbl.BEHAVIOUR_OFFBOARD:
+            return
+        if behaviour == tbl.BEHAVIOUR_HOLD:
+            self.vehicle.command_hold()
+        elif behaviour == tbl.BEHAVIOUR_LAND:
+            self.vehicle.command_land()
+        elif behaviour == tbl.BEHAVIOUR_RTL:
+            self.vehicle.command_return(self.home_ned_m.copy(), self._rtl_alt_m())
+        elif behaviour == tbl.BEHAVIOUR_TAKEOFF:
+            if self.vehicle.on_ground and self.armed:
+                self._start_takeoff(self._default_takeoff_alt_m())
+            else:
+                self.vehicle.command_hold()
+        elif behaviour == tbl.BEHAVIOUR_OFFBOARD:
+            self._guided_braked = False
+            if self.profile.offboard_needs_stream:
+                if self._setpoint is not None and self.armed:
+                    self._apply_setpoint(self._setpoint)
+            elif self.armed and not self.vehicle.on_ground and not self._takeoff_pending:
+                self.vehicle.command_hold()  # ArduPilot GUIDED starts by holding position
+
+    def _rtl_alt_m(self) -> float:
+        return float(self._params[self.tables.rtl_alt_param]) * self.tables.rtl_alt_scale
+
+    def _default_takeoff_alt_m(self) -> float:
+        name = self._names.takeoff_alt_m
+        return float(self._params[name]) if name else 2.5
+
+    def _arm(self, force: bool, now_s: float) -> tuple[int, str | None]:
+        t = self.tables
+        if self.armed:
+            return tbl.MAV_RESULT_ACCEPTED, None
+        if not force:
+            if not self._ready:
+                return t.result_not_ready, t.text_not_ready
+            behaviour = self._behaviour()
+            if behaviour not in tbl.ARMABLE_BEHAVIOURS:
+                return t.result_mode_refused, t.text_arm_refused_mode
+            if behaviour == tbl.BEHAVIOUR_OFFBOARD and self.profile.offboard_needs_stream and not self._stream_fresh(now_s):
+                return t.result_mode_refused, t.text_arm_refused_mode
+        self.armed = True
+        self._armed_at_s = now_s
+        self._airborne_since_arm = False
+        self._landed_since_s = None
+        self.home_ned_m = np.array(self.vehicle.estimate().pos_ned_m, dtype=float)  # home is set at arming
+        self.vehicle.set_armed(True)
+        self._stream_now("HOME_POSITION", now_s)
+        self._enter_mode(self.mode, now_s)
+        return tbl.MAV_RESULT_ACCEPTED, None
+
+    def _disarm(self, force: bool, reason: str | None = None) -> tuple[int, str | None]:
+        if not self.armed:
+            return tbl.MAV_RESULT_ACCEPTED, None
+        if not force and not self.vehicle.on_ground:
+            return self.tables.result_disarm_in_air, "Disarming denied: not landed"
+        self.armed = False
+        self._takeoff_pending = False
+        self.vehicle.set_armed(False)
+        if reason:
+            self._say(SEV_INFO, reason)
+        return tbl.MAV_RESULT_ACCEPTED, None
+
+    def _start_takeoff(self, alt_rel_m: float) -> None:
+        # The vehicle model climbs to `alt_rel_m` above its current ground point.
+        self._takeoff_pending = True
+        self.vehicle.command_takeoff(alt_rel_m)
+
+    # ------------------------------------------------------------------ timers and failsafes
+    def _stream_fresh(self, now_s: float) -> bool:
+        name = self._names.offboard_loss_timeout_s
+        timeout_s = float(self._params[name]) if name else 1.0
+        return self._setpoint is not None and now_s - self._setpoint.stamp_s <= timeout_s
+
+    def _run_failsafes(self, now_s: float) -> None:
+        v = self.vehicle
+        if not self.armed:
+            return
+        if not v.armed:  # the model disarmed itself (e.g. crash or battery dead)
+            self.armed = False
+            return
+        behaviour = self._behaviour()
+        if not v.on_ground:
+            self._airborne_since_arm = True
+            self._landed_since_s = None
+        # Takeoff completion.
+        if self._takeoff_pending and bool(v.takeoff_complete) and not v.on_ground:
+            self._takeoff_pending = False
+            if self.mode != self.tables.after_takeoff_mode:
+                self._enter_mode(self.tables.after_takeoff_mode, now_s)
+            elif self._behaviour() == tbl.BEHAVIOUR_OFFBOARD:
+                self.vehicle.command_hold()
+        # PX4 offboard loss.
+        if behaviour == tbl.BEHAVIOUR_OFFBOARD and self.profile.offboard_needs_stream and not self._stream_fresh(now_s):
+            action = int(self._params[self._names.offboard_loss_action or ""])
+            target = pf.PX4_OFFBOARD_LOSS_ACTIONS.get(action, self.profile.hold_mode)
+            if self._behaviour(target) == tbl.BEHAVIOUR_NEEDS_RC:
+                target = self.profile.hold_mode  # no RC on this link: PX4 falls back to Hold
+            self.counters.failsafes += 1
+            self._failsafe = True
+            self._say(SEV_CRITICAL, self.tables.text_offboard_lost)
+            self._enter_mode(target, now_s)
+        # ArduPilot GUIDED velocity timeout: brake and hover, stay in GUIDED.
+        elif (
+            behaviour == tbl.BEHAVIOUR_OFFBOARD
+            and self._names.guided_timeout_s
+            and self._setpoint_applied is not None
+            and self._setpoint_applied.pos_ned_m is None
+            and not self._guided_braked
+            and now_s - self._setpoint_applied.stamp_s > float(self._params[self._names.guided_timeout_s])
+        ):
+            self._guided_braked = True
+            self.vehicle.command_velocity((0.0, 0.0, 0.0))
+            if self.tables.text_guided_timeout:
+                self._say(SEV_WARNING, self.tables.text_guided_timeout)
+        # Battery failsafe.
+        remaining = float(_attr(v, "battery_remaining", default=1.0))
+        if (
+            remaining <= self.config.battery_critical_fraction
+            and not v.on_ground
+            and self._behaviour() not in (tbl.BEHAVIOUR_LAND,)
+        ):
+            self.counters.failsafes += 1
+            self._say(SEV_CRITICAL, "Failsafe: battery critical, landing")
+            self._enter_mode(self.profile.land_mode, now_s)
+        # Auto-disarm: after landing, and when armed but never taking off.
+        if v.on_ground and bool(v.landed) and not self._takeoff_pending:
+            if self._airborne_since_arm:
+                if self._landed_since_s is None:
+                    self._landed_since_s = now_s
+                delay = self.tables.land_disarm_delay_s
+                if delay is None:
+                    delay = float(self._params[self._names.disarm_after_land_s])
+                if delay >= 0 and now_s - self._landed_since_s >= delay:
+                    self._disarm(force=True, reason="Landing detected, disarming")
+            else:
+                delay = float(self._params[self.tables.preflight_disarm_param])
+                if delay > 0 and now_s - self._armed_at_s >= delay:
+                    self._disarm(force=True, reason=self.tables.text_auto_disarm)
+
+    # ------------------------------------------------------------------ parameters
+    def _apply_speed_params(self) -> None:
+        """Push the speed parameters into the model (a parameter write changes the maxima;
+        it also resets any DO_CHANGE_SPEED limit, as PX4 does)."""
+        scale = self._names.speed_unit_scale
+        self.vehicle.update_params(
+            max_speed_xy_m_s=self._params[self._names.max_speed_xy] * scale,
+            max_speed_up_m_s=self._params[self._names.max_speed_up] * scale,
+            max_speed_down_m_s=self._params[self._names.max_speed_down] * scale,
+            land_speed_m_s=self._params[self.tables.land_speed_param] * scale,
+        )
+
+    def _param_value_msg(self, index: int) -> Msg:
+        spec = self.tables.params[index]
+        wire = self.profile.encode_param_value(self._params[spec.name], spec.param_type)
+        return mavlink2.MAVLink_param_value_message(
+            spec.name.encode("ascii"), wire, spec.param_type, len(self.tables.params), index
+        )
+
+    def _index_of(self, name: str) -> int | None:
+        for i, spec in enumerate(self.tables.params):
+            if spec.name == name:
+                return i
+        return None
+
+    def _on_param_request_list(self, msg: Msg, now_s: float) -> list[Msg]:
+        return [self._param_value_msg(i) for i in range(len(self.tables.params))]
+
+    def _on_param_request_read(self, msg: Msg, now_s: float) -> list[Msg]:
+        index = msg.param_index
+        if index < 0:
+            found = self._index_of(msg.param_id)
+            if found is None:
+                self.counters.invalid_fields += 1
+                return []
+            index = found
+        if index >= len(self.tables.params):
+            self.counters.invalid_fields += 1
+            return []
+        return [self._param_value_msg(index)]
+
+    def _on_param_set(self, msg: Msg, now_s: float) -> list[Msg]:
+        index = self._index_of(msg.param_id)
+        if index is None:
+            self.counters.invalid_fields += 1
+            self._say(SEV_WARNING, f"Unknown parameter {msg.param_id[:16]}")
+            return []
+        spec = self.tables.params[index]
+        try:
+            value = float(self.profile.decode_param_value(msg.param_value, spec.param_type))
+        except (struct.error, OverflowError, ValueError):
+            value = math.nan
+        if msg.param_type != spec.param_type or not spec.accepts(value):
+            # Refused: answer with the unchanged value, as both stacks do.
+            self.counters.invalid_fields += 1
+            self._say(SEV_WARNING, f"Parameter {spec.name} not set: invalid value or type")
+            return [self._param_value_msg(index)]
+        self._params[spec.name] = value
+        if not spec.reboot_required:
+            self._apply_speed_params()
+        return [self._param_value_msg(index)]
+
+    # ------------------------------------------------------------------ commands
+    def _on_command_long(self, msg: Msg, now_s: float) -> list[Msg]:
+        cmd = _Command(
+            msg.command,
+            msg.confirmation,
+            (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7),
+            None,
+            False,
+            (msg.get_srcSystem(), msg.get_srcComponent()),
+        )
+        return self._run_command(cmd, now_s)
+
+    def _on_command_int(self, msg: Msg, now_s: float) -> list[Msg]:
+        cmd = _Command(
+            msg.command,
+            0,
+            (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z),
+            msg.frame,
+            True,
+            (msg.get_srcSystem(), msg.get_srcComponent()),
+        )
+        return self._run_command(cmd, now_s)
+
+    def _run_command(self, cmd: _Command, now_s: float) -> list[Msg]:
+        self.counters.commands_in += 1
+        key = (cmd.src[0], cmd.src[1], cmd.command)
+        params_key = struct.pack("<7f?", *cmd.params, cmd.is_int) if _finite(*cmd.params) else repr(cmd.params).encode()
+        previous = self._retries.get(key)
+        if (
+            previous is not None
+            and cmd.command not in _IDEMPOTENT_COMMANDS
+            and previous.params_key == params_key
+            and cmd.confirmation >= previous.confirmation
+            and now_s - previous.stamp_s <= COMMAND_RETRY_WINDOW_S
+        ):
+            self.counters.commands_retried += 1
+            previous.confirmation = cmd.confirmation
+            previous.stamp_s = now_s
+            return [mavlink2.MAVLink_command_ack_message(cmd.command, previous.result, 0, 0, cmd.src[0], cmd.src[1])]
+        handler = self._COMMANDS.get(cmd.command)
+        if handler is None:
+            return [self._ack(cmd, tbl.MAV_RESULT_UNSUPPORTED)]
+        result, text, extra = handler(self, cmd, now_s)
+        if text:
+            self._say(SEV_CRITICAL if result != tbl.MAV_RESULT_ACCEPTED else SEV_INFO, text)
+        if result in (tbl.MAV_RESULT_ACCEPTED, tbl.MAV_RESULT_IN_PROGRESS):
+            self._retries[key] = _Retry(params_key, cmd.confirmation, result, now_s)
+        else:
+            self._retries.pop(key, None)
+        return [self._ack(cmd, result)] + extra
+
+    _CmdResult = tuple[int, str | None, list]
+
+    def _cmd_arm(self, cmd: _Command, now_s: float) -> _CmdResult:
+        p1, p2 = cmd.params[0], cmd.params[1]
+        if not _finite(p1) or p1 not in (0.0, 1.0):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        force = p2 == ARM_FORCE_MAGIC
+        if p1 == 1.0:
+            result, text = self._arm(force, now_s)
+        else:
+            result, text = self._disarm(force)
+        return result, text, []
+
+    def _cmd_takeoff(self, cmd: _Command, now_s: float) -> _CmdResult:
+        t = self.tables
+        if not self._ready:
+            return t.result_not_ready, t.text_not_ready, []
+        if not self.armed:
+            return t.result_not_armed, t.text_takeoff_not_armed, []
+        if not self.vehicle.on_ground:
+            return t.result_mode_refused, "Takeoff denied: already flying", []
+        if t.takeoff_allowed_modes is not None and self.mode not in t.takeoff_allowed_modes:
+            return t.result_mode_refused, f"Takeoff denied: not in {'/'.join(sorted(t.takeoff_allowed_modes))}", []
+        params = cmd.params
+        if cmd.is_int and cmd.frame == tbl.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT and math.isfinite(params[6]):
+            alt_rel = float(params[6])
+        else:
+            alt_rel = self.profile.takeoff_altitude_rel_m(params, self.home_amsl_m, self._default_takeoff_alt_m())
+        if not math.isfinite(alt_rel) or not 0.5 <= alt_rel <= 500.0:
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, f"Takeoff denied: altitude {alt_rel:.1f} m out of range", []
+        if self.mode != self.profile.takeoff_mode:
+            self.mode = self.profile.takeoff_mode
+        self._start_takeoff(alt_rel)
+        return tbl.MAV_RESULT_ACCEPTED, None, []
+
+    def _cmd_land(self, cmd: _Command, now_s: float) -> _CmdResult:
+        result, text = self._set_mode(self.profile.land_mode, now_s)
+        return result, text, []
+
+    def _cmd_rtl(self, cmd: _Command, now_s: float) -> _CmdResult:
+        result, text = self._set_mode(self.profile.rtl_mode, now_s)
+        return result, text, []
+
+    def _cmd_set_mode(self, cmd: _Command, now_s: float) -> _CmdResult:
+        p1, p2, p3 = cmd.params[:3]
+        if not _finite(p1, p2, p3):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        mode = self.profile.mode_from_set_mode_params(p1, p2, p3)
+        if mode is None:
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        result, text = self._set_mode(mode, now_s)
+        return result, text, []
+
+    def _cmd_change_speed(self, cmd: _Command, now_s: float) -> _CmdResult:
+        speed_type, speed = cmd.params[0], cmd.params[1]
+        if not _finite(speed_type, speed) or int(speed_type) not in (0, 1, 2, 3):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        if speed == -1.0:  # "no change"
+            return tbl.MAV_RESULT_ACCEPTED, None, []
+        # A runtime limit below the parameter maximum (the parameter itself is unchanged).
+        v = self.vehicle
+        setter, maximum = {
+            0: (v.set_speed_limit_xy, v.params.max_speed_xy_m_s),
+            1: (v.set_speed_limit_xy, v.params.max_speed_xy_m_s),
+            2: (v.set_speed_limit_up, v.params.max_speed_up_m_s),
+            3: (v.set_speed_limit_down, v.params.max_speed_down_m_s),
+        }[int(speed_type)]
+        if not setter(maximum if speed == -2.0 else speed):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        return tbl.MAV_RESULT_ACCEPTED, None, []
+
+    def _cmd_reposition(self, cmd: _Command, now_s: float) -> _CmdResult:
+        p = cmd.params
+        if not self.armed or self.vehicle.on_ground:
+            return self.tables.result_mode_refused, "Reposition denied: not flying", []
+        est = self.vehicle.estimate()
+        cur = np.array(_attr(est, "pos_ned_m"), dtype=float)
+        if cmd.is_int:
+            lat = p[4] * 1e-7 if p[4] != 0 or p[5] != 0 else math.nan
+            lon = p[5] * 1e-7 if p[4] != 0 or p[5] != 0 else math.nan
+            frame = cmd.frame
+        else:
+            lat, lon = p[4], p[5]
+            frame = tbl.MAV_FRAME_GLOBAL
+        alt = p[6]
+        if frame not in self.tables.global_frames | {tbl.MAV_FRAME_GLOBAL, tbl.MAV_FRAME_GLOBAL_RELATIVE_ALT}:
+            return tbl.MAV_RESULT_DENIED, None, []
+        if (math.isfinite(lat) and not -90 <= lat <= 90) or (math.isfinite(lon) and not -180 <= lon <= 180):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        target = cur.copy()
+        if math.isfinite(lat) and math.isfinite(lon):
+            target[:2] = self._geo_to_world(lat, lon, 0.0)[:2]
+        if math.isfinite(alt):
+            relative = frame in (tbl.MAV_FRAME_GLOBAL_RELATIVE_ALT, tbl.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+            amsl = alt + self.home_amsl_m if relative else alt
+            target[2] = self.config.world_origin.alt_m - amsl
+        yaw = math.radians(p[3]) if math.isfinite(p[3]) else None
+        mode = self.tables.reposition_mode
+        if self.mode != mode:
+            if self.tables.reposition_needs_mode_flag and not (
+                math.isfinite(p[1]) and int(p[1]) & MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+            ):
+                return self.tables.result_mode_refused, f"Reposition denied: not in {mode}", []
+            self.mode = mode
+        self._setpoint_applied = None  # a goto, not a velocity target: no GUIDED timeout
+        if math.isfinite(p[0]) and p[0] > 0:
+            self.vehicle.set_speed_limit_xy(p[0])
+        self.vehicle.command_position(target, yaw_rad=yaw)
+        return tbl.MAV_RESULT_ACCEPTED, None, []
+
+    def _cmd_reboot(self, cmd: _Command, now_s: float) -> _CmdResult:
+        p1 = cmd.params[0]
+        if not _finite(p1):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        if int(p1) == 0:
+            return tbl.MAV_RESULT_ACCEPTED, None, []
+        if int(p1) != 1:
+            return tbl.MAV_RESULT_UNSUPPORTED, None, []
+        if self.armed:
+            return tbl.MAV_RESULT_DENIED, "Reboot denied: vehicle armed", []
+        self._rebooting_until_s = now_s + REBOOT_DURATION_S
+        return tbl.MAV_RESULT_ACCEPTED, "Rebooting autopilot", []
+
+    def _finish_reboot(self, now_s: float) -> None:
+        self.system_id = int(self._params[self._names.system_id])
+        self._boot(now_s)
+
+    def _cmd_set_message_interval(self, cmd: _Command, now_s: float) -> _CmdResult:
+        msg_id, interval_us = cmd.params[0], cmd.params[1]
+        if not _finite(msg_id, interval_us):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        name = _STREAM_BY_ID.get(int(msg_id))
+        if name is None or msg_id != int(msg_id):
+            return tbl.MAV_RESULT_DENIED, None, []
+        stream = self._streams[name]
+        if interval_us == -1:
+            stream.interval_s = None
+        elif interval_us == 0:
+            rate = self.config.stream_rates_hz.get(name, 0.0)
+            stream.interval_s = 1.0 / rate if rate > 0 else None
+        elif interval_us > 0:
+            stream.interval_s = max(interval_us * 1e-6, 0.001)  # at most 1 kHz
+            stream.next_due_s = min(stream.next_due_s, now_s + stream.interval_s)
+        else:
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        return tbl.MAV_RESULT_ACCEPTED, None, []
+
+    def _cmd_get_message_interval(self, cmd: _Command, now_s: float) -> _CmdResult:
+        msg_id = cmd.params[0]
+        if not _finite(msg_id):
+            return tbl.MAV_RESULT_DENIED, None, []
+        name = _STREAM_BY_ID.get(int(msg_id))
+        if name is None:
+            interval_us = 0  # not available
+        else:
+            s = self._streams[name].interval_s
+            interval_us = -1 if s is None else int(round(s * 1e6))
+        return tbl.MAV_RESULT_ACCEPTED, None, [mavlink2.MAVLink_message_interval_message(int(msg_id), interval_us)]
+
+    def _cmd_request_message(self, cmd: _Command, now_s: float) -> _CmdResult:
+        msg_id = cmd.params[0]
+        if not _finite(msg_id):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        out = self._one_shot(int(msg_id), now_s)
+        if out is None:
+            return tbl.MAV_RESULT_DENIED, None, []
+        return tbl.MAV_RESULT_ACCEPTED, None, out
+
+    def _one_shot(self, msg_id: int, now_s: float) -> list[Msg] | None:
+        if msg_id == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return [self._msg_autopilot_version()]
+        name = _STREAM_BY_ID.get(msg_id)
+        if name is None:
+            return None
+        if name in _POSITION_STREAMS and not self._ready:
+            return []  # accepted; sent once the estimate is valid (HOME_POSITION at readiness)
+        return [self._BUILDERS[name](self, now_s, self.vehicle.estimate())]
+
+    def _cmd_request_autopilot_version(self, cmd: _Command, now_s: float) -> _CmdResult:
+        return tbl.MAV_RESULT_ACCEPTED, None, [self._msg_autopilot_version()]
+
+    def _cmd_get_home(self, cmd: _Command, now_s: float) -> _CmdResult:
+        if not self._ready:
+            return tbl.MAV_RESULT_TEMPORARILY_REJECTED, None, []
+        return tbl.MAV_RESULT_ACCEPTED, None, [self._msg_home_position(now_s, None)]
+
+    _COMMANDS: dict[int, Callable[["Autopilot", _Command, float], "_CmdResult"]] = {}
+
+    # ------------------------------------------------------------------ legacy messages
+    def _on_set_mode(self, msg: Msg, now_s: float) -> list[Msg]:
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        mode = None
+        if msg.base_mode & pf.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            mode = self.profile.decode_custom_mode(msg.custom_mode)
+        if mode is None:
+            self.counters.invalid_fields += 1
+            self.counters.commands_refused += 1
+            return [mavlink2.MAVLink_command_ack_message(mavlink2.MAVLINK_MSG_ID_SET_MODE, tbl.MAV_RESULT_DENIED, 0, 0, *src)]
+        result, text = self._set_mode(mode, now_s)
+        if text:
+            self._say(SEV_CRITICAL, text)
+        if result != tbl.MAV_RESULT_ACCEPTED:
+            self.counters.commands_refused += 1
+        return [mavlink2.MAVLink_command_ack_message(mavlink2.MAVLINK_MSG_ID_SET_MODE, result, 0, 0, *src)]
+
+    def _on_request_data_stream(self, msg: Msg, now_s: float) -> list[Msg]:
+        if not self.tables.honours_request_data_stream:
+            self.counters.ignored_unhandled += 1
+            return []
+        if msg.req_stream_id == 0:
+            names = tuple(n for group in tbl.DATA_STREAM_GROUPS.values() for n in group)
+        else:
+            names = tbl.DATA_STREAM_GROUPS.get(msg.req_stream_id, ())
+        if not names:
+            self.counters.invalid_fields += 1
+        for name in names:
+            stream = self._streams[name]
+            if not msg.start_stop or msg.req_message_rate <= 0:
+                stream.interval_s = None
+            else:
+                stream.interval_s = 1.0 / msg.req_message_rate
+                stream.next_due_s = min(stream.next_due_s, now_s + stream.interval_s)
+        return []
+
+    # ------------------------------------------------------------------ misc messages
+    def _on_heartbeat(self, msg: Msg, now_s: float) -> list[Msg]:
+        return []  # client liveness is tracked by the server (per address)
+
+    def _on_mission_request_list(self, msg: Msg, now_s: float) -> list[Msg]:
+        return [mavlink2.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type)]
+
+    def _on_mission_clear_all(self, msg: Msg, now_s: float) -> list[Msg]:
+        return [mavlink2.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type)]
+
+    def _on_mission_count(self, msg: Msg, now_s: float) -> list[Msg]:
+        # Uploads are not modelled: refuse honestly (MAV_MISSION_UNSUPPORTED) unless empty.
+        result = 0 if msg.count == 0 else 3
+        return [mavlink2.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result, msg.mission_type)]
+
+    def _on_ping(self, msg: Msg, now_s: float) -> list[Msg]:
+        if msg.target_system != 0 or msg.target_component != 0:
+            return []  # a response to someone's ping, not a request
+        return [mavlink2.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())]
+
+    def _on_timesync(self, msg: Msg, now_s: float) -> list[Msg]:
+        if msg.tc1 != 0:
+            return []  # a reply to a request of ours (we send none)
+        return [mavlink2.MAVLink_timesync_message(int(self._boot_ns(now_s)), msg.ts1)]
+
+    def _on_system_time(self, msg: Msg, now_s: float) -> list[Msg]:
+        return []
+
+    # ------------------------------------------------------------------ setpoints
+    def _on_set_position_target_local_ned(self, msg: Msg, now_s: float) -> list[Msg]:
+        self.counters.setpoints_in += 1
+        frame = msg.coordinate_frame
+        if frame not in self.tables.local_frames:
+            self.counters.setpoints_rejected += 1
+            return []
+        vecs = (
+            np.array([msg.x, msg.y, msg.z], dtype=float),
+            np.array([msg.vx, msg.vy, msg.vz], dtype=float),
+            np.array([msg.afx, msg.afy, msg.afz], dtype=float),
+        )
+        decoded = self._decode_mask(msg.type_mask, *vecs, msg.yaw, msg.yaw_rate)
+        if decoded is None:
+            self.counters.setpoints_rejected += 1
+            return []
+        pos, vel, acc, yaw, yaw_rate = decoded
+        body = frame in (tbl.MAV_FRAME_BODY_NED, tbl.MAV_FRAME_BODY_OFFSET_NED)
+        offset = frame in (tbl.MAV_FRAME_LOCAL_OFFSET_NED, tbl.MAV_FRAME_BODY_OFFSET_NED)
+        est = self.vehicle.estimate() if body or offset else None
+        yaw_now = float(est.yaw_rad) if est is not None else 0.0
+        if body:  # velocity/acceleration (and BODY_OFFSET positions) in the heading frame
+            vel = None if vel is None else _yaw_rotate(vel, yaw_now)
+            acc = None if acc is None else _yaw_rotate(acc, yaw_now)
+        if pos is not None:
+            if offset:
+                rel = _yaw_rotate(pos, yaw_now) if body else pos
+                pos = np.array(est.pos_ned_m, dtype=float) + rel
+            else:  # LOCAL_NED and BODY_NED positions are relative to the EKF origin
+                pos = self.ekf_origin_ned_m + pos
+        self._accept_setpoint(Setpoint(now_s, pos, vel, acc, yaw, yaw_rate))
+        return []
+
+    def _on_set_position_target_global_int(self, msg: Msg, now_s: float) -> list[Msg]:
+        self.counters.setpoints_in += 1
+        frame = msg.coordinate_frame
+        if frame not in self.tables.global_frames:
+            self.counters.setpoints_rejected += 1
+            return []
+        lat, lon = msg.lat_int * 1e-7, msg.lon_int * 1e-7
+        geo_ok = -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0
+        vecs = (
+            np.array([lat, lon, msg.alt] if geo_ok else [math.nan] * 3, dtype=float),
+            np.array([msg.vx, msg.vy, msg.vz], dtype=float),
+            np.array([msg.afx, msg.afy, msg.afz], dtype=float),
+        )
+        decoded = self._decode_mask(msg.type_mask, *vecs, msg.yaw, msg.yaw_rate)
+        if decoded is None:
+            self.counters.setpoints_rejected += 1
+            return []
+        pos, vel, acc, yaw, yaw_rate = decoded
+        if pos is not None:
+            relative = frame in (tbl.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, tbl.MAV_FRAME_GLOBAL_RELATIVE_ALT)
+            amsl = float(pos[2]) + self.home_amsl_m if relative else float(pos[2])
+            pos = self._geo_to_world(float(pos[0]), float(pos[1]), amsl)
+        self._accept_setpoint(Setpoint(now_s, pos, vel, acc, yaw, yaw_rate))
+        return []
+
+    def _decode_mask(
+        self, mask: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, yaw: float, yaw_rate: float
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, float | None, float | None] | None:
+        """Apply a POSITION_TARGET_TYPEMASK: the vectors in use (others None) and yaw/yaw rate,
+        or None if the combination is refused. Both stacks use whole vectors; the partial
+        ones (say, z position with xy velocity) are not modelled and are refused, counted."""
+        parts: list[np.ndarray | None] = []
+        for vec, bits in ((pos, pf.TYPEMASK_POSITION_IGNORE), (vel, pf.TYPEMASK_VELOCITY_IGNORE),
+                          (acc, pf.TYPEMASK_ACCEL_IGNORE)):  # fmt: skip
+            ignored = mask & bits
+            if ignored not in (0, bits):
+                return None
+            if ignored:
+                parts.append(None)
+                continue
+            if not np.all(np.isfinite(vec)):
+                self.counters.invalid_fields += 1
+                return None
+            parts.append(vec)
+        p, v, a = parts
+        if p is None and v is None and a is None:
+            return None
+        if self.tables.strict_type_masks and p is None and v is None and a is not None and mask & pf.TYPEMASK_FORCE_SET:
+            return None  # force setpoints are not supported by either stack's copter code
+        if (v is not None and float(np.max(np.abs(v))) > 100.0) or (a is not None and float(np.max(np.abs(a))) > 50.0):
+            self.counters.invalid_fields += 1
+            return None
+        yaw_out = None if mask & pf.TYPEMASK_YAW_IGNORE or not math.isfinite(yaw) else float(yaw)
+        rate_out = None if mask & pf.TYPEMASK_YAW_RATE_IGNORE or not math.isfinite(yaw_rate) else float(yaw_rate)
+        if rate_out is not None and abs(rate_out) > 20.0:
+            self.counters.invalid_fields += 1
+            return None
+        return p, v, a, yaw_out, rate_out
+
+    def _accept_setpoint(self, sp: Setpoint) -> None:
+        """Store the setpoint (PX4 needs the stream before OFFBOARD) and apply it if the mode lets it act."""
+        self._setpoint = sp
+        if self._behaviour() != tbl.BEHAVIOUR_OFFBOARD or not self.armed:
+            self.counters.setpoints_inactive += 1
+            return
+        if not self.profile.offboard_needs_stream and (self.vehicle.on_ground or self._takeoff_pending):
+            # ArduPilot: GUIDED setpoints do nothing until NAV_TAKEOFF has lifted the vehicle off.
+            self.counters.setpoints_inactive += 1
+            return
+        self._apply_setpoint(sp)
+
+    def _apply_setpoint(self, sp: Setpoint) -> None:
+        self._setpoint_applied = sp
+        self._guided_braked = False
+        v = self.vehicle
+        if sp.pos_ned_m is not None:
+            ok = v.command_position(sp.pos_ned_m, yaw_rad=sp.yaw_rad, vel_ff_ned_m_s=sp.vel_ned_m_s,
+                                    yaw_rate_rad_s=sp.yaw_rate_rad_s)  # fmt: skip
+        elif sp.vel_ned_m_s is not None:
+            ok = v.command_velocity(sp.vel_ned_m_s, yaw_rad=sp.yaw_rad, yaw_rate_rad_s=sp.yaw_rate_rad_s,
+                                    accel_ff_ned_m_s2=sp.accel_ned_m_s2)  # fmt: skip
+        else:
+            ok = v.command_accel(sp.accel_ned_m_s2, yaw_rad=sp.yaw_rad, yaw_rate_rad_s=sp.yaw_rate_rad_s)
+        if not ok:
+            self.counters.setpoints_rejected += 1
+
+    # ------------------------------------------------------------------ message builders
+    def _boot_ms(self, now_s: float) -> int:
+        return int((now_s - self.boot_time_s) * 1000.0) & 0xFFFFFFFF
+
+    def _boot_ns(self, now_s: float) -> int:
+        return int((now_s - self.boot_time_s) * 1e9)
+
+    def _system_status(self) -> int:
+        if self._failsafe or float(_attr(self.vehicle, "battery_remaining", default=1.0)) <= self.config.battery_critical_fraction:
+            return MAV_STATE_CRITICAL
+        return MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
+
+    def _msg_heartbeat(self, now_s: float, est: Any) -> Msg:
+        return mavlink2.MAVLink_heartbeat_message(
+            pf.MAV_TYPE_QUADROTOR,
+            self.profile.mav_autopilot,
+            self.profile.base_mode(self.mode, self.armed),
+            self.profile.encode_custom_mode(self.mode),
+            self._system_status(),
+            3,
+        )
+
+    def _msg_sys_status(self, now_s: float, est: Any) -> Msg:
+        health = _SENSORS_PRESENT if self._ready else _SENSORS_PRESENT & ~_NEEDS_POSITION
+        remaining = float(_attr(self.vehicle, "battery_remaining", default=1.0))
+        if remaining <= self.config.battery_critical_fraction:
+            health &= ~S_BATTERY
+        voltage_mv = int(max(0.0, float(_attr(self.vehicle, "battery_voltage_v", default=16.0))) * 1000)
+        current_ca = int(float(_attr(self.vehicle, "battery_current_a", default=0.0)) * 100)
+        return mavlink2.MAVLink_sys_status_message(
+            _SENSORS_PRESENT, _SENSORS_PRESENT, health, 150, min(voltage_mv, 65535),
+            max(-1, min(current_ca, 32767)), int(max(0.0, min(1.0, remaining)) * 100), 0, 0, 0, 0, 0, 0,
+        )
+
+    def _msg_system_time(self, now_s: float, est: Any) -> Msg:
+        return mavlink2.MAVLink_system_time_message(
+            int((self.config.unix_time_at_zero_s + now_s) * 1e6), self._boot_ms(now_s)
+        )
+
+    def _gps_fix(self) -> tuple[int, int]:
+        return (3, 12) if self._ready else (1, 3)
+
+    def _msg_gps_raw_int(self, now_s: float, est: Any) -> Msg:
+        pos = _attr(est, "gps_pos_ned_m", "pos_ned_m")
+        vel = _attr(est, "gps_vel_ned_m_s", "vel_ned_m_s")
+        fix, sats = self._gps_fix()
+        if not self._ready:
+            return mavlink2.MAVLink_gps_raw_int_message(self._boot_ns(now_s) // 1000, fix, 0, 0, 0, 9999, 9999, 0, 0, sats)
+        lat, lon, alt = self._world_to_geo(pos)
+        speed = math.hypot(vel[0], vel[1])
+        cog = int(math.degrees(math.atan2(vel[1], vel[0])) % 360.0 * 100) if speed > 0.2 else 65535
+        return mavlink2.MAVLink_gps_raw_int_message(
+            self._boot_ns(now_s) // 1000, fix, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            70, 110, int(speed * 100), cog, sats,
+        )
+
+    def _msg_global_position_int(self, now_s: float, est: Any) -> Msg:
+        pos, vel = est.pos_ned_m, est.vel_ned_m_s
+        lat, lon, alt = self._world_to_geo(pos)
+        rel_mm = int(round((float(self.home_ned_m[2]) - float(pos[2])) * 1000))
+        hdg = int(math.degrees(float(est.yaw_rad)) % 360.0 * 100) % 36000
+        return mavlink2.MAVLink_global_position_int_message(
+            self._boot_ms(now_s), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), rel_mm,
+            _clamp16(vel[0] * 100), _clamp16(vel[1] * 100), _clamp16(vel[2] * 100), hdg,
+        )
+
+    def _msg_local_position_ned(self, now_s: float, est: Any) -> Msg:
+        p = est.pos_ned_m
+        o = self.ekf_origin_ned_m
+        v = est.vel_ned_m_s
+        return mavlink2.MAVLink_local_position_ned_message(
+            self._boot_ms(now_s), float(p[0] - o[0]), float(p[1] - o[1]), float(p[2] - o[2]),
+            float(v[0]), float(v[1]), float(v[2]),
+        )
+
+    @staticmethod
+    def _rates(est: Any) -> tuple[float, float, float]:
+        return est.rollspeed_rad_s, est.pitchspeed_rad_s, est.yawspeed_rad_s
+
+    def _msg_attitude(self, now_s: float, est: Any) -> Msg:
+        p, q, r = self._rates(est)
+        return mavlink2.MAVLink_attitude_message(
+            self._boot_ms(now_s), float(est.roll_rad), float(est.pitch_rad), _wrap_pi(float(est.yaw_rad)), p, q, r
+        )
+
+    def _msg_attitude_quaternion(self, now_s: float, est: Any) -> Msg:
+        w, x, y, z = _quat_from_euler(float(est.roll_rad), float(est.pitch_rad), float(est.yaw_rad))
+        p, q, r = self._rates(est)
+        return mavlink2.MAVLink_attitude_quaternion_message(self._boot_ms(now_s), w, x, y, z, p, q, r)
+
+    def _landed_state(self) -> int:
+        return int(self.vehicle.landed_state)
+
+    def _msg_extended_sys_state(self, now_s: float, est: Any) -> Msg:
+        return mavlink2.MAVLink_extended_sys_state_message(0, self._landed_state())
+
+    def _msg_home_position(self, now_s: float, est: Any) -> Msg:
+        lat, lon, alt = self._world_to_geo(self.home_ned_m)
+        rel = self.home_ned_m - self.ekf_origin_ned_m
+        return mavlink2.MAVLink_home_position_message(
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            float(rel[0]), float(rel[1]), float(rel[2]), (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
+            self._boot_ns(now_s) // 1000,
+        )
+
+    def _msg_battery_status(self, now_s: float, est: Any) -> Msg:
+        v = self.vehicle
+        volts = float(_attr(v, "battery_voltage_v", default=16.0))
+        cell_mv = int(max(0.0, volts) / 4 * 1000)
+        voltages = [min(cell_mv, 65534)] * 4 + [65535] * 6
+        remaining = float(_attr(v, "battery_remaining", default=1.0))
+        current = float(_attr(v, "battery_current_a", default=0.0))
+        consumed = int(float(_attr(v, "battery_consumed_mah", default=(1.0 - remaining) * 5000.0)))
+        return mavlink2.MAVLink_battery_status_message(
+            0, 0, 1, 32767, voltages, max(-1, min(int(current * 100), 32767)), consumed, -1,
+            int(max(0.0, min(1.0, remaining)) * 100),
+        )
+
+    def _msg_vfr_hud(self, now_s: float, est: Any) -> Msg:
+        vel = est.vel_ned_m_s
+        speed = math.hypot(float(vel[0]), float(vel[1]))
+        alt = self.config.world_origin.alt_m - float(est.pos_ned_m[2])
+        throttle = 0 if not self.armed else (15 if self.vehicle.on_ground else 50)
+        return mavlink2.MAVLink_vfr_hud_message(
+            speed, speed, int(math.degrees(float(est.yaw_rad)) % 360.0), throttle, alt, -float(vel[2])
+        )
+
+    def _msg_autopilot_version(self) -> Msg:
+        return mavlink2.MAVLink_autopilot_version_message(
+            self.tables.capabilities, self.tables.flight_sw_version, 0, 0, 0,
+            [0] * 8, [0] * 8, [0] * 8, 0, 0, self.uid, [0] * 18,
+        )
+
+    _BUILDERS: dict[str, Callable[["Autopilot", float, Any], Msg]] = {}
+    _HANDLERS: dict[int, Callable[["Autopilot", Msg, float], list[Msg]]] = {}
+
+
+def _clamp16(value: float) -> int:
+    if not math.isfinite(value):
+        return 0
+    return max(-32768, min(32767, int(round(value))))
+
+
+def _wrap_pi(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+Autopilot._BUILDERS = {
+    "HEARTBEAT": Autopilot._msg_heartbeat,
+    "SYS_STATUS": Autopilot._msg_sys_status,
+    "SYSTEM_TIME": Autopilot._msg_system_time,
+    "GPS_RAW_INT": Autopilot._msg_gps_raw_int,
+    "GLOBAL_POSITION_INT": Autopilot._msg_global_position_int,
+    "LOCAL_POSITION_NED": Autopilot._msg_local_position_ned,
+    "ATTITUDE": Autopilot._msg_attitude,
+    "ATTITUDE_QUATERNION": Autopilot._msg_attitude_quaternion,
+    "EXTENDED_SYS_STATE": Autopilot._msg_extended_sys_state,
+    "HOME_POSITION": Autopilot._msg_home_position,
+    "BATTERY_STATUS": Autopilot._msg_battery_status,
+    "VFR_HUD": Autopilot._msg_vfr_hud,
+}
+Autopilot._COMMANDS = {
+    CMD_COMPONENT_ARM_DISARM: Autopilot._cmd_arm,
+    CMD_NAV_TAKEOFF: Autopilot._cmd_takeoff,
+    CMD_NAV_LAND: Autopilot._cmd_land,
+    CMD_NAV_RETURN_TO_LAUNCH: Autopilot._cmd_rtl,
+    CMD_DO_SET_MODE: Autopilot._cmd_set_mode,
+    CMD_DO_CHANGE_SPEED: Autopilot._cmd_change_speed,
+    CMD_DO_REPOSITION: Autopilot._cmd_reposition,
+    CMD_PREFLIGHT_REBOOT_SHUTDOWN: Autopilot._cmd_reboot,
+    CMD_SET_MESSAGE_INTERVAL: Autopilot._cmd_set_message_interval,
+    CMD_GET_MESSAGE_INTERVAL: Autopilot._cmd_get_message_interval,
+    CMD_REQUEST_MESSAGE: Autopilot._cmd_request_message,
+    CMD_REQUEST_AUTOPILOT_CAPABILITIES: Autopilot._cmd_request_autopilot_version,
+    CMD_GET_HOME_POSITION: Autopilot._cmd_get_home,
+}
+Autopilot._HANDLERS = {
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: Autopilot._on_heartbeat,
+    mavlink2.MAVLINK_MSG_ID_COMMAND_LONG: Autopilot._on_command_long,
+    mavlink2.MAVLINK_MSG_ID_COMMAND_INT: Autopilot._on_command_int,
+    mavlink2.MAVLINK_MSG_ID_SET_MODE: Autopilot._on_set_mode,
+    mavlink2.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: Autopilot._on_request_data_stream,
+    mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: Autopilot._on_param_request_list,
+    mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_READ: Autopilot._on_param_request_read,
+    mavlink2.MAVLINK_MSG_ID_PARAM_SET: Autopilot._on_param_set,
+    mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: Autopilot._on_mission_request_list,
+    mavlink2.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: Autopilot._on_mission_clear_all,
+    mavlink2.MAVLINK_MSG_ID_MISSION_COUNT: Autopilot._on_mission_count,
+    mavlink2.MAVLINK_MSG_ID_PING: Autopilot._on_ping,
+    mavlink2.MAVLINK_MSG_ID_TIMESYNC: Autopilot._on_timesync,
+    mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: Autopilot._on_system_time,
+    mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: Autopilot._on_set_position_target_local_ned,
+    mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: Autopilot._on_set_position_target_global_int,
+}

@@ -1,0 +1,328 @@
+"""Per-profile tables for the mock autopilot: parameters, mode behaviours, refusal codes, streams.
+
+Everything the agent must also know (mode numbers, custom_mode packing, parameter value
+encoding, takeoff convention) lives in `agent.fc.profiles`; this module holds only what the
+mock needs on top of that to *behave* like PX4 or ArduPilot: which parameters exist with which
+defaults and ranges, what each flight mode does, which result code each stack answers a
+refusal with, the texts it refuses with, which setpoint frames it accepts and the default
+telemetry rates of a companion-computer link. One table per stack, looked up by profile name,
+so the state machine in `autopilot.py` never branches on the autopilot's name.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Mapping
+
+from agent.fc import profiles as pf
+
+# MAV_RESULT
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+MAV_RESULT_IN_PROGRESS = 5
+
+# MAV_FRAME values used by setpoints.
+MAV_FRAME_GLOBAL = 0
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
+MAV_FRAME_GLOBAL_INT = 5
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+MAV_FRAME_LOCAL_OFFSET_NED = 7
+MAV_FRAME_BODY_NED = 8
+MAV_FRAME_BODY_OFFSET_NED = 9
+MAV_FRAME_GLOBAL_TERRAIN_ALT = 10
+MAV_FRAME_GLOBAL_TERRAIN_ALT_INT = 11
+
+# AUTOPILOT_VERSION capability bits (MAV_PROTOCOL_CAPABILITY).
+CAP_MISSION_FLOAT = 1
+CAP_PARAM_FLOAT = 2
+CAP_MISSION_INT = 4
+CAP_COMMAND_INT = 8
+CAP_PARAM_ENCODE_BYTEWISE = 16
+CAP_SET_ATTITUDE_TARGET = 128
+CAP_SET_POSITION_TARGET_LOCAL_NED = 256
+CAP_SET_POSITION_TARGET_GLOBAL_INT = 512
+CAP_MAVLINK2 = 8192
+CAP_PARAM_ENCODE_C_CAST = 1 << 17
+
+_COMMON_CAPS = (
+    CAP_MISSION_FLOAT
+    | CAP_PARAM_FLOAT
+    | CAP_MISSION_INT
+    | CAP_COMMAND_INT
+    | CAP_SET_POSITION_TARGET_LOCAL_NED
+    | CAP_SET_POSITION_TARGET_GLOBAL_INT
+    | CAP_MAVLINK2
+)
+
+
+@dataclass(frozen=True, slots=True)
+class ParamSpec:
+    """One parameter: MAVLink type, default and inclusive range. `reboot_required`: stored now, acts after reboot."""
+
+    name: str
+    param_type: int
+    default: float
+    min_value: float
+    max_value: float
+    reboot_required: bool = False
+
+    @property
+    def is_integer(self) -> bool:
+        return self.param_type != pf.MAV_PARAM_TYPE_REAL32
+
+    def accepts(self, value: float) -> bool:
+        if not math.isfinite(value) or not self.min_value <= value <= self.max_value:
+            return False
+        return not self.is_integer or float(value).is_integer()
+
+
+#: What a flight mode makes the vehicle do.
+BEHAVIOUR_OFFBOARD = "offboard"  # companion setpoints act (PX4 OFFBOARD, ArduPilot GUIDED)
+BEHAVIOUR_HOLD = "hold"
+BEHAVIOUR_LAND = "land"
+BEHAVIOUR_RTL = "rtl"
+BEHAVIOUR_TAKEOFF = "takeoff"
+BEHAVIOUR_NEEDS_RC = "needs_rc"  # a pilot mode: refused, there is no RC on this link
+BEHAVIOUR_NEEDS_MISSION = "needs_mission"  # refused: the mission is empty
+
+
+@dataclass(frozen=True, slots=True)
+class ProfileTables:
+    """The mock-side behaviour of one autopilot stack."""
+
+    profile: pf.AutopilotProfile
+    params: tuple[ParamSpec, ...]
+    mode_behaviour: Mapping[str, str]
+    #: Mode the vehicle boots in.
+    boot_mode: str
+    #: Mode after NAV_TAKEOFF finishes (PX4 loiters; ArduPilot stays in GUIDED).
+    after_takeoff_mode: str
+    #: NAV_TAKEOFF accepted only in these modes (None: any mode; the stack switches itself).
+    takeoff_allowed_modes: frozenset[str] | None
+    #: Result codes for refusals.
+    result_not_ready: int
+    result_mode_refused: int
+    result_not_armed: int
+    result_disarm_in_air: int
+    #: STATUSTEXT texts.
+    text_not_ready: str
+    text_arm_refused_mode: str
+    text_takeoff_not_armed: str
+    text_offboard_no_stream: str
+    text_offboard_lost: str
+    text_guided_timeout: str | None
+    text_auto_disarm: str
+    text_ready: str
+    #: Setpoint frames accepted by SET_POSITION_TARGET_LOCAL_NED / GLOBAL_INT.
+    local_frames: frozenset[int]
+    global_frames: frozenset[int]
+    #: True: velocity-only, accel-only, pos, pos+vel, pos+vel+accel are the only masks honoured (ArduPilot).
+    strict_type_masks: bool
+    #: True: REQUEST_DATA_STREAM is honoured (ArduPilot); PX4 ignores it.
+    honours_request_data_stream: bool
+    #: Landed -> disarm delay; None: use the disarm-after-land parameter.
+    land_disarm_delay_s: float | None
+    #: Parameter naming the armed-but-no-takeoff disarm delay.
+    preflight_disarm_param: str
+    capabilities: int
+    flight_sw_version: int
+    #: Return altitude above home: parameter name and its unit in metres.
+    rtl_alt_param: str
+    rtl_alt_scale: float
+    #: Final landing speed parameter (same unit scale as the speed parameters).
+    land_speed_param: str
+    #: DO_REPOSITION: the mode it flies in, and whether it needs the CHANGE_MODE flag to get there.
+    reposition_mode: str
+    reposition_needs_mode_flag: bool
+
+    def param_spec(self, name: str) -> ParamSpec | None:
+        for spec in self.params:
+            if spec.name == name:
+                return spec
+        return None
+
+
+_R32 = pf.MAV_PARAM_TYPE_REAL32
+_I32 = pf.MAV_PARAM_TYPE_INT32
+_I16 = pf.MAV_PARAM_TYPE_INT16
+_I8 = pf.MAV_PARAM_TYPE_INT8
+
+PX4_TABLES = ProfileTables(
+    profile=pf.PX4,
+    params=(
+        ParamSpec("MIS_TAKEOFF_ALT", _R32, 2.5, 0.0, 80.0),
+        ParamSpec("COM_OF_LOSS_T", _R32, 1.0, 0.0, 60.0),
+        ParamSpec("COM_OBL_RC_ACT", _I32, 0, 0, 5),
+        ParamSpec("COM_DISARM_LAND", _R32, 2.0, -1.0, 20.0),
+        ParamSpec("COM_DISARM_PRFLT", _R32, 10.0, -1.0, 30.0),
+        ParamSpec("MPC_XY_VEL_MAX", _R32, 12.0, 0.0, 20.0),
+        ParamSpec("MPC_Z_VEL_MAX_UP", _R32, 3.0, 0.5, 8.0),
+        ParamSpec("MPC_Z_VEL_MAX_DN", _R32, 1.5, 0.5, 4.0),
+        ParamSpec("MPC_XY_CRUISE", _R32, 5.0, 3.0, 20.0),
+        ParamSpec("MPC_LAND_SPEED", _R32, 0.7, 0.6, 4.0),
+        ParamSpec("RTL_RETURN_ALT", _R32, 30.0, 0.0, 150.0),
+        ParamSpec("MAV_SYS_ID", _I32, 1, 1, 250, reboot_required=True),
+        ParamSpec("MAV_COMP_ID", _I32, 1, 1, 250, reboot_required=True),
+        ParamSpec("SYS_AUTOSTART", _I32, 4001, 0, 9999999, reboot_required=True),
+    ),
+    mode_behaviour=MappingProxyType(
+        {
+            "MANUAL": BEHAVIOUR_NEEDS_RC,
+            "ALTCTL": BEHAVIOUR_NEEDS_RC,
+            "POSCTL": BEHAVIOUR_NEEDS_RC,
+            "ACRO": BEHAVIOUR_NEEDS_RC,
+            "STABILIZED": BEHAVIOUR_NEEDS_RC,
+            "OFFBOARD": BEHAVIOUR_OFFBOARD,
+            "AUTO.READY": BEHAVIOUR_HOLD,
+            "AUTO.TAKEOFF": BEHAVIOUR_TAKEOFF,
+            "AUTO.LOITER": BEHAVIOUR_HOLD,
+            "AUTO.MISSION": BEHAVIOUR_NEEDS_MISSION,
+            "AUTO.RTL": BEHAVIOUR_RTL,
+            "AUTO.LAND": BEHAVIOUR_LAND,
+        }
+    ),
+    boot_mode="AUTO.LOITER",
+    after_takeoff_mode="AUTO.LOITER",
+    takeoff_allowed_modes=None,
+    result_not_ready=MAV_RESULT_TEMPORARILY_REJECTED,
+    result_mode_refused=MAV_RESULT_TEMPORARILY_REJECTED,
+    result_not_armed=MAV_RESULT_TEMPORARILY_REJECTED,
+    result_disarm_in_air=MAV_RESULT_TEMPORARILY_REJECTED,
+    text_not_ready="Arming denied: Resolve system health failures first (position estimate invalid)",
+    text_arm_refused_mode="Arming denied: offboard signal lost",
+    text_takeoff_not_armed="Takeoff denied: disarmed",
+    text_offboard_no_stream="Switching to Offboard is currently not available (no offboard signal)",
+    text_offboard_lost="Failsafe activated: offboard signal lost",
+    text_guided_timeout=None,
+    text_auto_disarm="Disarmed by auto preflight disarming",
+    text_ready="Ready for takeoff!",
+    local_frames=frozenset({MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED}),
+    global_frames=frozenset({MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}),
+    strict_type_masks=False,
+    honours_request_data_stream=False,
+    land_disarm_delay_s=None,
+    preflight_disarm_param="COM_DISARM_PRFLT",
+    capabilities=_COMMON_CAPS | CAP_PARAM_ENCODE_BYTEWISE | CAP_SET_ATTITUDE_TARGET,
+    # PX4 v1.15.0 release: major.minor.patch.type(0xFF = release)
+    flight_sw_version=(1 << 24) | (15 << 16) | (0 << 8) | 0xFF,
+    rtl_alt_param="RTL_RETURN_ALT",
+    rtl_alt_scale=1.0,
+    land_speed_param="MPC_LAND_SPEED",
+    reposition_mode="AUTO.LOITER",
+    reposition_needs_mode_flag=False,
+)
+
+ARDUPILOT_TABLES = ProfileTables(
+    profile=pf.ARDUPILOT,
+    params=(
+        ParamSpec("GUID_TIMEOUT", _R32, 3.0, 0.1, 5.0),
+        ParamSpec("WPNAV_SPEED", _R32, 1000.0, 10.0, 2000.0),
+        ParamSpec("WPNAV_SPEED_UP", _R32, 250.0, 10.0, 1000.0),
+        ParamSpec("WPNAV_SPEED_DN", _R32, 150.0, 10.0, 500.0),
+        ParamSpec("LAND_SPEED", _I16, 50, 30, 200),
+        ParamSpec("RTL_ALT", _I32, 1500, 200, 300000),
+        ParamSpec("DISARM_DELAY", _I8, 10, 0, 127),
+        ParamSpec("SYSID_THISMAV", _I16, 1, 1, 255, reboot_required=True),
+        ParamSpec("FRAME_CLASS", _I8, 1, 0, 15, reboot_required=True),
+    ),
+    mode_behaviour=MappingProxyType(
+        {
+            "STABILIZE": BEHAVIOUR_NEEDS_RC,
+            "ACRO": BEHAVIOUR_NEEDS_RC,
+            "ALT_HOLD": BEHAVIOUR_NEEDS_RC,
+            "POSHOLD": BEHAVIOUR_NEEDS_RC,
+            "AUTO": BEHAVIOUR_NEEDS_MISSION,
+            "GUIDED": BEHAVIOUR_OFFBOARD,
+            "LOITER": BEHAVIOUR_HOLD,
+            "BRAKE": BEHAVIOUR_HOLD,
+            "CIRCLE": BEHAVIOUR_HOLD,
+            "RTL": BEHAVIOUR_RTL,
+            "SMART_RTL": BEHAVIOUR_RTL,
+            "LAND": BEHAVIOUR_LAND,
+        }
+    ),
+    boot_mode="STABILIZE",
+    after_takeoff_mode="GUIDED",
+    takeoff_allowed_modes=frozenset({"GUIDED"}),
+    result_not_ready=MAV_RESULT_FAILED,
+    result_mode_refused=MAV_RESULT_FAILED,
+    result_not_armed=MAV_RESULT_FAILED,
+    result_disarm_in_air=MAV_RESULT_FAILED,
+    text_not_ready="PreArm: Need Position Estimate",
+    text_arm_refused_mode="Arm: Mode not armable",
+    text_takeoff_not_armed="Takeoff: not armed",
+    text_offboard_no_stream="",
+    text_offboard_lost="",
+    text_guided_timeout=None,  # ArduPilot brakes silently
+    text_auto_disarm="Disarming motors",
+    text_ready="EKF3 IMU0 is using GPS",
+    local_frames=frozenset(
+        {MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED}
+    ),
+    global_frames=frozenset(
+        {MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_RELATIVE_ALT}
+    ),
+    strict_type_masks=True,
+    honours_request_data_stream=True,
+    land_disarm_delay_s=0.0,
+    preflight_disarm_param="DISARM_DELAY",
+    capabilities=_COMMON_CAPS | CAP_PARAM_ENCODE_C_CAST,
+    # ArduCopter 4.5.0 official
+    flight_sw_version=(4 << 24) | (5 << 16) | (0 << 8) | 0xFF,
+    rtl_alt_param="RTL_ALT",
+    rtl_alt_scale=0.01,
+    land_speed_param="LAND_SPEED",
+    reposition_mode="GUIDED",
+    reposition_needs_mode_flag=True,
+)
+
+TABLES: Mapping[str, ProfileTables] = MappingProxyType({"px4": PX4_TABLES, "ardupilot": ARDUPILOT_TABLES})
+
+#: Modes the vehicle can be armed in (both stacks refuse arming in Land and Return).
+ARMABLE_BEHAVIOURS = frozenset({BEHAVIOUR_OFFBOARD, BEHAVIOUR_HOLD, BEHAVIOUR_TAKEOFF})
+
+
+def tables_for(profile: pf.AutopilotProfile) -> ProfileTables:
+    try:
+        return TABLES[profile.name]
+    except KeyError:
+        raise ValueError(f"sitl_mock has no tables for autopilot profile {profile.name!r}") from None
+
+
+#: Default stream rates (Hz) on a companion-computer link. Positions and attitude at 30 Hz:
+#: PX4's "onboard" MAVLink mode streams them at 30-50 Hz, ArduPilot's SRx_POSITION/EXTRA1 are
+#: typically raised to that for companions.
+DEFAULT_STREAM_RATES_HZ: Mapping[str, float] = MappingProxyType(
+    {
+        "HEARTBEAT": 1.0,
+        "SYS_STATUS": 2.0,
+        "SYSTEM_TIME": 1.0,
+        "GPS_RAW_INT": 5.0,
+        "GLOBAL_POSITION_INT": 30.0,
+        "LOCAL_POSITION_NED": 30.0,
+        "ATTITUDE": 30.0,
+        "ATTITUDE_QUATERNION": 30.0,
+        "EXTENDED_SYS_STATE": 5.0,
+        "HOME_POSITION": 0.5,
+        "BATTERY_STATUS": 1.0,
+        "VFR_HUD": 4.0,
+    }
+)
+
+#: REQUEST_DATA_STREAM stream id -> messages (ArduPilot's grouping).
+DATA_STREAM_GROUPS: Mapping[int, tuple[str, ...]] = MappingProxyType(
+    {
+        1: ("GPS_RAW_INT",),  # RAW_SENSORS
+        2: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE", "BATTERY_STATUS", "SYSTEM_TIME"),  # EXTENDED_STATUS
+        6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
+        10: ("ATTITUDE", "ATTITUDE_QUATERNION"),  # EXTRA1
+        11: ("VFR_HUD",),  # EXTRA2
+        12: ("HOME_POSITION",),  # EXTRA3
+    }
+)

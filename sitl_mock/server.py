@@ -1,0 +1,486 @@
+"""The mock's I/O shell: one UDP endpoint per vehicle, the physics clock, link faults.
+
+Everything that touches sockets, the event loop or the wall clock is here; the behaviour is
+in `sitl_mock.autopilot` (pure-ish) and `sitl_mock.vehicle`/`world` (pure). One asyncio loop
+serves all K vehicles of a process:
+
+* the physics loop steps the World at `physics_dt_s` of simulation time, paced against the
+  wall clock times `speedup` (absolute schedule: no drift; when behind, it catches up at most
+  `max_catchup_steps` per wakeup and counts the lateness), then ticks every autopilot and
+  sends what is due;
+* each vehicle has its own UDP socket bound to `local_host:(local_port_base + id)` (or an
+  ephemeral port). It answers every address that sends to it, as PX4 SITL does, and streams
+  to the default remote `remote_host:(remote_port_base + id)` plus every client heard within
+  `client_timeout_s`;
+* link faults act here, between the codec and the socket: a dropped link for a period,
+  added latency, random loss per direction (up = client -> vehicle).
+
+Each frame is packed once per message and the same bytes go to every destination.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import json
+import logging
+import math
+import os
+import random
+import signal
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Iterable, Mapping
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from sitl_mock.autopilot import Autopilot
+
+log = logging.getLogger("sitl_mock.server")
+
+Address = tuple[str, int]
+
+
+@dataclass(frozen=True, slots=True)
+class LinkFaults:
+    """Faults on every vehicle's link. Times are simulation seconds (speedup-invariant)."""
+
+    #: (start_s, duration_s): the link is down (nothing in, nothing out) in [start, start+duration).
+    drops: tuple[tuple[float, float], ...] = ()
+    latency_s: float = 0.0
+    #: Fraction of datagrams lost client -> vehicle ("up") and vehicle -> client ("down").
+    loss_up: float = 0.0
+    loss_down: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("loss_up", "loss_down"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"LinkFaults.{name} must be in [0, 1], got {value}")
+        if not math.isfinite(self.latency_s) or self.latency_s < 0:
+            raise ValueError(f"LinkFaults.latency_s must be >= 0, got {self.latency_s}")
+        for start_s, duration_s in self.drops:
+            if not (math.isfinite(start_s) and math.isfinite(duration_s)) or duration_s <= 0:
+                raise ValueError(f"bad link drop {start_s}:{duration_s}")
+
+    def link_down(self, sim_s: float) -> bool:
+        return any(start <= sim_s < start + dur for start, dur in self.drops)
+
+
+@dataclass(frozen=True, slots=True)
+class ServerConfig:
+    remote_host: str = "127.0.0.1"
+    remote_port_base: int = 14540
+    local_host: str = "127.0.0.1"
+    #: Vehicle N binds local_port_base + N; 0 = an ephemeral port per vehicle.
+    local_port_base: int = 14580
+    speedup: float = 1.0
+    #: A client address is streamed to while it has sent something within this many wall seconds.
+    client_timeout_s: float = 5.0
+    faults: LinkFaults = field(default_factory=LinkFaults)
+    seed: int = 0
+    #: Steps run per wakeup at most when behind; the rest is counted as real-time overrun.
+    max_catchup_steps: int = 50
+    #: MAVLink 2 signing key (32 bytes) or None; with a key, unsigned input is refused.
+    signing_key: bytes | None = None
+    #: Keep this many physics-step lateness samples (for the bench and the summary).
+    lateness_samples: int = 100_000
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.speedup) or self.speedup <= 0:
+            raise ValueError(f"speedup must be > 0, got {self.speedup}")
+
+
+@dataclass(slots=True)
+class LinkCounters:
+    datagrams_in: int = 0
+    datagrams_out: int = 0
+    bytes_in: int = 0
+    messages_in: int = 0
+    bad_frames: int = 0
+    truncated_frames: int = 0
+    dropped_up_loss: int = 0
+    dropped_down_loss: int = 0
+    dropped_link_down: int = 0
+    send_errors: int = 0
+
+
+class VehicleLink(asyncio.DatagramProtocol):
+    """One vehicle's UDP endpoint: decode, hand to the autopilot, encode and send replies."""
+
+    def __init__(self, server: "SimServer", autopilot: Autopilot, vehicle_id: int, remote: Address | None) -> None:
+        self.server = server
+        self.ap = autopilot
+        self.vehicle_id = vehicle_id
+        self.remote = remote
+        self.counters = LinkCounters()
+        self.clients: dict[Address, float] = {}  # address -> wall time last heard
+        self.transport: asyncio.DatagramTransport | None = None
+        self._codec = mavlink2.MAVLink(None, srcSystem=autopilot.system_id, srcComponent=1)
+        self._codec.robust_parsing = True
+        self.signing_guard = None
+        if server.config.signing_key is not None:
+            from agent.fc.signing import enable_signing  # the shared implementation
+
+            self.signing_guard = enable_signing(self._codec, server.config.signing_key, link_id=vehicle_id & 0xFF)
+        self._rng = random.Random(server.config.seed * 1009 + vehicle_id)
+        self._dest_cache: list[Address] = []
+        self._dest_cache_wall = -math.inf
+
+    # -------------------------------------------------------------- asyncio callbacks
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable from a client that went away: harmless, counted.
+        self.counters.send_errors += 1
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        c = self.counters
+        c.datagrams_in += 1
+        c.bytes_in += len(data)
+        faults = self.server.config.faults
+        if faults.link_down(self.server.sim_time_s):
+            c.dropped_link_down += 1
+            return
+        if faults.loss_up > 0 and self._rng.random() < faults.loss_up:
+            c.dropped_up_loss += 1
+            return
+        if faults.latency_s > 0:
+            self.server.loop.call_later(self.server.wall_delay(faults.latency_s), self._receive, data, addr)
+        else:
+            self._receive(data, addr)
+
+    # -------------------------------------------------------------- receive / send
+    def _receive(self, data: bytes, addr: Address) -> None:
+        if addr not in self.clients:
+            log.info("vehicle %d: new client %s:%d", self.vehicle_id, *addr)
+            self._dest_cache_wall = -math.inf
+        self.clients[addr] = self.server.loop.time()
+        codec = self._codec
+        try:
+            msgs = codec.parse_buffer(data) or []
+        except Exception as exc:  # never let a hostile datagram reach the loop
+            log.debug("vehicle %d: undecodable datagram from %s: %s", self.vehicle_id, addr, exc)
+            msgs = []
+            self.counters.bad_frames += 1
+        if codec.buf_len() > 0:
+            self.counters.truncated_frames += 1  # a datagram holds whole frames; the rest is a fragment
+        codec.buf = bytearray()
+        codec.buf_index = 0
+        codec.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        codec.have_prefix_error = False
+        now_s = self.server.sim_time_s
+        out: list[Any] = []
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                self.counters.bad_frames += 1
+                continue
+            self.counters.messages_in += 1
+            try:
+                out.extend(self.ap.handle(msg, now_s))
+            except Exception:  # a bug in a handler must not kill the vehicle; it is logged loudly
+                log.exception("vehicle %d: handler failed on %s", self.vehicle_id, msg.get_type())
+                self.counters.bad_frames += 1
+        if out:
+            self.send(out)
+
+    def destinations(self) -> list[Address]:
+        now = self.server.loop.time()
+        if now - self._dest_cache_wall < 0.5:
+            return self._dest_cache
+        timeout = self.server.config.client_timeout_s
+        for addr, heard in list(self.clients.items()):
+            if now - heard > timeout:
+                del self.clients[addr]
+                log.info("vehicle %d: client %s:%d timed out", self.vehicle_id, *addr)
+        dests = list(self.clients)
+        if self.remote is not None and self.remote not in self.clients:
+            dests.append(self.remote)
+        self._dest_cache = dests
+        self._dest_cache_wall = now
+        return dests
+
+    def send(self, msgs: Iterable[Any]) -> None:
+        transport = self.transport
+        if transport is None:
+            return
+        codec = self._codec
+        if codec.srcSystem != self.ap.system_id:  # MAV_SYS_ID changed and the autopilot rebooted
+            codec.srcSystem = self.ap.system_id
+        faults = self.server.config.faults
+        down = faults.link_down(self.server.sim_time_s)
+        dests = self.destinations()
+        for msg in msgs:
+            frame = msg.pack(codec)
+            codec.seq = (codec.seq + 1) & 0xFF
+            if down:
+                self.counters.dropped_link_down += 1
+                continue
+            for addr in dests:
+                if faults.loss_down > 0 and self._rng.random() < faults.loss_down:
+                    self.counters.dropped_down_loss += 1
+                    continue
+                if faults.latency_s > 0:
+                    self.server.loop.call_later(self.server.wall_delay(faults.latency_s), self._sendto, frame, addr)
+                else:
+                    self._sendto(frame, addr)
+
+    def _sendto(self, frame: bytes, addr: Address) -> None:
+        if self.transport is None or self.transport.is_closing():
+            return
+        try:
+            self.transport.sendto(frame, addr)
+            self.counters.datagrams_out += 1
+        except OSError:
+            self.counters.send_errors += 1
+
+    @property
+    def local_address(self) -> Address:
+        assert self.transport is not None
+        return self.transport.get_extra_info("sockname")[:2]
+
+
+@dataclass(frozen=True, slots=True)
+class ClockStats:
+    """How well the physics loop kept to its schedule."""
+
+    steps: int
+    sim_time_s: float
+    wall_time_s: float
+    realtime_factor: float  # sim seconds per wall second / speedup (1.0 = on schedule)
+    lateness_median_ms: float
+    lateness_p99_ms: float
+    lateness_max_ms: float
+    overrun_steps: int  # steps skipped from the schedule because the loop could not keep up
+
+
+class SimServer:
+    """K autopilots on one World, served over UDP on one asyncio loop."""
+
+    def __init__(self, world: Any, autopilots: Mapping[int, Autopilot], config: ServerConfig = ServerConfig()) -> None:
+        self.world = world
+        self.autopilots = dict(autopilots)
+        self.config = config
+        self.links: dict[int, VehicleLink] = {}
+        self.loop: asyncio.AbstractEventLoop = None  # type: ignore[assignment]
+        self._wall0 = 0.0
+        self._sim0 = 0.0
+        self._lateness_s: collections.deque[float] = collections.deque(maxlen=config.lateness_samples)
+        self._steps = 0
+        self._overrun_steps = 0
+        self._stopping: asyncio.Event | None = None
+        self._started = False
+
+    @property
+    def sim_time_s(self) -> float:
+        return float(self.world.time_s)
+
+    def wall_delay(self, sim_delay_s: float) -> float:
+        return sim_delay_s / self.config.speedup
+
+    # -------------------------------------------------------------- lifecycle
+    async def start(self) -> dict[int, Address]:
+        """Bind every vehicle's endpoint. Returns id -> bound (host, port)."""
+        self.loop = asyncio.get_running_loop()
+        cfg = self.config
+        try:
+            for vid, ap in sorted(self.autopilots.items()):
+                port = 0 if cfg.local_port_base == 0 else cfg.local_port_base + vid
+                remote = None if cfg.remote_port_base <= 0 else (cfg.remote_host, cfg.remote_port_base + vid)
+                link = VehicleLink(self, ap, vid, remote)
+                await self.loop.create_datagram_endpoint(lambda link=link: link, local_addr=(cfg.local_host, port))
+                self.links[vid] = link
+        except OSError:
+            self.close()
+            raise
+        self._started = True
+        return self.ports()
+
+    def ports(self) -> dict[int, Address]:
+        return {vid: link.local_address for vid, link in self.links.items()}
+
+    def close(self) -> None:
+        for link in self.links.values():
+            if link.transport is not None:
+                link.transport.close()
+
+    def stop(self) -> None:
+        if self._stopping is not None:
+            self._stopping.set()
+
+    async def run(self, duration_s: float | None = None) -> ClockStats:
+        """Run the physics clock until `stop()` (or for `duration_s` wall seconds)."""
+        if not self._started:
+            await self.start()
+        self._stopping = asyncio.Event()
+        loop = self.loop
+        world = self.world
+        dt = float(world.physics_dt_s)
+        speedup = self.config.speedup
+        self._wall0 = loop.time()
+        self._sim0 = float(world.time_s)
+        end_wall = math.inf if duration_s is None else self._wall0 + duration_s
+        links = list(self.links.values())
+        lateness = self._lateness_s
+        max_steps = self.config.max_catchup_steps
+        step_index = 0  # steps since run() began, so the schedule is absolute (no drift)
+        while not self._stopping.is_set():
+            now = loop.time()
+            if now >= end_wall:
+                break
+            n = 0
+            while n < max_steps:
+                due = self._wall0 + (step_index + 1) * dt / speedup
+                if due > now:
+                    break
+                lateness.append(now - due)
+                world.step()
+                step_index += 1
+                self._steps += 1
+                sim_now = float(world.time_s)
+                for link in links:
+                    out = link.ap.tick(sim_now)
+                    if out:
+                        link.send(out)
+                n += 1
+                now = loop.time()
+            if n == max_steps:
+                # Could not keep up: drop the backlog from the schedule instead of bursting later.
+                behind = int((now - self._wall0) * speedup / dt) - step_index
+                if behind > 0:
+                    self._overrun_steps += behind
+                    self._wall0 += behind * dt / speedup
+            next_due = self._wall0 + (step_index + 1) * dt / speedup
+            delay = next_due - loop.time()
+            if delay > 0:
+                try:
+                    await asyncio.wait_for(self._stopping.wait(), timeout=min(delay, end_wall - loop.time()))
+                except asyncio.TimeoutError:
+                    pass
+            else:
+                await asyncio.sleep(0)  # let datagrams in
+        return self.clock_stats()
+
+    def clock_stats(self) -> ClockStats:
+        wall = max(1e-9, self.loop.time() - self._wall0) if self.loop else 1e-9
+        sim = float(self.world.time_s) - self._sim0
+        lat = sorted(self._lateness_s)
+
+        def pct(q: float) -> float:
+            if not lat:
+                return 0.0
+            return lat[min(len(lat) - 1, int(q * (len(lat) - 1) + 0.5))] * 1000.0
+
+        return ClockStats(
+            steps=self._steps,
+            sim_time_s=sim,
+            wall_time_s=wall,
+            realtime_factor=sim / wall / self.config.speedup,
+            lateness_median_ms=pct(0.5),
+            lateness_p99_ms=pct(0.99),
+            lateness_max_ms=(lat[-1] * 1000.0) if lat else 0.0,
+            overrun_steps=self._overrun_steps,
+        )
+
+    def counters(self) -> dict[int, dict[str, int]]:
+        out = {}
+        for vid, link in self.links.items():
+            merged = asdict(link.counters)
+            merged.update(asdict(link.ap.counters))
+            if link.signing_guard is not None:
+                merged.update(asdict(link.signing_guard.counters(link._codec)))
+            out[vid] = merged
+        return out
+
+    def ready_info(self) -> dict[str, Any]:
+        """What launchers and tests need to find the vehicles: pid and ports, per vehicle."""
+        cfg = self.config
+        vehicles = []
+        for vid, link in sorted(self.links.items()):
+            host, port = link.local_address
+            vehicles.append(
+                {
+                    "id": vid,
+                    "system_id": link.ap.system_id,
+                    "local_host": host,
+                    "local_port": port,
+                    "remote_host": None if link.remote is None else link.remote[0],
+                    "remote_port": None if link.remote is None else link.remote[1],
+                    "profile": link.ap.profile.name,
+                }
+            )
+        return {"pid": os.getpid(), "speedup": cfg.speedup, "vehicles": vehicles}
+
+
+def write_json_atomic(path: str, data: Any) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(data, fh, indent=1)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+class BackgroundServer:
+    """Run a SimServer on its own event loop in a daemon thread (tests, embedding).
+
+    >>> with BackgroundServer(server) as bg: port = bg.ports[1][1]
+    """
+
+    def __init__(self, server: SimServer) -> None:
+        self.server = server
+        self.ports: dict[int, Address] = {}
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._main, name="sitl-mock", daemon=True)
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self.stats: ClockStats | None = None
+
+    def _main(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            self.ports = self._loop.run_until_complete(self.server.start())
+        except BaseException as exc:  # reported to the starting thread
+            self._error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            self.stats = self._loop.run_until_complete(self.server.run())
+        finally:
+            self.server.close()
+            self._loop.run_until_complete(asyncio.sleep(0))
+            self._loop.close()
+
+    def call(self, fn: Callable[[], Any]) -> Any:
+        """Run `fn` on the server's loop thread and return its result (thread-safe inspection)."""
+        async def wrapper() -> Any:
+            return fn()
+
+        return asyncio.run_coroutine_threadsafe(wrapper(), self._loop).result(timeout=5.0)
+
+    def __enter__(self) -> "BackgroundServer":
+        self._thread.start()
+        self._ready.wait(timeout=10.0)
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._loop.is_running():
+            self._loop.call_soon_threadsafe(self.server.stop)
+        self._thread.join(timeout=10.0)
+
+
+def install_signal_handlers(loop: asyncio.AbstractEventLoop, on_stop: Callable[[], None],
+                            on_dump: Callable[[], None]) -> None:
+    """SIGINT/SIGTERM -> clean stop; SIGUSR1 -> write the ground-truth records now."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, on_stop)
+    if hasattr(signal, "SIGUSR1"):
+        loop.add_signal_handler(signal.SIGUSR1, on_dump)
+
+
+def wall_clock_s() -> float:
+    return time.time()
