@@ -23,6 +23,7 @@ Truth file formats (``World.write``):
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -30,7 +31,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence, TextIO
 
 import numpy as np
 
@@ -93,32 +94,38 @@ class SeparationMonitor:
         self.min_pair: tuple[int, int] | None = None
         self.min_time_s: float | None = None
         self._prev_t: float | None = None
-        self._prev_pos: np.ndarray | None = None
+        self._prev_rel: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def collision_count(self) -> int:
         return len(self.collisions)
 
     def update(self, time_s: float, pos_ned_m: np.ndarray) -> None:
+        """Feed the true positions (K, 3), id order, at ``time_s`` (coordinate-major maths:
+        three length-P vectors are ~2x faster than (P, 3) arrays for P ~ 1000 pairs)."""
         if self._iu.size == 0:
             return
         pos = np.asarray(pos_ned_m, dtype=float)
-        r1 = pos[self._iu] - pos[self._ju]
-        if self._prev_pos is None or self._prev_t is None:
-            d = np.sqrt(np.einsum("ij,ij->i", r1, r1))
-            t_at = np.full(d.shape, float(time_s))
+        iu, ju = self._iu, self._ju
+        x, y, z = pos[:, 0], pos[:, 1], pos[:, 2]
+        rx, ry, rz = x[iu] - x[ju], y[iu] - y[ju], z[iu] - z[ju]
+        t1 = float(time_s)
+        if self._prev_rel is None or self._prev_t is None:
+            d = np.sqrt(rx * rx + ry * ry + rz * rz)
+            t_at = np.full(d.shape, t1)
         else:
-            r0 = self._prev_pos[self._iu] - self._prev_pos[self._ju]
-            dr = r1 - r0
-            dr2 = np.einsum("ij,ij->i", dr, dr)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = np.where(dr2 > 1e-18, -np.einsum("ij,ij->i", r0, dr) / dr2, 1.0)
-            s = np.clip(s, 0.0, 1.0)
-            rc = r0 + s[:, None] * dr
-            d = np.sqrt(np.einsum("ij,ij->i", rc, rc))
-            t_at = self._prev_t + s * (float(time_s) - self._prev_t)
-        self._prev_t = float(time_s)
-        self._prev_pos = pos.copy()
+            ax, ay, az = self._prev_rel
+            dx, dy, dz = rx - ax, ry - ay, rz - az
+            dr2 = dx * dx + dy * dy + dz * dz
+            s = -(ax * dx + ay * dy + az * dz)
+            np.maximum(dr2, 1e-18, out=dr2)
+            s /= dr2
+            np.clip(s, 0.0, 1.0, out=s)
+            cx, cy, cz = ax + s * dx, ay + s * dy, az + s * dz
+            d = np.sqrt(cx * cx + cy * cy + cz * cz)
+            t_at = self._prev_t + s * (t1 - self._prev_t)
+        self._prev_t = t1
+        self._prev_rel = (rx, ry, rz)
 
         better = d < self.pair_min_m
         if better.any():
@@ -127,12 +134,12 @@ class SeparationMonitor:
             k = int(np.argmin(d))
             if d[k] < self.min_separation_m:
                 self.min_separation_m = float(d[k])
-                self.min_pair = (self.ids[self._iu[k]], self.ids[self._ju[k]])
+                self.min_pair = (self.ids[iu[k]], self.ids[ju[k]])
                 self.min_time_s = float(t_at[k])
 
         inside = d < self.collision_radius_m
-        if inside.any() or self._open:
-            self._track_collisions(inside, d, t_at, float(time_s))
+        if self._open or inside.any():
+            self._track_collisions(inside, d, t_at, t1)
 
     def _track_collisions(self, inside: np.ndarray, d: np.ndarray, t_at: np.ndarray, time_s: float) -> None:
         for k in np.nonzero(inside & ~self._in_collision)[0]:
@@ -260,7 +267,9 @@ class World:
         return self.monitor.collision_radius_m
 
     def _state(self) -> np.ndarray:
-        return np.array([v.truth_tuple() for v in self._list])
+        k = len(self._list)
+        flat = np.fromiter(itertools.chain.from_iterable(v.truth_tuple() for v in self._list), float, count=6 * k)
+        return flat.reshape(k, 6)
 
     def _observe(self, record: bool) -> None:
         state = self._state()
@@ -353,36 +362,43 @@ class World:
         )
         if csv:
             paths["csv"] = prefix.with_name(prefix.name + ".truth.csv")
-            _atomic_write_text(paths["csv"], self._truth_csv())
+            fd, tmp = tempfile.mkstemp(dir=paths["csv"].parent, prefix=paths["csv"].name + ".", suffix=".tmp")
+            try:
+                with os.fdopen(fd, "w") as f:
+                    self._write_truth_csv(f)
+                os.replace(tmp, paths["csv"])
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
         return paths
 
-    def _truth_csv(self) -> str:
+    def _write_truth_csv(self, f: TextIO, chunk_samples: int = 2000) -> None:
+        """Long format, streamed in chunks so an hour-long run never builds one huge string."""
         tr = self.truth
-        t = tr.times_s
-        pos = tr.pos_ned_m
-        vel = tr.vel_ned_m_s
-        armed = tr.armed
+        times = tr.times_s
         k = len(self.ids)
         header = "time_s,id,north_m,east_m,down_m,vn_m_s,ve_m_s,vd_m_s,armed"
-        cols = [
-            np.repeat(t, k),
-            np.tile(np.array(self.ids, dtype=float), t.size),
-            *(pos[:, :, j].ravel() for j in range(3)),
-            *(vel[:, :, j].ravel() for j in range(3)),
-            armed.ravel().astype(float),
-        ]
         fmts = ["%.4f", "%d", "%.4f", "%.4f", "%.4f", "%.4f", "%.4f", "%.4f", "%d"]
         if self.origin is not None:
-            lat, lon, alt = ned_to_geodetic_many(self.origin, pos.reshape(-1, 3))
             header += ",lat_deg,lon_deg,alt_m"
-            cols += [lat, lon, alt]
             fmts += ["%.8f", "%.8f", "%.3f"]
-        table = np.column_stack(cols) if t.size else np.zeros((0, len(cols)))
-        import io
-
-        buf = io.StringIO()
-        np.savetxt(buf, table, fmt=fmts, delimiter=",", header=header, comments="")
-        return buf.getvalue()
+        f.write(header + "\n")
+        ids = np.array(self.ids, dtype=float)
+        for a in range(0, times.size, chunk_samples):
+            b = min(times.size, a + chunk_samples)
+            t = times[a:b]
+            x = tr._x[a:b]
+            pos = x[:, :, 0:3].reshape(-1, 3)
+            cols = [
+                np.repeat(t, k),
+                np.tile(ids, t.size),
+                *(pos[:, j] for j in range(3)),
+                *(x[:, :, 3 + j].ravel() for j in range(3)),
+                tr._armed[a:b].ravel().astype(float),
+            ]
+            if self.origin is not None:
+                cols += list(ned_to_geodetic_many(self.origin, pos))
+            np.savetxt(f, np.column_stack(cols), fmt=fmts, delimiter=",")
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -511,6 +527,18 @@ def _mapping(where: str, value: Any, allowed: set[str], required: set[str]) -> M
     if missing:
         raise WorldConfigError(f"{where}.{missing[0]}: required key missing")
     return value
+
+
+def grid_world_config(
+    ids: Iterable[int], origin: GeoPoint, spacing_m: float = 3.0, **world_settings: float
+) -> WorldConfig:
+    """A WorldConfig with ``ids`` on the default start grid (``sitl-mock --count K --home ...``)."""
+    starts = default_start_positions(ids, spacing_m)
+    return WorldConfig(
+        origin=origin,
+        vehicles=tuple(VehicleStart(i, float(p[0]), float(p[1])) for i, p in starts.items()),
+        **world_settings,  # type: ignore[arg-type]
+    )
 
 
 def make_world(

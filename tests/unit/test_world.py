@@ -270,3 +270,25 @@ def test_world_config_unreadable_or_not_yaml(tmp_path: Path) -> None:
         load_world_config(bad)
     with pytest.raises(WorldConfigError, match="must be a mapping"):
         parse_world_config([1, 2, 3])
+
+
+def test_csv_is_the_same_whatever_the_chunk_size() -> None:
+    import io
+
+    w = head_on_world(2.0, origin=ORIGIN)
+    w.run_until(1.0)
+    whole, chunked = io.StringIO(), io.StringIO()
+    w._write_truth_csv(whole)
+    w._write_truth_csv(chunked, chunk_samples=4)
+    assert whole.getvalue() == chunked.getvalue()
+    assert whole.getvalue().count("\n") == 1 + len(w.truth) * 3
+
+
+def test_grid_world_config_builds_a_runnable_world() -> None:
+    from sitl_mock.world import grid_world_config
+
+    cfg = grid_world_config(range(1, 10), ORIGIN, spacing_m=4.0, collision_radius_m=0.3)
+    assert [v.id for v in cfg.vehicles] == list(range(1, 10)) and cfg.collision_radius_m == 0.3
+    w = make_world(cfg)
+    w.run_until(0.1)
+    assert w.summary()["min_separation_m"] == pytest.approx(4.0)
