@@ -91,6 +91,9 @@ class MpcConfig:
     # (OSQP's default adaptive-rho interval is derived from the measured setup time).
     check_termination: int = 5
     adaptive_rho_interval: int = 25
+    osqp_rho: float = 0.1
+    osqp_alpha: float = 1.0
+    warm_start_shift: bool = True
 
     def __post_init__(self) -> None:
         ints = ("horizon_steps", "max_neighbours", "max_iter", "check_termination", "adaptive_rho_interval")
@@ -157,16 +160,21 @@ def discretise_lag(tau_s: float, dt_s: float) -> tuple[float, float, float, floa
 
 
 class DistributedMpc:
-    """A drone's local MPC. ``solve`` once per tick; the OSQP problem is set up once in __init__."""
+    """A drone's local MPC. ``solve`` once per tick; the OSQP problem is set up once in __init__.
+
+    Condensed formulation: the decision vector is the H velocity setpoints per axis, stored
+    axis-major (``z[k*H + t] = u_t[k]``); positions and velocities are affine in it,
+    ``p_k = f_k(v0) + Gp_k u_k``, ``v_k = g_k(v0) + Gv_k u_k`` (relative to p0). The axes are
+    decoupled, so P is block diagonal (three dense H x H blocks) and A holds the input box
+    (identity), the acceleration rows (lower triangular) and the altitude rows.
+    """
 
     def __init__(self, config: MpcConfig) -> None:
         self.config = config
         c = config
         h = c.horizon_steps
         self._h = h
-        self._nx = 6 * h
-        self._nu = 3 * h
-        self._n = self._nx + self._nu
+        self._n = 3 * h
         self._umax = np.array([c.max_speed_xy_m_s, c.max_speed_xy_m_s, c.max_speed_z_m_s])
         taus = (c.fc_tau_xy_s, c.fc_tau_xy_s, c.fc_tau_z_s)
         coef = np.array([discretise_lag(t, c.dt_s) for t in taus])  # (3, 4)
@@ -183,116 +191,121 @@ class DistributedMpc:
             verbose=False, warm_starting=True, polishing=False,
             eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, time_limit=c.time_limit_s,
             check_termination=c.check_termination, adaptive_rho=True,
-            adaptive_rho_interval=c.adaptive_rho_interval,
+            adaptive_rho_interval=c.adaptive_rho_interval, rho=c.osqp_rho, alpha=c.osqp_alpha,
         )
         self.setup_count += 1
         self._raw = _RawSolver(self._solver)
-        self._q = np.zeros(self._n)
         self._weight_sum = 0.0
         self.reset()
 
     # ------------------------------------------------------------------ construction
     def _build_prediction(self) -> None:
-        """Condensed prediction X = Phi x0 + Gamma U (used for fallbacks' plans only)."""
+        """Per-axis prediction matrices of the exact ZOH lag model (positions relative to p0)."""
         h = self._h
-        ad = np.zeros((6, 6))
-        bd = np.zeros((6, 3))
+        self._gp = np.zeros((3, h, h))  # p_t+1 = fp[t] v0 + sum_s gp[t, s] u_s
+        self._gv = np.zeros((3, h, h))
+        self._fp = np.zeros((3, h))
+        self._fv = np.zeros((3, h))
         for k in range(3):
-            ad[k, k] = 1.0
-            ad[k, 3 + k] = self._apv[k]
-            ad[3 + k, 3 + k] = self._a[k]
-            bd[k, k] = self._bp[k]
-            bd[3 + k, k] = self._bv[k]
-        self._ad, self._bd = ad, bd
-        phi = np.zeros((6 * h, 6))
-        gam = np.zeros((6 * h, 3 * h))
-        powers = [np.eye(6)]
-        for _ in range(h):
-            powers.append(ad @ powers[-1])
-        for t in range(h):
-            phi[6 * t: 6 * t + 6] = powers[t + 1]
-            for s in range(t + 1):
-                gam[6 * t: 6 * t + 6, 3 * s: 3 * s + 3] = powers[t - s] @ bd
-        self._phi, self._gam = phi, gam
+            ad = np.array([[1.0, self._apv[k]], [0.0, self._a[k]]])
+            bd = np.array([self._bp[k], self._bv[k]])
+            powers = [np.eye(2)]
+            for _ in range(h):
+                powers.append(ad @ powers[-1])
+            for t in range(h):
+                self._fp[k, t] = powers[t + 1][0, 1]
+                self._fv[k, t] = powers[t + 1][1, 1]
+                for s in range(t + 1):
+                    g = powers[t - s] @ bd
+                    self._gp[k, t, s] = g[0]
+                    self._gv[k, t, s] = g[1]
+        self._gp_t = np.ascontiguousarray(self._gp.transpose(0, 2, 1))
+        # Acceleration rows: v_{t+1} - v_t for t = 0..H-1 (v_0 measured).
+        diff = np.eye(h) - np.eye(h, k=-1)
+        self._acc = np.array([diff @ self._gv[k] for k in range(3)])
+        self._acc_f = np.array([diff @ self._fv[k] - np.eye(h)[0] for k in range(3)])  # x v0_k
+        n = 3 * h
+        # Hot-path matrices. "tm" = time-major (t*3 + axis), the layout of (H, 3) arrays.
+        self._gtm = np.zeros((n, n))  # (Gp^T lin) for a time-major lin, axis-major result
+        self._gf = np.zeros((n, 3))  # Gp^T (fp * v0)
+        self._e0 = np.zeros((n, 3))  # picks u_0 of each axis
+        self._ftm = np.zeros((n, 3))  # free response fp * v0, time-major
+        for k in range(3):
+            self._gtm[k * h:(k + 1) * h, k::3] = self._gp[k].T
+            self._gf[k * h:(k + 1) * h, k] = self._gp[k].T @ self._fp[k]
+            self._e0[k * h, k] = 1.0
+            self._ftm[k::3, k] = self._fp[k]
+        # Plan prediction: states (time-major rows t*6 + [p, v]) = gbig @ u + fbig @ v0.
+        self._gbig = np.zeros((6 * h, n))
+        self._fbig = np.zeros((6 * h, 3))
+        for k in range(3):
+            self._gbig[k::6, k * h:(k + 1) * h] = self._gp[k]
+            self._gbig[3 + k::6, k * h:(k + 1) * h] = self._gv[k]
+            self._fbig[k::6, k] = self._fp[k]
+            self._fbig[3 + k::6, k] = self._fv[k]
+        # Receding-horizon shift of the axis-major solution (last step repeated).
+        idx = np.arange(n).reshape(3, h)
+        self._x_shift = np.concatenate([idx[:, 1:], idx[:, -1:]], axis=1).reshape(-1)
 
     def _build_qp(self) -> None:
         c = self.config
-        h, nx = self._h, self._nx
-        r_w, e_w = c.smoothness_weight, c.effort_weight
-        # --- P (upper triangle, CSC). Position diagonals always stored (their value moves with W).
-        rows: list[int] = []
-        cols: list[int] = []
-        vals: list[float] = []
-        self._p_diag_pos = np.array([6 * t + k for t in range(h) for k in range(3)], dtype=np.intp)
-        for idx in self._p_diag_pos:
-            rows.append(int(idx)); cols.append(int(idx)); vals.append(2.0 * c.tracking_weight)
-        for t in range(h):
-            diag = (2.0 * r_w if t < h - 1 else r_w) + e_w
-            for k in range(3):
-                iu = nx + 3 * t + k
-                rows.append(iu); cols.append(iu); vals.append(2.0 * diag)
-                if t < h - 1:
-                    rows.append(iu); cols.append(iu + 3); vals.append(-2.0 * r_w)
-        p = sp.csc_matrix((vals, (rows, cols)), shape=(self._n, self._n))
-        p.sort_indices()
-        self._P = p
-        # Indices of the position diagonals inside P.data (for update(Px=, Px_idx=)).
-        pos = []
-        for idx in self._p_diag_pos:
-            start, end = p.indptr[idx], p.indptr[idx + 1]
-            hit = np.flatnonzero(p.indices[start:end] == idx)
-            pos.append(start + int(hit[0]))
-        self._px_idx = np.array(pos, dtype=np.intp)
-
-        # --- A: dynamics (6H) | input box (3H) | accel (3H) | altitude (H)
-        ar: list[int] = []
-        ac: list[int] = []
-        av: list[float] = []
-
-        def put(r: int, col: int, v: float) -> None:
-            ar.append(r); ac.append(col); av.append(v)
-
-        for t in range(h):  # rows for x_{t+1}
-            for k in range(3):
-                rp, rv = 6 * t + k, 6 * t + 3 + k
-                put(rp, 6 * t + k, 1.0)
-                put(rv, 6 * t + 3 + k, 1.0)
-                if t > 0:
-                    put(rp, 6 * (t - 1) + k, -1.0)
-                    put(rp, 6 * (t - 1) + 3 + k, -self._apv[k])
-                    put(rv, 6 * (t - 1) + 3 + k, -self._a[k])
-                put(rp, nx + 3 * t + k, -self._bp[k])
-                put(rv, nx + 3 * t + k, -self._bv[k])
-        self._row_box = 6 * h
-        for t in range(h):
-            for k in range(3):
-                put(self._row_box + 3 * t + k, nx + 3 * t + k, 1.0)
-        self._row_acc = self._row_box + 3 * h
-        for t in range(h):
-            for k in range(3):
-                r = self._row_acc + 3 * t + k
-                put(r, 6 * t + 3 + k, 1.0)
-                if t > 0:
-                    put(r, 6 * (t - 1) + 3 + k, -1.0)
-        self._row_alt = self._row_acc + 3 * h
-        for t in range(h):
-            put(self._row_alt + t, 6 * t + 2, 1.0)
-        m = self._row_alt + h
-        self._m = m
-        self._A = sp.csc_matrix((av, (ar, ac)), shape=(m, self._n))
-        self._A.sort_indices()
-        l0 = np.zeros(m)
-        u0 = np.zeros(m)
-        box = np.tile(self._umax, h)
-        l0[self._row_box: self._row_acc] = -box
-        u0[self._row_box: self._row_acc] = box
-        l0[self._row_acc: self._row_alt] = -self._dv_max
-        u0[self._row_acc: self._row_alt] = self._dv_max
+        h, n = self._h, self._n
+        diff = np.eye(h) - np.eye(h, k=-1)  # (u_t - u_{t-1}); u_{-1} enters q
+        tri_r, tri_c = np.triu_indices(h)
+        # P = W_pos * G1 + G2 on a fixed pattern: full upper triangle of each axis block, stored
+        # even where a value is zero, so ``update(Px=)`` never changes the sparsity.
+        rows = np.concatenate([tri_r + k * h for k in range(3)])
+        cols = np.concatenate([tri_c + k * h for k in range(3)])
+        g1 = np.concatenate([(2.0 * self._gp[k].T @ self._gp[k])[tri_r, tri_c] for k in range(3)])
+        g2_blk = 2.0 * (c.smoothness_weight * diff.T @ diff + c.effort_weight * np.eye(h))
+        g2 = np.tile(g2_blk[tri_r, tri_c], 3)
+        order = np.lexsort((rows, cols))  # CSC order: by column, then row
+        rows, cols, g1, g2 = rows[order], cols[order], g1[order], g2[order]
+        self._g1, self._g2 = g1, g2
+        indptr = np.searchsorted(cols, np.arange(n + 1))
+        self._P = sp.csc_matrix((c.tracking_weight * g1 + g2, rows, indptr), shape=(n, n))
+        # A: input box (3H, identity) | acceleration (3H, lower-triangular blocks) | altitude (H)
+        box = sp.identity(n, format="csc")
+        acc = sp.block_diag([sp.csc_matrix(self._acc[k]) for k in range(3)], format="csc")
+        alt = sp.hstack([sp.csc_matrix((h, 2 * h)), sp.csc_matrix(self._gp[2])], format="csc")
+        a_mat = sp.vstack([box, acc, alt], format="csc")
+        a_mat.sort_indices()
+        self._A = a_mat
+        self._m = a_mat.shape[0]
+        self._row_acc = n
+        self._row_alt = 2 * n
+        l0 = np.empty(self._m)
+        u0 = np.empty(self._m)
+        umax = np.repeat(self._umax, h)
+        l0[:n] = -umax
+        u0[:n] = umax
+        l0[n: 2 * n] = -self._dv_max
+        u0[n: 2 * n] = self._dv_max
         self._alt_lo = -c.max_altitude_m  # p_z >= -ceiling
         self._alt_hi = -c.min_altitude_m  # p_z <= -floor
-        l0[self._row_alt:] = self._alt_lo
-        u0[self._row_alt:] = self._alt_hi
+        l0[2 * n:] = self._alt_lo
+        u0[2 * n:] = self._alt_hi
         self._l0, self._u0 = l0, u0
+        self._umax_rows = umax
+        # Row offsets that are affine in the measured state x0 = (p0, v0): bounds -= moff @ x0.
+        moff = np.zeros((self._m, 6))
+        for k in range(3):
+            moff[n + k * h: n + (k + 1) * h, 3 + k] = self._acc_f[k]
+        moff[2 * n:, 2] = 1.0
+        moff[2 * n:, 5] = self._fp[2]
+        self._moff = moff
+        rows_y = np.arange(self._m).reshape(-1, h)  # every row block is (axis or altitude) x time
+        self._y_shift = np.concatenate([rows_y[:, 1:], rows_y[:, -1:]], axis=1).reshape(-1)
+        self._y_keep = np.ones((rows_y.shape[0], h))
+        self._y_keep[:, -1] = 0.0
+        self._y_keep = self._y_keep.reshape(-1)
+        self._set_alpha(c.tracking_weight)
+
+    def _set_alpha(self, alpha: float) -> None:
+        """q = mq @ [lin_tm; v0; u_last] for the current weight alpha of |p_t|^2."""
+        r_w = self.config.smoothness_weight
+        self._mq = np.hstack([-2.0 * self._gtm, 2.0 * alpha * self._gf, -2.0 * r_w * self._e0])
+        self._alpha = alpha
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -301,8 +314,33 @@ class DistributedMpc:
         self._shifts = 0
         self._ws_x: NDArray[np.float64] | None = None
         self._ws_y: NDArray[np.float64] | None = None
-        self._ws_p0 = np.zeros(3)
-        self._solver.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
+        self._raw.warm_start(np.zeros(self._n), np.zeros(self._m))
+
+    def set_solver_limits(self, max_iter: int | None = None, time_limit_s: float | None = None) -> None:
+        """Change OSQP's iteration cap / time limit in place (e.g. to the tick's remaining budget).
+
+        A settings update, not a new ``setup``: the factorisation and warm start are kept.
+        """
+        kw: dict[str, float | int] = {}
+        if max_iter is not None:
+            if int(max_iter) != max_iter or max_iter < 1:
+                raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+            kw["max_iter"] = int(max_iter)
+        if time_limit_s is not None:
+            if not (math.isfinite(time_limit_s) and time_limit_s > 0.0):
+                raise ValueError(f"time_limit_s must be finite and > 0, got {time_limit_s!r}")
+            kw["time_limit"] = float(time_limit_s)
+        if kw:
+            self._solver.update_settings(**kw)
+
+    def predict(self, pos_ned_m: NDArray, vel_ned_m_s: NDArray, inputs_ned_m_s: NDArray
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The model's (H, 3) positions and velocities for an (H, 3) setpoint sequence."""
+        u_ax = np.asarray(inputs_ned_m_s, dtype=np.float64).T  # (3, H)
+        v0 = np.asarray(vel_ned_m_s, dtype=np.float64)
+        pos = np.einsum("kts,ks->tk", self._gp, u_ax) + (self._fp * v0[:, None]).T + pos_ned_m
+        vel = np.einsum("kts,ks->tk", self._gv, u_ax) + (self._fv * v0[:, None]).T
+        return pos, vel
 
     def solve(
         self,
@@ -335,39 +373,37 @@ class DistributedMpc:
         plans, offs, w = self._neighbours(neighbour_plans_ned_m, neighbour_offsets_ned_m, neighbour_weights)
         u_last = v0 if last_command_ned_m_s is None else _vec3(last_command_ned_m_s, "last_command_ned_m_s")
 
-        # The QP is posed in positions relative to p0 (translation invariance): its data stay
-        # O(1) wherever the swarm is, which keeps OSQP's tolerances and scaling meaningful.
+        # Posed relative to p0 (translation invariance): the data stay O(1) wherever the swarm
+        # is, which keeps OSQP's tolerances and scaling meaningful.
         rho = c.formation_weight_rho
         wq = c.tracking_weight
-        wsum = float(w.sum())
         ref_rel = ref - p0
-        lin = wq * ref_rel
-        const = wq * float(np.vdot(ref_rel, ref_rel)) + c.smoothness_weight * float(u_last @ u_last)
+        lin = wq * ref_rel  # (H, 3): sum over the position terms of weight x target
+        c0 = wq * float(np.vdot(ref_rel, ref_rel))
         k = w.shape[0]
         if k:
-            targets = plans + (offs - p0)[:, None, :]  # (k, H, 3): where each neighbour wants us
-            flat = targets.reshape(k, 3 * h)
-            lin = lin + rho * (w @ flat).reshape(h, 3)
-            const += rho * float(w @ np.einsum("ij,ij->i", flat, flat))
-        q = self._q
-        q[: self._nx].reshape(h, 6)[:, :3] = -2.0 * lin
-        q[self._nx: self._nx + 3] = -2.0 * c.smoothness_weight * u_last
-
+            d = (plans + (offs - p0)[:, None, :]).reshape(k, 3 * h)  # where each neighbour wants us
+            lin = lin + (rho * (w @ d)).reshape(h, 3)
+            c0 += rho * float(w @ np.einsum("ij,ij->i", d, d))
+        wsum = float(w.sum())
         if abs(wsum - self._weight_sum) > 1e-12:
-            self._solver.update(Px=np.full(3 * h, 2.0 * (wq + rho * wsum)), Px_idx=self._px_idx)
+            alpha = wq + rho * wsum
+            self._solver.update(Px=alpha * self._g1 + self._g2)
+            self._set_alpha(alpha)
             self._weight_sum = wsum
             self.matrix_update_count += 1
+        lin_tm = lin.reshape(-1)
+        q = self._mq @ np.concatenate([lin_tm, v0, u_last])
+        free = self._ftm @ v0
+        const = c0 + c.smoothness_weight * float(u_last @ u_last) + self._alpha * float(free @ free) \
+            - 2.0 * float(free @ lin_tm)
 
-        lo = self._l0.copy()
-        up = self._u0.copy()
-        first = np.concatenate([self._apv * v0, self._a * v0])
-        lo[:6] = first
-        up[:6] = first
+        off = self._moff @ np.concatenate([p0, v0])
+        lo = self._l0 - off
+        up = self._u0 - off
         relaxed = self._repair_bounds(p0, v0, lo, up)
         if self._ws_x is not None:
-            xs = self._ws_x
-            xs[: self._nx].reshape(h, 6)[:, :3] += self._ws_p0 - p0
-            self._raw.warm_start(xs, self._ws_y)
+            self._raw.warm_start(self._ws_x, self._ws_y)
             self._ws_x = None
         self._raw.update_data_vec(q, lo, up)
         self._raw.solve()
@@ -375,18 +411,24 @@ class DistributedMpc:
         status_val = int(info.status_val)
         iters = int(info.iter)
         solve_time = float(info.solve_time)
-        x = np.array(self._raw.solution.x, dtype=np.float64)
+        x = self._raw.solution.x  # a fresh copy
         finite = math.isfinite(float(x.sum()))
         if status_val == _STATUS_SOLVED and finite:
-            u_plan = np.clip(x[self._nx:].reshape(h, 3), -self._umax, self._umax)
-            states = x[: self._nx].reshape(h, 6)
+            # Exactly inside the box (OSQP meets it only to its tolerance).
+            np.minimum(np.maximum(x, -self._umax_rows, out=x), self._umax_rows, out=x)
+            states = (self._gbig @ x + self._fbig @ v0).reshape(h, 6)
+            u_plan = x.reshape(3, h).T
             self._prev_u = u_plan
             self._shifts = 0
-            self._prepare_warm_start(x, np.array(self._raw.solution.y, dtype=np.float64), p0)
+            if c.warm_start_shift:
+                self._ws_x = x[self._x_shift]
+                self._ws_y = self._raw.solution.y[self._y_shift] * self._y_keep
+            else:
+                self._ws_x, self._ws_y = x, self._raw.solution.y
             return MpcResult(
-                command_vel_ned_m_s=u_plan[0].copy(),
+                command_vel_ned_m_s=x[::h].copy(),
                 plan_pos_ned_m=states[:, :3] + p0,
-                plan_vel_ned_m_s=states[:, 3:].copy(),
+                plan_vel_ned_m_s=states[:, 3:],
                 converged=True,
                 status=str(info.status),
                 source="mpc",
@@ -432,69 +474,52 @@ class DistributedMpc:
         return pl, of, w
 
     def _repair_bounds(self, p0: NDArray, v0: NDArray, lo: NDArray, up: NDArray) -> bool:
-        """Fill the per-tick state-constraint bounds, repaired so they are satisfiable from (p0, v0).
+        """Repair the per-tick state-constraint bounds so they are satisfiable from (p0, v0).
 
-        Returns True when a bound had to be moved. Altitude rows are relative to p0 (like the QP).
+        ``lo``/``up`` arrive with the nominal bounds already shifted by the state-dependent row
+        offsets. Returns True when a bound had to be moved (rare: an overspeed or a threatened
+        altitude limit), so the common case costs a few float comparisons.
         """
+        h, n = self._h, self._n
         relaxed = False
-        dv = self._dv_max3
+        vx, vy, vz0 = v0.tolist()
+        pz0 = float(p0[2])
+        umax_xy, umax_z = float(self._umax[0]), float(self._umax[2])
+        dv = self._dv_max
+        bv = self._bv.tolist()
+        dvs = [dv, dv, dv]
         # Box + accel are jointly feasible iff |v0_k| <= umax_k + dv/(1-a_k) (braking at the box).
-        need = (np.abs(v0) - self._umax) * self._bv
-        if need[0] > dv[0] or need[1] > dv[1] or need[2] > dv[2]:
-            dv = np.where(need > dv, need * (1.0 + 1e-9) + 1e-9, dv)
-            lo[self._row_acc: self._row_alt].reshape(self._h, 3)[:] = -dv
-            up[self._row_acc: self._row_alt].reshape(self._h, 3)[:] = dv
-            relaxed = True
-        lo[self._row_acc: self._row_acc + 3] = v0 - dv
-        up[self._row_acc: self._row_acc + 3] = v0 + dv
-        pz0, vz0 = float(p0[2]), float(v0[2])
-        lo_alt = lo[self._row_alt:]
-        up_alt = up[self._row_alt:]
-        lo_alt[:] = self._alt_lo - pz0
-        up_alt[:] = self._alt_hi - pz0
-        # Altitude: move a bound out to the fastest climb (descent) only where it is unreachable.
-        a, bv, apv, bp = float(self._a[2]), float(self._bv[2]), float(self._apv[2]), float(self._bp[2])
-        umax, dvz = float(self._umax[2]), float(dv[2])
-        decel = max(min(dvz, bv * umax), 1e-12)
-        cprime = dvz / bv
-        for sign, alt, bound in ((1.0, up_alt, self._alt_hi), (-1.0, lo_alt, self._alt_lo)):
+        for k, (vk, um) in enumerate(((vx, umax_xy), (vy, umax_xy), (vz0, umax_z))):
+            need = (abs(vk) - um) * bv[k]
+            if need > dv:
+                dvs[k] = need * (1.0 + 1e-9) + 1e-9
+                rows = slice(n + k * h, n + (k + 1) * h)
+                lo[rows] -= dvs[k] - dv
+                up[rows] += dvs[k] - dv
+                relaxed = True
+        a, bvz, apv, bp = float(self._a[2]), bv[2], float(self._apv[2]), float(self._bp[2])
+        dvz = dvs[2]
+        decel = max(min(dvz, bvz * umax_z), 1e-12)
+        cprime = dvz / bvz
+        for sign, arr, bound in ((1.0, up, self._alt_hi), (-1.0, lo, self._alt_lo)):
             # sign=+1: floor (p_z <= alt_hi) threatened by v_z > 0 (down); sign=-1: the ceiling.
             pz, vz = sign * pz0, sign * vz0
-            vpos = max(vz, 0.0)
+            vpos = vz if vz > 0.0 else 0.0
             # Upper bound on how far the fastest reversal still travels toward the bound.
             if pz + self.config.dt_s * vpos * (vpos / decel + 1.0) < sign * bound - 1e-9:
                 continue
             # Greedy reversal (as hard as box and accel allow) minimises every sign*p_z,t at once.
-            for t in range(self._h):
-                u = max(-umax, vz - cprime)
+            shift = pz0 + self._fp[2] * vz0  # the row offset already applied to this bound
+            for t in range(h):
+                u = max(-umax_z, vz - cprime)
                 pz = pz + apv * vz + bp * u
-                vz = a * vz + bv * u
-                reach = sign * (pz + 1e-7) - pz0
-                if (sign > 0 and reach > alt[t]) or (sign < 0 and reach < alt[t]):
-                    alt[t] = reach
+                vz = a * vz + bvz * u
+                reach = sign * (pz + 1e-7) - shift[t]
+                r = 2 * n + t
+                if (sign > 0 and reach > arr[r]) or (sign < 0 and reach < arr[r]):
+                    arr[r] = reach
                     relaxed = True
         return relaxed
-
-    def _prepare_warm_start(self, x: NDArray, y: NDArray, p0: NDArray) -> None:
-        """Keep this solution advanced by one step (receding horizon) to warm-start the next tick.
-
-        Applied at the next solve, once the new p0 is known (positions are relative to p0).
-        """
-        h = self._h
-        xs = np.empty_like(x)
-        st = x[: self._nx].reshape(h, 6)
-        xst = xs[: self._nx].reshape(h, 6)
-        xst[:-1] = st[1:]
-        xst[-1] = st[-1]
-        uu = x[self._nx:].reshape(h, 3)
-        xsu = xs[self._nx:].reshape(h, 3)
-        xsu[:-1] = uu[1:]
-        xsu[-1] = uu[-1]
-        ys = y.copy()
-        for start, width in ((0, 6), (self._row_box, 3), (self._row_acc, 3), (self._row_alt, 1)):
-            blk = ys[start: start + width * h].reshape(h, width)
-            blk[:-1] = y[start + width: start + width * h].reshape(h - 1, width)
-        self._ws_x, self._ws_y, self._ws_p0 = xs, ys, p0
 
     def _fallback(
         self, p0: NDArray, v0: NDArray, ref: NDArray, plans: NDArray, offs: NDArray, w: NDArray,
@@ -512,18 +537,18 @@ class DistributedMpc:
             if w.size:
                 err = err + c.formation_weight_rho * (w @ ((p0[None, :] - plans[:, 0, :]) - offs))
             u = -c.fallback_gain_1_s * err
-            over = np.max(np.abs(u) / self._umax)
+            over = float(np.max(np.abs(u) / self._umax))
             if over > 1.0:
                 u = u / over  # direction-preserving saturation to the per-axis box
             u_seq = np.repeat(u[None, :], h, axis=0)
             self._prev_u = None
             source = "consensus"
         u_seq = np.clip(u_seq, -self._umax, self._umax)
-        states = (self._phi @ np.concatenate([p0, v0]) + self._gam @ u_seq.reshape(-1)).reshape(h, 6)
+        pos, vel = self.predict(p0, v0, u_seq)
         return MpcResult(
             command_vel_ned_m_s=u_seq[0].copy(),
-            plan_pos_ned_m=states[:, :3].copy(),
-            plan_vel_ned_m_s=states[:, 3:].copy(),
+            plan_pos_ned_m=pos,
+            plan_vel_ned_m_s=vel,
             converged=False,
             status=status,
             source=source,

@@ -1,0 +1,247 @@
+"""Benchmark of one control tick (distributed MPC on OSQP + safety filter), printing ONE JSON object.
+
+A small closed-loop swarm simulation keeps warm starts realistic: k+1 drones on a complete
+graph (so every drone has exactly k neighbours) fly a polygon formation whose centre follows
+a slow circle in NE at 10 m altitude; each drone plans with its neighbours' last broadcast plans
+(advanced by one step), its command goes through the safety filter, and the flight controller
+is the same first-order velocity lag the MPC assumes (plus small velocity noise). Every drone's
+tick is timed (time.perf_counter around MPC solve + filter), for H in {10, 20, 40} and
+k in {2, 6, 12}.
+
+The baseline is the chapter's Code 39.6.1 way: a cvxpy problem built from scratch every tick
+for the same instances (recorded from the H=20, k=6 run), the same model, cost and
+constraints, solved by cvxpy's default QP solver, followed by the same filter.
+``speedup_vs_cvxpy`` is the ratio of the medians of the two full ticks.
+
+Usage: ``python bench/control.py [--quick] [--ticks N] [--cvxpy-ticks N] [--seed S]``.
+Timings on a shared, loaded machine are pessimistic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from agent.control.formation import formation_slots  # noqa: E402
+from agent.control.mpc import DistributedMpc, MpcConfig, discretise_lag  # noqa: E402
+
+HORIZONS = (10, 20, 40)
+NEIGHBOURS = (2, 6, 12)
+ALTITUDE_M = 10.0
+
+
+def _load_filter(mpc_cfg: MpcConfig):  # noqa: ANN202 - SafetyFilter or None
+    """The safety filter, imported lazily (it is written by another engineer)."""
+    try:
+        from agent.control.safety import SafetyConfig, make_safety_filter
+    except ImportError:
+        return None
+    cfg = SafetyConfig(
+        safety_distance_m=2.0,
+        max_speed_xy_m_s=mpc_cfg.max_speed_xy_m_s,
+        max_speed_z_m_s=mpc_cfg.max_speed_z_m_s,
+        min_altitude_m=mpc_cfg.min_altitude_m,
+        fc_tau_s=mpc_cfg.fc_tau_xy_s,
+        kind="cbf",
+    )
+    return make_safety_filter(cfg)
+
+
+@dataclass
+class Instance:
+    """One recorded MPC problem (for the cvxpy replay)."""
+
+    pos: np.ndarray
+    vel: np.ndarray
+    ref: np.ndarray
+    plans: np.ndarray
+    offs: np.ndarray
+    last_cmd: np.ndarray
+    nb_pos: np.ndarray
+    nb_vel: np.ndarray
+    mpc_cost: float
+
+
+@dataclass
+class CaseResult:
+    tick_us: list[float] = field(default_factory=list)
+    solve_us: list[float] = field(default_factory=list)
+    filter_us: list[float] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)
+    sources: dict[str, int] = field(default_factory=dict)
+    min_sep_m: float = math.inf
+    instances: list[Instance] = field(default_factory=list)
+
+
+def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
+             use_filter: bool = True) -> CaseResult:
+    """Run the closed loop for ``ticks`` ticks of every drone and time each drone's tick."""
+    cfg = MpcConfig(horizon_steps=horizon, max_neighbours=max(12, k))
+    n = k + 1
+    rng = np.random.default_rng(seed)
+    dt = cfg.dt_s
+    slots = formation_slots("polygon", n, 5.0, altitude_m=ALTITUDE_M)
+    rel_slots = slots - np.array([0.0, 0.0, -ALTITUDE_M])
+    mpcs = [DistributedMpc(cfg) for _ in range(n)]
+    filt = _load_filter(cfg) if use_filter else None
+    coef = np.array([discretise_lag(t, dt) for t in (cfg.fc_tau_xy_s, cfg.fc_tau_xy_s, cfg.fc_tau_z_s)])
+    a, bv, apv, bp = (coef[:, i] for i in range(4))
+    pos = slots + rng.normal(scale=1.0, size=(n, 3)) * np.array([1.0, 1.0, 0.3])
+    vel = np.zeros((n, 3))
+    last = np.zeros((n, 3))
+    steps_ahead = np.arange(1, horizon + 1)
+
+    def centre(t_s: np.ndarray) -> np.ndarray:
+        w = 0.05  # rad/s: a 40 m radius circle at 2 m/s
+        return np.stack([40.0 * np.sin(w * t_s), 40.0 * (1.0 - np.cos(w * t_s)),
+                         np.full_like(t_s, -ALTITUDE_M)], axis=-1)
+
+    plans = pos[:, None, :] + np.zeros((n, horizon, 3))
+    out = CaseResult()
+    for tick in range(ticks):
+        t_s = tick * dt
+        ref_c = centre(t_s + dt * steps_ahead)
+        new_plans = np.empty_like(plans)
+        cmds = np.empty((n, 3))
+        # Neighbours' plans were made one tick ago: advance them one step to align in time.
+        shifted = np.concatenate([plans[:, 1:], plans[:, -1:]], axis=1)
+        for i in range(n):
+            nb = [j for j in range(n) if j != i]
+            ref = ref_c + rel_slots[i]
+            offs = slots[i] - slots[nb]
+            t0 = time.perf_counter()
+            res = mpcs[i].solve(pos[i], vel[i], ref, shifted[nb], offs, None, last[i])
+            t1 = time.perf_counter()
+            cmd = res.command_vel_ned_m_s
+            if filt is not None:
+                fr = filt.filter(pos[i], vel[i], cmd, nb, pos[nb], vel[nb], np.full(k, dt))
+                cmd = fr.vel_ned_m_s
+            t2 = time.perf_counter()
+            out.tick_us.append((t2 - t0) * 1e6)
+            out.filter_us.append((t2 - t1) * 1e6)
+            out.solve_us.append(res.solve_time_s * 1e6)
+            out.iterations.append(res.iterations)
+            out.sources[res.source] = out.sources.get(res.source, 0) + 1
+            if record_every and i == 0 and tick % record_every == 0 and tick > 20:
+                out.instances.append(Instance(pos[i].copy(), vel[i].copy(), ref.copy(), shifted[nb].copy(),
+                                              offs.copy(), last[i].copy(), pos[nb].copy(), vel[nb].copy(),
+                                              res.cost if res.source == "mpc" else math.nan))
+            cmds[i] = cmd
+            new_plans[i] = res.plan_pos_ned_m
+        plans = new_plans
+        last = cmds
+        pos = pos + apv * vel + bp * cmds
+        vel = a * vel + bv * cmds + rng.normal(scale=0.02, size=(n, 3))
+        d = np.sqrt(np.sum((pos[:, None] - pos[None]) ** 2, axis=2)) + np.eye(n) * 1e9
+        out.min_sep_m = min(out.min_sep_m, float(d.min()))
+    return out
+
+
+def chapter_cvxpy_tick(cfg: MpcConfig, inst: Instance):  # noqa: ANN201
+    """The same MPC problem, built the chapter's way (Code 39.6.1) from scratch, and solved."""
+    import cvxpy as cp
+
+    h, dt = cfg.horizon_steps, cfg.dt_s
+    taus = np.array([cfg.fc_tau_xy_s, cfg.fc_tau_xy_s, cfg.fc_tau_z_s])
+    av = np.exp(-dt / taus)
+    umax = np.array([cfg.max_speed_xy_m_s, cfg.max_speed_xy_m_s, cfg.max_speed_z_m_s])
+    p = cp.Variable((3, h + 1))
+    v = cp.Variable((3, h + 1))
+    u = cp.Variable((3, h))
+    cost = 0
+    cons = [p[:, 0] == inst.pos, v[:, 0] == inst.vel]
+    for t in range(h):
+        cons += [v[:, t + 1] == cp.multiply(av, v[:, t]) + cp.multiply(1 - av, u[:, t])]
+        cons += [p[:, t + 1] == p[:, t] + cp.multiply(taus * (1 - av), v[:, t])
+                 + cp.multiply(dt - taus * (1 - av), u[:, t])]
+        cons += [cp.abs(u[:, t]) <= umax]
+        cons += [cp.abs(v[:, t + 1] - v[:, t]) <= cfg.max_accel_m_s2 * dt]
+        cons += [-p[2, t + 1] >= cfg.min_altitude_m, -p[2, t + 1] <= cfg.max_altitude_m]
+        cost += cfg.tracking_weight * cp.sum_squares(p[:, t + 1] - inst.ref[t])
+        for xj, dij in zip(inst.plans, inst.offs):
+            cost += cfg.formation_weight_rho * cp.sum_squares((p[:, t + 1] - xj[t]) - dij)
+        prev = inst.last_cmd if t == 0 else u[:, t - 1]
+        cost += cfg.smoothness_weight * cp.sum_squares(u[:, t] - prev)
+        cost += cfg.effort_weight * cp.sum_squares(u[:, t])
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    prob.solve()
+    return u.value[:, 0], float(prob.value), prob.solver_stats.solver_name
+
+
+def _pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs), q)) if xs else math.nan
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few ticks, for a smoke test")
+    ap.add_argument("--ticks", type=int, default=None, help="closed-loop ticks per case")
+    ap.add_argument("--cvxpy-ticks", type=int, default=None, help="cvxpy baseline ticks")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    ticks_target = args.ticks or (60 if args.quick else 3000)  # timed drone-ticks per case (approx.)
+    cvx_ticks = args.cvxpy_ticks or (3 if args.quick else 40)
+
+    cases = []
+    ref_case: CaseResult | None = None
+    for h in HORIZONS:
+        for k in NEIGHBOURS:
+            ticks = max(30, ticks_target // (k + 1))
+            rec = max(1, (ticks - 25) // cvx_ticks) if (h == 20 and k == 6) else 0
+            r = simulate(h, k, ticks, args.seed, record_every=rec)
+            if h == 20 and k == 6:
+                ref_case = r
+            cases.append({
+                "horizon": h, "neighbours": k, "samples": len(r.tick_us),
+                "p50_us": _pct(r.tick_us, 50), "p99_us": _pct(r.tick_us, 99), "max_us": max(r.tick_us),
+                "solve_only_p50_us": _pct(r.solve_us, 50), "solve_only_p99_us": _pct(r.solve_us, 99),
+                "filter_p50_us": _pct(r.filter_us, 50), "filter_p99_us": _pct(r.filter_us, 99),
+                "iterations_p50": _pct(r.iterations, 50), "iterations_p99": _pct(r.iterations, 99),
+                "sources": r.sources, "min_separation_m": r.min_sep_m,
+            })
+    assert ref_case is not None
+    cfg20 = MpcConfig(horizon_steps=20)
+    filt = _load_filter(cfg20)
+    cvx_us: list[float] = []
+    cost_rel: list[float] = []
+    solver_name = ""
+    for inst in ref_case.instances[:cvx_ticks]:
+        t0 = time.perf_counter()
+        cmd, cost, solver_name = chapter_cvxpy_tick(cfg20, inst)
+        if filt is not None:
+            filt.filter(inst.pos, inst.vel, cmd, list(range(1, 7)), inst.nb_pos, inst.nb_vel, np.full(6, 0.05))
+        cvx_us.append((time.perf_counter() - t0) * 1e6)
+        if math.isfinite(inst.mpc_cost):
+            cost_rel.append(abs(cost - inst.mpc_cost) / max(1.0, abs(cost)))
+    mpc_p50 = next(c["p50_us"] for c in cases if c["horizon"] == 20 and c["neighbours"] == 6)
+    cvx_p50 = _pct(cvx_us, 50)
+    result = {
+        "cases": cases,
+        "speedup_vs_cvxpy": cvx_p50 / mpc_p50,
+        "cvxpy_p50_us": cvx_p50,
+        "cvxpy_p99_us": _pct(cvx_us, 99),
+        "cvxpy_samples": len(cvx_us),
+        "cvxpy_solver": solver_name,
+        "cvxpy_vs_mpc_cost_rel_diff_max": max(cost_rel) if cost_rel else None,
+        "filter": "cbf" if filt is not None else None,
+        "quick": bool(args.quick),
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
+                    "loadavg_1m": os.getloadavg()[0]},
+        "note": "shared 2-core machine under load from other builds: figures are pessimistic",
+    }
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
