@@ -229,6 +229,10 @@ class HealthMsg:
     skipped_ticks: int = 0
     mpc_fallbacks: int = 0
     uptime_s: float = 0.0
+    #: Coarse own position/velocity (shared NED): lets every drone find who is NEAR it at 1 Hz
+    #: without subscribing to everyone's full-rate state.
+    pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     boot_id: int = 0
 
 
@@ -281,7 +285,7 @@ Msg = Union[StateMsg, HealthMsg, ReferenceMsg, MissionCmdMsg]
 
 _HEADER = struct.Struct("<2sBBHIId")
 _STATE = struct.Struct("<3d3ddBBHH")
-_HEALTH = struct.Struct("<dddHdBBBBHHIId")
+_HEALTH = struct.Struct("<dddHdBBBBHHIId3d3d")
 _REFERENCE = struct.Struct("<Q2dddddBH")
 _POINT = struct.Struct("<3d")
 _CMD_LEN = struct.Struct("<H")
@@ -354,6 +358,10 @@ def _check_health(m: HealthMsg) -> None:
     _within("tick_p99_ms", m.tick_p99_ms, 0.0, 1.0e6)
     _within("lambda_2", m.lambda_2, -1.0e-6, 1.0e6)
     _within("uptime_s", m.uptime_s, 0.0, 1.0e10)
+    for v in m.pos_ned_m:
+        _within("pos_ned_m", v, -MAX_ABS_POS_M, MAX_ABS_POS_M)
+    for v in m.vel_ned_m_s:
+        _within("vel_ned_m_s", v, -MAX_SPEED_M_S, MAX_SPEED_M_S)
     if m.mission_phase not in _PHASES:
         raise WireError("out_of_range", f"mission_phase code {m.mission_phase}")
     if m.control_mode not in _MODES:
@@ -449,7 +457,8 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
         return _header(MsgType.HEALTH, sid, bid, sq, float(msg.stamp_s)) + _HEALTH.pack(
             msg.tick_rate_hz, msg.deadline_miss_ratio, msg.tick_p99_ms, msg.neighbours_fresh, msg.lambda_2,
             bool(msg.fc_link_up), bool(msg.armed), int(msg.mission_phase), int(msg.control_mode),
-            msg.neighbours_stale, msg.neighbours_lost, msg.skipped_ticks, msg.mpc_fallbacks, msg.uptime_s)
+            msg.neighbours_stale, msg.neighbours_lost, msg.skipped_ticks, msg.mpc_fallbacks, msg.uptime_s,
+            *_vec3(msg.pos_ned_m), *_vec3(msg.vel_ned_m_s))
     if isinstance(msg, ReferenceMsg):
         _check_reference(msg)
         n, e = msg.centre_ned_m
@@ -600,11 +609,11 @@ def _decode(key_id: int | None, payload: bytes, allowed_ids: Collection[int], ma
     if mtype == MsgType.HEALTH:
         _exact(payload, off + _HEALTH.size)
         (rate, miss, p99, fresh, lam, link, armed, phase, mode, stale, lost, skipped, fallbacks,
-         uptime) = _HEALTH.unpack_from(payload, off)
+         uptime, n, e, d, vn, ve, vd) = _HEALTH.unpack_from(payload, off)
         if link > 1 or armed > 1:
             raise WireError("out_of_range", "booleans are 0 or 1")
         m = HealthMsg(sender_id, seq, stamp_s, rate, miss, p99, fresh, lam, bool(link), bool(armed), phase, mode,
-                      stale, lost, skipped, fallbacks, uptime, boot_id)
+                      stale, lost, skipped, fallbacks, uptime, (n, e, d), (vn, ve, vd), boot_id)
         _check_health(m)
         return m
     if mtype == MsgType.REFERENCE:

@@ -75,7 +75,7 @@ def test_state_size_is_compact() -> None:
 def test_health_round_trip_is_exact(rate, miss, p99, fresh, lam, link, armed, counts) -> None:
     msg = HealthMsg(3, 9, 1.5, rate, miss, p99, fresh, lam, link, armed, WirePhase.HOLD, ControlMode.CONSENSUS,
                     neighbours_stale=2, neighbours_lost=1, skipped_ticks=counts, mpc_fallbacks=counts,
-                    uptime_s=12.5, boot_id=5)
+                    uptime_s=12.5, pos_ned_m=(1.0, 2.0, -5.0), vel_ned_m_s=(0.1, 0.0, -0.5), boot_id=5)
     assert decode(3, encode(msg), IDS) == msg
 
 

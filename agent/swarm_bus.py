@@ -1,0 +1,560 @@
+"""The swarm bus: one Zenoh peer session per drone, latest-value neighbour slots, liveliness.
+
+Key expressions (all under `swarm/<swarm>/`):
+
+    agent/<id>/state    StateMsg (state + predicted plan), at the tick rate / publish_divisor
+    agent/<id>/alive    liveliness token, held for the life of the process
+    agent/<id>/health   HealthMsg at 1 Hz
+    cmd/reference       ReferenceMsg from the coordinator (swarmctl)
+    cmd/mission         MissionCmdMsg from the coordinator
+
+Why it is built like this:
+- Zenoh callbacks run on Zenoh's threads, so they ONLY decode, validate and swap a reference
+  into a latest-value slot under a lock held for microseconds. The control loop takes a
+  `snapshot(now_s)` once per tick and never waits on the network.
+- A drone subscribes per neighbour id (`subscribe_neighbours`), so its message load grows
+  with its neighbours, not with the swarm. Health (1 Hz, with a coarse position) can be
+  watched swarm-wide to find drones that come near.
+- Freshness is judged on the receiver's (injected) clock at receipt, never on the sender's
+  stamp. A neighbour is lost at once when its liveliness token goes away (clean exit, crash:
+  the TCP link drops; hung: the 1 s link lease expires), or when nothing came for lost_after_s.
+- Every refused payload is dropped, counted per reason and logged (rate-limited); nothing
+  raised in a callback can reach Zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from enum import Enum
+from types import MappingProxyType
+from typing import Any, Callable, Collection, Iterable, Mapping
+
+import zenoh
+
+from agent import wire
+from agent.config import DroneConfig, NeighboursSection, ZenohSection
+from agent.wire import (
+    COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, SequenceGuard, StateMsg, WireError,
+)
+from agent.zenoh_config import build_zenoh_config
+
+__all__ = [
+    "BusError",
+    "NeighbourStatus",
+    "NeighbourView",
+    "NeighbourSnapshot",
+    "Received",
+    "SwarmBus",
+    "Coordinator",
+    "state_key",
+    "alive_key",
+    "health_key",
+    "reference_key",
+    "mission_key",
+]
+
+log = logging.getLogger("agent.swarm_bus")
+
+#: How often one drop reason is logged at most (s, wall clock).
+DROP_LOG_PERIOD_S = 5.0
+
+
+def state_key(swarm: str, drone_id: int | str) -> str:
+    return f"swarm/{swarm}/agent/{drone_id}/state"
+
+
+def alive_key(swarm: str, drone_id: int | str) -> str:
+    return f"swarm/{swarm}/agent/{drone_id}/alive"
+
+
+def health_key(swarm: str, drone_id: int | str) -> str:
+    return f"swarm/{swarm}/agent/{drone_id}/health"
+
+
+def reference_key(swarm: str) -> str:
+    return f"swarm/{swarm}/cmd/reference"
+
+
+def mission_key(swarm: str) -> str:
+    return f"swarm/{swarm}/cmd/mission"
+
+
+class BusError(RuntimeError):
+    """The Zenoh session could not be opened (bad endpoint, port in use, bad json5 file)."""
+
+
+class NeighbourStatus(str, Enum):
+    FRESH = "fresh"
+    STALE = "stale"
+    LOST = "lost"
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A message and when it arrived on the receiver's clock."""
+
+    msg: Any
+    received_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class NeighbourView:
+    drone_id: int
+    status: NeighbourStatus
+    #: Latest accepted state (None: never heard). Still given when stale or lost, for logging.
+    state: StateMsg | None
+    received_s: float | None
+    #: now - received_s (inf if never heard). Clamped at 0 if the clock went backwards.
+    age_s: float
+    #: Liveliness: True (token present), False (token gone), None (never seen).
+    alive: bool | None
+
+
+@dataclass(frozen=True, slots=True)
+class NeighbourSnapshot:
+    """What the control loop sees in one tick: per subscribed neighbour, plus counters."""
+
+    now_s: float
+    neighbours: Mapping[int, NeighbourView]
+    #: Drops since the bus started, per reason (wire.REASONS plus bad_key / internal).
+    dropped: Mapping[str, int]
+    received: int
+    #: Ids whose liveliness token is present (whole swarm, not only subscribed ones).
+    alive_ids: frozenset[int]
+
+    def ids_with(self, *statuses: NeighbourStatus) -> tuple[int, ...]:
+        return tuple(i for i, v in self.neighbours.items() if v.status in statuses)
+
+    @property
+    def fresh_ids(self) -> tuple[int, ...]:
+        return self.ids_with(NeighbourStatus.FRESH)
+
+    @property
+    def usable_ids(self) -> tuple[int, ...]:
+        """Fresh or stale: usable with a safety radius grown by age x max speed.
+
+        Compare with the previous tick's to know when the set changed (recompute lambda_2)."""
+        return self.ids_with(NeighbourStatus.FRESH, NeighbourStatus.STALE)
+
+    @property
+    def lost_ids(self) -> tuple[int, ...]:
+        return self.ids_with(NeighbourStatus.LOST)
+
+
+def _id_from_key(key: str) -> int | None:
+    """`swarm/<s>/agent/<id>/<leaf>` -> id, or None."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[2] != "agent" or not parts[3].isdigit() or len(parts[3]) > 5:
+        return None
+    return int(parts[3])
+
+
+class _BusBase:
+    """Session, lock, drop counters and the liveliness subscriber shared by SwarmBus and Coordinator."""
+
+    def __init__(self, config: ZenohSection, swarm_name: str, allowed_ids: Collection[int],
+                 clock: Callable[[], float], own_id: int | None,
+                 session: zenoh.Session | None = None) -> None:
+        self.swarm = swarm_name
+        self.allowed_ids = frozenset(allowed_ids)
+        self.own_id = own_id
+        self.boot_id = wire.new_boot_id()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._guard = SequenceGuard()
+        self._dropped: dict[str, int] = {}
+        self._drop_log: dict[str, tuple[float, int]] = {}
+        self._received = 0
+        self._alive: dict[int, tuple[bool, float]] = {}
+        self._closed = False
+        self._declared: list[Any] = []
+        if session is None:
+            try:
+                session = zenoh.open(build_zenoh_config(config))
+            except ValueError as exc:
+                raise BusError(str(exc)) from None
+            except Exception as exc:  # zenoh.ZError: port in use, bad endpoint, ...
+                raise BusError(f"cannot open the Zenoh session (listen {list(config.listen)}, "
+                               f"connect {list(config.connect)}): {exc}") from None
+        self.session = session
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            f"swarm/{swarm_name}/agent/*/alive", self._guarded(self._on_alive), history=True))
+
+    # -- callbacks (Zenoh threads) ---------------------------------------------------------
+
+    def _guarded(self, fn: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                fn(sample)
+            except Exception as exc:  # noqa: BLE001 - nothing may escape into Zenoh's thread
+                self._drop("internal", str(getattr(sample, "key_expr", "?")), repr(exc))
+        return callback
+
+    def _drop(self, reason: str, key: str, detail: str = "") -> None:
+        with self._lock:
+            self._dropped[reason] = self._dropped.get(reason, 0) + 1
+            now = time.monotonic()
+            last, suppressed = self._drop_log.get(reason, (-1e18, 0))
+            if now - last < DROP_LOG_PERIOD_S:
+                self._drop_log[reason] = (last, suppressed + 1)
+                return
+            self._drop_log[reason] = (now, 0)
+        more = f" (+{suppressed} more since last report)" if suppressed else ""
+        log.warning("dropped message on %s: %s %s%s", key, reason, detail, more)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        drone_id = _id_from_key(key)
+        if drone_id is None or drone_id not in self.allowed_ids:
+            self._drop("bad_key", key, "liveliness token outside the swarm")
+            return
+        if drone_id == self.own_id:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        now = self._clock()
+        with self._lock:
+            was = self._alive.get(drone_id)
+            self._alive[drone_id] = (alive, now)
+        if not alive:
+            log.warning("drone %d liveliness token gone: marked lost", drone_id)
+        elif was is not None and not was[0]:
+            log.info("drone %d is back (liveliness token present)", drone_id)
+
+    def _admit(self, key: str, key_id: int | None, payload: bytes, allowed: Collection[int], expect: MsgType,
+               max_plan_len: int = 200) -> tuple[Any, float] | None:
+        """Decode + validate + replay check; None if dropped (counted)."""
+        now = self._clock()
+        try:
+            msg = wire.decode(key_id, payload, allowed, max_plan_len=max_plan_len, expect=expect)
+        except WireError as exc:
+            self._drop(exc.reason, key, exc.detail)
+            return None
+        with self._lock:
+            reason = self._guard.admit((msg.sender_id, expect), msg.boot_id, msg.seq)
+            if reason is None:
+                self._received += 1
+        if reason is not None:
+            self._drop(reason, key, f"sender {msg.sender_id} boot {msg.boot_id:#x} seq {msg.seq}")
+            return None
+        return msg, now
+
+    # -- queries ---------------------------------------------------------------------------
+
+    def dropped(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._dropped)
+
+    def alive_ids(self) -> frozenset[int]:
+        with self._lock:
+            return frozenset(i for i, (a, _) in self._alive.items() if a)
+
+    # -- lifetime --------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent). Neighbours see our token go."""
+        if self._closed:
+            return
+        self._closed = True
+        for obj in reversed(self._declared):
+            try:
+                obj.undeclare()
+            except Exception:  # noqa: BLE001 - best effort on shutdown
+                pass
+        self._declared.clear()
+        try:
+            self.session.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def __enter__(self) -> "_BusBase":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SwarmBus(_BusBase):
+    """One drone's view of the swarm bus. Thread-safe; callbacks never block the loop."""
+
+    def __init__(self, config: ZenohSection, swarm_name: str, own_id: int, allowed_ids: Collection[int],
+                 clock: Callable[[], float], *, neighbours: NeighboursSection | None = None,
+                 max_plan_len: int = 200, coordinator_ids: Collection[int] = (COORDINATOR_ID,),
+                 watch_health: bool = False, session: zenoh.Session | None = None,
+                 cmd_queue_len: int = 32) -> None:
+        if own_id not in allowed_ids:
+            raise ValueError(f"own id {own_id} is not in the swarm {sorted(allowed_ids)}")
+        super().__init__(config, swarm_name, allowed_ids, clock, own_id, session)
+        nb = neighbours or NeighboursSection()
+        self.stale_after_s = nb.stale_after_s
+        self.lost_after_s = nb.lost_after_s
+        self.max_plan_len = max_plan_len
+        self.coordinator_ids = frozenset(coordinator_ids)
+        self._slots: dict[int, Received] = {}
+        self._health: dict[int, Received] = {}
+        self._reference: Received | None = None
+        self._mission: Received | None = None
+        self._mission_queue: deque[MissionCmdMsg] = deque(maxlen=cmd_queue_len)
+        self._subs: dict[int, Any] = {}
+        self._subs_lock = threading.Lock()
+        self._seq = {MsgType.STATE: 0, MsgType.HEALTH: 0}
+        try:
+            self._token = self.session.liveliness().declare_token(alive_key(swarm_name, own_id))
+            self._declared.append(self._token)
+            self._state_pub = self.session.declare_publisher(
+                state_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+            self._declared.append(self._state_pub)
+            self._health_pub = self.session.declare_publisher(
+                health_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP)
+            self._declared.append(self._health_pub)
+            self._declared.append(self.session.declare_subscriber(
+                f"swarm/{swarm_name}/cmd/**", self._guarded(self._on_cmd)))
+            if watch_health:
+                self._declared.append(self.session.declare_subscriber(
+                    f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_health)))
+        except Exception:
+            self.close()
+            raise
+
+    @classmethod
+    def for_drone(cls, cfg: DroneConfig, clock: Callable[[], float], **kw: Any) -> "SwarmBus":
+        """A bus configured from a drone's resolved config."""
+        return cls(cfg.zenoh, cfg.swarm.name, cfg.drone_id, cfg.swarm.ids, clock, neighbours=cfg.neighbours,
+                   max_plan_len=max(kw.pop("max_plan_len", 0), cfg.control.horizon_steps), **kw)
+
+    # -- subscriptions ---------------------------------------------------------------------
+
+    def subscribe_neighbours(self, ids: Iterable[int]) -> None:
+        """Subscribe to exactly these drones' state (own id and unknown ids are ignored)."""
+        wanted = {i for i in ids if i in self.allowed_ids and i != self.own_id}
+        with self._subs_lock:
+            if self._closed:
+                return
+            for drone_id in sorted(set(self._subs) - wanted):
+                sub = self._subs.pop(drone_id)
+                try:
+                    sub.undeclare()
+                except Exception:  # noqa: BLE001
+                    pass
+                with self._lock:
+                    self._slots.pop(drone_id, None)
+            for drone_id in sorted(wanted - set(self._subs)):
+                self._subs[drone_id] = self.session.declare_subscriber(
+                    state_key(self.swarm, drone_id), self._guarded(self._state_callback(drone_id)))
+
+    def subscribed_ids(self) -> frozenset[int]:
+        with self._subs_lock:
+            return frozenset(self._subs)
+
+    def _state_callback(self, drone_id: int) -> Callable[[zenoh.Sample], None]:
+        def on_state(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, MsgType.STATE,
+                              self.max_plan_len)
+            if got is None:
+                return
+            msg, now = got
+            with self._lock:
+                if drone_id in self._subs:  # a late callback after unsubscribe must not refill the slot
+                    self._slots[drone_id] = Received(msg, now)
+        return on_state
+
+    def _on_health(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        drone_id = _id_from_key(key)
+        if drone_id is None:
+            self._drop("bad_key", key)
+            return
+        got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, MsgType.HEALTH)
+        if got is not None:
+            with self._lock:
+                self._health[drone_id] = Received(*got)
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        leaf = key.rsplit("/", 1)[-1]
+        expect = {"reference": MsgType.REFERENCE, "mission": MsgType.MISSION_CMD}.get(leaf)
+        if expect is None or key.count("/") != 3:
+            self._drop("bad_key", key, "not cmd/reference or cmd/mission")
+            return
+        got = self._admit(key, None, sample.payload.to_bytes(), self.coordinator_ids, expect)
+        if got is None:
+            return
+        msg, now = got
+        with self._lock:
+            if isinstance(msg, ReferenceMsg):
+                if self._reference is not None and msg.ref_version < self._reference.msg.ref_version:
+                    stale = True
+                else:
+                    stale = False
+                    self._reference = Received(msg, now)
+            else:
+                stale = False
+                if msg.applies_to(self.own_id):  # type: ignore[arg-type]
+                    self._mission = Received(msg, now)
+                    self._mission_queue.append(msg)
+        if stale:
+            self._drop("replayed", key, f"reference version {msg.ref_version} older than the current one")
+        elif isinstance(msg, MissionCmdMsg) and msg.applies_to(self.own_id):  # type: ignore[arg-type]
+            log.info("mission command from coordinator: %s", msg)
+
+    # -- the loop's view -------------------------------------------------------------------
+
+    def snapshot(self, now_s: float | None = None) -> NeighbourSnapshot:
+        """Classify every subscribed neighbour at now_s (default: the bus clock)."""
+        now = self._clock() if now_s is None else now_s
+        with self._subs_lock:
+            ids = tuple(sorted(self._subs))
+        with self._lock:
+            slots = {i: self._slots.get(i) for i in ids}
+            alive = dict(self._alive)
+            dropped = MappingProxyType(dict(self._dropped))
+            received = self._received
+        views: dict[int, NeighbourView] = {}
+        for i in ids:
+            slot = slots[i]
+            live = alive.get(i)
+            alive_flag = None if live is None else live[0]
+            if slot is None:
+                views[i] = NeighbourView(i, NeighbourStatus.LOST, None, None, float("inf"), alive_flag)
+                continue
+            age = max(0.0, now - slot.received_s)
+            if live is not None and not live[0] and live[1] >= slot.received_s:
+                status = NeighbourStatus.LOST  # token gone after the last message: lost at once
+            elif age <= self.stale_after_s:
+                status = NeighbourStatus.FRESH
+            elif age <= self.lost_after_s:
+                status = NeighbourStatus.STALE
+            else:
+                status = NeighbourStatus.LOST
+            views[i] = NeighbourView(i, status, slot.msg, slot.received_s, age, alive_flag)
+        return NeighbourSnapshot(now, MappingProxyType(views), dropped, received,
+                                 frozenset(i for i, (a, _) in alive.items() if a))
+
+    def latest_reference(self) -> ReferenceMsg | None:
+        with self._lock:
+            return None if self._reference is None else self._reference.msg
+
+    def latest_mission_cmd(self) -> MissionCmdMsg | None:
+        with self._lock:
+            return None if self._mission is None else self._mission.msg
+
+    def pop_mission_cmds(self) -> list[MissionCmdMsg]:
+        """Every mission command for this drone since the last call, oldest first (none lost between ticks)."""
+        with self._lock:
+            out = list(self._mission_queue)
+            self._mission_queue.clear()
+        return out
+
+    def latest_health(self) -> Mapping[int, Received]:
+        """Latest HealthMsg per drone (only with watch_health=True)."""
+        with self._lock:
+            return MappingProxyType(dict(self._health))
+
+    # -- publishing (the loop's thread) ----------------------------------------------------
+
+    def _publish(self, pub: Any, mtype: MsgType, msg: Any) -> bool:
+        if self._closed:
+            return False
+        self._seq[mtype] += 1
+        try:
+            payload = wire.encode(msg, sender_id=self.own_id, boot_id=self.boot_id, seq=self._seq[mtype],
+                                  max_plan_len=self.max_plan_len)
+        except WireError as exc:
+            self._drop(f"encode_{exc.reason}", f"own {mtype.name.lower()}", exc.detail)
+            return False
+        try:
+            pub.put(payload)
+        except Exception as exc:  # noqa: BLE001 - a closed session must not kill the loop
+            self._drop("publish_error", f"own {mtype.name.lower()}", repr(exc))
+            return False
+        return True
+
+    def publish_state(self, msg: StateMsg) -> bool:
+        """Publish own state+plan. sender_id, boot_id and seq are set by the bus. False if refused."""
+        return self._publish(self._state_pub, MsgType.STATE, msg)
+
+    def publish_health(self, msg: HealthMsg) -> bool:
+        return self._publish(self._health_pub, MsgType.HEALTH, msg)
+
+
+class Coordinator(_BusBase):
+    """The coordinator's side (swarmctl): publishes the reference and mission commands, watches the swarm."""
+
+    def __init__(self, config: ZenohSection, swarm_name: str, allowed_ids: Collection[int],
+                 clock: Callable[[], float] = time.monotonic, *, sender_id: int = COORDINATOR_ID,
+                 watch: bool = True, session: zenoh.Session | None = None,
+                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000) -> None:
+        super().__init__(config, swarm_name, allowed_ids, clock, None, session)
+        self.sender_id = sender_id
+        self._seq = {MsgType.REFERENCE: 0, MsgType.MISSION_CMD: 0}
+        self._ref_version = 0
+        self._wall_ms = wall_clock_ms
+        self._states: dict[int, Received] = {}
+        self._health: dict[int, Received] = {}
+        self._ref_pub = self.session.declare_publisher(reference_key(swarm_name))
+        self._mission_pub = self.session.declare_publisher(mission_key(swarm_name))
+        self._declared += [self._ref_pub, self._mission_pub]
+        if watch:
+            self._declared.append(self.session.declare_subscriber(
+                f"swarm/{swarm_name}/agent/*/state", self._guarded(self._on_agent(MsgType.STATE, self._states))))
+            self._declared.append(self.session.declare_subscriber(
+                f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_agent(MsgType.HEALTH, self._health))))
+
+    def _on_agent(self, mtype: MsgType, into: dict[int, Received]) -> Callable[[zenoh.Sample], None]:
+        def callback(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            drone_id = _id_from_key(key)
+            if drone_id is None:
+                self._drop("bad_key", key)
+                return
+            got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, mtype, 1000)
+            if got is not None:
+                with self._lock:
+                    into[drone_id] = Received(*got)
+        return callback
+
+    def _put(self, pub: Any, mtype: MsgType, msg: Any) -> None:
+        self._seq[mtype] += 1
+        payload = wire.encode(msg, sender_id=self.sender_id, boot_id=self.boot_id, seq=self._seq[mtype])
+        pub.put(payload)
+
+    def publish_reference(self, centre_ned_m: tuple[float, float], altitude_m: float, heading_deg: float,
+                          shape: str, spacing_m: float, speed_m_s: float = 0.0,
+                          points: tuple[tuple[float, float, float], ...] = ()) -> ReferenceMsg:
+        """Publish a new reference; its version exceeds every earlier one (seeded from wall-clock ms).
+
+        Raises WireError if a value is invalid (nothing is sent then).
+        """
+        self._ref_version = max(self._ref_version + 1, self._wall_ms())
+        msg = ReferenceMsg(self.sender_id, 0, self._clock(), self._ref_version,
+                           (float(centre_ned_m[0]), float(centre_ned_m[1])), float(altitude_m), float(heading_deg),
+                           shape, float(spacing_m), float(speed_m_s), tuple(tuple(map(float, p)) for p in points),
+                           self.boot_id)
+        self._put(self._ref_pub, MsgType.REFERENCE, msg)
+        return msg
+
+    def publish_mission_cmd(self, cmd: str, *, targets: Iterable[int] = (), **params: Any) -> MissionCmdMsg:
+        """Publish takeoff|land|hold|resume|form{shape,spacing_m,heading_deg}|move{centre_ned_m,speed_m_s}|
+        takeoff{altitude_m}. Raises WireError for an invalid command (nothing is sent then)."""
+        if "centre_ned_m" in params and params["centre_ned_m"] is not None:
+            c = params["centre_ned_m"]
+            params["centre_ned_m"] = (float(c[0]), float(c[1]))
+        msg = MissionCmdMsg(self.sender_id, 0, self._clock(), cmd, targets=tuple(targets), boot_id=self.boot_id,
+                            **params)
+        self._put(self._mission_pub, MsgType.MISSION_CMD, msg)
+        return msg
+
+    def states(self) -> Mapping[int, Received]:
+        """Latest StateMsg per drone (watch=True)."""
+        with self._lock:
+            return MappingProxyType(dict(self._states))
+
+    def health(self) -> Mapping[int, Received]:
+        """Latest HealthMsg per drone (watch=True)."""
+        with self._lock:
+            return MappingProxyType(dict(self._health))

@@ -1,0 +1,355 @@
+"""Swarm bus over REAL Zenoh sessions on loopback (free ports, multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from typing import Callable, Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from agent import wire as W
+from agent.config import NeighboursSection, ZenohSection
+from agent.swarm_bus import Coordinator, NeighbourStatus, SwarmBus, state_key
+from agent.wire import ControlMode, HealthMsg, StateMsg, WirePhase
+from agent.zenoh_config import build_zenoh_config, free_tcp_port, loopback_section
+
+SWARM = "t"
+IDS = (1, 2, 3, 4, 5)
+
+pytestmark = pytest.mark.timeout(60)
+
+
+class FakeClock:
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def wait_for(pred: Callable[[], object], timeout_s: float = 5.0) -> object:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        got = pred()
+        if got:
+            return got
+        time.sleep(0.005)
+    raise AssertionError(f"condition not met within {timeout_s} s")
+
+
+def _state(x: float = 1.0, **kw: object) -> StateMsg:
+    base: dict[str, object] = dict(
+        sender_id=0, seq=0, stamp_s=time.monotonic(), pos_ned_m=(x, 2.0, -5.0), vel_ned_m_s=(0.1, 0.0, 0.0),
+        plan_dt_s=0.05, plan_pos_ned_m=W.plan_from_array(np.full((20, 3), x)), phase=WirePhase.FLY,
+        mode=ControlMode.MPC,
+    )
+    base.update(kw)
+    return StateMsg(**base)  # type: ignore[arg-type]
+
+
+class Net:
+    """Opens buses on free loopback ports; every new one connects to the first (gossip does the rest)."""
+
+    def __init__(self) -> None:
+        self.ports: list[int] = []
+        self.opened: list[object] = []
+
+    def section(self, lease_s: float = 1.0) -> ZenohSection:
+        port = free_tcp_port()
+        sec = loopback_section(port, self.ports[:1], lease_s=lease_s)
+        self.ports.append(port)
+        return sec
+
+    def bus(self, own_id: int, clock: Callable[[], float] = time.monotonic, **kw: object) -> SwarmBus:
+        b = SwarmBus(self.section(), SWARM, own_id, IDS, clock, **kw)  # type: ignore[arg-type]
+        self.opened.append(b)
+        return b
+
+    def raw(self) -> zenoh.Session:
+        s = zenoh.open(build_zenoh_config(self.section()))
+        self.opened.append(s)
+        return s
+
+    def close(self) -> None:
+        for o in reversed(self.opened):
+            o.close()  # type: ignore[attr-defined]
+
+
+@pytest.fixture
+def net() -> Iterator[Net]:
+    n = Net()
+    yield n
+    n.close()
+
+
+def _connected(a: SwarmBus, b: SwarmBus) -> None:
+    wait_for(lambda: b.own_id in a.alive_ids() and a.own_id in b.alive_ids())
+
+
+def _arrived(bus: SwarmBus, drone_id: int, pred: Callable[[StateMsg], bool] = lambda m: True) -> StateMsg:
+    def check() -> StateMsg | None:
+        v = bus.snapshot().neighbours.get(drone_id)
+        return v.state if v is not None and v.state is not None and pred(v.state) else None
+    return wait_for(check)  # type: ignore[return-value]
+
+
+def _publish_until(pub_bus: SwarmBus, sub_bus: SwarmBus, msg: StateMsg, timeout_s: float = 5.0) -> StateMsg:
+    """Publish repeatedly until it arrives (the subscription may take a moment to propagate)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert pub_bus.publish_state(msg)
+        v = sub_bus.snapshot().neighbours.get(pub_bus.own_id)
+        if v is not None and v.state is not None:
+            return v.state
+        time.sleep(0.01)
+    raise AssertionError("state never arrived")
+
+
+# ----------------------------------------------------------------------------- tests
+
+
+def test_zenoh_config_is_loopback_multicast_off_with_short_lease() -> None:
+    cfg = build_zenoh_config(loopback_section(7001, [7002]))
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(cfg.get_json("scouting/gossip/enabled")) is True
+    assert json.loads(cfg.get_json("transport/link/tx/lease")) == 1000
+    assert json.loads(cfg.get_json("transport/link/tx/keep_alive")) == 4
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7001"]
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7002"]
+    # Nothing configured: listen on loopback only, never on every interface.
+    bare = build_zenoh_config(ZenohSection())
+    assert json.loads(bare.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+
+
+def test_state_round_trip_between_two_sessions(net: Net) -> None:
+    a, b = net.bus(1), net.bus(2)
+    _connected(a, b)
+    b.subscribe_neighbours([1])
+    sent = _state(3.5)
+    got = _publish_until(a, b, sent)
+    assert got.sender_id == 1 and got.boot_id == a.boot_id and got.seq >= 1
+    assert got.pos_ned_m == sent.pos_ned_m and np.array_equal(got.plan_pos_ned_m, sent.plan_pos_ned_m)
+    snap = b.snapshot()
+    assert snap.neighbours[1].status == NeighbourStatus.FRESH and snap.neighbours[1].alive is True
+    assert snap.fresh_ids == (1,) and snap.usable_ids == (1,) and snap.lost_ids == ()
+    assert a.snapshot().neighbours == {}  # a subscribed to nobody
+
+
+def test_only_subscribed_ids_arrive_and_the_set_updates_at_runtime(net: Net) -> None:
+    a, b, c = net.bus(1), net.bus(2), net.bus(3)
+    wait_for(lambda: {1, 2} <= c.alive_ids())
+    c.subscribe_neighbours([1, 3, 9])  # own id and foreign ids are ignored
+    assert c.subscribed_ids() == {1}
+    _publish_until(a, c, _state(1.0))
+    for _ in range(20):
+        assert b.publish_state(_state(2.0))
+        time.sleep(0.005)
+    snap = c.snapshot()
+    assert set(snap.neighbours) == {1}
+    received_before = snap.received
+    # Swap the set: 2 arrives, 1 is gone from the snapshot.
+    c.subscribe_neighbours([2])
+    _publish_until(b, c, _state(2.0))
+    for _ in range(20):
+        a.publish_state(_state(1.0))
+        time.sleep(0.005)
+    snap = c.snapshot()
+    assert set(snap.neighbours) == {2} and snap.neighbours[2].state.pos_ned_m[0] == 2.0
+    assert snap.received > received_before
+
+
+def test_garbage_is_dropped_and_counted_and_valid_traffic_continues(net: Net) -> None:
+    a, b = net.bus(1), net.bus(2)
+    raw = net.raw()
+    _connected(a, b)
+    b.subscribe_neighbours([1])
+    _publish_until(a, b, _state(1.0))
+    key = state_key(SWARM, 1)
+    good = W.encode(_state(1.0), sender_id=1, boot_id=5, seq=1)
+    garbage = [b"", b"hello", b"\xff" * 400, b"SW\x07" + b"\0" * 100, good[:30], good + b"x",
+               good[:3] + b"\x63" + good[4:]]
+    for g in garbage:
+        raw.put(key, g)
+    raw.put(f"swarm/{SWARM}/cmd/nonsense", b"x")
+    wait_for(lambda: sum(b.dropped().values()) >= len(garbage) + 1)
+    d = b.dropped()
+    assert d.get("bad_magic", 0) >= 2 and d.get("bad_version") == 1 and d.get("truncated", 0) >= 2
+    assert d.get("trailing_bytes") == 1 and d.get("bad_type") == 1 and d.get("bad_key") == 1
+    got = _publish_until(a, b, _state(7.0)) and _arrived(b, 1, lambda m: m.pos_ned_m[0] == 7.0)
+    assert got.pos_ned_m[0] == 7.0
+
+
+def test_spoofed_sender_is_dropped_and_counted(net: Net) -> None:
+    b = net.bus(2)
+    raw = net.raw()
+    b.subscribe_neighbours([3])
+    spoof = W.encode(_state(9.0), sender_id=3, boot_id=1, seq=1)  # valid payload from "3" ...
+    deadline = time.monotonic() + 5
+    while b.dropped().get("id_mismatch", 0) == 0 and time.monotonic() < deadline:
+        raw.put(state_key(SWARM, 2), spoof)  # ... on drone 2's key: b does not subscribe to itself
+        raw.put(state_key(SWARM, 3), W.encode(_state(9.0), sender_id=2, boot_id=1, seq=1))  # "2" on 3's key
+        time.sleep(0.02)
+    assert b.dropped().get("id_mismatch", 0) >= 1
+    assert b.snapshot().neighbours[3].state is None  # nothing spoofed reached the slot
+
+
+def test_replayed_and_old_sequence_numbers_are_dropped(net: Net) -> None:
+    a, b = net.bus(1), net.bus(2)
+    raw = net.raw()
+    _connected(a, b)
+    b.subscribe_neighbours([1])
+    captured: list[bytes] = []
+    sub = raw.declare_subscriber(state_key(SWARM, 1), lambda s: captured.append(s.payload.to_bytes()))
+    try:
+        _publish_until(a, b, _state(1.0))
+        wait_for(lambda: captured)
+        a.publish_state(_state(2.0))
+        latest = _arrived(b, 1, lambda m: m.pos_ned_m[0] == 2.0)
+        old = captured[0]
+        raw.put(state_key(SWARM, 1), old)  # replay an old message
+        raw.put(state_key(SWARM, 1), W.encode(_state(5.0), sender_id=1, boot_id=a.boot_id, seq=latest.seq))
+        wait_for(lambda: b.dropped().get("replayed", 0) >= 2)
+        assert b.snapshot().neighbours[1].state.seq == latest.seq
+        assert b.snapshot().neighbours[1].state.pos_ned_m[0] == 2.0
+    finally:
+        sub.undeclare()
+
+
+def test_closing_a_session_marks_the_neighbour_lost_via_liveliness_at_once(net: Net) -> None:
+    a, b = net.bus(1), net.bus(2, neighbours=NeighboursSection(stale_after_s=30.0, lost_after_s=60.0))
+    _connected(a, b)
+    b.subscribe_neighbours([1])
+    _publish_until(a, b, _state(1.0))
+    assert b.snapshot().neighbours[1].status == NeighbourStatus.FRESH
+    t0 = time.monotonic()
+    a.close()
+    wait_for(lambda: b.snapshot().neighbours[1].status == NeighbourStatus.LOST, timeout_s=1.0)
+    elapsed = time.monotonic() - t0
+    # Message age is tiny and stale/lost timeouts are huge: only liveliness can have done this.
+    assert b.snapshot().neighbours[1].alive is False and elapsed < 1.0
+
+
+_HUNG_PEER = textwrap.dedent("""
+    import sys, time, zenoh
+    from agent.zenoh_config import build_zenoh_config, loopback_section
+    s = zenoh.open(build_zenoh_config(loopback_section(int(sys.argv[1]), [int(sys.argv[2])], lease_s=1.0)))
+    tok = s.liveliness().declare_token("swarm/t/agent/4/alive")
+    print("ready", flush=True)
+    time.sleep(60)
+""")
+
+
+def test_a_hung_peer_is_lost_within_about_the_lease(net: Net) -> None:
+    b = net.bus(2, neighbours=NeighboursSection(stale_after_s=30.0, lost_after_s=60.0))
+    b.subscribe_neighbours([4])
+    proc = subprocess.Popen([sys.executable, "-c", _HUNG_PEER, str(free_tcp_port()), str(net.ports[0])],
+                            stdout=subprocess.PIPE, cwd=os.getcwd())
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == b"ready"
+        wait_for(lambda: 4 in b.alive_ids(), timeout_s=10.0)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGSTOP)  # hung, not dead: the socket stays open
+        wait_for(lambda: 4 not in b.alive_ids(), timeout_s=5.0)
+        elapsed = time.monotonic() - t0
+        print(f"hung peer lost after {elapsed:.3f} s (lease 1.0 s)")
+        assert 0.5 < elapsed < 2.0  # about one lease: keep-alives stopped, the lease expired
+        assert b.snapshot().neighbours[4].status == NeighbourStatus.LOST
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(5)
+
+
+def test_staleness_classification_under_an_injected_clock(net: Net) -> None:
+    clock = FakeClock(100.0)
+    a = net.bus(1)
+    b = net.bus(2, clock=clock, neighbours=NeighboursSection(stale_after_s=0.15, lost_after_s=1.0))
+    _connected(a, b)
+    b.subscribe_neighbours([1, 3])
+    _publish_until(a, b, _state(1.0))
+    snap = b.snapshot(100.0)
+    assert snap.neighbours[1].received_s == 100.0  # receipt is stamped on OUR clock, not the sender's
+    assert snap.neighbours[3].status == NeighbourStatus.LOST and math.isinf(snap.neighbours[3].age_s)
+    assert b.snapshot(100.149).neighbours[1].status == NeighbourStatus.FRESH
+    s = b.snapshot(100.5)
+    assert s.neighbours[1].status == NeighbourStatus.STALE and s.neighbours[1].age_s == pytest.approx(0.5)
+    assert s.usable_ids == (1,)
+    s = b.snapshot(101.01)
+    assert s.neighbours[1].status == NeighbourStatus.LOST and s.lost_ids == (1, 3)
+    assert b.snapshot(99.0).neighbours[1].age_s == 0.0  # clock went back: age clamps, never negative
+    # A sender stamp 1000 s in the future does not make old data look fresh.
+    clock.t = 200.0
+    a.publish_state(_state(4.0, stamp_s=time.monotonic() + 1000.0))
+    _arrived(b, 1, lambda m: m.pos_ned_m[0] == 4.0)
+    assert b.snapshot(201.5).neighbours[1].status == NeighbourStatus.LOST
+
+
+def test_invalid_own_message_is_refused_not_raised(net: Net) -> None:
+    a = net.bus(1)
+    assert a.publish_state(_state(math.nan)) is False
+    assert a.dropped().get("encode_non_finite") == 1
+    assert a.publish_health(HealthMsg(0, 0, 0.0, deadline_miss_ratio=0.01)) is True
+    a.close()
+    assert a.publish_state(_state(1.0)) is False  # closed: refused quietly
+
+
+def test_coordinator_reference_and_mission_commands(net: Net) -> None:
+    a = net.bus(1, watch_health=True)
+    b = net.bus(2)
+    coord = Coordinator(net.section(), SWARM, IDS)
+    net.opened.append(coord)
+    wait_for(lambda: {1, 2} <= coord.alive_ids())
+    deadline = time.monotonic() + 5
+    while a.latest_reference() is None and time.monotonic() < deadline:
+        coord.publish_reference((10.0, -2.0), 6.0, 90.0, "line", 3.0, speed_m_s=1.0)
+        time.sleep(0.02)
+    ref = a.latest_reference()
+    assert ref is not None and ref.shape == "line" and ref.centre_ned_m == (10.0, -2.0)
+    coord.publish_mission_cmd("form", shape="wedge", spacing_m=4.0)
+    coord.publish_mission_cmd("land", targets=[2])
+    coord.publish_mission_cmd("move", centre_ned_m=(30, 0), speed_m_s=2.0)
+    wait_for(lambda: a.latest_mission_cmd() is not None and a.latest_mission_cmd().cmd == "move")
+    cmds = a.pop_mission_cmds()
+    assert [c.cmd for c in cmds] == ["form", "move"]  # "land" was for drone 2 only; none lost in between
+    assert a.pop_mission_cmds() == []
+    wait_for(lambda: b.latest_mission_cmd() is not None and b.latest_mission_cmd().cmd == "move")
+    assert "land" in [c.cmd for c in b.pop_mission_cmds()]
+    with pytest.raises(W.WireError):
+        coord.publish_mission_cmd("dance")
+    # An older reference version never overrides a newer one.
+    newest = coord.publish_reference((0.0, 0.0), 5.0, 0.0, "polygon", 4.0)
+    wait_for(lambda: a.latest_reference().ref_version == newest.ref_version)
+    assert newest.ref_version > ref.ref_version
+    # The coordinator sees the swarm; the agent watching health sees the other drone's health.
+    b.publish_health(HealthMsg(0, 0, 0.0, tick_rate_hz=100.0, pos_ned_m=(1.0, 2.0, -5.0)))
+    wait_for(lambda: 2 in coord.health() and 2 in a.latest_health())
+    assert a.latest_health()[2].msg.pos_ned_m == (1.0, 2.0, -5.0)
+    b.publish_state(_state(2.0))
+    wait_for(lambda: 2 in coord.states())
+
+
+def test_a_message_from_a_non_coordinator_id_is_refused(net: Net) -> None:
+    a = net.bus(1)
+    raw = net.raw()
+    payload = W.encode(W.MissionCmdMsg(3, 1, 0.0, "land"))  # a drone id pretending to command
+    deadline = time.monotonic() + 5
+    while a.dropped().get("unknown_id", 0) == 0 and time.monotonic() < deadline:
+        raw.put(f"swarm/{SWARM}/cmd/mission", payload)
+        time.sleep(0.02)
+    assert a.dropped().get("unknown_id", 0) >= 1 and a.latest_mission_cmd() is None
+
+
+def test_port_in_use_is_a_clear_bus_error(net: Net) -> None:
+    from agent.swarm_bus import BusError
+    a = net.bus(1)
+    with pytest.raises(BusError, match="cannot open the Zenoh session"):
+        SwarmBus(loopback_section(net.ports[0]), SWARM, 2, IDS, time.monotonic)
+    assert a.alive_ids() == frozenset()
