@@ -155,7 +155,10 @@ class FlightController:
         self._last_setpoint_s: float | None = None
         self._keepalive_task: asyncio.Task | None = None
         self._keepalive_since_s = 0.0
+        self._requested_rates: dict[str, float] | None = None
+        self._rerequest_task: asyncio.Task | None = None
         self.link.subscribe(self._on_message)
+        self.link.on_link_change(self._on_link_change)
 
     # --- properties ----------------------------------------------------------------------
     @property
@@ -203,6 +206,9 @@ class FlightController:
 
     async def close(self) -> None:
         await self._stop_keepalive()
+        if self._rerequest_task is not None:
+            self._rerequest_task.cancel()
+            await asyncio.gather(self._rerequest_task, return_exceptions=True)
         await self.link.close()
 
     async def wait_connected(self, timeout_s: float | None = None) -> None:
@@ -581,6 +587,7 @@ class FlightController:
         wanted = dict(rates_hz) if rates_hz is not None else {
             name: (self.telemetry_rate_hz if hz is None else hz) for name, hz in self.TELEMETRY_RATES_HZ.items()
         }
+        self._requested_rates = {**(self._requested_rates or {}), **wanted}
         results: dict[str, int] = {}
         for name, hz in wanted.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
@@ -595,6 +602,23 @@ class FlightController:
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 log.warning("%s: SET_MESSAGE_INTERVAL %s at %.1f Hz: %s", self.url, name, hz, result_name(result))
         return results
+
+    def _on_link_change(self, up: bool) -> None:
+        """After an outage the autopilot may have rebooted and forgotten our stream rates: ask again."""
+        if not up or self._requested_rates is None:
+            return
+        if self._rerequest_task is not None and not self._rerequest_task.done():
+            return
+        self._rerequest_task = asyncio.get_running_loop().create_task(
+            self._rerequest_rates(), name=f"re-request telemetry rates {self.url}"
+        )
+
+    async def _rerequest_rates(self) -> None:
+        try:
+            log.info("%s: link back; re-requesting telemetry rates", self.url)
+            await self.request_telemetry_rates(self._requested_rates)
+        except Exception:
+            log.exception("%s: re-requesting telemetry rates failed", self.url)
 
     # --- reception (runs in the transport callback: keep it short) -----------------------------
     def _on_message(self, msg: object, stamp_s: float) -> None:

@@ -119,6 +119,7 @@ class MavlinkLink:
             "link_losses": 0,
         }
         self._subscribers: list[MessageCallback] = []
+        self._link_callbacks: list[Callable[[bool], None]] = []
         self._tasks: list[asyncio.Task] = []
         self._connected = asyncio.Event()
         self._bad_log = _RateLimitedLog(bad_frame_log_period_s, clock)
@@ -247,6 +248,7 @@ class MavlinkLink:
                 log.warning(
                     "flight-controller link %s LOST: no autopilot heartbeat for %.1f s", self.url, silence_s
                 )
+                self._notify_link_change(False)
         return self.link_up
 
     # --- receive ----------------------------------------------------------------------------
@@ -324,8 +326,26 @@ class MavlinkLink:
         self._counters["autopilot_heartbeats"] += 1
         self.last_autopilot_heartbeat = msg
         self.last_heartbeat_s = now_s
+        pin = getattr(self.transport, "pin_peer", None)
+        if pin is not None:
+            pin()  # replies go to where the autopilot's heartbeats come from, nobody else
         if not self.link_up:
-            if self._connected.is_set():
+            recovered = self._connected.is_set()
+            if recovered:
                 log.warning("flight-controller link %s RECOVERED", self.url)
             self.link_up = True
+            self._notify_link_change(True)
         self._connected.set()
+
+    def on_link_change(self, callback: Callable[[bool], None]) -> None:
+        """`callback(link_up)` whenever the link goes down or comes back (not on first connect)."""
+        self._link_callbacks.append(callback)
+
+    def _notify_link_change(self, up: bool) -> None:
+        if up and self._counters["link_losses"] == 0:
+            return  # the first connection is not a change listeners care about
+        for callback in self._link_callbacks:
+            try:
+                callback(up)
+            except Exception:
+                log.exception("link-change callback failed")

@@ -175,13 +175,33 @@ class _UdpTransport(Transport):
 
 
 class UdpInTransport(_UdpTransport):
-    """Bind HOST:PORT; replies go to the address the last datagram came from."""
+    """Bind HOST:PORT; replies go to the address the last datagram came from.
+
+    Once the link above has identified the autopilot it calls `pin_peer()`: from then on only
+    the autopilot's own heartbeats may move the reply address, so a stray or hostile sender
+    on our port cannot divert our setpoints.
+    """
+
+    def __init__(self, endpoint: Endpoint) -> None:
+        super().__init__(endpoint)
+        self.last_sender: tuple | None = None
+        self._pinned = False
 
     def _on_sender(self, addr: tuple) -> None:
+        self.last_sender = addr
+        if not self._pinned and addr != self._peer:
+            self._peer = addr
+
+    def pin_peer(self, addr: tuple | None = None) -> None:
+        """Reply only to `addr` (default: the sender of the datagram being handled)."""
+        addr = self.last_sender if addr is None else addr
+        if addr is None:
+            return
         if addr != self._peer:
             if self._peer is not None:
-                log.info("flight controller at %s now sends from %s", self.endpoint, addr)
+                log.info("flight controller at %s now at %s", self.endpoint, addr)
             self._peer = addr
+        self._pinned = True
 
     async def open(self, on_data: DataCallback) -> None:
         self.on_data = on_data

@@ -218,3 +218,36 @@ async def test_heartbeat_rate_independent_of_a_blocked_command() -> None:
     assert fc.counters["autopilot_heartbeats"] > 20
     blocked.cancel()
     await _done(fc, ap)
+
+
+@async_test
+async def test_rates_requested_again_after_the_link_comes_back() -> None:
+    fc, ap = await _connect(heartbeat_timeout_s=0.3)
+    await fc.request_telemetry_rates({"GLOBAL_POSITION_INT": 20.0, "ATTITUDE": 20.0})
+    assert len(ap.commands(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)) == 2
+    ap.heartbeats_on = False
+    await until(lambda: not fc.link_up, what="link loss")
+    assert fc.counters["link_losses"] == 1
+    ap.heartbeats_on = True  # e.g. the autopilot rebooted and forgot our rates
+    await until(lambda: len(ap.commands(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)) == 4, what="re-request")
+    assert fc.link_up
+    await _done(fc, ap)
+
+
+@async_test
+async def test_a_stray_sender_cannot_divert_our_replies() -> None:
+    fc, ap = await _connect()
+    stray = FakeAutopilot(pf.PX4, sysid=200)
+    stray.heartbeats_on = False
+    await stray.start(fc.link.transport.local_address[1])
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    for _ in range(5):
+        stray.send_raw(gcs.system_time_encode(0, 0).pack(gcs))
+        await asyncio.sleep(0.01)
+    n_stray = len(stray.received)
+    fc.send_velocity_ned([0.0, 0.0, 0.0])
+    await until(lambda: any(m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for m in ap.received))
+    await asyncio.sleep(0.1)
+    assert len(stray.received) == n_stray == 0  # nothing of ours went to the stray sender
+    stray.close()
+    await _done(fc, ap)
