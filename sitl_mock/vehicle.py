@@ -27,6 +27,8 @@ from typing import Literal, Sequence
 import numpy as np
 
 GRAVITY_M_S2 = 9.80665
+#: A position target must be this far above the ground to make a landed vehicle take off.
+LIFTOFF_TARGET_HEIGHT_M = 0.5
 _TWO_PI = 2.0 * math.pi
 
 
@@ -660,7 +662,7 @@ class Vehicle:
         if self._armed:
             vn_sp, ve_sp, vd_sp, ffn, ffe, ffd = self._guidance_setpoint()
             on_ground = self._on_ground
-            if on_ground and vd_sp >= -p.liftoff_speed_m_s:
+            if on_ground and (vd_sp >= -p.liftoff_speed_m_s or not self._wants_liftoff()):
                 # Sitting on the ground, motors at idle: nothing moves.
                 self._cn = self._ce = self._cd = 0.0
                 an = ae = ad = 0.0
@@ -702,6 +704,17 @@ class Vehicle:
         self._attitude(dt_s, an, ae, ad)
         self._land_detector(dt_s)
         self._battery(dt_s, thrust_g)
+
+    def _wants_liftoff(self) -> bool:
+        """Only an explicit climb leaves the ground: hold/land/idle/return never do (PX4 and
+        ArduPilot refuse to "hold" themselves into the air), so estimate noise on the ground
+        cannot make a parked, armed vehicle hop."""
+        g = self._guidance
+        if g is Guidance.TAKEOFF or g is Guidance.VELOCITY or g is Guidance.ACCEL:
+            return True
+        if g is Guidance.POSITION:
+            return self._psp[2] < self._ground_z - LIFTOFF_TARGET_HEIGHT_M
+        return False
 
     def _guidance_setpoint(self) -> tuple[float, float, float, float, float, float]:
         """Velocity setpoint (NED) and acceleration feed-forward of the active guidance."""

@@ -325,6 +325,24 @@ def test_armed_on_the_ground_stays_put_until_told_to_climb() -> None:
     assert not v.landed  # the detector followed within liftoff_detect_time_s
 
 
+@pytest.mark.parametrize("mode", ["idle", "hold", "land", "return", "position_on_ground"])
+def test_estimate_noise_never_lifts_a_parked_armed_vehicle(mode: str) -> None:
+    noisy = replace(P, gps_noise_std_xy_m=1.0, gps_noise_std_z_m=1.0, gps_noise_tau_s=0.5)
+    v = Vehicle(noisy, (0.0, 0.0, 0.0), seed=11)
+    v.set_armed(True)
+    if mode == "hold":
+        v.command_hold()
+    elif mode == "land":
+        v.command_land()
+    elif mode == "return":
+        v.command_return((0.0, 0.0, 0.0), 10.0)
+    elif mode == "position_on_ground":
+        v.command_position((3.0, 0.0, 0.0))
+    run(v, 20.0)
+    assert v.on_ground and v.landed and v.pos_ned_m[2] == 0.0
+    assert v.pos_ned_m[0] == 0.0 and v.pos_ned_m[1] == 0.0
+
+
 def test_disarmed_in_the_air_falls_and_the_ground_stops_it() -> None:
     v = airborne(height_m=10.0)
     v.set_armed(False)
