@@ -153,7 +153,10 @@ class SeparationMonitor:
                 pair[0], pair[1], d[k], t_at[k], self.collision_radius_m,
             )  # fmt: skip
             if self.on_collision is not None:
-                self.on_collision(ev)
+                try:
+                    self.on_collision(ev)
+                except Exception:  # a broken observer must not stop the physics
+                    log.exception("on_collision callback failed for %s", pair)
         for k, ev in list(self._open.items()):
             if d[k] < ev.min_separation_m:
                 ev.min_separation_m = float(d[k])

@@ -105,6 +105,15 @@ def test_collision_is_detected_counted_and_reported_loudly(caplog: pytest.LogCap
     assert ev["end_s"] - ev["start_s"] == pytest.approx(2 * math.sqrt(0.25 - 0.04) / 8.0, abs=0.011)
 
 
+def test_a_failing_collision_callback_does_not_stop_the_world() -> None:
+    def boom(ev: CollisionEvent) -> None:
+        raise RuntimeError("observer bug")
+
+    w = head_on_world(0.2, on_collision=boom)
+    w.run_until(12.0)
+    assert w.summary()["collision_count"] == 1 and w.time_s == pytest.approx(12.0)
+
+
 def test_fast_crossing_between_samples_is_not_missed() -> None:
     """Closest point of approach inside an interval: coarse updates still see the near miss."""
     mon = SeparationMonitor([7, 9], collision_radius_m=0.5)
