@@ -389,9 +389,9 @@ class Autopilot:
         behaviour = self._behaviour(mode)
         t = self.tables
         if behaviour == tbl.BEHAVIOUR_NEEDS_RC:
-            return t.result_mode_refused, f"Switching to {mode} is currently not possible: no manual control input"
+            return t.result_mode_refused, f"{mode} not available: no manual control"
         if behaviour == tbl.BEHAVIOUR_NEEDS_MISSION:
-            return t.result_mode_refused, f"Switching to {mode} is currently not possible: no mission"
+            return t.result_mode_refused, f"{mode} not available: no mission"
         if behaviour in (tbl.BEHAVIOUR_RTL, tbl.BEHAVIOUR_LAND, tbl.BEHAVIOUR_HOLD) and not self._ready:
             return t.result_mode_refused, self.tables.text_not_ready
         if behaviour == tbl.BEHAVIOUR_OFFBOARD and self.profile.offboard_needs_stream and not self._stream_fresh(now_s):
@@ -451,7 +451,7 @@ class Autopilot:
             if behaviour not in tbl.ARMABLE_BEHAVIOURS:
                 return t.result_mode_refused, t.text_arm_refused_mode
             if behaviour == tbl.BEHAVIOUR_OFFBOARD and self.profile.offboard_needs_stream and not self._stream_fresh(now_s):
-                return t.result_mode_refused, t.text_arm_refused_mode
+                return t.result_mode_refused, t.text_offboard_no_stream
         self.armed = True
         self._armed_at_s = now_s
         self._airborne_since_arm = False
