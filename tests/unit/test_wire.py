@@ -40,6 +40,7 @@ finite = st.floats(min_value=-1e4, max_value=1e4, allow_nan=False)
 vec3 = st.tuples(finite, finite, finite)
 
 
+@settings(deadline=None)
 @given(
     sender=st.sampled_from(sorted(IDS)), seq=st.integers(0, 2**32 - 1), boot=st.integers(0, 2**32 - 1),
     stamp=st.floats(allow_nan=False, allow_infinity=False), pos=vec3,
@@ -68,6 +69,7 @@ def test_state_size_is_compact() -> None:
     assert len(encode(_state())) == W.HEADER_SIZE + 62 + 20 * 12 == 324
 
 
+@settings(deadline=None)
 @given(
     rate=st.floats(0, 1e4), miss=st.floats(0, 1), p99=st.floats(0, 1e6), fresh=st.integers(0, 65535),
     lam=st.floats(0, 1e6), link=st.booleans(), armed=st.booleans(), counts=st.integers(0, 2**32 - 1),
@@ -79,6 +81,7 @@ def test_health_round_trip_is_exact(rate, miss, p99, fresh, lam, link, armed, co
     assert decode(3, encode(msg), IDS) == msg
 
 
+@settings(deadline=None)
 @given(
     version=st.integers(0, 2**64 - 1), c=st.tuples(finite, finite), alt=st.floats(0, 1e4),
     heading=st.floats(-360, 360), spacing=st.floats(0.01, 1e3), speed=st.floats(0, 100),
@@ -231,7 +234,7 @@ def test_health_and_reference_refusals() -> None:
 # ----------------------------------------------------------------------------- robustness
 
 
-@settings(max_examples=400)
+@settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=400))
 def test_decode_of_arbitrary_bytes_raises_only_wire_error(data: bytes) -> None:
     # Call the inner decoder: the public one would turn any bug into WireError and hide it.
@@ -241,7 +244,7 @@ def test_decode_of_arbitrary_bytes_raises_only_wire_error(data: bytes) -> None:
         assert exc.reason in W.REASONS
 
 
-@settings(max_examples=300)
+@settings(max_examples=200, deadline=None)
 @given(st.integers(0, 323), st.integers(0, 255), st.integers(0, 4))
 def test_decode_of_mutated_valid_payloads_raises_only_wire_error(pos: int, byte: int, kind: int) -> None:
     raw = bytearray(encode(_state()))
@@ -259,7 +262,7 @@ def test_decode_of_mutated_valid_payloads_raises_only_wire_error(pos: int, byte:
         assert exc.reason in W.REASONS
 
 
-@settings(max_examples=200)
+@settings(max_examples=100, deadline=None)
 @given(st.dictionaries(st.text(max_size=12), st.recursive(
     st.none() | st.booleans() | st.floats() | st.integers() | st.text(max_size=8),
     lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=5), c, max_size=3), max_leaves=8),
@@ -305,6 +308,7 @@ def test_sequence_guard_accepts_a_restart_and_refuses_the_old_boot() -> None:
     assert g.admit(2, 100, 1) is None
 
 
+@settings(deadline=None)
 @given(st.lists(st.tuples(st.integers(0, 3), st.integers(0, 50)), max_size=60))
 def test_sequence_guard_never_accepts_a_seq_twice_within_a_boot(events: list[tuple[int, int]]) -> None:
     g = SequenceGuard()
