@@ -106,6 +106,7 @@ class FlightController:
         takeoff_timeout_s: float = 60.0,
         wait_log_period_s: float = 5.0,
         transport: Transport | None = None,
+        signing_link_id: int = 0,
     ) -> None:
         if command_retries < 0 or command_timeout_s <= 0 or telemetry_rate_hz <= 0:
             raise ValueError("command_retries >= 0, command_timeout_s > 0 and telemetry_rate_hz > 0 required")
@@ -121,6 +122,7 @@ class FlightController:
             heartbeat_period_s=heartbeat_period_s,
             heartbeat_timeout_s=heartbeat_timeout_s,
             signing_key=signing_key,
+            signing_link_id=signing_link_id,
             clock=clock,
         )
         self.telemetry = TelemetryTracker(origin=origin, profile=self.profile)

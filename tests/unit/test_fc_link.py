@@ -162,3 +162,26 @@ async def test_tcp_stream_frames_split_across_reads_are_reassembled() -> None:
     await link.close()
     server.close()
     await server.wait_closed()
+
+
+@async_test
+async def test_bad_frame_logging_is_rate_limited(caplog) -> None:
+    import logging
+
+    clock = FakeClock()
+    link, ap = await _pair(clock=clock)
+    await asyncio.wait_for(link.wait_connected(), 2.0)
+    bad0 = link.counters["rx_bad"]
+    with caplog.at_level(logging.WARNING, logger="agent.fc.link"):
+        for _ in range(50):
+            ap.send_raw(b"\x01\x02\x03 not mavlink")
+        await until(lambda: link.counters["rx_bad"] - bad0 >= 50, what="50 bad datagrams counted")
+        first = [r for r in caplog.records if "malformed" in r.getMessage()]
+        assert len(first) == 1  # one line for 50 bad datagrams within the period
+        clock.t += 10.0
+        ap.send_raw(b"\x01\x02\x03 not mavlink")
+        await until(lambda: link.counters["rx_bad"] - bad0 >= 51)
+    msgs = [r.getMessage() for r in caplog.records if "malformed" in r.getMessage()]
+    assert len(msgs) == 2 and "49 more since last report" in msgs[1]
+    ap.close()
+    await link.close()
