@@ -438,7 +438,10 @@ class _Run:
         self.abort_requested = threading.Event()
         self.exited_agents: dict[int, int] = {}
         self._snapshot_requested: tuple[float, int] | None = None
-        self._anchor: tuple[float, float] | None = None
+        self._snapshot_wanted = False
+        #: (launcher monotonic time, mock physics time) pairs, see `truth_clock`.
+        self._anchors: list[tuple[float, float]] = []
+        self._mock_stop_mono: float | None = None
 
     # --- signals ---------------------------------------------------------------------------
     def _on_signal(self, signum: int, _frame: Any) -> None:
@@ -487,7 +490,8 @@ class _Run:
                                        log_path=logs / "sitl-mock.log", env=env)
             info = _wait_ready_file(self.plan.ready_file, self.mock, self.o.ready_timeout_s)
             self.mock_ready_mono = time.monotonic()
-            self.display.note(f"sitl-mock ready: {len(self.plan.ids)} vehicles ({self.o.profile}); {_short(info)}")
+            self.display.note(f"sitl-mock ready: {len(info.get('vehicles', []))} vehicles ({self.o.profile}), "
+                              f"pid {info.get('pid')}")
         self.display.note(f"{len(self.agents)} agents started; run folder {self.plan.run_dir}")
 
     def _check_children(self) -> None:
@@ -548,17 +552,27 @@ class _Run:
         slots = status.slots_ned_m
         self.phases.append(_PhaseRecord(status.phase, status.step_index, now, slots))
         self.display.note(f"step {status.step_index + 1}/{status.step_count}: {status.phase}")
-        if status.phase == "land" and self.mock is not None and self._snapshot_requested is None:
-            # A ground-truth snapshot at the end of the last formation phase: its last sample
-            # ties the mock's physics clock to ours exactly where the final formation is judged.
-            path = mock_truth_path(self.plan.truth_prefix)
-            before = path.stat().st_mtime_ns if path.exists() else 0
-            self.mock.send_signal(signal.SIGUSR1)
-            self._snapshot_requested = (now, before)
+        self._request_snapshot(now)
+
+    def _request_snapshot(self, now: float) -> None:
+        """Ask the mock for a ground-truth snapshot (SIGUSR1). Its last sample ties the mock's
+        physics clock to ours at this moment; taken at every phase change, so the phase
+        timeline maps onto the truth even when the mock runs slower than wall time (it drops
+        time rather than bursting when the machine is overloaded)."""
+        if self.mock is None:
+            return
+        if self._snapshot_requested is not None:
+            self._snapshot_wanted = True  # one at a time (same file); ask again once it lands
+            return
+        path = mock_truth_path(self.plan.truth_prefix)
+        before = path.stat().st_mtime_ns if path.exists() else 0
+        self.mock.send_signal(signal.SIGUSR1)
+        self._snapshot_requested = (now, before)
+        self._snapshot_wanted = False
 
     def _poll_snapshot(self) -> None:
-        """Once the SIGUSR1 snapshot is on disk, read its last time as the clock anchor."""
-        if self._snapshot_requested is None or self._anchor is not None:
+        """Once a requested snapshot is on disk, keep (our time, its last truth time) as an anchor."""
+        if self._snapshot_requested is None:
             return
         mono, before = self._snapshot_requested
         path = mock_truth_path(self.plan.truth_prefix)
@@ -569,8 +583,10 @@ class _Run:
         except (OSError, ValueError, KeyError):
             return  # not complete yet; next tick
         if snap.times_s.size:
-            self._anchor = (mono, float(snap.times_s[-1]))
-            self._snapshot_requested = (mono, 1 << 62)  # done
+            self._anchors.append((mono, float(snap.times_s[-1])))
+        self._snapshot_requested = None
+        if self._snapshot_wanted:
+            self._request_snapshot(time.monotonic())
 
     def _frame(self, now: float, status: Any, views: Mapping[int, Any]) -> DisplayFrame:
         rows = []
@@ -603,6 +619,7 @@ class _Run:
             for i, c in self.agents.items():
                 self.exited_agents.setdefault(i, rcs.get(c.name, c.popen.returncode))
         if self.mock is not None:
+            self._mock_stop_mono = time.monotonic()
             self.sup.stop(self.mock, timeout_s=self.o.stop_timeout_s)
         if self.bus is not None:
             self.bus.close()
@@ -635,13 +652,12 @@ class _Run:
 
     def _clock_map(self, truth: rr.Truth | None) -> Callable[[float], float]:
         if self.o.external or truth is None or truth.times_s.size == 0:
-            return lambda t: t
-        if self._anchor is not None:  # (our monotonic time, truth time) from the SIGUSR1 snapshot
-            mono_a, truth_a = self._anchor
-            return lambda t: truth_a + self.o.speedup * (t - mono_a)
-        ready = self.mock_ready_mono or self.t0
-        t_first = float(truth.times_s[0])
-        return lambda t: t_first + self.o.speedup * (t - ready)
+            return lambda t: t  # autopilot reports are stamped on our own clock
+        anchors = list(self._anchors)
+        anchors.append((self.mock_ready_mono or self.t0, float(truth.times_s[0])))
+        if self._mock_stop_mono is not None:
+            anchors.append((self._mock_stop_mono, float(truth.times_s[-1])))
+        return truth_clock(anchors, self.o.speedup)
 
     def _report(self) -> rr.Summary:
         truth = self._truth()
@@ -678,6 +694,25 @@ class _Run:
         return summary
 
 
+def truth_clock(anchors: Sequence[tuple[float, float]], speedup: float = 1.0) -> Callable[[float], float]:
+    """Map launcher monotonic time to the mock's physics time, piecewise-linearly through
+    (monotonic, physics) anchors; outside them, extrapolate at the nominal `speedup`."""
+    pts = sorted(anchors)
+    if not pts:
+        return lambda t: t
+    monos = np.array([p[0] for p in pts], dtype=float)
+    truths = np.maximum.accumulate(np.array([p[1] for p in pts], dtype=float))
+
+    def to_truth(t: float) -> float:
+        if t <= monos[0]:
+            return float(truths[0] + speedup * (t - monos[0]))
+        if t >= monos[-1]:
+            return float(truths[-1] + speedup * (t - monos[-1]))
+        return float(np.interp(t, monos, truths))
+
+    return to_truth
+
+
 def mock_truth_path(prefix: Path) -> Path:
     """Where sitl-mock writes its ground truth for --truth-out PREFIX (sitl_mock.world.World.write)."""
     return prefix.with_name(prefix.name + ".truth.npz")
@@ -711,10 +746,6 @@ def _config_lambda_2(config_path: Path) -> float | None:
     except Exception as e:  # informative only
         log.debug("lambda_2 from config failed: %s", e)
         return None
-
-
-def _short(info: Mapping[str, Any]) -> str:
-    return ", ".join(f"{k}={v}" for k, v in list(info.items())[:4])
 
 
 def _indent(text: str) -> str:

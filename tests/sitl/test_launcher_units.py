@@ -113,7 +113,7 @@ def test_stop_sigterm_then_sigkill_and_log_captured(tmp_path: Path) -> None:
         a = sup.start("stubborn", [sys.executable, "-c", stubborn], log_path=tmp_path / "stubborn.log")
         b = sup.start("polite", [sys.executable, "-c", polite], log_path=tmp_path / "polite.log")
         deadline = time.monotonic() + 10
-        while "ready" not in a.log_tail() and time.monotonic() < deadline:
+        while ("ready" not in a.log_tail() or "hello" not in b.log_tail()) and time.monotonic() < deadline:
             time.sleep(0.05)
         t0 = time.monotonic()
         rcs = sup.stop_many([a, b], timeout_s=0.5)
@@ -614,3 +614,13 @@ def test_observer_over_real_zenoh_drops_garbage_and_tracks_liveliness() -> None:
     finally:
         obs.close()
         peer.close()
+
+
+def test_truth_clock_follows_a_mock_that_runs_slow() -> None:
+    # The mock ran at half speed between t=110 and t=150 of our clock.
+    f = L.truth_clock([(100.0, 0.0), (110.0, 10.0), (150.0, 30.0)], speedup=1.0)
+    assert f(100.0) == 0.0 and f(105.0) == pytest.approx(5.0)
+    assert f(130.0) == pytest.approx(20.0)
+    assert f(160.0) == pytest.approx(40.0)  # beyond the last anchor: nominal rate
+    assert f(90.0) == pytest.approx(-10.0)
+    assert L.truth_clock([], 2.0)(7.0) == 7.0
