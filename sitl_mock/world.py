@@ -256,6 +256,11 @@ class World:
         self._truth_every = max(1, round(1.0 / (truth_rate_hz * physics_dt_s)))
         self._sep_every = int(separation_every_steps)
         self.origin = origin
+        times = {v.time_s for v in self._list}
+        if len(times) != 1:
+            raise ValueError(f"vehicles must share one clock to join a World, got times {sorted(times)}")
+        #: World time of step 0 (the vehicles' own time: their faults are scheduled on it).
+        self.start_time_s = times.pop()
         self.steps = 0
         self.monitor = SeparationMonitor(self.ids, collision_radius_m, on_collision)
         self.truth = GroundTruth(self.ids)
@@ -263,7 +268,7 @@ class World:
 
     @property
     def time_s(self) -> float:
-        return self.steps * self.physics_dt_s
+        return self.start_time_s + self.steps * self.physics_dt_s
 
     @property
     def collision_radius_m(self) -> float:
@@ -293,7 +298,7 @@ class World:
 
     def run_until(self, t_s: float) -> None:
         """Step until ``time_s`` reaches ``t_s`` (to the nearest step)."""
-        target = round(t_s / self.physics_dt_s)
+        target = round((t_s - self.start_time_s) / self.physics_dt_s)
         while self.steps < target:
             self.step()
 
@@ -311,7 +316,8 @@ class World:
             }
         return {
             "source": "sitl-mock",
-            "duration_s": self.time_s,
+            "duration_s": self.time_s - self.start_time_s,
+            "time_s": self.time_s,
             "physics_dt_s": self.physics_dt_s,
             "truth_rate_hz": self.truth_rate_hz,
             "truth_samples": len(self.truth),

@@ -64,6 +64,10 @@ def test_one_clock_for_all_vehicles_and_truth_at_its_rate() -> None:
 
 def test_world_rejects_bad_settings() -> None:
     v = hovering((0.0, 0.0, -5.0))
+    late = hovering((5.0, 0.0, -5.0))
+    late.step(0.005)
+    with pytest.raises(ValueError, match="share one clock"):
+        World({1: v, 2: late})
     with pytest.raises(ValueError, match="at least one"):
         World({})
     with pytest.raises(ValueError, match="physics_dt_s"):
