@@ -323,8 +323,9 @@ class SwarmBus(_BusBase):
     @classmethod
     def for_drone(cls, cfg: DroneConfig, clock: Callable[[], float], **kw: Any) -> "SwarmBus":
         """A bus configured from a drone's resolved config."""
-        return cls(cfg.zenoh, cfg.swarm.name, cfg.drone_id, cfg.swarm.ids, clock, neighbours=cfg.neighbours,
-                   max_plan_len=max(kw.pop("max_plan_len", 0), cfg.control.horizon_steps), **kw)
+        # max_plan_len stays at its default (200, the largest horizon_steps a config allows):
+        # another drone may override control.horizon_steps and its plans must still pass.
+        return cls(cfg.zenoh, cfg.swarm.name, cfg.drone_id, cfg.swarm.ids, clock, neighbours=cfg.neighbours, **kw)
 
     # -- subscriptions ---------------------------------------------------------------------
 
@@ -504,6 +505,23 @@ class Coordinator(_BusBase):
                 f"swarm/{swarm_name}/agent/*/state", self._guarded(self._on_agent(MsgType.STATE, self._states))))
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_agent(MsgType.HEALTH, self._health))))
+
+    def wait_for_agents(self, ids: Iterable[int] | None = None, timeout_s: float = 5.0,
+                        poll_s: float = 0.01) -> frozenset[int]:
+        """Block (CLI use only) until these drones' liveliness tokens are seen (default: any drone)
+        AND the command publishers have matching subscribers, so a command sent next is not lost
+        to a session that has not finished connecting. Returns the alive ids (maybe short of `ids`
+        on timeout: the caller decides whether to send anyway)."""
+        wanted = None if ids is None else frozenset(ids)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            alive = self.alive_ids()
+            have = bool(alive) if wanted is None else wanted <= alive
+            if have and self._mission_pub.matching_status.matching and self._ref_pub.matching_status.matching:
+                return alive
+            if time.monotonic() >= deadline:
+                return alive
+            time.sleep(poll_s)
 
     def _on_agent(self, mtype: MsgType, into: dict[int, Received]) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:

@@ -306,11 +306,9 @@ def test_coordinator_reference_and_mission_commands(net: Net) -> None:
     b = net.bus(2)
     coord = Coordinator(net.section(), SWARM, IDS)
     net.opened.append(coord)
-    wait_for(lambda: {1, 2} <= coord.alive_ids())
-    deadline = time.monotonic() + 5
-    while a.latest_reference() is None and time.monotonic() < deadline:
-        coord.publish_reference((10.0, -2.0), 6.0, 90.0, "line", 3.0, speed_m_s=1.0)
-        time.sleep(0.02)
+    assert coord.wait_for_agents([1, 2], timeout_s=5.0) >= {1, 2}
+    coord.publish_reference((10.0, -2.0), 6.0, 90.0, "line", 3.0, speed_m_s=1.0)  # once: not lost
+    wait_for(lambda: a.latest_reference() is not None)
     ref = a.latest_reference()
     assert ref is not None and ref.shape == "line" and ref.centre_ned_m == (10.0, -2.0)
     coord.publish_mission_cmd("form", shape="wedge", spacing_m=4.0)
@@ -353,3 +351,45 @@ def test_port_in_use_is_a_clear_bus_error(net: Net) -> None:
     with pytest.raises(BusError, match="cannot open the Zenoh session"):
         SwarmBus(loopback_section(net.ports[0]), SWARM, 2, IDS, time.monotonic)
     assert a.alive_ids() == frozenset()
+
+
+def test_concurrent_publishing_and_snapshots_stay_consistent(net: Net) -> None:
+    """Two publishers at ~500 Hz while the loop snapshots: no errors, sequence never goes back."""
+    import threading
+    a, c, b = net.bus(1), net.bus(3), net.bus(2)
+    wait_for(lambda: {1, 3} <= b.alive_ids())
+    b.subscribe_neighbours([1, 3])
+    _publish_until(a, b, _state(1.0))
+    _publish_until(c, b, _state(3.0))
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def pump(bus: SwarmBus, x: float) -> None:
+        try:
+            while not stop.is_set():
+                assert bus.publish_state(_state(x))
+                time.sleep(0.002)
+        except BaseException as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    threads = [threading.Thread(target=pump, args=(a, 1.0)), threading.Thread(target=pump, args=(c, 3.0))]
+    for t in threads:
+        t.start()
+    last = {1: 0, 3: 0}
+    deadline = time.monotonic() + 1.5
+    snaps = 0
+    while time.monotonic() < deadline:
+        snap = b.snapshot()
+        for i in (1, 3):
+            st = snap.neighbours[i].state
+            assert st is not None and st.sender_id == i and st.pos_ned_m[0] == float(i)
+            assert st.seq >= last[i]
+            last[i] = st.seq
+        snaps += 1
+        time.sleep(0.001)
+    stop.set()
+    for t in threads:
+        t.join()
+    assert not errors and snaps > 100
+    assert last[1] > 50 and last[3] > 50
+    assert sum(b.dropped().values()) == 0
