@@ -14,7 +14,8 @@ import json
 import logging
 import math
 import os
-from dataclasses import dataclass, field
+import time
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,12 +32,52 @@ from agent.runtime.loop import ControlLoop, Runner, TickPlan
 from agent.runtime.mission import Phase, initial_reference, mission_steps
 from agent.runtime.reference import FormationGeometry, FormationReference
 from agent.runtime.stats import LoopStats, TickTiming
+from agent.wire import ControlMode, HealthMsg, MissionCmdMsg, ReferenceMsg, StateFlag, StateMsg, WirePhase
 
 log = logging.getLogger(__name__)
 
 #: Own state older than this (since the last real telemetry sample) is not fresh: hold.
 OWN_STATE_TIMEOUT_S = 0.3
 MISSION_PERIOD_S = 0.1
+
+
+_CONTROL_MODES = {
+    "mpc": ControlMode.MPC,
+    "shifted": ControlMode.SHIFTED,
+    "consensus": ControlMode.CONSENSUS,
+    "hold": ControlMode.HOLD,
+}
+
+
+def _phase_of(code: int) -> Phase:
+    try:
+        return Phase[WirePhase(code).name]
+    except (ValueError, KeyError):
+        return Phase.CONNECT
+
+
+def reference_from_msg(
+    msg: ReferenceMsg, current: FormationReference | None, now_s: float, default_speed_m_s: float
+) -> FormationReference:
+    """A coordinator reference: the new shape at once; the centre moves to the new one at its speed."""
+    start = current.centre_at(now_s) if current is not None else np.array(msg.centre_ned_m, dtype=float)
+    goal = np.array(msg.centre_ned_m, dtype=float)
+    speed = msg.speed_m_s or default_speed_m_s
+    delta = goal - start
+    dist = float(np.linalg.norm(delta))
+    vel = (0.0, 0.0) if dist < 1e-9 else (float(delta[0] / dist * speed), float(delta[1] / dist * speed))
+    return FormationReference(
+        shape=msg.shape,
+        spacing_m=msg.spacing_m,
+        heading_rad=math.radians(msg.heading_deg),
+        altitude_m=msg.altitude_m,
+        centre_ne_m=(float(start[0]), float(start[1])),
+        centre_vel_ne_m_s=vel,
+        centre_goal_ne_m=(float(goal[0]), float(goal[1])),
+        stamp_s=now_s,
+        points_ned_m=tuple(msg.points),
+        version=msg.ref_version,
+    )
 
 
 def build_adjacency(cfg: Any) -> np.ndarray:
@@ -96,7 +137,7 @@ class Agent:
         notifier: Any = None,
         flightlog: Any = None,
         stats_path: Path | None = None,
-        watchdog_gate: Any = None,
+        watchdog: Any = None,
     ) -> None:
         self.cfg = cfg
         self.id = cfg.drone_id
@@ -106,7 +147,7 @@ class Agent:
         self.notifier = notifier
         self.flightlog = flightlog
         self.stats_path = stats_path
-        self.watchdog_gate = watchdog_gate
+        self.watchdog = watchdog
         ids = tuple(sorted(cfg.swarm.ids))
         self.ids = ids
         self.geometry = FormationGeometry(ids)
@@ -173,8 +214,16 @@ class Agent:
             mpc_budget_s=c.stage_budget_s.mpc,
         )
         self.period_s = 1.0 / c.rate_hz
+        self.default_speed_m_s = min(2.0, c.max_speed_xy_m_s)
         self.loop = ControlLoop(self, clock, self.period_s, runner, LoopStats(), on_tick=self._on_tick)
         self.subscribed: frozenset[int] = frozenset()
+        self._ref_version_seen = -1
+        self._subscribe_for(self.view.reference)
+        cert = graphs.certify(self.adjacency, c.consensus_gain)
+        self.view.lambda_2 = cert.lambda_2
+        self.view.graph_split = not cert.connected
+        if not cert.connected:
+            log.error("GRAPH SPLIT in the configured graph: components %s; lambda_2 = 0", cert.components)
         self._stop = asyncio.Event()
         self._loop_stop = asyncio.Event()
         self._publish_count = 0
@@ -209,7 +258,8 @@ class Agent:
                     formation_neighbour=is_formation,
                 )
             )
-            ages.append(nb.age_s)
+            if math.isfinite(nb.age_s):
+                ages.append(nb.age_s)
             if is_formation:
                 coupled_ids.append(nb.drone_id)
         # formation neighbours first, in the order the offsets are built
@@ -246,21 +296,42 @@ class Agent:
         if own is None:
             return
         plan = out.plan_pos_ned_m if out is not None and out.plan_pos_ned_m.size else np.empty((0, 3))
+        flags = 0
+        if own.armed:
+            flags |= StateFlag.ARMED
+        if own.in_air:
+            flags |= StateFlag.IN_AIR
+        if own.landed:
+            flags |= StateFlag.LANDED
+        if self.fc.link_up:
+            flags |= StateFlag.FC_LINK_UP
+        if plan.size:
+            flags |= StateFlag.PLAN_VALID
         self.bus.publish_state(
-            pos_ned_m=own.pos_ned_m,
-            vel_ned_m_s=own.vel_ned_m_s,
-            plan_dt_s=self.mpc_dt_s,
-            plan_pos_ned_m=plan,
-            phase=self.view.phase.code,
-            mission_step=max(0, self.view.mission_step),
-            stamp_s=now_s,
+            StateMsg(
+                sender_id=self.id,
+                seq=0,
+                stamp_s=now_s,
+                pos_ned_m=tuple(float(x) for x in own.pos_ned_m),
+                vel_ned_m_s=tuple(float(x) for x in own.vel_ned_m_s),
+                plan_dt_s=self.mpc_dt_s,
+                plan_pos_ned_m=plan,
+                phase=int(WirePhase[self.view.phase.name]),
+                mode=int(_CONTROL_MODES.get(out.source if out is not None else "none", ControlMode.NONE)),
+                flags=int(flags),
+            )
         )
-        if self.flightlog is not None:
-            self.flightlog.log_tick(now_s, own, out, self.view)
 
     def _on_tick(self, timing: TickTiming, source: str) -> None:
-        if self.watchdog_gate is not None:
-            self.watchdog_gate.tick(timing)
+        if self.watchdog is not None:
+            self.watchdog.tick(timing)
+        if self.flightlog is not None and self.view.phase not in (Phase.CONNECT,):
+            own = self.fc.state()
+            if own is not None:
+                self.flightlog.log_step(
+                    time.time_ns(), own, self.view.last_output if source != "off" else None, self.view,
+                    timing=timing, period_s=self.period_s, deadline_misses_total=self.loop.stats.deadline_misses,
+                )
 
     # --- graph certificate -----------------------------------------------------------------
     def _check_graph(self, alive_neighbours: frozenset[int]) -> None:
@@ -295,37 +366,99 @@ class Agent:
         for nb in self.bus.snapshot(now_s).neighbours.values():
             if nb.status == "lost" or nb.state is None:
                 continue
-            phase = Phase.from_code(int(nb.state.phase)) or Phase.CONNECT
+            phase = _phase_of(nb.state.phase)
             views[nb.drone_id] = DroneView(
-                np.asarray(nb.state.pos_ned_m), phase.airborne, phase in (Phase.LANDED, Phase.WAIT_START, Phase.WAIT_READY)
+                np.asarray(nb.state.pos_ned_m), phase.airborne, bool(nb.state.flags & StateFlag.LANDED)
             )
         return views
 
     def _update_mission(self, now_s: float) -> None:
         """Follow the coordinator if one speaks; otherwise run the mission locally."""
         ref_msg = self.bus.latest_reference()
-        cmd = self.bus.latest_mission_cmd()
-        if ref_msg is not None or cmd is not None:
-            if not self.view.coordinator_seen:
-                log.info("coordinator present: following its reference and commands")
+        cmds = self.bus.pop_mission_cmds()
+        if (ref_msg is not None or cmds) and not self.view.coordinator_seen:
+            log.info("coordinator present: following its reference and commands")
             self.view.coordinator_seen = True
         if self.view.coordinator_seen:
-            if ref_msg is not None:
-                self.view.reference = ref_msg
-            if cmd is not None:
-                self.view.command = cmd
+            if ref_msg is not None and ref_msg.ref_version != self._ref_version_seen:
+                self._ref_version_seen = ref_msg.ref_version
+                self._set_reference(reference_from_msg(ref_msg, self.view.reference, now_s, self.default_speed_m_s))
+            for cmd in cmds:
+                self._apply_command(cmd, now_s)
             return
         status = self.local_mission.update(now_s, self._drone_views(now_s))
         if status.step_index != self.view.mission_step:
             log.info("mission step %d: %s", status.step_index, status.step.kind)
+            self._event("mission", f"step {status.step_index}: {status.step.kind}")
         self.view.mission_step = status.step_index
-        self.view.reference = status.reference
+        self._set_reference(status.reference)
         self.view.command = status.command
+
+    def _apply_command(self, cmd: MissionCmdMsg, now_s: float) -> None:
+        log.info("coordinator command: %s", cmd.cmd)
+        self._event("mission", f"coordinator command {cmd.cmd}")
+        ref = self.view.reference
+        assert ref is not None
+        if cmd.cmd == "takeoff":
+            self.view.command = "takeoff"
+            if cmd.altitude_m is not None:
+                self.takeoff_altitude_m = cmd.altitude_m
+        elif cmd.cmd == "land":
+            self.view.command = "land"
+        elif cmd.cmd == "hold":  # the formation stops where it is
+            self._set_reference(replace(ref.rebased(now_s), centre_vel_ne_m_s=(0.0, 0.0), centre_goal_ne_m=None))
+            if self.view.command != "land":
+                self.view.command = "fly" if self.view.phase.airborne else self.view.command
+        elif cmd.cmd == "resume":
+            if self.view.phase.airborne:
+                self.view.command = "fly"
+        elif cmd.cmd in ("form", "move"):
+            msg = ReferenceMsg(
+                sender_id=cmd.sender_id, seq=cmd.seq, stamp_s=cmd.stamp_s, ref_version=ref.version + 1,
+                centre_ned_m=cmd.centre_ned_m if cmd.centre_ned_m is not None else
+                tuple(float(x) for x in ref.centre_at(now_s)),
+                altitude_m=cmd.altitude_m if cmd.altitude_m is not None else ref.altitude_m,
+                heading_deg=cmd.heading_deg if cmd.heading_deg is not None else math.degrees(ref.heading_rad),
+                shape=cmd.shape or ref.shape, spacing_m=cmd.spacing_m or ref.spacing_m,
+                speed_m_s=cmd.speed_m_s or 0.0,
+            )
+            self._set_reference(reference_from_msg(msg, ref, now_s, self.default_speed_m_s))
+            if self.view.phase.airborne:
+                self.view.command = "fly"
+
+    def _set_reference(self, ref: FormationReference) -> None:
+        old = self.view.reference
+        self.view.reference = ref
+        if old is None or (old.shape, old.spacing_m, old.heading_rad, old.slot_of) != (
+            ref.shape, ref.spacing_m, ref.heading_rad, ref.slot_of
+        ):
+            self._subscribe_for(ref)
+
+    def _subscribe_for(self, ref: FormationReference | None) -> None:
+        """Formation neighbours, plus drones whose slots are near ours: load grows with neighbours."""
+        wanted = set(self.graph_neighbours)
+        if ref is not None:
+            slots = self.geometry.slots_ned_m(ref)
+            own = slots[self.geometry.index_of(self.id)]
+            radius = self.cfg.neighbours.proximity_radius_m
+            for drone_id in self.ids:
+                if np.linalg.norm(slots[self.geometry.index_of(drone_id)] - own) <= radius:
+                    wanted.add(drone_id)
+        wanted.discard(self.id)
+        if frozenset(wanted) != self.subscribed:
+            self.subscribed = frozenset(wanted)
+            self.bus.subscribe_neighbours(sorted(wanted))
+
+    def _event(self, kind: str, text: str) -> None:
+        if self.flightlog is not None:
+            self.flightlog.log_event(time.time_ns(), kind, text)
 
     async def _mission(self) -> None:
         fc, cfg, view = self.fc, self.cfg, self.view
         self._set_phase(Phase.CONNECT)
         await fc.wait_connected(None)
+        if self.notifier is not None:
+            self.notifier.ready(f"drone {self.id}: flight controller and swarm bus up")
         self._set_phase(Phase.WAIT_READY)
         await fc.wait_ready(None)
         try:
@@ -407,6 +540,7 @@ class Agent:
     def _set_phase(self, phase: Phase) -> None:
         if phase != self.view.phase:
             log.info("phase %s -> %s", self.view.phase.value, phase.value)
+            self._event("phase", f"{self.view.phase.value} -> {phase.value}")
         self.view.phase = phase
         if self.notifier is not None:
             self.notifier.status(f"drone {self.id}: {phase.value}")
@@ -418,14 +552,21 @@ class Agent:
             stats = self.loop.stats
             try:
                 self.bus.publish_health(
-                    tick_rate_hz=1.0 / self.period_s,
-                    deadline_miss_ratio=stats.deadline_miss_ratio,
-                    tick_p99_ms=stats.compute_s.percentile(99) * 1e3,
-                    neighbours_fresh=len(self.view.alive),
-                    lambda_2=self.view.lambda_2 if math.isfinite(self.view.lambda_2) else 0.0,
-                    fc_link_up=bool(self.fc.link_up),
-                    armed=bool(self.fc.armed),
-                    mission_phase=self.view.phase.code,
+                    HealthMsg(
+                        sender_id=self.id,
+                        seq=0,
+                        stamp_s=self.clock.now(),
+                        tick_rate_hz=1.0 / self.period_s,
+                        deadline_miss_ratio=min(1.0, stats.deadline_miss_ratio),
+                        tick_p99_ms=stats.compute_s.percentile(99) * 1e3,
+                        neighbours_fresh=len(self.view.alive),
+                        lambda_2=self.view.lambda_2 if math.isfinite(self.view.lambda_2) else 0.0,
+                        fc_link_up=bool(self.fc.link_up),
+                        armed=bool(self.fc.armed),
+                        mission_phase=int(WirePhase[self.view.phase.name]),
+                        skipped_ticks=stats.skipped_ticks,
+                        mpc_fallbacks=stats.fallbacks.get("shifted", 0) + stats.fallbacks.get("consensus", 0),
+                    )
                 )
             except Exception:
                 log.exception("health publication failed")
@@ -455,6 +596,8 @@ class Agent:
             if loop_task in done and loop_task.exception() is not None:
                 log.error("control loop failed: %s", loop_task.exception())
                 code = 1
+            if stop_task in done and self.notifier is not None:
+                self.notifier.stopping(f"drone {self.id}: stopping ({self.cfg.mission.on_signal})")
             if stop_task in done and not mission_task.done():
                 mission_task.cancel()
                 await asyncio.gather(mission_task, return_exceptions=True)

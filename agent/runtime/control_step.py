@@ -70,26 +70,25 @@ def align_plan(nb: NeighbourInput, dt_s: float, steps: int) -> np.ndarray:
     """The neighbour's positions at my horizon times now + (k+1)*dt, from its (aged) plan.
 
     Its plan point m is at t_sent + (m+1)*plan_dt and t_sent = now - age, so my step k sits
-    at fractional index (age + (k+1)dt)/plan_dt - 1. Past the plan's end (or without a
-    plan) the neighbour is extrapolated at its last known velocity.
+    at fractional plan index (age + (k+1)dt)/plan_dt - 1, interpolated linearly; before its
+    first point the segment starts at its reported position, and past the plan's end (or
+    without a plan) the neighbour is extrapolated at its last known velocity.
     """
     times = nb.age_s + dt_s * np.arange(1, steps + 1)
     plan = nb.plan_pos_ned_m
     if plan.size == 0 or nb.plan_dt_s <= 0:
-        return nb.pos_ned_m + np.outer(times, nb.vel_ned_m_s)
-    m = plan.shape[0]
-    plan_times = nb.plan_dt_s * np.arange(1, m + 1)
-    out = np.empty((steps, 3))
-    for axis in range(3):
-        out[:, axis] = np.interp(times, plan_times, plan[:, axis])
-    beyond = times > plan_times[-1]
-    if np.any(beyond):
-        out[beyond] = plan[-1] + np.outer(times[beyond] - plan_times[-1], nb.vel_ned_m_s)
-    before = times < plan_times[0]
-    if np.any(before):
-        # Between its send time and its first plan point: interpolate from its reported position.
-        frac = (times[before] / plan_times[0])[:, None]
-        out[before] = nb.pos_ned_m + frac * (plan[0] - nb.pos_ned_m)
+        return nb.pos_ned_m + times[:, None] * nb.vel_ned_m_s
+    # knots: the reported position at t = 0, then plan point m at (m+1)*plan_dt
+    knots = np.vstack([nb.pos_ned_m, plan])
+    last = knots.shape[0] - 1
+    x = times / nb.plan_dt_s
+    i0 = np.minimum(np.floor(x).astype(int), last)
+    i1 = np.minimum(i0 + 1, last)
+    frac = np.clip(x - i0, 0.0, 1.0)[:, None]
+    out = knots[i0] + frac * (knots[i1] - knots[i0])
+    beyond = x > last
+    if beyond.any():
+        out[beyond] = knots[last] + (times[beyond] - last * nb.plan_dt_s)[:, None] * nb.vel_ned_m_s
     return out
 
 

@@ -143,8 +143,8 @@ class ControlLoop:
             return self._handler.hold_output()
         self._busy = None
         fut = self._runner(self._handler.compute, inp)
-        # Leave a sliver of the period for send and publish.
-        send_deadline = slot.deadline_s - 0.1 * self._period_s
+        # A result computed from this tick's snapshot is fresh until the tick's deadline.
+        send_deadline = slot.deadline_s
         try:
             out = await self._clock.wait_until(fut, send_deadline)
         except DeadlineExceeded:

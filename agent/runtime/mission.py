@@ -11,7 +11,7 @@ from agent.runtime.reference import FormationReference
 
 
 class Phase(str, Enum):
-    """Where one drone is in its flight; published so neighbours and coordinators can see it."""
+    """Where one drone is in its flight; published (as wire.WirePhase of the same name)."""
 
     CONNECT = "connect"
     WAIT_READY = "wait_ready"
@@ -23,20 +23,8 @@ class Phase(str, Enum):
     LANDED = "landed"
 
     @property
-    def code(self) -> int:
-        return _PHASE_CODES[self]
-
-    @classmethod
-    def from_code(cls, code: int) -> "Phase | None":
-        return _CODE_PHASES.get(code)
-
-    @property
     def airborne(self) -> bool:
         return self in (Phase.FLY, Phase.HOLD)
-
-
-_PHASE_CODES = {phase: i for i, phase in enumerate(Phase)}
-_CODE_PHASES = {i: phase for phase, i in _PHASE_CODES.items()}
 
 
 def mission_steps(config_steps: Iterable[object], default_altitude_m: float) -> list[MissionStep]:

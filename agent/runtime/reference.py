@@ -49,6 +49,20 @@ class FormationReference:
         remaining = float(np.linalg.norm(goal - centre))
         return goal if speed * dt >= remaining else moved
 
+    def centres_at(self, times_s: np.ndarray) -> np.ndarray:
+        """centre_at for many times at once: (len(times), 2)."""
+        centre = np.array(self.centre_ne_m, dtype=float)
+        vel = np.array(self.centre_vel_ne_m_s, dtype=float)
+        dt = np.maximum(0.0, np.asarray(times_s, dtype=float) - self.stamp_s)
+        travelled = dt
+        if self.centre_goal_ne_m is not None:
+            speed = float(np.linalg.norm(vel))
+            if speed <= 0.0:
+                return np.tile(centre, (dt.size, 1))
+            remaining = float(np.linalg.norm(np.array(self.centre_goal_ne_m) - centre))
+            travelled = np.minimum(dt, remaining / speed)
+        return centre + travelled[:, None] * vel
+
     def rebased(self, t_s: float) -> FormationReference:
         """Same motion, with the centre expressed at time t_s (stamps stay local)."""
         centre = self.centre_at(t_s)
@@ -94,12 +108,10 @@ class FormationGeometry:
     ) -> np.ndarray:
         """(steps, 3) reference positions for one drone at t0 + (k+1)*dt, k = 0..steps-1."""
         slot = self.slots_ned_m(ref)[self._index[drone_id]]
+        times = t0_s + dt_s * np.arange(1, steps + 1)
         out = np.empty((steps, 3))
-        for k in range(steps):
-            centre = ref.centre_at(t0_s + (k + 1) * dt_s)
-            out[k, 0] = centre[0] + slot[0]
-            out[k, 1] = centre[1] + slot[1]
-            out[k, 2] = slot[2]
+        out[:, :2] = ref.centres_at(times) + slot[:2]
+        out[:, 2] = slot[2]
         return out
 
     def offsets_ned_m(self, ref: FormationReference, drone_id: int, neighbour_ids: list[int]) -> np.ndarray:

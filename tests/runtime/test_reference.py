@@ -45,3 +45,11 @@ def test_slot_assignment_permutes_slots() -> None:
     plain = geo.slots_ned_m(ref)
     swapped = geo.slots_ned_m(_ref(shape="line", spacing_m=2.0, slot_of=(2, 1, 0)))
     assert np.allclose(swapped[0], plain[2]) and np.allclose(swapped[2], plain[0])
+
+
+def test_vectorised_centres_match_scalar_centre() -> None:
+    ref = _ref(centre_vel_ne_m_s=(1.2, -0.5), centre_goal_ne_m=(6.0, -2.5), stamp_s=3.0)
+    times = np.linspace(0.0, 20.0, 401)
+    assert np.allclose(ref.centres_at(times), np.stack([ref.centre_at(t) for t in times]), atol=1e-9)
+    free = _ref(centre_vel_ne_m_s=(1.0, 1.0), stamp_s=0.0)
+    assert np.allclose(free.centres_at(times), np.stack([free.centre_at(t) for t in times]))
