@@ -610,14 +610,13 @@ def _connected_components(ids: tuple[int, ...], edges: set[tuple[int, int]]) -> 
 
 
 def _min_slot_distance_m(shape: str, n: int, spacing_m: float, points: tuple[tuple[float, float, float], ...]) -> float:
-    """Smallest distance between two formation slots (a cheap bound; the geometry is agent.control's)."""
+    """Smallest distance between two formation slots, from the control core's own geometry."""
     if n < 2:
         return math.inf
-    if shape == "points":
-        return min(math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1:])
-    if shape == "circle":
-        return 2.0 * spacing_m * math.sin(math.pi / n)
-    return spacing_m
+    from agent.control.formation import formation_slots  # pure numpy; imported late to keep loading light
+
+    slots = formation_slots(shape, n, spacing_m, points=points if shape == "points" else None)
+    return min(math.dist(slots[i], slots[j]) for i in range(n) for j in range(i + 1, n))
 
 
 def _validate_shape(shape: str, spacing_m: float, points: tuple[tuple[float, float, float], ...],

@@ -149,6 +149,9 @@ def test_unknown_key_error_names_the_path(text: str, key_path: str) -> None:
         ("formation: {spacing_m: 1.0}", "formation.spacing_m", "safety_distance_m"),
         ("formation: {altitude_m: 100}", "formation.altitude_m", "max_altitude_m"),
         ("formation: {shape: circle, spacing_m: 1.2}", "formation.spacing_m", "apart"),
+        ("formation: {shape: grid, spacing_m: 1.4}", "formation.spacing_m", "apart"),
+        ("formation: {shape: points, points: [[0,0,0],[1,0,0],[5,0,0],[9,0,0],[13,0,0]]}",
+         "formation.points", "apart"),
         ("mission: {steps: [{form: {shape: line, spacing_m: 1.0}}]}", "mission.steps[0].form.spacing_m", "apart"),
         ("mission: {steps: [{jump: {}}]}", "mission.steps[0]", "unknown step"),
         ("mission: {steps: [{land: {}, hold: {}}]}", "mission.steps[0]", "one key"),
@@ -221,6 +224,13 @@ drones:
     assert set(cfg.drones) == {3, 4}
     with pytest.raises(ConfigError, match=r"swarm.ids: drone id 7 is not in the swarm"):
         config_for_drone(cfg, 7)
+
+
+@pytest.mark.parametrize("shape", ["polygon", "circle", "line", "wedge", "grid"])
+def test_every_shape_loads_at_a_spacing_just_above_the_safety_distance(shape: str) -> None:
+    spacing = 1.6 if shape != "circle" else 1.6 / (2 * 0.5878) + 0.01  # circle: spacing is the radius
+    cfg = load_config_text(f"formation: {{shape: {shape}, spacing_m: {spacing}}}\nmission: {{steps: [land]}}", "x")
+    assert cfg.formation.shape == shape
 
 
 def test_sections_are_frozen() -> None:
