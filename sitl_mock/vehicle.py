@@ -963,6 +963,13 @@ class Vehicle:
         )
 
     # --------------------------------------------------------------- read-outs
+    def __repr__(self) -> str:
+        return (
+            f"Vehicle(t={self._t:.3f}s, pos_ned_m=({self._pn:.2f}, {self._pe:.2f}, {self._pd:.2f}), "
+            f"vel_ned_m_s=({self._vn:.2f}, {self._ve:.2f}, {self._vd:.2f}), armed={self._armed}, "
+            f"guidance={self._guidance.value}, landed={self._landed}, battery={self.battery_remaining:.3f})"
+        )
+
     @property
     def time_s(self) -> float:
         return self._t

@@ -444,6 +444,16 @@ def test_gps_glitch_shifts_the_estimate_not_the_truth() -> None:
     np.testing.assert_allclose(v.estimate().pos_ned_m, v.pos_ned_m, atol=1e-12)
     with pytest.raises(ValueError):
         v.inject_gps_glitch((float("nan"), 0.0, 0.0), 1.0)
+    v.inject_gps_glitch((1.0, 1.0, 1.0), 10.0)
+    v.inject_battery_failure("fast_drain", drain_factor=100.0)
+    v.step(DT)
+    assert v.gps_glitch_active
+    v.clear_faults()
+    before = v.battery_remaining
+    v.step(DT)
+    assert not v.gps_glitch_active
+    assert before - v.battery_remaining < 2 * (P.hover_current_a + P.avionics_current_a) * DT / 3600 / 5.0
+    assert "guidance=velocity" in repr(v)
 
 
 def test_gps_glitch_in_position_hold_moves_the_true_vehicle_the_other_way() -> None:
