@@ -248,7 +248,15 @@ _HUNG_PEER = textwrap.dedent("""
 """)
 
 
-def test_a_hung_peer_is_lost_within_about_the_lease(net: Net) -> None:
+@pytest.mark.parametrize(
+    "sig, lo_s, hi_s",
+    [
+        (signal.SIGSTOP, 0.5, 2.0),  # hung, not dead: the socket stays open, only the 1 s lease can tell
+        (signal.SIGKILL, 0.0, 1.0),  # kill -9: the OS closes the socket, the token goes at once
+    ],
+    ids=["hung-SIGSTOP", "killed-SIGKILL"],
+)
+def test_a_hung_or_killed_peer_is_lost_within_about_a_second(net: Net, sig: int, lo_s: float, hi_s: float) -> None:
     b = net.bus(2, neighbours=NeighboursSection(stale_after_s=30.0, lost_after_s=60.0))
     b.subscribe_neighbours([4])
     proc = subprocess.Popen([sys.executable, "-c", _HUNG_PEER, str(free_tcp_port()), str(net.ports[0])],
@@ -257,11 +265,11 @@ def test_a_hung_peer_is_lost_within_about_the_lease(net: Net) -> None:
         assert proc.stdout is not None and proc.stdout.readline().strip() == b"ready"
         wait_for(lambda: 4 in b.alive_ids(), timeout_s=10.0)
         t0 = time.monotonic()
-        proc.send_signal(signal.SIGSTOP)  # hung, not dead: the socket stays open
+        proc.send_signal(sig)
         wait_for(lambda: 4 not in b.alive_ids(), timeout_s=5.0)
         elapsed = time.monotonic() - t0
-        print(f"hung peer lost after {elapsed:.3f} s (lease 1.0 s)")
-        assert 0.5 < elapsed < 2.0  # about one lease: keep-alives stopped, the lease expired
+        print(f"peer lost {elapsed:.3f} s after {signal.Signals(sig).name} (lease 1.0 s)")
+        assert lo_s <= elapsed < hi_s
         assert b.snapshot().neighbours[4].status == NeighbourStatus.LOST
     finally:
         proc.send_signal(signal.SIGKILL)
