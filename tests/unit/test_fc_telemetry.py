@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
@@ -140,6 +140,7 @@ def test_prediction_is_constant_velocity_and_not_held() -> None:
 finite = st.floats(-50, 50, allow_nan=False)
 
 
+@settings(deadline=None)  # wall-time deadlines flake on the shared, loaded machine
 @given(st.tuples(finite, finite, finite), st.tuples(finite, finite, finite), st.floats(0, 100), st.floats(0.01, 2))
 def test_prediction_is_bounded_by_the_horizon(pos, vel, age_s, horizon_s) -> None:
     s = _state(0.0, pos, vel)
