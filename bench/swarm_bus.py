@@ -15,7 +15,6 @@ import argparse
 import json
 import threading
 import time
-import timeit
 
 import numpy as np
 
@@ -33,14 +32,28 @@ def _pct(values: list[float]) -> dict[str, float]:
             "max": float(a.max())}
 
 
-def bench_codec(horizon: int, n: int = 20000) -> dict[str, float]:
+def _cost_us(fn, n: int, repeat: int = 3) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """(wall, cpu) microseconds per call, best of `repeat`: CPU time shows the cost when the
+    shared machine is loaded (wall time then mostly measures waiting for a core)."""
+    best_wall, best_cpu = float("inf"), float("inf")
+    for _ in range(repeat):
+        w, c = time.perf_counter(), time.process_time()
+        for _ in range(n):
+            fn()
+        best_wall = min(best_wall, (time.perf_counter() - w) / n * 1e6)
+        best_cpu = min(best_cpu, (time.process_time() - c) / n * 1e6)
+    return best_wall, best_cpu
+
+
+def bench_codec(horizon: int, n: int = 5000) -> dict[str, float]:
     msg = StateMsg(1, 1, 1.0, (1.0, 2.0, -5.0), (0.1, 0.2, 0.0), 0.05, np.zeros((horizon, 3)), WirePhase.FLY,
                    ControlMode.MPC, 3, 7)
     payload = wire.encode(msg)
     ids = frozenset(range(1, 6))
-    enc = timeit.repeat(lambda: wire.encode(msg, seq=5), number=n, repeat=3)
-    dec = timeit.repeat(lambda: wire.decode(1, payload, ids), number=n, repeat=3)
-    return {"state_bytes": len(payload), "encode_us": min(enc) / n * 1e6, "decode_us": min(dec) / n * 1e6}
+    enc_wall, enc_cpu = _cost_us(lambda: wire.encode(msg, seq=5), n)
+    dec_wall, dec_cpu = _cost_us(lambda: wire.decode(1, payload, ids), n)
+    return {"state_bytes": len(payload), "encode_us": enc_wall, "encode_cpu_us": enc_cpu,
+            "decode_us": dec_wall, "decode_cpu_us": dec_cpu}
 
 
 def bench_latency(rate_hz: float, seconds: float, neighbours: int) -> dict[str, object]:
@@ -81,20 +94,28 @@ def bench_latency(rate_hz: float, seconds: float, neighbours: int) -> dict[str, 
         t_next = time.monotonic()
         end = t_next + seconds
         published = 0
+        publish_us: list[float] = []
+        snapshot_us: list[float] = []
         while t_next < end:
             for s in senders:
                 seq = s._seq[wire.MsgType.STATE] + 1
+                t0 = time.monotonic()
                 with lock:
-                    sent_at[(s.own_id, seq)] = time.monotonic()
+                    sent_at[(s.own_id, seq)] = t0
                 s.publish_state(msg)
+                publish_us.append((time.monotonic() - t0) * 1e6)
                 published += 1
+            t0 = time.perf_counter()
+            receiver.snapshot()
+            snapshot_us.append((time.perf_counter() - t0) * 1e6)
             t_next += period
             time.sleep(max(0.0, t_next - time.monotonic()))
         time.sleep(0.2)
         snap = receiver.snapshot()
         ages = [v.age_s * 1e3 for v in snap.neighbours.values()]
         return {"rate_hz": rate_hz, "senders": len(senders), "published": published, "received": len(lat_ms),
-                "latency_ms": _pct(lat_ms), "dropped": dict(snap.dropped), "final_age_ms_max": max(ages)}
+                "latency_ms": _pct(lat_ms), "publish_state_us": _pct(publish_us),
+                "snapshot_us": _pct(snapshot_us), "dropped": dict(snap.dropped), "final_age_ms_max": max(ages)}
     finally:
         for b in buses:
             b.close()
