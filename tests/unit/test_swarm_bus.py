@@ -401,3 +401,26 @@ def test_concurrent_publishing_and_snapshots_stay_consistent(net: Net) -> None:
     assert not errors and snaps > 100
     assert last[1] > 50 and last[3] > 50
     assert sum(b.dropped().values()) == 0
+
+
+@pytest.mark.parametrize("name", ["field-multicast-wlan0.json5", "field-peers.json5"])
+def test_field_zenoh_configs_parse_and_keep_the_short_lease(name: str) -> None:
+    """FIELD configs are only parsed here, never opened (no session, no multicast from a test)."""
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[2] / "config" / "zenoh" / name
+    assert "FIELD CONFIG" in path.read_text().splitlines()[0]
+    cfg = build_zenoh_config(ZenohSection(config_file=str(path)))
+    assert json.loads(cfg.get_json("transport/link/tx/lease")) == 1000
+    assert json.loads(cfg.get_json("scouting/gossip/enabled")) is True
+    multicast = json.loads(cfg.get_json("scouting/multicast"))
+    if multicast["enabled"]:
+        assert multicast["interface"] not in (None, "auto")  # always a NAMED interface
+    else:
+        assert json.loads(cfg.get_json("connect/endpoints"))  # explicit peers instead
+
+
+def test_a_broken_json5_file_is_a_clear_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'peer', lease: }")
+    with pytest.raises(ValueError, match="zenoh refused the config"):
+        build_zenoh_config(ZenohSection(config_file=str(bad)))
