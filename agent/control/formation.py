@@ -181,10 +181,12 @@ def consensus_velocity(
 def assign_slots(positions_ned_m: ArrayLike, slots_ned_m: ArrayLike) -> NDArray[np.intp]:
     """Drone-to-slot assignment minimising the total *squared* travel distance.
 
-    Returns ``perm`` with drone i going to ``slots[perm[i]]``. The squared cost is what makes
-    the straight-line paths of an optimal assignment free of crossings (an uncrossed
-    exchange of two paths always lowers the sum of squares), so a formation change does not
-    send drones across each other needlessly. Hungarian method (scipy linear_sum_assignment).
+    Returns ``perm`` with drone i going to ``slots[perm[i]]`` (Hungarian method, scipy
+    ``linear_sum_assignment``). Why squared: at the optimum no swap of two goals lowers the
+    cost, which is exactly ``(p_i - p_j) . (g_i - g_j) >= 0`` for every pair, so when the drones
+    fly straight lines that start and end together, no pair ever comes closer than
+    ``min(start separation, goal separation) / sqrt(2)`` (the CAPT result of Turpin et al.).
+    A formation change therefore does not send drones through each other needlessly.
     """
     p = _as_points(positions_ned_m, "positions")
     s = _as_points(slots_ned_m, "slots")
