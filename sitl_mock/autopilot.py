@@ -388,7 +388,7 @@ class Autopilot:
         """Try to enter `mode`. Returns (MAV_RESULT, refusal text or None)."""
         behaviour = self._behaviour(mode)
         t = self.tables
-        if behaviour == tbl.BEHAVIOUR_NEEDS_RC:
+        if behaviour == tbl.BEHAVIOUR_NEEDS_RC and not (t.pilot_modes_on_ground and self.vehicle.on_ground):
             return t.result_mode_refused, f"{mode} not available: no manual control"
         if behaviour == tbl.BEHAVIOUR_NEEDS_MISSION:
             return t.result_mode_refused, f"{mode} not available: no mission"
@@ -448,7 +448,7 @@ class Autopilot:
             if not self._ready:
                 return t.result_not_ready, t.text_not_ready
             behaviour = self._behaviour()
-            if behaviour not in tbl.ARMABLE_BEHAVIOURS:
+            if behaviour not in t.armable_behaviours:
                 return t.result_mode_refused, t.text_arm_refused_mode
             if behaviour == tbl.BEHAVIOUR_OFFBOARD and self.profile.offboard_needs_stream and not self._stream_fresh(now_s):
                 return t.result_mode_refused, t.text_offboard_no_stream
@@ -656,6 +656,8 @@ class Autopilot:
         if handler is None:
             return [self._ack(cmd, tbl.MAV_RESULT_UNSUPPORTED)]
         result, text, extra = handler(self, cmd, now_s)
+        log.debug("sys %d: command %d %s from %d/%d -> result %d", self.system_id, cmd.command,
+                  cmd.params, cmd.src[0], cmd.src[1], result)
         if text:
             self._say(SEV_CRITICAL if result != tbl.MAV_RESULT_ACCEPTED else SEV_INFO, text)
         if result in (tbl.MAV_RESULT_ACCEPTED, tbl.MAV_RESULT_IN_PROGRESS):

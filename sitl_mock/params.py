@@ -105,6 +105,11 @@ class ProfileTables:
     after_takeoff_mode: str
     #: NAV_TAKEOFF accepted only in these modes (None: any mode; the stack switches itself).
     takeoff_allowed_modes: frozenset[str] | None
+    #: Modes (by behaviour) the vehicle can be armed in.
+    armable_behaviours: frozenset[str]
+    #: Pilot modes (BEHAVIOUR_NEEDS_RC) can be selected on the ground: ArduPilot SITL has its
+    #: simulated RC at idle, so arming in STABILIZE works; in the air they need a pilot.
+    pilot_modes_on_ground: bool
     #: Result codes for refusals.
     result_not_ready: int
     result_mode_refused: int
@@ -190,6 +195,8 @@ PX4_TABLES = ProfileTables(
     boot_mode="AUTO.LOITER",
     after_takeoff_mode="AUTO.LOITER",
     takeoff_allowed_modes=None,
+    armable_behaviours=frozenset({BEHAVIOUR_OFFBOARD, BEHAVIOUR_HOLD, BEHAVIOUR_TAKEOFF}),
+    pilot_modes_on_ground=False,
     result_not_ready=MAV_RESULT_TEMPORARILY_REJECTED,
     result_mode_refused=MAV_RESULT_TEMPORARILY_REJECTED,
     result_not_armed=MAV_RESULT_TEMPORARILY_REJECTED,
@@ -250,6 +257,8 @@ ARDUPILOT_TABLES = ProfileTables(
     boot_mode="STABILIZE",
     after_takeoff_mode="GUIDED",
     takeoff_allowed_modes=frozenset({"GUIDED"}),
+    armable_behaviours=frozenset({BEHAVIOUR_OFFBOARD, BEHAVIOUR_HOLD, BEHAVIOUR_NEEDS_RC}),
+    pilot_modes_on_ground=True,
     result_not_ready=MAV_RESULT_FAILED,
     result_mode_refused=MAV_RESULT_FAILED,
     result_not_armed=MAV_RESULT_FAILED,
@@ -283,9 +292,6 @@ ARDUPILOT_TABLES = ProfileTables(
 )
 
 TABLES: Mapping[str, ProfileTables] = MappingProxyType({"px4": PX4_TABLES, "ardupilot": ARDUPILOT_TABLES})
-
-#: Modes the vehicle can be armed in (both stacks refuse arming in Land and Return).
-ARMABLE_BEHAVIOURS = frozenset({BEHAVIOUR_OFFBOARD, BEHAVIOUR_HOLD, BEHAVIOUR_TAKEOFF})
 
 
 def tables_for(profile: pf.AutopilotProfile) -> ProfileTables:
