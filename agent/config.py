@@ -815,7 +815,7 @@ def _from_raw(raw: Any, source: str, base_dir: Path) -> SwarmConfig:
             prefix = f"drones.{drone_id}." if drone_id in overrides else ""
             over = overrides.get(drone_id, {})
             merged = {
-                name: (_build(SECTION_TYPES[name], _deep_merge(top.get(name) or {}, over[name]), name)
+                name: (_build(SECTION_TYPES[name], _deep_merge(top.get(name) or {}, over[name] or {}), name)
                        if name in over else sections[name])
                 for name in SECTION_TYPES
             }

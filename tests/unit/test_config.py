@@ -233,6 +233,11 @@ def test_every_shape_loads_at_a_spacing_just_above_the_safety_distance(shape: st
     assert cfg.formation.shape == shape
 
 
+def test_empty_override_sections_are_harmless() -> None:
+    cfg = load_config_text("drones: {2: {control: null}, 3: null}", "x.yaml")
+    assert config_for_drone(cfg, 2).control == cfg.control
+
+
 def test_sections_are_frozen() -> None:
     cfg = C.default_config()
     with pytest.raises(dataclasses.FrozenInstanceError):
