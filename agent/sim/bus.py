@@ -200,8 +200,12 @@ class SwarmObserver:
                 phase = wire.WirePhase.UNKNOWN
             h = health.get(i)
             armed = msg.has_flag(wire.StateFlag.ARMED)
-            landed = phase == wire.WirePhase.LANDED or (msg.has_flag(wire.StateFlag.LANDED) and not armed
-                                                         and phase not in (wire.WirePhase.TAKEOFF,))
+            # Landed means on the ground AND disarmed: an agent may call its landing done while
+            # the autopilot is still descending (e.g. a land command that timed out).
+            landed = not armed and (
+                phase == wire.WirePhase.LANDED
+                or (msg.has_flag(wire.StateFlag.LANDED) and phase not in (wire.WirePhase.TAKEOFF, wire.WirePhase.FLY))
+            )
             try:
                 mode = wire.ControlMode(int(msg.mode)).name.lower()
             except ValueError:

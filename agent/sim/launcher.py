@@ -511,6 +511,7 @@ class _Run:
         period = 1.0 / COORDINATOR_RATE_HZ
         next_tick = time.monotonic()
         landing_since: float | None = None
+        started = False  # the mission starts once every drone is ready (or after ready_timeout_s)
         while True:
             now = time.monotonic()
             if self.abort_requested.is_set():
@@ -518,7 +519,23 @@ class _Run:
                 return
             self._check_children()
             views = self.bus.snapshot(now)
-            status = driver.tick(now, views, self.bus)
+            if not started:
+                ready = ready_ids(views)
+                if len(ready) == len(self.plan.ids) or now - self.t0 > self.o.ready_timeout_s:
+                    started = True
+                    if len(ready) < len(self.plan.ids):
+                        missing = sorted(set(self.plan.ids) - set(ready))
+                        self.reasons.append(f"drones {missing} not ready after {self.o.ready_timeout_s:g} s")
+                        self.display.note(f"starting without drones {missing} (not ready)")
+                    else:
+                        self.display.note(f"all {len(ready)} drones ready: starting the mission")
+            if started:
+                status = driver.tick(now, views, self.bus)
+            else:
+                driver.announce(now, self.bus)
+                status = mission_driver.DriverStatus(
+                    f"waiting for drones ({len(ready_ids(views))}/{len(self.plan.ids)} ready)", -1,
+                    len(driver.steps), None, False, None)
             self._record_phase(now, status)
             self._poll_snapshot()
             self.display.update(self._frame(now, status, views))
@@ -626,13 +643,18 @@ class _Run:
         self.sup.stop_all(timeout_s=self.o.stop_timeout_s)
         self.display.close()
 
+    def _reports(self) -> rr.Truth | None:
+        """What the agents said about their own positions (recorded in every mode)."""
+        if self.bus is None:
+            return None
+        reports = self.bus.truth_from_reports()
+        if reports.times_s.size:
+            rr.write_truth_npz(self.plan.run_dir / "truth" / "reports.npz", reports)
+        return reports
+
     def _truth(self) -> rr.Truth | None:
         if self.o.external:
-            if self.bus is None:
-                return None
-            truth = self.bus.truth_from_reports()
-            rr.write_truth_npz(self.plan.truth_prefix.with_suffix(".npz"), truth)
-            return truth
+            return self._reports()
         path = mock_truth_path(self.plan.truth_prefix)
         try:
             return rr.read_truth_npz(path)
@@ -661,6 +683,12 @@ class _Run:
 
     def _report(self) -> rr.Summary:
         truth = self._truth()
+        est: dict[int, dict[str, float]] = {}
+        if not self.o.external:
+            reports = self._reports()
+            if truth is not None and reports is not None and reports.times_s.size:
+                to_truth = self._clock_map(truth)
+                est = rr.estimate_errors(truth, reports, np.array([to_truth(t) for t in reports.times_s]))
         spans = self._phase_spans(truth)
         stats, problems = rr.load_loop_stats(self.plan.agent_log_dir, self.plan.ids)
         for p in problems:
@@ -676,6 +704,7 @@ class _Run:
             failure_reasons=self.reasons,
             duration_s=time.monotonic() - self.t0,
             run_dir=str(self.plan.run_dir),
+            estimate_errors_by_id=est,
         )
         out = self.plan.run_dir / "summary.json"
         text = json.dumps(summary.to_json_dict(), indent=2, allow_nan=False)
@@ -692,6 +721,15 @@ class _Run:
         except Exception as e:  # a plotting failure must not lose the summary
             log.warning("plotting failed: %s", e)
         return summary
+
+
+#: Agent phases from which a drone can take off when told (or is already past that).
+_READY_PHASES = frozenset({"wait_start", "arming", "takeoff", "fly", "hold"})
+
+
+def ready_ids(views: Mapping[int, Any]) -> list[int]:
+    """Drones that are alive and ready to start the mission (their agent waits for a start)."""
+    return sorted(i for i, v in views.items() if v.alive and v.phase in _READY_PHASES)
 
 
 def truth_clock(anchors: Sequence[tuple[float, float]], speedup: float = 1.0) -> Callable[[float], float]:

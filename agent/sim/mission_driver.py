@@ -130,6 +130,12 @@ class MissionDriver:
         err = status.formation_error_m if math.isfinite(status.formation_error_m) else None
         return DriverStatus(phase, status.step_index, len(self.steps), err, status.finished, slots)
 
+    def announce(self, now: float, bus: Any) -> None:
+        """Before the start: publish the initial reference, so the agents know a coordinator is
+        present and wait for its takeoff command instead of starting their local missions."""
+        ref = self.coordinator.reference
+        self._send(bus, "reference", reference_msg(ref, "takeoff", now, self._version_base, None), ref.version, now)
+
     def command_land(self, now: float, bus: Any) -> None:
         """Abort the mission: land everybody (timeout or Ctrl-C)."""
         self._forced_land = True

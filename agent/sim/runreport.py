@@ -99,6 +99,9 @@ class Summary:
     failure_reasons: tuple[str, ...] = ()
     duration_s: float | None = None
     run_dir: str | None = None
+    #: Worst drone's p95 distance between its published position and the truth (mock runs only).
+    estimate_error_p95_m: float | None = None
+    estimate_errors: Mapping[int, Mapping[str, float]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -108,6 +111,7 @@ class Summary:
         d = asdict(self)
         d["landed"] = {str(k): v for k, v in self.landed.items()}
         d["agent_exit_codes"] = {str(k): v for k, v in self.agent_exit_codes.items()}
+        d["estimate_errors"] = {str(k): dict(v) for k, v in self.estimate_errors.items()}
         d["ok"] = self.ok
         return _json_clean(d)
 
@@ -215,6 +219,34 @@ def final_formation_errors(
     return math.sqrt(best_sq / n), math.sqrt(id_sq / n), ph.name
 
 
+def estimate_errors(truth: Truth, reports: Truth, report_times_truth_s: NDArray[np.float64]) -> dict[int, dict[str, float]]:
+    """How far each agent's published position was from the truth at the same moment.
+
+    `report_times_truth_s` are the reports' sample times mapped onto the truth clock. The truth
+    is linearly interpolated to those times. Per drone: p50, p95 and max distance (m). A large
+    figure means the agents fly on a wrong belief (frame origin, estimate lag, stale telemetry)."""
+    out: dict[int, dict[str, float]] = {}
+    if truth.times_s.size < 2:
+        return out
+    for k, vid in enumerate(reports.ids):
+        if vid not in truth.ids:
+            continue
+        kt = truth.ids.index(vid)
+        rep = reports.pos_ned_m[:, k, :]
+        ok = np.all(np.isfinite(rep), axis=1) & (report_times_truth_s >= truth.times_s[0]) & (
+            report_times_truth_s <= truth.times_s[-1])
+        if not ok.any():
+            continue
+        t = report_times_truth_s[ok]
+        tp = np.stack([np.interp(t, truth.times_s, truth.pos_ned_m[:, kt, a]) for a in range(3)], axis=1)
+        d = np.linalg.norm(rep[ok] - tp, axis=1)
+        d = d[np.isfinite(d)]
+        if d.size:
+            out[vid] = {"p50_m": float(np.percentile(d, 50)), "p95_m": float(np.percentile(d, 95)),
+                        "max_m": float(d.max())}
+    return out
+
+
 def landed_flags(truth: Truth, landed_height_m: float = LANDED_HEIGHT_M) -> dict[int, bool]:
     """Per vehicle: within `landed_height_m` of its first known height at the end, and disarmed
     if arming is recorded. Uses each vehicle's own start height as its ground."""
@@ -248,6 +280,7 @@ def compute_summary(
     failure_reasons: Sequence[str] = (),
     duration_s: float | None = None,
     run_dir: str | None = None,
+    estimate_errors_by_id: Mapping[int, Mapping[str, float]] | None = None,
 ) -> Summary:
     """Everything summary.json says, from ground truth and the agents' loop figures."""
     reasons = list(failure_reasons)
@@ -318,6 +351,8 @@ def compute_summary(
         failure_reasons=tuple(reasons),
         duration_s=duration_s,
         run_dir=run_dir,
+        estimate_error_p95_m=max((e["p95_m"] for e in (estimate_errors_by_id or {}).values()), default=None),
+        estimate_errors=dict(estimate_errors_by_id or {}),
     )
 
 
@@ -495,7 +530,8 @@ def plot_run(
     ax.set_xlabel("time [s]")
     ax.set_ylabel("RMS shape error [m]")
     ax.set_title("formation error (translation-aligned)")
-    ax.set_yscale("symlog", linthresh=0.1)
+    finite = ferr[np.isfinite(ferr)]
+    ax.set_ylim(0.0, max(0.5, float(np.nanpercentile(finite, 99)) * 1.1) if finite.size else 1.0)
     ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
@@ -564,6 +600,8 @@ def format_report(summary: Summary) -> str:
         f"  max tick p99             {f(summary.max_tick_p99_ms, ' ms', '.2f')}",
         f"  lambda_2                 {f(summary.lambda_2, '', '.3f')}",
     ]
+    if summary.estimate_error_p95_m is not None:
+        lines.append(f"  agents' position vs truth p95 {f(summary.estimate_error_p95_m, ' m')} (worst drone)")
     if summary.agents_missing_stats:
         lines.append(f"  no loop stats from       {', '.join(map(str, summary.agents_missing_stats))}")
     for r in summary.failure_reasons:

@@ -624,3 +624,36 @@ def test_truth_clock_follows_a_mock_that_runs_slow() -> None:
     assert f(160.0) == pytest.approx(40.0)  # beyond the last anchor: nominal rate
     assert f(90.0) == pytest.approx(-10.0)
     assert L.truth_clock([], 2.0)(7.0) == 7.0
+
+
+def test_estimate_error_compares_reports_with_truth_on_the_truth_clock() -> None:
+    truth, _ = _synthetic_flight()
+    offset = np.array([0.0, 0.5, 0.0])  # drone 3 believes it is 0.5 m east of where it is
+    rep_pos = truth.pos_ned_m.copy()
+    rep_pos[:, 2, :] += offset
+    # Reports stamped on another clock: truth time = report time - 1000.
+    reports = rr.Truth(truth.times_s + 1000.0, truth.ids, rep_pos, source="autopilot-reports")
+    est = rr.estimate_errors(truth, reports, reports.times_s - 1000.0)
+    assert est[3]["p95_m"] == pytest.approx(0.5, abs=1e-6)
+    assert est[1]["max_m"] == pytest.approx(0.0, abs=1e-6)
+    s = _summary(truth, [], estimate_errors_by_id=est)
+    assert s.estimate_error_p95_m == pytest.approx(0.5, abs=1e-6)
+
+
+def test_driver_announces_itself_before_the_start_and_ready_gate() -> None:
+    from agent import wire
+    from agent.config import load_config
+    from agent.sim.bus import DroneObs
+    from agent.sim.mission_driver import MissionDriver
+
+    cfg = load_config(L.DEFAULT_CONFIG)
+    bus = _FakeBus()
+    drv = MissionDriver(cfg, cfg.swarm.ids)
+    drv.announce(0.0, bus)
+    drv.announce(0.5, bus)
+    assert len(bus.sent) == 1 and isinstance(bus.sent[0], wire.ReferenceMsg)
+    assert bus.sent[0].shape == cfg.formation.shape
+    views = {i: DroneObs(i, np.zeros(3), None, ph, False, True, False, 0.0, alive)
+             for i, ph, alive in ((1, "wait_start", True), (2, "wait_ready", True), (3, "wait_start", False),
+                                  (4, "fly", True))}
+    assert L.ready_ids(views) == [1, 4]
