@@ -649,12 +649,16 @@ class _Run:
             return None
         reports = self.bus.truth_from_reports()
         if reports.times_s.size:
-            rr.write_truth_npz(self.plan.run_dir / "truth" / "reports.npz", reports)
+            rr.write_truth_npz(self.plan.run_dir / "reports.npz", reports)
         return reports
 
     def _truth(self) -> rr.Truth | None:
         if self.o.external:
-            return self._reports()
+            # No ground truth: the autopilots' own reports stand in (truth_source says so).
+            reports = self._reports()
+            if reports is not None and reports.times_s.size:
+                rr.write_truth_npz(mock_truth_path(self.plan.truth_prefix), reports)
+            return reports
         path = mock_truth_path(self.plan.truth_prefix)
         try:
             return rr.read_truth_npz(path)
