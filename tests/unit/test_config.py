@@ -265,3 +265,44 @@ def test_relative_zenoh_config_file_resolves_against_the_config_dir(tmp_path: Pa
     (tmp_path / "s.yaml").write_text("zenoh: {config_file: z.json5}\n")
     cfg = load_config(tmp_path / "s.yaml")
     assert config_for_drone(cfg, 1).zenoh.config_file == str(tmp_path / "z.json5")
+
+
+# ----------------------------------------------------------------------------- fuzz
+
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+_KEYS = sorted({p.split(".")[-1].replace("[]", "") for p in C.documented_key_paths()} | {"bogus", "3"})
+_scalars = (st.none() | st.booleans() | st.integers(-10, 300) | st.floats(allow_nan=True)
+            | st.sampled_from(["ring", "polygon", "line", "edges", "points", "peer", "x", "tcp/1.2.3.4:5", "{port}"]))
+_values = st.recursive(
+    _scalars,
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.sampled_from(_KEYS) | st.integers(1, 6), c, max_size=4),
+    max_leaves=12,
+)
+
+
+def _section(cls: type) -> st.SearchStrategy:
+    names = [f.name for f in dataclasses.fields(cls)]
+    return st.dictionaries(st.sampled_from(names), _values, max_size=3)
+
+
+# Mostly well-formed sections with wild values, so the checks past "unknown key" get exercised.
+_docs = st.fixed_dictionaries({}, optional={
+    **{name: _section(cls) | _values for name, cls in C.SECTION_TYPES.items()},
+    "drones": st.dictionaries(st.integers(0, 6), st.dictionaries(
+        st.sampled_from(sorted(C.SECTION_TYPES)), st.one_of(*[_section(c) for c in C.SECTION_TYPES.values()]),
+        max_size=2), max_size=2),
+})
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_docs)
+def test_any_document_gives_a_config_or_a_config_error(doc: dict) -> None:
+    try:
+        cfg = C._from_raw(doc, "fuzz.yaml", ROOT)
+    except ConfigError as err:
+        assert str(err).startswith("fuzz.yaml: ")
+        return
+    assert all(isinstance(i, int) for i in cfg.swarm.ids)
+    for drone_id in cfg.swarm.ids:
+        assert config_for_drone(cfg, drone_id).drone_id == drone_id
