@@ -674,6 +674,18 @@ def _validate_swarm_wide(cfg: SwarmConfig) -> None:
         raise _KeyError("graph.k", f"must be between 1 and {n - 1} for {n} drones (got {g.k})")
     f = cfg.formation
     _validate_shape(f.shape, f.spacing_m, f.points, n, cfg.safety.safety_distance_m, "formation")
+    if g.kind in ("k_nearest", "proximity") and n > 1:
+        # Both are built from the formation slots: a split graph here means consensus can never converge.
+        from agent.control import graph as graphs
+        from agent.control.formation import formation_slots
+
+        slots = formation_slots(f.shape, n, f.spacing_m, points=f.points if f.shape == "points" else None)
+        adj = graphs.k_nearest(slots, g.k) if g.kind == "k_nearest" else graphs.proximity(slots, g.radius_m)
+        comps = graphs.components(adj)
+        if len(comps) > 1:
+            key = "graph.k" if g.kind == "k_nearest" else "graph.radius_m"
+            groups = [[ids[i] for i in comp] for comp in comps]
+            raise _KeyError(key, f"the {g.kind} graph over the {f.shape} formation is split: {groups}")
     if not cfg.safety.min_altitude_m <= f.altitude_m <= cfg.safety.max_altitude_m:
         raise _KeyError("formation.altitude_m", f"must be within safety.min_altitude_m..max_altitude_m "
                         f"({cfg.safety.min_altitude_m:g}..{cfg.safety.max_altitude_m:g}), got {f.altitude_m:g}")

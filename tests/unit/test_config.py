@@ -144,6 +144,9 @@ def test_unknown_key_error_names_the_path(text: str, key_path: str) -> None:
         ("graph: {kind: ring, edges: [[1, 2]]}", "graph.edges", "only used"),
         ("graph: {kind: edges, edges: [[1, 2, 3]]}", "graph.edges[0]", "2 items"),
         ("graph: {kind: k_nearest, k: 5}", "graph.k", "between 1 and 4"),
+        ("graph: {kind: proximity, radius_m: 3.0}", "graph.radius_m", "split"),
+        ("swarm: {ids: [1,2,3,4,5,6]}\nformation: {shape: points, points: [[0,0,0],[2,0,0],[0,2,0],"
+         "[50,0,0],[52,0,0],[50,2,0]]}\ngraph: {kind: k_nearest, k: 2}", "graph.k", "split"),
         ("swarm: {ids: [1, 2]}", "graph.kind", "ring needs at least 3"),
         ("formation: {shape: points}", "formation.points", "one point per drone"),
         ("formation: {spacing_m: 1.0}", "formation.spacing_m", "safety_distance_m"),
@@ -231,6 +234,11 @@ def test_every_shape_loads_at_a_spacing_just_above_the_safety_distance(shape: st
     spacing = 1.6 if shape != "circle" else 1.6 / (2 * 0.5878) + 0.01  # circle: spacing is the radius
     cfg = load_config_text(f"formation: {{shape: {shape}, spacing_m: {spacing}}}\nmission: {{steps: [land]}}", "x")
     assert cfg.formation.shape == shape
+
+
+def test_connected_k_nearest_and_proximity_graphs_load() -> None:
+    assert load_config_text("graph: {kind: proximity, radius_m: 4.5}", "x").graph.kind == "proximity"
+    assert load_config_text("graph: {kind: k_nearest, k: 2}", "x").graph.k == 2
 
 
 def test_empty_override_sections_are_harmless() -> None:
