@@ -117,7 +117,9 @@ class MavlinkLink:
             "heartbeats_sent": 0,
             "autopilot_heartbeats": 0,
             "link_losses": 0,
+            "rx_lost": 0,
         }
+        self._last_seq: int | None = None
         self._subscribers: list[MessageCallback] = []
         self._link_callbacks: list[Callable[[bool], None]] = []
         self._tasks: list[asyncio.Task] = []
@@ -299,12 +301,24 @@ class MavlinkLink:
         if self.target_system is None or src_system != self.target_system:
             self._counters["rx_foreign"] += 1
             return
+        if src_component == self.target_component:
+            self._count_sequence(msg.get_seq())
         for callback in self._subscribers:
             try:
                 callback(msg, now_s)
             except Exception:
                 self._bad_log("subscriber", logging.ERROR, "subscriber failed on %s", mtype)
                 log.debug("subscriber traceback", exc_info=True)
+
+    def _count_sequence(self, seq: int) -> None:
+        """Frames lost on the way from the autopilot, from gaps in its MAVLink sequence numbers."""
+        last = self._last_seq
+        self._last_seq = seq
+        if last is None:
+            return
+        gap = (seq - last - 1) & 0xFF
+        if 0 < gap < 128:  # larger: a reordered or duplicated frame, or the autopilot restarted
+            self._counters["rx_lost"] += gap
 
     def _on_heartbeat(self, msg: object, src_system: int, src_component: int, now_s: float) -> None:
         if src_component != AUTOPILOT_COMPONENT_ID or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:

@@ -185,3 +185,25 @@ async def test_bad_frame_logging_is_rate_limited(caplog) -> None:
     assert len(msgs) == 2 and "49 more since last report" in msgs[1]
     ap.close()
     await link.close()
+
+
+@async_test
+async def test_lost_frames_estimated_from_sequence_gaps() -> None:
+    link, ap = await _pair()
+    await until(lambda: link.connected)
+    ap.heartbeats_on = False
+    await asyncio.sleep(0.1)
+    seen: list[int] = []
+    link.subscribe(lambda m, t: seen.append(m.get_seq()))
+    lost0 = link.counters["rx_lost"]
+    for i in range(20):
+        msg = ap.mav.system_time_encode(i, 0)
+        if i % 4 == 0:  # "lost": packed (sequence advances) but never sent
+            msg.pack(ap.mav)
+            ap.mav.seq = (ap.mav.seq + 1) % 256
+        else:
+            ap.send(msg)
+    await until(lambda: len(seen) >= 15, what="15 frames")
+    assert link.counters["rx_lost"] - lost0 == 5  # i = 0, 4, 8, 12, 16 (heartbeats set the sequence before)
+    ap.close()
+    await link.close()
