@@ -73,6 +73,9 @@ class SimOptions:
     mock_args: tuple[str, ...] = ()
     agent_args: tuple[str, ...] = ()
     python: str = sys.executable
+    #: Called on every launcher tick (5 Hz) with a `TickContext`: lets a test inject faults
+    #: (kill an agent, signal the mock) at a chosen phase without parsing output.
+    on_tick: Callable[["TickContext"], None] | None = None
 
     @property
     def external(self) -> bool:
@@ -410,6 +413,20 @@ def _wait_ready_file(path: Path, mock: Child, timeout_s: float) -> dict[str, Any
     raise SimError(f"sitl-mock not ready after {timeout_s:g} s (no {path}):\n{mock.log_tail()}")
 
 
+@dataclass(frozen=True, slots=True)
+class TickContext:
+    """What an `on_tick` hook sees: time since start, the mission phase, every drone's latest
+    view (agent.sim.bus.DroneObs) and the child processes (`Child.pid`, `Child.send_signal`)."""
+
+    elapsed_s: float
+    phase: str
+    step_index: int
+    views: Mapping[int, Any]
+    agents: Mapping[int, Child]
+    mock: Child | None
+    run_dir: Path
+
+
 @dataclass
 class _PhaseRecord:
     name: str
@@ -472,6 +489,9 @@ class _Run:
         except SimError as e:
             self.reasons.append(str(e))
             self.display.note(f"error: {e}")
+        except Exception as e:  # a launcher bug: still stop everything and write what we know
+            log.exception("swarm-sim failed")
+            self.reasons.append(f"launcher error: {type(e).__name__}: {e}")
         finally:
             self._shutdown()
             for s, h in old_handlers.items():
@@ -538,6 +558,9 @@ class _Run:
                     len(driver.steps), None, False, None)
             self._record_phase(now, status)
             self._poll_snapshot()
+            if self.o.on_tick is not None:
+                self.o.on_tick(TickContext(now - self.t0, status.phase, status.step_index, views,
+                                           dict(self.agents), self.mock, self.plan.run_dir))
             self.display.update(self._frame(now, status, views))
             if status.finished:
                 self.mission_completed = True
@@ -616,6 +639,7 @@ class _Run:
                 i, v.state, tuple(float(x) for x in v.pos_ned_m),
                 float(np.linalg.norm(v.vel_ned_m_s[:2])) if v.vel_ned_m_s is not None else None,
                 now - v.rx_mono_s, v.miss_ratio, v.tick_p99_ms, alive=v.alive and i not in self.exited_agents,
+                note=v.mode if v.mode != "none" else "",
             ))
         positions = [v.pos_ned_m for v in views.values() if v.alive]
         min_sep = None

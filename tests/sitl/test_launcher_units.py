@@ -657,3 +657,57 @@ def test_driver_announces_itself_before_the_start_and_ready_gate() -> None:
              for i, ph, alive in ((1, "wait_start", True), (2, "wait_ready", True), (3, "wait_start", False),
                                   (4, "fly", True))}
     assert L.ready_ids(views) == [1, 4]
+
+
+def test_live_display_redraws_in_place_on_a_tty() -> None:
+    import io
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    out = Tty()
+    d = LiveDisplay(enabled=True, stream=out)
+    frame = DisplayFrame(1.0, "takeoff", 0, 6, (DroneRow(1, "takeoff", (0.0, 0.0, -1.0)),))
+    d.update(frame, force=True)
+    first = out.getvalue()
+    assert "\x1b[F" not in first and first.count("\n") == len(render(frame))
+    d.note("step 2/6: form polygon")  # live: kept on screen, not printed as a line
+    d.update(DisplayFrame(2.0, "form polygon", 1, 6, frame.drones, messages=d.messages), force=True)
+    second = out.getvalue()[len(first):]
+    assert second.startswith(f"\x1b[{len(render(frame))}F")  # back up over the previous frame
+    assert "form polygon" in second and "[swarm-sim]" not in second
+    headless = Tty()
+    h = LiveDisplay(enabled=False, stream=headless)
+    h.update(frame, force=True)
+    assert headless.getvalue() == ""
+
+
+def test_run_sim_whole_pipeline_when_every_agent_fails(tmp_path: Path) -> None:
+    """Real sitl-mock, real agent processes that refuse a bad argument: the launcher notices,
+    stops the mock (which writes its truth), and still writes the run folder and summary."""
+    seen: list[L.TickContext] = []
+    summary = L.run_sim(L.SimOptions(drones=3, config=_three_drone_config(tmp_path), headless=True,
+                                     run_dir=tmp_path / "run", timeout_s=60.0, agent_args=("--no-such-option",),
+                                     summary=tmp_path / "copy" / "summary.json", on_tick=seen.append))
+    assert not summary.ok and not summary.mission_completed
+    assert "every agent exited before the mission completed" in summary.failure_reasons
+    assert set(summary.agent_exit_codes) == {1, 2, 3} and all(c not in (0, None) for c in summary.agent_exit_codes.values())
+    assert summary.truth_source == "sitl-mock" and summary.collisions == 0 and summary.all_landed
+    run = tmp_path / "run"
+    for name in ("summary.json", "swarm.yaml", "world.yaml", "run.png", "logs/sitl-mock.log", "logs/agent-1.log",
+                 "truth/truth.truth.npz"):
+        assert (run / name).exists(), name
+    assert json.loads((tmp_path / "copy" / "summary.json").read_text())["drones"] == 3
+    assert seen and seen[0].mock is not None and set(seen[0].agents) == {1, 2, 3}
+    assert all(not c.running for c in seen[0].agents.values()) and not seen[0].mock.running
+
+
+def _three_drone_config(tmp_path: Path) -> Path:
+    import yaml
+
+    cfg = yaml.safe_load((REPO / "config" / "swarm.yaml").read_text())
+    cfg["swarm"]["ids"] = [1, 2, 3]
+    path = tmp_path / "three.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
