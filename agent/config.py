@@ -55,6 +55,7 @@ __all__ = [
     "load_config_text",
     "load_mission",
     "config_for_drone",
+    "coordinator_zenoh",
     "default_config",
 ]
 
@@ -894,6 +895,31 @@ def config_for_drone(cfg: SwarmConfig, drone_id: int) -> DroneConfig:
     except KeyError:
         raise ConfigError(cfg.source, "swarm.ids",
                           f"drone id {drone_id} is not in the swarm (ids: {list(cfg.swarm.ids)})") from None
+
+
+def coordinator_zenoh(cfg: SwarmConfig) -> ZenohSection:
+    """The Zenoh section for a participant that is not a drone (swarmctl, monitors, the launcher).
+
+    The top-level `zenoh:` section is unresolved (with `port_base` it names no endpoint at all),
+    so a coordinator built from it would connect to nobody. This one listens on loopback (any
+    port) and connects to every drone's resolved listen endpoints (wildcard hosts and port 0
+    skipped; gossip / multicast find the rest). With `config_file` set, that file is used as-is.
+    """
+    z = cfg.zenoh
+    if z.config_file is not None:
+        first = next(iter(cfg.resolved.values()), None)
+        return z if first is None else replace(z, config_file=first.zenoh.config_file)
+    connect: list[str] = list(z.connect)
+    for d in cfg.resolved.values():
+        for ep in d.zenoh.listen:
+            locator = ep.split("#", 1)[0].split("?", 1)[0]
+            host, _, port = locator.partition("/")[2].rpartition(":")
+            if port in ("", "0") or host in ("0.0.0.0", "[::]", "::", ""):
+                continue
+            if ep not in connect:
+                connect.append(ep)
+    return replace(z, listen=("tcp/127.0.0.1:0",) if not z.multicast_scouting else (), connect=tuple(connect),
+                   port_base=None)
 
 
 def documented_key_paths() -> list[str]:

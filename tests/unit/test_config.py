@@ -241,6 +241,16 @@ def test_connected_k_nearest_and_proximity_graphs_load() -> None:
     assert load_config_text("graph: {kind: k_nearest, k: 2}", "x").graph.k == 2
 
 
+def test_coordinator_zenoh_connects_to_every_drone() -> None:
+    cfg = load_config(ROOT / "config" / "swarm.yaml")
+    z = C.coordinator_zenoh(cfg)
+    assert z.connect == tuple(f"tcp/127.0.0.1:{7450 + i}" for i in (1, 2, 3, 4, 5))
+    assert z.listen == ("tcp/127.0.0.1:0",) and z.multicast_scouting is False
+    field = load_config_text("zenoh: {listen: ['tcp/0.0.0.0:7447'], connect: ['tcp/10.0.0.9:7447']}\n"
+                             "drones: {2: {zenoh: {listen: ['tcp/10.0.0.2:7447#iface=wlan0']}}}", "x")
+    assert C.coordinator_zenoh(field).connect == ("tcp/10.0.0.9:7447", "tcp/10.0.0.2:7447#iface=wlan0")
+
+
 def test_empty_override_sections_are_harmless() -> None:
     cfg = load_config_text("drones: {2: {control: null}, 3: null}", "x.yaml")
     assert config_for_drone(cfg, 2).control == cfg.control
