@@ -513,8 +513,9 @@ class FlightController:
             self._counters["setpoints_dropped"] += 1
 
     def _start_keepalive(self) -> None:
+        # (Re)starting offboard opens a fresh keep-alive window even if an earlier one ran out.
+        self._keepalive_since_s = self._clock()
         if self._keepalive_task is None or self._keepalive_task.done():
-            self._keepalive_since_s = self._clock()
             self._keepalive_task = asyncio.get_running_loop().create_task(
                 self._keepalive_loop(), name=f"setpoint keep-alive {self.url}"
             )
@@ -634,6 +635,11 @@ class FlightController:
             item = (self.telemetry.armed, self.telemetry.mode)
             for q in self._heartbeat_queues:
                 q.put_nowait(item)
+        elif mtype == "STATUSTEXT":
+            # The autopilot's own words (e.g. "PreArm: GPS not healthy"): what an operator needs.
+            text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
+            level = logging.ERROR if msg.severity <= 3 else logging.WARNING if msg.severity == 4 else logging.INFO
+            log.log(level, "%s says: %s", self.url, text.rstrip("\x00"))
         elif mtype == "COMMAND_ACK":
             own = self.link.mav.srcSystem
             if msg.target_system not in (0, own):

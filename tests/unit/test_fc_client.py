@@ -251,3 +251,28 @@ async def test_a_stray_sender_cannot_divert_our_replies() -> None:
     assert len(stray.received) == n_stray == 0  # nothing of ours went to the stray sender
     stray.close()
     await _done(fc, ap)
+
+
+@async_test
+async def test_start_offboard_again_primes_again_after_the_keepalive_ran_out() -> None:
+    fc, ap = await _connect(pf.PX4, offboard_prime_s=0.2, keepalive_max_s=0.3)
+    await fc.start_offboard()
+    await asyncio.sleep(0.5)  # keep-alive window over: silent now
+    ap.mode = "AUTO.LOITER"  # e.g. the autopilot's offboard-loss failsafe
+    n0 = len([m for m in ap.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"])
+    await fc.start_offboard()
+    assert ap.mode == "OFFBOARD"
+    primed = [m for m in ap.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"][n0:]
+    assert len(primed) >= 2
+    await _done(fc, ap)
+
+
+@async_test
+async def test_autopilot_statustext_is_logged_with_its_severity(caplog) -> None:
+    fc, ap = await _connect()
+    with caplog.at_level(logging.INFO, logger="agent.fc.client"):
+        ap.send(ap.mav.statustext_encode(mavlink.MAV_SEVERITY_CRITICAL, b"PreArm: GPS not healthy"))
+        await until(lambda: any("PreArm: GPS not healthy" in r.getMessage() for r in caplog.records))
+    rec = [r for r in caplog.records if "PreArm" in r.getMessage()][0]
+    assert rec.levelno == logging.ERROR
+    await _done(fc, ap)
