@@ -74,6 +74,9 @@ class MissionDriver:
             initial_reference(cfg.formation),
             settle_error_m=cfg.mission.step_settle_error_m,
             step_timeout_s=cfg.mission.step_timeout_s,
+            # ReferenceMsg carries no slot assignment, so the agents fly slot k = k-th id; the
+            # coordinator must judge "settled" against those same slots, not a re-assignment.
+            reassign_slots=False,
         )
         self.steps = steps
         self.ids = tuple(ids)
