@@ -233,3 +233,46 @@ def test_link_faults_drop_and_loss():
         gaps = sum(1 for a, b in zip(seqs, seqs[1:]) if (b - a) % 256 != 1)
         assert gaps > len(seqs) / 5
         c.close()
+
+
+def test_latency_fault_delays_replies():
+    import time as _time
+
+    def rtt(mock_args):
+        with start_mock(*mock_args, speedup=1.0) as mock:
+            c = mock.client()
+            c.wait("HEARTBEAT", 3.0)
+            samples = []
+            for seq in range(5):
+                t0 = _time.monotonic()
+                c.send(mavlink2.MAVLink_ping_message(seq, seq, 0, 0))
+                c.wait(lambda m: m.get_type() == "PING" and m.seq == seq, 3.0)
+                samples.append(_time.monotonic() - t0)
+            c.close()
+            return sorted(samples)[len(samples) // 2]
+
+    assert rtt(["--fault-latency-ms", "150"]) >= 0.29  # 150 ms each way
+    assert rtt([]) < 0.25
+
+
+def test_signing_key_refuses_unsigned_and_serves_signed(tmp_path):
+    from agent.fc.signing import enable_signing
+
+    key = bytes(range(32))
+    key_file = tmp_path / "key"
+    key_file.write_text(key.hex())
+    key_file.chmod(0o600)
+    with start_mock("--signing-key-file", str(key_file), speedup=2.0) as mock:
+        plain = mock.client()
+        plain.command_long(1, 512, 148)
+        signed = mock.client()
+        enable_signing(signed.mav, key, link_id=1)
+        signed.heartbeat()
+        assert signed.ack(1, 512, 148).result == ACCEPTED
+        frame = signed.wait("AUTOPILOT_VERSION", 2.0)
+        assert frame is not None
+        counters = mock.call(lambda: mock.server.counters()[1])
+        assert counters["unsigned_rejected"] >= 2 and counters["good_signed"] >= 2
+        assert counters["commands_in"] == 1  # only the signed one reached the autopilot
+        plain.close()
+        signed.close()

@@ -463,3 +463,28 @@ def test_mission_ping_timesync_system_time():
     h.run(1.1)
     st = h.take("SYSTEM_TIME")[-1]
     assert st.time_unix_usec > 1_600_000_000 * 10**6 and st.time_boot_ms > 0
+
+
+def test_battery_failure_triggers_landing_failsafe_and_critical_state():
+    h = flying()
+    h.vehicle.inject_battery_failure("drop", remaining_drop=0.95)
+    h.run(0.2)
+    assert h.ap.mode == "AUTO.LAND" and h.ap.counters.failsafes == 1
+    assert "battery" in h.take("STATUSTEXT")[-1].text.lower()
+    h.run(1.1)
+    assert h.take("HEARTBEAT")[-1].system_status == 5  # CRITICAL
+    status = h.take("SYS_STATUS")[-1]
+    assert not status.onboard_control_sensors_health & 0x2000000  # battery unhealthy
+
+
+def test_gps_glitch_shows_in_reported_position_not_in_truth():
+    h = flying()
+    h.run(0.5)
+    before = h.take("LOCAL_POSITION_NED")[-1]
+    truth_before = h.vehicle.pos_ned_m
+    h.vehicle.inject_gps_glitch((5.0, 0.0, 0.0), duration_s=2.0)
+    h.clear()
+    h.run(0.05)
+    jumped = h.take("LOCAL_POSITION_NED")[-1]
+    assert jumped.x - before.x == pytest.approx(5.0, abs=0.2)
+    assert float(abs(h.vehicle.pos_ned_m - truth_before).max()) < 0.2
