@@ -288,3 +288,41 @@ async def _signed(tmp_path: Path) -> None:
 
 def test_signed_link_flies_and_a_wrong_key_is_refused(tmp_path: Path) -> None:
     run(_signed(tmp_path))
+
+
+async def _udpout(tmp_path: Path) -> None:
+    # The mock streams to nobody by default (--remote-port-base 0) and answers whoever speaks
+    # to its own port: our udpout link must speak first (its heartbeat) and then be answered.
+    ready_file = tmp_path / "ready-udpout.json"
+    log_path = tmp_path / "sitl-mock-udpout.log"
+    cmd = _sitl_mock_cmd() + [
+        "--id", "2", "--profile", "ardupilot", "--remote-port-base", "0", "--local-port-base", "0",
+        "--startup-delay-s", "1", "--speedup", str(SPEEDUP), "--ready-file", str(ready_file),
+    ]
+    with open(log_path, "wb") as log_fh:
+        proc = subprocess.Popen(cmd, stdout=log_fh, stderr=subprocess.STDOUT, start_new_session=True)
+    fc = None
+    try:
+        deadline = time.monotonic() + 20.0
+        while not ready_file.exists():
+            assert time.monotonic() < deadline and proc.poll() is None, log_path.read_text()
+            await asyncio.sleep(0.05)
+        port = json.loads(ready_file.read_text())["vehicles"][0]["local_port"]
+        fc = FlightController(f"udpout:127.0.0.1:{port}", command_timeout_s=0.5, heartbeat_period_s=0.2)
+        await fc.start()
+        await fc.wait_connected(timeout_s=20.0)
+        assert fc.link.target_system == 2 and fc.profile.name == "ardupilot"
+        await fc.wait_ready(timeout_s=30.0)
+        await fc.set_mode("GUIDED")
+        await fc.arm()
+        await fc.disarm()
+    finally:
+        if fc is not None:
+            await fc.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(5.0)
+
+
+def test_udpout_link_speaks_first_and_is_answered(tmp_path: Path) -> None:
+    run(_udpout(tmp_path))
