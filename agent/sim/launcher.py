@@ -182,18 +182,41 @@ def _load_yaml_mapping(path: Path, what: str) -> dict[str, Any]:
     return raw
 
 
-def start_positions_ne_m(ids: Sequence[int], spacing_m: float, centre_ne_m: Sequence[float] = (0.0, 0.0)) -> dict[int, tuple[float, float]]:
-    """Ground start positions: a grid (ceil(sqrt K) columns along east, rows to the south),
-    `spacing_m` apart, centred on the formation centre, so no two vehicles start closer than
-    the spacing and the first formation is a short hop away."""
+START_SCALE = 1.5
+
+
+def start_positions_ne_m(
+    ids: Sequence[int],
+    min_spacing_m: float,
+    centre_ne_m: Sequence[float] = (0.0, 0.0),
+    slots_ne_m: np.ndarray | None = None,
+) -> dict[int, tuple[float, float]]:
+    """Ground start positions, at least `min_spacing_m` apart.
+
+    With the initial formation's slots (id order, which is how the agents fill them): each
+    drone starts on its own slot's ray from the centre, the pattern scaled by
+    max(1.5, what the spacing needs). Every drone then flies radially inwards to its slot, so
+    the paths never cross and every pairwise distance only shrinks towards the slot spacing:
+    the first formation is a real convergence, not a tangle. Without slots (or for a shape
+    whose slots coincide): a grid (ceil(sqrt K) columns along east) centred on the centre.
+    """
+    ids = sorted(ids)
     k = len(ids)
+    c = np.asarray(centre_ne_m, dtype=float)
+    if slots_ne_m is not None and k >= 2:
+        rel = np.asarray(slots_ne_m, dtype=float)[:, :2] - c
+        d = np.linalg.norm(rel[:, None] - rel[None], axis=2)[np.triu_indices(k, 1)]
+        if d.min() > 1e-6:
+            scale = max(START_SCALE, min_spacing_m / float(d.min()))
+            pts = c + scale * rel
+            return {i: (round(float(p[0]), 6), round(float(p[1]), 6)) for i, p in zip(ids, pts)}
     cols = max(1, math.ceil(math.sqrt(k)))
     rows = math.ceil(k / cols)
     out = {}
-    for idx, drone_id in enumerate(sorted(ids)):
-        r, c = divmod(idx, cols)
-        north = centre_ne_m[0] - (r - (rows - 1) / 2.0) * spacing_m
-        east = centre_ne_m[1] + (c - (cols - 1) / 2.0) * spacing_m
+    for idx, drone_id in enumerate(ids):
+        r, col = divmod(idx, cols)
+        north = c[0] - (r - (rows - 1) / 2.0) * min_spacing_m
+        east = c[1] + (col - (cols - 1) / 2.0) * min_spacing_m
         out[drone_id] = (round(north, 6), round(east, 6))
     return out
 
@@ -315,8 +338,16 @@ def prepare_run(options: SimOptions) -> RunPlan:
         launcher_res.release()
         raise SimError(f"generated run config is invalid (from {config_path}): {e}") from None
 
+    f = final_cfg.formation
+    try:
+        from agent.control.formation import formation_slots
+
+        first_slots = formation_slots(f.shape, k, f.spacing_m, math.radians(f.heading_deg), f.altitude_m,
+                                      points=np.array(f.points) if f.points else None, center_ne_m=f.centre_ned_m)
+    except ValueError:
+        first_slots = None
     starts = start_positions_ne_m(ids, max(START_SPACING_M, 2.0 * final_cfg.safety.safety_distance_m),
-                                  final_cfg.formation.centre_ned_m)
+                                  f.centre_ned_m, first_slots)
     world_path: Path | None = None
     if not options.external:
         assert origin is not None

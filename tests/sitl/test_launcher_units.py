@@ -478,6 +478,22 @@ def test_start_positions_are_spaced_and_centred() -> None:
     assert abs(p[:, 0].mean() - 10.0) < 3.0 and abs(p[:, 1].mean() + 4.0) < 3.0
 
 
+@pytest.mark.parametrize("shape,spacing", [("polygon", 4.0), ("line", 2.0), ("wedge", 3.0), ("grid", 4.0)])
+def test_start_positions_on_the_formation_rays_never_cross(shape: str, spacing: float) -> None:
+    k = 5
+    slots = formation_slots(shape, k, spacing, 0.3, 5.0, center_ne_m=(2.0, 1.0))
+    pos = L.start_positions_ne_m(range(1, k + 1), 3.0, (2.0, 1.0), slots)
+    start = np.array([pos[i] for i in range(1, k + 1)])
+    # Straight paths start -> slot: every pairwise distance along the way stays >= the slot distance
+    for a in np.linspace(0.0, 1.0, 21):
+        p = (1 - a) * start + a * slots[:, :2]
+        d = np.linalg.norm(p[:, None] - p[None], axis=2)[np.triu_indices(k, 1)]
+        d_slots = np.linalg.norm(slots[:, None, :2] - slots[None, :, :2], axis=2)[np.triu_indices(k, 1)]
+        assert np.all(d >= d_slots - 1e-9)
+    d0 = np.linalg.norm(start[:, None] - start[None], axis=2)[np.triu_indices(k, 1)]
+    assert d0.min() >= 3.0 - 1e-5  # positions are rounded to the micrometre
+
+
 def test_display_render_and_headless_notes() -> None:
     import io
 
