@@ -21,14 +21,12 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 import time
 from typing import Callable
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the v2 codec directly, no mavutil
 
-from agent.fc.transport import Transport, make_transport  # noqa: E402
+from agent.fc.transport import Transport, make_transport
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +123,6 @@ class MavlinkLink:
         self._tasks: list[asyncio.Task] = []
         self._connected = asyncio.Event()
         self._bad_log = _RateLimitedLog(bad_frame_log_period_s, clock)
-        self._closed = False
         if signing_key is not None:
             self.enable_signing(signing_key, link_id=signing_link_id)
 
@@ -164,7 +161,6 @@ class MavlinkLink:
         ]
 
     async def close(self) -> None:
-        self._closed = True
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
