@@ -731,6 +731,8 @@ def _validate_drone(d: DroneConfig) -> None:
             _check_endpoint(ep, f"zenoh.{key}[{i}]")
     if z.multicast_interface is not None and not z.multicast_interface:
         raise _KeyError("zenoh.multicast_interface", "must be an interface name or null")
+    if z.mode == "client" and z.config_file is None and not z.connect and not z.multicast_scouting:
+        raise _KeyError("zenoh.connect", "mode client needs a router to connect to (or multicast scouting)")
 
 
 def _resolve_drone(cfg: SwarmConfig, sections: Mapping[str, Any], drone_id: int, base_dir: Path) -> DroneConfig:
@@ -773,6 +775,13 @@ def _resolve_drone(cfg: SwarmConfig, sections: Mapping[str, Any], drone_id: int,
         logging=sections["logging"],
         source=cfg.source,
     )
+
+
+def _is_fixed_loopback(ep: str) -> bool:
+    """A loopback endpoint with a fixed port: two drones on one machine cannot both listen there."""
+    locator = ep.split("#", 1)[0].split("?", 1)[0]
+    host, _, port = locator.partition("/")[2].rpartition(":")
+    return port not in ("", "0") and (host.startswith("127.") or host in ("localhost", "[::1]"))
 
 
 def _resolve_path(base_dir: Path, p: str) -> Path:
@@ -834,6 +843,10 @@ def _from_raw(raw: Any, source: str, base_dir: Path) -> SwarmConfig:
             }
             d = _resolve_drone(cfg, merged, drone_id, base_dir)
             _validate_drone(d)
+            for i, ep in enumerate(d.zenoh.listen):
+                other = next((o for o, od in resolved.items() if ep in od.zenoh.listen), None)
+                if other is not None and _is_fixed_loopback(ep):
+                    raise _KeyError(f"zenoh.listen[{i}]", f"{ep} is also drone {other}'s listen endpoint")
             resolved[drone_id] = d
             prefix = ""
     except _KeyError as err:
