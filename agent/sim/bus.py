@@ -120,6 +120,8 @@ class SwarmObserver:
         self._last_rec: dict[int, float] = {}
         self.samples: list[tuple[float, int, float, float, float]] = []
         self.armed_samples: list[tuple[float, int, bool]] = []
+        #: (t, id, deadline_miss_ratio, tick_p99_ms, neighbours_fresh, lambda_2) from 1 Hz health.
+        self.health_samples: list[tuple[float, int, float, float, float, float]] = []
         self._keys = keys(swarm)
         self._boot = wire.new_boot_id()
         self._seq: Counter[str] = Counter()
@@ -170,8 +172,12 @@ class SwarmObserver:
         got = self._decode(sample, wire.MsgType.HEALTH)
         if got is None:
             return
+        h = got[1]
+        now = self._clock()
         with self._lock:
-            self._health[got[0]] = got[1]
+            self._health[got[0]] = h
+            self.health_samples.append((now, got[0], float(h.deadline_miss_ratio), float(h.tick_p99_ms),
+                                        float(h.neighbours_fresh), float(h.lambda_2)))
 
     def _on_alive(self, sample: Any) -> None:
         drone_id = _id_from_key(str(sample.key_expr))
@@ -254,6 +260,17 @@ class SwarmObserver:
             self.session.close()
         except Exception as e:  # closing must never hide the run's result
             log.warning("closing the Zenoh session: %s", e)
+
+    def health_series(self, t0: float = 0.0) -> dict[int, np.ndarray]:
+        """Per drone: rows (t - t0, miss ratio, tick p99 ms, fresh neighbours, lambda_2)."""
+        with self._lock:
+            rows = list(self.health_samples)
+        out: dict[int, np.ndarray] = {}
+        for i in self.ids:
+            r = [(t - t0, *vals) for t, j, *vals in rows if j == i]
+            if r:
+                out[i] = np.array(r, dtype=float)
+        return out
 
     def counters(self) -> Mapping[str, int]:
         with self._lock:

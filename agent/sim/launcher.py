@@ -776,7 +776,8 @@ class _Run:
                 rr.plot_run(self.plan.run_dir / "run.png", truth, spans, self.plan.safety_distance_m,
                             title=f"swarm-sim: {len(self.plan.ids)} drones ({truth.source})")
             if stats:
-                rr.plot_loops(self.plan.run_dir / "loops.png", stats, self.plan.rate_hz)
+                health = self.bus.health_series(self.t0) if self.bus is not None else None
+                rr.plot_loops(self.plan.run_dir / "loops.png", stats, self.plan.rate_hz, health)
         except Exception as e:  # a plotting failure must not lose the summary
             log.warning("plotting failed: %s", e)
         return summary

@@ -539,15 +539,25 @@ def plot_run(
     plt.close(fig)
 
 
-def plot_loops(path: Path, loop_stats: Mapping[int, AgentLoopStats], rate_hz: float | None = None) -> None:
-    """Per-agent loop figures: tick p50/p99 against the period, deadline-miss ratio, fallbacks."""
+def plot_loops(
+    path: Path,
+    loop_stats: Mapping[int, AgentLoopStats],
+    rate_hz: float | None = None,
+    health: Mapping[int, NDArray[np.float64]] | None = None,
+) -> None:
+    """Per-agent loop figures. Top: tick p50/p99 against the period, deadline-miss ratio,
+    command source / fallbacks (from loop_stats.json). Bottom, when the agents' 1 Hz health was
+    heard: tick p99, cumulative deadline-miss ratio and lambda_2 over time, one line per agent
+    (health rows: t_s, miss_ratio, p99_ms, fresh_neighbours, lambda_2)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     ids = sorted(loop_stats)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    rows = 2 if health else 1
+    fig, axes_grid = plt.subplots(rows, 3, figsize=(15, 4.2 * rows), squeeze=False)
+    axes = axes_grid[0]
     x = np.arange(len(ids))
     p50 = [loop_stats[i].tick_p50_ms for i in ids]
     p99 = [loop_stats[i].tick_p99_ms for i in ids]
@@ -575,6 +585,23 @@ def plot_loops(path: Path, loop_stats: Mapping[int, AgentLoopStats], rate_hz: fl
     axes[0].legend(fontsize=7)
     if kinds:
         axes[2].legend(fontsize=7)
+    if health:
+        bottom_axes = axes_grid[1]
+        for i, h in sorted(health.items()):
+            if h.ndim != 2 or h.shape[0] == 0:
+                continue
+            bottom_axes[0].plot(h[:, 0], h[:, 2], lw=1, label=f"drone {i}")
+            bottom_axes[1].plot(h[:, 0], 100.0 * h[:, 1], lw=1, label=f"drone {i}")
+            bottom_axes[2].plot(h[:, 0], h[:, 4], lw=1, label=f"drone {i}")
+        if rate_hz:
+            bottom_axes[0].axhline(1000.0 / rate_hz, color="r", ls="--", lw=0.8)
+        for ax, title, ylabel in zip(bottom_axes, ("tick p99 over time", "deadline misses so far", "lambda_2 seen"),
+                                     ("ms", "%", "lambda_2")):
+            ax.set_title(title)
+            ax.set_xlabel("time [s]")
+            ax.set_ylabel(ylabel)
+            ax.grid(alpha=0.3)
+        bottom_axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

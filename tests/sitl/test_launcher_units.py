@@ -374,7 +374,8 @@ def test_truth_npz_round_trip_and_plots(tmp_path: Path) -> None:
     assert back.ids == truth.ids and np.allclose(back.pos_ned_m, truth.pos_ned_m)
     assert back.collision_radius_m == 0.5
     rr.plot_run(tmp_path / "run.png", back, phases, 1.5)
-    rr.plot_loops(tmp_path / "loops.png", {i: _stats(i) for i in truth.ids}, rate_hz=100)
+    health = {i: np.array([[t, 0.001 * t, 2.0 + i, 2.0, 1.38] for t in range(10)], dtype=float) for i in truth.ids}
+    rr.plot_loops(tmp_path / "loops.png", {i: _stats(i) for i in truth.ids}, rate_hz=100, health=health)
     for name in ("run.png", "loops.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     s = _summary(truth, phases)
