@@ -183,11 +183,15 @@ class WatchdogPolicy:
         """Defaults derived from WatchdogSec and the loop period.
 
         Ping at half the watchdog; call the loop stalled after 20 missed periods (but at
-        most a quarter of the watchdog), so systemd sees silence well before it expires.
+        most a quarter of the watchdog), so systemd sees silence well before it expires;
+        call it starved when more than 80 % of the last second's ticks overran.
         """
         stall = min(max(20 * tick_period_s, 0.05), watchdog_s / 4)
         window = max(1, int(round(1.0 / tick_period_s)))  # about one second of ticks
-        return cls(ping_interval_s=watchdog_s / 2, stall_after_s=stall, window_ticks=window)
+        # Starved = more than 80 % of the last second's ticks overran. A loop that misses some
+        # deadlines still commands hold safely; restarting it in flight is worse than that.
+        return cls(ping_interval_s=watchdog_s / 2, stall_after_s=stall, window_ticks=window,
+                   max_missed_fraction=0.8)
 
 
 class WatchdogGate:

@@ -146,12 +146,18 @@ def test_gate_withholds_when_most_ticks_miss_deadline():
     gate = WatchdogGate(_policy())
     t, sent = 0.0, []
     for i in range(400):
-        on_time = i < 100 or i % 4 == 0  # from tick 100 on, 3 of 4 ticks overrun (starved)
+        on_time = i < 100 or i % 10 == 0  # from tick 100 on, 9 of 10 ticks overrun (starved)
         if gate.feed(t, on_time):
             sent.append(t)
         t += PERIOD
     assert sent[0] == 0.0
     assert all(s < 1.5 for s in sent), sent  # no ping once the window is mostly misses
+
+
+def test_gate_tolerates_some_deadline_misses():
+    gate = WatchdogGate(_policy())
+    sent = [i * PERIOD for i in range(400) if gate.feed(i * PERIOD, on_time=i % 2 == 0)]  # half overrun
+    assert sent == pytest.approx([0.0, 1.0, 2.0, 3.0])
 
 
 def test_gate_no_tick_no_ping():
