@@ -39,6 +39,8 @@ log = logging.getLogger(__name__)
 #: Own state older than this (since the last real telemetry sample) is not fresh: hold.
 OWN_STATE_TIMEOUT_S = 0.3
 MISSION_PERIOD_S = 0.1
+#: One landing attempt may take this long (5 m at PX4's 0.7 m/s is ~7 s; generous for 60 m).
+LAND_TIMEOUT_S = 120.0
 
 
 _CONTROL_MODES = {
@@ -218,6 +220,7 @@ class Agent:
         self.loop = ControlLoop(self, clock, self.period_s, runner, LoopStats(), on_tick=self._on_tick)
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
+        self._last_command_key: tuple | None = None
         self._subscribe_for(self.view.reference)
         cert = graphs.certify(self.adjacency, c.consensus_gain)
         self.view.lambda_2 = cert.lambda_2
@@ -395,6 +398,12 @@ class Agent:
         self.view.command = status.command
 
     def _apply_command(self, cmd: MissionCmdMsg, now_s: float) -> None:
+        if not cmd.applies_to(self.id):
+            return
+        key = (cmd.cmd, cmd.shape, cmd.spacing_m, cmd.heading_deg, cmd.centre_ned_m, cmd.altitude_m, cmd.speed_m_s)
+        if key == self._last_command_key:
+            return  # coordinators repeat commands (lossy transport); apply each once
+        self._last_command_key = key
         log.info("coordinator command: %s", cmd.cmd)
         self._event("mission", f"coordinator command {cmd.cmd}")
         ref = self.view.reference
@@ -524,17 +533,23 @@ class Agent:
             self.view.command = "land"
 
     async def _land(self) -> None:
+        """Land, and keep at it until the vehicle is down: a lost command must not leave it hovering."""
         self._set_phase(Phase.LANDING)
-        try:
-            await self.fc.land()
-            await self.fc.wait_landed(120.0, disarmed=False)
-            if self.fc.armed:
-                try:
-                    await self.fc.disarm()
-                except Exception:
-                    log.warning("disarm after landing failed; relying on the autopilot's auto-disarm")
-        except Exception:
-            log.exception("landing did not complete cleanly")
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                await self.fc.land()
+                await self.fc.wait_landed(LAND_TIMEOUT_S, disarmed=False)
+                break
+            except Exception as exc:
+                log.error("landing attempt %d did not complete (%s); retrying", attempt, exc)
+                await asyncio.sleep(1.0)
+        if self.fc.armed:
+            try:
+                await self.fc.disarm()
+            except Exception:
+                log.warning("disarm after landing failed; relying on the autopilot's auto-disarm")
         self._set_phase(Phase.LANDED)
 
     def _set_phase(self, phase: Phase) -> None:
