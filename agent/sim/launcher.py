@@ -734,11 +734,33 @@ class _Run:
     def _clock_map(self, truth: rr.Truth | None) -> Callable[[float], float]:
         if self.o.external or truth is None or truth.times_s.size == 0:
             return lambda t: t  # autopilot reports are stamped on our own clock
+        if truth.monotonic_s is not None and truth.monotonic_s.shape == truth.times_s.shape:
+            # The mock stamped every sample with the shared monotonic clock: exact.
+            ok = np.isfinite(truth.monotonic_s)
+            return truth_clock(list(zip(truth.monotonic_s[ok], truth.times_s[ok])), self.o.speedup)
         anchors = list(self._anchors)
         anchors.append((self.mock_ready_mono or self.t0, float(truth.times_s[0])))
         if self._mock_stop_mono is not None:
             anchors.append((self._mock_stop_mono, float(truth.times_s[-1])))
         return truth_clock(anchors, self.o.speedup)
+
+    def _realtime(self, truth: rr.Truth | None) -> tuple[float | None, list[str]]:
+        """How fast the mock's physics ran against wall time, and what that means for the report."""
+        if self.o.external or truth is None or truth.times_s.size < 2 or self.mock_ready_mono is None \
+                or self._mock_stop_mono is None:
+            return None, []
+        wall = self._mock_stop_mono - self.mock_ready_mono
+        if wall <= 0:
+            return None, []
+        rtf = float(truth.times_s[-1] - truth.times_s[0]) / wall / self.o.speedup
+        notes = []
+        if rtf < 0.9:
+            notes.append(f"the mock ran at {rtf:.0%} of real time (machine overloaded?): the agents, on wall "
+                         "time, flew a slowed-down world")
+            if truth.monotonic_s is None:
+                notes.append("phase times and estimate errors are aligned to the truth through snapshots at "
+                             "phase changes only: approximate")
+        return rtf, notes
 
     def _report(self) -> rr.Summary:
         truth = self._truth()
@@ -749,6 +771,7 @@ class _Run:
                 to_truth = self._clock_map(truth)
                 est = rr.estimate_errors(truth, reports, np.array([to_truth(t) for t in reports.times_s]))
         spans = self._phase_spans(truth)
+        rtf, notes = self._realtime(truth)
         stats, problems = rr.load_loop_stats(self.plan.agent_log_dir, self.plan.ids)
         for p in problems:
             log.warning("loop stats: %s", p)
@@ -764,6 +787,8 @@ class _Run:
             duration_s=time.monotonic() - self.t0,
             run_dir=str(self.plan.run_dir),
             estimate_errors_by_id=est,
+            mock_realtime_factor=rtf,
+            notes=notes,
         )
         out = self.plan.run_dir / "summary.json"
         text = json.dumps(summary.to_json_dict(), indent=2, allow_nan=False)

@@ -44,6 +44,9 @@ class Truth:
     min_separation_time_s: float | None = None
     collisions: int | None = None
     collision_radius_m: float | None = None
+    #: CLOCK_MONOTONIC (shared by every process on the machine) at each sample, if recorded:
+    #: ties the truth clock to the launcher's exactly, however much the mock lags.
+    monotonic_s: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,6 +105,10 @@ class Summary:
     #: Worst drone's p95 distance between its published position and the truth (mock runs only).
     estimate_error_p95_m: float | None = None
     estimate_errors: Mapping[int, Mapping[str, float]] = field(default_factory=dict)
+    #: Mock physics seconds per wall second over the run (1.0 = kept real time).
+    mock_realtime_factor: float | None = None
+    #: Caveats that do not fail the run (e.g. an approximate clock alignment).
+    notes: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -281,6 +288,8 @@ def compute_summary(
     duration_s: float | None = None,
     run_dir: str | None = None,
     estimate_errors_by_id: Mapping[int, Mapping[str, float]] | None = None,
+    mock_realtime_factor: float | None = None,
+    notes: Sequence[str] = (),
 ) -> Summary:
     """Everything summary.json says, from ground truth and the agents' loop figures."""
     reasons = list(failure_reasons)
@@ -353,6 +362,8 @@ def compute_summary(
         run_dir=run_dir,
         estimate_error_p95_m=max((e["p95_m"] for e in (estimate_errors_by_id or {}).values()), default=None),
         estimate_errors=dict(estimate_errors_by_id or {}),
+        mock_realtime_factor=mock_realtime_factor,
+        notes=tuple(notes),
     )
 
 
@@ -412,6 +423,8 @@ def write_truth_npz(path: Path, truth: Truth) -> None:
     arrays: dict[str, Any] = {"times_s": truth.times_s, "pos_ned_m": truth.pos_ned_m, "meta": json.dumps(meta)}
     if truth.armed is not None:
         arrays["armed"] = truth.armed
+    if truth.monotonic_s is not None:
+        arrays["monotonic_s"] = truth.monotonic_s
     np.savez_compressed(path, **arrays)
 
 
@@ -430,6 +443,7 @@ def read_truth_npz(path: Path) -> Truth:
             min_separation_time_s=meta.get("min_separation_time_s"),
             collisions=meta.get("collisions"),
             collision_radius_m=meta.get("collision_radius_m"),
+            monotonic_s=np.asarray(z["monotonic_s"], dtype=float) if "monotonic_s" in z.files else None,
         )
 
 
@@ -631,6 +645,10 @@ def format_report(summary: Summary) -> str:
         lines.append(f"  agents' position vs truth p95 {f(summary.estimate_error_p95_m, ' m')} (worst drone)")
     if summary.agents_missing_stats:
         lines.append(f"  no loop stats from       {', '.join(map(str, summary.agents_missing_stats))}")
+    if summary.mock_realtime_factor is not None:
+        lines.append(f"  mock real-time factor    {summary.mock_realtime_factor:.2f}")
+    for n in summary.notes:
+        lines.append(f"  note: {n}")
     for r in summary.failure_reasons:
         lines.append(f"  ! {r}")
     if summary.run_dir:

@@ -728,3 +728,13 @@ def _three_drone_config(tmp_path: Path) -> Path:
     path = tmp_path / "three.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path
+
+
+def test_truth_monotonic_stamps_round_trip(tmp_path: Path) -> None:
+    truth, _ = _synthetic_flight()
+    stamped = rr.Truth(truth.times_s, truth.ids, truth.pos_ned_m, monotonic_s=truth.times_s * 2.0 + 500.0)
+    rr.write_truth_npz(tmp_path / "t.npz", stamped)
+    back = rr.read_truth_npz(tmp_path / "t.npz")
+    assert back.monotonic_s is not None and np.allclose(back.monotonic_s, stamped.monotonic_s)
+    f = L.truth_clock(list(zip(back.monotonic_s, back.times_s)))
+    assert f(520.0) == pytest.approx(10.0)  # mock at half speed: 20 s of our clock = 10 s of physics
