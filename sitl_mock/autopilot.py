@@ -269,6 +269,7 @@ class Autopilot:
         self._last_hb_state: tuple[str, bool] | None = None
         self.ekf_origin_ned_m = np.array(self.vehicle.pos_ned_m, dtype=float)
         self.home_ned_m = self.ekf_origin_ned_m.copy()  # world NED; reset on arming
+        self._next_due_s = -math.inf  # earliest stream due time (recomputed by tick)
         self._streams: dict[str, _Stream] = {}
         for name in STREAM_IDS:
             rate = self.config.stream_rates_hz.get(name, 0.0)
@@ -338,7 +339,9 @@ class Autopilot:
             self._stream_now("HOME_POSITION", now_s)
             self._say(SEV_INFO, self.tables.text_ready)
         self._run_failsafes(now_s)
-        out = self._drain(now_s)
+        out = self._drain(now_s) if self._out or (self.mode, self.armed) != self._last_hb_state else []
+        if now_s < self._next_due_s:
+            return out  # nothing due: the common case at a 200 Hz physics rate
         est = None
         for name, stream in self._streams.items():
             if stream.interval_s is None or now_s < stream.next_due_s:
@@ -351,6 +354,8 @@ class Autopilot:
             if est is None:
                 est = self.vehicle.estimate()
             out.append(self._BUILDERS[name](self, now_s, est))
+        self._next_due_s = min((s.next_due_s for s in self._streams.values() if s.interval_s is not None),
+                               default=math.inf)
         return out
 
     # ------------------------------------------------------------------ output helpers
@@ -821,6 +826,7 @@ class Autopilot:
         else:
             self.counters.invalid_fields += 1
             return tbl.MAV_RESULT_DENIED, None, []
+        self._next_due_s = -math.inf  # recompute the schedule at the next tick
         return tbl.MAV_RESULT_ACCEPTED, None, []
 
     def _cmd_get_message_interval(self, cmd: _Command, now_s: float) -> _CmdResult:
@@ -899,6 +905,7 @@ class Autopilot:
             else:
                 stream.interval_s = 1.0 / msg.req_message_rate
                 stream.next_due_s = min(stream.next_due_s, now_s + stream.interval_s)
+        self._next_due_s = -math.inf
         return []
 
     # ------------------------------------------------------------------ misc messages

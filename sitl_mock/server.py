@@ -84,6 +84,8 @@ class ServerConfig:
     max_catchup_steps: int = 50
     #: MAVLink 2 signing key (32 bytes) or None; with a key, unsigned input is refused.
     signing_key: bytes | None = None
+    #: Frames due at once share a datagram up to this size (1 = one frame per datagram).
+    max_datagram_bytes: int = 1200
     #: Keep this many physics-step lateness samples (for the bench and the summary).
     lateness_samples: int = 100_000
 
@@ -203,29 +205,41 @@ class VehicleLink(asyncio.DatagramProtocol):
         return dests
 
     def send(self, msgs: Iterable[Any]) -> None:
+        """Pack each message once and send the frames, several per datagram (as PX4 does: one
+        UDP packet carries what is due at once, up to `max_datagram_bytes`), to every destination."""
         transport = self.transport
         if transport is None:
             return
         codec = self._codec
         if codec.srcSystem != self.ap.system_id:  # MAV_SYS_ID changed and the autopilot rebooted
             codec.srcSystem = self.ap.system_id
-        faults = self.server.config.faults
-        down = faults.link_down(self.server.sim_time_s)
-        dests = self.destinations()
+        limit = self.server.config.max_datagram_bytes
+        datagrams: list[bytes] = []
+        chunk = b""
         for msg in msgs:
             frame = msg.pack(codec)
             codec.seq = (codec.seq + 1) & 0xFF
-            if down:
-                self.counters.dropped_link_down += 1
-                continue
+            if chunk and len(chunk) + len(frame) > limit:
+                datagrams.append(chunk)
+                chunk = b""
+            chunk += frame
+        if chunk:
+            datagrams.append(chunk)
+        faults = self.server.config.faults
+        if faults.link_down(self.server.sim_time_s):
+            self.counters.dropped_link_down += len(datagrams)
+            return
+        dests = self.destinations()
+        lossy = faults.loss_down > 0
+        for datagram in datagrams:
             for addr in dests:
-                if faults.loss_down > 0 and self._rng.random() < faults.loss_down:
+                if lossy and self._rng.random() < faults.loss_down:
                     self.counters.dropped_down_loss += 1
                     continue
                 if faults.latency_s > 0:
-                    self.server.loop.call_later(self.server.wall_delay(faults.latency_s), self._sendto, frame, addr)
+                    self.server.loop.call_later(self.server.wall_delay(faults.latency_s), self._sendto, datagram, addr)
                 else:
-                    self._sendto(frame, addr)
+                    self._sendto(datagram, addr)
 
     def _sendto(self, frame: bytes, addr: Address) -> None:
         if self.transport is None or self.transport.is_closing():
@@ -270,7 +284,7 @@ class SimServer:
         self._lateness_s: collections.deque[float] = collections.deque(maxlen=config.lateness_samples)
         self._steps = 0
         self._overrun_steps = 0
-        self._stopping: asyncio.Event | None = None
+        self._stop_requested = False
         self._started = False
 
     @property
@@ -307,14 +321,12 @@ class SimServer:
                 link.transport.close()
 
     def stop(self) -> None:
-        if self._stopping is not None:
-            self._stopping.set()
+        self._stop_requested = True
 
     async def run(self, duration_s: float | None = None) -> ClockStats:
         """Run the physics clock until `stop()` (or for `duration_s` wall seconds)."""
         if not self._started:
             await self.start()
-        self._stopping = asyncio.Event()
         loop = self.loop
         world = self.world
         dt = float(world.physics_dt_s)
@@ -326,7 +338,7 @@ class SimServer:
         lateness = self._lateness_s
         max_steps = self.config.max_catchup_steps
         step_index = 0  # steps since run() began, so the schedule is absolute (no drift)
-        while not self._stopping.is_set():
+        while not self._stop_requested:
             now = loop.time()
             if now >= end_wall:
                 break
@@ -353,14 +365,10 @@ class SimServer:
                     self._overrun_steps += behind
                     self._wall0 += behind * dt / speedup
             next_due = self._wall0 + (step_index + 1) * dt / speedup
-            delay = next_due - loop.time()
-            if delay > 0:
-                try:
-                    await asyncio.wait_for(self._stopping.wait(), timeout=min(delay, end_wall - loop.time()))
-                except asyncio.TimeoutError:
-                    pass
-            else:
-                await asyncio.sleep(0)  # let datagrams in
+            # A plain sleep to the next step (at most a physics step): stop() is seen within one
+            # step, and no task or timer is created per wakeup (that was a measurable cost at K=50).
+            delay = min(next_due, end_wall) - loop.time()
+            await asyncio.sleep(delay if delay > 0 else 0)
         return self.clock_stats()
 
     def clock_stats(self) -> ClockStats:

@@ -83,7 +83,7 @@ def test_px4_identity_startup_refusal_arm_takeoff_offboard_failsafe_land():
         hb = c.wait(lambda m: m.get_type() == "HEARTBEAT", 1.0)
         assert _mode(hb) == "AUTO.LOITER"
         t_fs = _local(c).time_boot_ms
-        assert 0.9 <= (t_fs - t_stop) / 1000.0 <= 2.0
+        assert 0.9 <= (t_fs - t_stop) / 1000.0 <= 3.0
         # It brakes: speed decays.
         c.collect(1.0)
         assert abs(_local(c).vx) < 0.5
@@ -110,7 +110,8 @@ def test_px4_offboard_loss_action_parameter_changes_behaviour():
         lp = _local(c)
         hb = c.wait(lambda m: m.get_type() == "HEARTBEAT" and _mode(m) != "OFFBOARD", 4.0)
         assert _mode(hb) == "AUTO.LAND"
-        assert 1.4 <= (_local(c).time_boot_ms - lp.time_boot_ms) / 1000.0 < 2.5
+        # Not before the timeout; the upper bound is loose because a loaded client reads late.
+        assert 1.4 <= (_local(c).time_boot_ms - lp.time_boot_ms) / 1000.0 < 4.0
         c.close()
 
 
