@@ -58,8 +58,8 @@ def render(frame: DisplayFrame, *, color: bool = False) -> list[str]:
     step = f"{frame.step_index + 1}/{frame.step_count}" if frame.step_index >= 0 else "-"
     lines = [
         f"swarm-sim  t={frame.elapsed_s:6.1f} s  phase: {frame.phase}  step {step}",
-        f"formation error {_f(frame.formation_error_m, '.2f', 6).strip()} m   "
-        f"min separation {sep_txt}   (from agents' states; ground truth in the report)",
+        f"formation error {_f(frame.formation_error_m, '.2f', 6).strip()} m (vs the reference)   "
+        f"min separation {sep_txt}   [agents' own positions; ground truth in the report]",
         f"{'id':>3} {'state':<10} {'north':>7} {'east':>7} {'alt':>6} {'speed':>6} {'age':>6} "
         f"{'miss%':>6} {'p99ms':>6}  note",
     ]

@@ -738,3 +738,14 @@ def test_truth_monotonic_stamps_round_trip(tmp_path: Path) -> None:
     assert back.monotonic_s is not None and np.allclose(back.monotonic_s, stamped.monotonic_s)
     f = L.truth_clock(list(zip(back.monotonic_s, back.times_s)))
     assert f(520.0) == pytest.approx(10.0)  # mock at half speed: 20 s of our clock = 10 s of physics
+
+
+def test_run_sim_external_mode_starts_no_mock_and_has_no_truth_without_reports(tmp_path: Path) -> None:
+    seen: list[L.TickContext] = []
+    summary = L.run_sim(L.SimOptions(fc_urls=("udpin:127.0.0.1:1", "udpin:127.0.0.1:2", "udpin:127.0.0.1:3"),
+                                     config=_three_drone_config(tmp_path), headless=True, run_dir=tmp_path / "run",
+                                     timeout_s=60.0, agent_args=("--no-such-option",), on_tick=seen.append))
+    assert seen and seen[0].mock is None
+    assert summary.truth_source == "none" and summary.collisions == -1 and not summary.ok
+    assert "no ground truth recorded" in summary.failure_reasons
+    assert not (tmp_path / "run" / "world.yaml").exists()
