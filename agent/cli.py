@@ -152,6 +152,11 @@ def _run_agent(ns: argparse.Namespace) -> int:
     cfg = _load(config_path, ns.id)
     if cfg is None:
         return EXIT_USAGE
+    if cfg.swarm.origin is None and len(cfg.swarm.ids) > 1:
+        print(f"agent: config error: {config_path}: swarm.origin: must be set for a swarm of "
+              f"{len(cfg.swarm.ids)} drones (each autopilot's home differs; the shared frame needs one origin)",
+              file=sys.stderr)
+        return EXIT_USAGE
     _setup_logging(ns.log_level or cfg.logging.level, ns.id)
     try:
         return asyncio.run(_fly(cfg, ns, config_path))

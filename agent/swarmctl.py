@@ -72,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:
         return int(exc.code or 0) and EXIT_USAGE
     logging.basicConfig(level=logging.INFO, format="%(asctime)s swarmctl %(levelname)s %(message)s")
-    from agent.config import ConfigError, load_config
+    from agent.config import ConfigError, coordinator_zenoh, load_config
 
     path = ns.config or default_config_path()
     try:
@@ -90,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from agent.swarm_bus import Coordinator
     from agent.wire import WireError
 
-    zenoh_section = cfg.zenoh
+    zenoh_section = coordinator_zenoh(cfg)
     if ns.connect:
         zenoh_section = replace(zenoh_section, connect=tuple(ns.connect), listen=())
     with Coordinator(zenoh_section, cfg.swarm.name, cfg.swarm.ids) as coord:

@@ -6,7 +6,10 @@
 swarm:
   name: demo
   ids: [1, 2, 3, 4, 5]
-  origin: null            # null: the first drone's home is the shared NED origin
+  origin:                 # the shared NED frame; sitl-mock's default home (set your launch site in the field)
+    lat_deg: 47.397742
+    lon_deg: 8.545594
+    alt_m: 488.0
 
 graph:
   kind: ring              # 1-2-3-4-5-1

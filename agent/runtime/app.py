@@ -443,15 +443,23 @@ class Agent:
         ):
             self._subscribe_for(ref)
 
-    def _subscribe_for(self, ref: FormationReference | None) -> None:
-        """Formation neighbours, plus drones whose slots are near ours: load grows with neighbours."""
+    def _subscribe_for(self, ref: FormationReference | None, own: Any = None) -> None:
+        """Full-rate state of the drones that matter: formation neighbours, drones whose slots are
+        near ours, and drones actually near us now (from everyone's 1 Hz health position). So a
+        drone's message load grows with its neighbourhood, not with the swarm, and a drone that
+        left its slot (failsafe, dead agent) is still seen by those it drifts toward."""
         wanted = set(self.graph_neighbours)
+        radius = self.cfg.neighbours.proximity_radius_m
         if ref is not None:
             slots = self.geometry.slots_ned_m(ref)
-            own = slots[self.geometry.index_of(self.id)]
-            radius = self.cfg.neighbours.proximity_radius_m
+            mine = slots[self.geometry.index_of(self.id)]
             for drone_id in self.ids:
-                if np.linalg.norm(slots[self.geometry.index_of(drone_id)] - own) <= radius:
+                if np.linalg.norm(slots[self.geometry.index_of(drone_id)] - mine) <= radius:
+                    wanted.add(drone_id)
+        if own is not None:
+            here = np.asarray(own.pos_ned_m, dtype=float)
+            for drone_id, received in self.bus.latest_health().items():
+                if np.linalg.norm(np.asarray(received.msg.pos_ned_m) - here) <= radius + 2.0 * self.cfg.safety.neighbour_max_speed_m_s:
                     wanted.add(drone_id)
         wanted.discard(self.id)
         if frozenset(wanted) != self.subscribed:
@@ -565,6 +573,8 @@ class Agent:
         while True:
             await asyncio.sleep(1.0)
             stats = self.loop.stats
+            own = self.fc.state()
+            self._subscribe_for(self.view.reference, own)
             try:
                 self.bus.publish_health(
                     HealthMsg(
@@ -581,6 +591,8 @@ class Agent:
                         mission_phase=int(WirePhase[self.view.phase.name]),
                         skipped_ticks=stats.skipped_ticks,
                         mpc_fallbacks=stats.fallbacks.get("shifted", 0) + stats.fallbacks.get("consensus", 0),
+                        pos_ned_m=tuple(float(x) for x in own.pos_ned_m) if own is not None else (0.0, 0.0, 0.0),
+                        vel_ned_m_s=tuple(float(x) for x in own.vel_ned_m_s) if own is not None else (0.0, 0.0, 0.0),
                     )
                 )
             except Exception:

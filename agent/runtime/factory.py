@@ -57,7 +57,7 @@ async def build_agent(
         clock=clock.now,
     )
     closers.append(fc.close)
-    bus = SwarmBus.for_drone(cfg, clock.now)
+    bus = SwarmBus.for_drone(cfg, clock.now, watch_health=True)
     closers.append(bus.close)
     runner, shutdown_runner = thread_runner()
     closers.append(shutdown_runner)
