@@ -19,6 +19,7 @@ import json
 import logging
 import math
 import os
+import shlex
 import signal
 import sys
 import threading
@@ -87,6 +88,9 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         prog="swarm-sim",
         description="Fly a SITL swarm with one command: K mock vehicles (or external autopilots) + K agents, "
         "a mission, live progress, and a run folder with summary.json and plots.",
+        epilog="Exit status: 0 = mission completed, no collision, every drone landed; 1 = the run failed "
+        "(see the report and RUN/summary.json); 2 = bad arguments, config or mission. Ctrl-C once: land "
+        "everybody and write the report; twice: stop now. Docs: docs/sim.md.",
     )
     p.add_argument("--drones", type=int, help="number of drones (default: the config's swarm.ids, 5)")
     p.add_argument("--mission", type=Path, help=f"mission file (default: {DEFAULT_MISSION.relative_to(REPO_ROOT)})")
@@ -102,6 +106,10 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
     p.add_argument("--seed", type=int, default=0, help="mock random seed (default 0)")
     p.add_argument("--startup-delay-s", type=float, help="mock: seconds until the position estimate is ready")
     p.add_argument("--no-coordinator", action="store_true", help="do not coordinate; agents fly the config mission alone")
+    p.add_argument("--ready-timeout-s", type=float, default=60.0,
+                   help="start the mission without drones that are not ready after this long (default 60)")
+    p.add_argument("--mock-args", default="", help="extra sitl-mock arguments, e.g. \"--fault-loss-down 0.2\"")
+    p.add_argument("--agent-args", default="", help="extra arguments for every agent, e.g. \"--log-level debug\"")
     a = p.parse_args(argv)
     fc_urls = tuple(u.strip() for u in a.fc_urls.split(",") if u.strip()) if a.fc_urls else ()
     if a.fc_urls is not None and not fc_urls:
@@ -125,6 +133,10 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         p.error("--speedup must be > 0")
     if not a.timeout_s > 0:
         p.error("--timeout-s must be > 0")
+    if not a.ready_timeout_s > 0:
+        p.error("--ready-timeout-s must be > 0")
+    if fc_urls and a.mock_args:
+        p.error("--mock-args: no mock with --fc-urls")
     return SimOptions(
         drones=a.drones,
         mission=a.mission,
@@ -140,6 +152,9 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         seed=a.seed,
         startup_delay_s=a.startup_delay_s,
         coordinator=not a.no_coordinator,
+        ready_timeout_s=a.ready_timeout_s,
+        mock_args=tuple(shlex.split(a.mock_args)),
+        agent_args=tuple(shlex.split(a.agent_args)),
     )
 
 
