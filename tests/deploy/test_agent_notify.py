@@ -150,3 +150,54 @@ def test_ready_watchdog_stopping_over_a_real_notify_socket(tmp_path):
         server.close()
         agent_log.close()
         mock_log.close()
+
+
+def test_kill_minus_9_mid_flight_leaves_a_readable_log_and_a_report(tmp_path):
+    """The agent's own flight log after a kill -9 in flight: readable to about the last second; `agent report` plots it."""
+    from agent.flightlog import list_flight_logs, read_flight_log
+    from agent.report import run_report
+
+    fc_base, mock_base = _free_udp_base(), _free_udp_base()
+    cfg = _config(tmp_path, fc_base, free_tcp_port())
+    server = NotifyServer(tmp_path / "notify.sock")
+    env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify.sock")}
+    logs = [open(tmp_path / "mock.log", "w"), open(tmp_path / "agent.log", "w")]
+    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock.cli", "--id", "1", "--remote-port-base", str(fc_base),
+                             "--local-port-base", str(mock_base)], cwd=str(REPO), stdout=subprocess.DEVNULL, stderr=logs[0])
+    agent = subprocess.Popen([sys.executable, "-m", "agent.cli", "--id", "1", "--config", str(cfg)],
+                             env=env, cwd=str(REPO), stdout=subprocess.DEVNULL, stderr=logs[1])
+    try:
+        assert server.wait_for("READY", timeout_s=120), "agent never became ready"
+        def airborne() -> bool:
+            return any(f.get("STATUS", "").startswith("drone 1: fly")
+                       for f in server.between(0, time.monotonic()))
+
+        end = time.monotonic() + 90
+        while time.monotonic() < end and not airborne():
+            time.sleep(0.2)
+        assert airborne() and agent.poll() is None, "the agent never reached the fly phase"
+        time.sleep(3.0)  # some seconds in the air
+        killed_ns = time.time_ns()
+        os.kill(agent.pid, signal.SIGKILL)
+        agent.wait(timeout=10)
+    finally:
+        for p in (agent, mock):
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+        server.close()
+        for f in logs:
+            f.close()
+    (path,) = list_flight_logs(tmp_path / "logs")
+    data = read_flight_log(path)
+    assert not data.complete
+    own = data.topic("/own_state")
+    assert len(own) > 100
+    lost_s = (killed_ns - own[-1].log_time_ns) / 1e9
+    print(f"agent kill -9: {lost_s:.2f} s of flight log lost, {len(own)} states readable")
+    assert lost_s <= 2.0, f"lost {lost_s:.2f} s of flight log"  # 1 s flush + scheduling slack under load
+    assert {"/command", "/timing", "/events"} <= {m.topic for m in data.messages}
+    assert run_report([str(tmp_path / "logs")], tmp_path / "report") == 0
+    for name in ("trajectories.png", "loop_timing.png", "filter.png", "summary.txt"):
+        assert (tmp_path / "report" / name).stat().st_size > 0
+    assert "truncated" in (tmp_path / "report" / "summary.txt").read_text()
