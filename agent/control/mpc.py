@@ -92,7 +92,7 @@ class MpcConfig:
     check_termination: int = 5
     adaptive_rho_interval: int = 25
     osqp_rho: float = 0.1
-    osqp_alpha: float = 1.0
+    osqp_alpha: float = 1.6
     warm_start_shift: bool = True
 
     def __post_init__(self) -> None:
