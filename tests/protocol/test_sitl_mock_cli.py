@@ -115,3 +115,33 @@ def test_default_port_convention(tmp_path: Path):
         proc.wait(20)
         listen.close()
     assert proc.returncode == 0
+
+
+def test_world_file_places_vehicles_and_schedules_faults(tmp_path: Path):
+    from mavclient import Mock
+
+    from agent.geo import GeoPoint, geodetic_to_ned
+
+    world = tmp_path / "world.yaml"
+    world.write_text(
+        "origin: {lat_deg: 47.0, lon_deg: 8.0, alt_m: 400.0}\n"
+        "vehicles:\n"
+        "  - {id: 4, north_m: 10.0, east_m: -5.0}\n"
+        "  - id: 7\n"
+        "    north_m: -20.0\n"
+        "    east_m: 30.0\n"
+        "    faults: [{kind: gps_glitch, at_s: 1.0, duration_s: 100.0, offset_ned_m: [0.0, 8.0, 0.0]}]\n"
+    )
+    origin = GeoPoint(47.0, 8.0, 400.0)
+    with Mock("--world", str(world), "--speedup", "2", "--startup-delay-s", "0.2", "--remote-port-base", "0",
+              "--local-port-base", "0", "--log-level", "WARNING") as mock:
+        assert sorted(mock.bg.ports) == [4, 7]
+        for vid, (n, e) in ((4, (10.0, -5.0)), (7, (-20.0, 38.0))):
+            c = mock.client(vid)
+            c.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.time_boot_ms > 1500, 10.0)
+            gp = c.wait("GLOBAL_POSITION_INT", 2.0)
+            ned = geodetic_to_ned(origin, GeoPoint(gp.lat * 1e-7, gp.lon * 1e-7, gp.alt / 1000.0))
+            assert ned[0] == pytest.approx(n, abs=0.05) and ned[1] == pytest.approx(e, abs=0.05)  # 7: glitched
+            c.close()
+        truth = mock.call(lambda: mock.server.world.vehicles[7].pos_ned_m)
+        assert truth[1] == pytest.approx(30.0, abs=0.01)  # the truth did not move
