@@ -752,3 +752,49 @@ def test_run_sim_external_mode_starts_no_mock_and_has_no_truth_without_reports(t
     assert summary.truth_source == "none" and summary.collisions == -1 and not summary.ok
     assert "no ground truth recorded" in summary.failure_reasons
     assert not (tmp_path / "run" / "world.yaml").exists()
+
+
+def test_ctrl_c_lands_stops_every_child_and_still_reports(tmp_path: Path) -> None:
+    """Agents waiting for unreachable autopilots stay up; one SIGINT to swarm-sim ends the run
+    cleanly: report written, exit status 1, no child left behind."""
+    with ports.reserve_tcp_ports(1) as r:  # nothing will ever answer on these UDP ports
+        port = r.tcp[0]
+    urls = ",".join(f"udpin:127.0.0.1:{port + i}" for i in (0, 1, 2) if port + i < 65536)
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agent.sim.launcher", "--fc-urls", urls, "--config", str(_three_drone_config(tmp_path)),
+         "--headless", "--run-dir", str(run), "--timeout-s", "120"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(list((run / "logs").glob("agent-*.log"))) < 3:
+            time.sleep(0.1)
+        time.sleep(3.0)  # the agents are up and retrying their FC links
+        pids = _pids_with_arg(str(run / "swarm.yaml"))
+        assert len(pids) == 3, "agents not running"
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = out.decode()
+    assert proc.returncode == 1, text
+    summary = json.loads((run / "summary.json").read_text())
+    assert "stopped early (signal): landing the swarm" in summary["failure_reasons"], summary["failure_reasons"]
+    assert "FAILED" in text
+    for pid in pids:
+        assert _wait_dead(pid, 10.0), f"agent {pid} outlived swarm-sim"
+
+
+def _pids_with_arg(arg: str) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                argv = (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if arg.encode() in argv and _pid_alive(int(d.name)):
+                out.append(int(d.name))
+    return out
