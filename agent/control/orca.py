@@ -28,9 +28,9 @@ def _odd_perp(rel_pos: np.ndarray) -> np.ndarray:
     x, y, z = rel_pos[:, 0], rel_pos[:, 1], rel_pos[:, 2]
     p = np.stack([-y, x, np.zeros_like(x)], axis=1)         # (0,0,1) x rel_pos
     alt = np.stack([np.zeros_like(x), -z, y], axis=1)       # (1,0,0) x rel_pos
-    use_alt = np.einsum("ij,ij->i", p, p) < 1e-12
+    use_alt = (p * p).sum(1) < 1e-12
     p = np.where(use_alt[:, None], alt, p)
-    n = np.sqrt(np.einsum("ij,ij->i", p, p))
+    n = np.sqrt((p * p).sum(1))
     return p / np.where(n > 0.0, n, 1.0)[:, None]
 
 
@@ -41,21 +41,21 @@ def _velocity_obstacle(rel_pos: np.ndarray, rel_vel: np.ndarray, radius: np.ndar
     collide = dist2 <= r2
     # cut-off cap (no collision yet)
     w = rel_vel - inv_th * rel_pos
-    wl2 = np.einsum("ij,ij->i", w, w)
-    dp = np.einsum("ij,ij->i", w, rel_pos)
+    wl2 = (w * w).sum(1)
+    dp = (w * rel_pos).sum(1)
     cutoff = ~collide & (dp < 0.0) & (dp * dp > r2 * wl2)
     # cone legs
-    b = np.einsum("ij,ij->i", rel_pos, rel_vel)
+    b = (rel_pos * rel_vel).sum(1)
     cr = np.cross(rel_pos, rel_vel)
     den = np.where(collide, 1.0, dist2 - r2)
-    c = np.einsum("ij,ij->i", rel_vel, rel_vel) - np.einsum("ij,ij->i", cr, cr) / den
+    c = (rel_vel * rel_vel).sum(1) - (cr * cr).sum(1) / den
     disc = np.maximum(b * b - dist2 * c, 0.0)
     t = (b + np.sqrt(disc)) / np.where(dist2 > 0.0, dist2, 1.0)
     w_cone = rel_vel - t[:, None] * rel_pos
     # overlap: cap at rel_pos / t_rec
     w_col = rel_vel - inv_ts * rel_pos
     w_sel = np.where(collide[:, None], w_col, np.where(cutoff[:, None], w, w_cone))
-    wl = np.sqrt(np.einsum("ij,ij->i", w_sel, w_sel))
+    wl = np.sqrt((w_sel * w_sel).sum(1))
     ok = wl > _TINY
     unit = w_sel / np.where(ok, wl, 1.0)[:, None]
     scale = np.where(collide, radius * inv_ts, np.where(cutoff, radius * inv_th, radius * t))
@@ -77,7 +77,7 @@ def orca_halfspaces(rel_pos: np.ndarray, rel_vel: np.ndarray, own_vel: np.ndarra
     normal, u, ok = _velocity_obstacle(rel_pos, rel_vel, radius, dist2, inv_th, inv_ts)
     if not ok.all():
         bad = ~ok
-        scale = 1e-3 * (np.sqrt(np.einsum("ij,ij->i", rel_vel[bad], rel_vel[bad])) + 1e-3)
+        scale = 1e-3 * (np.sqrt((rel_vel[bad] * rel_vel[bad]).sum(1)) + 1e-3)
         nudged = rel_vel.copy()
         nudged[bad] += scale[:, None] * _odd_perp(rel_pos[bad])
         normal, u, ok = _velocity_obstacle(rel_pos, nudged, radius, dist2, inv_th, inv_ts)

@@ -18,8 +18,8 @@ No I/O, no clock, no allocation-heavy work: called at 100-200 Hz.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import cos, inf, pi, sin, sqrt
-from typing import Sequence
+from math import cos, inf, isfinite, pi, sin, sqrt
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -30,6 +30,7 @@ __all__ = [
     "SafetyConfig",
     "SafetyCertificate",
     "SafetyResult",
+    "SafetyConstraints",
     "SafetyFilter",
     "make_safety_filter",
 ]
@@ -54,16 +55,15 @@ class SafetyConfig:
     max_altitude_m: float | None = None   # ceiling
     geofence_ned_m: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
     reciprocal_share: float = 0.5         # this drone's share of each pairwise barrier budget
-    tie_break_bias: float = 0.25          # sideways (right-hand) bias, fraction of the closing speed
+    tie_break_bias: float = 1.0           # right turn of a fully blocked request, in quarter turns (0: off)
     kind: str = "cbf"                     # "cbf" | "orca"
     orca_time_horizon_s: float = 2.0
     # --- additions (all optional, defaults keep the API above) ---
     fc_tau_z_s: float | None = None       # FC vertical lag; None -> fc_tau_s
-    lag_margin_floor_m: float = 0.1       # eps in sqrt(|tau v_ij|^2 + eps^2): smooth, >= |tau v_ij|
+    lag_margin_floor_m: float = 0.5       # eps in sqrt(|tau v_ij|^2 + eps^2): >= |tau v_ij|, smooth, buffer
     speed_polygon_sides: int = 8          # horizontal speed disc -> inscribed regular polygon
     fc_max_accel_xy_m_s2: float | None = None  # if set: keep |u - v| <= tau*a per axis (FC stays linear)
     fc_max_accel_z_m_s2: float | None = None
-    tie_break_range_m: float = 3.0        # bias fades in when barrier clearance < this
     orca_recovery_time_s: float = 0.5     # ORCA: time to resolve an existing overlap
 
     def __post_init__(self) -> None:
@@ -72,7 +72,7 @@ class SafetyConfig:
             "max_speed_z_m_s": self.max_speed_z_m_s, "cbf_rate_1_s": self.cbf_rate_1_s,
             "orca_time_horizon_s": self.orca_time_horizon_s,
             "orca_recovery_time_s": self.orca_recovery_time_s,
-            "lag_margin_floor_m": self.lag_margin_floor_m, "tie_break_range_m": self.tie_break_range_m,
+            "lag_margin_floor_m": self.lag_margin_floor_m,
         }
         for name, val in pos.items():
             if not (np.isfinite(val) and val > 0.0):
@@ -123,6 +123,31 @@ class SafetyResult:
     certificate: SafetyCertificate
 
 
+@dataclass(frozen=True, slots=True)
+class SafetyConstraints:
+    """The filter's QP:  min |u - target|^2  s.t.  normals @ u >= lower  (rows[:n_hard] = limits)."""
+
+    normals: np.ndarray                   # (m, 3) unit row normals
+    lower: np.ndarray                     # (m,)
+    names: tuple[str, ...]                # per row: "speed", "accel", "neighbour:<id>", "floor", ...
+    n_hard: int                           # speed/accel rows, never relaxed when braking
+    target_ned_m_s: np.ndarray            # desired velocity after the tie-break bias
+    degenerate: bool                      # a neighbour row had no direction and was dropped
+
+
+class _Problem(NamedTuple):
+    rows: np.ndarray            # (m, 4): n . u >= b; speed rows, accel rows, neighbours, boxes
+    n_speed: int
+    n_hard: int
+    ud: np.ndarray              # requested velocity (finite)
+    degenerate: bool
+    ids: list
+    nb_index: np.ndarray        # neighbour index of each neighbour row
+    dirs: np.ndarray            # unit direction to the neighbour of each neighbour row
+    min_barrier: float
+    clearances: tuple[tuple[int, float], ...]
+
+
 def _as_vec3(x: object, name: str) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     if a.shape != (3,):
@@ -133,7 +158,8 @@ def _as_vec3(x: object, name: str) -> np.ndarray:
 class SafetyFilter:
     """Reciprocal CBF or ORCA filter (per `config.kind`); one instance per drone, stateless per call."""
 
-    __slots__ = ("config", "_tau", "_speed_rows", "_radius", "_box", "_box_names", "_accel_delta")
+    __slots__ = ("config", "_tau", "_speed_arr", "_radius", "_box_names", "_box_ax", "_box_sign",
+                 "_box_lim", "_box_n", "_accel_delta")
 
     def __init__(self, config: SafetyConfig) -> None:
         self.config = config
@@ -147,7 +173,7 @@ class SafetyFilter:
             rows.append((-cos(th), -sin(th), 0.0, -r_in))  # (cos, sin) . u_xy <= r_in
         rows.append((0.0, 0.0, -1.0, -config.max_speed_z_m_s))
         rows.append((0.0, 0.0, 1.0, -config.max_speed_z_m_s))
-        self._speed_rows = rows
+        self._speed_arr = np.array(rows)
         # auxiliary ball of the LP: strictly contains the speed polytope, so never active
         self._radius = 1.01 * sqrt(config.max_speed_xy_m_s ** 2 + config.max_speed_z_m_s ** 2) + 1e-6
         # position barriers as (axis, sign, limit, name): h = sign * (q[axis] - limit) >= 0
@@ -161,8 +187,15 @@ class SafetyFilter:
             for ax, (lo, hi) in enumerate(config.geofence_ned_m):
                 box.append((ax, 1.0, float(lo))); names.append(_GEOFENCE_NAMES[ax][0])
                 box.append((ax, -1.0, float(hi))); names.append(_GEOFENCE_NAMES[ax][1])
-        self._box = box
         self._box_names = tuple(names)
+        if box:
+            self._box_ax = np.array([b[0] for b in box])
+            self._box_sign = np.array([b[1] for b in box])
+            self._box_lim = np.array([b[2] for b in box])
+            self._box_n = np.zeros((len(box), 3))
+            self._box_n[np.arange(len(box)), self._box_ax] = self._box_sign
+        else:
+            self._box_ax = self._box_sign = self._box_lim = self._box_n = None
         if config.fc_max_accel_xy_m_s2 is None and config.fc_max_accel_z_m_s2 is None:
             self._accel_delta = None
         else:
@@ -181,44 +214,99 @@ class SafetyFilter:
 
         pos/vel: own state (3,) NED; nb_*: k neighbours' last reported state (k, 3) and the age
         of that report (k,) s.  A non-finite desired velocity is treated as zero (hold); a
-        non-finite state is a ValueError (nothing can be certified from it).
+        non-finite state or mis-shaped input is a ValueError (nothing can be certified from it).
         """
+        pr = self._build(pos_ned_m, vel_ned_m_s, desired_vel_ned_m_s, nb_ids, nb_pos_ned_m,
+                         nb_vel_ned_m_s, nb_age_s)
+        res, feasible, rows_arr, n_hard, _ = self._solve_with_tie_break(pr)
+        u = np.array(res)
+        n_speed = pr.n_speed
+        slack = rows_arr[:, :3] @ u - rows_arr[:, 3]
+        active: list[str] = []
+        n_nb = pr.nb_index.shape[0]
+        for i in np.flatnonzero(slack <= _ACTIVE_TOL).tolist():
+            if i < n_speed:
+                name = "speed"
+            elif i < n_hard:
+                name = "accel"
+            elif i < n_hard + n_nb:
+                name = f"neighbour:{pr.ids[pr.nb_index[i - n_hard]]}"
+            else:
+                name = self._box_names[i - n_hard - n_nb]
+            if name not in active:
+                active.append(name)
+        corr = u - pr.ud
+        cert = SafetyCertificate(
+            min_barrier=pr.min_barrier,
+            active=tuple(active),
+            correction_m_s=sqrt(float(corr @ corr)),
+            feasible=feasible,
+            braking=not feasible,
+            clearances_m=pr.clearances,
+        )
+        return SafetyResult(vel_ned_m_s=u, certificate=cert)
+
+    def constraints(self, pos_ned_m: object, vel_ned_m_s: object, desired_vel_ned_m_s: object,
+                    nb_ids: Sequence[int], nb_pos_ned_m: object, nb_vel_ned_m_s: object,
+                    nb_age_s: object) -> SafetyConstraints:
+        """The QP `filter` solves (rows and final target), for inspection and reference solvers."""
+        pr = self._build(pos_ned_m, vel_ned_m_s, desired_vel_ned_m_s, nb_ids, nb_pos_ned_m,
+                         nb_vel_ned_m_s, nb_age_s)
+        _, _, _, _, target = self._solve_with_tie_break(pr)
+        names = (["speed"] * pr.n_speed + ["accel"] * (pr.n_hard - pr.n_speed)
+                 + [f"neighbour:{pr.ids[j]}" for j in pr.nb_index.tolist()] + list(self._box_names))
+        return SafetyConstraints(normals=pr.rows[:, :3].copy(), lower=pr.rows[:, 3].copy(),
+                                 names=tuple(names), n_hard=pr.n_hard, target_ned_m_s=np.array(target),
+                                 degenerate=pr.degenerate)
+
+    def _build(self, pos_ned_m: object, vel_ned_m_s: object, desired_vel_ned_m_s: object,
+               nb_ids: Sequence[int], nb_pos_ned_m: object, nb_vel_ned_m_s: object,
+               nb_age_s: object) -> _Problem:
+        """Validate inputs and assemble every constraint row  n . u >= b  (hard rows first)."""
         cfg = self.config
         p = _as_vec3(pos_ned_m, "pos_ned_m")
         v = _as_vec3(vel_ned_m_s, "vel_ned_m_s")
         ud = _as_vec3(desired_vel_ned_m_s, "desired_vel_ned_m_s")
-        if not (np.isfinite(p).all() and np.isfinite(v).all()):
+        if not isfinite(float(p.sum() + v.sum())):
             raise ValueError("own position/velocity must be finite")
-        if not np.isfinite(ud).all():
-            ud = np.zeros(3)
-        ids = [int(i) for i in nb_ids]
+        if not isfinite(float(ud.sum())):
+            ud = np.zeros(3)                               # no usable request: hold
+        ids = list(nb_ids)
         k = len(ids)
-        nbp = np.asarray(nb_pos_ned_m, dtype=float).reshape(-1, 3) if k else np.zeros((0, 3))
-        nbv = np.asarray(nb_vel_ned_m_s, dtype=float).reshape(-1, 3) if k else np.zeros((0, 3))
-        age = np.asarray(nb_age_s, dtype=float).reshape(-1) if k else np.zeros(0)
-        if nbp.shape != (k, 3) or nbv.shape != (k, 3) or age.shape != (k,):
-            raise ValueError(f"neighbour arrays must be ({k},3), ({k},3), ({k},): got "
-                             f"{nbp.shape}, {nbv.shape}, {age.shape}")
-        if k and not (np.isfinite(nbp).all() and np.isfinite(nbv).all() and np.isfinite(age).all()):
-            raise ValueError("neighbour positions/velocities/ages must be finite")
-        age = np.maximum(age, 0.0)
+        if k:
+            nbp = np.asarray(nb_pos_ned_m, dtype=float)
+            nbv = np.asarray(nb_vel_ned_m_s, dtype=float)
+            age = np.asarray(nb_age_s, dtype=float)
+            if nbp.shape != (k, 3) or nbv.shape != (k, 3) or age.shape != (k,):
+                raise ValueError(f"neighbour arrays must be ({k},3), ({k},3), ({k},) for {k} ids: got "
+                                 f"{nbp.shape}, {nbv.shape}, {age.shape}")
+            if not isfinite(float(nbp.sum() + nbv.sum() + age.sum())):
+                raise ValueError("neighbour positions/velocities/ages must be finite")
+            age = np.maximum(age, 0.0)
 
         tau = self._tau
         qi = p + tau * v                                   # own lead point, q' = u
         degenerate = False
-        soft_rows: list[Row] = []
-        soft_names: list[str] = []
+        blocks = [self._speed_arr]
+        n_speed = self._speed_arr.shape[0]
+        if self._accel_delta is not None:
+            dl = self._accel_delta
+            blocks.append(np.array([[1.0, 0.0, 0.0, v[0] - dl[0]], [-1.0, 0.0, 0.0, -v[0] - dl[0]],
+                                    [0.0, 1.0, 0.0, v[1] - dl[1]], [0.0, -1.0, 0.0, -v[1] - dl[1]],
+                                    [0.0, 0.0, 1.0, v[2] - dl[2]], [0.0, 0.0, -1.0, -v[2] - dl[2]]]))
+        n_hard = n_speed + (6 if self._accel_delta is not None else 0)
         min_barrier = inf
         clearances: tuple[tuple[int, float], ...] = ()
-        bias = None
+        nb_index = np.zeros(0, dtype=int)
+        dirs = np.zeros((0, 3))
         if k:
             qj = nbp + tau * nbv
             r = qi - qj                                    # q_i - q_j, (k, 3)
             vr = v - nbv                                   # v_i - v_j
             tv = tau * vr
-            s = np.sqrt(np.einsum("ij,ij->i", tv, tv) + cfg.lag_margin_floor_m ** 2)
+            s = np.sqrt((tv * tv).sum(1) + cfg.lag_margin_floor_m ** 2)
             d_eff = cfg.safety_distance_m + s + age * cfg.neighbour_max_speed_m_s
-            dist2 = np.einsum("ij,ij->i", r, r)
+            dist2 = (r * r).sum(1)
             dist = np.sqrt(dist2)
             h = dist2 - d_eff * d_eff
             clear = dist - d_eff
@@ -228,86 +316,73 @@ class SafetyFilter:
                 nrm, b, ok, degenerate = self._cbf_rows(r, vr, tv, s, d_eff, h)
             else:
                 nrm, b, ok, degenerate = self._orca_rows(v, r, vr, d_eff, dist2)
-            rows_arr = np.concatenate([nrm, b[:, None]], axis=1)[ok].tolist()
-            soft_rows.extend(rows_arr)
-            soft_names.extend(f"neighbour:{ids[j]}" for j in np.flatnonzero(ok).tolist())
-            bias = self._tie_break(r, clear, ud)
-        # position barriers (altitude floor / ceiling / geofence) on the lead point
-        gam = cfg.cbf_rate_1_s
-        for (ax, sign, lim), name in zip(self._box, self._box_names):
-            hb = sign * (float(qi[ax]) - lim)              # h >= 0 inside; hdot = sign * u[ax]
-            if hb < min_barrier:
-                min_barrier = hb
-            row = [0.0, 0.0, 0.0, -gam * hb]
-            row[ax] = sign
-            soft_rows.append(tuple(row))
-            soft_names.append(name)
+            nb_rows = np.concatenate([nrm, b[:, None]], axis=1)
+            if not ok.all():
+                nb_rows = nb_rows[ok]
+                nb_index = np.flatnonzero(ok)
+            else:
+                nb_index = np.arange(k)
+            blocks.append(nb_rows)
+            dirs = -r[nb_index] / np.maximum(dist[nb_index], 1e-12)[:, None]
+        if self._box_n is not None:
+            # altitude floor / ceiling / geofence on the lead point: h = sign*(q[ax]-lim), hdot = sign*u[ax]
+            hb = self._box_sign * (qi[self._box_ax] - self._box_lim)
+            min_barrier = min(min_barrier, float(hb.min()))
+            blocks.append(np.concatenate([self._box_n, (-cfg.cbf_rate_1_s * hb)[:, None]], axis=1))
+        rows_arr = np.concatenate(blocks, axis=0)
 
-        u_opt = ud if bias is None else ud + bias
-        opt = (float(u_opt[0]), float(u_opt[1]), float(u_opt[2]))
-        hard = list(self._speed_rows)
-        n_speed = len(hard)
-        if self._accel_delta is not None:
-            dx, dy, dz = self._accel_delta
-            vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
-            hard += [(1.0, 0.0, 0.0, vx - dx), (-1.0, 0.0, 0.0, -vx - dx),
-                     (0.0, 1.0, 0.0, vy - dy), (0.0, -1.0, 0.0, -vy - dy),
-                     (0.0, 0.0, 1.0, vz - dz), (0.0, 0.0, -1.0, -vz - dz)]
-        res, feasible, braking, rows, n_hard = self._solve(hard, n_speed, soft_rows, opt, degenerate)
+        return _Problem(rows_arr, n_speed, n_hard, ud, degenerate, ids, nb_index, dirs,
+                        min_barrier, clearances)
 
-        u = np.array(res)
-        active: list[str] = []
-        if rows:
-            arr = np.asarray(rows)
-            slack = arr[:, :3] @ u - arr[:, 3]
-            idx = np.flatnonzero(slack <= _ACTIVE_TOL).tolist()
-            seen = set()
-            for i in idx:
-                if i < n_speed:
-                    name = "speed"
-                elif i < n_hard:
-                    name = "accel"
-                else:
-                    name = soft_names[i - n_hard]
-                if name not in seen:
-                    seen.add(name)
-                    active.append(name)
-        corr = u - ud
-        cert = SafetyCertificate(
-            min_barrier=min_barrier,
-            active=tuple(active),
-            correction_m_s=float(sqrt(float(corr @ corr))),
-            feasible=feasible,
-            braking=braking,
-            clearances_m=clearances,
-        )
-        return SafetyResult(vel_ned_m_s=u, certificate=cert)
+    def _solve_with_tie_break(self, pr: _Problem
+                              ) -> tuple[tuple[float, float, float], bool, np.ndarray, int, np.ndarray]:
+        """Solve; if a neighbour barrier blocks the request, turn it right and solve again."""
+        res, feasible, rows_arr, n_hard = self._solve(pr.rows, pr.n_speed, pr.n_hard, pr.ud, pr.degenerate)
+        target = pr.ud
+        if feasible and pr.nb_index.shape[0] and self.config.tie_break_bias > 0.0:
+            turned = self._tie_break(pr, res, rows_arr, n_hard)
+            if turned is not None:
+                target = turned
+                res, feasible, rows_arr, n_hard = self._solve(pr.rows, pr.n_speed, pr.n_hard, turned,
+                                                              pr.degenerate)
+        return res, feasible, rows_arr, n_hard, target
 
     # ------------------------------------------------------------------ internals
-    def _solve(self, hard: list[Row], n_speed: int, soft: list[Row], opt: tuple[float, float, float],
-               degenerate: bool) -> tuple[tuple[float, float, float], bool, bool, list[Row], int]:
-        """QP (closest point) over hard+soft rows; infeasible -> minimax brake over soft rows."""
+    def _solve(self, rows_arr: np.ndarray, n_speed: int, n_hard: int, u_opt: np.ndarray,
+               degenerate: bool) -> tuple[tuple[float, float, float], bool, np.ndarray, int]:
+        """Closest point over all rows; infeasible -> minimax brake over the soft (barrier) rows.
+
+        Rows are offered to the incremental solver most-violated first (any order is exact; this
+        one usually makes the first rows the active ones, so later rows need no recursion).
+        """
         radius = self._radius
-        rows = hard + soft
-        n_hard = len(hard)
-        arr = np.asarray(rows)
-        viol = arr[:, 3] - arr[:, :3] @ np.asarray(opt)
-        if viol.max() <= VIOLATION_TOL and opt[0] ** 2 + opt[1] ** 2 + opt[2] ** 2 <= radius * radius:
-            res, fail = opt, len(rows)                     # request already safe: untouched
-        else:
+        opt = (float(u_opt[0]), float(u_opt[1]), float(u_opt[2]))
+        viol = rows_arr[:, 3] - rows_arr[:, :3] @ u_opt
+        if viol.max() <= VIOLATION_TOL:                    # request already safe: untouched
+            return opt, not degenerate, rows_arr, n_hard
+        m = rows_arr.shape[0]
+        rows = rows_arr[np.argsort(-viol, kind="stable")].tolist()
+        res, fail = lp3(rows, radius, opt)
+        if fail == m:
+            return res, not degenerate, rows_arr, n_hard
+        # infeasible: hard rows first (each group most-violated first), so lp3's partial result
+        # satisfies every hard row and minimax can start from it
+        for attempt in range(2):
+            vh, vs = viol[:n_hard], viol[n_hard:]
+            rows = (rows_arr[:n_hard][np.argsort(-vh, kind="stable")].tolist()
+                    + rows_arr[n_hard:][np.argsort(-vs, kind="stable")].tolist())
             res, fail = lp3(rows, radius, opt)
-        if fail < n_hard and n_hard > n_speed:
-            # speed and acceleration limits conflict (e.g. |v| above the limit): drop the accel box
-            hard = hard[:n_speed]
-            rows = hard + soft
-            n_hard = n_speed
-            res, fail = lp3(rows, radius, opt)
-        if fail < len(rows):
-            res = minimax(rows, n_hard, max(fail, n_hard), radius, res)
-            return res, False, True, rows, n_hard
-        if degenerate:
-            return res, False, True, rows, n_hard
-        return res, True, False, rows, n_hard
+            if fail < n_hard and n_hard > n_speed and attempt == 0:
+                # speed and acceleration boxes conflict (|v| above the limit): drop the accel box
+                rows_arr = np.concatenate([rows_arr[:n_speed], rows_arr[n_hard:]], axis=0)
+                viol = np.concatenate([viol[:n_speed], viol[n_hard:]])
+                n_hard = n_speed
+                continue
+            break
+        if fail == len(rows):
+            return res, not degenerate, rows_arr, n_hard
+        res = minimax(rows, n_hard, max(fail, n_hard), radius, res)
+        return res, False, rows_arr, n_hard
 
     def _cbf_rows(self, r: np.ndarray, vr: np.ndarray, tv: np.ndarray, s: np.ndarray,
                   d_eff: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
@@ -315,9 +390,9 @@ class SafetyFilter:
         cfg = self.config
         w = tv / s[:, None]                                # d/dt sqrt(|tau v_ij|^2+eps^2) = w.(u_ij - v_ij)
         a = 2.0 * (r - d_eff[:, None] * w)
-        c = cfg.cbf_rate_1_s * h + 2.0 * d_eff * np.einsum("ij,ij->i", w, vr)
+        c = cfg.cbf_rate_1_s * h + 2.0 * d_eff * (w * vr).sum(1)
         rhs = -cfg.reciprocal_share * c
-        na = np.sqrt(np.einsum("ij,ij->i", a, a))
+        na = np.sqrt((a * a).sum(1))
         ok = na > _DEGENERATE
         # a degenerate row with rhs <= 0 is satisfied by any u: just drop it, not a failure
         bad = ~ok & (rhs > 0.0)
@@ -334,29 +409,52 @@ class SafetyFilter:
             rel_pos=-r, rel_vel=vr, own_vel=v, radius=d_eff, dist2=dist2,
             time_horizon_s=cfg.orca_time_horizon_s, recovery_time_s=cfg.orca_recovery_time_s,
             share=cfg.reciprocal_share)
-        b = np.einsum("ij,ij->i", nrm, point)
+        b = (nrm * point).sum(1)
         return nrm, b, ok, bool((~ok).any())
 
-    def _tie_break(self, r: np.ndarray, clear: np.ndarray, ud: np.ndarray) -> np.ndarray | None:
-        """Right-hand sideways bias, identical rule on every drone, so symmetric jams rotate."""
-        cfg = self.config
-        if cfg.tie_break_bias <= 0.0:
+    def _tie_break(self, pr: _Problem, res: tuple[float, float, float], rows_arr: np.ndarray,
+                   n_hard: int) -> np.ndarray | None:
+        """Consistent right-hand turn of a request that a neighbour barrier blocks.
+
+        A projection filter stops a symmetric jam dead: two drones head-on, or a ring converging
+        on one point, each get the closest safe velocity zero.  Every drone applies the same rule:
+        with u1 the first solution, blocked b = clip(1 - u1.ud / |ud|^2, 0, 1), if a neighbour row
+        is active at u1 the horizontal request is turned right (positive rotation about the down
+        axis) by theta = tie_break_bias * pi/2 * b and the QP is solved again.  Fully blocked
+        means a quarter turn, a tangential request, which a jammed ring can always partly follow
+        (outward-tangential), so rings rotate like a roundabout and pairs pass; mirror-symmetric
+        drones turn in opposite world directions.  For an active neighbour almost straight above
+        or below, |ud| b unit(north x n_j) is added (odd in n_j).  Only the request changes,
+        never a constraint: the safety guarantee is untouched.
+        """
+        ud = pr.ud
+        sp2 = float(ud @ ud)
+        if sp2 < 1e-12:
             return None
-        g = 1.0 - clear / cfg.tie_break_range_m
-        near = g > 0.0
-        if not near.any():
+        b = 1.0 - (res[0] * ud[0] + res[1] * ud[1] + res[2] * ud[2]) / sp2
+        if b < 0.02:
             return None
-        to_nb = -r[near, :2]                               # horizontal direction to the neighbour
-        l = np.sqrt(np.einsum("ij,ij->i", to_nb, to_nb))
-        keep = l > 1e-6
-        if not keep.any():
+        b = min(b, 1.0)
+        n_nb = pr.nb_index.shape[0]
+        nb = rows_arr[n_hard:n_hard + n_nb]
+        act = (nb[:, :3] @ np.asarray(res) - nb[:, 3]) <= 1e-6
+        if not act.any():
             return None
-        nh = to_nb[keep] / l[keep, None]
-        closing = np.maximum(nh @ ud[:2], 0.0)            # desired speed toward the neighbour
-        wgt = cfg.tie_break_bias * np.minimum(g[near][keep], 1.0) * closing
-        right = np.stack([-nh[:, 1], nh[:, 0]], axis=1)    # down x heading: right of travel
-        bxy = (wgt[:, None] * right).sum(axis=0)
-        return np.array([bxy[0], bxy[1], 0.0])
+        bias = self.config.tie_break_bias
+        n = pr.dirs[act]
+        vert = n[:, 0] ** 2 + n[:, 1] ** 2 < 0.09
+        out = ud.copy()
+        if not vert.all():
+            th = bias * (0.5 * pi) * b
+            c, s_ = cos(th), sin(th)
+            out[0] = c * ud[0] - s_ * ud[1]
+            out[1] = s_ * ud[0] + c * ud[1]
+        if vert.any():
+            nv = n[vert]
+            side = np.stack([np.zeros(nv.shape[0]), -nv[:, 2], nv[:, 1]], axis=1)   # north x n
+            sl = np.sqrt((side * side).sum(1))
+            out += ((bias * b * sqrt(sp2) / np.maximum(sl, 1e-12))[:, None] * side).sum(0)
+        return out
 
 
 def make_safety_filter(config: SafetyConfig) -> SafetyFilter:
