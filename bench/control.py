@@ -72,9 +72,14 @@ class Instance:
     mpc_cost: float
 
 
+WARMUP_TICKS = 10  # per drone: cold starts (no warm start yet) are reported apart
+
+
 @dataclass
 class CaseResult:
     tick_us: list[float] = field(default_factory=list)
+    tick_cpu_us: list[float] = field(default_factory=list)
+    warmup_us: list[float] = field(default_factory=list)
     solve_us: list[float] = field(default_factory=list)
     filter_us: list[float] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)
@@ -119,6 +124,7 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
             nb = [j for j in range(n) if j != i]
             ref = ref_c + rel_slots[i]
             offs = slots[i] - slots[nb]
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             res = mpcs[i].solve(pos[i], vel[i], ref, shifted[nb], offs, None, last[i])
             t1 = time.perf_counter()
@@ -127,7 +133,14 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
                 fr = filt.filter(pos[i], vel[i], cmd, nb, pos[nb], vel[nb], np.full(k, dt))
                 cmd = fr.vel_ned_m_s
             t2 = time.perf_counter()
+            c2 = time.thread_time()
+            if tick < WARMUP_TICKS:
+                out.warmup_us.append((t2 - t0) * 1e6)
+                cmds[i] = cmd
+                new_plans[i] = res.plan_pos_ned_m
+                continue
             out.tick_us.append((t2 - t0) * 1e6)
+            out.tick_cpu_us.append((c2 - c0) * 1e6)
             out.filter_us.append((t2 - t1) * 1e6)
             out.solve_us.append(res.solve_time_s * 1e6)
             out.iterations.append(res.iterations)
@@ -196,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     ref_case: CaseResult | None = None
     for h in HORIZONS:
         for k in NEIGHBOURS:
-            ticks = max(30, ticks_target // (k + 1))
+            ticks = WARMUP_TICKS + max(30, ticks_target // (k + 1))
             rec = max(1, (ticks - 25) // cvx_ticks) if (h == 20 and k == 6) else 0
             r = simulate(h, k, ticks, args.seed, record_every=rec)
             if h == 20 and k == 6:
@@ -204,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             cases.append({
                 "horizon": h, "neighbours": k, "samples": len(r.tick_us),
                 "p50_us": _pct(r.tick_us, 50), "p99_us": _pct(r.tick_us, 99), "max_us": max(r.tick_us),
+                "cpu_p50_us": _pct(r.tick_cpu_us, 50), "cpu_p99_us": _pct(r.tick_cpu_us, 99),
+                "warmup_max_us": max(r.warmup_us),
                 "solve_only_p50_us": _pct(r.solve_us, 50), "solve_only_p99_us": _pct(r.solve_us, 99),
                 "filter_p50_us": _pct(r.filter_us, 50), "filter_p99_us": _pct(r.filter_us, 99),
                 "iterations_p50": _pct(r.iterations, 50), "iterations_p99": _pct(r.iterations, 99),
@@ -237,7 +252,9 @@ def main(argv: list[str] | None = None) -> int:
         "quick": bool(args.quick),
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
                     "loadavg_1m": os.getloadavg()[0]},
-        "note": "shared 2-core machine under load from other builds: figures are pessimistic",
+        "warmup_ticks_excluded_per_drone": WARMUP_TICKS,
+        "note": ("wall-clock per tick (perf_counter) on a shared 2-core machine loaded by other builds: "
+                 "pessimistic; cpu_* is the thread's CPU time for the same ticks (immune to preemption)"),
     }
     print(json.dumps(result))
     return 0
