@@ -102,6 +102,11 @@ class SwarmRun:
     def wait_output(self, needle: str, timeout_s: float) -> None:
         self.wait_until(lambda: needle in self.output(), timeout_s, repr(needle))
 
+    def wait_step(self, name: str, timeout_s: float) -> None:
+        """Until the launcher announces a mission step of this name ("[swarm-sim] step 3/5: hold")."""
+        pat = re.compile(r"^\[swarm-sim\] step \d+/\d+: " + re.escape(name) + r"$", re.M)
+        self.wait_until(lambda: pat.search(self.output()), timeout_s, f"mission step {name!r}")
+
     def wait_all_flying(self, timeout_s: float) -> None:
         self.wait_until(lambda: all("phase takeoff -> fly" in self.agent_log(i) for i in range(1, self.drones + 1)),
                         timeout_s, "every agent in phase fly")

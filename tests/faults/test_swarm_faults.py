@@ -73,7 +73,7 @@ def test_kill9_one_agent_in_flight_failsafe_neighbours_mark_lost_keep_away_and_r
     ], step_timeout_s=40.0)
     run = SwarmRun(tmp_path, drones=DRONES, config=cfg, mission=mission)
     try:
-        run.wait_output("step 3/5: hold", 240.0)
+        run.wait_step("hold", 240.0)
         pid = run.agent_pid(victim)
         t_kill = time.time()
         os.kill(pid, signal.SIGKILL)
@@ -150,7 +150,7 @@ def test_link_drop_on_one_drone_packet_loss_and_zenoh_garbage_swarm_still_flies_
         rc = run.run_config()
         swarm = rc["swarm"]["name"]
         proxy.set_agent_ports({i: int(rc["drones"][i]["fc"]["url"].rsplit(":", 1)[1]) for i in IDS})
-        run.wait_output("step 3/5: hold", 240.0)
+        run.wait_step("hold", 240.0)
 
         # Garbage on the Zenoh keys from a foreign session connected to every agent.
         endpoints = [rc["drones"][i]["zenoh"]["listen"][0] for i in IDS]
@@ -202,7 +202,8 @@ def test_link_drop_on_one_drone_packet_loss_and_zenoh_garbage_swarm_still_flies_
     log2 = run.agent_log(dropped_id)
     lost = [log_line_time(ln) for ln in _lines(log2, "LOST: no autopilot heartbeat")]
     back = [log_line_time(ln) for ln in _lines(log2, "RECOVERED")]
-    assert any(t is not None and t_drop + 2.5 <= t <= t_restore + 1.0 for t in lost), (t_drop, lost)
+    # (3 s without a 1 Hz heartbeat, the last one up to ~1-2 s before the cut with 20 % loss)
+    assert any(t is not None and t_drop + 0.5 <= t <= t_restore + 1.0 for t in lost), (t_drop, lost)
     assert any(t is not None and t_restore <= t <= t_restore + 10.0 for t in back), (t_restore, back)
     # The vehicle's own offboard-loss failsafe fired during the drop, and the agent took it back.
     mock = run.mock_log()
