@@ -561,6 +561,8 @@ class _Run:
         self.display.note(f"{len(self.agents)} agents started; run folder {self.plan.run_dir}")
 
     def _check_children(self) -> None:
+        if self.sup is not None:
+            self.sup.exited()  # reap, and let the watchdog forget finished groups
         if self.mock is not None and self.mock.poll() is not None:
             raise SimError(f"sitl-mock exited unexpectedly (rc {self.mock.poll()}):\n{self.mock.log_tail()}")
         for i, c in self.agents.items():

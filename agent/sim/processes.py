@@ -188,6 +188,7 @@ class Supervisor:
         self._lock = threading.Lock()
         self._watchdog = _Watchdog(watchdog_grace_s) if watchdog else None
         self._closed = False
+        self._forgotten: set[int] = set()
 
     @property
     def children(self) -> tuple[Child, ...]:
@@ -243,12 +244,16 @@ class Supervisor:
         return child
 
     def exited(self) -> list[tuple[Child, int]]:
-        """Children that have exited, with their return codes."""
+        """Children that have exited, with their return codes. A reaped child whose group is
+        empty is forgotten by the watchdog at once, so a later process reusing that id is safe."""
         out = []
         for c in self.children:
             rc = c.poll()
             if rc is not None:
                 out.append((c, rc))
+                if self._watchdog is not None and c.pgid not in self._forgotten and not _group_alive(c.pgid):
+                    self._watchdog.unregister(c.pgid)
+                    self._forgotten.add(c.pgid)
         return out
 
     def stop(self, child: Child, *, timeout_s: float = 5.0, sig: int = signal.SIGTERM) -> int:
@@ -275,8 +280,9 @@ class Supervisor:
             if c.running or _group_alive(c.pgid):
                 _signal_group(c.pgid, signal.SIGKILL)
             rcs[c.name] = c.popen.wait()
-            if self._watchdog is not None:
+            if self._watchdog is not None and c.pgid not in self._forgotten:
                 self._watchdog.unregister(c.pgid)
+                self._forgotten.add(c.pgid)
             if c._log_file is not None:
                 c._log_file.close()
                 c._log_file = None
