@@ -152,13 +152,33 @@ def test_ready_watchdog_stopping_over_a_real_notify_socket(tmp_path):
         mock_log.close()
 
 
+def _live_view_sees_drone_1_flying(agent_zenoh_port: int) -> None:
+    """`swarmctl view`'s bridge against the flying agent: a Foxglove WebSocket client gets its state."""
+    import asyncio
+
+    from fxws_client import collect
+
+    from agent.config import ZenohSection
+    from agent.liveview import LiveView
+    from agent.zenoh_config import build_zenoh_config
+
+    zcfg = build_zenoh_config(ZenohSection(mode="peer", listen=("tcp/127.0.0.1:0",),
+                                           connect=(f"tcp/127.0.0.1:{agent_zenoh_port}",), multicast_scouting=False))
+    with LiveView("notify-test", [1], zcfg, port=0, rate_hz=20.0) as view:
+        _, got = asyncio.run(collect(view.port, {"/drone1/state", "/drone1/health"}, seconds=3.0))
+    states = [m for m in got["/drone1/state"] if m["alive"]]
+    assert len(states) >= 10 and states[-1]["phase"] == "fly" and states[-1]["armed"], got["/drone1/state"][-1:]
+    assert states[-1]["pos_ned_m"][2] < -0.5  # airborne (NED: negative down)
+    assert got["/drone1/health"], "no 1 Hz health in 3 s"
+
+
 def test_kill_minus_9_mid_flight_leaves_a_readable_log_and_a_report(tmp_path):
     """The agent's own flight log after a kill -9 in flight: readable to about the last second; `agent report` plots it."""
     from agent.flightlog import list_flight_logs, read_flight_log
     from agent.report import run_report
 
-    fc_base, mock_base = _free_udp_base(), _free_udp_base()
-    cfg = _config(tmp_path, fc_base, free_tcp_port())
+    fc_base, mock_base, zenoh_port = _free_udp_base(), _free_udp_base(), free_tcp_port()
+    cfg = _config(tmp_path, fc_base, zenoh_port)
     server = NotifyServer(tmp_path / "notify.sock")
     env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify.sock")}
     logs = [open(tmp_path / "mock.log", "w"), open(tmp_path / "agent.log", "w")]
@@ -176,7 +196,7 @@ def test_kill_minus_9_mid_flight_leaves_a_readable_log_and_a_report(tmp_path):
         while time.monotonic() < end and not airborne():
             time.sleep(0.2)
         assert airborne() and agent.poll() is None, "the agent never reached the fly phase"
-        time.sleep(3.0)  # some seconds in the air
+        _live_view_sees_drone_1_flying(zenoh_port)  # some seconds in the air, watched in Foxglove
         killed_ns = time.time_ns()
         os.kill(agent.pid, signal.SIGKILL)
         agent.wait(timeout=10)

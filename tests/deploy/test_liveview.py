@@ -6,14 +6,12 @@ binary message frames). A spoofed state (key id 2, payload id 3) is dropped, cou
 from __future__ import annotations
 
 import asyncio
-import json
 import math
-import struct
 import time
 
 import pytest
-import websockets  # test extra, with foxglove-sdk: a missing one is an error here, not a skip
 import zenoh
+from fxws_client import collect as _collect
 
 from agent import wire
 from agent.config import ZenohSection
@@ -36,39 +34,6 @@ def _state(i: int, seq: int, pos: tuple[float, float, float], sender: int | None
                         phase=int(wire.WirePhase.FLY), mode=int(wire.ControlMode.MPC),
                         flags=int(wire.StateFlag.ARMED), boot_id=1000 + i)
     return wire.encode(msg)
-
-
-async def _collect(port: int, topics: set[str], seconds: float) -> tuple[dict[str, dict], dict[str, list]]:
-    """Connect like Foxglove does, subscribe to `topics`, return (advertised channels, messages by topic)."""
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
-                                  max_size=None) as ws:
-        assert ws.subprotocol in ("foxglove.sdk.v1", "foxglove.websocket.v1")
-        advertised: dict[str, dict] = {}
-        end = time.monotonic() + 10
-        while not topics <= set(advertised) and time.monotonic() < end:
-            frame = await asyncio.wait_for(ws.recv(), 10)
-            if isinstance(frame, str):
-                j = json.loads(frame)
-                if j.get("op") == "advertise":
-                    advertised.update({c["topic"]: c for c in j["channels"]})
-        assert topics <= set(advertised), sorted(advertised)
-        subs = {k: t for k, t in enumerate(sorted(topics), start=1)}
-        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-            {"id": k, "channelId": advertised[t]["id"]} for k, t in subs.items()]}))
-        got: dict[str, list] = {t: [] for t in topics}
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            try:
-                frame = await asyncio.wait_for(ws.recv(), max(0.05, end - time.monotonic()))
-            except asyncio.TimeoutError:
-                break
-            if isinstance(frame, bytes) and frame[0] == 0x01:  # MessageData
-                sub_id, _log_time = struct.unpack_from("<IQ", frame, 1)
-                topic = subs[sub_id]
-                payload = frame[13:]
-                enc = advertised[topic]["encoding"]
-                got[topic].append(json.loads(payload) if enc == "json" else payload)
-        return advertised, got
 
 
 def test_every_drone_reaches_a_foxglove_websocket_client():
