@@ -7,7 +7,7 @@ setpoint ``u`` with a first-order lag per axis, ``dv/dt = (u - v) / tau`` (tau_x
     v[t+1] = a v[t] + (1 - a) u[t]
     p[t+1] = p[t] + tau (1 - a) v[t] + (dt - tau (1 - a)) u[t]
 
-Problem solved each tick, over u[0..H-1] and the predicted states x[1..H] = (p, v)::
+Problem solved each tick, over the setpoints u[0..H-1] (predicted x[1..H] = (p, v))::
 
     min  sum_{t=1..H} [ q_w |p_t - r_t|^2 + rho sum_j w_j |(p_t - pj_t) - delta_ij|^2 ]
        + sum_{t=0..H-1} [ R |u_t - u_{t-1}|^2 + e |u_t|^2 ]                (u_{-1} = last command)
@@ -16,13 +16,15 @@ Problem solved each tick, over u[0..H-1] and the predicted states x[1..H] = (p, 
          |v_t+1,k - v_t,k| <= max_accel * dt                                 (per axis)
          min_altitude <= -p_t,z <= max_altitude
 
+Condensed: the states are eliminated (they are affine in u and the measured state), positions
+are taken relative to p0, and the three axes decouple, so the QP has 3H variables and 7H rows.
 ``pj_t`` is neighbour j's broadcast plan at the same instant as our ``p_t`` (the runtime aligns
 plans in time). Because ``sum_j w_j |p - pj - delta_j|^2 = W |p|^2 - 2 p . sum_j w_j (pj + delta_j)
 + const`` with ``W = sum_j w_j``, the neighbours enter *only* through the linear cost term and
-the scalar W on the position diagonal of P. So the QP has no per-neighbour variables at all:
-a changing number of neighbours only changes ``q`` (every tick) and, when W changes, the H*3
-position-diagonal entries of P through ``update(Px=, Px_idx=)``, which keeps the sparsity
-pattern (OSQP refactors numerically; no new ``setup``). ``max_neighbours`` bounds the input.
+the scalar W in P. So the QP has no per-neighbour variables at all: a changing number of
+neighbours only changes ``q`` (every tick) and, when W changes, the values of P through
+``update(Px=)`` on the same sparsity pattern (OSQP refactors numerically; no new ``setup``).
+``max_neighbours`` only bounds the input.
 
 State constraints can be unsatisfiable from the measured state (a gust pushed the drone
 faster than the box allows, or it is below the altitude floor / descending into it too fast).
@@ -93,7 +95,10 @@ class MpcConfig:
     adaptive_rho_interval: int = 25
     osqp_rho: float = 0.1
     osqp_alpha: float = 1.6
-    warm_start_shift: bool = True
+    # Warm start from the previous solution as is (default) or advanced one step. Measured in
+    # the closed-loop bench the shift does not lower iteration counts, and it is wrong when a
+    # tick re-solves (e.g. after a fresh neighbour plan) without time having advanced.
+    warm_start_shift: bool = False
 
     def __post_init__(self) -> None:
         ints = ("horizon_steps", "max_neighbours", "max_iter", "check_termination", "adaptive_rho_interval")
@@ -417,6 +422,8 @@ class DistributedMpc:
             # Exactly inside the box (OSQP meets it only to its tolerance).
             np.minimum(np.maximum(x, -self._umax_rows, out=x), self._umax_rows, out=x)
             states = (self._gbig @ x + self._fbig @ v0).reshape(h, 6)
+            x.flags.writeable = False  # shared by the result and the shifted fallback
+            states.flags.writeable = False
             u_plan = x.reshape(3, h).T
             self._prev_u = u_plan
             self._shifts = 0

@@ -202,15 +202,15 @@ def test_fallback_ladder_shifted_then_consensus_always_bounded() -> None:
     ref = np.array([30.0, -20.0, -12.0])
     ok = mpc.solve(p, v, ref)
     assert ok.source == "mpc"
-    mpc.set_solver_limits(max_iter=1)  # OSQP can no longer finish
+    mpc.set_solver_limits(max_iter=1)  # OSQP can no longer finish (the problem keeps changing)
     for s in range(1, h):
-        res = mpc.solve(p, v, ref)
+        res = mpc.solve(p, v, ref + np.array([5.0 * s, 0.0, 0.0]))
         assert res.source == "shifted" and not res.converged
         assert res.status == "maximum iterations reached"
         assert np.allclose(res.command_vel_ned_m_s, ok.plan_cmd_ned_m_s[s])
         assert math.isnan(res.cost)
     res = mpc.solve(p, v, ref)  # previous plan used up: the saturated consensus/tracking law
-    assert res.source == "consensus"
+    assert res.source == "consensus", res.status
     expected = -cfg.fallback_gain_1_s * cfg.tracking_weight * (p - ref)
     expected = expected / np.max(np.abs(expected) / _umax(cfg))
     assert np.allclose(res.command_vel_ned_m_s, expected)
