@@ -418,7 +418,7 @@ class SafetyFilter:
 
         A projection filter stops a symmetric jam dead: two drones head-on, or a ring converging
         on one point, each get the closest safe velocity zero.  Every drone applies the same rule:
-        with u1 the first solution, blocked b = clip(1 - u1.ud / |ud|^2, 0, 1), if a neighbour row
+        with u1 the first solution, stalled b = clip(1 - |u1| / |ud|, 0, 1), if a neighbour row
         is active at u1 the horizontal request is turned right (positive rotation about the down
         axis) by theta = tie_break_bias * pi/2 * b and the QP is solved again.  Fully blocked
         means a quarter turn, a tangential request, which a jammed ring can always partly follow
@@ -431,7 +431,7 @@ class SafetyFilter:
         sp2 = float(ud @ ud)
         if sp2 < 1e-12:
             return None
-        b = 1.0 - (res[0] * ud[0] + res[1] * ud[1] + res[2] * ud[2]) / sp2
+        b = 1.0 - sqrt(res[0] * res[0] + res[1] * res[1] + res[2] * res[2]) / sqrt(sp2)
         if b < 0.02:
             return None
         b = min(b, 1.0)
