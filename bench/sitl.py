@@ -12,7 +12,7 @@ and we report, as JSON:
 * cpu_fraction: the mock process's CPU time / wall time (1.0 = one core), and per vehicle;
 * cpu_s_per_sim_s: CPU seconds per simulated second (the cost, independent of contention),
   and from it the vehicles one uncontended core would carry;
-* messages received by the client per second (what was really sent).
+* datagrams received by the client per second (what was really sent; frames due together share one).
 
 "served in real time" = realtime_factor >= 0.99 and no overrun steps. The floor is 50
 vehicles on one core. The machine this runs on may be shared: figures are pessimistic then.
@@ -131,7 +131,7 @@ async def _measure(count: int, seconds: float, warmup_s: float, setpoint_hz: flo
         # simulated second. Below 1.0, one core can run these K vehicles in real time.
         "cpu_s_per_sim_s": round(cpu / max(1e-9, sim1 - sim0), 4),
         "projected_vehicles_per_core": int(count / max(1e-9, cpu / max(1e-9, sim1 - sim0))),
-        "client_received_msgs_per_s": round(received / (warmup_s + seconds), 1),
+        "client_received_datagrams_per_s": round(received / (warmup_s + seconds), 1),
         "setpoints_received_total": setpoints_in,
         "real_time": rtf >= 0.99 and overrun1 == overrun0,
     }

@@ -16,11 +16,12 @@ Every PX4/ArduPilot difference comes from `agent.fc.profiles` (wire conventions)
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import struct
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -28,6 +29,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from agent.fc import profiles as pf
 from agent.geo import GeoPoint, local_frame
 from sitl_mock import params as tbl
+from sitl_mock.telemetry import (
+    BUILDERS,
+    POSITION_STREAMS as _POSITION_STREAMS,
+    STREAM_BY_ID as _STREAM_BY_ID,
+    STREAM_IDS,
+    build_autopilot_version,
+    build_heartbeat,
+    build_home_position,
+)
 
 log = logging.getLogger("sitl_mock.autopilot")
 
@@ -59,60 +69,11 @@ COMMAND_RETRY_WINDOW_S = 2.0
 REBOOT_DURATION_S = 1.0
 MAV_DO_REPOSITION_FLAGS_CHANGE_MODE = 1
 
-# MAV_STATE, MAV_LANDED_STATE, MAV_SEVERITY
-MAV_STATE_BOOT = 1
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
-MAV_STATE_CRITICAL = 5
-LANDED_ON_GROUND = 1
-LANDED_IN_AIR = 2
-LANDED_TAKEOFF = 3
-LANDED_LANDING = 4
+# MAV_SEVERITY
 SEV_CRITICAL = 2
 SEV_WARNING = 4
 SEV_NOTICE = 5
 SEV_INFO = 6
-
-# SYS_STATUS sensor bits.
-S_GYRO = 0x1
-S_ACCEL = 0x2
-S_MAG = 0x4
-S_BARO = 0x8
-S_GPS = 0x20
-S_RATE_CTRL = 0x400
-S_ATT_STAB = 0x800
-S_YAW_POS = 0x1000
-S_Z_ALT = 0x2000
-S_XY_POS = 0x4000
-S_MOTORS = 0x8000
-S_AHRS = 0x200000
-S_BATTERY = 0x2000000
-S_PREARM = 0x10000000
-_SENSORS_PRESENT = (
-    S_GYRO | S_ACCEL | S_MAG | S_BARO | S_GPS | S_RATE_CTRL | S_ATT_STAB | S_YAW_POS | S_Z_ALT | S_XY_POS
-    | S_MOTORS | S_AHRS | S_BATTERY | S_PREARM
-)
-_NEEDS_POSITION = S_GPS | S_XY_POS | S_PREARM
-
-#: Streamable message name -> id.
-STREAM_IDS: Mapping[str, int] = {
-    "HEARTBEAT": mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
-    "SYS_STATUS": mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
-    "SYSTEM_TIME": mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME,
-    "GPS_RAW_INT": mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT,
-    "GLOBAL_POSITION_INT": mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-    "LOCAL_POSITION_NED": mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-    "ATTITUDE": mavlink2.MAVLINK_MSG_ID_ATTITUDE,
-    "ATTITUDE_QUATERNION": mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-    "EXTENDED_SYS_STATE": mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    "HOME_POSITION": mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
-    "BATTERY_STATUS": mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS,
-    "VFR_HUD": mavlink2.MAVLINK_MSG_ID_VFR_HUD,
-}
-_STREAM_BY_ID = {v: k for k, v in STREAM_IDS.items()}
-#: Messages that exist only once the position estimate is valid (PX4 and ArduPilot send no
-#: position before the EKF has one).
-_POSITION_STREAMS = frozenset({"GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HOME_POSITION"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,18 +158,6 @@ def _text(s: str) -> bytes:
     return s.encode("ascii", errors="replace")[:50]
 
 
-def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
-
-
 def _yaw_rotate(vec: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Body-yaw frame (forward, right, down) -> NED."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
@@ -247,6 +196,9 @@ class Autopilot:
         self.uid = config.uid or (0x534D4F434B000000 | (hash(self.profile.name) & 0xFF) << 16 | config.system_id)
         #: Outgoing text queue, drained into the next returned batch.
         self._out: list[Msg] = []
+        #: (sim time, severity, text) of every STATUSTEXT, newest last: what happened when.
+        self.events: collections.deque[tuple[float, int, str]] = collections.deque(maxlen=500)
+        self._now_s = now_s
         self._boot(now_s)
 
     # ------------------------------------------------------------------ boot / reboot
@@ -287,9 +239,6 @@ class Autopilot:
         return self._params[name]
 
     # ------------------------------------------------------------------ frames
-    def _world_to_geo(self, ned_m: Sequence[float]) -> tuple[float, float, float]:
-        return self._frame.to_geodetic(float(ned_m[0]), float(ned_m[1]), float(ned_m[2]))
-
     def _geo_to_world(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> np.ndarray:
         return np.array(self._frame.to_ned(lat_deg, lon_deg, alt_amsl_m))
 
@@ -301,6 +250,7 @@ class Autopilot:
     def handle(self, msg: Msg, now_s: float) -> list[Msg]:
         """React to one received message; returns the replies (and any state-change heartbeat)."""
         self.counters.messages_in += 1
+        self._now_s = now_s
         if self.rebooting:
             self.counters.ignored_rebooting += 1
             return []
@@ -329,6 +279,7 @@ class Autopilot:
 
     def tick(self, now_s: float) -> list[Msg]:
         """Run timers after a physics step; returns the messages due now."""
+        self._now_s = now_s
         if self.rebooting:
             if now_s < self._rebooting_until_s:
                 return []
@@ -353,7 +304,7 @@ class Autopilot:
                 continue
             if est is None:
                 est = self.vehicle.estimate()
-            out.append(self._BUILDERS[name](self, now_s, est))
+            out.append(BUILDERS[name](self, now_s, est))
         self._next_due_s = min((s.next_due_s for s in self._streams.values() if s.interval_s is not None),
                                default=math.inf)
         return out
@@ -361,6 +312,7 @@ class Autopilot:
     # ------------------------------------------------------------------ output helpers
     def _say(self, severity: int, text: str) -> None:
         log.info("sys %d: %s", self.system_id, text)
+        self.events.append((self._now_s, severity, text))
         self._out.append(mavlink2.MAVLink_statustext_message(severity, _text(text)))
 
     def _drain(self, now_s: float) -> list[Msg]:
@@ -368,14 +320,14 @@ class Autopilot:
         self._out = []
         state = (self.mode, self.armed)
         if state != self._last_hb_state and self._last_hb_state is not None:
-            out.append(self._msg_heartbeat(now_s, None))
+            out.append(build_heartbeat(self, now_s, None))
         self._last_hb_state = state
         return out
 
     def _stream_now(self, name: str, now_s: float) -> None:
         if name in _POSITION_STREAMS and not self._ready:
             return
-        self._out.append(self._BUILDERS[name](self, now_s, self.vehicle.estimate()))
+        self._out.append(BUILDERS[name](self, now_s, self.vehicle.estimate()))
 
     def _ack(self, cmd: _Command, result: int, progress: int = 0) -> Msg:
         if result not in (tbl.MAV_RESULT_ACCEPTED, tbl.MAV_RESULT_IN_PROGRESS):
@@ -529,6 +481,7 @@ class Autopilot:
         ):
             self._guided_braked = True
             self.vehicle.command_velocity((0.0, 0.0, 0.0))
+            self.events.append((now_s, SEV_INFO, "guided velocity target timed out: braking"))
             if self.tables.text_guided_timeout:
                 self._say(SEV_WARNING, self.tables.text_guided_timeout)
         # Battery failsafe.
@@ -853,21 +806,21 @@ class Autopilot:
 
     def _one_shot(self, msg_id: int, now_s: float) -> list[Msg] | None:
         if msg_id == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return [self._msg_autopilot_version()]
+            return [build_autopilot_version(self)]
         name = _STREAM_BY_ID.get(msg_id)
         if name is None:
             return None
         if name in _POSITION_STREAMS and not self._ready:
             return []  # accepted; sent once the estimate is valid (HOME_POSITION at readiness)
-        return [self._BUILDERS[name](self, now_s, self.vehicle.estimate())]
+        return [BUILDERS[name](self, now_s, self.vehicle.estimate())]
 
     def _cmd_request_autopilot_version(self, cmd: _Command, now_s: float) -> _CmdResult:
-        return tbl.MAV_RESULT_ACCEPTED, None, [self._msg_autopilot_version()]
+        return tbl.MAV_RESULT_ACCEPTED, None, [build_autopilot_version(self)]
 
     def _cmd_get_home(self, cmd: _Command, now_s: float) -> _CmdResult:
         if not self._ready:
             return tbl.MAV_RESULT_TEMPORARILY_REJECTED, None, []
-        return tbl.MAV_RESULT_ACCEPTED, None, [self._msg_home_position(now_s, None)]
+        return tbl.MAV_RESULT_ACCEPTED, None, [build_home_position(self, now_s, None)]
 
     _COMMANDS: dict[int, Callable[["Autopilot", _Command, float], "_CmdResult"]] = {}
 
@@ -931,7 +884,7 @@ class Autopilot:
     def _on_timesync(self, msg: Msg, now_s: float) -> list[Msg]:
         if msg.tc1 != 0:
             return []  # a reply to a request of ours (we send none)
-        return [mavlink2.MAVLink_timesync_message(int(self._boot_ns(now_s)), msg.ts1)]
+        return [mavlink2.MAVLink_timesync_message(self.boot_us(now_s) * 1000, msg.ts1)]
 
     def _on_system_time(self, msg: Msg, now_s: float) -> list[Msg]:
         return []
@@ -1055,167 +1008,29 @@ class Autopilot:
         if not ok:
             self.counters.setpoints_rejected += 1
 
-    # ------------------------------------------------------------------ message builders
-    def _boot_ms(self, now_s: float) -> int:
+    # ------------------------------------------------------------------ read-outs for telemetry
+    @property
+    def ready(self) -> bool:
+        """The position estimate is valid (the start-up period is over)."""
+        return self._ready
+
+    @property
+    def failsafe_active(self) -> bool:
+        return self._failsafe
+
+    def boot_ms(self, now_s: float) -> int:
         return int((now_s - self.boot_time_s) * 1000.0) & 0xFFFFFFFF
 
-    def _boot_ns(self, now_s: float) -> int:
-        return int((now_s - self.boot_time_s) * 1e9)
+    def boot_us(self, now_s: float) -> int:
+        return int((now_s - self.boot_time_s) * 1e6)
 
-    def _system_status(self) -> int:
-        if self._failsafe or float(_attr(self.vehicle, "battery_remaining", default=1.0)) <= self.config.battery_critical_fraction:
-            return MAV_STATE_CRITICAL
-        return MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
+    def world_to_geo(self, ned_m: Sequence[float]) -> tuple[float, float, float]:
+        """World NED -> (lat_deg, lon_deg, alt_amsl_m)."""
+        return self._frame.to_geodetic(float(ned_m[0]), float(ned_m[1]), float(ned_m[2]))
 
-    def _msg_heartbeat(self, now_s: float, est: Any) -> Msg:
-        return mavlink2.MAVLink_heartbeat_message(
-            pf.MAV_TYPE_QUADROTOR,
-            self.profile.mav_autopilot,
-            self.profile.base_mode(self.mode, self.armed),
-            self.profile.encode_custom_mode(self.mode),
-            self._system_status(),
-            3,
-        )
-
-    def _msg_sys_status(self, now_s: float, est: Any) -> Msg:
-        health = _SENSORS_PRESENT if self._ready else _SENSORS_PRESENT & ~_NEEDS_POSITION
-        remaining = float(_attr(self.vehicle, "battery_remaining", default=1.0))
-        if remaining <= self.config.battery_critical_fraction:
-            health &= ~S_BATTERY
-        voltage_mv = int(max(0.0, float(_attr(self.vehicle, "battery_voltage_v", default=16.0))) * 1000)
-        current_ca = int(float(_attr(self.vehicle, "battery_current_a", default=0.0)) * 100)
-        return mavlink2.MAVLink_sys_status_message(
-            _SENSORS_PRESENT, _SENSORS_PRESENT, health, 150, min(voltage_mv, 65535),
-            max(-1, min(current_ca, 32767)), int(max(0.0, min(1.0, remaining)) * 100), 0, 0, 0, 0, 0, 0,
-        )
-
-    def _msg_system_time(self, now_s: float, est: Any) -> Msg:
-        return mavlink2.MAVLink_system_time_message(
-            int((self.config.unix_time_at_zero_s + now_s) * 1e6), self._boot_ms(now_s)
-        )
-
-    def _gps_fix(self) -> tuple[int, int]:
-        return (3, 12) if self._ready else (1, 3)
-
-    def _msg_gps_raw_int(self, now_s: float, est: Any) -> Msg:
-        pos = _attr(est, "gps_pos_ned_m", "pos_ned_m")
-        vel = _attr(est, "gps_vel_ned_m_s", "vel_ned_m_s")
-        fix, sats = self._gps_fix()
-        if not self._ready:
-            return mavlink2.MAVLink_gps_raw_int_message(self._boot_ns(now_s) // 1000, fix, 0, 0, 0, 9999, 9999, 0, 0, sats)
-        lat, lon, alt = self._world_to_geo(pos)
-        speed = math.hypot(vel[0], vel[1])
-        cog = int(math.degrees(math.atan2(vel[1], vel[0])) % 360.0 * 100) if speed > 0.2 else 65535
-        return mavlink2.MAVLink_gps_raw_int_message(
-            self._boot_ns(now_s) // 1000, fix, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            70, 110, int(speed * 100), cog, sats,
-        )
-
-    def _msg_global_position_int(self, now_s: float, est: Any) -> Msg:
-        pos, vel = est.pos_ned_m, est.vel_ned_m_s
-        lat, lon, alt = self._world_to_geo(pos)
-        rel_mm = int(round((float(self.home_ned_m[2]) - float(pos[2])) * 1000))
-        hdg = int(math.degrees(float(est.yaw_rad)) % 360.0 * 100) % 36000
-        return mavlink2.MAVLink_global_position_int_message(
-            self._boot_ms(now_s), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), rel_mm,
-            _clamp16(vel[0] * 100), _clamp16(vel[1] * 100), _clamp16(vel[2] * 100), hdg,
-        )
-
-    def _msg_local_position_ned(self, now_s: float, est: Any) -> Msg:
-        p = est.pos_ned_m
-        o = self.ekf_origin_ned_m
-        v = est.vel_ned_m_s
-        return mavlink2.MAVLink_local_position_ned_message(
-            self._boot_ms(now_s), float(p[0] - o[0]), float(p[1] - o[1]), float(p[2] - o[2]),
-            float(v[0]), float(v[1]), float(v[2]),
-        )
-
-    @staticmethod
-    def _rates(est: Any) -> tuple[float, float, float]:
-        return est.rollspeed_rad_s, est.pitchspeed_rad_s, est.yawspeed_rad_s
-
-    def _msg_attitude(self, now_s: float, est: Any) -> Msg:
-        p, q, r = self._rates(est)
-        return mavlink2.MAVLink_attitude_message(
-            self._boot_ms(now_s), float(est.roll_rad), float(est.pitch_rad), _wrap_pi(float(est.yaw_rad)), p, q, r
-        )
-
-    def _msg_attitude_quaternion(self, now_s: float, est: Any) -> Msg:
-        w, x, y, z = _quat_from_euler(float(est.roll_rad), float(est.pitch_rad), float(est.yaw_rad))
-        p, q, r = self._rates(est)
-        return mavlink2.MAVLink_attitude_quaternion_message(self._boot_ms(now_s), w, x, y, z, p, q, r)
-
-    def _landed_state(self) -> int:
-        return int(self.vehicle.landed_state)
-
-    def _msg_extended_sys_state(self, now_s: float, est: Any) -> Msg:
-        return mavlink2.MAVLink_extended_sys_state_message(0, self._landed_state())
-
-    def _msg_home_position(self, now_s: float, est: Any) -> Msg:
-        lat, lon, alt = self._world_to_geo(self.home_ned_m)
-        rel = self.home_ned_m - self.ekf_origin_ned_m
-        return mavlink2.MAVLink_home_position_message(
-            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            float(rel[0]), float(rel[1]), float(rel[2]), (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
-            self._boot_ns(now_s) // 1000,
-        )
-
-    def _msg_battery_status(self, now_s: float, est: Any) -> Msg:
-        v = self.vehicle
-        volts = float(_attr(v, "battery_voltage_v", default=16.0))
-        cell_mv = int(max(0.0, volts) / 4 * 1000)
-        voltages = [min(cell_mv, 65534)] * 4 + [65535] * 6
-        remaining = float(_attr(v, "battery_remaining", default=1.0))
-        current = float(_attr(v, "battery_current_a", default=0.0))
-        consumed = int(float(_attr(v, "battery_consumed_mah", default=(1.0 - remaining) * 5000.0)))
-        return mavlink2.MAVLink_battery_status_message(
-            0, 0, 1, 32767, voltages, max(-1, min(int(current * 100), 32767)), consumed, -1,
-            int(max(0.0, min(1.0, remaining)) * 100),
-        )
-
-    def _msg_vfr_hud(self, now_s: float, est: Any) -> Msg:
-        vel = est.vel_ned_m_s
-        speed = math.hypot(float(vel[0]), float(vel[1]))
-        alt = self.config.world_origin.alt_m - float(est.pos_ned_m[2])
-        throttle = 0 if not self.armed else (15 if self.vehicle.on_ground else 50)
-        return mavlink2.MAVLink_vfr_hud_message(
-            speed, speed, int(math.degrees(float(est.yaw_rad)) % 360.0), throttle, alt, -float(vel[2])
-        )
-
-    def _msg_autopilot_version(self) -> Msg:
-        return mavlink2.MAVLink_autopilot_version_message(
-            self.tables.capabilities, self.tables.flight_sw_version, 0, 0, 0,
-            [0] * 8, [0] * 8, [0] * 8, 0, 0, self.uid, [0] * 18,
-        )
-
-    _BUILDERS: dict[str, Callable[["Autopilot", float, Any], Msg]] = {}
     _HANDLERS: dict[int, Callable[["Autopilot", Msg, float], list[Msg]]] = {}
 
 
-def _clamp16(value: float) -> int:
-    if not math.isfinite(value):
-        return 0
-    return max(-32768, min(32767, int(round(value))))
-
-
-def _wrap_pi(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
-Autopilot._BUILDERS = {
-    "HEARTBEAT": Autopilot._msg_heartbeat,
-    "SYS_STATUS": Autopilot._msg_sys_status,
-    "SYSTEM_TIME": Autopilot._msg_system_time,
-    "GPS_RAW_INT": Autopilot._msg_gps_raw_int,
-    "GLOBAL_POSITION_INT": Autopilot._msg_global_position_int,
-    "LOCAL_POSITION_NED": Autopilot._msg_local_position_ned,
-    "ATTITUDE": Autopilot._msg_attitude,
-    "ATTITUDE_QUATERNION": Autopilot._msg_attitude_quaternion,
-    "EXTENDED_SYS_STATE": Autopilot._msg_extended_sys_state,
-    "HOME_POSITION": Autopilot._msg_home_position,
-    "BATTERY_STATUS": Autopilot._msg_battery_status,
-    "VFR_HUD": Autopilot._msg_vfr_hud,
-}
 Autopilot._COMMANDS = {
     CMD_COMPONENT_ARM_DISARM: Autopilot._cmd_arm,
     CMD_NAV_TAKEOFF: Autopilot._cmd_takeoff,

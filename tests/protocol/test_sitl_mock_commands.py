@@ -231,7 +231,7 @@ def test_link_faults_drop_and_loss():
         # What arrives is a thinned stream: gaps in the per-message sequence numbers.
         seqs = [m.get_seq() for m in msgs]
         gaps = sum(1 for a, b in zip(seqs, seqs[1:]) if (b - a) % 256 != 1)
-        assert gaps > len(seqs) / 5
+        assert gaps >= 10  # each lost datagram leaves a gap
         c.close()
 
 

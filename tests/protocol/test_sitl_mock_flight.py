@@ -77,13 +77,15 @@ def test_px4_identity_startup_refusal_arm_takeoff_offboard_failsafe_land():
         lp = _local(c)
         assert lp.x - x0 > 1.5 and lp.vx > 1.0
         # Offboard loss: stop streaming; after COM_OF_LOSS_T (1 s) PX4 falls back to Hold (no RC).
-        t_stop = lp.time_boot_ms
         text = c.wait(lambda m: m.get_type() == "STATUSTEXT" and "offboard" in m.text.lower(), 5.0)
         assert text.severity <= 2
         hb = c.wait(lambda m: m.get_type() == "HEARTBEAT", 1.0)
         assert _mode(hb) == "AUTO.LOITER"
-        t_fs = _local(c).time_boot_ms
-        assert 0.9 <= (t_fs - t_stop) / 1000.0 <= 3.0
+        # When, in the vehicle's own time: last setpoint received -> failsafe (exact to a physics step).
+        ap = mock.autopilot()
+        t_last = mock.call(lambda: ap._setpoint.stamp_s)
+        t_fs = mock.call(lambda: [t for t, _, txt in ap.events if "offboard" in txt.lower()][-1])
+        assert 1.0 < t_fs - t_last <= 1.0 + 0.011
         # It brakes: speed decays.
         c.collect(1.0)
         assert abs(_local(c).vx) < 0.5
@@ -107,11 +109,12 @@ def test_px4_offboard_loss_action_parameter_changes_behaviour():
         assert c.ack(1, 400, 1).result == ACCEPTED  # arming in offboard needs the stream: it is there
         _stream_velocity(c, 1, (0.0, 0.0, -1.5), 30)  # offboard takeoff by climbing
         assert _local(c).z < -0.5
-        lp = _local(c)
         hb = c.wait(lambda m: m.get_type() == "HEARTBEAT" and _mode(m) != "OFFBOARD", 4.0)
         assert _mode(hb) == "AUTO.LAND"
-        # Not before the timeout; the upper bound is loose because a loaded client reads late.
-        assert 1.4 <= (_local(c).time_boot_ms - lp.time_boot_ms) / 1000.0 < 4.0
+        ap = mock.autopilot()
+        t_last = mock.call(lambda: ap._setpoint.stamp_s)
+        t_fs = mock.call(lambda: [t for t, _, txt in ap.events if "offboard" in txt.lower()][-1])
+        assert 1.5 < t_fs - t_last <= 1.5 + 0.011  # COM_OF_LOSS_T = 1.5
         c.close()
 
 
@@ -151,12 +154,13 @@ def test_ardupilot_guided_takeoff_velocity_and_guid_timeout_brake():
         c.collect(0.5)
         # One velocity target east, then silence: it flies on for GUID_TIMEOUT (3 s), then brakes.
         _velocity(c, 1, 0.0, 2.0, 0.0)
-        t0 = _local(c).time_boot_ms
-        c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.vy > 1.5, 3.0)
-        fast = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and (m.time_boot_ms - t0) > 2500, 3.0)
-        assert fast.vy > 1.5  # still flying at 2.5 s: the target has not timed out yet
-        slow = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.vy < 0.3, 4.0)
-        assert 3.0 <= (slow.time_boot_ms - t0) / 1000.0 <= 5.0
+        fast = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.vy > 1.5, 3.0)
+        slow = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.vy < 0.3, 6.0)
+        assert (slow.time_boot_ms - fast.time_boot_ms) / 1000.0 > 1.5  # it flew on for a while, then braked
+        ap_ = mock.autopilot()
+        t_sp = mock.call(lambda: ap_._setpoint.stamp_s)
+        t_brake = mock.call(lambda: [t for t, _, txt in ap_.events if "timed out" in txt][-1])
+        assert 3.0 < t_brake - t_sp <= 3.0 + 0.011  # GUID_TIMEOUT, exact to a physics step
         assert _mode(c.heartbeat_from(1), ap) == "GUIDED"  # braked and hovering, still GUIDED
         # Land; ArduPilot disarms once the land detector triggers.
         assert c.ack(1, 21).result == ACCEPTED

@@ -95,7 +95,7 @@ def test_retried_command_is_acked_again_but_applied_once():
     h = flying()
     h.vehicle.set_speed_limit_xy(12.0)
     # DO_REPOSITION 10 m north, retried with confirmation 1 after the vehicle has moved on a bit.
-    lat, lon, alt = h.ap._world_to_geo(h.vehicle.pos_ned_m + [10.0, 0.0, 0.0])
+    lat, lon, alt = h.ap.world_to_geo(h.vehicle.pos_ned_m + [10.0, 0.0, 0.0])
     params = (-1, 0, 0, NAN, lat, lon, alt)
     assert h.ack(192, *params, confirmation=0) == ACCEPTED
     h.run(0.5)
@@ -105,7 +105,7 @@ def test_retried_command_is_acked_again_but_applied_once():
     assert h.ap.counters.commands_retried == 1
     assert h.vehicle.guidance.value == "hold"
     # A different command (new params) is applied.
-    lat2, lon2, _ = h.ap._world_to_geo(h.vehicle.pos_ned_m + [0.0, 5.0, 0.0])
+    lat2, lon2, _ = h.ap.world_to_geo(h.vehicle.pos_ned_m + [0.0, 5.0, 0.0])
     assert h.ack(192, -1, 0, 0, NAN, lat2, lon2, alt) == ACCEPTED
     assert h.vehicle.guidance.value == "position"
     # A confirmation going back down is a new command, not a retry.
@@ -222,7 +222,7 @@ def test_do_change_speed_limits_the_vehicle():
 def test_do_reposition_goes_there_via_command_int(profile):
     h = flying(profile)
     target = h.vehicle.pos_ned_m + [6.0, -4.0, -2.0]
-    lat, lon, alt = h.ap._world_to_geo(target)
+    lat, lon, alt = h.ap.world_to_geo(target)
     h.clear()
     h.send(mavlink2.MAVLink_command_int_message(1, 1, tbl.MAV_FRAME_GLOBAL_INT, 192, 0, 0, -1, 1, 0, NAN,
                                                 int(round(lat * 1e7)), int(round(lon * 1e7)), alt))
@@ -235,7 +235,7 @@ def test_do_reposition_goes_there_via_command_int(profile):
 def test_ardupilot_reposition_needs_guided_or_change_mode_flag():
     h = flying(pf.ARDUPILOT)
     h.ack(176, *pf.ARDUPILOT.set_mode_params("LOITER"))
-    lat, lon, alt = h.ap._world_to_geo(h.vehicle.pos_ned_m + [5.0, 0, 0])
+    lat, lon, alt = h.ap.world_to_geo(h.vehicle.pos_ned_m + [5.0, 0, 0])
     assert h.ack(192, -1, 0, 0, NAN, lat, lon, alt) == FAILED
     assert h.ack(192, -1, 1, 0, NAN, lat, lon, alt) == ACCEPTED and h.ap.mode == "GUIDED"
 
@@ -422,7 +422,7 @@ def test_offset_and_global_position_targets():
         0, 1, 1, tbl.MAV_FRAME_LOCAL_OFFSET_NED, 0b110111111000, 4.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0))
     assert h.vehicle._psp[0] == pytest.approx(start[0] + 4.0, abs=0.01)
     target = start + [-3.0, 2.0, -1.0]
-    lat, lon, alt = h.ap._world_to_geo(target)
+    lat, lon, alt = h.ap.world_to_geo(target)
     rel = alt - h.ap.home_amsl_m
     h.send(mavlink2.MAVLink_set_position_target_global_int_message(
         0, 1, 1, tbl.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, int(round(lat * 1e7)), int(round(lon * 1e7)),
