@@ -403,6 +403,9 @@ class FlightLog:
                 return
             if item is not None:
                 self._handle(item)
+                # Give the GIL back after every record: otherwise a burst of JSON encoding here
+                # could hold the control loop off for a whole switch interval (5 ms).
+                time.sleep(0)
             else:
                 self._maybe_flush()
 
@@ -513,7 +516,12 @@ def _location_fix(stamp_ns: int, drone_id: int, own: Mapping[str, Any]) -> dict[
 def _vec(x: Any) -> list[float] | None:
     if x is None:
         return None
+    tolist = getattr(x, "tolist", None)  # numpy: one C call instead of a float() per element
     try:
+        if tolist is not None:
+            v = tolist()
+            if isinstance(v, list):
+                return v
         return [float(v) for v in x]
     except (TypeError, ValueError):
         return None
@@ -602,7 +610,7 @@ def snapshot_tick(
     if neighbours is not None:
         items = []
         for n in neighbours:
-            get = n.get if isinstance(n, Mapping) else (lambda k, _n=n: getattr(_n, k, None))
+            get = n.get if isinstance(n, dict) else (lambda k, _n=n: getattr(_n, k, None))
             state = get("state")
             items.append({"id": get("id"), "age_s": _num(get("age_s")),
                           "state": getattr(state, "value", state), "used": bool(get("used"))})
