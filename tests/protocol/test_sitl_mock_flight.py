@@ -30,10 +30,25 @@ def _local(client, timeout_s=3.0):
     return client.wait("LOCAL_POSITION_NED", timeout_s)
 
 
-def _stream_velocity(client, sysid, vel, count, period_s=0.03):
-    for _ in range(count):
+def _stream_velocity(client, sysid, vel, count, period_s=0.03, until=None, timeout_s=15.0):
+    """Stream a velocity setpoint `count` times, or (with `until`) until a received message
+    satisfies it: the vehicle's own telemetry decides, not wall time (a loaded machine runs slow)."""
+    import time as _time
+
+    end = _time.monotonic() + timeout_s
+    n = 0
+    while True:
         _velocity(client, sysid, *vel)
-        client.collect(period_s)
+        msgs = client.collect(period_s)
+        n += 1
+        if until is None:
+            if n >= count:
+                return None
+        else:
+            for m in msgs:
+                if until(m):
+                    return m
+            assert _time.monotonic() < end, "the vehicle never got there"
 
 
 def test_px4_identity_startup_refusal_arm_takeoff_offboard_failsafe_land():
@@ -73,9 +88,9 @@ def test_px4_identity_startup_refusal_arm_takeoff_offboard_failsafe_land():
         assert c.ack(1, 176, *px4_mode_params("OFFBOARD")).result == ACCEPTED
         assert _mode(c.heartbeat_from(1, 0.5)) == "OFFBOARD"
         x0 = _local(c).x
-        _stream_velocity(c, 1, (2.0, 0.0, 0.0), 40)
-        lp = _local(c)
-        assert lp.x - x0 > 1.5 and lp.vx > 1.0
+        lp = _stream_velocity(c, 1, (2.0, 0.0, 0.0), 0,
+                              until=lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.x - x0 > 3.0)
+        assert lp.vx > 1.5 and abs(lp.y) < 0.3
         # Offboard loss: stop streaming; after COM_OF_LOSS_T (1 s) PX4 falls back to Hold (no RC).
         text = c.wait(lambda m: m.get_type() == "STATUSTEXT" and "offboard" in m.text.lower(), 5.0)
         assert text.severity <= 2
@@ -107,8 +122,8 @@ def test_px4_offboard_loss_action_parameter_changes_behaviour():
         _stream_velocity(c, 1, (0.0, 0.0, -1.0), 5)
         assert c.ack(1, 176, *px4_mode_params("OFFBOARD")).result == ACCEPTED
         assert c.ack(1, 400, 1).result == ACCEPTED  # arming in offboard needs the stream: it is there
-        _stream_velocity(c, 1, (0.0, 0.0, -1.5), 30)  # offboard takeoff by climbing
-        assert _local(c).z < -0.5
+        # offboard takeoff by climbing
+        _stream_velocity(c, 1, (0.0, 0.0, -1.5), 0, until=lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.z < -2.0)
         hb = c.wait(lambda m: m.get_type() == "HEARTBEAT" and _mode(m) != "OFFBOARD", 4.0)
         assert _mode(hb) == "AUTO.LAND"
         ap = mock.autopilot()

@@ -70,12 +70,12 @@ async def _fly(profile: str, log_path: Path) -> None:
             await offboard.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
             await offboard.start()
             start = await _first(tel.subscribe_position_velocity_ned(), lambda pv: True, 5.0)
-            await asyncio.sleep(4.5 / SPEEDUP)  # 4.5 s of simulation at 2 m/s north
-            now = await _first(tel.subscribe_position_velocity_ned(), lambda pv: True, 5.0)
-            moved_n = now.position.north_m - start.position.north_m
+            # Telemetry decides, not wall time: wait until it has gone 5 m north at about 2 m/s.
+            now = await _first(tel.subscribe_position_velocity_ned(),
+                               lambda pv: pv.position.north_m - start.position.north_m > 5.0, 30.0)
             moved_e = now.position.east_m - start.position.east_m
-            assert moved_n > 4.0, (moved_n, moved_e)
-            assert abs(moved_e) < 0.5 and now.velocity.north_m_s > 1.5
+            assert abs(moved_e) < 0.5 and 1.5 < now.velocity.north_m_s < 2.2
+            assert abs(now.position.down_m - start.position.down_m) < 0.5
             await offboard.stop()
             await action.land()
             await _first(tel.subscribe_landed_state(), lambda s: s.name == "ON_GROUND", 40.0)
