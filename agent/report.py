@@ -53,6 +53,7 @@ class DroneSeries:
     solver_sources: dict[str, int] = field(default_factory=dict)
     neighbour_states: dict[str, int] = field(default_factory=dict)
     events: list[tuple[float, str, str]] = field(default_factory=list)
+    metadata: dict[str, str] = field(default_factory=dict)
 
 
 def _vec3(v: Any) -> list[float] | None:
@@ -89,6 +90,7 @@ def load_drones(paths: Iterable[str | os.PathLike[str]]) -> tuple[dict[int, Dron
         s = drones.setdefault(did, DroneSeries(did))
         r = raw.setdefault(did, {k: [] for k in ("tp", "p", "tf", "f", "tc", "cr", "cf", "tt", "st")})
         s.files.append(d.path)
+        s.metadata.update(d.metadata)
         if not d.complete:
             s.truncated_files.append(d.path)
         for m in d.messages:
@@ -366,10 +368,20 @@ def run_report(paths: Sequence[str | os.PathLike[str]], out_dir: str | os.PathLi
                safety_distance_m: float | None = None) -> int:
     """Read the logs, write plots + summary.txt + summary.json into out_dir, print the summary.
 
+    safety_distance_m: the separation limit to draw and count; None takes the largest one
+    recorded in the logs' metadata (key "safety_distance_m"), if any.
     Exit code: 0 when at least one drone's log was read (problems with other files are
     listed in the summary), 2 when nothing usable was found.
     """
     drones, problems, _t0 = load_drones(paths)
+    if safety_distance_m is None:  # the agents record theirs in the log metadata (FlightLog(metadata=...))
+        logged = []
+        for s in drones.values():
+            try:
+                logged.append(float(s.metadata["safety_distance_m"]))
+            except (KeyError, ValueError):
+                pass
+        safety_distance_m = max(logged) if logged else None
     if not drones:
         for p in problems or ["no logs given"]:
             print(f"agent report: {p}", file=sys.stderr)

@@ -29,7 +29,7 @@ def _pos(drone: int, t: float) -> list[float]:
 
 def _write_flight(root: Path, drone: int, miss_every: int = 0, truncate: bool = False) -> Path:
     d = root / f"drone{drone}"
-    with FlightLog(d, drone, background=False, chunk_size=4096) as log:
+    with FlightLog(d, drone, background=False, chunk_size=4096, metadata={"safety_distance_m": 1.5}) as log:
         for i in range(N):
             t = i * DT
             stamp = T0_NS + int(round(t * 1e9))
@@ -62,7 +62,7 @@ def logs(tmp_path_factory):
 
 def test_report_numbers_and_files(logs, tmp_path, capsys):
     out = tmp_path / "report"
-    assert run_report([str(p) for p in logs], out, safety_distance_m=1.5) == 0
+    assert run_report([str(p) for p in logs], out) == 0  # safety distance from the logs' metadata
     printed = capsys.readouterr().out
     for name in ("trajectories.png", "separation.png", "formation_error.png", "loop_timing.png", "filter.png"):
         png = (out / name).read_bytes()
