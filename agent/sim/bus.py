@@ -118,6 +118,7 @@ class SwarmObserver:
         self.drops: Counter[str] = Counter()
         self._record_period_s = record_period_s
         self._last_rec: dict[int, float] = {}
+        self._newest: dict[int, tuple[tuple[float, int, float, float, float], tuple[float, int, bool]]] = {}
         self.samples: list[tuple[float, int, float, float, float]] = []
         self.armed_samples: list[tuple[float, int, bool]] = []
         #: (t, id, deadline_miss_ratio, tick_p99_ms, neighbours_fresh, lambda_2) from 1 Hz health.
@@ -163,6 +164,9 @@ class SwarmObserver:
         with self._lock:
             self._state[drone_id] = (msg, now)
             self._alive.setdefault(drone_id, True)
+            # Decimated record, but never lose the newest state (e.g. the final "landed, disarmed").
+            self._newest[drone_id] = ((now, drone_id, *map(float, msg.pos_ned_m)),
+                                      (now, drone_id, msg.has_flag(wire.StateFlag.ARMED)))
             if now - self._last_rec.get(drone_id, -1e9) >= self._record_period_s:
                 self._last_rec[drone_id] = now
                 self.samples.append((now, drone_id, *map(float, msg.pos_ned_m)))
@@ -237,6 +241,10 @@ class SwarmObserver:
         with self._lock:
             samples = list(self.samples)
             armed = list(self.armed_samples)
+            for drone_id, (pos_row, armed_row) in self._newest.items():
+                if pos_row[0] > self._last_rec.get(drone_id, -1e9):
+                    samples.append(pos_row)
+                    armed.append(armed_row)
         truth = rr.truth_from_samples(samples, self.ids, source="autopilot-reports",
                                       period_s=self._record_period_s, armed_samples=armed)
         return replace(truth, collision_radius_m=REPORTS_COLLISION_RADIUS_M)

@@ -74,6 +74,9 @@ class SimOptions:
     mock_args: tuple[str, ...] = ()
     agent_args: tuple[str, ...] = ()
     python: str = sys.executable
+    #: Replaces `python -c "from agent.cli import main ..."` as the agent program (tests: a
+    #: stand-in agent); it gets the same arguments (--id N --config FILE --profile P --log-dir DIR).
+    agent_command: tuple[str, ...] | None = None
     #: Called on every launcher tick (5 Hz) with a `TickContext`: lets a test inject faults
     #: (kill an agent, signal the mock) at a chosen phase without parsing output.
     on_tick: Callable[["TickContext"], None] | None = None
@@ -437,7 +440,8 @@ def mock_argv(options: SimOptions, plan: RunPlan) -> list[str]:
 
 
 def agent_argv(options: SimOptions, plan: RunPlan, drone_id: int) -> list[str]:
-    return _python_entry(options.python, "agent.cli") + [
+    program = list(options.agent_command) if options.agent_command else _python_entry(options.python, "agent.cli")
+    return program + [
         "--id", str(drone_id),
         "--config", str(plan.config_path),
         "--profile", options.profile,

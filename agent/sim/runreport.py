@@ -464,6 +464,8 @@ def truth_from_samples(
     t0 = min(s[0] for s in samples)
     t1 = max(s[0] for s in samples)
     grid = np.arange(t0, t1 + 1e-9, period_s)
+    if grid[-1] < t1:  # the newest reports (e.g. the final landed state) always get a sample
+        grid = np.append(grid, t1)
     pos = np.full((grid.size, len(ids), 3), np.nan)
     index = {v: k for k, v in enumerate(ids)}
     per: dict[int, list[tuple[float, float, float, float]]] = {v: [] for v in ids}

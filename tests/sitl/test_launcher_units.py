@@ -798,3 +798,115 @@ def _pids_with_arg(arg: str) -> list[int]:
             if arg.encode() in argv and _pid_alive(int(d.name)):
                 out.append(int(d.name))
     return out
+
+
+# A stand-in agent (the boundary this test isolates is the launcher <-> swarm bus protocol):
+# real Zenoh session from the generated run config, real wire messages, kinematic "flight"
+# that obeys the coordinator's takeoff / reference / land. No MAVLink, so the run uses
+# external mode (truth from reports).
+_FAKE_AGENT = r'''
+import argparse, json, math, signal, sys, time
+from pathlib import Path
+import numpy as np
+from agent import wire
+from agent.config import load_config
+from agent.runtime.app import reference_from_msg
+from agent.runtime.mission import initial_reference
+from agent.runtime.reference import FormationGeometry
+from agent.sim.launcher import start_positions_ne_m
+from agent.control.formation import formation_slots
+from agent.zenoh_config import build_zenoh_config
+import zenoh
+
+ap = argparse.ArgumentParser()
+ap.add_argument("--id", type=int); ap.add_argument("--config"); ap.add_argument("--profile"); ap.add_argument("--log-dir")
+a = ap.parse_args()
+cfg = load_config(a.config); d = cfg.resolved[a.id]; ids = cfg.swarm.ids; f = cfg.formation
+s = zenoh.open(build_zenoh_config(d.zenoh))
+token = s.liveliness().declare_token(f"swarm/{cfg.swarm.name}/agent/{a.id}/alive")
+pub = s.declare_publisher(f"swarm/{cfg.swarm.name}/agent/{a.id}/state")
+latest = {"ref": None, "cmd": None}
+def on_cmd(sample):
+    try:
+        m = wire.decode(None, sample.payload.to_bytes(), {0})
+    except wire.WireError:
+        return
+    latest["ref" if isinstance(m, wire.ReferenceMsg) else "cmd"] = m
+sub = s.declare_subscriber(f"swarm/{cfg.swarm.name}/cmd/**", on_cmd)
+slots0 = formation_slots(f.shape, len(ids), f.spacing_m, math.radians(f.heading_deg), f.altitude_m)
+start = start_positions_ne_m(ids, 3.0, f.centre_ned_m, slots0)[a.id]
+pos = np.array([start[0], start[1], 0.0]); vel = np.zeros(3)
+geo = FormationGeometry(tuple(ids)); ref = initial_reference(f); ref_version = None
+phase = wire.WirePhase.WAIT_READY; t0 = time.monotonic(); stop = False; seq = 0; ticks = 0
+signal.signal(signal.SIGTERM, lambda *x: globals().__setitem__("stop", True))
+dt = 0.05
+while not stop:
+    now = time.monotonic()
+    if phase == wire.WirePhase.WAIT_READY and now - t0 > 0.5:
+        phase = wire.WirePhase.WAIT_START
+    r, c = latest["ref"], latest["cmd"]
+    if r is not None and r.ref_version != ref_version:
+        ref, ref_version = reference_from_msg(r, ref, now, 2.0), r.ref_version
+    cmd = c.cmd if c is not None else None
+    target = pos.copy()
+    if phase == wire.WirePhase.WAIT_START and cmd == "takeoff":
+        phase = wire.WirePhase.TAKEOFF
+    if phase == wire.WirePhase.TAKEOFF:
+        target = np.array([pos[0], pos[1], -ref.altitude_m])
+        if abs(pos[2] + ref.altitude_m) < 0.05:
+            phase = wire.WirePhase.FLY
+    if phase == wire.WirePhase.FLY:
+        target = geo.slot_trajectory(ref, a.id, now - dt, dt, 1)[0]
+        if cmd == "land":
+            phase = wire.WirePhase.LANDING
+    if phase == wire.WirePhase.LANDING:
+        target = np.array([pos[0], pos[1], 0.0])
+        if pos[2] > -0.02:
+            phase = wire.WirePhase.LANDED
+    v = 2.0 * (target - pos)
+    n = np.linalg.norm(v)
+    vel = v if n <= 3.0 else v / n * 3.0
+    pos = pos + vel * dt
+    armed = phase in (wire.WirePhase.TAKEOFF, wire.WirePhase.FLY, wire.WirePhase.LANDING)
+    flags = (wire.StateFlag.ARMED if armed else 0) | (0 if armed else wire.StateFlag.LANDED)
+    seq += 1; ticks += 1
+    pub.put(wire.encode(wire.StateMsg(a.id, seq, time.time(), tuple(pos), tuple(vel), 0.05, phase=int(phase),
+                                      mode=int(wire.ControlMode.MPC), flags=int(flags), boot_id=7)))
+    time.sleep(dt)
+out = Path(a.log_dir) / f"agent-{a.id}"; out.mkdir(parents=True, exist_ok=True)
+(out / "loop_stats.json").write_text(json.dumps({"drone_id": a.id, "ticks": ticks, "deadline_misses": 0,
+    "deadline_miss_ratio": 0.0, "tick_p50_ms": 0.1, "tick_p99_ms": 0.2, "skipped_ticks": 0,
+    "fallbacks": {"mpc": ticks}, "lambda_2": 1.0}))
+s.close()
+'''
+
+
+def test_run_sim_flies_a_mission_to_the_end_with_stand_in_agents(tmp_path: Path) -> None:
+    """The whole coordinator loop: ready gate, takeoff command, references for each step, land,
+    'finished' only when every drone is down and disarmed, exit criterion, summary from reports."""
+    fake = tmp_path / "fake_agent.py"
+    fake.write_text(_FAKE_AGENT)
+    steps = tmp_path / "mission.yaml"
+    steps.write_text("steps:\n  - takeoff: {}\n  - form: {shape: polygon, spacing_m: 4.0}\n"
+                     "  - move: {north_m: 6.0, east_m: 0.0, speed_m_s: 3.0}\n"
+                     "  - form: {shape: line, spacing_m: 3.0, heading_deg: 180.0}\n  - land: {}\nstep_timeout_s: 30.0\n")
+    # (heading 180: the stand-ins have no collision avoidance, and this line change is uncrossed)
+    phases_seen: list[str] = []
+    summary = L.run_sim(L.SimOptions(
+        fc_urls=("udpin:127.0.0.1:1", "udpin:127.0.0.1:2", "udpin:127.0.0.1:3"),
+        config=_three_drone_config(tmp_path), mission=steps, headless=True, run_dir=tmp_path / "run",
+        timeout_s=120.0, agent_command=(sys.executable, str(fake)),
+        on_tick=lambda ctx: phases_seen.append(ctx.phase) if not phases_seen or phases_seen[-1] != ctx.phase else None,
+    ))
+    assert summary.ok, summary.failure_reasons
+    assert summary.mission_completed and summary.all_landed and summary.collisions == 0
+    assert [p for p in phases_seen if not p.startswith("waiting")] == \
+        ["takeoff", "form polygon", "move", "form line", "land"]
+    assert [p["name"] for p in summary.phases] == ["takeoff", "form polygon", "move", "form line", "land"]
+    assert summary.truth_source == "autopilot-reports"
+    assert summary.final_formation_shape == "form line"
+    assert summary.final_formation_error_m is not None and summary.final_formation_error_m < 0.3
+    assert summary.min_separation_m is not None and summary.min_separation_m > 1.0  # stand-ins: no avoidance
+    assert summary.max_tick_p99_ms == pytest.approx(0.2)
+    assert all(code == 0 for code in summary.agent_exit_codes.values()), summary.agent_exit_codes
+    assert (tmp_path / "run" / "run.png").exists() and (tmp_path / "run" / "loops.png").exists()
