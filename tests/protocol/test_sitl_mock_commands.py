@@ -224,10 +224,14 @@ def test_link_faults_drop_and_loss():
     with start_mock("--fault-loss-down", "0.5", "--seed", "1", speedup=1.0) as mock:
         c = mock.client()
         c.wait("HOME_POSITION", 5.0)
-        msgs = c.collect(3.0)
-        counters = mock.call(lambda: mock.server.counters()[1])
-        sent, lost = counters["datagrams_out"], counters["dropped_down_loss"]
-        assert sent + lost > 60 and 0.3 < lost / (sent + lost) < 0.7  # about half is dropped
+        msgs = []
+        for _ in range(40):  # until ~150 datagrams went out (a loaded machine runs the sim slowly)
+            msgs += c.collect(0.5)
+            counters = mock.call(lambda: mock.server.counters()[1])
+            sent, lost = counters["datagrams_out"], counters["dropped_down_loss"]
+            if sent + lost >= 150:
+                break
+        assert sent + lost >= 150 and 0.35 < lost / (sent + lost) < 0.65  # about half is dropped
         # What arrives is a thinned stream: gaps in the per-message sequence numbers.
         seqs = [m.get_seq() for m in msgs]
         gaps = sum(1 for a, b in zip(seqs, seqs[1:]) if (b - a) % 256 != 1)
