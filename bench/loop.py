@@ -27,6 +27,7 @@ are, met or not. Measured on a shared machine the numbers are pessimistic: see "
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -46,6 +47,23 @@ sys.path.insert(0, str(REPO))
 
 from agent.flightlog import list_flight_logs, read_flight_log  # noqa: E402
 from agent.sim.launcher import SimOptions, SimError, run_sim  # noqa: E402
+
+def _float_start_positions() -> None:
+    """Work around a launcher bug (reported): for one drone, `start_positions_ne_m` takes its
+    grid path and returns numpy float64 values, which `yaml.safe_dump` of the world file
+    refuses. Same positions, cast to float; a no-op once the launcher casts them itself."""
+    from agent.sim import launcher
+
+    original = launcher.start_positions_ne_m
+    if getattr(original, "_bench_cast", False):
+        return
+
+    def cast(*args: Any, **kw: Any) -> dict[int, tuple[float, float]]:
+        return {i: (float(n), float(e)) for i, (n, e) in original(*args, **kw).items()}
+
+    cast._bench_cast = True  # type: ignore[attr-defined]
+    launcher.start_positions_ne_m = cast
+
 
 FLOOR_SINGLE_200_HZ = 0.001
 FLOOR_FIVE_100_HZ = 0.005
@@ -73,8 +91,6 @@ def write_case_files(folder: Path, drones: int, rate_hz: float, hold_s: float) -
     if drones < 3:
         cfg["formation"]["shape"] = "line"
         cfg["graph"] = {"kind": "complete"}
-    cfg_path = folder / "swarm.yaml"
-    cfg_path.write_text(yaml.safe_dump(cfg))
     mission = {
         "steps": [{"takeoff": {}}, {"form": {"shape": shape, "spacing_m": 4.0}},
                   {"hold": {"duration_s": float(hold_s)}}, {"land": {}}],
@@ -82,6 +98,9 @@ def write_case_files(folder: Path, drones: int, rate_hz: float, hold_s: float) -
         "step_timeout_s": 60.0,
         "on_signal": "land",
     }
+    cfg["mission"] = mission  # the config's own mission must fit K drones too
+    cfg_path = folder / "swarm.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
     mission_path = folder / "mission.yaml"
     mission_path.write_text(yaml.safe_dump(mission))
     return cfg_path, mission_path
@@ -145,8 +164,9 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None) -> d
     try:
         cfg_path, mission_path = write_case_files(folder, drones, rate_hz, hold_s)
         run_dir = folder / "run"
-        summary = run_sim(SimOptions(drones=drones, config=cfg_path, mission=mission_path, headless=True,
-                                     run_dir=run_dir, timeout_s=hold_s + 300.0))
+        with contextlib.redirect_stdout(sys.stderr):  # the launcher's progress notes; stdout is the JSON
+            summary = run_sim(SimOptions(drones=drones, config=cfg_path, mission=mission_path, headless=True,
+                                         run_dir=run_dir, timeout_s=hold_s + 300.0))
         agents: dict[str, Any] = {}
         pooled_late: list[float] = []
         pooled_comp: list[float] = []
@@ -160,8 +180,10 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None) -> d
             fl = in_flight_figures(adir, int(stats.get("skipped_ticks", 0)))
             pooled_late += fl.pop("_lateness", [])
             pooled_comp += fl.pop("_compute", [])
-            fl["neighbour_age_p50_ms"] = stats.get("neighbour_age_p50_ms")
-            fl["neighbour_age_p99_ms"] = stats.get("neighbour_age_p99_ms")
+            # (no neighbours: LoopStats reports 0.0 for an empty buffer; say "none" instead)
+            has_nb = drones > 1
+            fl["neighbour_age_p50_ms"] = stats.get("neighbour_age_p50_ms") if has_nb else None
+            fl["neighbour_age_p99_ms"] = stats.get("neighbour_age_p99_ms") if has_nb else None
             agents[str(i)] = {"in_flight": fl, "whole_run": whole_run_figures(stats)}
         ratios = [a["in_flight"].get("deadline_miss_ratio") for a in agents.values() if "in_flight" in a]
         ratios = [r for r in ratios if r is not None]
@@ -225,6 +247,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--keep", type=Path, help="copy every case's run folder here")
     a = p.parse_args(argv)
     hold_s = 10.0 if a.quick else a.duration_s
+    _float_start_positions()
     env = {"nproc": os.cpu_count(), "python": platform.python_version(), "machine": platform.machine(),
            "start": _env()}
     cases: dict[str, Any] = {}
