@@ -1,6 +1,9 @@
-"""Unit tests of the swarm-sim launcher's pieces: ports, process cleanup, summary computation.
+"""Tests of the swarm-sim launcher: ports, process cleanup, summary computation, run plan,
+display, mission driver, the observer over real Zenoh; and (marked `sitl`, tens of seconds)
+whole runs: real sitl-mock with failing agents, external mode, Ctrl-C, and a complete mission
+flown by stand-in agents over the real swarm bus.
 
-Fast (seconds), no agents, no mock: real sockets and real child processes, synthetic truth.
+Everything unmarked is fast (seconds): real sockets and child processes, synthetic truth.
 """
 
 from __future__ import annotations
@@ -703,6 +706,7 @@ def test_live_display_redraws_in_place_on_a_tty() -> None:
     assert headless.getvalue() == ""
 
 
+@pytest.mark.sitl
 def test_run_sim_whole_pipeline_when_every_agent_fails(tmp_path: Path) -> None:
     """Real sitl-mock, real agent processes that refuse a bad argument: the launcher notices,
     stops the mock (which writes its truth), and still writes the run folder and summary."""
@@ -743,6 +747,7 @@ def test_truth_monotonic_stamps_round_trip(tmp_path: Path) -> None:
     assert f(520.0) == pytest.approx(10.0)  # mock at half speed: 20 s of our clock = 10 s of physics
 
 
+@pytest.mark.sitl
 def test_run_sim_external_mode_starts_no_mock_and_has_no_truth_without_reports(tmp_path: Path) -> None:
     seen: list[L.TickContext] = []
     summary = L.run_sim(L.SimOptions(fc_urls=("udpin:127.0.0.1:1", "udpin:127.0.0.1:2", "udpin:127.0.0.1:3"),
@@ -754,6 +759,7 @@ def test_run_sim_external_mode_starts_no_mock_and_has_no_truth_without_reports(t
     assert not (tmp_path / "run" / "world.yaml").exists()
 
 
+@pytest.mark.sitl
 def test_ctrl_c_lands_stops_every_child_and_still_reports(tmp_path: Path) -> None:
     """Agents waiting for unreachable autopilots stay up; one SIGINT to swarm-sim ends the run
     cleanly: report written, exit status 1, no child left behind."""
@@ -881,6 +887,7 @@ s.close()
 '''
 
 
+@pytest.mark.sitl
 def test_run_sim_flies_a_mission_to_the_end_with_stand_in_agents(tmp_path: Path) -> None:
     """The whole coordinator loop: ready gate, takeoff command, references for each step, land,
     'finished' only when every drone is down and disarmed, exit criterion, summary from reports."""
