@@ -143,7 +143,7 @@ class _Problem(NamedTuple):
     degenerate: bool
     ids: list
     nb_index: np.ndarray        # neighbour index of each neighbour row
-    dirs: np.ndarray            # unit direction to the neighbour of each neighbour row
+    rel: np.ndarray             # q_i - q_j of each neighbour row
     min_barrier: float
     clearances: tuple[tuple[int, float], ...]
 
@@ -298,7 +298,7 @@ class SafetyFilter:
         min_barrier = inf
         clearances: tuple[tuple[int, float], ...] = ()
         nb_index = np.zeros(0, dtype=int)
-        dirs = np.zeros((0, 3))
+        rel = np.zeros((0, 3))
         if k:
             qj = nbp + tau * nbv
             r = qi - qj                                    # q_i - q_j, (k, 3)
@@ -323,7 +323,7 @@ class SafetyFilter:
             else:
                 nb_index = np.arange(k)
             blocks.append(nb_rows)
-            dirs = -r[nb_index] / np.maximum(dist[nb_index], 1e-12)[:, None]
+            rel = r if nb_index.shape[0] == k else r[nb_index]
         if self._box_n is not None:
             # altitude floor / ceiling / geofence on the lead point: h = sign*(q[ax]-lim), hdot = sign*u[ax]
             hb = self._box_sign * (qi[self._box_ax] - self._box_lim)
@@ -331,7 +331,7 @@ class SafetyFilter:
             blocks.append(np.concatenate([self._box_n, (-cfg.cbf_rate_1_s * hb)[:, None]], axis=1))
         rows_arr = np.concatenate(blocks, axis=0)
 
-        return _Problem(rows_arr, n_speed, n_hard, ud, degenerate, ids, nb_index, dirs,
+        return _Problem(rows_arr, n_speed, n_hard, ud, degenerate, ids, nb_index, rel,
                         min_barrier, clearances)
 
     def _solve_with_tie_break(self, pr: _Problem
@@ -441,7 +441,8 @@ class SafetyFilter:
         if not act.any():
             return None
         bias = self.config.tie_break_bias
-        n = pr.dirs[act]
+        rel = pr.rel[act]
+        n = -rel / np.maximum(np.sqrt((rel * rel).sum(1)), 1e-12)[:, None]   # unit, towards j
         vert = n[:, 0] ** 2 + n[:, 1] ** 2 < 0.09
         out = ud.copy()
         if not vert.all():

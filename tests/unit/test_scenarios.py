@@ -2,6 +2,10 @@
 by a lagging, acceleration-limited velocity loop (pure numpy).  Asserts that the *true* separation
 (closest approach on every physics sub-step, not just at samples) never drops below the safety
 distance and that every drone reaches its goal within a time bound, for kind="cbf" and "orca".
+
+Each drone sees the others within sense_m as they were delay_ticks ticks ago, with that age.
+sense_m must exceed the largest barrier radius plus both lead-point offsets (2 + 5.1 + 2*2.5 m at
+full closing speed), or a neighbour could appear already inside the barrier.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ def _min_sep_on_segment(p: np.ndarray, v: np.ndarray, h: float, iu: tuple) -> fl
 
 
 def simulate(starts: np.ndarray, goals: np.ndarray, kind: str, t_max_s: float, dt_s: float = 0.01,
-             substeps: int = 2, delay_ticks: int = 1, sense_m: float = 15.0, seed: int = 0,
+             substeps: int = 2, delay_ticks: int = 1, sense_m: float = 13.0,
              **cfg_kw: object) -> Outcome:
     cfg = SafetyConfig(kind=kind, safety_distance_m=D0_M, fc_tau_s=float(TAU[0]),
                        fc_tau_z_s=float(TAU[2]), min_altitude_m=1.0, **cfg_kw)
@@ -126,9 +130,9 @@ CIRCLES = [(2, 10.0, 16.0), (4, 10.0, 20.0), (8, 12.0, 30.0), (16, 14.0, 45.0), 
 @pytest.mark.parametrize("n,radius,bound", CIRCLES)
 def test_antipodal_circle_swap(kind: str, n: int, radius: float, bound: float) -> None:
     starts, goals = circle(n, radius)
-    dt = 0.01 if n <= 8 else 0.02                      # large N: 50 Hz control, 200 Hz physics
-    sub = 2 if n <= 8 else 4
-    _check(simulate(starts, goals, kind, t_max_s=bound, dt_s=dt, substeps=sub), bound)
+    # control at 100 / 50 / 25 Hz for N <= 4 / 8 / 16+, physics always at 200 Hz (keeps the file fast)
+    dt = 0.01 if n <= 4 else (0.02 if n <= 8 else 0.04)
+    _check(simulate(starts, goals, kind, t_max_s=bound, dt_s=dt, substeps=round(dt / 0.005)), bound)
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -138,7 +142,7 @@ def test_head_on_pairs(kind: str) -> None:
                        [-10, -10, -15], [10, 10, -15], [20, 20, -4], [20, 20, -12]], dtype=float)
     goals = np.array([[10, 0, -5], [-10, 0, -5], [0, 10, -10], [0, -10, -10],
                       [10, 10, -15], [-10, -10, -15], [20, 20, -12], [20, 20, -4]], dtype=float)
-    _check(simulate(starts, goals, kind, t_max_s=30.0), 30.0)
+    _check(simulate(starts, goals, kind, t_max_s=30.0, dt_s=0.02, substeps=4), 30.0)
 
 
 @pytest.mark.parametrize("kind", KINDS)
