@@ -233,9 +233,9 @@ def start_positions_ne_m(
     out = {}
     for idx, drone_id in enumerate(ids):
         r, col = divmod(idx, cols)
-        north = c[0] - (r - (rows - 1) / 2.0) * min_spacing_m
-        east = c[1] + (col - (cols - 1) / 2.0) * min_spacing_m
-        out[drone_id] = (round(north, 6), round(east, 6))
+        north = float(c[0]) - (r - (rows - 1) / 2.0) * min_spacing_m
+        east = float(c[1]) + (col - (cols - 1) / 2.0) * min_spacing_m
+        out[drone_id] = (round(north, 6), round(east, 6))  # plain floats: yaml.safe_dump refuses numpy
     return out
 
 

@@ -477,6 +477,17 @@ def test_main_returns_2_on_bad_input(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "nope.yaml" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("k", [1, 2, 5])
+def test_start_positions_are_plain_floats_for_yaml(k: int) -> None:
+    import yaml
+
+    slots = formation_slots("line", k, 4.0, 0.0, 5.0) if k > 1 else None
+    for pos in (L.start_positions_ne_m(range(1, k + 1), 3.0, np.array([1.0, 2.0])),
+                L.start_positions_ne_m(range(1, k + 1), 3.0, np.array([1.0, 2.0]), slots)):
+        assert all(type(x) is float for ne in pos.values() for x in ne)
+        yaml.safe_dump({"v": [list(ne) for ne in pos.values()]})
+
+
 def test_start_positions_are_spaced_and_centred() -> None:
     pos = L.start_positions_ne_m(range(1, 8), 3.0, (10.0, -4.0))
     p = np.array(list(pos.values()))
