@@ -3,7 +3,8 @@
 `render(frame)` is pure (a frame in, lines out) so it is testable; `LiveDisplay` redraws
 those lines in place with plain ANSI (cursor up + clear line), and is off with --headless
 or when stdout is not a TTY. When off, phase changes and warnings are still printed as
-ordinary log lines (`note()`), so a CI log tells the story too.
+ordinary `[swarm-sim] ...` lines on stderr (`note()`), so a CI log tells the story too and
+stdout carries only the final report.
 """
 
 from __future__ import annotations
@@ -87,8 +88,11 @@ def render(frame: DisplayFrame, *, color: bool = False) -> list[str]:
 class LiveDisplay:
     """In-place redraw on a TTY; on anything else only `note()` lines are written."""
 
-    def __init__(self, *, enabled: bool, stream: TextIO | None = None, min_interval_s: float = 0.2) -> None:
+    def __init__(self, *, enabled: bool, stream: TextIO | None = None, min_interval_s: float = 0.2,
+                 note_stream: TextIO | None = None) -> None:
         self.stream = stream or sys.stdout
+        #: Headless notes go to stderr by default: stdout stays the final report only.
+        self.note_stream = note_stream if note_stream is not None else (stream or sys.stderr)
         self.enabled = enabled and _isatty(self.stream)
         self._drawn = 0
         self._last_draw = 0.0
@@ -103,7 +107,7 @@ class LiveDisplay:
         """An event worth keeping on screen (live) or in the log (headless)."""
         self._messages.append(text)
         if not self.enabled:
-            print(f"[swarm-sim] {text}", file=self.stream, flush=True)
+            print(f"[swarm-sim] {text}", file=self.note_stream, flush=True)
 
     def update(self, frame: DisplayFrame, *, force: bool = False) -> None:
         if not self.enabled:
