@@ -56,8 +56,10 @@ def _min_sep_on_segment(p: np.ndarray, v: np.ndarray, h: float, iu: tuple) -> fl
 def simulate(starts: np.ndarray, goals: np.ndarray, kind: str, t_max_s: float, dt_s: float = 0.01,
              substeps: int = 2, delay_ticks: int = 1, sense_m: float = 13.0,
              **cfg_kw: object) -> Outcome:
-    cfg = SafetyConfig(kind=kind, safety_distance_m=D0_M, fc_tau_s=float(TAU[0]),
-                       fc_tau_z_s=float(TAU[2]), min_altitude_m=1.0, **cfg_kw)
+    kw: dict = dict(kind=kind, safety_distance_m=D0_M, fc_tau_s=float(TAU[0]),
+                    fc_tau_z_s=float(TAU[2]), min_altitude_m=1.0)
+    kw.update(cfg_kw)
+    cfg = SafetyConfig(**kw)
     filt = make_safety_filter(cfg)
     n = len(starts)
     p = np.array(starts, dtype=float)
@@ -153,3 +155,19 @@ def test_random_goals_in_box(kind: str, seed: int) -> None:
     starts = _spread_points(rng, 10, lo, hi, 4.0)
     goals = _spread_points(rng, 10, lo, hi, 4.0)
     _check(simulate(starts, goals, kind, t_max_s=40.0, dt_s=0.02, substeps=4, delay_ticks=2), 40.0)
+
+
+# Negative controls: each mechanism is needed, and the assertions above can fail.
+@pytest.mark.parametrize("kind,n,radius,dt", [("cbf", 8, 12.0, 0.02), ("orca", 2, 10.0, 0.01)])
+def test_ignoring_the_fc_lag_lets_true_separation_drop_below_d0(kind: str, n: int, radius: float,
+                                                                dt: float) -> None:
+    starts, goals = circle(n, radius)
+    out = simulate(starts, goals, kind, t_max_s=20.0, dt_s=dt, substeps=round(dt / 0.005),
+                   fc_tau_s=0.0, fc_tau_z_s=0.0, lag_margin_floor_m=0.01)
+    assert out.min_sep_m < D0_M
+
+
+def test_without_tie_break_a_symmetric_cbf_pair_deadlocks() -> None:
+    starts, goals = circle(2, 10.0)
+    out = simulate(starts, goals, "cbf", t_max_s=16.0, tie_break_bias=0.0)
+    assert out.min_sep_m >= D0_M and out.reached_s is None
