@@ -154,6 +154,11 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _valid_msg_id(value: float) -> bool:
+    """A MAVLink message id as a command parameter: an integer in 0..2^24 (MAVLink 2 ids)."""
+    return math.isfinite(value) and value == int(value) and 0 <= value < (1 << 24)
+
+
 def _text(s: str) -> bytes:
     return s.encode("ascii", errors="replace")[:50]
 
@@ -761,7 +766,7 @@ class Autopilot:
 
     def _cmd_set_message_interval(self, cmd: _Command, now_s: float) -> _CmdResult:
         msg_id, interval_us = cmd.params[0], cmd.params[1]
-        if not _finite(msg_id, interval_us):
+        if not _valid_msg_id(msg_id) or not _finite(interval_us):
             self.counters.invalid_fields += 1
             return tbl.MAV_RESULT_DENIED, None, []
         name = _STREAM_BY_ID.get(int(msg_id))
@@ -784,7 +789,8 @@ class Autopilot:
 
     def _cmd_get_message_interval(self, cmd: _Command, now_s: float) -> _CmdResult:
         msg_id = cmd.params[0]
-        if not _finite(msg_id):
+        if not _valid_msg_id(msg_id):
+            self.counters.invalid_fields += 1
             return tbl.MAV_RESULT_DENIED, None, []
         name = _STREAM_BY_ID.get(int(msg_id))
         if name is None:
@@ -792,11 +798,13 @@ class Autopilot:
         else:
             s = self._streams[name].interval_s
             interval_us = -1 if s is None else int(round(s * 1e6))
+        if msg_id > 0xFFFF:
+            return tbl.MAV_RESULT_DENIED, None, []  # MESSAGE_INTERVAL cannot even name it
         return tbl.MAV_RESULT_ACCEPTED, None, [mavlink2.MAVLink_message_interval_message(int(msg_id), interval_us)]
 
     def _cmd_request_message(self, cmd: _Command, now_s: float) -> _CmdResult:
         msg_id = cmd.params[0]
-        if not _finite(msg_id):
+        if not _valid_msg_id(msg_id):
             self.counters.invalid_fields += 1
             return tbl.MAV_RESULT_DENIED, None, []
         out = self._one_shot(int(msg_id), now_s)

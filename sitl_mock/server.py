@@ -28,6 +28,7 @@ import math
 import os
 import random
 import signal
+import struct
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -106,6 +107,34 @@ class LinkCounters:
     dropped_down_loss: int = 0
     dropped_link_down: int = 0
     send_errors: int = 0
+    encode_errors: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class DecodedDatagram:
+    messages: tuple[Any, ...]
+    bad_frames: int  # bad prefix, bad CRC, bad signature, undecodable
+    truncated_frames: int  # a fragment left at the end of the datagram
+
+
+def decode_datagram(codec: Any, data: bytes) -> DecodedDatagram:
+    """All whole MAVLink frames in one UDP datagram. Never raises.
+
+    A datagram carries whole frames, so whatever is left over is a fragment: it is counted and
+    dropped with its datagram (the codec's buffer is reset), and can never corrupt the next one.
+    """
+    try:
+        msgs = codec.parse_buffer(data) or []
+        failed = 0
+    except Exception:  # robust_parsing should make this unreachable; a hostile datagram must not escape
+        msgs, failed = [], 1
+    truncated = 1 if codec.buf_len() > 0 else 0
+    codec.buf = bytearray()
+    codec.buf_index = 0
+    codec.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    codec.have_prefix_error = False
+    good = tuple(m for m in msgs if m.get_type() != "BAD_DATA")
+    return DecodedDatagram(good, failed + len(msgs) - len(good), truncated)
 
 
 class VehicleLink(asyncio.DatagramProtocol):
@@ -156,29 +185,18 @@ class VehicleLink(asyncio.DatagramProtocol):
 
     # -------------------------------------------------------------- receive / send
     def _receive(self, data: bytes, addr: Address) -> None:
+        decoded = decode_datagram(self._codec, data)
+        self.counters.bad_frames += decoded.bad_frames
+        self.counters.truncated_frames += decoded.truncated_frames
+        if not decoded.messages:
+            return  # garbage does not make its sender a client
         if addr not in self.clients:
             log.info("vehicle %d: new client %s:%d", self.vehicle_id, *addr)
             self._dest_cache_wall = -math.inf
         self.clients[addr] = self.server.loop.time()
-        codec = self._codec
-        try:
-            msgs = codec.parse_buffer(data) or []
-        except Exception as exc:  # never let a hostile datagram reach the loop
-            log.debug("vehicle %d: undecodable datagram from %s: %s", self.vehicle_id, addr, exc)
-            msgs = []
-            self.counters.bad_frames += 1
-        if codec.buf_len() > 0:
-            self.counters.truncated_frames += 1  # a datagram holds whole frames; the rest is a fragment
-        codec.buf = bytearray()
-        codec.buf_index = 0
-        codec.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        codec.have_prefix_error = False
         now_s = self.server.sim_time_s
         out: list[Any] = []
-        for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
-                self.counters.bad_frames += 1
-                continue
+        for msg in decoded.messages:
             self.counters.messages_in += 1
             try:
                 out.extend(self.ap.handle(msg, now_s))
@@ -217,7 +235,12 @@ class VehicleLink(asyncio.DatagramProtocol):
         datagrams: list[bytes] = []
         chunk = b""
         for msg in msgs:
-            frame = msg.pack(codec)
+            try:
+                frame = msg.pack(codec)
+            except (struct.error, TypeError, ValueError, OverflowError):  # a field out of its wire range
+                log.exception("vehicle %d: cannot encode %s; not sent", self.vehicle_id, msg.get_type())
+                self.counters.encode_errors += 1
+                continue
             codec.seq = (codec.seq + 1) & 0xFF
             if chunk and len(chunk) + len(frame) > limit:
                 datagrams.append(chunk)

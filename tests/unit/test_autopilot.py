@@ -173,7 +173,8 @@ def test_takeoff_refusals():
 
 @pytest.mark.parametrize("profile", [pf.PX4, pf.ARDUPILOT], ids=lambda p: p.name)
 def test_land_and_rtl_commands_switch_mode_and_fly_home(profile):
-    h = flying(profile)
+    rtl_alt = {"RTL_RETURN_ALT": 5.0} if profile is pf.PX4 else {"RTL_ALT": 500}
+    h = flying(profile, param_overrides=rtl_alt)
     h.vehicle.command_position(h.vehicle.pos_ned_m + [8.0, 0.0, 0.0])
     h.run(6.0)
     assert h.ack(20) == ACCEPTED
@@ -275,9 +276,10 @@ def _rate(h: Harness, name: str, seconds: float) -> float:
 
 def test_default_stream_rates_fit_a_companion_link():
     h = ready()
+    h.run(4.0)
     for name, hz in tbl.DEFAULT_STREAM_RATES_HZ.items():
         if hz >= 1.0:
-            assert _rate(h, name, 4.0) == pytest.approx(hz, rel=0.1), name
+            assert len(h.take(name)) / 4.0 == pytest.approx(hz, rel=0.1), name
     assert tbl.DEFAULT_STREAM_RATES_HZ["LOCAL_POSITION_NED"] >= 30
     assert tbl.DEFAULT_STREAM_RATES_HZ["ATTITUDE"] >= 30
 
