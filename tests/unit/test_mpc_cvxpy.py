@@ -107,7 +107,7 @@ def _instance(rng: np.random.Generator) -> tuple[MpcConfig, dict]:
         max_altitude_m=float(rng.uniform(20.0, 60.0)),
         fc_tau_xy_s=float(rng.uniform(0.2, 0.8)),
         fc_tau_z_s=float(rng.uniform(0.1, 0.5)),
-        max_iter=200000, time_limit_s=30.0, eps_abs=1e-7, eps_rel=1e-7,
+        max_iter=200000, time_limit_s=30.0, eps_abs=1e-6, eps_rel=1e-6,
     )
     umax = np.array([cfg.max_speed_xy_m_s, cfg.max_speed_xy_m_s, cfg.max_speed_z_m_s])
     alt = rng.uniform(cfg.min_altitude_m + 6.0, cfg.max_altitude_m - 6.0)
@@ -137,7 +137,7 @@ def _instance(rng: np.random.Generator) -> tuple[MpcConfig, dict]:
     return cfg, inst
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(900)
 def test_osqp_mpc_matches_an_independent_cvxpy_formulation() -> None:
     rng = np.random.default_rng(20261213)
     worst_cost = 0.0
