@@ -229,6 +229,7 @@ class _Run:
         self.stop_requested = threading.Event()
         self.abort_requested = threading.Event()
         self.exited_agents: dict[int, int] = {}
+        self.exited_early: tuple[int, ...] = ()
         self._snapshot_requested: tuple[float, int] | None = None
         self._snapshot_wanted = False
         #: (launcher monotonic time, mock physics time) pairs, see `truth_clock`.
@@ -431,6 +432,7 @@ class _Run:
     def _shutdown(self) -> None:
         if self.sup is None:
             return
+        self.exited_early = tuple(sorted(self.exited_agents))  # before we stopped anybody
         agents = [c for c in self.agents.values()]
         if agents:
             rcs = self.sup.stop_many(agents, timeout_s=self.o.stop_timeout_s)
@@ -529,6 +531,7 @@ class _Run:
             mission_completed=self.mission_completed,
             lambda_2_config=lam_cfg,
             agent_exit_codes=self.exited_agents,
+            agents_exited_early=self.exited_early,
             failure_reasons=self.reasons,
             duration_s=time.monotonic() - self.t0,
             run_dir=str(self.plan.run_dir),

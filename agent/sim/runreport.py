@@ -98,6 +98,9 @@ class Summary:
     agents_reported: tuple[int, ...] = ()
     agents_missing_stats: tuple[int, ...] = ()
     agent_exit_codes: Mapping[int, int | None] = field(default_factory=dict)
+    #: Agents whose process ended before the launcher stopped them (crash, kill): the mission
+    #: may still complete with the others; their vehicles are judged by the truth like any.
+    agents_exited_early: tuple[int, ...] = ()
     phases: tuple[Mapping[str, Any], ...] = ()
     failure_reasons: tuple[str, ...] = ()
     duration_s: float | None = None
@@ -284,6 +287,7 @@ def compute_summary(
     mission_completed: bool,
     lambda_2_config: float | None = None,
     agent_exit_codes: Mapping[int, int | None] | None = None,
+    agents_exited_early: Sequence[int] = (),
     failure_reasons: Sequence[str] = (),
     duration_s: float | None = None,
     run_dir: str | None = None,
@@ -356,6 +360,7 @@ def compute_summary(
         agents_reported=tuple(s.drone_id for s in stats),
         agents_missing_stats=missing,
         agent_exit_codes=dict(agent_exit_codes or {}),
+        agents_exited_early=tuple(agents_exited_early),
         phases=tuple({"name": p.name, "start_s": p.start_s, "end_s": p.end_s} for p in phases),
         failure_reasons=tuple(reasons),
         duration_s=duration_s,
@@ -645,6 +650,8 @@ def format_report(summary: Summary) -> str:
     ]
     if summary.estimate_error_p95_m is not None:
         lines.append(f"  agents' position vs truth p95 {f(summary.estimate_error_p95_m, ' m')} (worst drone)")
+    if summary.agents_exited_early:
+        lines.append(f"  agents exited early      {', '.join(map(str, summary.agents_exited_early))}")
     if summary.agents_missing_stats:
         lines.append(f"  no loop stats from       {', '.join(map(str, summary.agents_missing_stats))}")
     if summary.mock_realtime_factor is not None:

@@ -727,6 +727,7 @@ def test_run_sim_whole_pipeline_when_every_agent_fails(tmp_path: Path) -> None:
                                      summary=tmp_path / "copy" / "summary.json", on_tick=seen.append))
     assert not summary.ok and not summary.mission_completed
     assert "every agent exited before the mission completed" in summary.failure_reasons
+    assert summary.agents_exited_early == (1, 2, 3)
     assert set(summary.agent_exit_codes) == {1, 2, 3} and all(c not in (0, None) for c in summary.agent_exit_codes.values())
     assert summary.truth_source == "sitl-mock" and summary.collisions == 0 and summary.all_landed
     run = tmp_path / "run"
@@ -927,4 +928,5 @@ def test_run_sim_flies_a_mission_to_the_end_with_stand_in_agents(tmp_path: Path)
     assert summary.min_separation_m is not None and summary.min_separation_m > 1.0  # stand-ins: no avoidance
     assert summary.max_tick_p99_ms == pytest.approx(0.2)
     assert all(code == 0 for code in summary.agent_exit_codes.values()), summary.agent_exit_codes
+    assert summary.agents_exited_early == ()
     assert (tmp_path / "run" / "run.png").exists() and (tmp_path / "run" / "loops.png").exists()
