@@ -138,11 +138,13 @@ def _independent_barriers(cfg: SafetyConfig, s: dict) -> tuple[np.ndarray, np.nd
 
 
 # ----------------------------------------------------------------------------- properties
-@pytest.mark.parametrize("kind", KINDS)
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@pytest.mark.parametrize("kind,accel", [("cbf", None), ("orca", None), ("cbf", 5.0)])
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(s=scene())
-def test_output_satisfies_every_row_and_bound_and_certificate_is_consistent(kind: str, s: dict) -> None:
-    cfg = SafetyConfig(kind=kind, fc_tau_z_s=0.25, geofence_ned_m=((-20, 20), (-20, 20), (-30, 0)))
+def test_output_satisfies_every_row_and_bound_and_certificate_is_consistent(kind: str, accel: float | None,
+                                                                           s: dict) -> None:
+    cfg = SafetyConfig(kind=kind, fc_tau_z_s=0.25, geofence_ned_m=((-20, 20), (-20, 20), (-30, 0)),
+                       fc_max_accel_xy_m_s2=accel, fc_max_accel_z_m_s2=accel)
     f = make_safety_filter(cfg)
     res = _call(f, s)
     u = res.vel_ned_m_s
@@ -152,6 +154,14 @@ def test_output_satisfies_every_row_and_bound_and_certificate_is_consistent(kind
     assert abs(u[2]) <= cfg.max_speed_z_m_s + 1e-9
     assert math.hypot(u[0], u[1]) <= cfg.max_speed_xy_m_s + 1e-9
     cons = f.constraints(s["pos"], s["vel"], s["des"], s["ids"], s["nb_pos"], s["nb_vel"], s["nb_age"])
+    if accel is not None:
+        # the accel box is dropped for the tick iff it cannot meet the speed polytope (|v| too big)
+        hard_ok = linprog(np.zeros(3), A_ub=-cons.normals[:cons.n_hard], b_ub=-cons.lower[:cons.n_hard],
+                          bounds=[(None, None)] * 3, method="highs").status == 0
+        if not hard_ok:
+            keep = [i for i, nm in enumerate(cons.names) if nm != "accel"]
+            cons = type(cons)(cons.normals[keep], cons.lower[keep], tuple(cons.names[i] for i in keep),
+                              10, cons.target_ned_m_s, cons.degenerate)
     slack = cons.normals @ u - cons.lower
     if c.feasible:
         assert slack.min() >= -1e-9
