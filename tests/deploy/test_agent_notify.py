@@ -165,6 +165,10 @@ def _live_view_sees_drone_1_flying(agent_zenoh_port: int) -> None:
     zcfg = build_zenoh_config(ZenohSection(mode="peer", listen=("tcp/127.0.0.1:0",),
                                            connect=(f"tcp/127.0.0.1:{agent_zenoh_port}",), multicast_scouting=False))
     with LiveView("notify-test", [1], zcfg, port=0, rate_hz=20.0) as view:
+        end = time.monotonic() + 60
+        while view.source.received == 0 and time.monotonic() < end:  # Zenoh link up (slow under load)
+            time.sleep(0.1)
+        assert view.source.received > 0, f"live view heard nothing from the agent; drops {dict(view.source.drops)}"
         _, got = asyncio.run(collect(view.port, {"/drone1/state", "/drone1/health"}, seconds=3.0))
     states = [m for m in got["/drone1/state"] if m["alive"]]
     assert len(states) >= 10 and states[-1]["phase"] == "fly" and states[-1]["armed"], got["/drone1/state"][-1:]
