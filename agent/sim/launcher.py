@@ -71,7 +71,9 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
     p.add_argument("--headless", action="store_true", help="no live display (also off when stdout is not a TTY)")
     p.add_argument("--summary", type=Path, help="also write summary.json to this file")
     p.add_argument("--run-dir", type=Path, help="run folder (default: runs/<time>-<K>drones)")
-    p.add_argument("--profile", choices=("px4", "ardupilot"), default="px4", help="autopilot profile (default px4)")
+    p.add_argument("--profile", choices=("px4", "ardupilot", "auto"), default=None,
+                   help="autopilot profile: the mock's behaviour and the agents' --profile (default: px4; with "
+                   "--fc-urls: auto, from each autopilot's heartbeat)")
     p.add_argument("--speedup", type=float, default=1.0, help="mock physics speed-up (default 1)")
     p.add_argument("--fc-urls", help="comma-separated MAVLink URLs of external autopilots (drone i uses the i-th); no mock")
     p.add_argument("--origin", help="shared frame origin LAT,LON,ALT (default: mock: a fixed home; external: first drone's home)")
@@ -108,6 +110,9 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         p.error("--timeout-s must be > 0")
     if not a.ready_timeout_s > 0:
         p.error("--ready-timeout-s must be > 0")
+    profile = a.profile or ("auto" if fc_urls else "px4")
+    if profile == "auto" and not fc_urls:
+        p.error("--profile auto needs --fc-urls (the mock must be told px4 or ardupilot)")
     if fc_urls and a.mock_args:
         p.error("--mock-args: no mock with --fc-urls")
     return SimOptions(
@@ -117,7 +122,7 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         headless=a.headless,
         summary=a.summary,
         run_dir=a.run_dir,
-        profile=a.profile,
+        profile=profile,
         speedup=a.speedup,
         fc_urls=fc_urls,
         origin=origin,

@@ -172,6 +172,8 @@ def prepare_run(options: SimOptions) -> RunPlan:
     raw = _load_yaml_mapping(config_path, "swarm config")
 
     k = options.drones or (len(options.fc_urls) if options.fc_urls else len(base_cfg.swarm.ids))
+    if options.profile not in ("px4", "ardupilot", "auto") or (options.profile == "auto" and not options.external):
+        raise SimError(f"profile {options.profile!r}: use px4 or ardupilot (auto only with external autopilots)")
     if options.fc_urls and len(options.fc_urls) != k:
         raise SimError(f"--drones {k} but {len(options.fc_urls)} --fc-urls")
     ids = tuple(range(1, k + 1))

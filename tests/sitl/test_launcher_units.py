@@ -396,11 +396,12 @@ def test_parse_args_defaults_and_errors(capsys: pytest.CaptureFixture[str]) -> N
     o = L.parse_args(["--drones", "3", "--headless", "--fc-urls", "udpin:0.0.0.0:14541, tcp:127.0.0.1:5760,x:1",
                       "--drones", "3", "--origin", "47.1,8.2,400", "--profile", "ardupilot"])
     assert o.fc_urls == ("udpin:0.0.0.0:14541", "tcp:127.0.0.1:5760", "x:1") and o.origin == (47.1, 8.2, 400.0)
+    assert L.parse_args(["--fc-urls", "a,b,c"]).profile == "auto"
     o = L.parse_args(["--mock-args", "--fault-loss-down 0.2 --gps-noise", "--agent-args", "--log-level debug"])
     assert o.mock_args == ("--fault-loss-down", "0.2", "--gps-noise") and o.agent_args == ("--log-level", "debug")
     for bad in (["--origin", "1,2"], ["--origin", "a,b,c"], ["--drones", "0"], ["--speedup", "0"],
                 ["--drones", "2", "--fc-urls", "a,b,c"], ["--profile", "inav"],
-                ["--fc-urls", "a,b", "--mock-args", "--gps-noise"], ["--ready-timeout-s", "0"]):
+                ["--fc-urls", "a,b", "--mock-args", "--gps-noise"], ["--ready-timeout-s", "0"], ["--profile", "auto"]):
         with pytest.raises(SystemExit) as e:
             L.parse_args(bad)
         assert e.value.code == 2
