@@ -7,7 +7,7 @@ import socket
 import uuid
 
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 from agent.sd_notify import (
     Notifier,
@@ -165,6 +165,7 @@ def test_gate_no_tick_no_ping():
     assert gate.poll(0.0) is False and gate.poll(10.0) is False
 
 
+@settings(deadline=None)  # pure and fast; no wall-clock deadline on a loaded machine
 @given(st.lists(st.tuples(st.floats(0.0, 0.5), st.booleans()), min_size=1, max_size=300))
 def test_gate_never_pings_after_a_gap_or_faster_than_interval(steps):
     policy = WatchdogPolicy(ping_interval_s=0.3, stall_after_s=0.1, window_ticks=10, max_missed_fraction=0.5)
