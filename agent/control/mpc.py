@@ -200,6 +200,9 @@ class DistributedMpc:
         )
         self.setup_count += 1
         self._raw = _RawSolver(self._solver)
+        self._ones = [np.ones(k) for k in range(c.max_neighbours + 1)]  # default weights, read-only
+        for arr in self._ones:
+            arr.flags.writeable = False
         self._weight_sum = 0.0
         self.reset()
 
@@ -469,14 +472,14 @@ class DistributedMpc:
         if k > self.config.max_neighbours:
             raise ValueError(f"{k} neighbours exceed max_neighbours={self.config.max_neighbours}")
         if weights is None:
-            w = np.ones(k)
+            w = self._ones[k]
         else:
             w = np.asarray(weights, dtype=np.float64).reshape(-1)
             if w.shape != (k,):
                 raise ValueError(f"neighbour weights must be ({k},), got {w.shape}")
             if not math.isfinite(float(w.sum())) or (k and float(w.min()) < 0.0):
                 raise ValueError("neighbour weights must be finite and >= 0")
-        if not (math.isfinite(float(pl.sum())) and math.isfinite(float(of.sum()))):
+        if not math.isfinite(float(pl.sum()) + float(of.sum())):
             raise ValueError("neighbour plans/offsets contain non-finite values")
         return pl, of, w
 
