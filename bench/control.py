@@ -101,7 +101,7 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
     filt = _load_filter(cfg) if use_filter else None
     coef = np.array([discretise_lag(t, dt) for t in (cfg.fc_tau_xy_s, cfg.fc_tau_xy_s, cfg.fc_tau_z_s)])
     a, bv, apv, bp = (coef[:, i] for i in range(4))
-    pos = slots + rng.normal(scale=1.0, size=(n, 3)) * np.array([1.0, 1.0, 0.3])
+    pos = slots + rng.normal(scale=0.5, size=(n, 3)) * np.array([1.0, 1.0, 0.3])
     vel = np.zeros((n, 3))
     last = np.zeros((n, 3))
     steps_ahead = np.arange(1, horizon + 1)
