@@ -266,9 +266,14 @@ class SystemdWatchdog:
             return None
         return cls(notifier, WatchdogGate(WatchdogPolicy.for_watchdog(interval, tick_period_s)), clock)
 
-    def tick(self, timing: object) -> bool:
-        """Feed one finished tick; True if WATCHDOG=1 was sent."""
-        on_time = not bool(getattr(timing, "deadline_missed", False))
+    def tick(self, timing: object, healthy: bool | None = None) -> bool:
+        """Feed one finished tick; True if WATCHDOG=1 was sent.
+
+        healthy: the caller's verdict on this tick; None means "met its deadline". Pass
+        False for a tick that only held because its compute worker is stuck (such a tick
+        is on time, yet the loop is not doing its job; a restart may recover it).
+        """
+        on_time = (not bool(getattr(timing, "deadline_missed", False))) if healthy is None else bool(healthy)
         if self.gate.feed(self._clock(), on_time):
             return self.notifier.watchdog()
         return False

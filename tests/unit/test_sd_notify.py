@@ -217,3 +217,21 @@ def test_systemd_watchdog_absent_without_env():
     assert SystemdWatchdog.from_env(Notifier({}), clock=lambda: 0.0, tick_period_s=0.01, environ={}) is None
     env = {"NOTIFY_SOCKET": "/run/x"}
     assert SystemdWatchdog.from_env(Notifier(env), clock=lambda: 0.0, tick_period_s=0.01, environ=env) is None
+
+
+def test_systemd_watchdog_caller_verdict_overrides_deadline(path_socket):
+    """On-time ticks that only hold because the compute worker is stuck: the caller says unhealthy."""
+    from agent.sd_notify import SystemdWatchdog
+
+    path, server = path_socket
+    now = [0.0]
+    env = {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"}
+    wd = SystemdWatchdog.from_env(Notifier(env), clock=lambda: now[0], tick_period_s=PERIOD, environ=env)
+    assert wd is not None
+    sent = []
+    for i in range(400):
+        now[0] = i * PERIOD
+        stuck = i >= 100  # from 1 s on, the worker never returns; ticks stay on time (holding)
+        if wd.tick(_Timing(False), healthy=not stuck):
+            sent.append(now[0])
+    assert sent[0] == 0.0 and all(t < 2.0 for t in sent), sent  # pings stop within the window
