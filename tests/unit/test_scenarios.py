@@ -19,8 +19,8 @@ import pytest
 from agent.control.safety import SafetyConfig, make_safety_filter
 
 TAU = np.array([0.5, 0.5, 0.25])        # FC velocity-loop lag, horizontal / vertical (s)
-ACC_XY_M_S2 = 6.0                        # FC horizontal acceleration limit (norm)
-ACC_Z_M_S2 = 4.0
+ACC_XY_M_S2 = 5.0                        # FC horizontal acceleration limit (norm), as sitl_mock (PX4 MPC_ACC_HOR_MAX)
+ACC_Z_M_S2 = 3.0
 D0_M = 2.0
 KP_1_S = 1.0                             # go-to-goal gain
 GOAL_TOL_M = 0.3
