@@ -271,7 +271,7 @@ class SafetyFilter:
             raise ValueError("own position/velocity must be finite")
         if not isfinite(float(ud.sum())):
             ud = np.zeros(3)                               # no usable request: hold
-        ids = list(nb_ids)
+        ids = [int(i) for i in nb_ids]
         k = len(ids)
         if k:
             nbp = np.asarray(nb_pos_ned_m, dtype=float)
