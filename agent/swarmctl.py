@@ -8,6 +8,7 @@
       reference --north-m N --east-m E --shape S --spacing-m D --heading-deg H --altitude-m A
       status [--duration-s T]          print every drone's state and health
       run MISSION.yaml                 run a mission file as coordinator (same steps as the config)
+      view [--port 8765]               live view: bridge the swarm to a Foxglove WebSocket server
 
 Commands are sent a few times (--repeat) because state-carrying Zenoh publishers drop
 under congestion; the agents apply a repeated command once. Exit codes: 0 ok, 1 no agent
@@ -63,12 +64,18 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run")
     run.add_argument("mission", type=Path)
     run.add_argument("--timeout-s", type=float, default=600.0)
+    sub.add_parser("view", help="live view in Foxglove (see 'swarmctl view --help')")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] == "view":
+        from agent.liveview import main as view_main
+
+        return view_main(args[1:])
     try:
-        ns = _parser().parse_args(argv)
+        ns = _parser().parse_args(args)
     except SystemExit as exc:
         return int(exc.code or 0) and EXIT_USAGE
     logging.basicConfig(level=logging.INFO, format="%(asctime)s swarmctl %(levelname)s %(message)s")

@@ -39,6 +39,8 @@ log = logging.getLogger(__name__)
 #: Own state older than this (since the last real telemetry sample) is not fresh: hold.
 OWN_STATE_TIMEOUT_S = 0.3
 MISSION_PERIOD_S = 0.1
+#: The compute worker running this long past a deadline counts as hung for the systemd watchdog.
+WORKER_STUCK_S = 0.5
 #: One landing attempt may take this long (5 m at PX4's 0.7 m/s is ~7 s; generous for 60 m).
 LAND_TIMEOUT_S = 120.0
 
@@ -140,6 +142,7 @@ class Agent:
         flightlog: Any = None,
         stats_path: Path | None = None,
         watchdog: Any = None,
+        origin: Any = None,
     ) -> None:
         self.cfg = cfg
         self.id = cfg.drone_id
@@ -220,6 +223,8 @@ class Agent:
         self.loop = ControlLoop(self, clock, self.period_s, runner, LoopStats(), on_tick=self._on_tick)
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
+        self._last_neighbours: list[dict[str, Any]] = []
+        self.origin = origin
         self._last_command_key: tuple | None = None
         self._subscribe_for(self.view.reference)
         cert = graphs.certify(self.adjacency, c.consensus_gain)
@@ -268,6 +273,11 @@ class Agent:
         # formation neighbours first, in the order the offsets are built
         neighbours.sort(key=lambda n: (not n.formation_neighbour, coupled_ids.index(n.drone_id) if n.formation_neighbour else 0))
         self.loop.stats.record_neighbour_ages(np.asarray(ages))
+        self._last_neighbours = [
+            {"id": nb.drone_id, "age_s": nb.age_s if math.isfinite(nb.age_s) else None, "state": str(nb.status.value)
+             if hasattr(nb.status, "value") else str(nb.status), "used": nb.status != "lost" and nb.state is not None}
+            for nb in snapshot.neighbours.values()
+        ]
         self._check_graph(frozenset(n.drone_id for n in neighbours if n.formation_neighbour))
         reference = self.geometry.slot_trajectory(ref, self.id, now_s, self.mpc_dt_s, self.horizon)
         offsets = self.geometry.offsets_ned_m(ref, self.id, coupled_ids)
@@ -326,15 +336,28 @@ class Agent:
         )
 
     def _on_tick(self, timing: TickTiming, source: str) -> None:
+        now = self.clock.now()
         if self.watchdog is not None:
-            self.watchdog.tick(timing)
+            # a tick that only held because the compute worker is hung is on time, but the loop
+            # is not doing its job: let systemd's watchdog see it (a restart may recover it)
+            stuck = self.loop.worker_stuck_s(now) > WORKER_STUCK_S
+            self.watchdog.tick(timing, healthy=not timing.deadline_missed and not stuck)
         if self.flightlog is not None and self.view.phase not in (Phase.CONNECT,):
             own = self.fc.state()
             if own is not None:
                 self.flightlog.log_step(
                     time.time_ns(), own, self.view.last_output if source != "off" else None, self.view,
                     timing=timing, period_s=self.period_s, deadline_misses_total=self.loop.stats.deadline_misses,
+                    neighbours=self._last_neighbours, origin=self.origin,
+                    formation_error_m=self._formation_error_m(own, now),
                 )
+
+    def _formation_error_m(self, own: Any, now_s: float) -> float | None:
+        """This drone's distance from its slot (what it can judge alone)."""
+        ref = self.view.reference
+        if ref is None or not self.view.phase.airborne:
+            return None
+        return self.geometry.formation_error_m(ref, {self.id: np.asarray(own.pos_ned_m)}, now_s)
 
     # --- graph certificate -----------------------------------------------------------------
     def _check_graph(self, alive_neighbours: frozenset[int]) -> None:

@@ -69,7 +69,8 @@ async def build_agent(
 
         try:
             flightlog = FlightLog(drone_dir, cfg.drone_id, max_bytes=cfg.logging.mcap_max_bytes,
-                                  metadata={"fc_url": url, "swarm": cfg.swarm.name})
+                                  metadata={"fc_url": url, "swarm": cfg.swarm.name,
+                                            "safety_distance_m": cfg.safety.safety_distance_m})
             closers.append(flightlog.close)
         except OSError as exc:
             log.error("flight log disabled: cannot write %s: %s", drone_dir, exc)
@@ -85,5 +86,6 @@ async def build_agent(
         flightlog=flightlog,
         stats_path=drone_dir / "loop_stats.json",
         watchdog=watchdog,
+        origin=_origin(cfg),
     )
     return agent, closers

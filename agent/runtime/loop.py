@@ -85,7 +85,14 @@ class ControlLoop:
         self.stats = stats or LoopStats()
         self._on_tick = on_tick
         self._busy: asyncio.Future[StepOutput] | None = None
+        self._busy_since_s: float | None = None
         self.schedule: DeadlineSchedule | None = None
+
+    def worker_stuck_s(self, now_s: float) -> float:
+        """How long the compute worker has been running past a deadline (0 if it is not)."""
+        if self._busy is None or self._busy.done() or self._busy_since_s is None:
+            return 0.0
+        return now_s - self._busy_since_s
 
     async def run(self, stop: asyncio.Event) -> None:
         self.schedule = DeadlineSchedule(self._period_s, self._clock.now())
@@ -142,6 +149,7 @@ class ControlLoop:
         if self._busy is not None and not self._busy.done():
             return self._handler.hold_output()
         self._busy = None
+        self._busy_since_s = None
         fut = self._runner(self._handler.compute, inp)
         # A result computed from this tick's snapshot is fresh until the tick's deadline.
         send_deadline = slot.deadline_s
@@ -149,6 +157,7 @@ class ControlLoop:
             out = await self._clock.wait_until(fut, send_deadline)
         except DeadlineExceeded:
             self._busy = fut
+            self._busy_since_s = slot.start_s
             fut.add_done_callback(_swallow)
             log.warning("tick %d: control compute still running at its deadline; holding", slot.index)
             return self._handler.hold_output()

@@ -126,8 +126,11 @@ def test_hung_compute_holds_every_tick_while_other_tasks_keep_running() -> None:
                 beats += 1
                 await asyncio.sleep(0.02)
 
+        stuck_seen: list[float] = []
+
         async def stall_then_release() -> None:
             await asyncio.sleep(0.6)
+            stuck_seen.append(loop.worker_stuck_s(time.monotonic()))
             release.set()
             await asyncio.sleep(0.2)
             stop.set()
@@ -136,6 +139,9 @@ def test_hung_compute_holds_every_tick_while_other_tasks_keep_running() -> None:
         await asyncio.gather(loop.run(stop), heartbeat(), stall_then_release())
         shutdown()
         assert time.monotonic() - t0 < 3.0
+        # the hang is visible to whoever feeds the systemd watchdog, and clears afterwards
+        assert stuck_seen and stuck_seen[0] > 0.4
+        assert loop.worker_stuck_s(time.monotonic()) == 0.0
         return handler.sent, beats, loop
 
     sent, beats, loop = asyncio.run(scenario())
