@@ -29,6 +29,8 @@ class MavClient:
         self.mav.robust_parsing = True
         self.target = target
         self.backlog: list[Any] = []
+        self.auto_heartbeat = True
+        self._last_hb = -1e9
 
     @property
     def port(self) -> int:
@@ -49,6 +51,7 @@ class MavClient:
         self.sock.sendto(data, self.target)
 
     def heartbeat(self) -> None:
+        self._last_hb = time.monotonic()
         self.send(mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))  # GCS, MAV_AUTOPILOT_INVALID
 
     # -------------------------------------------------------------- receive
@@ -56,6 +59,8 @@ class MavClient:
         end = time.monotonic() + timeout_s
         out: list[Any] = []
         while True:
+            if self.auto_heartbeat and self.target is not None and time.monotonic() - self._last_hb >= 1.0:
+                self.heartbeat()  # a GCS beats at 1 Hz; the mock forgets clients silent for 5 s
             try:
                 data, _ = self.sock.recvfrom(65535)
             except (socket.timeout, BlockingIOError):

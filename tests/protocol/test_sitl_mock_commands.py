@@ -205,21 +205,17 @@ def test_link_faults_drop_and_loss():
     # Link down from 1 s to 3 s of simulation (speedup 2: 0.5-1.5 s wall).
     with start_mock("--fault-link-drop", "1:2", speedup=2.0) as mock:
         c = mock.client()
-        c.wait("HEARTBEAT", 2.0)
-        gap_seen = False
-        last = None
-        for _ in range(200):
-            try:
-                m = c.wait("ATTITUDE", 1.5)
-            except TimeoutError:
-                gap_seen = True
-                continue
-            if last is not None and m.time_boot_ms - last > 1500:
-                gap_seen = True
-                assert 1800 <= m.time_boot_ms - last <= 2300
+        stamps: list[int] = []
+        for _ in range(300):  # until the vehicle's clock passes 4 s; keep beating so we stay a client
+            c.heartbeat()
+            stamps += [m.time_boot_ms for m in messages_of(c.collect(0.1), "ATTITUDE")]
+            if stamps and stamps[-1] > 4000:
                 break
-            last = m.time_boot_ms
-        assert gap_seen
+        gaps = [(a, b) for a, b in zip(stamps, stamps[1:]) if b - a > 500]
+        assert len(gaps) == 1, gaps
+        before, after = gaps[0]
+        assert 900 <= before <= 1000 and 3000 <= after <= 3100  # nothing from 1 s to 3 s
+        assert mock.call(lambda: mock.server.counters()[1]["dropped_link_down"]) > 0
         c.close()
     with start_mock("--fault-loss-down", "0.5", "--seed", "1", speedup=1.0) as mock:
         c = mock.client()
