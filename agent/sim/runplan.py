@@ -145,6 +145,36 @@ def start_positions_ne_m(
     return out
 
 
+def probe_home(url: str, profile: str = "auto", timeout_s: float = 60.0) -> tuple[float, float, float]:
+    """The home position (lat, lon, alt AMSL) of the autopilot at `url`, read once with the
+    agent's own flight-controller link, then the link is closed so drone 1's agent can open it.
+
+    Why: the agents need one shared frame origin for a swarm; with external autopilots and no
+    --origin, the issue's default is the first drone's home.
+    """
+    import asyncio
+
+    from agent.fc.client import FlightController, FlightControllerError
+
+    async def probe() -> tuple[float, float, float]:
+        fc = FlightController(url, profile=profile)
+        try:
+            await fc.start()
+            await fc.wait_connected(timeout_s)
+            await fc.wait_ready(timeout_s)
+            home = fc.telemetry.home
+            if home is None:
+                raise FlightControllerError(f"{url}: ready but no home position")
+            return (home.lat_deg, home.lon_deg, home.alt_m)
+        finally:
+            await fc.close()
+
+    try:
+        return asyncio.run(probe())
+    except (FlightControllerError, OSError, ValueError) as e:
+        raise SimError(f"cannot read the first drone's home from {url} ({e}); pass --origin LAT,LON,ALT") from None
+
+
 def _default_run_dir(k: int) -> Path:
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     base = Path.cwd() / "runs" / f"{stamp}-{k}drones"
@@ -186,7 +216,7 @@ def prepare_run(options: SimOptions) -> RunPlan:
     if options.origin is not None:
         origin = options.origin
     elif options.external:
-        origin = None  # the first drone's home
+        origin = probe_home(options.fc_urls[0], options.profile, options.ready_timeout_s)  # the first drone's home
     elif raw["swarm"].get("origin"):
         o = raw["swarm"]["origin"]
         origin = (float(o["lat_deg"]), float(o["lon_deg"]), float(o.get("alt_m", 0.0)))

@@ -451,11 +451,11 @@ def test_run_plan_external_autopilots(tmp_path: Path) -> None:
     from agent.config import load_config
 
     urls = ("udpin:127.0.0.1:14541", "tcp:127.0.0.1:5760", "serial:/dev/ttyUSB0:921600")
-    plan = _plan(tmp_path, fc_urls=urls, profile="ardupilot")
+    plan = _plan(tmp_path, fc_urls=urls, profile="ardupilot", origin=(47.1, 8.2, 400.0))
     cfg = load_config(plan.config_path)
     assert plan.world_path is None and plan.mavlink_port_base is None and plan.ids == (1, 2, 3)
     assert [cfg.resolved[i].fc.url for i in (1, 2, 3)] == list(urls)
-    assert cfg.swarm.origin is None  # the first drone's home
+    assert cfg.swarm.origin is not None and (cfg.swarm.origin.lat_deg, cfg.swarm.origin.alt_m) == (47.1, 400.0)
     assert cfg.resolved[1].fc.profile == "ardupilot"
 
 
@@ -764,6 +764,7 @@ def test_truth_monotonic_stamps_round_trip(tmp_path: Path) -> None:
 def test_run_sim_external_mode_starts_no_mock_and_has_no_truth_without_reports(tmp_path: Path) -> None:
     seen: list[L.TickContext] = []
     summary = L.run_sim(L.SimOptions(fc_urls=("udpin:127.0.0.1:1", "udpin:127.0.0.1:2", "udpin:127.0.0.1:3"),
+                                     origin=(47.1, 8.2, 400.0),
                                      config=_three_drone_config(tmp_path), headless=True, run_dir=tmp_path / "run",
                                      timeout_s=60.0, agent_args=("--no-such-option",), on_tick=seen.append))
     assert seen and seen[0].mock is None
@@ -781,7 +782,8 @@ def test_ctrl_c_lands_stops_every_child_and_still_reports(tmp_path: Path) -> Non
     urls = ",".join(f"udpin:127.0.0.1:{port + i}" for i in (0, 1, 2) if port + i < 65536)
     run = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "agent.sim.launcher", "--fc-urls", urls, "--config", str(_three_drone_config(tmp_path)),
+        [sys.executable, "-m", "agent.sim.launcher", "--fc-urls", urls, "--origin", "47.1,8.2,400",
+         "--config", str(_three_drone_config(tmp_path)),
          "--headless", "--run-dir", str(run), "--timeout-s", "120"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )
@@ -913,7 +915,7 @@ def test_run_sim_flies_a_mission_to_the_end_with_stand_in_agents(tmp_path: Path)
     # (heading 180: the stand-ins have no collision avoidance, and this line change is uncrossed)
     phases_seen: list[str] = []
     summary = L.run_sim(L.SimOptions(
-        fc_urls=("udpin:127.0.0.1:1", "udpin:127.0.0.1:2", "udpin:127.0.0.1:3"),
+        fc_urls=("udpin:127.0.0.1:1", "udpin:127.0.0.1:2", "udpin:127.0.0.1:3"), origin=(47.1, 8.2, 400.0),
         config=_three_drone_config(tmp_path), mission=steps, headless=True, run_dir=tmp_path / "run",
         timeout_s=120.0, agent_command=(sys.executable, str(fake)),
         on_tick=lambda ctx: phases_seen.append(ctx.phase) if not phases_seen or phases_seen[-1] != ctx.phase else None,
@@ -931,3 +933,22 @@ def test_run_sim_flies_a_mission_to_the_end_with_stand_in_agents(tmp_path: Path)
     assert all(code == 0 for code in summary.agent_exit_codes.values()), summary.agent_exit_codes
     assert summary.agents_exited_early == ()
     assert (tmp_path / "run" / "run.png").exists() and (tmp_path / "run" / "loops.png").exists()
+
+
+@pytest.mark.sitl
+def test_external_default_origin_is_the_first_drones_home(tmp_path: Path) -> None:
+    """With --fc-urls and no --origin, the launcher reads drone 1's home over MAVLink (a real
+    sitl-mock vehicle here) and releases the link for the agent; no autopilot: a clear error."""
+    from agent.sim import runplan
+
+    base, res = ports.reserve_udp_block(1)
+    res.release()
+    with Supervisor() as sup:
+        sup.start("mock", [sys.executable, "-m", "sitl_mock", "--id", "1", "--home", "46.5,7.25,612.5",
+                           "--remote-port-base", str(base), "--local-port-base", "0", "--startup-delay-s", "0.5"],
+                  log_path=tmp_path / "mock.log")
+        lat, lon, alt = runplan.probe_home(f"udpin:127.0.0.1:{base + 1}", timeout_s=60.0)
+        assert (lat, lon) == pytest.approx((46.5, 7.25), abs=1e-6) and alt == pytest.approx(612.5, abs=0.01)
+        assert ports.is_udp_port_free(base + 1)  # released for the agent
+    with pytest.raises(L.SimError, match="--origin"):
+        runplan.probe_home(f"udpin:127.0.0.1:{base + 1}", timeout_s=1.0)
