@@ -10,10 +10,15 @@ stdout carries only the final report.
 from __future__ import annotations
 
 import math
+import re
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
 from typing import TextIO
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,7 +121,11 @@ class LiveDisplay:
         if not force and now - self._last_draw < self._min_interval_s:
             return
         self._last_draw = now
-        lines = render(frame, color=True)
+        width = shutil.get_terminal_size((120, 40)).columns
+        # A wrapped line would take two rows and break the in-place redraw: cut to the width
+        # (dropping that line's colours, which are only hints).
+        lines = [ln if len(_ANSI.sub("", ln)) < width else _ANSI.sub("", ln)[: max(1, width - 1)]
+                 for ln in render(frame, color=True)]
         out = []
         if self._drawn:
             out.append(f"\x1b[{self._drawn}F")  # up to the first line we drew

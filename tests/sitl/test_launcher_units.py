@@ -712,6 +712,21 @@ def test_live_display_redraws_in_place_on_a_tty() -> None:
     second = out.getvalue()[len(first):]
     assert second.startswith(f"\x1b[{len(render(frame))}F")  # back up over the previous frame
     assert "form polygon" in second and "[swarm-sim]" not in second
+    import re
+
+    narrow = Tty()
+    monkey_width = 40
+    import shutil as _sh
+
+    orig = _sh.get_terminal_size
+    _sh.get_terminal_size = lambda fallback=(0, 0): os.terminal_size((monkey_width, 24))  # type: ignore[assignment]
+    try:
+        nd = LiveDisplay(enabled=True, stream=narrow)
+        nd.update(DisplayFrame(2.0, "form polygon", 1, 6, frame.drones, 1.0, 0.5, 1.5), force=True)
+    finally:
+        _sh.get_terminal_size = orig  # type: ignore[assignment]
+    for line in narrow.getvalue().split("\n"):
+        assert len(re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", line)) < monkey_width
     headless = Tty()
     h = LiveDisplay(enabled=False, stream=headless)
     h.update(frame, force=True)
