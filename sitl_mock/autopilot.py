@@ -169,13 +169,6 @@ def _yaw_rotate(vec: np.ndarray, yaw_rad: float) -> np.ndarray:
     return np.array([c * vec[0] - s * vec[1], s * vec[0] + c * vec[1], vec[2]])
 
 
-def _attr(obj: Any, *names: str, default: Any = None) -> Any:
-    for name in names:
-        if hasattr(obj, name):
-            return getattr(obj, name)
-    return default
-
-
 class Autopilot:
     """One vehicle's autopilot. Drive it with `handle` (per received message) and `tick` (per physics step)."""
 
@@ -198,7 +191,8 @@ class Autopilot:
                 raise ValueError(f"invalid parameter override {name}={value!r}")
             self._params[name] = float(value)
         self.system_id = config.system_id
-        self.uid = config.uid or (0x534D4F434B000000 | (hash(self.profile.name) & 0xFF) << 16 | config.system_id)
+        # Deterministic and unique per (stack, system id): "SMOCK" + autopilot type + sysid.
+        self.uid = config.uid or (0x534D4F434B000000 | (self.profile.mav_autopilot & 0xFF) << 16 | config.system_id)
         #: Outgoing text queue, drained into the next returned batch.
         self._out: list[Msg] = []
         #: (sim time, severity, text) of every STATUSTEXT, newest last: what happened when.
@@ -490,7 +484,7 @@ class Autopilot:
             if self.tables.text_guided_timeout:
                 self._say(SEV_WARNING, self.tables.text_guided_timeout)
         # Battery failsafe.
-        remaining = float(_attr(v, "battery_remaining", default=1.0))
+        remaining = float(v.battery_remaining)
         if (
             remaining <= self.config.battery_critical_fraction
             and not v.on_ground
@@ -711,7 +705,7 @@ class Autopilot:
         if not self.armed or self.vehicle.on_ground:
             return self.tables.result_mode_refused, "Reposition denied: not flying", []
         est = self.vehicle.estimate()
-        cur = np.array(_attr(est, "pos_ned_m"), dtype=float)
+        cur = np.array(est.pos_ned_m, dtype=float)
         if cmd.is_int:
             lat = p[4] * 1e-7 if p[4] != 0 or p[5] != 0 else math.nan
             lon = p[5] * 1e-7 if p[4] != 0 or p[5] != 0 else math.nan
