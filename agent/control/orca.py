@@ -46,9 +46,10 @@ def _velocity_obstacle(rel_pos: np.ndarray, rel_vel: np.ndarray, radius: np.ndar
     cutoff = ~collide & (dp < 0.0) & (dp * dp > r2 * wl2)
     # cone legs
     b = (rel_pos * rel_vel).sum(1)
-    cr = np.cross(rel_pos, rel_vel)
+    vv = (rel_vel * rel_vel).sum(1)
+    cross2 = np.maximum(dist2 * vv - b * b, 0.0)            # |rel_pos x rel_vel|^2 (Lagrange identity)
     den = np.where(collide, 1.0, dist2 - r2)
-    c = (rel_vel * rel_vel).sum(1) - (cr * cr).sum(1) / den
+    c = vv - cross2 / den
     disc = np.maximum(b * b - dist2 * c, 0.0)
     t = (b + np.sqrt(disc)) / np.where(dist2 > 0.0, dist2, 1.0)
     w_cone = rel_vel - t[:, None] * rel_pos
@@ -78,8 +79,11 @@ def orca_halfspaces(rel_pos: np.ndarray, rel_vel: np.ndarray, own_vel: np.ndarra
     if not ok.all():
         bad = ~ok
         scale = 1e-3 * (np.sqrt((rel_vel[bad] * rel_vel[bad]).sum(1)) + 1e-3)
-        nudged = rel_vel.copy()
-        nudged[bad] += scale[:, None] * _odd_perp(rel_pos[bad])
-        normal, u, ok = _velocity_obstacle(rel_pos, nudged, radius, dist2, inv_th, inv_ts)
+        nudge = np.zeros_like(rel_vel)
+        nudge[bad] = scale[:, None] * _odd_perp(rel_pos[bad])
+        normal, u, ok = _velocity_obstacle(rel_pos, rel_vel + nudge, radius, dist2, inv_th, inv_ts)
+        # the nudge is part of the pair's correction (both take their share of it), so the two
+        # half-spaces still add up to the velocity obstacle's tangent plane
+        u = u + nudge
     point = own_vel[None, :] + share * u
     return normal, point, ok

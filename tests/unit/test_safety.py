@@ -26,10 +26,22 @@ def osqp_project(target: np.ndarray, normals: np.ndarray, lower: np.ndarray) -> 
                np.asarray(lower, float), np.full(len(lower), np.inf), eps_abs=1e-8, eps_rel=1e-8,
                eps_prim_inf=1e-7, polishing=True, polish_refine_iter=10, max_iter=50000, verbose=False)
     res = prob.solve(raise_error=False)
-    if res.info.status == "solved" and res.info.status_polish != 1:   # polish failed: iterate further
-        prob.update_settings(eps_abs=1e-11, eps_rel=1e-11, max_iter=400000)
-        res = prob.solve(raise_error=False)
-    return res.x, res.info.status
+    if res.info.status == "solved" and res.info.status_polish == 1:
+        return res.x, "solved"
+    if "infeasible" in res.info.status:
+        return res.x, res.info.status
+    # polish failed (e.g. two parallel rows with almost equal offsets): iterate further, and as a
+    # last resort use an interior-point reference (Clarabel via cvxpy) rather than pass silently
+    prob.update_settings(eps_abs=1e-10, eps_rel=1e-10, max_iter=400000)
+    res = prob.solve(raise_error=False)
+    if res.info.status == "solved":
+        return res.x, "solved"
+    import cvxpy as cp
+
+    u = cp.Variable(3)
+    pr = cp.Problem(cp.Minimize(cp.sum_squares(u - target)), [normals @ u >= lower])
+    pr.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    return np.asarray(u.value), "solved" if pr.status == "optimal" else pr.status
 
 
 def lp_minimax(normals: np.ndarray, lower: np.ndarray, n_hard: int) -> float:
