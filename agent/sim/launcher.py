@@ -235,6 +235,7 @@ class _Run:
         self.abort_requested = threading.Event()
         self.exited_agents: dict[int, int] = {}
         self.exited_early: tuple[int, ...] = ()
+        self._timeouts_noted = 0
         self._snapshot_requested: tuple[float, int] | None = None
         self._snapshot_wanted = False
         #: (launcher monotonic time, mock physics time) pairs, see `truth_clock`.
@@ -345,9 +346,15 @@ class _Run:
                 self.o.on_tick(TickContext(now - self.t0, status.phase, status.step_index, views,
                                            dict(self.agents), self.mock, self.plan.run_dir))
             self.display.update(self._frame(now, status, views))
+            for msg in driver.timed_out[self._timeouts_noted:]:
+                self.display.note(msg)
+                self.reasons.append(msg)
+            self._timeouts_noted = len(driver.timed_out)
             if status.finished:
-                self.mission_completed = True
-                self.display.note("mission complete: every drone landed")
+                # Completed = reached the end with every step done, not merely timed out.
+                self.mission_completed = not driver.timed_out
+                self.display.note("mission complete: every drone landed" if self.mission_completed else
+                                  "mission ended (every drone landed) but steps timed out")
                 return
             if len(self.exited_agents) == len(self.agents):
                 self.reasons.append("every agent exited before the mission completed")

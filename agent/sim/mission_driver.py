@@ -86,6 +86,10 @@ class MissionDriver:
         self._last_sent: dict[str, tuple[Any, float]] = {}
         self._forced_land = False
         self._status: MissionStatus | None = None
+        self._step_timeout_s = float(cfg.mission.step_timeout_s)
+        self._step_started: tuple[int, float] | None = None
+        #: Steps that ended because step_timeout_s ran out, not because they were done.
+        self.timed_out: list[str] = []
 
     def _send(self, bus: Any, kind: str, msg: Any, identity: Any, now: float, force: bool = False) -> None:
         if not (self.enabled or force):
@@ -115,6 +119,7 @@ class MissionDriver:
         status = self.coordinator.update(now, views)
         self._status = status
         step = status.step
+        self._track_step(now, status.step_index)
         if status.command in ("takeoff", "land"):
             cmd = wire.MissionCmdMsg(
                 wire.COORDINATOR_ID, 1, time.time(), status.command,
@@ -132,6 +137,21 @@ class MissionDriver:
             phase = "land"
         err = status.formation_error_m if math.isfinite(status.formation_error_m) else None
         return DriverStatus(phase, status.step_index, len(self.steps), err, status.finished, slots)
+
+    def _track_step(self, now: float, index: int) -> None:
+        """Note a step that ran into the coordinator's step timeout (it moves on regardless)."""
+        if self._step_started is None:
+            self._step_started = (index, now)
+            return
+        prev, since = self._step_started
+        if index == prev:
+            return
+        kind = self.steps[prev].kind
+        # hold ends by its duration; the others should end by being done (settled, airborne)
+        if kind != "hold" and now - since >= self._step_timeout_s - 1.0 / 5.0:
+            name = kind if kind != "form" else f"form {self.steps[prev].shape or ''}".strip()
+            self.timed_out.append(f"step {prev + 1} ({name}) timed out after {now - since:.0f} s")
+        self._step_started = (index, now)
 
     def announce(self, now: float, bus: Any) -> None:
         """Before the start: publish the initial reference, so the agents know a coordinator is

@@ -967,3 +967,22 @@ def test_external_default_origin_is_the_first_drones_home(tmp_path: Path) -> Non
         assert ports.is_udp_port_free(base + 1)  # released for the agent
     with pytest.raises(L.SimError, match="--origin"):
         runplan.probe_home(f"udpin:127.0.0.1:{base + 1}", timeout_s=1.0)
+
+
+def test_driver_reports_steps_that_only_ended_by_timeout() -> None:
+    from agent.config import load_config, load_mission, with_mission
+    from agent.sim.mission_driver import MissionDriver
+
+    cfg = load_config(L.DEFAULT_CONFIG)
+    cfg = with_mission(cfg, load_mission(REPO / "config/missions/short.yaml", cfg))  # step_timeout_s: 30
+    ids = cfg.swarm.ids
+    drv = MissionDriver(cfg, ids)
+    bus = _FakeBus()
+    ground = {i: _obs(i, (0.0, 3.0 * i, 0.0), False, True) for i in ids}
+    drv.tick(0.0, ground, bus)
+    lined_up = {i: _obs(i, (0.0, 3.0 * i, -5.0), True, False) for i in ids}  # airborne, never a pentagon
+    t = 0.0
+    while drv.tick(t, lined_up, bus).phase != "form line" and t < 100:
+        t += 0.2
+    assert drv.timed_out == [] or "takeoff" not in drv.timed_out[0]
+    assert any("form polygon" in m and "timed out" in m for m in drv.timed_out), drv.timed_out
