@@ -119,7 +119,7 @@ class SafetyCertificate:
 
 @dataclass(frozen=True, slots=True)
 class SafetyResult:
-    vel_ned_m_s: np.ndarray               # (3,) filtered velocity command, NED m/s
+    vel_ned_m_s: np.ndarray               # (3,) filtered velocity command, NED m/s (read-only)
     certificate: SafetyCertificate
 
 
@@ -220,6 +220,7 @@ class SafetyFilter:
                          nb_vel_ned_m_s, nb_age_s)
         res, feasible, rows_arr, n_hard, _ = self._solve_with_tie_break(pr)
         u = np.array(res)
+        u.flags.writeable = False                          # results are values, not buffers
         n_speed = pr.n_speed
         slack = rows_arr[:, :3] @ u - rows_arr[:, 3]
         active: list[str] = []
