@@ -80,8 +80,16 @@ class SitlMock:
             "--ready-file", str(self.ready_file),
             *extra,
         ]
+        self.ready_file.unlink(missing_ok=True)  # a previous mock in the same test wrote one
         with open(self.log_path, "wb") as log_fh:
             self.proc = subprocess.Popen(cmd, stdout=log_fh, stderr=subprocess.STDOUT, start_new_session=True)
+        # On a loaded machine the interpreter start alone can take many seconds: the mock's own
+        # clock (and its start-up delay) begins when it is listening, which the ready file says.
+        deadline = time.monotonic() + 120.0
+        while not self.ready_file.exists():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"sitl-mock did not come up:\n{self.log_path.read_text(errors='replace')[-2000:]}")
+            time.sleep(0.05)
         self.t_spawn = time.monotonic()
 
     def speedup(self) -> float:
