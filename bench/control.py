@@ -13,8 +13,14 @@ for the same instances (recorded from the H=20, k=6 run), the same model, cost a
 constraints, solved by cvxpy's default QP solver, followed by the same filter.
 ``speedup_vs_cvxpy`` is the ratio of the medians of the two full ticks.
 
-Usage: ``python bench/control.py [--quick] [--ticks N] [--cvxpy-ticks N] [--seed S]``.
-Timings on a shared, loaded machine are pessimistic.
+Usage: ``python bench/control.py [--quick] [--rt] [--ticks N] [--cvxpy-ticks N] [--seed S]``.
+
+Timings on a shared, loaded machine are pessimistic: a tick that the scheduler preempts takes
+a whole time slice (~4 ms) longer. ``cpu_*`` (the thread's CPU time for the same ticks) and
+``preempted_ticks`` (wall - CPU > 200 us) show how much of a wall-clock tail is the machine's.
+``--rt`` runs the process as a deployed control loop would be (SCHED_FIFO priority 10, if
+permitted; single-threaded; the kernel's RT throttling leaves the core 5 % to others) and says so
+in ``scheduling``. BLAS is single-threaded either way (the matrices are tiny).
 """
 
 from __future__ import annotations
@@ -28,7 +34,10 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy: tiny matrices, threads only add jitter
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
@@ -89,7 +98,7 @@ class CaseResult:
 
 
 def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
-             use_filter: bool = True) -> CaseResult:
+             use_filter: bool = True, record_all: bool = False) -> CaseResult:
     """Run the closed loop for ``ticks`` ticks of every drone and time each drone's tick."""
     cfg = MpcConfig(horizon_steps=horizon, max_neighbours=max(12, k))
     n = k + 1
@@ -145,7 +154,7 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
             out.solve_us.append(res.solve_time_s * 1e6)
             out.iterations.append(res.iterations)
             out.sources[res.source] = out.sources.get(res.source, 0) + 1
-            if record_every and i == 0 and tick % record_every == 0 and tick > 20:
+            if record_every and (record_all or i == 0) and tick % record_every == 0 and tick > 20:
                 out.instances.append(Instance(pos[i].copy(), vel[i].copy(), ref.copy(), shifted[nb].copy(),
                                               offs.copy(), last[i].copy(), pos[nb].copy(), vel[nb].copy(),
                                               res.cost if res.source == "mpc" else math.nan))
@@ -201,7 +210,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ticks", type=int, default=None, help="closed-loop ticks per case")
     ap.add_argument("--cvxpy-ticks", type=int, default=None, help="cvxpy baseline ticks")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--rt", action="store_true", help="SCHED_FIFO priority 10 for this process, if permitted")
     args = ap.parse_args(argv)
+    scheduling = "SCHED_OTHER"
+    if args.rt:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+            scheduling = "SCHED_FIFO 10"
+        except (OSError, AttributeError) as exc:
+            scheduling = f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
     ticks_target = args.ticks or (60 if args.quick else 3000)  # timed drone-ticks per case (approx.)
     cvx_ticks = args.cvxpy_ticks or (3 if args.quick else 40)
 
@@ -219,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
                 "p50_us": _pct(r.tick_us, 50), "p99_us": _pct(r.tick_us, 99), "max_us": max(r.tick_us),
                 "cpu_p50_us": _pct(r.tick_cpu_us, 50), "cpu_p99_us": _pct(r.tick_cpu_us, 99),
                 "warmup_max_us": max(r.warmup_us),
+                "preempted_ticks": int(sum(w - c > 200.0 for w, c in zip(r.tick_us, r.tick_cpu_us))),
                 "solve_only_p50_us": _pct(r.solve_us, 50), "solve_only_p99_us": _pct(r.solve_us, 99),
                 "filter_p50_us": _pct(r.filter_us, 50), "filter_p99_us": _pct(r.filter_us, 99),
                 "iterations_p50": _pct(r.iterations, 50), "iterations_p99": _pct(r.iterations, 99),
@@ -253,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
                     "loadavg_1m": os.getloadavg()[0]},
         "warmup_ticks_excluded_per_drone": WARMUP_TICKS,
+        "scheduling": scheduling,
         "note": ("wall-clock per tick (perf_counter) on a shared 2-core machine loaded by other builds: "
                  "pessimistic; cpu_* is the thread's CPU time for the same ticks (immune to preemption)"),
     }
