@@ -242,7 +242,7 @@ def certify(adjacency: ArrayLike, gain: float = 1.0) -> GraphCertificate:
     lam2 = algebraic_connectivity(adjacency) if connected else 0.0
     if connected and lam2 == 0.0 and len(comps[0] if comps else []) > 1:
         # Exactly connected but numerically tiny: keep the true (tiny, positive) value.
-        lam2 = float(np.linalg.eigvalsh(laplacian(adjacency))[1])
+        lam2 = max(float(np.linalg.eigvalsh(laplacian(adjacency))[1]), 0.0)
     return GraphCertificate(
         lambda_2=lam2,
         connected=connected,
