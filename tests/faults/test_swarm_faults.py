@@ -88,6 +88,7 @@ def test_kill9_one_agent_in_flight_failsafe_neighbours_mark_lost_keep_away_and_r
     for i in survivors:
         t_lost = log_line_time(_lines(run.agent_log(i), needle)[0])
         assert t_lost is not None and 0.0 <= t_lost - t_kill < 1.0, (i, t_lost and t_lost - t_kill)
+        print(f"drone {i} marked drone {victim} lost {t_lost - t_kill:.3f} s after kill -9 (log stamps, ms)")
 
     # Its vehicle entered the offboard-loss failsafe (PX4 default: Hold, no RC on this link).
     mock = run.mock_log()
