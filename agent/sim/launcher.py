@@ -259,12 +259,15 @@ class _Run:
         try:
             self.sup = Supervisor()
             self.plan.launcher_reservation.release()
-            self.bus = bus_mod.SwarmObserver(
-                self.plan.swarm_name,
-                self.plan.ids,
-                listen=self.plan.launcher_endpoint,
-                connect=list(self.plan.agent_endpoints.values()),
-            )
+            connect = list(self.plan.agent_endpoints.values())
+            try:
+                self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids,
+                                                 listen=self.plan.launcher_endpoint, connect=connect)
+            except Exception as e:  # our port was taken in the instant after release: any port will
+                # do, since we also connect to every agent ourselves
+                self.display.note(f"cannot listen on {self.plan.launcher_endpoint} ({e}); using a kernel-chosen port")
+                self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids,
+                                                 listen="tcp/127.0.0.1:0", connect=connect)
             self.plan.reservation.release()
             self._start_children()
             self._fly()

@@ -986,3 +986,10 @@ def test_driver_reports_steps_that_only_ended_by_timeout() -> None:
         t += 0.2
     assert drv.timed_out == [] or "takeoff" not in drv.timed_out[0]
     assert any("form polygon" in m and "timed out" in m for m in drv.timed_out), drv.timed_out
+
+
+def test_observer_can_listen_on_a_kernel_chosen_port() -> None:
+    from agent.sim.bus import SwarmObserver
+
+    obs = SwarmObserver("t", (1,), listen="tcp/127.0.0.1:0", connect=[])
+    obs.close()
