@@ -48,23 +48,6 @@ sys.path.insert(0, str(REPO))
 from agent.flightlog import list_flight_logs, read_flight_log  # noqa: E402
 from agent.sim.launcher import SimOptions, SimError, run_sim  # noqa: E402
 
-def _float_start_positions() -> None:
-    """Work around a launcher bug (reported): for one drone, `start_positions_ne_m` takes its
-    grid path and returns numpy float64 values, which `yaml.safe_dump` of the world file
-    refuses. Same positions, cast to float; a no-op once the launcher casts them itself."""
-    from agent.sim import launcher
-
-    original = launcher.start_positions_ne_m
-    if getattr(original, "_bench_cast", False):
-        return
-
-    def cast(*args: Any, **kw: Any) -> dict[int, tuple[float, float]]:
-        return {i: (float(n), float(e)) for i, (n, e) in original(*args, **kw).items()}
-
-    cast._bench_cast = True  # type: ignore[attr-defined]
-    launcher.start_positions_ne_m = cast
-
-
 FLOOR_SINGLE_200_HZ = 0.001
 FLOOR_FIVE_100_HZ = 0.005
 
@@ -247,7 +230,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--keep", type=Path, help="copy every case's run folder here")
     a = p.parse_args(argv)
     hold_s = 10.0 if a.quick else a.duration_s
-    _float_start_positions()
     env = {"nproc": os.cpu_count(), "python": platform.python_version(), "machine": platform.machine(),
            "start": _env()}
     cases: dict[str, Any] = {}
