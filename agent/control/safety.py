@@ -159,10 +159,11 @@ class SafetyFilter:
     """Reciprocal CBF or ORCA filter (per `config.kind`); one instance per drone, stateless per call."""
 
     __slots__ = ("config", "_tau", "_speed_arr", "_radius", "_box_names", "_box_ax", "_box_sign",
-                 "_box_lim", "_box_n", "_accel_delta")
+                 "_box_lim", "_box_n", "_accel_delta", "_aranges")
 
     def __init__(self, config: SafetyConfig) -> None:
         self.config = config
+        self._aranges: dict[int, np.ndarray] = {}
         tz = config.fc_tau_s if config.fc_tau_z_s is None else config.fc_tau_z_s
         self._tau = np.array([config.fc_tau_s, config.fc_tau_s, tz])
         m = int(config.speed_polygon_sides)
@@ -318,11 +319,11 @@ class SafetyFilter:
             else:
                 nrm, b, ok, degenerate = self._orca_rows(v, r, vr, d_eff, dist2)
             nb_rows = np.concatenate([nrm, b[:, None]], axis=1)
-            if not ok.all():
+            if degenerate or not ok.all():
                 nb_rows = nb_rows[ok]
                 nb_index = np.flatnonzero(ok)
             else:
-                nb_index = np.arange(k)
+                nb_index = self._arange(k)
             blocks.append(nb_rows)
             rel = r if nb_index.shape[0] == k else r[nb_index]
         if self._box_n is not None:
@@ -349,6 +350,13 @@ class SafetyFilter:
         return res, feasible, rows_arr, n_hard, target
 
     # ------------------------------------------------------------------ internals
+    def _arange(self, k: int) -> np.ndarray:
+        a = self._aranges.get(k)
+        if a is None:
+            a = self._aranges[k] = np.arange(k)
+            a.flags.writeable = False
+        return a
+
     def _solve(self, rows_arr: np.ndarray, n_speed: int, n_hard: int, u_opt: np.ndarray,
                degenerate: bool) -> tuple[tuple[float, float, float], bool, np.ndarray, int]:
         """Closest point over all rows; infeasible -> minimax brake over the soft (barrier) rows.
@@ -395,12 +403,12 @@ class SafetyFilter:
         rhs = -cfg.reciprocal_share * c
         na = np.sqrt((a * a).sum(1))
         ok = na > _DEGENERATE
+        if ok.all():                                       # the normal case
+            return a / na[:, None], rhs / na, ok, False
         # a degenerate row with rhs <= 0 is satisfied by any u: just drop it, not a failure
         bad = ~ok & (rhs > 0.0)
         safe_na = np.where(ok, na, 1.0)
-        nrm = a / safe_na[:, None]
-        b = rhs / safe_na
-        return nrm, b, ok, bool(bad.any())
+        return a / safe_na[:, None], rhs / safe_na, ok, bool(bad.any())
 
     def _orca_rows(self, v: np.ndarray, r: np.ndarray, vr: np.ndarray, d_eff: np.ndarray,
                    dist2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
