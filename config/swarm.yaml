@@ -29,6 +29,7 @@ control:
   max_speed_z_m_s: 1.5
   max_accel_m_s2: 3.0
   mpc_time_limit_s: 0.003
+  publish_divisor: 2      # state + plan on Zenoh at 50 Hz (the plan covers 1 s; decode cost is per message)
 
 safety:
   filter: cbf

@@ -170,6 +170,9 @@ class Agent:
             self.view.reference,
             settle_error_m=cfg.mission.step_settle_error_m,
             step_timeout_s=cfg.mission.step_timeout_s,
+            # Slot re-assignment needs every drone to agree on one assignment, which views that
+            # differ from drone to drone cannot give: without a coordinator, slots stay in id order.
+            reassign_slots=False,
         )
         c, s = cfg.control, cfg.safety
         self.mpc_dt_s = c.mpc_dt_s
@@ -513,16 +516,26 @@ class Agent:
                 return
             await asyncio.sleep(MISSION_PERIOD_S)
         await self._coordinated_start()
-        self._set_phase(Phase.TAKEOFF)
-        await fc.takeoff(self.takeoff_altitude_m)
-        await fc.start_offboard()
-        self._set_phase(Phase.FLY)
-        while True:
-            self._update_mission(self.clock.now())
-            if view.command == "land":
-                break
-            await self._watch_offboard()
-            await asyncio.sleep(MISSION_PERIOD_S)
+        try:
+            self._set_phase(Phase.TAKEOFF)
+            await fc.takeoff(self.takeoff_altitude_m)
+            await fc.start_offboard()
+            self._set_phase(Phase.FLY)
+            while True:
+                self._update_mission(self.clock.now())
+                if view.command == "land":
+                    break
+                await self._watch_offboard()
+                await asyncio.sleep(MISSION_PERIOD_S)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            # Whatever failed (a refused takeoff, a mode change that never confirmed), a vehicle
+            # that may be in the air is brought down rather than abandoned.
+            log.exception("mission failed in phase %s; landing", view.phase.value)
+            if fc.armed:
+                await self._land()
+            raise
         await self._land()
 
     async def _coordinated_start(self) -> None:

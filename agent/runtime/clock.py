@@ -30,25 +30,20 @@ class Clock(Protocol):
 
 
 class MonotonicClock:
-    """time.monotonic with an asyncio sleep that wakes a little early and then spins briefly.
+    """time.monotonic, and a plain asyncio sleep to the deadline.
 
-    asyncio's timer resolution and the event loop's own latency make a plain
-    `asyncio.sleep(dt)` land up to about a millisecond late; at 200 Hz that is a fifth of
-    the period, so the last `spin_s` before a deadline is waited by yielding to the loop.
+    No busy-wait before the deadline: spinning on `asyncio.sleep(0)` to shave the event
+    loop's ~1 ms timer slack cost a fifth of an agent's CPU, and on a companion computer
+    that runs several processes that CPU is worth more than a millisecond of lateness
+    (which the deadline monitor measures and reports anyway).
     """
-
-    def __init__(self, spin_s: float = 0.0005) -> None:
-        self._spin_s = spin_s
 
     def now(self) -> float:
         return time.monotonic()
 
     async def sleep_until(self, deadline_s: float) -> None:
         remaining = deadline_s - time.monotonic()
-        if remaining > self._spin_s:
-            await asyncio.sleep(remaining - self._spin_s)
-        while time.monotonic() < deadline_s:
-            await asyncio.sleep(0)
+        await asyncio.sleep(remaining if remaining > 0 else 0)
 
     async def wait_until(self, work: "asyncio.Future[T]", deadline_s: float) -> T:
         timeout = max(0.0, deadline_s - time.monotonic())

@@ -151,6 +151,18 @@ def _child_env() -> dict[str, str]:
     }
 
 
+#: The mock stands in for autopilot hardware, which has its own processor: it gets the CPU
+#: before the agents (and anything else) so a busy machine slows the agents, not the world.
+MOCK_NICE = -5
+
+
+def _prioritise_mock(pid: int) -> None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, MOCK_NICE)
+    except (PermissionError, OSError) as exc:  # not root: the mock keeps the default priority
+        log.info("could not raise sitl-mock's priority (%s); it runs at the default", exc)
+
+
 def mock_argv(options: SimOptions, plan: RunPlan) -> list[str]:
     assert plan.world_path is not None and plan.mavlink_port_base is not None
     argv = _python_entry(options.python, "sitl_mock.cli") + [
@@ -293,6 +305,7 @@ class _Run:
         if not self.o.external:
             self.mock = self.sup.start("sitl-mock", mock_argv(self.o, self.plan),
                                        log_path=logs / "sitl-mock.log", env=env)
+            _prioritise_mock(self.mock.pid)
             info = _wait_ready_file(self.plan.ready_file, self.mock, self.o.ready_timeout_s)
             self.mock_ready_mono = time.monotonic()
             self.display.note(f"sitl-mock ready: {len(info.get('vehicles', []))} vehicles ({self.o.profile}), "
