@@ -203,6 +203,7 @@ class Agent:
                 max_speed_z_m_s=c.max_speed_z_m_s,
                 cbf_rate_1_s=s.cbf_rate_1_s,
                 fc_tau_s=c.fc_tau_xy_s,
+                fc_tau_z_s=c.fc_tau_z_s,
                 neighbour_max_speed_m_s=s.neighbour_max_speed_m_s,
                 min_altitude_m=s.min_altitude_m,
                 max_altitude_m=s.max_altitude_m,

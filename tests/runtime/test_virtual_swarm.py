@@ -1,0 +1,184 @@
+"""Five real `Agent` tick paths (plan -> MPC -> filter -> send -> publish) flying five vehicle models.
+
+Deterministic and load-independent: virtual time, the mock's multirotor model for physics,
+telemetry sampled at 50 Hz and predicted forward by the FC client's own `predict`, state
+messages encoded and decoded through the real wire format and delivered with a delay. The
+boundary fakes are only the two transports (no UDP, no Zenoh). Judged on the models' true
+positions: the pentagon is reached and the true separation never drops below the safety
+distance.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+
+from agent import wire
+from agent.config import config_for_drone, load_config
+from agent.fc.telemetry import OwnState, predict
+from agent.runtime.app import Agent
+from agent.runtime.clock import VirtualClock
+from agent.runtime.mission import Phase
+from agent.swarm_bus import NeighbourSnapshot, NeighbourStatus, NeighbourView
+from sitl_mock.vehicle import Vehicle, VehicleParams
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+TELEMETRY_PERIOD_S = 0.02
+LINK_DELAY_S = 0.005
+PHYSICS_DT_S = 0.005
+
+
+class VirtualFc:
+    """The FC client's read side over a vehicle model: 50 Hz samples, predicted forward."""
+
+    def __init__(self, vehicle: Vehicle) -> None:
+        self.vehicle = vehicle
+        self.sample: OwnState | None = None
+        self.link_up = True
+        self.armed = True
+        self.mode = "OFFBOARD"
+        self.profile = None
+        self.sent: list[np.ndarray] = []
+
+    def take_sample(self, now_s: float) -> None:
+        v = self.vehicle
+        self.sample = OwnState(now_s, np.array(v.pos_ned_m), np.array(v.vel_ned_m_s), 0.0, True, "OFFBOARD",
+                               False, True, -float(v.pos_ned_m[2]), 100, 3)
+
+    def state(self) -> OwnState | None:
+        return self.sample
+
+    def predicted_state(self, now_s: float) -> OwnState | None:
+        return None if self.sample is None else predict(self.sample, now_s, 0.5)
+
+    def send_velocity_ned(self, vel) -> None:
+        self.vehicle.command_velocity(np.asarray(vel, dtype=float))
+
+
+class VirtualBus:
+    """Latest-value slots fed through the real wire format, delivered after a delay."""
+
+    def __init__(self, own_id: int, ids: tuple[int, ...], network: "Network") -> None:
+        self.own_id, self.ids, self.network = own_id, ids, network
+        self.slots: dict[int, tuple[wire.StateMsg, float]] = {}
+        self.subscribed: set[int] = set()
+        self.seq = 0
+
+    def subscribe_neighbours(self, ids) -> None:
+        self.subscribed = set(ids)
+
+    def publish_state(self, msg: wire.StateMsg) -> bool:
+        self.seq += 1
+        payload = wire.encode(msg, sender_id=self.own_id, boot_id=1, seq=self.seq)
+        self.network.send(self.own_id, payload)
+        return True
+
+    def publish_health(self, msg) -> bool:
+        return True
+
+    def deliver(self, sender: int, payload: bytes, now_s: float) -> None:
+        if sender in self.subscribed:
+            self.slots[sender] = (wire.decode(sender, payload, self.ids), now_s)
+
+    def snapshot(self, now_s: float) -> NeighbourSnapshot:
+        views = {}
+        for i in sorted(self.subscribed):
+            if i not in self.slots:
+                views[i] = NeighbourView(i, NeighbourStatus.LOST, None, None, math.inf, None)
+                continue
+            msg, received = self.slots[i]
+            age = now_s - received
+            status = NeighbourStatus.FRESH if age <= 0.15 else NeighbourStatus.STALE
+            views[i] = NeighbourView(i, status, msg, received, age, True)
+        return NeighbourSnapshot(now_s, views, {}, 0, frozenset(self.ids))
+
+    def latest_reference(self):
+        return None
+
+    def pop_mission_cmds(self):
+        return []
+
+    def latest_health(self):
+        return {}
+
+
+class Network:
+    def __init__(self) -> None:
+        self.in_flight: list[tuple[float, int, bytes]] = []
+        self.buses: dict[int, VirtualBus] = {}
+        self.now_s = 0.0
+
+    def send(self, sender: int, payload: bytes) -> None:
+        self.in_flight.append((self.now_s + LINK_DELAY_S, sender, payload))
+
+    def deliver_due(self, now_s: float) -> None:
+        due = [m for m in self.in_flight if m[0] <= now_s]
+        self.in_flight = [m for m in self.in_flight if m[0] > now_s]
+        for _, sender, payload in due:
+            for bus in self.buses.values():
+                if bus.own_id != sender:
+                    bus.deliver(sender, payload, now_s)
+
+
+def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
+    cfg = load_config(REPO / "config" / "swarm.yaml")
+    ids = tuple(sorted(cfg.swarm.ids))
+    clock = VirtualClock(start_s=0.0)
+    net = Network()
+    agents: dict[int, Agent] = {}
+    fcs: dict[int, VirtualFc] = {}
+    for i in ids:
+        dcfg = config_for_drone(cfg, i)
+        geometry_probe = Agent(dcfg, SimpleNamespace(), SimpleNamespace(subscribe_neighbours=lambda ids: None),
+                               clock, runner=None)
+        slot = geometry_probe.geometry.slots_ned_m(geometry_probe.view.reference)[geometry_probe.geometry.index_of(i)]
+        start = np.array([1.5 * slot[0], 1.5 * slot[1], slot[2]])  # 1.5x out on its slot's ray, at altitude
+        vehicle = Vehicle(VehicleParams(), np.array([start[0], start[1], 0.0]), seed=i)
+        vehicle.set_armed(True)
+        vehicle.command_takeoff(-start[2])
+        fcs[i] = VirtualFc(vehicle)
+        bus = VirtualBus(i, ids, net)
+        net.buses[i] = bus
+        agents[i] = Agent(dcfg, fcs[i], bus, clock, runner=None)
+        agents[i].view.phase = Phase.FLY
+    for _ in range(int(8.0 / PHYSICS_DT_S)):  # climb to altitude on the model's own takeoff
+        for fc in fcs.values():
+            fc.vehicle.step(PHYSICS_DT_S)
+    period = agents[ids[0]].period_s
+    steps_per_tick = int(round(period / PHYSICS_DT_S))
+    min_sep = math.inf
+    sources: dict[str, int] = {}
+    t = 0.0
+    for tick in range(int(14.0 / period)):
+        t = tick * period
+        clock._now_s = t  # the agents' clock is the simulation's
+        net.now_s = t
+        if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
+            for fc in fcs.values():
+                fc.take_sample(t)
+        net.deliver_due(t)
+        for i, agent in agents.items():
+            plan = agent.plan(t)
+            if plan.mode == "control":
+                out = agent.compute(plan.inp)
+            else:
+                out = agent.hold_output()
+            sources[out.source] = sources.get(out.source, 0) + 1
+            agent.send(out, t)
+            agent.publish(out, t, tick)
+        for _ in range(steps_per_tick):
+            for fc in fcs.values():
+                fc.vehicle.step(PHYSICS_DT_S)
+        p = np.stack([fcs[i].vehicle.pos_ned_m for i in ids])
+        d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(ids)) * 1e9
+        min_sep = min(min_sep, float(d.min()))
+    first = agents[ids[0]]
+    truth = {i: np.asarray(fcs[i].vehicle.pos_ned_m) for i in ids}
+    error = first.geometry.formation_error_m(first.view.reference, truth, t)
+    assert min_sep >= cfg.safety.safety_distance_m, min_sep
+    assert error < 0.2, (error, sources)
+    assert sources.get("hold", 0) == 0, sources
+    assert sources.get("mpc", 0) > 0.8 * sum(sources.values()), sources
