@@ -106,7 +106,9 @@ def test_kill9_one_agent_in_flight_failsafe_neighbours_mark_lost_keep_away_and_r
     v = truth.ids.index(victim)
     after = truth.times_s >= hold["start_s"] + 3.0
     track = truth.pos_ned_m[after, v]
-    assert track.shape[0] > 20 and np.all(-track[:, 2] > ALT_M - 1.0), "the orphaned vehicle did not hold altitude"
+    # (where it was when killed: on a loaded machine the formation altitude wanders around 5 m)
+    assert track.shape[0] > 20 and np.all(-track[:, 2] > 1.5), "the orphaned vehicle came down"
+    assert float(np.ptp(track[:, 2])) < 0.5, "the orphaned vehicle did not hold its altitude"
     assert float(np.ptp(track[:, 0])) < 1.0 and float(np.ptp(track[:, 1])) < 1.0, "the orphaned vehicle drifted"
 
     # The survivors re-formed (ground truth, new spacing) and landed; the mission completed.
