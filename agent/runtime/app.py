@@ -196,7 +196,7 @@ class Agent:
                 time_limit_s=c.mpc_time_limit_s,
             )
         )
-        safety = make_safety_filter(
+        safety_config = (
             SafetyConfig(
                 safety_distance_m=s.safety_distance_m,
                 max_speed_xy_m_s=c.max_speed_xy_m_s,
@@ -211,6 +211,7 @@ class Agent:
                 kind=s.filter,
             )
         )
+        safety = make_safety_filter(safety_config)
         self.step = ControlStep(
             mpc,
             safety,
@@ -221,6 +222,7 @@ class Agent:
             consensus_gain=c.consensus_gain,
             max_speed_m_s=c.max_speed_xy_m_s,
             mpc_budget_s=c.stage_budget_s.mpc,
+            fallback_safety=make_safety_filter(safety_config),
         )
         self.period_s = 1.0 / c.rate_hz
         self.default_speed_m_s = min(2.0, c.max_speed_xy_m_s)
@@ -297,6 +299,9 @@ class Agent:
 
     def compute(self, inp: StepInput) -> StepOutput:
         return self.step.run(inp)
+
+    def fallback(self, inp: StepInput) -> StepOutput:
+        return self.step.fallback(inp)
 
     def hold_output(self) -> StepOutput:
         return hold_output()
@@ -702,8 +707,9 @@ class Agent:
                 "graph_split": self.view.graph_split,
                 "phase": self.view.phase.value,
                 "period_s": self.period_s,
+                "late_computes": self.loop.late_computes,
                 "fc_counters": dict(getattr(self.fc, "counters", {}) or {}),
-                "bus_counters": dict(getattr(self.bus, "counters", {}) or {}),
+                "bus_counters": dict(self.bus.dropped()) if hasattr(self.bus, "dropped") else {},
             }
         )
         self.stats_path.parent.mkdir(parents=True, exist_ok=True)

@@ -4,8 +4,11 @@ The runtime hands this a snapshot (own state, neighbours, reference) and gets ba
 command to send. It reads time only through the injected clock, to time its stages and
 to enforce the MPC's budget: an MPC answer that arrives after its budget is discarded in
 favour of the next rung of the ladder *in the same tick* (shifted previous plan, then the
-consensus law), and every path ends in the safety filter. Without a fresh own state there
-is nothing to filter, so the answer is hold (zero velocity), never a repeat.
+consensus law), and every path ends in the safety filter. `run` is the full step (worker
+thread); `fallback` is the ladder without the MPC, for the event-loop thread when the
+worker is late or busy, with its own filter instance so the two never share solver state.
+Without a fresh own state there is nothing to filter, so the answer is hold (zero
+velocity), never a repeat.
 """
 
 from __future__ import annotations
@@ -105,9 +108,11 @@ class ControlStep:
         consensus_gain: float,
         max_speed_m_s: float,
         mpc_budget_s: float,
+        fallback_safety: SafetyFilter | None = None,
     ) -> None:
         self._mpc = mpc
         self._safety = safety
+        self._fallback_safety = fallback_safety if fallback_safety is not None else safety
         self._clock = clock
         self._steps = horizon_steps
         self._dt_s = dt_s
@@ -115,30 +120,65 @@ class ControlStep:
         self._gain = consensus_gain
         self._max_speed = max_speed_m_s
         self._mpc_budget_s = mpc_budget_s
-        self._prev_plan_vel: np.ndarray | None = None
-        self._prev_plan_pos: np.ndarray | None = None
-        self._prev_plan_stamp_s = 0.0
+        #: The last good plan, replaced (never mutated) as one tuple so a reader on another
+        #: thread sees a consistent (commands, positions, stamp).
+        self._prev_plan: tuple[np.ndarray, np.ndarray, float] | None = None
         self._last_command = ZERO3.copy()
 
     def hold(self) -> StepOutput:
         """Hold, and forget the previous plan: after a gap it is no longer a valid fallback."""
-        self._prev_plan_vel = None
-        self._prev_plan_pos = None
+        self._prev_plan = None
         self._last_command = ZERO3.copy()
         return hold_output()
+
+    def _coupled(self, inp: StepInput, pos: np.ndarray) -> tuple[list[NeighbourInput], np.ndarray]:
+        """Formation neighbours (the nearest max_neighbours) and their offsets, in order."""
+        coupled = [nb for nb in inp.neighbours if nb.formation_neighbour]
+        if len(coupled) > self._max_neighbours:
+            order = np.argsort([np.linalg.norm(nb.pos_ned_m - pos) for nb in coupled])
+            keep = order[: self._max_neighbours]
+            return [coupled[i] for i in keep], inp.offsets_ned_m[keep]
+        return coupled, inp.offsets_ned_m
+
+    def _filter(self, safety: SafetyFilter, inp: StepInput, requested: np.ndarray):
+        nbs = inp.neighbours
+        if nbs:
+            nb_pos = np.stack([nb.pos_ned_m for nb in nbs])
+            nb_vel = np.stack([nb.vel_ned_m_s for nb in nbs])
+            nb_age = np.array([nb.age_s for nb in nbs])
+        else:
+            nb_pos = nb_vel = np.empty((0, 3))
+            nb_age = np.empty(0)
+        return safety.filter(inp.own_pos_ned_m, inp.own_vel_ned_m_s, requested,
+                             [nb.drone_id for nb in nbs], nb_pos, nb_vel, nb_age)
+
+    def fallback(self, inp: StepInput) -> StepOutput:
+        """The ladder below the MPC, filtered: for a tick whose worker is late or busy."""
+        if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
+            return hold_output()
+        t0 = self._clock.now()
+        coupled, offsets = self._coupled(inp, inp.own_pos_ned_m)
+        requested, plan, source = self._fallback(inp, inp.own_pos_ned_m, coupled, offsets)
+        filtered = self._filter(self._fallback_safety, inp, requested)
+        t1 = self._clock.now()
+        return StepOutput(
+            command_vel_ned_m_s=np.asarray(filtered.vel_ned_m_s, dtype=float),
+            requested_vel_ned_m_s=np.asarray(requested, dtype=float),
+            plan_pos_ned_m=np.asarray(plan, dtype=float),
+            source=source,
+            mpc_status="late",
+            mpc_iterations=0,
+            mpc_over_budget=True,
+            certificate=filtered.certificate,
+            mpc_s=0.0,
+            filter_s=t1 - t0,
+        )
 
     def run(self, inp: StepInput) -> StepOutput:
         if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
             return self.hold()
         pos, vel = inp.own_pos_ned_m, inp.own_vel_ned_m_s
-        coupled = [nb for nb in inp.neighbours if nb.formation_neighbour]
-        if len(coupled) > self._max_neighbours:
-            order = np.argsort([np.linalg.norm(nb.pos_ned_m - pos) for nb in coupled])
-            keep = order[: self._max_neighbours]
-            offsets = inp.offsets_ned_m[keep]
-            coupled = [coupled[i] for i in keep]
-        else:
-            offsets = inp.offsets_ned_m
+        coupled, offsets = self._coupled(inp, pos)
         plans = (
             np.stack([align_plan(nb, self._dt_s, self._steps) for nb in coupled])
             if coupled
@@ -156,19 +196,10 @@ class ControlStep:
             requested, plan, source = self._fallback(inp, pos, coupled, offsets)
         else:
             requested, plan, source = result.command_vel_ned_m_s, result.plan_pos_ned_m, result.source
-            self._prev_plan_vel = result.plan_vel_ned_m_s
-            self._prev_plan_pos = result.plan_pos_ned_m
-            self._prev_plan_stamp_s = inp.now_s
+            if result.source == "mpc":
+                self._prev_plan = (result.plan_cmd_ned_m_s, result.plan_pos_ned_m, inp.now_s)
 
-        nb_ids = [nb.drone_id for nb in inp.neighbours]
-        if inp.neighbours:
-            nb_pos = np.stack([nb.pos_ned_m for nb in inp.neighbours])
-            nb_vel = np.stack([nb.vel_ned_m_s for nb in inp.neighbours])
-            nb_age = np.array([nb.age_s for nb in inp.neighbours])
-        else:
-            nb_pos = nb_vel = np.empty((0, 3))
-            nb_age = np.empty(0)
-        filtered = self._safety.filter(pos, vel, requested, nb_ids, nb_pos, nb_vel, nb_age)
+        filtered = self._filter(self._safety, inp, requested)
         t2 = self._clock.now()
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)
         self._last_command = command
@@ -188,15 +219,14 @@ class ControlStep:
     def _fallback(
         self, inp: StepInput, pos: np.ndarray, coupled: list[NeighbourInput], offsets: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, str]:
-        """Next rung after a late MPC: the previous plan shifted to now, else consensus."""
-        if self._prev_plan_vel is not None and self._prev_plan_pos is not None:
-            shift = int(round((inp.now_s - self._prev_plan_stamp_s) / self._dt_s))
-            if 0 <= shift < len(self._prev_plan_vel):
-                vel_cmd = self._prev_plan_vel[shift]
-                plan = np.concatenate(
-                    [self._prev_plan_pos[shift:], np.repeat(self._prev_plan_pos[-1:], shift, axis=0)]
-                )
-                return np.asarray(vel_cmd, dtype=float), plan, "shifted"
+        """Next rung after a late MPC: the previous plan's setpoints shifted to now, else consensus."""
+        prev = self._prev_plan
+        if prev is not None:
+            commands, positions, stamp_s = prev
+            shift = int(round((inp.now_s - stamp_s) / self._dt_s))
+            if 0 <= shift < len(commands):
+                plan = np.concatenate([positions[shift:], np.repeat(positions[-1:], shift, axis=0)])
+                return np.asarray(commands[shift], dtype=float), plan, "shifted"
         # Consensus toward the reference's first point plus the neighbour offsets.
         if coupled:
             x_nb = np.stack([nb.pos_ned_m for nb in coupled])

@@ -4,9 +4,12 @@ Per tick: snapshot (event-loop thread, cheap), compute (MPC + filter, in one wor
 thread so a stalled solver can never stop the heartbeat, MAVLink reception or health
 publication, which are other tasks on the event loop), send, publish, record.
 
-If the compute does not come back by the tick's deadline, the tick is counted as missed
-and the drone is sent hold (zero velocity) in that same tick; while the worker stays
-busy, every tick holds. A late result is thrown away, never sent.
+If the compute does not come back by its share of the tick, the tick falls back in that
+same tick, on the event-loop thread: the previous plan shifted to now, else the consensus
+law, through the safety filter (a fresh, filtered command, so the reciprocal avoidance
+never stops). While the worker stays busy every tick falls back the same way. A late
+result is thrown away, never sent. Only when even the fallback cannot run (no own state,
+or it raises) does the tick send hold (zero velocity).
 """
 
 from __future__ import annotations
@@ -38,12 +41,17 @@ class TickHandler(Protocol):
 
     def compute(self, inp: StepInput) -> StepOutput: ...
 
+    def fallback(self, inp: StepInput) -> StepOutput: ...
+
     def hold_output(self) -> StepOutput: ...
 
     def send(self, out: StepOutput, now_s: float) -> None: ...
 
     def publish(self, out: StepOutput | None, now_s: float, tick: int) -> None: ...
 
+
+#: Share of the period the worker gets before the tick falls back (the rest: fallback, send, publish).
+COMPUTE_SHARE = 0.6
 
 Runner = Callable[[Callable[[StepInput], StepOutput], StepInput], "asyncio.Future[StepOutput]"]
 
@@ -87,6 +95,7 @@ class ControlLoop:
         self._busy: asyncio.Future[StepOutput] | None = None
         self._busy_since_s: float | None = None
         self.schedule: DeadlineSchedule | None = None
+        self.late_computes = 0
 
     def worker_stuck_s(self, now_s: float) -> float:
         """How long the compute worker has been running past a deadline (0 if it is not)."""
@@ -145,29 +154,35 @@ class ControlLoop:
             self._on_tick(timing, source)
 
     async def _compute(self, inp: StepInput, slot: TickSlot) -> StepOutput:
-        """Compute in the worker; hold if it is busy, fails, or misses the tick's send deadline."""
+        """Compute in the worker; fall back in this tick if it is busy, fails or is late."""
         if self._busy is not None and not self._busy.done():
-            return self._handler.hold_output()
+            return self._fallback(inp, slot, "worker still busy")
         self._busy = None
         self._busy_since_s = None
         fut = self._runner(self._handler.compute, inp)
-        # A result computed from this tick's snapshot is fresh until the tick's deadline.
-        send_deadline = slot.deadline_s
+        compute_deadline = slot.start_s + COMPUTE_SHARE * self._period_s
         try:
-            out = await self._clock.wait_until(fut, send_deadline)
+            out = await self._clock.wait_until(fut, compute_deadline)
         except DeadlineExceeded:
             self._busy = fut
             self._busy_since_s = slot.start_s
             fut.add_done_callback(_swallow)
-            log.warning("tick %d: control compute still running at its deadline; holding", slot.index)
-            return self._handler.hold_output()
+            return self._fallback(inp, slot, "compute still running at its deadline")
         except Exception:
-            log.exception("tick %d: control compute failed; holding", slot.index)
-            return self._handler.hold_output()
-        if self._clock.now() > send_deadline:
-            log.warning("tick %d: control compute finished past its deadline; holding", slot.index)
-            return self._handler.hold_output()
+            log.exception("tick %d: control compute failed", slot.index)
+            return self._fallback(inp, slot, "compute failed")
+        if self._clock.now() > compute_deadline:
+            return self._fallback(inp, slot, "compute finished past its deadline")
         return out
+
+    def _fallback(self, inp: StepInput, slot: TickSlot, why: str) -> StepOutput:
+        self.late_computes += 1
+        log.debug("tick %d: %s; falling back", slot.index, why)
+        try:
+            return self._handler.fallback(inp)
+        except Exception:
+            log.exception("tick %d: fallback failed; holding", slot.index)
+            return self._handler.hold_output()
 
 
 def _swallow(fut: asyncio.Future) -> None:

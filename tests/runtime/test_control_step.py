@@ -105,3 +105,18 @@ def test_align_plan_shifts_by_age_and_extrapolates() -> None:
     assert aligned[-1, 0] == pytest.approx(plan[-1, 0] + 20.0 * 0.1)
     no_plan = NeighbourInput(2, np.zeros(3), np.array([1.0, 0.0, 0.0]), np.empty((0, 3)), DT, 0.0, True)
     assert align_plan(no_plan, DT, H)[0, 0] == pytest.approx(DT)
+
+
+def test_fallback_without_the_worker_is_filtered_and_uses_the_last_plan() -> None:
+    clock = VirtualClock()
+    step, mpc = _step(clock)
+    pos = [0.0, 0.0, -5.0]
+    cold = step.fallback(_input(clock.now(), pos))
+    assert cold.source == "consensus" and cold.certificate is not None
+    good = step.run(_input(clock.now(), pos))
+    assert good.source == "mpc"
+    clock.advance(DT)
+    late = step.fallback(_input(clock.now(), pos))
+    assert late.source == "shifted" and late.certificate is not None and late.mpc_over_budget
+    no_state = step.fallback(StepInput(clock.now(), None, None, np.zeros((H, 3)), np.empty((0, 3)), ()))
+    assert no_state.source == "hold"

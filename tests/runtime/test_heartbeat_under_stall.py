@@ -32,6 +32,9 @@ class StalledSolver:
         time.sleep(self.stall_s)
         return StepOutput(np.ones(3), np.ones(3), np.zeros((20, 3)), "mpc", "solved", 1, False, None, 0.0, 0.0)
 
+    def fallback(self, inp: StepInput) -> StepOutput:
+        return StepOutput(np.zeros(3), np.ones(3), np.zeros((20, 3)), "consensus", "late", 0, True, None, 0.0, 0.0)
+
     def hold_output(self) -> StepOutput:
         return hold_output()
 
@@ -88,5 +91,5 @@ def test_heartbeat_keeps_1_hz_while_the_mpc_is_stalled() -> None:
     during = [b for b in beats if b > t0 + 0.5]
     assert len(during) >= 3, beats
     assert max(np.diff(during)) < 1.5
-    # and no stale command went out while the solver hung: only holds
-    assert sources and set(sources) == {"hold"}
+    # and no stale command went out while the solver hung: only the in-tick fallback
+    assert sources and set(sources) == {"consensus"}

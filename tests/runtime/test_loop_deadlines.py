@@ -30,6 +30,7 @@ class ScriptedHandler:
         self.calls = 0
         self.sent: list[tuple[float, str, np.ndarray]] = []
         self.tick_starts: list[float] = []
+        self.fallback_fails = False
 
     def plan(self, now_s: float) -> TickPlan:
         self.tick_starts.append(now_s)
@@ -40,6 +41,12 @@ class ScriptedHandler:
         self.calls += 1
         out = hold_output()
         return StepOutput(np.array([1.0, 0.0, 0.0]), out.requested_vel_ned_m_s, np.zeros((20, 3)), "mpc", "solved", 10, False, None, 0.0, 0.0)
+
+    def fallback(self, inp: StepInput) -> StepOutput:
+        if self.fallback_fails:
+            raise RuntimeError("no fallback either")
+        return StepOutput(np.array([0.0, 0.5, 0.0]), np.zeros(3), np.zeros((20, 3)), "fallback", "late", 0, True,
+                          None, 0.0, 0.0)
 
     def hold_output(self) -> StepOutput:
         return hold_output()
@@ -73,14 +80,17 @@ def test_ticks_start_on_absolute_deadlines_without_drift() -> None:
     assert all(source == "mpc" for _, source, _ in handler.sent)
 
 
-def test_slow_tick_is_counted_holds_in_the_same_tick_and_causes_no_burst() -> None:
+def test_slow_tick_is_counted_falls_back_in_the_same_tick_and_causes_no_burst() -> None:
     clock = VirtualClock(start_s=0.0)
     handler = ScriptedHandler(clock, {3: 0.035})  # the 4th compute stalls for 3.5 periods
     loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
     asyncio.run(_run_ticks(loop, handler, 10))
-    # the late result is not sent: that tick sends hold (zero velocity)
-    assert handler.sent[3][1] == "hold"
-    assert np.array_equal(handler.sent[3][2], np.zeros(3))
+    # the late result is not sent: that tick sends the (filtered) fallback instead
+    assert handler.sent[3][1] == "fallback"
+    assert np.array_equal(handler.sent[3][2], [0.0, 0.5, 0.0])
+    # the first tick after the stall starts 5 ms into its slot: its compute share is gone too
+    assert handler.sent[4][1] == "fallback"
+    assert loop.late_computes == 2
     assert loop.stats.deadline_misses == 1
     assert loop.stats.skipped_ticks == 2  # slots 4 and 5 passed during the stall
     starts = np.array(handler.tick_starts)
@@ -89,8 +99,26 @@ def test_slow_tick_is_counted_holds_in_the_same_tick_and_causes_no_burst() -> No
     assert np.allclose(starts[5:9], [0.07, 0.08, 0.09, 0.10])
     gaps = np.diff(starts[4:])
     assert np.all(gaps >= PERIOD_S / 2 - 1e-9)
-    assert all(source == "mpc" for _, source, _ in handler.sent[4:])
+    assert all(source == "mpc" for _, source, _ in handler.sent[5:])
     assert loop.stats.deadline_miss_ratio > 0
+
+
+def test_compute_that_finishes_just_past_its_share_falls_back() -> None:
+    clock = VirtualClock(start_s=0.0)
+    handler = ScriptedHandler(clock, {2: 0.0065})  # on time for the tick, late for the compute share
+    loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
+    asyncio.run(_run_ticks(loop, handler, 5))
+    assert [s for _, s, _ in handler.sent[:4]] == ["mpc", "mpc", "fallback", "mpc"]
+    assert loop.stats.deadline_misses == 0
+
+
+def test_hold_when_even_the_fallback_fails() -> None:
+    clock = VirtualClock(start_s=0.0)
+    handler = ScriptedHandler(clock, {1: 0.02})
+    handler.fallback_fails = True
+    loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
+    asyncio.run(_run_ticks(loop, handler, 4))
+    assert handler.sent[1][1] == "hold" and np.array_equal(handler.sent[1][2], np.zeros(3))
 
 
 class BlockingHandler(ScriptedHandler):
@@ -110,7 +138,7 @@ class BlockingHandler(ScriptedHandler):
 
 
 def test_hung_compute_holds_every_tick_while_other_tasks_keep_running() -> None:
-    """A solver that hangs in its worker thread: each tick sends hold; the event loop stays free."""
+    """A solver that hangs in its worker thread: each tick falls back; the event loop stays free."""
 
     async def scenario() -> tuple[list, int, ControlLoop]:
         release = threading.Event()
@@ -146,12 +174,12 @@ def test_hung_compute_holds_every_tick_while_other_tasks_keep_running() -> None:
 
     sent, beats, loop = asyncio.run(scenario())
     sources = [s for _, s, _ in sent]
-    # during the stall: holds, never the stale command
+    # during the stall: the in-tick fallback, never the stale command
     assert sources[:5] == ["mpc"] * 5
     held = sources[5:]
-    assert held.count("hold") >= 20
+    assert held.count("fallback") >= 20
     first_after = next(i for i, s in enumerate(held) if s == "mpc")
-    assert all(s == "hold" for s in held[:first_after])
+    assert all(s == "fallback" for s in held[:first_after])
     # the heartbeat stand-in kept ticking at roughly its 50 Hz while the solver hung for 0.6 s
     assert beats >= 15
-    assert loop.stats.holds >= 20
+    assert loop.stats.fallbacks["fallback"] >= 20 and loop.late_computes >= 20
