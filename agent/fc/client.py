@@ -157,6 +157,7 @@ class FlightController:
         self._last_setpoint_s: float | None = None
         self._keepalive_task: asyncio.Task | None = None
         self._keepalive_since_s = 0.0
+        self._mode_change_pending = False
         self._requested_rates: dict[str, float] | None = None
         self._rerequest_task: asyncio.Task | None = None
         self.link.subscribe(self._on_message)
@@ -438,7 +439,18 @@ class FlightController:
         if not self.telemetry.armed:
             await self.arm()
         params = profile.takeoff_command_params(altitude_rel_m, home.alt_m)
-        result = await self.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, params)
+        try:
+            result = await self.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, params)
+        except CommandTimeout:
+            result = None
+        if result != mavlink.MAV_RESULT_ACCEPTED and self._taking_off(profile):
+            # On a lossy link the ACCEPTED can be lost and a late retry refused ("already
+            # flying"): what the vehicle does is the answer that counts.
+            log.warning("%s: takeoff answered %s but the vehicle is climbing; continuing", self.url,
+                        "nothing" if result is None else result_name(result))
+            result = mavlink.MAV_RESULT_ACCEPTED
+        if result is None:
+            raise CommandTimeout(f"{self.url}: takeoff not acknowledged", mavlink.MAV_CMD_NAV_TAKEOFF, None)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             log.error("%s: takeoff refused (%s); disarming", self.url, result_name(result))
             try:
@@ -463,17 +475,29 @@ class FlightController:
                 )
             await asyncio.sleep(0.05)
 
+    def _taking_off(self, profile: pf.AutopilotProfile) -> bool:
+        """The vehicle shows it is executing a takeoff: armed and in its takeoff mode, or in the air."""
+        state = self.state()
+        in_air = state is not None and state.in_air
+        return self.telemetry.armed and (in_air or (self.mode == profile.takeoff_mode and not profile.takeoff_in_offboard_mode))
+
     async def start_offboard(self) -> None:
         """Enter the mode in which velocity setpoints act (PX4 OFFBOARD after priming; ArduPilot GUIDED)."""
         profile = self._require_profile()
         self._start_keepalive()
         if profile.offboard_needs_stream:
             await asyncio.sleep(self.offboard_prime_s)  # the keep-alive streams zero velocity meanwhile
+        # The zero-velocity stream must not time out while the mode change is still being
+        # retried (a lossy link can take longer than keepalive_max_s to confirm OFFBOARD).
+        self._mode_change_pending = True
         try:
             await self.set_mode(profile.offboard_mode)
         except BaseException:
             await self._stop_keepalive()
             raise
+        finally:
+            self._mode_change_pending = False
+            self._keepalive_since_s = self._clock()
 
     def send_velocity_ned(self, vel_ned_m_s: Iterable[float]) -> None:
         """Send one velocity setpoint (NED, m/s, LOCAL_NED frame). Never blocks; raises on NaN/inf."""
@@ -538,7 +562,7 @@ class FlightController:
             quiet_since = self._keepalive_since_s if last is None or last < self._keepalive_since_s else last
             silent_s = now - quiet_since
             if silent_s >= self.keepalive_gap_s:
-                if self.keepalive_max_s is None or silent_s <= self.keepalive_max_s:
+                if self.keepalive_max_s is None or silent_s <= self.keepalive_max_s or self._mode_change_pending:
                     self._send_velocity(zero)
                     self._counters["setpoints_keepalive"] += 1
                     warned = False

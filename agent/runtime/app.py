@@ -39,6 +39,11 @@ log = logging.getLogger(__name__)
 #: Own state older than this (since the last real telemetry sample) is not fresh: hold.
 OWN_STATE_TIMEOUT_S = 0.3
 MISSION_PERIOD_S = 0.1
+#: How long a lost neighbour's last position is still avoided, and the data age its safety
+#: radius is grown with (its autopilot's failsafe keeps it near there; a longer memory would
+#: only block airspace a landed drone has left).
+LOST_OBSTACLE_MEMORY_S = 60.0
+LOST_OBSTACLE_AGE_S = 0.3
 #: The compute worker running this long past a deadline counts as hung for the systemd watchdog.
 WORKER_STUCK_S = 0.5
 #: One landing attempt may take this long (5 m at PX4's 0.7 m/s is ~7 s; generous for 60 m).
@@ -122,7 +127,7 @@ class SharedView:
     mission_step: int = -1
     command: str = "wait"
     coordinator_seen: bool = False
-    alive: frozenset[int] = frozenset()
+    alive: frozenset[int] | None = None  # None: not judged yet
     lambda_2: float = math.nan
     graph_split: bool = False
     last_output: StepOutput | None = None
@@ -257,9 +262,18 @@ class Agent:
         coupled_ids: list[int] = []
         ages = []
         for nb in snapshot.neighbours.values():
-            if nb.status == "lost" or nb.state is None:
+            if nb.state is None:
                 continue
             st = nb.state
+            if nb.status == "lost":
+                # A lost drone's autopilot holds (or lands) where it was: keep avoiding its last
+                # position as a still obstacle, but never couple the formation to it.
+                if nb.age_s <= LOST_OBSTACLE_MEMORY_S:
+                    neighbours.append(
+                        NeighbourInput(nb.drone_id, np.asarray(st.pos_ned_m, dtype=float), np.zeros(3),
+                                       np.empty((0, 3)), 0.0, min(float(nb.age_s), LOST_OBSTACLE_AGE_S), False)
+                    )
+                continue
             is_formation = nb.drone_id in self.graph_neighbours
             neighbours.append(
                 NeighbourInput(
@@ -284,7 +298,10 @@ class Agent:
              if hasattr(nb.status, "value") else str(nb.status), "used": nb.status != "lost" and nb.state is not None}
             for nb in snapshot.neighbours.values()
         ]
-        self._check_graph(frozenset(n.drone_id for n in neighbours if n.formation_neighbour))
+        self._check_graph(frozenset(
+            nb.drone_id for nb in snapshot.neighbours.values()
+            if nb.status != "lost" and nb.state is not None and nb.drone_id in self.graph_neighbours
+        ))
         reference = self.geometry.slot_trajectory(ref, self.id, now_s, self.mpc_dt_s, self.horizon)
         offsets = self.geometry.offsets_ned_m(ref, self.id, coupled_ids)
         inp = StepInput(
@@ -626,7 +643,7 @@ class Agent:
                         tick_rate_hz=1.0 / self.period_s,
                         deadline_miss_ratio=min(1.0, stats.deadline_miss_ratio),
                         tick_p99_ms=stats.compute_s.percentile(99) * 1e3,
-                        neighbours_fresh=len(self.view.alive),
+                        neighbours_fresh=len(self.view.alive or ()),
                         lambda_2=self.view.lambda_2 if math.isfinite(self.view.lambda_2) else 0.0,
                         fc_link_up=bool(self.fc.link_up),
                         armed=bool(self.fc.armed),
@@ -642,7 +659,7 @@ class Agent:
             if self.notifier is not None:
                 self.notifier.status(
                     f"drone {self.id}: {self.view.phase.value}, fc {'up' if self.fc.link_up else 'DOWN'}, "
-                    f"{len(self.view.alive)} neighbours, miss {stats.deadline_miss_ratio:.2%}"
+                    f"{len(self.view.alive or ())} neighbours, miss {stats.deadline_miss_ratio:.2%}"
                 )
 
     # --- lifecycle -------------------------------------------------------------------------

@@ -182,3 +182,34 @@ def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
     assert error < 0.2, (error, sources)
     assert sources.get("hold", 0) == 0, sources
     assert sources.get("mpc", 0) > 0.8 * sum(sources.values()), sources
+
+
+def test_a_lost_neighbour_stays_an_obstacle_but_leaves_the_formation() -> None:
+    cfg = load_config(REPO / "config" / "swarm.yaml")
+    ids = tuple(sorted(cfg.swarm.ids))
+    clock = VirtualClock(start_s=100.0)
+    vehicle = Vehicle(VehicleParams(), np.array([0.0, 0.0, -5.0]))
+    fc = VirtualFc(vehicle)
+    fc.take_sample(100.0)
+    net = Network()
+    bus = VirtualBus(1, ids, net)
+    agent = Agent(config_for_drone(cfg, 1), fc, bus, clock, runner=None)
+    agent.view.phase = Phase.FLY
+    last = wire.StateMsg(2, 7, 90.0, (3.0, 0.0, -5.0), (2.0, 0.0, 0.0), 0.05, np.zeros((20, 3)))
+    lost = NeighbourView(2, NeighbourStatus.LOST, last, 95.0, 5.0, False)
+    fresh = NeighbourView(5, NeighbourStatus.FRESH, wire.StateMsg(5, 9, 99.99, (0.0, -4.0, -5.0), (0.0, 0.0, 0.0),
+                                                                  0.05, np.zeros((20, 3))), 99.99, 0.01, True)
+    bus.snapshot = lambda now_s: NeighbourSnapshot(now_s, {2: lost, 5: fresh}, {}, 0, frozenset({5}))
+    plan = agent.plan(100.0)
+    assert plan.mode == "control"
+    by_id = {nb.drone_id: nb for nb in plan.inp.neighbours}
+    assert not by_id[2].formation_neighbour and by_id[5].formation_neighbour
+    assert np.array_equal(by_id[2].vel_ned_m_s, np.zeros(3)) and np.allclose(by_id[2].pos_ned_m, [3.0, 0.0, -5.0])
+    assert plan.inp.offsets_ned_m.shape == (1, 3)  # coupled to drone 5 only
+    # drone 2 lost from the ring 1-2-3-4-5 leaves the path 1-5-4-3: still connected, lambda_2 smaller
+    assert agent.view.alive == frozenset({5}) and not agent.view.graph_split
+    assert 0 < agent.view.lambda_2 < 1.382
+    # both of drone 1's graph neighbours lost: this drone can no longer certify the formation
+    bus.snapshot = lambda now_s: NeighbourSnapshot(now_s, {2: lost}, {}, 0, frozenset())
+    agent.plan(100.01)
+    assert agent.view.graph_split and agent.view.lambda_2 < 1e-9
