@@ -5,7 +5,7 @@
 - ``mpc``: one drone's distributed MPC on OSQP (built once, vectors updated per tick).
 - ``safety``: the always-on safety filter (reciprocal CBF / ORCA), re-exported lazily below.
 
-Equations: docs/control.md (graph, formation, MPC) and docs/control_safety.md (filter).
+Equations: docs/control.md (graph, formation, MPC, safety filter).
 """
 
 from __future__ import annotations

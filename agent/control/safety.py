@@ -3,7 +3,7 @@
 Velocity-level filter for a velocity-controlled multirotor, frame NED (north, east, down), SI units.
 Every tick: the command closest to the requested one that satisfies, for every neighbour, a
 reciprocal barrier constraint, the altitude floor/ceiling and geofence barriers, and the speed
-(and optional acceleration) limits.  Equations: docs/control_safety.md.
+(and optional acceleration) limits.  Equations: docs/control.md (Safety filter).
 
 Why a *lead point*: the flight controller tracks the velocity command with a first-order lag
 (v' = (u - v)/tau per axis), so position does not integrate the command.  The point
@@ -395,7 +395,7 @@ class SafetyFilter:
 
     def _cbf_rows(self, r: np.ndarray, vr: np.ndarray, tv: np.ndarray, s: np.ndarray,
                   d_eff: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """Reciprocal CBF rows  a . u_i >= -share * c  (normalised), see docs/control_safety.md."""
+        """Reciprocal CBF rows  a . u_i >= -share * c  (normalised), see docs/control.md."""
         cfg = self.config
         w = tv / s[:, None]                                # d/dt sqrt(|tau v_ij|^2+eps^2) = w.(u_ij - v_ij)
         a = 2.0 * (r - d_eff[:, None] * w)
