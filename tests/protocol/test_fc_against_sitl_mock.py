@@ -231,7 +231,9 @@ def test_link_drop_detected_after_3_s_and_recovered(tmp_path: Path) -> None:
 
 
 async def _lossy_flight(tmp_path: Path) -> None:
-    fc = _fc()
+    # 20 % loss each way loses a command or its ACK 36 % of the time: give each command enough
+    # tries that a whole flight's worth of them goes through reliably (0.36**13 per command).
+    fc = _fc(command_retries=12)
     await fc.start()
     mock = SitlMock(fc, "ardupilot", tmp_path, "--fault-loss-up", "0.2", "--fault-loss-down", "0.2", "--seed", "3")
     failed = True

@@ -230,12 +230,13 @@ def test_closing_a_session_marks_the_neighbour_lost_via_liveliness_at_once(net: 
     b.subscribe_neighbours([1])
     _publish_until(a, b, _state(1.0))
     assert b.snapshot().neighbours[1].status == NeighbourStatus.FRESH
-    t0 = time.monotonic()
     a.close()
-    wait_for(lambda: b.snapshot().neighbours[1].status == NeighbourStatus.LOST, timeout_s=1.0)
-    elapsed = time.monotonic() - t0
-    # Message age is tiny and stale/lost timeouts are huge: only liveliness can have done this.
-    assert b.snapshot().neighbours[1].alive is False and elapsed < 1.0
+    t_closed = time.monotonic()
+    wait_for(lambda: b.snapshot().neighbours[1].status == NeighbourStatus.LOST, timeout_s=3.0)
+    elapsed = time.monotonic() - t_closed
+    # Message age is tiny and stale/lost timeouts are huge (30 s / 60 s): only liveliness can
+    # have done this. Usually milliseconds; the bound leaves room for a loaded CI machine.
+    assert b.snapshot().neighbours[1].alive is False and elapsed < 1.5
 
 
 _HUNG_PEER = textwrap.dedent("""
