@@ -238,7 +238,7 @@ class ZenohSource:
 
         self.picture = picture
         self._clock = clock
-        self._guard = wire.SequenceGuard()
+        self._receiver = wire.Receiver()
         self._lock = threading.Lock()
         self.drops: Counter[str] = Counter()
         self.received = 0
@@ -262,16 +262,12 @@ class ZenohSource:
 
     def _decode(self, sample: Any, expect: wire.MsgType, allowed: Any, key_id: int | None) -> Any:
         try:
-            msg = wire.decode(key_id, sample.payload.to_bytes(), allowed, expect=expect)
+            msg = self._receiver.accept(key_id, sample.payload.to_bytes(), allowed, expect=expect)
         except wire.WireError as exc:
             with self._lock:
                 self.drops[exc.reason] += 1
             return None
         with self._lock:
-            why = self._guard.admit((key_id, int(expect)), msg.boot_id, msg.seq)
-            if why is not None:
-                self.drops[why] += 1
-                return None
             self.received += 1
         return msg
 

@@ -30,6 +30,7 @@ import json
 import math
 import secrets
 import struct
+import threading
 from collections import deque
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -58,6 +59,7 @@ __all__ = [
     "encode",
     "decode",
     "SequenceGuard",
+    "Receiver",
     "new_boot_id",
 ]
 
@@ -677,6 +679,29 @@ class SequenceGuard:
 
     def forget(self, stream: Hashable) -> None:
         self._streams.pop(stream, None)
+
+
+class Receiver:
+    """What every subscriber does with a payload: decode, validate, refuse replays. Thread-safe.
+
+    One per receiving endpoint (a drone's bus, a coordinator, the live view, the launcher), so
+    the replay rule is the same everywhere; streams are (sender id, message type).
+    """
+
+    def __init__(self, remember_boots: int = 8) -> None:
+        self._guard = SequenceGuard(remember_boots)
+        self._lock = threading.Lock()
+
+    def accept(self, key_id: int | None, payload: bytes | bytearray | memoryview, allowed_ids: Collection[int],
+               *, expect: "MsgType | None" = None, max_plan_len: int = 200) -> Msg:
+        """The decoded message, or WireError(reason) for a malformed, foreign or replayed one."""
+        msg = decode(key_id, payload, allowed_ids, max_plan_len=max_plan_len, expect=expect)
+        stream = (msg.sender_id, expect if expect is not None else type(msg).__name__)
+        with self._lock:
+            reason = self._guard.admit(stream, msg.boot_id, msg.seq)
+        if reason is not None:
+            raise WireError(reason, f"sender {msg.sender_id} boot {msg.boot_id:#x} seq {msg.seq}")
+        return msg
 
 
 def plan_from_array(plan: ArrayLike) -> NDArray[np.float64]:

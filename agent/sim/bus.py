@@ -114,7 +114,7 @@ class SwarmObserver:
         self._state: dict[int, tuple[wire.StateMsg, float]] = {}
         self._health: dict[int, wire.HealthMsg] = {}
         self._alive: dict[int, bool] = {}
-        self._guard = wire.SequenceGuard()
+        self._receiver = wire.Receiver()
         self.drops: Counter[str] = Counter()
         self._record_period_s = record_period_s
         self._last_rec: dict[int, float] = {}
@@ -142,16 +142,11 @@ class SwarmObserver:
         key = str(sample.key_expr)
         key_id = _id_from_key(key)
         try:
-            msg = wire.decode(key_id, sample.payload.to_bytes(), self.ids, expect=expect)
+            msg = self._receiver.accept(key_id, sample.payload.to_bytes(), self.ids, expect=expect)
         except wire.WireError as e:
             with self._lock:
                 self.drops[e.reason] += 1
             return None
-        with self._lock:
-            why = self._guard.admit((key_id, int(expect)), msg.boot_id, msg.seq)
-            if why is not None:
-                self.drops[why] += 1
-                return None
         assert key_id is not None
         return key_id, msg
 

@@ -323,3 +323,18 @@ def test_sequence_guard_never_accepts_a_seq_twice_within_a_boot(events: list[tup
 def test_boot_ids_are_random_and_nonzero() -> None:
     ids = {W.new_boot_id() for _ in range(50)}
     assert len(ids) > 45 and 0 not in ids
+
+
+def test_receiver_decodes_once_and_refuses_the_replay() -> None:
+    from agent.wire import Receiver
+
+    msg = StateMsg(3, 0, 1.0, (0.0, 0.0, -5.0), (0.0, 0.0, 0.0), 0.05)
+    payload = encode(msg, sender_id=3, boot_id=7, seq=1)
+    rx = Receiver()
+    assert rx.accept(3, payload, {1, 2, 3}, expect=MsgType.STATE).sender_id == 3
+    with pytest.raises(WireError) as err:
+        rx.accept(3, payload, {1, 2, 3}, expect=MsgType.STATE)
+    assert err.value.reason == "replayed"
+    with pytest.raises(WireError) as err:
+        rx.accept(2, payload, {1, 2, 3}, expect=MsgType.STATE)
+    assert err.value.reason == "id_mismatch"
