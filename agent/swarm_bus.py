@@ -38,7 +38,7 @@ import zenoh
 from agent import wire
 from agent.config import DroneConfig, NeighboursSection, ZenohSection
 from agent.wire import (
-    COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, SequenceGuard, StateMsg, WireError,
+    COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, StateMsg, WireError,
 )
 from agent.zenoh_config import build_zenoh_config
 
@@ -81,6 +81,12 @@ def reference_key(swarm: str) -> str:
 
 def mission_key(swarm: str) -> str:
     return f"swarm/{swarm}/cmd/mission"
+
+
+#: A state message can be overtaken by its sender's liveliness loss (data and liveliness travel
+#: separately): one that arrives this soon after the token went was in flight and does not
+#: make the sender alive again; later messages do (the token may come back).
+LIVELINESS_IN_FLIGHT_S = 0.2
 
 
 class BusError(RuntimeError):
@@ -165,7 +171,7 @@ class _BusBase:
         self.boot_id = wire.new_boot_id()
         self._clock = clock
         self._lock = threading.Lock()
-        self._guard = SequenceGuard()
+        self._receiver = wire.Receiver()
         self._dropped: dict[str, int] = {}
         self._drop_log: dict[str, tuple[float, int]] = {}
         self._received = 0
@@ -229,17 +235,12 @@ class _BusBase:
         """Decode + validate + replay check; None if dropped (counted)."""
         now = self._clock()
         try:
-            msg = wire.decode(key_id, payload, allowed, max_plan_len=max_plan_len, expect=expect)
+            msg = self._receiver.accept(key_id, payload, allowed, expect=expect, max_plan_len=max_plan_len)
         except WireError as exc:
             self._drop(exc.reason, key, exc.detail)
             return None
         with self._lock:
-            reason = self._guard.admit((msg.sender_id, expect), msg.boot_id, msg.seq)
-            if reason is None:
-                self._received += 1
-        if reason is not None:
-            self._drop(reason, key, f"sender {msg.sender_id} boot {msg.boot_id:#x} seq {msg.seq}")
-            return None
+            self._received += 1
         return msg, now
 
     # -- queries ---------------------------------------------------------------------------
@@ -424,7 +425,7 @@ class SwarmBus(_BusBase):
                 views[i] = NeighbourView(i, NeighbourStatus.LOST, None, None, float("inf"), alive_flag)
                 continue
             age = max(0.0, now - slot.received_s)
-            if live is not None and not live[0] and live[1] >= slot.received_s:
+            if live is not None and not live[0] and live[1] >= slot.received_s - LIVELINESS_IN_FLIGHT_S:
                 status = NeighbourStatus.LOST  # token gone after the last message: lost at once
             elif age <= self.stale_after_s:
                 status = NeighbourStatus.FRESH
