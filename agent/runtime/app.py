@@ -15,7 +15,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -131,7 +131,6 @@ class SharedView:
     lambda_2: float = math.nan
     graph_split: bool = False
     last_output: StepOutput | None = None
-    events: list[str] = field(default_factory=list)
 
 
 class Agent:
