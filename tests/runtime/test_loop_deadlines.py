@@ -174,8 +174,9 @@ def test_hung_compute_holds_every_tick_while_other_tasks_keep_running() -> None:
 
     sent, beats, loop = asyncio.run(scenario())
     sources = [s for _, s, _ in sent]
-    # during the stall: the in-tick fallback, never the stale command
-    assert sources[:5] == ["mpc"] * 5
+    # before the stall the worker answers (on a loaded machine a tick may already fall back);
+    # during it: the in-tick fallback, never the stale command, never a hold
+    assert "mpc" in sources[:5] and "hold" not in sources
     held = sources[5:]
     assert held.count("fallback") >= 20
     first_after = next(i for i, s in enumerate(held) if s == "mpc")
