@@ -544,7 +544,8 @@ class Coordinator(_BusBase):
 
     def publish_reference(self, centre_ned_m: tuple[float, float], altitude_m: float, heading_deg: float,
                           shape: str, spacing_m: float, speed_m_s: float = 0.0,
-                          points: tuple[tuple[float, float, float], ...] = ()) -> ReferenceMsg:
+                          points: tuple[tuple[float, float, float], ...] = (),
+                          slot_of: tuple[int, ...] = ()) -> ReferenceMsg:
         """Publish a new reference; its version exceeds every earlier one (seeded from wall-clock ms).
 
         Raises WireError if a value is invalid (nothing is sent then).
@@ -553,7 +554,7 @@ class Coordinator(_BusBase):
         msg = ReferenceMsg(self.sender_id, 0, self._clock(), self._ref_version,
                            (float(centre_ned_m[0]), float(centre_ned_m[1])), float(altitude_m), float(heading_deg),
                            shape, float(spacing_m), float(speed_m_s), tuple(tuple(map(float, p)) for p in points),
-                           self.boot_id)
+                           self.boot_id, tuple(int(k) for k in slot_of))
         self._put(self._ref_pub, MsgType.REFERENCE, msg)
         return msg
 

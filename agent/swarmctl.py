@@ -193,7 +193,7 @@ def _run_mission(coord, cfg, mission_path: Path, timeout_s: float) -> int:
             goal = ref.centre_goal_ne_m or ref.centre_ne_m
             speed = math.hypot(*ref.centre_vel_ne_m_s)
             coord.publish_reference(goal, ref.altitude_m, math.degrees(ref.heading_rad), ref.shape, ref.spacing_m,
-                                    speed, ref.points_ned_m)
+                                    speed, ref.points_ned_m, ref.slot_of)
         coord.publish_mission_cmd({"takeoff": "takeoff", "land": "land"}.get(status.command, "resume"))
         if status.finished:
             print("mission complete: every drone landed")

@@ -64,7 +64,7 @@ __all__ = [
 ]
 
 MAGIC = b"SW"
-WIRE_VERSION = 1
+WIRE_VERSION = 2  # 2: ReferenceMsg carries slot_of
 #: Sender id of a coordinator (`swarmctl`); drone ids are 1..255.
 COORDINATOR_ID = 0
 
@@ -258,6 +258,9 @@ class ReferenceMsg:
     speed_m_s: float = 0.0  # max speed of the centre towards a new position; 0: the agent's default
     points: tuple[tuple[float, float, float], ...] = ()  # shape "points": NED offsets (m)
     boot_id: int = 0
+    #: slot_of[k] = slot index of the k-th drone (sorted ids): the coordinator's assignment
+    #: (a permutation of 0..K-1); empty: drone k flies slot k.
+    slot_of: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -394,6 +397,8 @@ def _check_reference(m: ReferenceMsg) -> None:
     for p in m.points:
         for v in p:
             _within("points", v, -MAX_ABS_POS_M, MAX_ABS_POS_M)
+    if len(m.slot_of) > MAX_POINTS or sorted(m.slot_of) != list(range(len(m.slot_of))):
+        raise WireError("out_of_range", "slot_of must be a permutation of 0..K-1 (K <= 255)")
 
 
 def _check_cmd(m: MissionCmdMsg) -> None:
@@ -469,6 +474,7 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
             _REFERENCE.pack(msg.ref_version, n, e, msg.altitude_m, msg.heading_deg, msg.spacing_m, msg.speed_m_s,
                             SHAPE_CODES[msg.shape], len(msg.points)),
             *(_POINT.pack(*p) for p in msg.points),
+            bytes((len(msg.slot_of), *msg.slot_of)),
         ))
     if isinstance(msg, MissionCmdMsg):
         _check_cmd(msg)
@@ -624,12 +630,16 @@ def _decode(key_id: int | None, payload: bytes, allowed_ids: Collection[int], ma
         off += _REFERENCE.size
         if npts > MAX_POINTS:
             raise WireError("out_of_range", "too many points")
-        _exact(payload, off + _POINT.size * npts)
+        slots_off = off + _POINT.size * npts
+        _need(payload, slots_off + 1)
+        nslots = payload[slots_off]
+        _exact(payload, slots_off + 1 + nslots)
         if shape_code not in _SHAPE_NAMES:
             raise WireError("out_of_range", f"shape code {shape_code}")
         points = tuple(_POINT.unpack_from(payload, off + _POINT.size * i) for i in range(npts))
+        slot_of = tuple(payload[slots_off + 1:slots_off + 1 + nslots])
         ref = ReferenceMsg(sender_id, seq, stamp_s, version, (n, e), alt, heading, _SHAPE_NAMES[shape_code],
-                           spacing, speed, points, boot_id)
+                           spacing, speed, points, boot_id, slot_of)
         _check_reference(ref)
         return ref
     return _decode_cmd(payload, off, (sender_id, boot_id, seq, stamp_s))

@@ -66,9 +66,20 @@ def _phase_of(code: int) -> Phase:
 
 
 def reference_from_msg(
-    msg: ReferenceMsg, current: FormationReference | None, now_s: float, default_speed_m_s: float
+    msg: ReferenceMsg, current: FormationReference | None, now_s: float, default_speed_m_s: float,
+    drone_count: int,
 ) -> FormationReference:
-    """A coordinator reference: the new shape at once; the centre moves to the new one at its speed."""
+    """A coordinator reference: the new shape at once; the centre moves to the new one at its speed.
+
+    The coordinator's slot assignment is taken only if it covers exactly this swarm's drones; a
+    coordinator configured for another swarm size gets identity slots (and a warning), the same on
+    every drone, so the drones still agree.
+    """
+    slot_of = msg.slot_of
+    if slot_of and len(slot_of) != drone_count:
+        log.warning("reference %d assigns %d slots for %d drones: ignoring the assignment",
+                    msg.ref_version, len(slot_of), drone_count)
+        slot_of = ()
     start = current.centre_at(now_s) if current is not None else np.array(msg.centre_ned_m, dtype=float)
     goal = np.array(msg.centre_ned_m, dtype=float)
     speed = msg.speed_m_s or default_speed_m_s
@@ -85,6 +96,7 @@ def reference_from_msg(
         centre_goal_ne_m=(float(goal[0]), float(goal[1])),
         stamp_s=now_s,
         points_ned_m=tuple(msg.points),
+        slot_of=tuple(slot_of),
         version=msg.ref_version,
     )
 
@@ -433,7 +445,8 @@ class Agent:
         if self.view.coordinator_seen:
             if ref_msg is not None and ref_msg.ref_version != self._ref_version_seen:
                 self._ref_version_seen = ref_msg.ref_version
-                self._set_reference(reference_from_msg(ref_msg, self.view.reference, now_s, self.default_speed_m_s))
+                self._set_reference(reference_from_msg(ref_msg, self.view.reference, now_s, self.default_speed_m_s,
+                                                      len(self.cfg.swarm.ids)))
             for cmd in cmds:
                 self._apply_command(cmd, now_s)
             return
@@ -478,8 +491,9 @@ class Agent:
                 heading_deg=cmd.heading_deg if cmd.heading_deg is not None else math.degrees(ref.heading_rad),
                 shape=cmd.shape or ref.shape, spacing_m=cmd.spacing_m or ref.spacing_m,
                 speed_m_s=cmd.speed_m_s or 0.0,
+                slot_of=ref.slot_of,  # every drone applies the same command to the same assignment
             )
-            self._set_reference(reference_from_msg(msg, ref, now_s, self.default_speed_m_s))
+            self._set_reference(reference_from_msg(msg, ref, now_s, self.default_speed_m_s, len(self.cfg.swarm.ids)))
             if self.view.phase.airborne:
                 self.view.command = "fly"
 

@@ -62,6 +62,7 @@ def reference_msg(ref: FormationReference, step_kind: str, now_s: float, version
         spacing_m=float(ref.spacing_m),
         speed_m_s=float(speed),
         points=tuple(tuple(float(x) for x in p) for p in ref.points_ned_m) if ref.shape == "points" else (),
+        slot_of=tuple(ref.slot_of),
     )
 
 
@@ -74,9 +75,6 @@ class MissionDriver:
             initial_reference(cfg.formation),
             settle_error_m=cfg.mission.step_settle_error_m,
             step_timeout_s=cfg.mission.step_timeout_s,
-            # ReferenceMsg carries no slot assignment, so the agents fly slot k = k-th id; the
-            # coordinator must judge "settled" against those same slots, not a re-assignment.
-            reassign_slots=False,
         )
         self.steps = steps
         self.ids = tuple(ids)

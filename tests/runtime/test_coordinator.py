@@ -88,3 +88,29 @@ def test_step_timeout_advances() -> None:
 def test_unknown_step_kind_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown mission step"):
         MissionStep("loop-the-loop")
+
+
+def test_slot_assignment_reaches_the_agents_through_the_wire() -> None:
+    """The launcher's reference carries the Hungarian assignment; every agent flies the slot the
+    coordinator judges it against (before wire v2 the agents flew id-order slots, and a pentagon ->
+    line change crossed paths)."""
+    from agent import wire
+    from agent.control.formation import formation_slots
+    from agent.runtime.app import reference_from_msg
+    from agent.runtime.reference import FormationGeometry
+    from agent.sim.mission_driver import reference_msg
+
+    ids = (1, 2, 3)
+    steps = [MissionStep("form", shape="line", spacing_m=3.0)]
+    coord = MissionCoordinator(steps, ids, FormationReference("line", 3.0, 0.0, 5.0, (0.0, 0.0)))
+    slots = formation_slots("line", 3, 3.0, 0.0, 5.0)
+    where = {1: slots[2], 2: slots[0], 3: slots[1]}
+    status = coord.update(0.0, {i: DroneView(p, True, False) for i, p in where.items()})
+    assert status.reference.slot_of == (2, 0, 1)
+    raw = wire.encode(reference_msg(status.reference, "form", 0.0, 1000, None))
+    got = reference_from_msg(wire.decode(None, raw, {wire.COORDINATOR_ID}), None, 0.0, 2.0, len(ids))
+    geo = FormationGeometry(ids)
+    for k, drone_id in enumerate(ids):
+        assert np.allclose(geo.slots_ned_m(got)[k], where[drone_id])
+    # a coordinator for a swarm of another size: identity slots (all drones agree on that)
+    assert reference_from_msg(wire.decode(None, raw, {wire.COORDINATOR_ID}), None, 0.0, 2.0, 4).slot_of == ()

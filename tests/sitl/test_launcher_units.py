@@ -882,7 +882,7 @@ while not stop:
         phase = wire.WirePhase.WAIT_START
     r, c = latest["ref"], latest["cmd"]
     if r is not None and r.ref_version != ref_version:
-        ref, ref_version = reference_from_msg(r, ref, now, 2.0), r.ref_version
+        ref, ref_version = reference_from_msg(r, ref, now, 2.0, len(ids)), r.ref_version
     cmd = c.cmd if c is not None else None
     target = pos.copy()
     if phase == wire.WirePhase.WAIT_START and cmd == "takeoff":

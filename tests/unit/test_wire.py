@@ -98,6 +98,24 @@ def test_reference_with_points_round_trips() -> None:
     assert decode(None, encode(msg), {0}) == msg
 
 
+@given(st.integers(0, 40).flatmap(lambda k: st.permutations(range(k))))
+def test_reference_slot_assignment_round_trips(perm: list[int]) -> None:
+    slot_of = tuple(perm)
+    msg = ReferenceMsg(0, 1, 2.0, 5, (1.0, 2.0), 5.0, 0.0, "line", 3.0, slot_of=slot_of)
+    assert decode(None, encode(msg), {0}).slot_of == slot_of
+
+
+@pytest.mark.parametrize("slot_of", [(0, 0), (1, 2), (0, 2, 1, 4)])
+def test_reference_slot_assignment_that_is_not_a_permutation_is_refused(slot_of: tuple[int, ...]) -> None:
+    with pytest.raises(WireError) as err:
+        encode(ReferenceMsg(0, 1, 2.0, 5, (1.0, 2.0), 5.0, 0.0, "line", 3.0, slot_of=slot_of))
+    assert err.value.reason == "out_of_range"
+    raw = bytearray(encode(ReferenceMsg(0, 1, 2.0, 5, (1.0, 2.0), 5.0, 0.0, "line", 3.0, slot_of=(1, 0))))
+    raw[-1] = 1  # (1, 1) on the wire
+    assert _reason(None, bytes(raw), allowed={0}) == "out_of_range"
+    assert _reason(None, bytes(raw[:-1]), allowed={0}) == "truncated"
+
+
 @pytest.mark.parametrize(
     "msg",
     [
@@ -125,7 +143,7 @@ def test_header_refusals_have_their_reasons() -> None:
     good = encode(_state())
     assert _reason(2, b"") == "truncated"
     assert _reason(2, b"XX" + good[2:]) == "bad_magic"
-    assert _reason(2, good[:2] + bytes([2]) + good[3:]) == "bad_version"
+    assert _reason(2, good[:2] + bytes([1]) + good[3:]) == "bad_version"  # version 1: before slot_of
     assert _reason(2, good[:3] + bytes([99]) + good[4:]) == "bad_type"
     assert _reason(2, good, expect=MsgType.HEALTH) == "wrong_type"
     assert _reason(2, good[:10]) == "truncated"
