@@ -305,6 +305,7 @@ class LoggingSection:
     level: str = _f("info", choices=("debug", "info", "warning", "error"))
     mcap: bool = True
     mcap_max_bytes: int = _f(256 * 1024 * 1024, lo=1024 * 1024)
+    mcap_every_ticks: int = _f(5, lo=1, hi=1000)
 
 
 SECTION_TYPES: Mapping[str, type] = MappingProxyType(

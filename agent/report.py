@@ -88,7 +88,7 @@ def load_drones(paths: Iterable[str | os.PathLike[str]]) -> tuple[dict[int, Dron
             problems.append(f"{d.path}: no drone_id in metadata, skipped")
             continue
         s = drones.setdefault(did, DroneSeries(did))
-        r = raw.setdefault(did, {k: [] for k in ("tp", "p", "tf", "f", "tc", "cr", "cf", "tt", "st")})
+        r = raw.setdefault(did, {k: [] for k in ("tp", "p", "tf", "f", "tc", "cr", "cf", "tt", "st", "timing")})
         s.files.append(d.path)
         s.metadata.update(d.metadata)
         if not d.complete:
@@ -112,9 +112,7 @@ def load_drones(paths: Iterable[str | os.PathLike[str]]) -> tuple[dict[int, Dron
                     r["cr"].append(req)
                     r["cf"].append(fil)
             elif m.topic == "/timing":
-                s.timing_ticks += 1
-                if x.get("deadline_missed") is True:
-                    s.deadline_missed += 1
+                r["timing"].append((x.get("tick"), x.get("deadline_misses_total"), x.get("deadline_missed") is True))
                 tt = x.get("tick_time_s")
                 if isinstance(tt, (int, float)):
                     r["tt"].append(float(tt))
@@ -146,8 +144,39 @@ def load_drones(paths: Iterable[str | os.PathLike[str]]) -> tuple[dict[int, Dron
         s.cmd_filtered = np.asarray(r["cf"], dtype=float).reshape(-1, 3)
         s.tick_time_s = np.asarray(r["tt"], dtype=float)
         s.solve_time_s = np.asarray(r["st"], dtype=float)
+        s.timing_ticks, s.deadline_missed = _tick_totals(r["timing"])
         s.events.sort()
     return dict(sorted(drones.items())), problems, t0_ns
+
+
+def _tick_totals(records: list[tuple[Any, Any, bool]]) -> tuple[int, int]:
+    """(ticks, deadline misses) of the loop, from the /timing records in log order.
+
+    The agent records only some ticks (`logging.mcap_every_ticks`, plus every eventful one), so
+    each record carries the tick index and the process's running miss total: the loop's figures
+    are spans of those, summed over agent restarts (an index that goes back). Records without
+    them (older logs) are counted one by one.
+    """
+    ticks = misses = 0
+    first: tuple[int, int] | None = None
+    last: tuple[int, int] | None = None
+    for tick, total, missed in records:
+        if not (isinstance(tick, int) and isinstance(total, int)):
+            ticks += 1
+            misses += int(missed)
+            continue
+        if last is not None and tick < last[0]:  # a new agent process
+            assert first is not None
+            ticks += last[0] - first[0] + 1
+            misses += last[1] - first[1]
+            first = None
+        if first is None:
+            first = (tick, total - int(missed))
+        last = (tick, total)
+    if first is not None and last is not None:
+        ticks += last[0] - first[0] + 1
+        misses += last[1] - first[1]
+    return ticks, misses
 
 
 def pairwise_separation(drones: dict[int, DroneSeries], rate_hz: float = 20.0

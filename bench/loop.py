@@ -11,15 +11,12 @@ TCP) with the shipped config/swarm.yaml, `control.rate_hz` overridden, and a mis
 into a temp folder: take off, form, hold for the duration, land.
 
 Two views of each agent's loop:
-  * "in_flight": from the agent's flight log (MCAP /timing + /own_state, one record per tick):
-    only the ticks in phase `fly` (forming and holding the formation), so ground time does
-    not dilute the figures. A gap in the tick index counts as a skipped tick, which is
-    pessimistic (a record the logger dropped under load looks the same) and is capped by the
-    agent's own skipped-tick total.
+  * "in_flight": the agent's own figures over the ticks that computed a command (phase `fly`:
+    forming and holding the formation), so ground time does not dilute them; a skipped slot
+    counts in flight when the tick after it is in flight (loop_stats.json "in_flight").
   * "whole_run": the agent's loop_stats.json as written at exit (every tick of the process,
     ground time included; `deadline_miss_ratio` counts skipped ticks as misses).
-The age of neighbour data when it is used (p50/p99) is only recorded in flight, and only in
-loop_stats.json. Floors (issue 4): 200 Hz single agent <= 0.1 % misses over 60 s; five agents
+The age of neighbour data when it is used (p50/p99) is recorded in flight. Floors (issue 4): 200 Hz single agent <= 0.1 % misses over 60 s; five agents
 at 100 Hz <= 0.5 % misses (worst agent); judged on the in-flight figures, and reported as they
 are, met or not. Measured on a shared machine the numbers are pessimistic: see "env".
 """
@@ -45,7 +42,6 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from agent.flightlog import list_flight_logs, read_flight_log  # noqa: E402
 from agent.sim.launcher import SimOptions, SimError, run_sim  # noqa: E402
 
 FLOOR_SINGLE_200_HZ = 0.001
@@ -55,14 +51,6 @@ FLOOR_FIVE_100_HZ = 0.005
 def _env() -> dict[str, Any]:
     la = os.getloadavg()
     return {"load_avg_1_5_15": [round(x, 2) for x in la], "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-
-
-def _pct(values: Sequence[float], q: float) -> float | None:
-    return float(np.percentile(np.asarray(values), q)) if len(values) else None
-
-
-def _ms(x: float | None) -> float | None:
-    return None if x is None else round(x * 1e3, 4)
 
 
 def write_case_files(folder: Path, drones: int, rate_hz: float, hold_s: float) -> tuple[Path, Path]:
@@ -89,43 +77,23 @@ def write_case_files(folder: Path, drones: int, rate_hz: float, hold_s: float) -
     return cfg_path, mission_path
 
 
-def in_flight_figures(agent_dir: Path, skipped_total: int) -> dict[str, Any]:
-    """Ticks in phase `fly` from the agent's MCAP flight log(s)."""
-    phase_at: dict[int, str] = {}
-    timing: list[tuple[int, dict[str, Any]]] = []
-    files = list_flight_logs(agent_dir)
-    complete = True
-    for f in files:
-        data = read_flight_log(f)
-        complete &= data.complete
-        for m in data.messages:
-            if m.topic == "/own_state":
-                phase_at[m.log_time_ns] = str(m.data.get("phase"))
-            elif m.topic == "/timing":
-                timing.append((m.log_time_ns, m.data))
-    fly = [(t, d) for t, d in timing if phase_at.get(t) == "fly"]
-    if not fly:
-        return {"ticks": 0, "note": f"no in-flight ticks in {len(files)} flight log(s)"}
-    lateness = [float(d["lateness_s"]) for _, d in fly if d.get("lateness_s") is not None]
-    compute = [float(d["tick_time_s"]) for _, d in fly if d.get("tick_time_s") is not None]
-    misses = sum(1 for _, d in fly if d.get("deadline_missed"))
-    idx = np.array([int(d["tick"]) for _, d in fly if d.get("tick") is not None])
-    gaps = int(np.clip(np.diff(idx) - 1, 0, None).sum()) if idx.size > 1 else 0
-    skipped = min(gaps, skipped_total)
-    scheduled = len(fly) + skipped
-    span_s = (fly[-1][0] - fly[0][0]) / 1e9
+def in_flight_figures(stats: dict[str, Any]) -> dict[str, Any]:
+    """The agent's own count over its in-flight ticks (loop_stats.json "in_flight"): every tick
+    that computed a command, and the slots skipped just before one."""
+    fl = stats.get("in_flight") or {}
+    if not fl.get("ticks"):
+        return {"ticks": 0, "note": "no in-flight ticks in loop_stats.json"}
     return {
-        "ticks": len(fly),
-        "flight_s": round(span_s, 2),
-        "deadline_misses": misses,
-        "skipped_ticks": skipped,
-        "deadline_miss_ratio": (misses + skipped) / scheduled if scheduled else None,
-        "lateness_p50_ms": _ms(_pct(lateness, 50)), "lateness_p99_ms": _ms(_pct(lateness, 99)),
-        "lateness_max_ms": _ms(max(lateness) if lateness else None),
-        "compute_p50_ms": _ms(_pct(compute, 50)), "compute_p99_ms": _ms(_pct(compute, 99)),
-        "compute_max_ms": _ms(max(compute) if compute else None),
-        "flight_logs_complete": complete,
-        "_lateness": lateness, "_compute": compute,
+        "ticks": fl["ticks"],
+        "deadline_misses": fl.get("deadline_misses"),
+        "skipped_ticks": fl.get("skipped_ticks"),
+        "deadline_miss_ratio": fl.get("deadline_miss_ratio"),
+        "lateness_p50_ms": fl.get("lateness_p50_ms"), "lateness_p99_ms": fl.get("lateness_p99_ms"),
+        "lateness_max_ms": fl.get("lateness_max_ms"),
+        "compute_p50_ms": fl.get("tick_p50_ms"), "compute_p99_ms": fl.get("tick_p99_ms"),
+        "compute_max_ms": fl.get("tick_max_ms"),
+        "neighbour_age_p50_ms": fl.get("neighbour_age_p50_ms"), "neighbour_age_p99_ms": fl.get("neighbour_age_p99_ms"),
+        "holds": fl.get("holds"), "fallbacks": fl.get("fallbacks"),
     }
 
 
@@ -151,25 +119,24 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None) -> d
             summary = run_sim(SimOptions(drones=drones, config=cfg_path, mission=mission_path, headless=True,
                                          run_dir=run_dir, timeout_s=hold_s + 300.0))
         agents: dict[str, Any] = {}
-        pooled_late: list[float] = []
-        pooled_comp: list[float] = []
         for i in range(1, drones + 1):
-            adir = run_dir / "agents" / f"agent-{i}"
-            stats_path = adir / "loop_stats.json"
+            stats_path = run_dir / "agents" / f"agent-{i}" / "loop_stats.json"
             if not stats_path.exists():
                 agents[str(i)] = {"error": "no loop_stats.json"}
                 continue
             stats = json.loads(stats_path.read_text())
-            fl = in_flight_figures(adir, int(stats.get("skipped_ticks", 0)))
-            pooled_late += fl.pop("_lateness", [])
-            pooled_comp += fl.pop("_compute", [])
-            # (no neighbours: LoopStats reports 0.0 for an empty buffer; say "none" instead)
-            has_nb = drones > 1
-            fl["neighbour_age_p50_ms"] = stats.get("neighbour_age_p50_ms") if has_nb else None
-            fl["neighbour_age_p99_ms"] = stats.get("neighbour_age_p99_ms") if has_nb else None
-            agents[str(i)] = {"in_flight": fl, "whole_run": whole_run_figures(stats)}
-        ratios = [a["in_flight"].get("deadline_miss_ratio") for a in agents.values() if "in_flight" in a]
-        ratios = [r for r in ratios if r is not None]
+            fl = in_flight_figures(stats)
+            if drones == 1:  # no neighbours: LoopStats reports 0.0 for an empty buffer; say "none"
+                fl["neighbour_age_p50_ms"] = fl["neighbour_age_p99_ms"] = None
+            agents[str(i)] = {"in_flight": fl, "whole_run": whole_run_figures(stats),
+                              "late_computes": stats.get("late_computes")}
+        flights = [a["in_flight"] for a in agents.values() if a.get("in_flight", {}).get("ticks")]
+        ratios = [f["deadline_miss_ratio"] for f in flights if f.get("deadline_miss_ratio") is not None]
+
+        def worst(key: str) -> float | None:
+            vals = [f[key] for f in flights if f.get(key) is not None]
+            return max(vals) if vals else None
+
         result = {
             "drones": drones,
             "rate_hz": rate_hz,
@@ -178,12 +145,9 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None) -> d
             "mission_ok": summary.ok,
             "min_separation_m": summary.min_separation_m,
             "worst_in_flight_miss_ratio": max(ratios) if len(ratios) == drones else None,
-            "pooled_in_flight": {
-                "lateness_p50_ms": _ms(_pct(pooled_late, 50)), "lateness_p99_ms": _ms(_pct(pooled_late, 99)),
-                "lateness_max_ms": _ms(max(pooled_late) if pooled_late else None),
-                "compute_p50_ms": _ms(_pct(pooled_comp, 50)), "compute_p99_ms": _ms(_pct(pooled_comp, 99)),
-                "compute_max_ms": _ms(max(pooled_comp) if pooled_comp else None),
-            },
+            "worst_agent_in_flight": {key: worst(key) for key in (
+                "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "compute_p50_ms", "compute_p99_ms",
+                "compute_max_ms", "neighbour_age_p99_ms")},
             "agents": agents,
             "env_start": env0,
             "env_end": _env(),
@@ -243,7 +207,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         r = single.get("worst_in_flight_miss_ratio")
         floors["single_agent_200hz_miss_ratio_le_0.001"] = {
             "measured": r, "met": None if r is None else bool(r <= FLOOR_SINGLE_200_HZ),
-            "flight_s": (single.get("agents", {}).get("1", {}).get("in_flight", {}) or {}).get("flight_s"),
+            "in_flight_ticks": (single.get("agents", {}).get("1", {}).get("in_flight", {}) or {}).get("ticks"),
             "judged_over_60_s": hold_s >= 60.0}
     five = next((c for c in cases.values() if c.get("drones") == 5 and c.get("rate_hz") == 100), None)
     if five is not None:
@@ -251,8 +215,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         floors["five_agents_100hz_worst_miss_ratio_le_0.005"] = {
             "measured": r, "met": None if r is None else bool(r <= FLOOR_FIVE_100_HZ)}
     out = {"bench": "loop", "hold_s": hold_s, "env": env, "cases": cases, "floors": floors,
-           "note": "in_flight = ticks in phase fly from the flight logs (index gaps counted as skipped ticks); "
-                   "whole_run = loop_stats.json over the agent's life; shared 2-core machine: pessimistic"}
+           "note": "in_flight = the agents' own count over the ticks that computed a command (loop_stats.json "
+                   "in_flight); whole_run = every tick of the agent's life; shared 2-core machine: pessimistic"}
     print(json.dumps(_clean(out), indent=2, allow_nan=False, default=str))
     return 0
 

@@ -17,7 +17,7 @@ import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -379,7 +379,9 @@ class Agent:
             # is not doing its job: let systemd's watchdog see it (a restart may recover it)
             stuck = self.loop.worker_stuck_s(now) > WORKER_STUCK_S
             self.watchdog.tick(timing, healthy=not timing.deadline_missed and not stuck)
-        if self.flightlog is not None and self.view.phase not in (Phase.CONNECT,):
+        if self.flightlog is not None and self.view.phase not in (Phase.CONNECT,) and self._worth_logging(
+            timing, source
+        ):
             own = self.fc.state()
             if own is not None:
                 self.flightlog.log_step(
@@ -388,6 +390,17 @@ class Agent:
                     neighbours=self._last_neighbours, origin=self.origin,
                     formation_error_m=self._formation_error_m(own, now),
                 )
+
+    def _worth_logging(self, timing: TickTiming, source: str) -> bool:
+        """One tick in `logging.mcap_every_ticks`, and every tick that shows something going on:
+        a fallback or hold, a missed deadline, an active safety constraint other than speed."""
+        if timing.index % self.cfg.logging.mcap_every_ticks == 0 or timing.deadline_missed:
+            return True
+        if source in ("off", "mpc"):
+            out = self.view.last_output
+            cert = out.certificate if out is not None and source == "mpc" else None
+            return cert is not None and (cert.braking or any(a != "speed" for a in cert.active))
+        return True
 
     def _formation_error_m(self, own: Any, now_s: float) -> float | None:
         """This drone's distance from its slot (what it can judge alone)."""
@@ -533,7 +546,7 @@ class Agent:
             self.flightlog.log_event(time.time_ns(), kind, text)
 
     async def _mission(self) -> None:
-        fc, cfg, view = self.fc, self.cfg, self.view
+        fc, view = self.fc, self.view
         self._set_phase(Phase.CONNECT)
         await fc.wait_connected(None)
         if self.notifier is not None:

@@ -8,8 +8,9 @@ behaviour (late ticks, skipped ticks, staleness) is tested exactly and in no wal
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import time
-from typing import Awaitable, Protocol, TypeVar
+from typing import Protocol, TypeVar
 
 T = TypeVar("T")
 
@@ -25,8 +26,15 @@ class Clock(Protocol):
     async def sleep_until(self, deadline_s: float) -> None:
         """Return at (or just after) `deadline_s`; immediately if it has passed."""
 
-    async def wait_until(self, work: "asyncio.Future[T]", deadline_s: float) -> T:
-        """The work's result, or DeadlineExceeded if it is not done by `deadline_s` (work keeps running)."""
+    def result_by(self, work: "concurrent.futures.Future[T]", deadline_s: float) -> T:
+        """The work's result, or DeadlineExceeded if it is not done by `deadline_s` (work keeps running).
+
+        Blocks the calling thread (the event loop) until then: the wait is bounded by the
+        compute share of a tick, and a plain thread wait hands the GIL straight to the worker
+        and is woken by a futex, where awaiting an asyncio future cost a self-pipe write, a
+        timer and two tasks per tick and left the worker waiting for the GIL behind the
+        event loop.
+        """
 
 
 class MonotonicClock:
@@ -45,11 +53,10 @@ class MonotonicClock:
         remaining = deadline_s - time.monotonic()
         await asyncio.sleep(remaining if remaining > 0 else 0)
 
-    async def wait_until(self, work: "asyncio.Future[T]", deadline_s: float) -> T:
-        timeout = max(0.0, deadline_s - time.monotonic())
+    def result_by(self, work: "concurrent.futures.Future[T]", deadline_s: float) -> T:
         try:
-            return await asyncio.wait_for(asyncio.shield(work), timeout)
-        except asyncio.TimeoutError:
+            return work.result(timeout=max(0.0, deadline_s - time.monotonic()))
+        except concurrent.futures.TimeoutError:
             raise DeadlineExceeded from None
 
 
@@ -73,12 +80,8 @@ class VirtualClock:
             self._now_s = deadline_s
         await asyncio.sleep(0)
 
-    async def wait_until(self, work: "asyncio.Future[T]", deadline_s: float) -> T:
+    def result_by(self, work: "concurrent.futures.Future[T]", deadline_s: float) -> T:
         """Work that is not already done when waited on counts as running past the deadline."""
-        for _ in range(3):  # let ready callbacks (e.g. an inline executor) complete
-            if work.done():
-                return work.result()
-            await asyncio.sleep(0)
         if work.done():
             return work.result()
         self._now_s = max(self._now_s, deadline_s)

@@ -2,7 +2,9 @@
 
 Per tick: snapshot (event-loop thread, cheap), compute (MPC + filter, in one worker
 thread so a stalled solver can never stop the heartbeat, MAVLink reception or health
-publication, which are other tasks on the event loop), send, publish, record.
+publication, which are other tasks on the event loop), send, publish, record. The event
+loop waits for the worker with a plain thread wait bounded by the compute share of the
+period; the other tasks run in the rest of it.
 
 If the compute does not come back by its share of the tick, the tick falls back in that
 same tick, on the event-loop thread: the previous plan shifted to now, else the consensus
@@ -53,22 +55,18 @@ class TickHandler(Protocol):
 #: Share of the period the worker gets before the tick falls back (the rest: fallback, send, publish).
 COMPUTE_SHARE = 0.6
 
-Runner = Callable[[Callable[[StepInput], StepOutput], StepInput], "asyncio.Future[StepOutput]"]
+Runner = Callable[[Callable[[StepInput], StepOutput], StepInput], "concurrent.futures.Future[StepOutput]"]
 
 
 def thread_runner() -> tuple[Runner, Callable[[], None]]:
     """A one-thread executor for the compute stage, and its shutdown."""
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="control")
-
-    def run(fn: Callable[[StepInput], StepOutput], inp: StepInput) -> asyncio.Future[StepOutput]:
-        return asyncio.get_running_loop().run_in_executor(pool, fn, inp)
-
-    return run, lambda: pool.shutdown(wait=False, cancel_futures=True)
+    return pool.submit, lambda: pool.shutdown(wait=False, cancel_futures=True)
 
 
-def inline_runner(fn: Callable[[StepInput], StepOutput], inp: StepInput) -> asyncio.Future[StepOutput]:
+def inline_runner(fn: Callable[[StepInput], StepOutput], inp: StepInput) -> concurrent.futures.Future[StepOutput]:
     """Runs the compute synchronously (deterministic tests with a virtual clock)."""
-    fut: asyncio.Future[StepOutput] = asyncio.get_running_loop().create_future()
+    fut: concurrent.futures.Future[StepOutput] = concurrent.futures.Future()
     try:
         fut.set_result(fn(inp))
     except Exception as exc:  # surfaced to the loop like a worker-thread failure
@@ -92,7 +90,7 @@ class ControlLoop:
         self._runner = runner
         self.stats = stats or LoopStats()
         self._on_tick = on_tick
-        self._busy: asyncio.Future[StepOutput] | None = None
+        self._busy: concurrent.futures.Future[StepOutput] | None = None
         self._busy_since_s: float | None = None
         self.schedule: DeadlineSchedule | None = None
         self.late_computes = 0
@@ -121,7 +119,7 @@ class ControlLoop:
         out: StepOutput | None = None
         source = plan.mode
         if plan.mode == "control" and plan.inp is not None:
-            out = await self._compute(plan.inp, slot)
+            out = self._compute(plan.inp, slot)
             source = out.source
         elif plan.mode in ("control", "hold"):
             out = handler.hold_output()
@@ -153,7 +151,7 @@ class ControlLoop:
         if self._on_tick is not None:
             self._on_tick(timing, source)
 
-    async def _compute(self, inp: StepInput, slot: TickSlot) -> StepOutput:
+    def _compute(self, inp: StepInput, slot: TickSlot) -> StepOutput:
         """Compute in the worker; fall back in this tick if it is busy, fails or is late."""
         if self._busy is not None and not self._busy.done():
             return self._fallback(inp, slot, "worker still busy")
@@ -162,11 +160,10 @@ class ControlLoop:
         fut = self._runner(self._handler.compute, inp)
         compute_deadline = slot.start_s + COMPUTE_SHARE * self._period_s
         try:
-            out = await self._clock.wait_until(fut, compute_deadline)
+            out = self._clock.result_by(fut, compute_deadline)
         except DeadlineExceeded:
             self._busy = fut
             self._busy_since_s = slot.start_s
-            fut.add_done_callback(_swallow)
             return self._fallback(inp, slot, "compute still running at its deadline")
         except Exception:
             log.exception("tick %d: control compute failed", slot.index)
@@ -184,7 +181,3 @@ class ControlLoop:
             log.exception("tick %d: fallback failed; holding", slot.index)
             return self._handler.hold_output()
 
-
-def _swallow(fut: asyncio.Future) -> None:
-    if not fut.cancelled():
-        fut.exception()

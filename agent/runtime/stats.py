@@ -43,7 +43,13 @@ class RingBuffer:
 
 
 class LoopStats:
-    def __init__(self, window: int = 60_000) -> None:
+    """Figures over every tick, and (`in_flight`) over the ticks that computed a command: the
+    ones that matter, not diluted by ground time. A skipped tick is counted in flight when the
+    tick after it is."""
+
+    def __init__(self, window: int = 60_000, *, split_flight: bool = True) -> None:
+        self.in_flight: LoopStats | None = LoopStats(window, split_flight=False) if split_flight else None
+        self._skipped_seen = 0
         self.ticks = 0
         self.deadline_misses = 0
         self.skipped_ticks = 0
@@ -66,10 +72,17 @@ class LoopStats:
         if source == "hold":
             self.holds += 1
         self.last_timing = timing
+        if self.in_flight is not None:
+            if source != "off":
+                self.in_flight.skipped_ticks += self.skipped_ticks - self._skipped_seen
+                self.in_flight.record(timing, source)
+            self._skipped_seen = self.skipped_ticks
 
     def record_neighbour_ages(self, ages_s: np.ndarray) -> None:
         for age in ages_s:
             self.neighbour_age_s.append(float(age))
+            if self.in_flight is not None:
+                self.in_flight.neighbour_age_s.append(float(age))
 
     @property
     def deadline_miss_ratio(self) -> float:
@@ -94,4 +107,5 @@ class LoopStats:
             "neighbour_age_p50_ms": self.neighbour_age_s.percentile(50) * ms,
             "neighbour_age_p99_ms": self.neighbour_age_s.percentile(99) * ms,
             "stage_p99_ms": {name: buf.percentile(99) * ms for name, buf in self.stage_s.items()},
+            **({"in_flight": self.in_flight.summary()} if self.in_flight is not None else {}),
         }

@@ -125,3 +125,21 @@ def test_a_junk_file_beside_good_logs_is_listed_not_fatal(logs, tmp_path):
     assert list(summary["drones"]) == ["2"] and any("junk.mcap" in p for p in summary["problems"])
     assert "min_separation_m" not in summary["swarm"]
     assert len(list_flight_logs(d)) == 2
+
+
+def test_loop_totals_come_from_tick_spans_when_only_some_ticks_are_recorded() -> None:
+    from agent.report import _tick_totals
+
+    # ticks 0..99 of one process, one in five recorded plus the two that missed (7 and 42);
+    # then a restarted process, ticks 0..9, every one recorded, no miss
+    records = []
+    total = 0
+    for tick in range(100):
+        missed = tick in (7, 42)
+        total += int(missed)
+        if tick % 5 == 0 or missed or tick == 99:
+            records.append((tick, total, missed))
+    records += [(tick, 0, False) for tick in range(10)]
+    assert _tick_totals(records) == (110, 2)
+    # an old log without the fields: counted record by record
+    assert _tick_totals([(None, None, True), (None, None, False)]) == (2, 1)
