@@ -394,6 +394,7 @@ class FlightLog:
 
     def _run(self) -> None:
         assert self._queue is not None
+        _leave_realtime()
         while True:
             try:
                 item = self._queue.get(timeout=self.flush_interval_s / 4)
@@ -497,6 +498,17 @@ class FlightLog:
         self._errors += 1
         self._last_error = f"{type(exc).__name__}: {exc}"
         self._failed = True
+
+
+def _leave_realtime() -> None:
+    """Run this (writer) thread at normal priority even when the agent runs real time (as
+    deployed, deploy/systemd/realtime.conf): serialising, compressing and writing must never
+    compete with the control loop. Lowering one's own priority needs no privilege."""
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):  # 0: this thread (Linux)
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):  # not Linux, or not allowed: keep the inherited policy
+        pass
 
 
 def _location_fix(stamp_ns: int, drone_id: int, own: Mapping[str, Any]) -> dict[str, Any] | None:

@@ -72,10 +72,13 @@ class FlightController:
     """One autopilot, driven over MAVLink (see module docstring)."""
 
     #: Messages the agent needs and the rate asked for each (None: telemetry_rate_hz).
+    #: Only GLOBAL_POSITION_INT (position in the shared frame, velocity in cm/s) is needed at
+    #: the control rate; LOCAL_POSITION_NED adds float velocity and ATTITUDE the yaw for the
+    #: log, so they come slower: each message costs the pure-Python parser ~50 us.
     TELEMETRY_RATES_HZ: dict[str, float | None] = {
         "GLOBAL_POSITION_INT": None,
-        "LOCAL_POSITION_NED": None,
-        "ATTITUDE": None,
+        "LOCAL_POSITION_NED": 10.0,
+        "ATTITUDE": 5.0,
         "EXTENDED_SYS_STATE": 5.0,
         "SYS_STATUS": 2.0,
         "GPS_RAW_INT": 5.0,

@@ -81,6 +81,9 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
     p.add_argument("--seed", type=int, default=0, help="mock random seed (default 0)")
     p.add_argument("--startup-delay-s", type=float, help="mock: seconds until the position estimate is ready")
     p.add_argument("--no-coordinator", action="store_true", help="do not coordinate; agents fly the config mission alone")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="run the mock and the agents at normal priority (default: real-time scheduling where "
+                        "allowed, as deployed: mock above agents above the rest)")
     p.add_argument("--ready-timeout-s", type=float, default=60.0,
                    help="start the mission without drones that are not ready after this long (default 60)")
     p.add_argument("--mock-args", default="", help="extra sitl-mock arguments, e.g. \"--fault-loss-down 0.2\"")
@@ -130,6 +133,7 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         seed=a.seed,
         startup_delay_s=a.startup_delay_s,
         coordinator=not a.no_coordinator,
+        realtime=not a.no_realtime,
         ready_timeout_s=a.ready_timeout_s,
         mock_args=tuple(shlex.split(a.mock_args)),
         agent_args=tuple(shlex.split(a.agent_args)),
@@ -151,16 +155,27 @@ def _child_env() -> dict[str, str]:
     }
 
 
-#: The mock stands in for autopilot hardware, which has its own processor: it gets the CPU
-#: before the agents (and anything else) so a busy machine slows the agents, not the world.
+#: Scheduling of the children (`SimOptions.realtime`), round-robin real time where the kernel
+#: allows it (root or CAP_SYS_NICE; its RT throttling keeps 5 % of the CPU for everyone else):
+#: * the mock stands in for autopilot hardware, which has its own processor: it comes first, so
+#:   a busy machine slows the agents, not the world (a starved mock was seen flying at 65 % of
+#:   real time for a second, which breaks the FC lag model the safety filter relies on);
+#: * the agents come next, as deployed (deploy/systemd/realtime.conf): a tick pre-empts the
+#:   launcher and anything else on the machine, so five agents on two cores stand for five
+#:   companion computers better than five time-shared processes do.
+#: Without the permission: the mock at nice -5, the agents at the default.
+MOCK_RT_PRIORITY = 20
+AGENT_RT_PRIORITY = 10
 MOCK_NICE = -5
 
 
-def _prioritise_mock(pid: int) -> None:
+def _report_priority(pid: int) -> str:
     try:
-        os.setpriority(os.PRIO_PROCESS, pid, MOCK_NICE)
-    except (PermissionError, OSError) as exc:  # not root: the mock keeps the default priority
-        log.info("could not raise sitl-mock's priority (%s); it runs at the default", exc)
+        if os.sched_getscheduler(pid) == os.SCHED_RR:
+            return f"real-time (SCHED_RR {os.sched_getparam(pid).sched_priority})"
+        return f"nice {os.getpriority(os.PRIO_PROCESS, pid)}"
+    except OSError:
+        return "unknown priority"
 
 
 def mock_argv(options: SimOptions, plan: RunPlan) -> list[str]:
@@ -299,17 +314,22 @@ class _Run:
         assert self.sup is not None
         logs = self.plan.run_dir / "logs"
         env = _child_env()
+        rt = self.o.realtime
         for i in self.plan.ids:
             self.agents[i] = self.sup.start(f"agent-{i}", agent_argv(self.o, self.plan, i),
-                                            log_path=logs / f"agent-{i}.log", env=env)
+                                            log_path=logs / f"agent-{i}.log", env=env,
+                                            rt_priority=AGENT_RT_PRIORITY if rt else None)
+        if self.agents:
+            log.info("agent scheduling: %s", _report_priority(next(iter(self.agents.values())).pid))
         if not self.o.external:
             self.mock = self.sup.start("sitl-mock", mock_argv(self.o, self.plan),
-                                       log_path=logs / "sitl-mock.log", env=env)
-            _prioritise_mock(self.mock.pid)
+                                       log_path=logs / "sitl-mock.log", env=env,
+                                       rt_priority=MOCK_RT_PRIORITY if rt else None, nice=MOCK_NICE)
+            log.info("sitl-mock scheduling: %s", _report_priority(self.mock.pid))
             info = _wait_ready_file(self.plan.ready_file, self.mock, self.o.ready_timeout_s)
             self.mock_ready_mono = time.monotonic()
             self.display.note(f"sitl-mock ready: {len(info.get('vehicles', []))} vehicles ({self.o.profile}), "
-                              f"pid {info.get('pid')}")
+                              f"pid {info.get('pid')}, {_report_priority(self.mock.pid)}")
         self.display.note(f"{len(self.agents)} agents started; run folder {self.plan.run_dir}")
 
     def _check_children(self) -> None:

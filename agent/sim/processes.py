@@ -46,11 +46,13 @@ def _libc() -> ctypes.CDLL | None:
 _LIBC = _libc()
 
 
-def _make_preexec(parent_pid: int, death_signal: int):
-    """preexec_fn for Popen: ask the kernel to signal us when the launcher dies.
+def _make_preexec(parent_pid: int, death_signal: int, rt_priority: int | None = None, nice: int = 0):
+    """preexec_fn for Popen: ask the kernel to signal us when the launcher dies, and set the
+    child's scheduling before exec, so every thread it starts inherits it.
 
-    Runs in the child between fork and exec: only async-signal-safe work (a prctl call).
-    If the parent already died before prctl took effect we exit at once.
+    Runs in the child between fork and exec: only plain syscalls (prctl, sched_setscheduler,
+    setpriority). If the parent already died before prctl took effect we exit at once.
+    rt_priority: SCHED_RR at this priority if the kernel allows it, else `nice`.
     """
     libc = _LIBC
 
@@ -59,6 +61,17 @@ def _make_preexec(parent_pid: int, death_signal: int):
             libc.prctl(_PR_SET_PDEATHSIG, death_signal, 0, 0, 0)
         if os.getppid() != parent_pid:
             os._exit(1)
+        if rt_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(rt_priority))
+                return
+            except OSError:
+                pass
+        if nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, 0, nice)
+            except OSError:
+                pass
 
     return preexec
 
@@ -208,8 +221,13 @@ class Supervisor:
         env: Mapping[str, str] | None = None,
         cwd: Path | None = None,
         death_signal: int = signal.SIGTERM,
+        rt_priority: int | None = None,
+        nice: int = 0,
     ) -> Child:
-        """Start `argv` in its own process group, output to `log_path` (or discarded)."""
+        """Start `argv` in its own process group, output to `log_path` (or discarded).
+
+        rt_priority / nice: the child's scheduling (see `_make_preexec`); the defaults leave it.
+        """
         if self._closed:
             raise RuntimeError("supervisor already stopped")
         log_file: IO[bytes] | None = None
@@ -228,7 +246,7 @@ class Supervisor:
                 env=full_env,
                 cwd=str(cwd) if cwd else None,
                 start_new_session=True,
-                preexec_fn=_make_preexec(os.getpid(), int(death_signal)),
+                preexec_fn=_make_preexec(os.getpid(), int(death_signal), rt_priority, nice),
                 close_fds=True,
             )
         except OSError:

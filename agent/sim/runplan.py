@@ -50,6 +50,9 @@ class SimOptions:
     seed: int = 0
     startup_delay_s: float | None = None  # mock's "estimate not ready" period; None: its default
     coordinator: bool = True  # act as the mission coordinator (else the agents fly the config mission alone)
+    #: Real-time scheduling where the kernel allows it, as deployed (deploy/systemd/realtime.conf):
+    #: the mock above the agents, the agents above everything else (launcher included).
+    realtime: bool = True
     landing_timeout_s: float = 60.0
     stop_timeout_s: float = 10.0
     ready_timeout_s: float = 60.0

@@ -128,6 +128,46 @@ def test_stop_sigterm_then_sigkill_and_log_captured(tmp_path: Path) -> None:
     assert "hello" in (tmp_path / "polite.log").read_text()
 
 
+def _may_use_realtime() -> bool:
+    try:
+        probe = subprocess.run(["chrt", "-r", "10", "true"], capture_output=True)
+    except FileNotFoundError:
+        return os.geteuid() == 0
+    return probe.returncode == 0
+
+
+def test_a_child_gets_its_scheduling_before_exec_so_all_its_threads_inherit_it(tmp_path: Path) -> None:
+    """The mock's priority is set between fork and exec (setting it on the pid afterwards only
+    reaches the main thread on Linux): here a child that starts a thread reports both."""
+    code = textwrap.dedent(
+        """
+        import os, threading, time
+        def report(tag):
+            tid = threading.get_native_id()
+            print(tag, os.sched_getscheduler(tid), os.getpriority(os.PRIO_PROCESS, tid), flush=True)
+        report("main")
+        t = threading.Thread(target=report, args=("thread",)); t.start(); t.join()
+        time.sleep(30)
+        """
+    )
+    with Supervisor() as sup:
+        child = sup.start("prio", [sys.executable, "-c", code], log_path=tmp_path / "prio.log", rt_priority=10,
+                          nice=-5)
+        deadline = time.monotonic() + 10
+        while "thread" not in child.log_tail() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        lines = [ln.split() for ln in (tmp_path / "prio.log").read_text().splitlines() if ln.strip()]
+        sup.stop_many([child], timeout_s=1.0)
+    got = {ln[0]: (int(ln[1]), int(ln[2])) for ln in lines}
+    assert set(got) == {"main", "thread"}
+    if _may_use_realtime():
+        assert got["main"][0] == got["thread"][0] == os.SCHED_RR
+    elif os.geteuid() == 0:
+        assert got["main"][1] == got["thread"][1] == -5
+    else:  # neither is allowed: the child just runs at the default
+        assert got["main"] == got["thread"]
+
+
 def test_grandchildren_are_stopped_with_their_group(tmp_path: Path) -> None:
     pidfile = tmp_path / "grandchild.pid"
     code = textwrap.dedent(
