@@ -166,12 +166,14 @@ def _run_agent(ns: argparse.Namespace) -> int:
 
 async def _fly(cfg, ns: argparse.Namespace, config_path: Path) -> int:
     from agent.runtime.factory import build_agent
+    from agent.runtime.interpreter import tune_for_control_loop
 
     try:
         agent, closers = await build_agent(cfg, fc_url=ns.fc_url, profile=ns.profile, log_dir=ns.log_dir)
     except ValueError as exc:  # e.g. a malformed FC URL: a usage error, said plainly
         print(f"agent: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    tune_for_control_loop()
     loop = asyncio.get_running_loop()
     signals_seen = 0
 
