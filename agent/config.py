@@ -294,6 +294,7 @@ def _default_steps() -> tuple[MissionStep, ...]:
 class MissionSection:
     steps: tuple[MissionStep, ...] = _f(factory=_default_steps)
     coordinated_start_timeout_s: float = _f(20.0, lo=0.0, hi=3600.0)
+    coordinator_wait_s: float = _f(3.0, lo=0.0, hi=600.0)
     on_signal: str = _f("land", choices=("land", "hold"))
     step_settle_error_m: float = _f(0.3, gt=0.0, hi=100.0)
     step_timeout_s: float = _f(60.0, gt=0.0, hi=86400.0)

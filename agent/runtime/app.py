@@ -448,8 +448,9 @@ class Agent:
             )
         return views
 
-    def _update_mission(self, now_s: float) -> None:
-        """Follow the coordinator if one speaks; otherwise run the mission locally."""
+    def _update_mission(self, now_s: float, run_local: bool = True) -> None:
+        """Follow the coordinator if one speaks; otherwise run the mission locally (when
+        run_local: on the ground a drone first listens for a coordinator for a while)."""
         ref_msg = self.bus.latest_reference()
         cmds = self.bus.pop_mission_cmds()
         if (ref_msg is not None or cmds) and not self.view.coordinator_seen:
@@ -462,6 +463,8 @@ class Agent:
                                                       len(self.cfg.swarm.ids)))
             for cmd in cmds:
                 self._apply_command(cmd, now_s)
+            return
+        if not run_local:
             return
         status = self.local_mission.update(now_s, self._drone_views(now_s))
         if status.step_index != self.view.mission_step:
@@ -558,8 +561,10 @@ class Agent:
         except Exception:
             log.exception("requesting telemetry rates failed; flying with the autopilot's own rates")
         self._set_phase(Phase.WAIT_START)
+        local_from_s = self.clock.now() + self.cfg.mission.coordinator_wait_s
         while view.command not in ("takeoff", "fly"):
-            self._update_mission(self.clock.now())
+            now = self.clock.now()
+            self._update_mission(now, run_local=now >= local_from_s)
             if view.command == "land":
                 self._set_phase(Phase.LANDED)
                 return

@@ -286,15 +286,14 @@ class _Run:
         try:
             self.sup = Supervisor()
             self.plan.launcher_reservation.release()
-            connect = list(self.plan.agent_endpoints.values())
-            try:
+            try:  # the agents dial us (runplan: one connector per pair)
                 self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids,
-                                                 listen=self.plan.launcher_endpoint, connect=connect)
+                                                 listen=self.plan.launcher_endpoint, connect=[])
             except Exception as e:  # our port was taken in the instant after release: any port will
-                # do, since we also connect to every agent ourselves
+                # do if we dial every agent ourselves (theirs to us then never connects)
                 self.display.note(f"cannot listen on {self.plan.launcher_endpoint} ({e}); using a kernel-chosen port")
-                self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids,
-                                                 listen="tcp/127.0.0.1:0", connect=connect)
+                self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids, listen="tcp/127.0.0.1:0",
+                                                 connect=list(self.plan.agent_endpoints.values()))
             self.plan.reservation.release()
             self._start_children()
             self._fly()

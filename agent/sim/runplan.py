@@ -281,7 +281,11 @@ def prepare_run(options: SimOptions) -> RunPlan:
         over["zenoh"] = {
             **dict(over.get("zenoh") or {}),
             "listen": [endpoints[i]],
-            "connect": [endpoints[j] for j in ids if j != i] + [launcher_ep],
+            # One connector per pair (the higher id dials the lower, every agent dials the
+            # launcher): when both peers of a pair dial each other, zenoh resolves the duplicate
+            # link, and once in seven SITL runs the launcher's commands then never reached one
+            # agent, which flew the config's mission on its own.
+            "connect": [endpoints[j] for j in ids if j < i] + [launcher_ep],
         }
     raw["drones"] = {i: overrides[i] for i in ids}
     run_config = run_dir / "swarm.yaml"

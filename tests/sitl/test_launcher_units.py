@@ -466,7 +466,7 @@ def test_run_plan_generates_a_valid_loopback_config(tmp_path: Path) -> None:
     for i in plan.ids:
         z = cfg.resolved[i].zenoh
         assert not z.multicast_scouting and z.gossip_scouting and z.port_base is None
-        assert set(z.connect) == {listen[j][0] for j in plan.ids if j != i} | {plan.launcher_endpoint}
+        assert set(z.connect) == {listen[j][0] for j in plan.ids if j < i} | {plan.launcher_endpoint}
         assert cfg.resolved[i].fc.url == f"udpin:127.0.0.1:{plan.mavlink_port_base + i}"
     assert cfg.logging.dir == str(plan.agent_log_dir)
     # The mission file's steps, not the base config's.
