@@ -180,4 +180,3 @@ class ControlLoop:
         except Exception:
             log.exception("tick %d: fallback failed; holding", slot.index)
             return self._handler.hold_output()
-
