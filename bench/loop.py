@@ -107,7 +107,7 @@ def whole_run_figures(stats: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None) -> dict[str, Any]:
+def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None, realtime: bool = True) -> dict[str, Any]:
     name = f"{drones}x{rate_hz:g}hz"
     folder = Path(tempfile.mkdtemp(prefix=f"bench-loop-{name}-"))
     t0 = time.monotonic()
@@ -117,7 +117,7 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None) -> d
         run_dir = folder / "run"
         with contextlib.redirect_stdout(sys.stderr):  # the launcher's progress notes; stdout is the JSON
             summary = run_sim(SimOptions(drones=drones, config=cfg_path, mission=mission_path, headless=True,
-                                         run_dir=run_dir, timeout_s=hold_s + 300.0))
+                                         run_dir=run_dir, timeout_s=hold_s + 300.0, realtime=realtime))
         agents: dict[str, Any] = {}
         for i in range(1, drones + 1):
             stats_path = run_dir / "agents" / f"agent-{i}" / "loop_stats.json"
@@ -143,6 +143,7 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None) -> d
             "hold_s": hold_s,
             "wall_s": round(time.monotonic() - t0, 1),
             "mission_ok": summary.ok,
+            "scheduling": dict(summary.scheduling),
             "min_separation_m": summary.min_separation_m,
             "worst_in_flight_miss_ratio": max(ratios) if len(ratios) == drones else None,
             "worst_agent_in_flight": {key: worst(key) for key in (
@@ -192,13 +193,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="10 s per case (smoke test)")
     p.add_argument("--cases", default="1x100,1x200,5x100", help="DRONESxHZ,... (default 1x100,1x200,5x100)")
     p.add_argument("--keep", type=Path, help="copy every case's run folder here")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="mock and agents at normal priority (default: swarm-sim's real-time scheduling where allowed)")
     a = p.parse_args(argv)
     hold_s = 10.0 if a.quick else a.duration_s
     env = {"nproc": os.cpu_count(), "python": platform.python_version(), "machine": platform.machine(),
            "start": _env()}
     cases: dict[str, Any] = {}
     for drones, hz in parse_cases(a.cases):
-        cases[f"{drones}_agent{'s' if drones > 1 else ''}_{hz:g}hz"] = run_case(drones, hz, hold_s, a.keep)
+        cases[f"{drones}_agent{'s' if drones > 1 else ''}_{hz:g}hz"] = run_case(drones, hz, hold_s, a.keep, realtime=not a.no_realtime)
     env["end"] = _env()
 
     floors: dict[str, Any] = {}
@@ -214,7 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         r = five.get("worst_in_flight_miss_ratio")
         floors["five_agents_100hz_worst_miss_ratio_le_0.005"] = {
             "measured": r, "met": None if r is None else bool(r <= FLOOR_FIVE_100_HZ)}
-    out = {"bench": "loop", "hold_s": hold_s, "env": env, "cases": cases, "floors": floors,
+    out = {"bench": "loop", "hold_s": hold_s, "realtime_requested": not a.no_realtime, "env": env, "cases": cases, "floors": floors,
            "note": "in_flight = the agents' own count over the ticks that computed a command (loop_stats.json "
                    "in_flight); whole_run = every tick of the agent's life; shared 2-core machine: pessimistic"}
     print(json.dumps(_clean(out), indent=2, allow_nan=False, default=str))

@@ -262,6 +262,7 @@ class _Run:
         self.abort_requested = threading.Event()
         self.exited_agents: dict[int, int] = {}
         self.exited_early: tuple[int, ...] = ()
+        self.scheduling: dict[str, str] = {}
         self._timeouts_noted = 0
         self._snapshot_requested: tuple[float, int] | None = None
         self._snapshot_wanted = False
@@ -319,16 +320,18 @@ class _Run:
                                             log_path=logs / f"agent-{i}.log", env=env,
                                             rt_priority=AGENT_RT_PRIORITY if rt else None)
         if self.agents:
-            log.info("agent scheduling: %s", _report_priority(next(iter(self.agents.values())).pid))
+            self.scheduling["agents"] = _report_priority(next(iter(self.agents.values())).pid)
+            log.info("agent scheduling: %s", self.scheduling["agents"])
         if not self.o.external:
             self.mock = self.sup.start("sitl-mock", mock_argv(self.o, self.plan),
                                        log_path=logs / "sitl-mock.log", env=env,
                                        rt_priority=MOCK_RT_PRIORITY if rt else None, nice=MOCK_NICE)
-            log.info("sitl-mock scheduling: %s", _report_priority(self.mock.pid))
+            self.scheduling["sitl-mock"] = _report_priority(self.mock.pid)
+            log.info("sitl-mock scheduling: %s", self.scheduling["sitl-mock"])
             info = _wait_ready_file(self.plan.ready_file, self.mock, self.o.ready_timeout_s)
             self.mock_ready_mono = time.monotonic()
             self.display.note(f"sitl-mock ready: {len(info.get('vehicles', []))} vehicles ({self.o.profile}), "
-                              f"pid {info.get('pid')}, {_report_priority(self.mock.pid)}")
+                              f"pid {info.get('pid')}, {self.scheduling['sitl-mock']}")
         self.display.note(f"{len(self.agents)} agents started; run folder {self.plan.run_dir}")
 
     def _check_children(self) -> None:
@@ -584,6 +587,7 @@ class _Run:
             run_dir=str(self.plan.run_dir),
             estimate_errors_by_id=est,
             mock_realtime_factor=rtf,
+            scheduling=self.scheduling,
             notes=notes,
         )
         out = self.plan.run_dir / "summary.json"

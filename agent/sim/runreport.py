@@ -110,6 +110,8 @@ class Summary:
     estimate_errors: Mapping[int, Mapping[str, float]] = field(default_factory=dict)
     #: Mock physics seconds per wall second over the run (1.0 = kept real time).
     mock_realtime_factor: float | None = None
+    #: How the children were scheduled, e.g. {"sitl-mock": "real-time (SCHED_RR 20)", "agents": "nice 0"}.
+    scheduling: Mapping[str, str] = field(default_factory=dict)
     #: Caveats that do not fail the run (e.g. an approximate clock alignment).
     notes: tuple[str, ...] = ()
 
@@ -122,6 +124,7 @@ class Summary:
         d["landed"] = {str(k): v for k, v in self.landed.items()}
         d["agent_exit_codes"] = {str(k): v for k, v in self.agent_exit_codes.items()}
         d["estimate_errors"] = {str(k): dict(v) for k, v in self.estimate_errors.items()}
+        d["scheduling"] = dict(self.scheduling)
         d["ok"] = self.ok
         return _json_clean(d)
 
@@ -293,6 +296,7 @@ def compute_summary(
     run_dir: str | None = None,
     estimate_errors_by_id: Mapping[int, Mapping[str, float]] | None = None,
     mock_realtime_factor: float | None = None,
+    scheduling: Mapping[str, str] | None = None,
     notes: Sequence[str] = (),
 ) -> Summary:
     """Everything summary.json says, from ground truth and the agents' loop figures."""
@@ -368,6 +372,7 @@ def compute_summary(
         estimate_error_p95_m=max((e["p95_m"] for e in (estimate_errors_by_id or {}).values()), default=None),
         estimate_errors=dict(estimate_errors_by_id or {}),
         mock_realtime_factor=mock_realtime_factor,
+        scheduling=dict(scheduling or {}),
         notes=tuple(notes),
     )
 
@@ -656,6 +661,8 @@ def format_report(summary: Summary) -> str:
         lines.append(f"  no loop stats from       {', '.join(map(str, summary.agents_missing_stats))}")
     if summary.mock_realtime_factor is not None:
         lines.append(f"  mock real-time factor    {summary.mock_realtime_factor:.2f}")
+    if summary.scheduling:
+        lines.append("  scheduling               " + ", ".join(f"{k} {v}" for k, v in summary.scheduling.items()))
     for n in summary.notes:
         lines.append(f"  note: {n}")
     for r in summary.failure_reasons:

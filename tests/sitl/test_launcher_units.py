@@ -986,6 +986,8 @@ def test_run_sim_flies_a_mission_to_the_end_with_stand_in_agents(tmp_path: Path)
     assert summary.min_separation_m is not None and summary.min_separation_m > 1.0  # stand-ins: no avoidance
     assert summary.max_tick_p99_ms == pytest.approx(0.2)
     assert all(code == 0 for code in summary.agent_exit_codes.values()), summary.agent_exit_codes
+    # how the children ran is on record (real time where allowed, as deployed)
+    assert set(summary.scheduling) == {"agents"} and summary.scheduling["agents"].startswith(("real-time", "nice"))
     assert summary.agents_exited_early == ()
     assert (tmp_path / "run" / "run.png").exists() and (tmp_path / "run" / "loops.png").exists()
 
