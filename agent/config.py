@@ -221,7 +221,7 @@ class ZenohSection:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     #: Loopback convention: if set and listen/connect are empty, drone N listens on
-    #: tcp/127.0.0.1:(port_base+N) and connects to every other drone's port.
+    #: tcp/127.0.0.1:(port_base+N) and connects to the ports of the drones with lower ids.
     port_base: int | None = _f(None, lo=1, hi=65000)
     multicast_scouting: bool = False
     #: Interface for multicast scouting (field use only), e.g. "wlan0"; None: zenoh's "auto".
@@ -753,7 +753,9 @@ def _resolve_drone(cfg: SwarmConfig, sections: Mapping[str, Any], drone_id: int,
         if not listen:
             listen = (f"tcp/127.0.0.1:{zport}",)
         if not connect:
-            connect = tuple(f"tcp/127.0.0.1:{z.port_base + j}" for j in cfg.swarm.ids if j != drone_id)
+            # one connector per pair: drone N dials the lower ids, the higher ones dial N
+            # (both dialling each other once left a zenoh path dead for a whole flight)
+            connect = tuple(f"tcp/127.0.0.1:{z.port_base + j}" for j in cfg.swarm.ids if j < drone_id)
     # Connecting to one's own listen endpoint is pointless (and makes zenoh log errors).
     connect = tuple(ep for ep in connect if ep not in listen)
     config_file = z.config_file

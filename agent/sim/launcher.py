@@ -321,18 +321,17 @@ class _Run:
                                             rt_priority=AGENT_RT_PRIORITY if rt else None)
         if self.agents:
             self.scheduling["agents"] = _report_priority(next(iter(self.agents.values())).pid)
-            log.info("agent scheduling: %s", self.scheduling["agents"])
         if not self.o.external:
             self.mock = self.sup.start("sitl-mock", mock_argv(self.o, self.plan),
                                        log_path=logs / "sitl-mock.log", env=env,
                                        rt_priority=MOCK_RT_PRIORITY if rt else None, nice=MOCK_NICE)
             self.scheduling["sitl-mock"] = _report_priority(self.mock.pid)
-            log.info("sitl-mock scheduling: %s", self.scheduling["sitl-mock"])
             info = _wait_ready_file(self.plan.ready_file, self.mock, self.o.ready_timeout_s)
             self.mock_ready_mono = time.monotonic()
             self.display.note(f"sitl-mock ready: {len(info.get('vehicles', []))} vehicles ({self.o.profile}), "
                               f"pid {info.get('pid')}, {self.scheduling['sitl-mock']}")
-        self.display.note(f"{len(self.agents)} agents started; run folder {self.plan.run_dir}")
+        sched = f" ({self.scheduling['agents']})" if "agents" in self.scheduling else ""
+        self.display.note(f"{len(self.agents)} agents started{sched}; run folder {self.plan.run_dir}")
 
     def _check_children(self) -> None:
         if self.sup is not None:

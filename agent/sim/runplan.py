@@ -14,12 +14,15 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 import yaml
 
 from agent.sim import ports as ports_mod
+
+if TYPE_CHECKING:  # the launcher imports this module
+    from agent.sim.launcher import TickContext
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = REPO_ROOT / "config" / "swarm.yaml"
@@ -232,7 +235,7 @@ def prepare_run(options: SimOptions) -> RunPlan:
     overrides = {int(i): dict(v or {}) for i, v in (raw.get("drones") or {}).items() if int(i) in ids}
     try:
         swarm_cfg = load_config_text_checked(raw, config_path, overrides)
-        mission = load_mission(mission_path, swarm_cfg)
+        load_mission(mission_path, swarm_cfg)  # validated here; the run config carries it
     except ConfigError as e:
         hint = ""
         if options.drones is not None and len(ids) != len(base_cfg.swarm.ids):

@@ -4,8 +4,6 @@ SET_MESSAGE_INTERVAL; mission/ping/timesync; and bad input that must change noth
 
 from __future__ import annotations
 
-import math
-import struct
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2

@@ -80,7 +80,8 @@ def test_shipped_swarm_yaml_loads_as_a_five_drone_pentagon() -> None:
     d3 = config_for_drone(cfg, 3)
     assert d3.fc.url == "udpin:127.0.0.1:14543"  # where `sitl-mock` vehicle 3 sends
     assert d3.zenoh.listen == ("tcp/127.0.0.1:7453",)
-    assert "tcp/127.0.0.1:7453" not in d3.zenoh.connect and len(d3.zenoh.connect) == 4
+    # one connector per pair: drone 3 dials 1 and 2; 4 and 5 dial 3
+    assert d3.zenoh.connect == ("tcp/127.0.0.1:7451", "tcp/127.0.0.1:7452")
     assert d3.zenoh.multicast_scouting is False
 
 
