@@ -500,13 +500,20 @@ class FlightLog:
         self._failed = True
 
 
+#: Nice value of the writer thread: below the control loop's threads at normal priority too.
+WRITER_NICE = 10
+
+
 def _leave_realtime() -> None:
-    """Run this (writer) thread at normal priority even when the agent runs real time (as
-    deployed, deploy/systemd/realtime.conf): serialising, compressing and writing must never
-    compete with the control loop. Lowering one's own priority needs no privilege."""
+    """Run this (writer) thread below the control loop: at normal priority even when the agent
+    runs real time (as deployed, deploy/systemd/realtime.conf), and niced, so serialising,
+    compressing and writing never compete with a tick. Lowering one's own priority needs no
+    privilege."""
     try:
         if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):  # 0: this thread (Linux)
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        tid = threading.get_native_id()  # Linux nice is per thread
+        os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid), WRITER_NICE))
     except (OSError, AttributeError):  # not Linux, or not allowed: keep the inherited policy
         pass
 
