@@ -1,4 +1,8 @@
-"""Per-flight MCAP recording of every control tick, in a format Foxglove and the `mcap` tools read.
+"""Per-flight MCAP recording of control ticks, in a format Foxglove and the `mcap` tools read.
+
+Which ticks is the caller's choice (the agent: one in `logging.mcap_every_ticks` plus every
+eventful one); each /timing record carries the tick index and the running miss total, so the
+loop's figures survive the sampling.
 
 Why MCAP: it is the robotics log standard (Foxglove, ROS 2 tooling, the `mcap` CLI and
 library), self-describing (every channel carries a JSON Schema), and chunked, so a file
