@@ -396,11 +396,13 @@ class Agent:
         a fallback or hold, a missed deadline, an active safety constraint other than speed."""
         if timing.index % self.cfg.logging.mcap_every_ticks == 0 or timing.deadline_missed:
             return True
-        if source in ("off", "mpc"):
-            out = self.view.last_output
-            cert = out.certificate if out is not None and source == "mpc" else None
-            return cert is not None and (cert.braking or any(a != "speed" for a in cert.active))
-        return True
+        if source == "off":
+            return False
+        if source != "mpc":  # a fallback or a hold
+            return True
+        out = self.view.last_output
+        cert = out.certificate if out is not None else None
+        return cert is not None and (cert.braking or any(a != "speed" for a in cert.active))
 
     def _formation_error_m(self, own: Any, now_s: float) -> float | None:
         """This drone's distance from its slot (what it can judge alone)."""
