@@ -210,6 +210,11 @@ class FcSection:
     command_timeout_s: float = _f(1.0, gt=0.0, hi=60.0)
     command_retries: int = _f(5, lo=0, hi=100)
     telemetry_rate_hz: float = _f(50.0, gt=0.0, hi=1000.0)
+    #: Ready only once every readiness check has held this long without a break (s).
+    ready_hold_s: float = _f(2.0, lo=0.0, hi=600.0)
+    #: Refused arm / mode / takeoff commands are retried this long after the link came up (s);
+    #: None: the autopilot profile's start-up window (ArduPilot 120 s, PX4 60 s).
+    startup_window_s: float | None = _f(None, gt=0.0, hi=3600.0)
     #: MAVLink 2 signing key file (must not be world-readable); None: signing off.
     signing_key_file: str | None = None
 

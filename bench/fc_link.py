@@ -90,8 +90,7 @@ async def online(n_commands: int, seconds: float) -> dict[str, dict[str, float]]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         await fc.wait_connected(20.0)
-        await fc.wait_ready(30.0)
-        await fc.request_telemetry_rates()
+        await fc.wait_ready(30.0)  # the streams were asked for at connect
         rtt = []
         for _ in range(n_commands):
             t0 = time.perf_counter()

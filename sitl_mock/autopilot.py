@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import random
 import struct
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
@@ -65,6 +66,8 @@ _IDEMPOTENT_COMMANDS = frozenset(
     {CMD_REQUEST_MESSAGE, CMD_REQUEST_AUTOPILOT_CAPABILITIES, CMD_GET_HOME_POSITION, CMD_GET_MESSAGE_INTERVAL}
 )
 ARM_FORCE_MAGIC = 21196.0
+#: Commands whose first ACK after boot the profile may lose (`first_ack_loss_probability`).
+_FIRST_ACK_MAY_BE_LOST = frozenset({CMD_COMPONENT_ARM_DISARM, CMD_NAV_LAND})
 COMMAND_RETRY_WINDOW_S = 2.0
 REBOOT_DURATION_S = 1.0
 MAV_DO_REPOSITION_FLAGS_CHANGE_MODE = 1
@@ -86,13 +89,18 @@ class AutopilotConfig:
     startup_delay_s: float = 3.0
     #: Unix time at sim time 0 (SYSTEM_TIME); the server passes the wall clock at start.
     unix_time_at_zero_s: float = 1.7e9
-    stream_rates_hz: Mapping[str, float] = field(default_factory=lambda: dict(tbl.DEFAULT_STREAM_RATES_HZ))
+    #: Streams at boot (Hz); None: the profile's (PX4 streams unasked, ArduPilot sends only HEARTBEAT).
+    stream_rates_hz: Mapping[str, float] | None = None
     #: Parameter overrides at boot (name -> value), e.g. from a world config.
     param_overrides: Mapping[str, float] = field(default_factory=dict)
     #: AUTOPILOT_VERSION.uid; 0 -> derived from the system id (unique within a process).
     uid: int = 0
     #: Battery remaining (0..1) at or below which the vehicle lands (a battery failsafe).
     battery_critical_fraction: float = 0.10
+    #: Seed of the protocol's own randomness (the profile's lost first ACKs).
+    seed: int = 0
+    #: Chance the first ARM / LAND ACK after boot is lost; None: the profile's (PX4 0.25, ArduPilot 0).
+    first_ack_loss_probability: float | None = None
 
 
 @dataclass(slots=True)
@@ -191,6 +199,9 @@ class Autopilot:
                 raise ValueError(f"invalid parameter override {name}={value!r}")
             self._params[name] = float(value)
         self.system_id = config.system_id
+        self._rng = random.Random(config.seed * 1000 + config.system_id)
+        self._stream_defaults = (config.stream_rates_hz if config.stream_rates_hz is not None
+                                 else self.tables.default_stream_rates_hz)
         # Deterministic and unique per (stack, system id): "SMOCK" + autopilot type + sysid.
         self.uid = config.uid or (0x534D4F434B000000 | (self.profile.mav_autopilot & 0xFF) << 16 | config.system_id)
         #: Outgoing text queue, drained into the next returned batch.
@@ -203,8 +214,17 @@ class Autopilot:
     # ------------------------------------------------------------------ boot / reboot
     def _boot(self, now_s: float) -> None:
         self.boot_time_s = now_s
-        self.ready_at_s = now_s + max(0.0, self.config.startup_delay_s)
+        delay = max(0.0, self.config.startup_delay_s)
+        w = self.tables.warmup
+        self.ready_at_s = now_s + delay
         self._ready = False
+        self._gps_at_s = now_s + w.gps_fix * delay
+        self._origin_at_s = now_s + w.origin * delay
+        self._origin_set = False
+        self._prearm_without_position_at_s = now_s + w.prearm_without_position * delay
+        self._ekf_aligned_at_s = now_s + w.ekf_aligned * delay
+        self._boot_complete_at_s = now_s + min(w.boot_complete_s, 0.5 * delay) if w.boot_complete_s > 0 else None
+        self._acks_lost: set[int] = set()  # commands whose first accepted ACK after boot was already judged
         self.mode = self.tables.boot_mode
         self.armed = False
         self._armed_at_s = 0.0
@@ -223,7 +243,7 @@ class Autopilot:
         self._next_due_s = -math.inf  # earliest stream due time (recomputed by tick)
         self._streams: dict[str, _Stream] = {}
         for name in STREAM_IDS:
-            rate = self.config.stream_rates_hz.get(name, 0.0)
+            rate = self._stream_defaults.get(name, 0.0)
             self._streams[name] = _Stream(1.0 / rate if rate > 0 else None, now_s)
         self._apply_speed_params()
 
@@ -233,6 +253,32 @@ class Autopilot:
 
     def is_ready(self, now_s: float) -> bool:
         return now_s >= self.ready_at_s
+
+    def gps_fixed(self, now_s: float) -> bool:
+        return self._ready or now_s >= self._gps_at_s
+
+    def prearm_good(self, now_s: float) -> bool:
+        """The SYS_STATUS pre-arm verdict: a valid estimate, or (ArduPilot, after its checks settle)
+        a current mode that needs no position (STABILIZE)."""
+        if self._ready:
+            return True
+        return now_s >= self._prearm_without_position_at_s and self._behaviour() == tbl.BEHAVIOUR_NEEDS_RC
+
+    def ekf_flags(self, now_s: float) -> int:
+        """EKF_STATUS_REPORT.flags as ArduCopter reports them through its start-up."""
+        if self._ready:
+            return 0x33F  # attitude, velocities, relative + absolute position, predicted positions
+        if now_s >= self._ekf_aligned_at_s:
+            return 0xA7  # attitude, velocities, vertical position, constant-position mode
+        return 0x400  # uninitialised
+
+    def _position_available(self, name: str) -> bool:
+        """Whether a position message can be sent yet (neither stack sends one it does not have)."""
+        if self._ready:
+            return True
+        if name == "HOME_POSITION":
+            return self._origin_set
+        return name == "GLOBAL_POSITION_INT" and self.tables.warmup.position_before_ready
 
     def param(self, name: str) -> float:
         return self._params[name]
@@ -283,10 +329,21 @@ class Autopilot:
             if now_s < self._rebooting_until_s:
                 return []
             self._finish_reboot(now_s)
-        if not self._ready and self.is_ready(now_s):
-            self._ready = True
+        if self._boot_complete_at_s is not None and now_s >= self._boot_complete_at_s:
+            self._boot_complete_at_s = None
+            if self.mode != self.tables.boot_mode and not self.armed:
+                # ArduCopter re-applies its boot mode when it finishes booting: a GUIDED set
+                # before then was ACKed and is now silently gone.
+                log.info("sys %d: boot complete, mode %s -> %s", self.system_id, self.mode, self.tables.boot_mode)
+                self.mode = self.tables.boot_mode
+            if self.tables.warmup.boot_complete_text:
+                self._say(SEV_INFO, self.tables.warmup.boot_complete_text)
+        if not self._origin_set and (now_s >= self._origin_at_s or self.is_ready(now_s)):
+            self._origin_set = True  # the EKF origin, and home with it
             self.home_ned_m = np.array(self.vehicle.estimate().pos_ned_m, dtype=float)
             self._stream_now("HOME_POSITION", now_s)
+        if not self._ready and self.is_ready(now_s):
+            self._ready = True
             self._say(SEV_INFO, self.tables.text_ready)
         self._run_failsafes(now_s)
         out = self._drain(now_s) if self._out or (self.mode, self.armed) != self._last_hb_state else []
@@ -299,7 +356,7 @@ class Autopilot:
             stream.next_due_s += stream.interval_s
             if stream.next_due_s <= now_s:  # fell behind (a long pause): re-phase, no catch-up burst
                 stream.next_due_s = now_s + stream.interval_s
-            if name in _POSITION_STREAMS and not self._ready:
+            if name in _POSITION_STREAMS and not self._position_available(name):
                 continue
             if est is None:
                 est = self.vehicle.estimate()
@@ -318,13 +375,14 @@ class Autopilot:
         out = self._out
         self._out = []
         state = (self.mode, self.armed)
-        if state != self._last_hb_state and self._last_hb_state is not None:
-            out.append(build_heartbeat(self, now_s, None))
+        last = self._last_hb_state
+        if last is not None and state[0] != last[0] and self.tables.heartbeat_on_mode_change:
+            out.append(build_heartbeat(self, now_s, None))  # ArduPilot announces a new mode at once
         self._last_hb_state = state
         return out
 
     def _stream_now(self, name: str, now_s: float) -> None:
-        if name in _POSITION_STREAMS and not self._ready:
+        if name in _POSITION_STREAMS and not self._position_available(name):
             return
         self._out.append(BUILDERS[name](self, now_s, self.vehicle.estimate()))
 
@@ -401,7 +459,7 @@ class Autopilot:
         if self.armed:
             return tbl.MAV_RESULT_ACCEPTED, None
         if not force:
-            if not self._ready:
+            if not self.prearm_good(now_s):
                 return t.result_not_ready, t.text_not_ready
             behaviour = self._behaviour()
             if behaviour not in t.armable_behaviours:
@@ -621,6 +679,17 @@ class Autopilot:
             self._retries[key] = _Retry(params_key, cmd.confirmation, result, now_s)
         else:
             self._retries.pop(key, None)
+        if (cmd.command in _FIRST_ACK_MAY_BE_LOST and cmd.command not in self._acks_lost
+                and result == tbl.MAV_RESULT_ACCEPTED):
+            # PX4 with several clients now and then does not ACK the first ARM or LAND: the
+            # command acts, the answer is lost, and only a resend gets one (from the retry cache).
+            self._acks_lost.add(cmd.command)
+            p_loss = self.config.first_ack_loss_probability
+            if p_loss is None:
+                p_loss = self.tables.first_ack_loss_probability
+            if self._rng.random() < p_loss:
+                log.info("sys %d: command %d done, its ACK lost (first after boot)", self.system_id, cmd.command)
+                return extra
         return [self._ack(cmd, result)] + extra
 
     _CmdResult = tuple[int, str | None, list]
@@ -770,7 +839,7 @@ class Autopilot:
         if interval_us == -1:
             stream.interval_s = None
         elif interval_us == 0:
-            rate = self.config.stream_rates_hz.get(name, 0.0)
+            rate = self._stream_defaults.get(name, 0.0)
             stream.interval_s = 1.0 / rate if rate > 0 else None
         elif interval_us > 0:
             stream.interval_s = max(interval_us * 1e-6, 0.001)  # at most 1 kHz
@@ -812,15 +881,15 @@ class Autopilot:
         name = _STREAM_BY_ID.get(msg_id)
         if name is None:
             return None
-        if name in _POSITION_STREAMS and not self._ready:
-            return []  # accepted; sent once the estimate is valid (HOME_POSITION at readiness)
+        if name in _POSITION_STREAMS and not self._position_available(name):
+            return []  # accepted; sent once the estimate is valid (HOME_POSITION at the EKF origin)
         return [BUILDERS[name](self, now_s, self.vehicle.estimate())]
 
     def _cmd_request_autopilot_version(self, cmd: _Command, now_s: float) -> _CmdResult:
         return tbl.MAV_RESULT_ACCEPTED, None, [build_autopilot_version(self)]
 
     def _cmd_get_home(self, cmd: _Command, now_s: float) -> _CmdResult:
-        if not self._ready:
+        if not self._origin_set:
             return tbl.MAV_RESULT_TEMPORARILY_REJECTED, None, []
         return tbl.MAV_RESULT_ACCEPTED, None, [build_home_position(self, now_s, None)]
 

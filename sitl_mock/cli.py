@@ -22,7 +22,8 @@ from typing import Sequence
 from agent.fc.profiles import PROFILES, profile_named
 from agent.geo import GeoPoint
 from sitl_mock.autopilot import Autopilot, AutopilotConfig
-from sitl_mock.params import DEFAULT_STREAM_RATES_HZ, tables_for
+from sitl_mock.params import tables_for
+from sitl_mock.telemetry import STREAM_IDS
 from sitl_mock.server import LinkFaults, ServerConfig, SimServer, install_signal_handlers, write_json_atomic
 from sitl_mock.vehicle import VehicleParams
 from sitl_mock.world import (
@@ -144,10 +145,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap = p.add_argument_group("autopilot")
     ap.add_argument("--startup-delay-s", type=float, default=3.0,
                     help="seconds after start with no position estimate (arming and takeoff refused)")
+    ap.add_argument("--first-ack-loss", type=float, metavar="P",
+                    help="chance that the first accepted ARM / LAND ACK after boot is lost "
+                         "(default: the profile's: PX4 0.25, as seen with several clients; ArduPilot 0)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="boot value of an autopilot parameter (repeatable), e.g. COM_OF_LOSS_T=0.5")
     ap.add_argument("--stream-rate", action="append", default=[], metavar="MSG=HZ",
-                    help=f"default stream rate (repeatable; 0 = off); streams: {', '.join(DEFAULT_STREAM_RATES_HZ)}")
+                    help="stream rate at boot (repeatable; 0 = off; default: the profile's: PX4 streams "
+                         f"unasked, ArduPilot only HEARTBEAT); streams: {', '.join(STREAM_IDS)}")
     phys = p.add_argument_group("physics and ground truth")
     phys.add_argument("--physics-dt-s", type=float, help="physics step (default: world config, else 0.005)")
     phys.add_argument("--seed", type=int, default=0, help="seed for noise, wind and packet loss")
@@ -260,17 +265,19 @@ def build_server(args: argparse.Namespace) -> SimServer:
                              f"(known: {', '.join(s.name for s in tables.params)})")
         if not spec.accepts(value):
             raise UsageError(f"--param {name}={value}: outside [{spec.min_value}, {spec.max_value}] or wrong type")
-    rates = dict(DEFAULT_STREAM_RATES_HZ)
+    rates = dict(tables.default_stream_rates_hz)
     for text in args.stream_rate:
         name, sep, hz = text.partition("=")
         name = name.strip().upper()
-        if not sep or name not in rates:
-            raise UsageError(f"--stream-rate MSG=HZ with MSG one of {', '.join(rates)}, got {text!r}")
+        if not sep or name not in STREAM_IDS:
+            raise UsageError(f"--stream-rate MSG=HZ with MSG one of {', '.join(STREAM_IDS)}, got {text!r}")
         rates[name] = _floats(hz, 1, f"--stream-rate {name}")[0]
         if rates[name] < 0:
             raise UsageError(f"--stream-rate {name}: must be >= 0")
     if args.startup_delay_s < 0 or not math.isfinite(args.startup_delay_s):
         raise UsageError("--startup-delay-s must be >= 0")
+    if args.first_ack_loss is not None and not 0.0 <= args.first_ack_loss <= 1.0:
+        raise UsageError("--first-ack-loss must be in [0, 1]")
     unix0 = time.time()
     autopilots = {}
     for vid, vehicle in world.vehicles.items():
@@ -279,6 +286,7 @@ def build_server(args: argparse.Namespace) -> SimServer:
             AutopilotConfig(
                 system_id=vid, profile=profile, world_origin=cfg.origin, startup_delay_s=args.startup_delay_s,
                 unix_time_at_zero_s=unix0, stream_rates_hz=rates, param_overrides=sys_overrides,
+                seed=args.seed, first_ack_loss_probability=args.first_ack_loss,
             ),
             vehicle,
         )

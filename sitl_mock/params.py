@@ -12,7 +12,7 @@ so the state machine in `autopilot.py` never branches on the autopilot's name.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import MappingProxyType
 from typing import Mapping
 
@@ -82,6 +82,40 @@ class ParamSpec:
         return not self.is_integer or float(value).is_integer()
 
 
+@dataclass(frozen=True, slots=True)
+class WarmUp:
+    """A stack's start-up as a companion computer sees it, milestones as fractions of the mock's
+    start-up delay (the time until the estimate can be flown on: `--startup-delay-s`).
+
+    Seen on ArduCopter 4.7 SITL (ready after 41.3 s): GLOBAL_POSITION_INT streams from the start,
+    lat/lon 0 until the GPS is detected (9.5 s, fix type 6); the EKF origin and HOME_POSITION at
+    19.7 s; the SYS_STATUS pre-arm bit good at 24.7 s, but only in modes that need no position
+    (STABILIZE: in GUIDED it stays bad and an arm is refused "Arm: Need Position Estimate" until the
+    EKF uses GPS); EKF_STATUS_REPORT flags 0x400, then 0xa7 (constant-position mode) from 5.8 s,
+    0x33f once "EKF3 IMU0 is using GPS" (41.3 s); LOCAL_POSITION_NED only from then on. A mode set
+    before "ArduPilot Ready" (2.2 s after start) is ACKed and then silently reverted to STABILIZE.
+    PX4 SIH has none of these stages: everything comes at once when its estimate is valid.
+    """
+
+    gps_fix: float = 1.0
+    origin: float = 1.0
+    prearm_without_position: float = 1.0
+    ekf_aligned: float = 1.0
+    #: Seconds after boot until modes stick (capped at half the start-up delay); 0: none revert.
+    boot_complete_s: float = 0.0
+    boot_complete_text: str = ""
+    #: GLOBAL_POSITION_INT is streamed before the estimate is valid (lat/lon 0 until the GPS).
+    position_before_ready: bool = False
+    gps_fix_type: int = 3
+    #: GPS_RAW_INT fix type before the fix (PX4 SIH reports a 2D-less "no fix" 1, ArduCopter 0: no GPS).
+    gps_fix_type_before: int = 1
+
+
+PX4_WARMUP = WarmUp()
+ARDUPILOT_WARMUP = WarmUp(gps_fix=9.5 / 41.3, origin=19.7 / 41.3, prearm_without_position=24.7 / 41.3,
+                          ekf_aligned=5.8 / 41.3, boot_complete_s=2.2, boot_complete_text="ArduPilot Ready",
+                          position_before_ready=True, gps_fix_type=6, gps_fix_type_before=0)
+
 #: What a flight mode makes the vehicle do.
 BEHAVIOUR_OFFBOARD = "offboard"  # companion setpoints act (PX4 OFFBOARD, ArduPilot GUIDED)
 BEHAVIOUR_HOLD = "hold"
@@ -145,6 +179,15 @@ class ProfileTables:
     #: DO_REPOSITION: the mode it flies in, and whether it needs the CHANGE_MODE flag to get there.
     reposition_mode: str
     reposition_needs_mode_flag: bool
+    #: Start-up stages (see WarmUp).
+    warmup: WarmUp
+    #: Streams at boot, before any client asks (Hz). ArduPilot: HEARTBEAT only.
+    default_stream_rates_hz: Mapping[str, float]
+    #: A mode change is announced by an immediate HEARTBEAT (ArduPilot), or only by the next 1 Hz one (PX4).
+    heartbeat_on_mode_change: bool
+    #: Chance that the ACK of the first accepted ARM / LAND after boot is lost (PX4 with several
+    #: clients; the command acts, and a resend is ACKed at once).
+    first_ack_loss_probability: float = 0.0
 
     def param_spec(self, name: str) -> ParamSpec | None:
         for spec in self.params:
@@ -158,6 +201,25 @@ _I32 = pf.MAV_PARAM_TYPE_INT32
 _I16 = pf.MAV_PARAM_TYPE_INT16
 _I8 = pf.MAV_PARAM_TYPE_INT8
 
+#: Default stream rates (Hz) on a companion-computer link. Positions and attitude at 30 Hz:
+#: PX4's "onboard" MAVLink mode streams them at 30-50 Hz, ArduPilot's SRx_POSITION/EXTRA1 are
+#: typically raised to that for companions.
+DEFAULT_STREAM_RATES_HZ: Mapping[str, float] = MappingProxyType(
+    {
+        "HEARTBEAT": 1.0,
+        "SYS_STATUS": 2.0,
+        "SYSTEM_TIME": 1.0,
+        "GPS_RAW_INT": 5.0,
+        "GLOBAL_POSITION_INT": 30.0,
+        "LOCAL_POSITION_NED": 30.0,
+        "ATTITUDE": 30.0,
+        "ATTITUDE_QUATERNION": 30.0,
+        "EXTENDED_SYS_STATE": 5.0,
+        "HOME_POSITION": 0.5,
+        "BATTERY_STATUS": 1.0,
+        "VFR_HUD": 4.0,
+    }
+)
 PX4_TABLES = ProfileTables(
     profile=pf.PX4,
     params=(
@@ -223,6 +285,10 @@ PX4_TABLES = ProfileTables(
     land_speed_param="MPC_LAND_SPEED",
     reposition_mode="AUTO.LOITER",
     reposition_needs_mode_flag=False,
+    warmup=PX4_WARMUP,
+    default_stream_rates_hz=DEFAULT_STREAM_RATES_HZ,  # PX4 streams on its links unasked
+    heartbeat_on_mode_change=False,
+    first_ack_loss_probability=0.25,
 )
 
 ARDUPILOT_TABLES = ProfileTables(
@@ -235,7 +301,7 @@ ARDUPILOT_TABLES = ProfileTables(
         ParamSpec("LAND_SPEED", _I16, 50, 30, 200),
         ParamSpec("RTL_ALT", _I32, 1500, 200, 300000),
         ParamSpec("DISARM_DELAY", _I8, 10, 0, 127),
-        ParamSpec("SYSID_THISMAV", _I16, 1, 1, 255, reboot_required=True),
+        ParamSpec("MAV_SYSID", _I16, 1, 1, 255, reboot_required=True),
         ParamSpec("FRAME_CLASS", _I8, 1, 0, 15, reboot_required=True),
     ),
     mode_behaviour=MappingProxyType(
@@ -263,7 +329,7 @@ ARDUPILOT_TABLES = ProfileTables(
     result_mode_refused=MAV_RESULT_FAILED,
     result_not_armed=MAV_RESULT_FAILED,
     result_disarm_in_air=MAV_RESULT_FAILED,
-    text_not_ready="PreArm: Need Position Estimate",
+    text_not_ready="Arm: Need Position Estimate",
     text_arm_refused_mode="Arm: Mode not armable",
     text_takeoff_not_armed="Takeoff: not armed",
     text_offboard_no_stream="",
@@ -289,6 +355,9 @@ ARDUPILOT_TABLES = ProfileTables(
     land_speed_param="LAND_SPEED",
     reposition_mode="GUIDED",
     reposition_needs_mode_flag=True,
+    warmup=ARDUPILOT_WARMUP,
+    default_stream_rates_hz=MappingProxyType({"HEARTBEAT": 1.0}),
+    heartbeat_on_mode_change=True,
 )
 
 TABLES: Mapping[str, ProfileTables] = MappingProxyType({"px4": PX4_TABLES, "ardupilot": ARDUPILOT_TABLES})
@@ -300,27 +369,6 @@ def tables_for(profile: pf.AutopilotProfile) -> ProfileTables:
     except KeyError:
         raise ValueError(f"sitl_mock has no tables for autopilot profile {profile.name!r}") from None
 
-
-#: Default stream rates (Hz) on a companion-computer link. Positions and attitude at 30 Hz:
-#: PX4's "onboard" MAVLink mode streams them at 30-50 Hz, ArduPilot's SRx_POSITION/EXTRA1 are
-#: typically raised to that for companions.
-DEFAULT_STREAM_RATES_HZ: Mapping[str, float] = MappingProxyType(
-    {
-        "HEARTBEAT": 1.0,
-        "SYS_STATUS": 2.0,
-        "SYSTEM_TIME": 1.0,
-        "GPS_RAW_INT": 5.0,
-        "GLOBAL_POSITION_INT": 30.0,
-        "LOCAL_POSITION_NED": 30.0,
-        "ATTITUDE": 30.0,
-        "ATTITUDE_QUATERNION": 30.0,
-        "EXTENDED_SYS_STATE": 5.0,
-        "HOME_POSITION": 0.5,
-        "BATTERY_STATUS": 1.0,
-        "VFR_HUD": 4.0,
-    }
-)
-
 #: REQUEST_DATA_STREAM stream id -> messages (ArduPilot's grouping).
 DATA_STREAM_GROUPS: Mapping[int, tuple[str, ...]] = MappingProxyType(
     {
@@ -329,6 +377,6 @@ DATA_STREAM_GROUPS: Mapping[int, tuple[str, ...]] = MappingProxyType(
         6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
         10: ("ATTITUDE", "ATTITUDE_QUATERNION"),  # EXTRA1
         11: ("VFR_HUD",),  # EXTRA2
-        12: ("HOME_POSITION",),  # EXTRA3
+        12: ("HOME_POSITION", "EKF_STATUS_REPORT"),  # EXTRA3
     }
 )

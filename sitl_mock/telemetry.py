@@ -41,7 +41,8 @@ SENSORS_PRESENT = (
     S_GYRO | S_ACCEL | S_MAG | S_BARO | S_GPS | S_RATE_CTRL | S_ATT_STAB | S_YAW_POS | S_Z_ALT | S_XY_POS
     | S_MOTORS | S_AHRS | S_BATTERY | S_PREARM
 )
-#: Unhealthy until the position estimate is valid (MAVSDK: global position / armable).
+#: Unhealthy until the position estimate is valid (MAVSDK: global position / armable); the GPS
+#: bit comes with the GPS fix and the pre-arm bit with the stack's pre-arm verdict.
 NEEDS_POSITION = S_GPS | S_XY_POS | S_PREARM
 
 #: Streamable message name -> id.
@@ -58,6 +59,7 @@ STREAM_IDS: Mapping[str, int] = {
     "HOME_POSITION": mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
     "BATTERY_STATUS": mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS,
     "VFR_HUD": mavlink2.MAVLINK_MSG_ID_VFR_HUD,
+    "EKF_STATUS_REPORT": mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
 }
 STREAM_BY_ID: Mapping[int, str] = {v: k for k, v in STREAM_IDS.items()}
 #: Sent only once the position estimate is valid (neither stack sends a position before its EKF has one).
@@ -105,6 +107,10 @@ def build_heartbeat(ap, now_s: float, est: Any) -> Msg:
 
 def build_sys_status(ap, now_s: float, est: Any) -> Msg:
     health = SENSORS_PRESENT if ap.ready else SENSORS_PRESENT & ~NEEDS_POSITION
+    if ap.gps_fixed(now_s):
+        health |= S_GPS
+    if ap.prearm_good(now_s):
+        health |= S_PREARM
     remaining = float(ap.vehicle.battery_remaining)
     if remaining <= ap.config.battery_critical_fraction:
         health &= ~S_BATTERY
@@ -122,15 +128,16 @@ def build_system_time(ap, now_s: float, est: Any) -> Msg:
     )
 
 
-def _gps_fix(ap) -> tuple[int, int]:
-    return (3, 12) if ap.ready else (1, 3)
+def _gps_fix(ap, now_s: float) -> tuple[int, int]:
+    w = ap.tables.warmup
+    return (w.gps_fix_type, 12) if ap.gps_fixed(now_s) else (w.gps_fix_type_before, 3 if w.gps_fix_type_before else 0)
 
 
 def build_gps_raw_int(ap, now_s: float, est: Any) -> Msg:
     pos = est.pos_ned_m
     vel = est.vel_ned_m_s
-    fix, sats = _gps_fix(ap)
-    if not ap.ready:
+    fix, sats = _gps_fix(ap, now_s)
+    if not ap.gps_fixed(now_s):
         return mavlink2.MAVLink_gps_raw_int_message(ap.boot_us(now_s), fix, 0, 0, 0, 9999, 9999, 0, 0, sats)
     lat, lon, alt = ap.world_to_geo(pos)
     speed = math.hypot(vel[0], vel[1])
@@ -142,6 +149,8 @@ def build_gps_raw_int(ap, now_s: float, est: Any) -> Msg:
 
 
 def build_global_position_int(ap, now_s: float, est: Any) -> Msg:
+    if not ap.gps_fixed(now_s):  # ArduCopter streams it from boot: zeros until the GPS is found
+        return mavlink2.MAVLink_global_position_int_message(ap.boot_ms(now_s), 0, 0, 0, 0, 0, 0, 0, 0)
     pos, vel = est.pos_ned_m, est.vel_ned_m_s
     lat, lon, alt = ap.world_to_geo(pos)
     rel_mm = int(round((float(ap.home_ned_m[2]) - float(pos[2])) * 1000))
@@ -221,6 +230,10 @@ def build_vfr_hud(ap, now_s: float, est: Any) -> Msg:
     )
 
 
+def build_ekf_status_report(ap, now_s: float, est: Any) -> Msg:
+    return mavlink2.MAVLink_ekf_status_report_message(ap.ekf_flags(now_s), 0.05, 0.05, 0.05, 0.02, 0.0)
+
+
 def build_autopilot_version(ap) -> Msg:
     return mavlink2.MAVLink_autopilot_version_message(
         ap.tables.capabilities, ap.tables.flight_sw_version, 0, 0, 0,
@@ -241,4 +254,5 @@ BUILDERS: Mapping[str, Callable[[Any, float, Any], Msg]] = {
     "HOME_POSITION": build_home_position,
     "BATTERY_STATUS": build_battery_status,
     "VFR_HUD": build_vfr_hud,
+    "EKF_STATUS_REPORT": build_ekf_status_report,
 }

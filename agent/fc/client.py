@@ -13,6 +13,12 @@ Why it is shaped like this:
 * Setpoints are fire-and-forget. After offboard starts, a keep-alive sends *zero* velocity
   whenever the caller has been silent for a moment (never the last, stale command), for a
   bounded time, after which the autopilot's own offboard-loss failsafe takes over.
+* Telemetry streams are kept, not requested once (`agent.fc.streams`): asked for as soon as the
+  autopilot is known (ArduCopter streams nothing until asked), asked for again after every
+  reconnect and whenever a message stops arriving or comes far too slowly.
+* Ready means every check has held for `ready_hold_s` (ArduCopter's checks flap while its EKF
+  settles); during start-up a refused arm, mode change or takeoff is retried until the
+  profile's start-up window closes (`takeoff(retry_until_s=)`).
 """
 
 from __future__ import annotations
@@ -27,7 +33,8 @@ import numpy as np
 
 from agent.fc import profiles as pf
 from agent.fc.link import MavlinkLink, mavlink
-from agent.fc.telemetry import OwnState, Readiness, TelemetryTracker, predict
+from agent.fc.streams import METHOD_DATA_STREAM, StreamKeeper
+from agent.fc.telemetry import OwnState, Readiness, ReadinessGate, TelemetryTracker, predict
 from agent.fc.transport import Transport
 from agent.geo import GeoPoint
 
@@ -68,13 +75,24 @@ class NotReadyError(FlightControllerError):
     pass
 
 
+#: Results that mean "not now" during start-up (ArduPilot answers FAILED to an early arm).
+_STARTUP_REFUSALS = frozenset(
+    {mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_FAILED, mavlink.MAV_RESULT_DENIED}
+)
+#: Pause between two start-up attempts of a refused takeoff.
+STARTUP_RETRY_PERIOD_S = 2.0
+#: How often the stream keeper looks at what arrives.
+STREAM_CHECK_PERIOD_S = 0.5
+
+
 class FlightController:
     """One autopilot, driven over MAVLink (see module docstring)."""
 
-    #: Messages the agent needs and the rate asked for each (None: telemetry_rate_hz).
-    #: Only GLOBAL_POSITION_INT (position in the shared frame, velocity in cm/s) is needed at
-    #: the control rate; LOCAL_POSITION_NED adds float velocity and ATTITUDE the yaw for the
-    #: log, so they come slower: each message costs the pure-Python parser ~50 us.
+    #: Messages the agent needs and the rate asked for each (None: telemetry_rate_hz), plus the
+    #: profile's `extra_streams_hz`. Only GLOBAL_POSITION_INT (position in the shared frame,
+    #: velocity in cm/s) is needed at the control rate; LOCAL_POSITION_NED adds float velocity
+    #: and ATTITUDE the yaw for the log, so they come slower: each message costs the pure-Python
+    #: parser ~50 us.
     TELEMETRY_RATES_HZ: dict[str, float | None] = {
         "GLOBAL_POSITION_INT": None,
         "LOCAL_POSITION_NED": 10.0,
@@ -108,6 +126,7 @@ class FlightController:
         keepalive_max_s: float | None = 5.0,
         takeoff_timeout_s: float = 60.0,
         wait_log_period_s: float = 5.0,
+        ready_hold_s: float = 2.0,
         transport: Transport | None = None,
         signing_link_id: int = 0,
     ) -> None:
@@ -141,6 +160,7 @@ class FlightController:
         self.keepalive_max_s = keepalive_max_s
         self.takeoff_timeout_s = takeoff_timeout_s
         self.wait_log_period_s = wait_log_period_s
+        self.ready_gate = ReadinessGate(ready_hold_s)
         self._counters: dict[str, int] = {
             "cmd_sent": 0,
             "cmd_retries": 0,
@@ -151,6 +171,8 @@ class FlightController:
             "setpoints_sent": 0,
             "setpoints_keepalive": 0,
             "setpoints_dropped": 0,
+            "stream_requests": 0,
+            "startup_retries": 0,
         }
         self._ack_queues: dict[int, asyncio.Queue] = {}
         self._cmd_locks: dict[int, asyncio.Lock] = {}
@@ -161,10 +183,10 @@ class FlightController:
         self._keepalive_task: asyncio.Task | None = None
         self._keepalive_since_s = 0.0
         self._mode_change_pending = False
-        self._requested_rates: dict[str, float] | None = None
-        self._rerequest_task: asyncio.Task | None = None
+        self._rate_overrides: dict[str, float] = {}
+        self.streams: StreamKeeper | None = None  # built once the profile is known
+        self._streams_task: asyncio.Task | None = None
         self.link.subscribe(self._on_message)
-        self.link.on_link_change(self._on_link_change)
 
     # --- properties ----------------------------------------------------------------------
     @property
@@ -186,7 +208,8 @@ class FlightController:
 
     @property
     def ready(self) -> bool:
-        return self.link_up and self.readiness().ready
+        """Link up and every readiness check good for `ready_hold_s` (see `wait_ready`)."""
+        return self.link_up and self.ready_gate.update(self._clock(), self.readiness().ready)
 
     @property
     def armed(self) -> bool:
@@ -207,14 +230,18 @@ class FlightController:
 
     # --- lifecycle -----------------------------------------------------------------------
     async def start(self) -> None:
-        """Open the link; heartbeat and reception run from now on. Returns at once."""
+        """Open the link; heartbeat, reception and stream keeping run from now on. Returns at once."""
         await self.link.start()
+        self._streams_task = asyncio.get_running_loop().create_task(
+            self._keep_streams(), name=f"telemetry streams {self.url}"
+        )
 
     async def close(self) -> None:
         await self._stop_keepalive()
-        if self._rerequest_task is not None:
-            self._rerequest_task.cancel()
-            await asyncio.gather(self._rerequest_task, return_exceptions=True)
+        if self._streams_task is not None:
+            self._streams_task.cancel()
+            await asyncio.gather(self._streams_task, return_exceptions=True)
+            self._streams_task = None
         await self.link.close()
 
     async def wait_connected(self, timeout_s: float | None = None) -> None:
@@ -242,28 +269,29 @@ class FlightController:
             raise FlightControllerError(self._profile_error)
 
     async def wait_ready(self, timeout_s: float | None = None) -> None:
-        """Wait for a position estimate, a 3D GPS fix, a home position and pre-arm health."""
+        """Wait until a position estimate, a 3D GPS fix, a home position, pre-arm health and (where
+        the profile has one) a good estimator report have all held for `ready_hold_s`."""
         loop = asyncio.get_running_loop()
         start = loop.time()
         last_log = start
         last_home_request = -math.inf
         while True:
             r = self.readiness()
-            if r.ready and self.link_up:
-                log.info("flight controller at %s is ready", self.url)
+            if self.ready_gate.update(self._clock(), r.ready and self.link_up):
+                log.info("flight controller at %s is ready (checks held %.1f s, %d flaps before)", self.url,
+                         self.ready_gate.held_s(self._clock()), self.ready_gate.flaps)
                 return
             now = loop.time()
             if not r.home and now - last_home_request >= 2.0:
                 last_home_request = now
                 self._send_command_nowait(mavlink.MAV_CMD_REQUEST_MESSAGE, (mavlink.MAVLINK_MSG_ID_HOME_POSITION,))
+            waiting_for = ", ".join(r.missing() or ([] if self.link_up else ["link"])) or "the checks to hold"
             if timeout_s is not None and now - start >= timeout_s:
-                raise NotReadyError(
-                    f"flight controller at {self.url} not ready after {timeout_s:.1f} s: waiting for "
-                    + ", ".join(r.missing() or ["link"])
-                )
+                raise NotReadyError(f"flight controller at {self.url} not ready after {timeout_s:.1f} s: waiting for "
+                                    + waiting_for)
             if now - last_log >= self.wait_log_period_s:
                 last_log = now
-                log.info("flight controller at %s not ready yet: %s", self.url, ", ".join(r.missing() or ["link"]))
+                log.info("flight controller at %s not ready yet (%.0f s): %s", self.url, now - start, waiting_for)
             await asyncio.sleep(0.05)
 
     # --- commands ------------------------------------------------------------------------
@@ -372,9 +400,19 @@ class FlightController:
         return self.link.heartbeat_timeout_s * (beats + 1)
 
     async def set_mode(self, mode: str) -> None:
-        """DO_SET_MODE for `mode`, confirmed by the next HEARTBEATs, retried if not."""
+        """DO_SET_MODE for `mode`, confirmed by the next HEARTBEATs, retried if not.
+
+        A stack that silently reverts modes set just after boot (the profile's
+        `startup.early_mode_revert_s`, ArduCopter) is left alone until it is past that.
+        """
         profile = self._require_profile()
         params = profile.set_mode_params(mode)  # ValueError for a mode this stack lacks
+        uptime = self.telemetry.uptime_s(self._clock())
+        settle = profile.startup.early_mode_revert_s
+        if uptime is not None and uptime < settle:
+            log.info("%s: autopilot up %.1f s; waiting until %.0f s before setting %s (early modes revert)",
+                     self.url, uptime, settle, mode)
+            await asyncio.sleep(settle - uptime)
         needed = self.mode_confirm_heartbeats
         for attempt in range(self.command_retries + 1):
             if attempt:
@@ -429,10 +467,42 @@ class FlightController:
         self._require_profile()
         await self._arm_disarm(False, force)
 
-    async def takeoff(self, altitude_rel_m: float) -> None:
-        """Arm and climb to `altitude_rel_m` above home, each profile's way; returns near altitude."""
+    async def takeoff(
+        self,
+        altitude_rel_m: float,
+        *,
+        retry_until_s: float | None = None,
+        on_retry: Callable[[str], None] | None = None,
+    ) -> None:
+        """Arm and climb to `altitude_rel_m` above home, each profile's way; returns near altitude.
+
+        Until `retry_until_s` (the injected clock; the end of the start-up window) a refusal
+        (not ready, arm / mode / takeoff refused or unconfirmed) is logged, reported through
+        `on_retry(text)` and retried every STARTUP_RETRY_PERIOD_S; after it, it is raised.
+        """
         if not (math.isfinite(altitude_rel_m) and altitude_rel_m > 0):
             raise ValueError(f"takeoff altitude must be a positive number of metres, got {altitude_rel_m!r}")
+        while True:
+            try:
+                await self._takeoff_once(altitude_rel_m)
+                return
+            except (NotReadyError, CommandError, FlightControllerError) as exc:
+                refusal = not isinstance(exc, CommandError) or exc.result is None or exc.result in _STARTUP_REFUSALS
+                left_s = math.inf if retry_until_s is None else retry_until_s - self._clock()
+                if retry_until_s is None or not refusal or left_s <= STARTUP_RETRY_PERIOD_S or self._in_air():
+                    raise
+                self._counters["startup_retries"] += 1
+                text = f"take-off refused ({exc}); retrying, start-up window closes in {left_s:.0f} s"
+                log.warning("%s: %s", self.url, text)
+                if on_retry is not None:
+                    on_retry(text)
+                await asyncio.sleep(STARTUP_RETRY_PERIOD_S)
+
+    def _in_air(self) -> bool:
+        s = self.state()
+        return s is not None and s.in_air and self.telemetry.armed
+
+    async def _takeoff_once(self, altitude_rel_m: float) -> None:
         profile = self._require_profile()
         home = self.telemetry.latest_home or self.telemetry.home
         if home is None:
@@ -608,47 +678,73 @@ class FlightController:
                 raise FlightControllerError(f"{self.url}: not landed{' and disarmed' if disarmed else ''} after {timeout_s:.0f} s")
             await asyncio.sleep(0.05)
 
-    async def request_telemetry_rates(self, rates_hz: dict[str, float] | None = None) -> dict[str, int]:
-        """SET_MESSAGE_INTERVAL for every message the agent needs; returns name -> MAV_RESULT (-1: no ACK).
+    def telemetry_rates_hz(self) -> dict[str, float]:
+        """Every message the agent asks the autopilot for and its rate (Hz): the common set, the
+        profile's extras, then any `set_stream_rates` overrides."""
+        wanted = {name: (self.telemetry_rate_hz if hz is None else hz) for name, hz in self.TELEMETRY_RATES_HZ.items()}
+        if self.profile is not None:
+            wanted.update(self.profile.extra_streams_hz)
+        wanted.update(self._rate_overrides)
+        return wanted
 
-        Refusals are logged, not raised: an autopilot that streams at its own rate still flies.
-        """
-        self._require_target()
-        wanted = dict(rates_hz) if rates_hz is not None else {
-            name: (self.telemetry_rate_hz if hz is None else hz) for name, hz in self.TELEMETRY_RATES_HZ.items()
-        }
-        self._requested_rates = {**(self._requested_rates or {}), **wanted}
-        results: dict[str, int] = {}
-        for name, hz in wanted.items():
-            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
-            if msg_id is None:
+    def set_stream_rates(self, rates_hz: dict[str, float]) -> None:
+        """Ask for these messages at these rates (Hz) from now on; kept like the others."""
+        for name, hz in rates_hz.items():
+            if getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None) is None:
                 raise ValueError(f"unknown MAVLink message {name!r}")
-            interval_us = -1.0 if hz <= 0 else 1e6 / hz
+            if not hz > 0:
+                raise ValueError(f"stream rate for {name} must be > 0 Hz, got {hz!r}")
+        self._rate_overrides.update(rates_hz)
+        if self.streams is not None:
+            self.streams = self._new_stream_keeper()
+
+    def _new_stream_keeper(self) -> StreamKeeper:
+        groups = self.profile.data_stream_groups if self.profile is not None else {}
+        return StreamKeeper(self.telemetry_rates_hz(), groups)
+
+    async def _keep_streams(self) -> None:
+        """Ask for the streams as soon as the autopilot is known, and again after a reconnect or
+        whenever one goes missing or comes far too slowly (`agent.fc.streams`)."""
+        was_up = False
+        while True:
             try:
-                result = await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
+                up = self.link_up and self.profile is not None
+                if up and self.streams is None:
+                    self.streams = self._new_stream_keeper()
+                if up and not was_up and self.streams is not None:
+                    self.streams.link_up()
+                was_up = up
+                if up and self.streams is not None:
+                    await self._send_stream_requests(self.streams)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # the keeper must outlive any single failure
+                log.exception("%s: keeping telemetry streams failed; trying again", self.url)
+            await asyncio.sleep(STREAM_CHECK_PERIOD_S)
+
+    async def _send_stream_requests(self, keeper: StreamKeeper) -> None:
+        t = self.telemetry
+        for req in keeper.due(self._clock(), t.counts, t.last_stamp_s):
+            self._counters["stream_requests"] += 1
+            if req.method == METHOD_DATA_STREAM:
+                log.info("%s: REQUEST_DATA_STREAM %d at %.0f Hz (for %s)", self.url, req.group, req.rate_hz, req.name)
+                target = self.link.target_system
+                if target is not None:
+                    self.link.send(self.link.mav.request_data_stream_encode(
+                        target, self.link.target_component, req.group, max(1, round(req.rate_hz)), 1))
+                continue
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{req.name}")
+            try:
+                result = await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / req.rate_hz),
+                                                 retries=0)
             except CommandTimeout:
-                result = -1
-            results[name] = result
-            if result != mavlink.MAV_RESULT_ACCEPTED:
-                log.warning("%s: SET_MESSAGE_INTERVAL %s at %.1f Hz: %s", self.url, name, hz, result_name(result))
-        return results
-
-    def _on_link_change(self, up: bool) -> None:
-        """After an outage the autopilot may have rebooted and forgotten our stream rates: ask again."""
-        if not up or self._requested_rates is None:
-            return
-        if self._rerequest_task is not None and not self._rerequest_task.done():
-            return
-        self._rerequest_task = asyncio.get_running_loop().create_task(
-            self._rerequest_rates(), name=f"re-request telemetry rates {self.url}"
-        )
-
-    async def _rerequest_rates(self) -> None:
-        try:
-            log.info("%s: link back; re-requesting telemetry rates", self.url)
-            await self.request_telemetry_rates(self._requested_rates)
-        except Exception:
-            log.exception("%s: re-requesting telemetry rates failed", self.url)
+                result = None  # judged by what arrives
+            refused = result in (mavlink.MAV_RESULT_UNSUPPORTED, mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED)
+            if refused:
+                keeper.on_interval_refused(req.name)
+            level = logging.WARNING if refused else logging.DEBUG
+            log.log(level, "%s: SET_MESSAGE_INTERVAL %s at %.1f Hz: %s", self.url, req.name, req.rate_hz,
+                    "no ACK" if result is None else result_name(result))
 
     # --- reception (runs in the transport callback: keep it short) -----------------------------
     def _on_message(self, msg: object, stamp_s: float) -> None:

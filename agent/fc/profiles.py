@@ -95,6 +95,36 @@ class ParamNames:
     speed_unit_scale: float  # parameter value * scale = m/s (ArduPilot speeds are cm/s)
 
 
+@dataclass(frozen=True, slots=True)
+class StartupTimings:
+    """What a stack does after boot, measured on its SITL (docs/fc.md has the measurements).
+
+    typical_ready_s: boot until EKF, GPS and pre-arm checks are good (ArduCopter ~42 s, PX4 SIH ~6 s).
+    startup_window_s: how long the agent keeps retrying refused arm / mode / takeoff commands
+    after the link came up, before a refusal counts as a failure.
+    early_mode_revert_s: a mode set this soon after boot may be ACKed and then silently reverted
+    (ArduCopter re-applies its boot mode); 0: no such behaviour.
+    """
+
+    typical_ready_s: float
+    startup_window_s: float
+    early_mode_revert_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityResponse:
+    """How the stack's velocity loop answers a companion's velocity setpoint, as the companion
+    sees it (setpoint sent -> telemetry received): first order with dead time per axis,
+    v(t) = u(t - dead_time) filtered by 1 / (tau s + 1). Fitted to step responses of the real
+    SITL binaries (bench/step_response.py; docs/fc.md gives the figures). The agent starts from
+    these values and identifies its own vehicle in flight; the mock flies with them."""
+
+    tau_xy_s: float
+    dead_time_xy_s: float
+    tau_z_s: float
+    dead_time_z_s: float
+
+
 @dataclass(frozen=True)
 class AutopilotProfile:
     """One autopilot stack's conventions. Subclasses fill the tables; the methods are shared."""
@@ -119,9 +149,19 @@ class AutopilotProfile:
     #: "bytewise" (PX4: integer bits reinterpreted as float) or "c_cast" (ArduPilot: value cast).
     param_encoding: str
     params: ParamNames
+    startup: StartupTimings
+    velocity_response: VelocityResponse
     #: Flags OR-ed into HEARTBEAT.base_mode for each mode besides CUSTOM_MODE_ENABLED.
     mode_base_flags: Mapping[str, int] = field(default_factory=dict)
     velocity_type_mask: int = TYPEMASK_VELOCITY_ONLY
+    #: Message that reports the estimator's health and must say "good" before arming
+    #: (ArduPilot's EKF_STATUS_REPORT); None: the SYS_STATUS pre-arm bit covers it (PX4).
+    estimator_report: str | None = None
+    #: Telemetry this stack must be asked for besides the common set (name -> Hz).
+    extra_streams_hz: Mapping[str, float] = field(default_factory=dict)
+    #: REQUEST_DATA_STREAM stream id carrying each message (the fallback where
+    #: SET_MESSAGE_INTERVAL is refused); empty: the stack has no data streams (PX4).
+    data_stream_groups: Mapping[str, int] = field(default_factory=dict)
 
     # --- modes -------------------------------------------------------------------------
     def encode_custom_mode(self, mode: str) -> int:
@@ -297,6 +337,8 @@ PX4 = Px4Profile(
         disarm_after_land_s="COM_DISARM_LAND",
         speed_unit_scale=1.0,
     ),
+    startup=StartupTimings(typical_ready_s=6.0, startup_window_s=60.0),
+    velocity_response=VelocityResponse(tau_xy_s=0.70, dead_time_xy_s=0.08, tau_z_s=0.25, dead_time_z_s=0.08),
     mode_base_flags=MappingProxyType(
         {
             "MANUAL": _MANUAL,
@@ -355,9 +397,24 @@ ARDUPILOT = ArduPilotProfile(
         max_speed_xy="WPNAV_SPEED",
         max_speed_up="WPNAV_SPEED_UP",
         max_speed_down="WPNAV_SPEED_DN",
-        system_id="SYSID_THISMAV",
+        system_id="MAV_SYSID",  # SYSID_THISMAV before ArduPilot 4.7
         disarm_after_land_s="DISARM_DELAY",
         speed_unit_scale=0.01,
+    ),
+    startup=StartupTimings(typical_ready_s=42.0, startup_window_s=120.0, early_mode_revert_s=5.0),
+    velocity_response=VelocityResponse(tau_xy_s=0.50, dead_time_xy_s=0.38, tau_z_s=0.25, dead_time_z_s=0.38),
+    estimator_report="EKF_STATUS_REPORT",
+    extra_streams_hz=MappingProxyType({"EKF_STATUS_REPORT": 2.0}),
+    data_stream_groups=MappingProxyType(
+        {
+            "SYS_STATUS": 2,  # MAV_DATA_STREAM_EXTENDED_STATUS
+            "GPS_RAW_INT": 2,
+            "EXTENDED_SYS_STATE": 2,
+            "GLOBAL_POSITION_INT": 6,  # MAV_DATA_STREAM_POSITION
+            "LOCAL_POSITION_NED": 6,
+            "ATTITUDE": 10,  # MAV_DATA_STREAM_EXTRA1
+            "EKF_STATUS_REPORT": 12,  # MAV_DATA_STREAM_EXTRA3
+        }
     ),
     mode_base_flags=MappingProxyType(
         {

@@ -28,6 +28,19 @@ MAV_LANDED_STATE_TAKEOFF = 3
 MAV_LANDED_STATE_LANDING = 4
 MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
 GPS_FIX_TYPE_3D = 3
+# ESTIMATOR_STATUS_FLAGS (EKF_STATUS_REPORT.flags): an estimate good enough to fly on has
+# attitude, horizontal and vertical velocity and absolute horizontal and vertical position,
+# and is not in constant-position mode (ArduPilot's "no GPS yet" dead-reckoning) or uninitialised.
+EKF_ATTITUDE = 1
+EKF_VELOCITY_HORIZ = 2
+EKF_VELOCITY_VERT = 4
+EKF_POS_HORIZ_ABS = 16
+EKF_POS_VERT_ABS = 32
+EKF_CONST_POS_MODE = 128
+EKF_UNINITIALIZED = 1024
+EKF_GPS_GLITCH = 32768
+EKF_FLAGS_NEEDED = EKF_ATTITUDE | EKF_VELOCITY_HORIZ | EKF_VELOCITY_VERT | EKF_POS_HORIZ_ABS | EKF_POS_VERT_ABS
+EKF_FLAGS_FORBIDDEN = EKF_CONST_POS_MODE | EKF_UNINITIALIZED | EKF_GPS_GLITCH
 #: Without EXTENDED_SYS_STATE, "landed" is judged from height above home and vertical speed.
 _LANDED_FALLBACK_ALT_M = 0.3
 _LANDED_FALLBACK_VZ_M_S = 0.3
@@ -72,10 +85,11 @@ class Readiness:
     gps_fix: bool
     home: bool
     prearm: bool
+    estimator: bool = True
 
     @property
     def ready(self) -> bool:
-        return self.position and self.gps_fix and self.home and self.prearm
+        return self.position and self.gps_fix and self.home and self.prearm and self.estimator
 
     def missing(self) -> list[str]:
         names = {
@@ -83,8 +97,44 @@ class Readiness:
             "gps_fix": "3D GPS fix",
             "home": "home position",
             "prearm": "pre-arm checks",
+            "estimator": "EKF using GPS",
         }
         return [text for key, text in names.items() if not getattr(self, key)]
+
+
+def estimator_good(flags: int) -> bool:
+    """EKF_STATUS_REPORT.flags say the estimate can be flown on (see EKF_FLAGS_NEEDED)."""
+    return (flags & EKF_FLAGS_NEEDED) == EKF_FLAGS_NEEDED and not flags & EKF_FLAGS_FORBIDDEN
+
+
+class ReadinessGate:
+    """Ready only once every check has held for `hold_s` without a break.
+
+    Why: ArduCopter's checks flap while its EKF settles (the pre-arm bit is good ~20 s before the
+    EKF uses GPS, and its switch to GPS can clear it again), so a vehicle that is ready for one
+    sample is not ready to arm. Pure: time comes in as an argument.
+    """
+
+    def __init__(self, hold_s: float) -> None:
+        if not hold_s >= 0.0:
+            raise ValueError(f"hold_s must be >= 0, got {hold_s!r}")
+        self.hold_s = hold_s
+        self._since_s: float | None = None
+        self.flaps = 0  # times the checks were all good and then broke again
+
+    def update(self, now_s: float, ready: bool) -> bool:
+        if not ready:
+            if self._since_s is not None:
+                self.flaps += 1
+            self._since_s = None
+            return False
+        if self._since_s is None:
+            self._since_s = now_s
+        return now_s - self._since_s >= self.hold_s
+
+    def held_s(self, now_s: float) -> float:
+        """How long the checks have been good without a break (0 if they are not)."""
+        return 0.0 if self._since_s is None else now_s - self._since_s
 
 
 def prearm_healthy(present: int, enabled: int, health: int) -> bool:
@@ -145,6 +195,10 @@ class TelemetryTracker:
         self.sensors_enabled = 0
         self.sensors_health = 0
         self.sys_status_seen = False
+        self.ekf_flags: int | None = None
+        #: The autopilot's own uptime (time_boot_ms) and our receipt time of that sample.
+        self.boot_ms: int | None = None
+        self.boot_ms_stamp_s: float | None = None
         self.yaw_rad: float | None = None
         self.local_vel_ned_m_s: np.ndarray | None = None
         self.local_vel_stamp_s: float | None = None
@@ -179,6 +233,11 @@ class TelemetryTracker:
     def _on_GLOBAL_POSITION_INT(self, msg, stamp_s: float) -> None:
         self.global_position = msg
         self.global_stamp_s = stamp_s
+        self.boot_ms = int(msg.time_boot_ms)
+        self.boot_ms_stamp_s = stamp_s
+
+    def _on_EKF_STATUS_REPORT(self, msg, stamp_s: float) -> None:
+        self.ekf_flags = int(msg.flags)
 
     def _on_LOCAL_POSITION_NED(self, msg, stamp_s: float) -> None:
         v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
@@ -221,6 +280,12 @@ class TelemetryTracker:
     def home_amsl_m(self) -> float | None:
         return None if self.home is None else self.home.alt_m
 
+    def uptime_s(self, now_s: float) -> float | None:
+        """The autopilot's time since boot at `now_s` (from its time_boot_ms), None before a sample."""
+        if self.boot_ms is None or self.boot_ms_stamp_s is None:
+            return None
+        return self.boot_ms * 1e-3 + max(0.0, now_s - self.boot_ms_stamp_s)
+
     def readiness(self, now_s: float, max_position_age_s: float = 1.0) -> Readiness:
         position = self.global_stamp_s is not None and now_s - self.global_stamp_s <= max_position_age_s
         if position and self.global_position is not None:
@@ -228,11 +293,15 @@ class TelemetryTracker:
         prearm = self.sys_status_seen and prearm_healthy(
             self.sensors_present, self.sensors_enabled, self.sensors_health
         )
+        estimator = True
+        if self.profile is not None and self.profile.estimator_report is not None:
+            estimator = self.ekf_flags is not None and estimator_good(self.ekf_flags)
         return Readiness(
             position=bool(position),
             gps_fix=self.gps_fix_type >= GPS_FIX_TYPE_3D,
             home=self.home is not None,
             prearm=prearm,
+            estimator=estimator,
         )
 
     def landed(self, relative_alt_m: float, vz_m_s: float) -> tuple[bool, bool]:

@@ -554,14 +554,11 @@ class Agent:
         fc, view = self.fc, self.view
         self._set_phase(Phase.CONNECT)
         await fc.wait_connected(None)
+        connected_s = self.clock.now()
         if self.notifier is not None:
             self.notifier.ready(f"drone {self.id}: flight controller and swarm bus up")
         self._set_phase(Phase.WAIT_READY)
         await fc.wait_ready(None)
-        try:
-            await fc.request_telemetry_rates()
-        except Exception:
-            log.exception("requesting telemetry rates failed; flying with the autopilot's own rates")
         self._set_phase(Phase.WAIT_START)
         local_from_s = self.clock.now() + self.cfg.mission.coordinator_wait_s
         while view.command not in ("takeoff", "fly"):
@@ -574,7 +571,8 @@ class Agent:
         await self._coordinated_start()
         try:
             self._set_phase(Phase.TAKEOFF)
-            await fc.takeoff(self.takeoff_altitude_m)
+            await fc.takeoff(self.takeoff_altitude_m, retry_until_s=connected_s + self._startup_window_s(),
+                             on_retry=self._status)
             await fc.start_offboard()
             self._set_phase(Phase.FLY)
             while True:
@@ -651,6 +649,18 @@ class Agent:
             except Exception:
                 log.warning("disarm after landing failed; relying on the autopilot's auto-disarm")
         self._set_phase(Phase.LANDED)
+
+    def _startup_window_s(self) -> float:
+        """How long after the link came up refused start-up commands are retried."""
+        if self.cfg.fc.startup_window_s is not None:
+            return self.cfg.fc.startup_window_s
+        profile = self.fc.profile
+        return profile.startup.startup_window_s if profile is not None else 60.0
+
+    def _status(self, text: str) -> None:
+        """A progress line for systemd's STATUS (what `systemctl status` shows)."""
+        if self.notifier is not None:
+            self.notifier.status(f"drone {self.id}: {self.view.phase.value}: {text}")
 
     def _set_phase(self, phase: Phase) -> None:
         if phase != self.view.phase:

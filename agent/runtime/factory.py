@@ -52,6 +52,7 @@ async def build_agent(
         command_timeout_s=cfg.fc.command_timeout_s,
         command_retries=cfg.fc.command_retries,
         telemetry_rate_hz=cfg.fc.telemetry_rate_hz,
+        ready_hold_s=cfg.fc.ready_hold_s,
         signing_key=signing_key,
         clock=clock.now,
     )

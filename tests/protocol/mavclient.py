@@ -105,16 +105,36 @@ class MavClient:
         p = list(params) + [0.0] * (7 - len(params))
         self.send(mavlink2.MAVLink_command_long_message(sysid, compid, command, confirmation, *p))
 
-    def ack(self, sysid: int, command: int, *params: float, confirmation: int = 0, timeout_s: float = 3.0) -> Any:
+    def ack(self, sysid: int, command: int, *params: float, confirmation: int = 0, timeout_s: float = 3.0,
+            tries: int = 3) -> Any:
+        """Send COMMAND_LONG and return its ACK, resending (confirmation + 1) when none comes, as every
+        real client must: PX4 now and then does not ACK the first ARM or LAND (the mock does the same)."""
         self.backlog = [m for m in self.backlog if m.get_type() != "COMMAND_ACK"]
-        self.command_long(sysid, command, *params, confirmation=confirmation)
-        return self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout_s)
+        for n in range(tries):
+            self.command_long(sysid, command, *params, confirmation=confirmation + n)
+            try:
+                return self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout_s / tries)
+            except TimeoutError:
+                if n == tries - 1:
+                    raise
 
     def command_int(self, sysid: int, command: int, frame: int, p1: float = 0, p2: float = 0, p3: float = 0,
-                    p4: float = 0, x: int = 0, y: int = 0, z: float = 0) -> Any:
+                    p4: float = 0, x: int = 0, y: int = 0, z: float = 0, tries: int = 3) -> Any:
         self.backlog = [m for m in self.backlog if m.get_type() != "COMMAND_ACK"]
-        self.send(mavlink2.MAVLink_command_int_message(sysid, 1, frame, command, 0, 0, p1, p2, p3, p4, x, y, z))
-        return self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, 3.0)
+        for n in range(tries):
+            self.send(mavlink2.MAVLink_command_int_message(sysid, 1, frame, command, 0, 0, p1, p2, p3, p4, x, y, z))
+            try:
+                return self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, 3.0 / tries)
+            except TimeoutError:
+                if n == tries - 1:
+                    raise
+
+    def request_streams(self, sysid: int, rates_hz: dict[str, float]) -> None:
+        """SET_MESSAGE_INTERVAL for each message: what a client of ArduPilot must do first, since
+        ArduPilot streams nothing but HEARTBEAT until asked (the mock's ArduPilot profile too)."""
+        for name, hz in rates_hz.items():
+            msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
+            assert self.ack(sysid, 511, msg_id, 1e6 / hz).result == 0, name
 
     def heartbeat_from(self, sysid: int, timeout_s: float = 3.0) -> Any:
         return self.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid, timeout_s)
@@ -138,9 +158,13 @@ class Mock:
     def port(self, vid: int = 1) -> int:
         return self.bg.ports[vid][1]
 
-    def client(self, vid: int = 1, **kw: Any) -> MavClient:
+    def client(self, vid: int = 1, streams: dict[str, float] | None = None, **kw: Any) -> MavClient:
+        """A client of vehicle `vid`; `streams`: ask for these (name -> Hz) first (ArduPilot sends
+        nothing unasked)."""
         c = MavClient(target=("127.0.0.1", self.port(vid)), **kw)
         c.heartbeat()  # register as a client: the mock answers whoever sends to it
+        if streams:
+            c.request_streams(vid, streams)
         return c
 
     def call(self, fn: Callable[[], Any]) -> Any:
@@ -155,6 +179,13 @@ def start_mock(*extra: str, profile: str = "px4", count: int | None = None, spee
     who = ["--id", "1"] if count is None else ["--count", str(count)]
     return Mock(*who, "--profile", profile, "--speedup", str(speedup), "--startup-delay-s", str(startup_delay_s),
                 "--remote-port-base", "0", "--local-port-base", "0", "--log-level", "WARNING", *extra)
+
+
+#: What the ArduPilot-profile tests ask for (a GCS or companion would ask for the same).
+ARDUPILOT_STREAMS: dict[str, float] = {
+    "GLOBAL_POSITION_INT": 20.0, "LOCAL_POSITION_NED": 20.0, "ATTITUDE": 10.0, "SYS_STATUS": 2.0,
+    "GPS_RAW_INT": 2.0, "EXTENDED_SYS_STATE": 5.0, "HOME_POSITION": 1.0, "EKF_STATUS_REPORT": 2.0,
+}
 
 
 def px4_mode_params(mode: str) -> tuple[float, float, float]:

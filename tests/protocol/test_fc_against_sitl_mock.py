@@ -1,7 +1,7 @@
 """FlightController against a real `sitl-mock` process over real UDP, PX4 and ArduPilot profiles.
 
-Connect, wait ready (the mock's start-up delay must be honoured), change a stream rate and see
-it change, take off, enter offboard, fly north for 2 s and see the vehicle go north, land,
+Connect, wait ready (the mock's start-up delay must be honoured), see the streams asked for at
+connect arrive at their rates, take off, enter offboard, fly north for 2 s and see the vehicle go north, land,
 disarmed. The mock runs with --speedup so this takes seconds; ports are free ports (our udpin
 socket binds port 0 and the mock is told to stream there).
 """
@@ -135,15 +135,11 @@ async def _fly(profile: str, tmp_path: Path) -> None:
         s = fc.state()
         assert s is not None and s.landed and not s.armed and s.gps_fix_type >= 3
 
-        # -- SET_MESSAGE_INTERVAL measurably changes the stream -----------------------------
-        rate_before = await _rate_hz(fc, "GLOBAL_POSITION_INT", 1.0)
-        results = await fc.request_telemetry_rates()
-        assert results["GLOBAL_POSITION_INT"] == 0, results  # MAV_RESULT_ACCEPTED
-        await asyncio.sleep(0.2)
+        # -- the streams asked for at connect arrive at the rate asked for -------------------
+        # (the mock's own default is 30 Hz on PX4 and nothing at all on ArduPilot until asked)
         rate_after = await _rate_hz(fc, "GLOBAL_POSITION_INT", 1.5)
-        assert rate_before == pytest.approx(30.0, rel=0.35), rate_before  # the mock's default
-        assert rate_after == pytest.approx(10.0, rel=0.35), (rate_before, rate_after)
-        assert abs(rate_after - rate_before) > 0.3 * rate_before, (rate_before, rate_after)
+        assert rate_after == pytest.approx(10.0, rel=0.35), rate_after
+        assert fc.counters["stream_requests"] >= len(fc.telemetry_rates_hz()), fc.counters
 
         # -- take off, the profile's way --------------------------------------------------------
         await fc.takeoff(TAKEOFF_ALT_M)
@@ -163,7 +159,7 @@ async def _fly(profile: str, tmp_path: Path) -> None:
         sim_s = _boot_s(fc) - t_start
         assert sim_s > 1.0, sim_s
         print(f"{profile}: connect {t_connected - t_spawn:.2f} s, ready {t_ready - t_spawn:.2f} s, "
-              f"GPI {rate_before:.1f} -> {rate_after:.1f} Hz, moved {np.round(moved, 2)} in {sim_s:.1f} sim s")
+              f"GPI {rate_after:.1f} Hz, moved {np.round(moved, 2)} in {sim_s:.1f} sim s")
         assert moved[0] > 0.4 * sim_s, moved  # north, most of the commanded 1 m/s
         assert abs(moved[1]) < 0.2 * moved[0], moved
         assert abs(moved[2]) < 0.5, moved
@@ -217,9 +213,13 @@ async def _link_drop(tmp_path: Path) -> None:
         assert fc.link_up, "link did not recover"
         assert fc.counters["heartbeats_sent"] > hb_sent  # we kept beating through the outage
         assert fc.counters["link_losses"] == 1
-        # and the link is usable again
+        # and the link is usable again: the streams were asked for again and arrive
+        requests_before = fc.counters["stream_requests"]
         await fc.wait_ready(timeout_s=10.0)
-        assert (await fc.request_telemetry_rates({"GLOBAL_POSITION_INT": 20.0}))["GLOBAL_POSITION_INT"] == 0
+        while fc.counters["stream_requests"] <= requests_before and loop.time() < deadline:
+            await asyncio.sleep(0.05)
+        assert fc.counters["stream_requests"] > requests_before
+        assert (await _rate_hz(fc, "GLOBAL_POSITION_INT", 1.5)) > 0.5 * fc.telemetry_rate_hz
         failed = False
     finally:
         await fc.close()

@@ -9,7 +9,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agent.fc import profiles as pf
-from mavclient import NAN, messages_of, px4_mode_params, start_mock
+from mavclient import ARDUPILOT_STREAMS, NAN, messages_of, px4_mode_params, start_mock
 
 pytestmark = pytest.mark.protocol
 
@@ -90,7 +90,7 @@ def test_retry_with_confirmation_is_reacked_not_reapplied():
 def test_legacy_set_mode_and_request_data_stream_ardupilot():
     ap = pf.ARDUPILOT
     with start_mock(profile="ardupilot", speedup=2.0) as mock:
-        c = mock.client()
+        c = mock.client(streams=ARDUPILOT_STREAMS)
         c.wait("HOME_POSITION", 5.0)
         c.send(mavlink2.MAVLink_set_mode_message(1, 1, ap.encode_custom_mode("GUIDED")))
         ack = c.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 11, 2.0)

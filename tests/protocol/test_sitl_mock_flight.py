@@ -10,7 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agent.fc import profiles as pf
-from mavclient import NAN, messages_of, px4_mode_params, start_mock
+from mavclient import ARDUPILOT_STREAMS, NAN, messages_of, px4_mode_params, start_mock
 
 pytestmark = pytest.mark.protocol
 
@@ -116,7 +116,10 @@ def test_px4_identity_startup_refusal_arm_takeoff_offboard_failsafe_land():
 
 def test_px4_offboard_loss_action_parameter_changes_behaviour():
     """COM_OBL_RC_ACT = 4 (Land): the failsafe now lands instead of holding."""
-    with start_mock("--param", "COM_OBL_RC_ACT=4", "--param", "COM_OF_LOSS_T=1.5", speedup=2.0) as mock:
+    # No lost first ARM ACK here: this one-threaded client cannot stream setpoints while it waits
+    # for an ACK, so a resend would make it lose offboard before the test is about offboard loss.
+    with start_mock("--param", "COM_OBL_RC_ACT=4", "--param", "COM_OF_LOSS_T=1.5", "--first-ack-loss", "0",
+                    speedup=2.0) as mock:
         c = mock.client()
         c.wait("HOME_POSITION", 5.0)
         _stream_velocity(c, 1, (0.0, 0.0, -1.0), 5)
@@ -150,7 +153,7 @@ def test_px4_auto_disarm_when_armed_without_takeoff():
 def test_ardupilot_guided_takeoff_velocity_and_guid_timeout_brake():
     ap = pf.ARDUPILOT
     with start_mock(profile="ardupilot", speedup=4.0) as mock:
-        c = mock.client()
+        c = mock.client(streams=ARDUPILOT_STREAMS)
         hb = c.heartbeat_from(1)
         assert hb.autopilot == pf.MAV_AUTOPILOT_ARDUPILOTMEGA and _mode(hb, ap) == "STABILIZE"
         c.wait("HOME_POSITION", 5.0)
@@ -187,7 +190,7 @@ def test_ardupilot_guided_takeoff_velocity_and_guid_timeout_brake():
 def test_ardupilot_setpoints_ignored_outside_guided():
     ap = pf.ARDUPILOT
     with start_mock(profile="ardupilot", speedup=4.0) as mock:
-        c = mock.client()
+        c = mock.client(streams=ARDUPILOT_STREAMS)
         c.wait("HOME_POSITION", 5.0)
         assert c.ack(1, 176, *ap.set_mode_params("GUIDED")).result == ACCEPTED
         assert c.ack(1, 400, 1).result == ACCEPTED

@@ -60,6 +60,13 @@ async def _fly(profile: str, log_path: Path) -> None:
             assert system is not None, "MAVSDK saw no autopilot"
             assert await system.get_system_id() == 1
             tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+            if profile == "ardupilot":
+                # ArduPilot streams nothing but HEARTBEAT until asked (real ArduCopter and the mock
+                # alike): a MAVSDK app must set the rates it needs (MAVSDK issue 2572).
+                for set_rate, hz in ((tel.set_rate_health, 2.0), (tel.set_rate_gps_info, 2.0),
+                                     (tel.set_rate_position, 10.0), (tel.set_rate_position_velocity_ned, 10.0),
+                                     (tel.set_rate_home, 1.0), (tel.set_rate_landed_state, 2.0)):
+                    await set_rate(hz)
             health = await _first(tel.subscribe_health(), lambda h: h.is_global_position_ok and h.is_home_position_ok,
                                   30.0)
             assert health.is_armable

@@ -38,7 +38,9 @@ class FakeAutopilot(asyncio.DatagramProtocol):
         self.in_progress_first: set[int] = set()
         self.never_ack: set[int] = set()
         self.results: dict[int, int] = {}  # command id -> forced MAV_RESULT
+        self.refuse_first_n: dict[int, tuple[int, int]] = {}  # command id -> (how many, MAV_RESULT)
         self.revert_mode_times = 0  # ACK a mode change but keep the old mode this many times
+        self.boot_ms0 = 100_000  # the autopilot has been up a while (past any early-boot quirk)
         self.velocity = (0.0, 0.0, 0.0)
         self.pos_ned = [0.0, 0.0, 0.0]
         self._tasks: list[asyncio.Task] = []
@@ -79,8 +81,22 @@ class FakeAutopilot(asyncio.DatagramProtocol):
                 self.send(self.heartbeat_msg())
             await asyncio.sleep(self.hb_period_s)
 
+    def send_ekf_status(self, flags: int) -> None:
+        self.send(self.mav.ekf_status_report_encode(flags, 0.1, 0.1, 0.1, 0.1, 0.1))
+
+    def stream_telemetry(self, period_s: float = 0.05) -> None:
+        """Send send_telemetry() every period_s from now on (a vehicle that keeps streaming)."""
+
+        async def loop() -> None:
+            while True:
+                self.send_telemetry()
+                await asyncio.sleep(period_s)
+
+        self._tasks.append(asyncio.get_running_loop().create_task(loop()))
+
     def send_telemetry(self, rel_alt_m: float = 0.0, vel=(0.0, 0.0, 0.0)) -> None:
-        self.send(self.mav.global_position_int_encode(0, int(LAT0_DEG * 1e7), int(LON0_DEG * 1e7),
+        boot_ms = self.boot_ms0 + int(asyncio.get_running_loop().time() * 1000) % 1_000_000
+        self.send(self.mav.global_position_int_encode(boot_ms, int(LAT0_DEG * 1e7), int(LON0_DEG * 1e7),
                                                       int((ALT0_M + rel_alt_m) * 1000), int(rel_alt_m * 1000),
                                                       int(vel[0] * 100), int(vel[1] * 100), int(vel[2] * 100), 0))
         self.send(self.mav.home_position_encode(int(LAT0_DEG * 1e7), int(LON0_DEG * 1e7), int(ALT0_M * 1000),
@@ -117,6 +133,11 @@ class FakeAutopilot(asyncio.DatagramProtocol):
             return
         if c in self.results:
             self.ack(c, self.results[c])
+            return
+        n, result = self.refuse_first_n.get(c, (0, 0))
+        if n > 0:
+            self.refuse_first_n[c] = (n - 1, result)
+            self.ack(c, result)
             return
         if c == mavlink.MAV_CMD_DO_SET_MODE:
             mode = self.profile.mode_from_set_mode_params(m.param1, m.param2, m.param3)

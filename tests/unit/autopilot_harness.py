@@ -19,6 +19,7 @@ DT_S = 0.004
 class Harness:
     def __init__(self, profile: pf.AutopilotProfile = pf.PX4, system_id: int = 1, startup_delay_s: float = 0.5,
                  start_ned_m=(10.0, -5.0, 0.0), **config: Any) -> None:
+        config.setdefault("first_ack_loss_probability", 0.0)  # tests of ACK loss ask for it
         self.vehicle = Vehicle(start_pos_ned_m=start_ned_m)
         self.ap = Autopilot(
             AutopilotConfig(system_id=system_id, profile=profile, world_origin=ORIGIN, startup_delay_s=startup_delay_s,

@@ -48,12 +48,24 @@ def test_heartbeat_encodes_mode_and_arming_like_the_stack(profile):
     assert hb.custom_mode == profile.encode_custom_mode(h.ap.mode)
     assert hb.base_mode == profile.base_mode(h.ap.mode, False)
     assert hb.system_status == 3  # STANDBY
+    # A mode change: ArduCopter announces it with a HEARTBEAT at once, PX4 only in its next 1 Hz one
+    # (both seen on the real SITL binaries).
+    mode = "GUIDED" if profile is pf.ARDUPILOT else "AUTO.RTL"
+    replies = h.command(176, *profile.set_mode_params(mode))
+    at_once = [m for m in replies if m.get_type() == "HEARTBEAT"]
     if profile is pf.ARDUPILOT:
-        h.ack(176, *profile.set_mode_params("GUIDED"))
+        assert len(at_once) == 1 and at_once[0].custom_mode == profile.encode_custom_mode("GUIDED")
+    else:
+        assert at_once == []
+    if profile is pf.PX4:
+        h.ack(176, *profile.set_mode_params("AUTO.LOITER"))
     h.clear()
+    # Arming is never announced at once: the next periodic HEARTBEAT shows it.
     assert h.ack(400, 1) == ACCEPTED
-    extra = h.take("HEARTBEAT")
-    assert len(extra) == 1 and extra[0].base_mode & pf.MAV_MODE_FLAG_SAFETY_ARMED and extra[0].system_status == 4
+    assert h.take("HEARTBEAT") == []
+    h.run(1.05)
+    beats = h.take("HEARTBEAT")
+    assert len(beats) == 1 and beats[0].base_mode & pf.MAV_MODE_FLAG_SAFETY_ARMED and beats[0].system_status == 4
 
 
 def test_heartbeat_rate_is_1_hz():

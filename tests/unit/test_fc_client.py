@@ -16,6 +16,7 @@ from agent.fc.client import CommandError, CommandTimeout, FlightController, Flig
 async def _connect(profile=pf.PX4, **kw) -> tuple[FlightController, FakeAutopilot]:
     kw.setdefault("command_timeout_s", 0.1)
     kw.setdefault("command_retries", 3)
+    kw.setdefault("ready_hold_s", 0.0)
     fc = FlightController("udpin:127.0.0.1:0", **kw)
     await fc.start()
     ap = FakeAutopilot(profile, sysid=4, hb_period_s=0.03)
@@ -173,15 +174,87 @@ async def test_offboard_keepalive_sends_zero_never_the_stale_command_and_stops_a
     await _done(fc, ap)
 
 
+def _interval_requests(ap: FakeAutopilot) -> dict[int, float]:
+    return {int(m.param1): m.param2 for m in ap.commands(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)}
+
+
 @async_test
-async def test_telemetry_rates_requested_for_each_needed_message() -> None:
-    fc, ap = await _connect(telemetry_rate_hz=40.0)
-    results = await fc.request_telemetry_rates()
-    assert set(results) >= {"GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE",
-                            "SYS_STATUS", "HOME_POSITION"}
-    assert all(r == mavlink.MAV_RESULT_ACCEPTED for r in results.values())
-    by_id = {int(m.param1): m.param2 for m in ap.commands(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)}
-    assert by_id[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(25_000)
+async def test_streams_requested_as_soon_as_the_autopilot_is_known() -> None:
+    # ArduCopter streams nothing until asked: the requests must not wait for readiness.
+    fc, ap = await _connect(pf.ARDUPILOT, telemetry_rate_hz=40.0)
+    wanted = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}") for n in (
+        "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "SYS_STATUS", "GPS_RAW_INT",
+        "HOME_POSITION", "EKF_STATUS_REPORT")}
+    await until(lambda: wanted <= set(_interval_requests(ap)), what="every stream requested")
+    assert _interval_requests(ap)[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(25_000)
+    assert fc.counters["stream_requests"] >= len(wanted)
+    await _done(fc, ap)
+
+
+@async_test
+async def test_refused_message_interval_falls_back_to_request_data_stream() -> None:
+    fc, ap = await _connect(pf.ARDUPILOT)
+    ap.results[mavlink.MAV_CMD_SET_MESSAGE_INTERVAL] = mavlink.MAV_RESULT_UNSUPPORTED
+    await until(lambda: {6, 2, 10, 12} <= {m.req_stream_id for m in ap.received if m.get_type() == "REQUEST_DATA_STREAM"},
+                timeout_s=10.0, what="data streams requested")
+    pos = [m for m in ap.received if m.get_type() == "REQUEST_DATA_STREAM" and m.req_stream_id == 6][0]
+    assert pos.start_stop == 1 and pos.req_message_rate == 50  # the group's fastest message
+    await _done(fc, ap)
+
+
+@async_test
+async def test_stream_set_to_a_new_rate_is_requested_again() -> None:
+    fc, ap = await _connect()
+    await until(lambda: mavlink.MAVLINK_MSG_ID_ATTITUDE in _interval_requests(ap), what="first requests")
+    fc.set_stream_rates({"ATTITUDE": 20.0})
+    await until(lambda: _interval_requests(ap)[mavlink.MAVLINK_MSG_ID_ATTITUDE] == pytest.approx(50_000),
+                what="new rate requested")
+    with pytest.raises(ValueError, match="unknown MAVLink message"):
+        fc.set_stream_rates({"NO_SUCH_MESSAGE": 1.0})
+    await _done(fc, ap)
+
+
+@async_test
+async def test_ready_only_after_the_checks_held_and_estimator_is_good() -> None:
+    fc, ap = await _connect(pf.ARDUPILOT, ready_hold_s=0.4)
+    ap.stream_telemetry(0.05)
+    ap.send_ekf_status(0xA7)  # ArduCopter before its EKF uses GPS: constant-position mode
+    with pytest.raises(NotReadyError, match="EKF using GPS"):
+        await fc.wait_ready(timeout_s=0.5)
+    ap.send_ekf_status(0x33F)
+    t0 = asyncio.get_running_loop().time()
+    await fc.wait_ready(timeout_s=3.0)
+    assert asyncio.get_running_loop().time() - t0 >= 0.35  # held, not just seen
+    ap.send_ekf_status(0xA7)
+    await until(lambda: not fc.ready, what="not ready once the EKF drops GPS")
+    assert fc.ready_gate.flaps >= 1
+    await _done(fc, ap)
+
+
+@async_test
+async def test_refused_arm_is_retried_within_the_startup_window() -> None:
+    fc, ap = await _connect(pf.ARDUPILOT)
+    ap.stream_telemetry(0.05)
+    ap.send_ekf_status(0x33F)
+    await fc.wait_ready(timeout_s=3.0)
+    ap.refuse_first_n[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = (1, mavlink.MAV_RESULT_FAILED)
+    said: list[str] = []
+    loop = asyncio.get_running_loop()
+    # The fake never climbs, so each takeoff times out and is tried again until the window
+    # closes; what matters is that the arm refusal was retried, not raised.
+    fc.takeoff_timeout_s = 0.3
+    with pytest.raises(FlightControllerError, match="not reached"):
+        await fc.takeoff(5.0, retry_until_s=fc._clock() + 4.0, on_retry=said.append)
+    assert len(ap.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)) >= 2
+    assert ap.commands(mavlink.MAV_CMD_NAV_TAKEOFF)
+    assert fc.counters["startup_retries"] >= 1 and "start-up window" in said[0]
+    # past the window, a refusal is an error at once
+    ap.armed = False
+    ap.refuse_first_n[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = (10, mavlink.MAV_RESULT_FAILED)
+    t0 = loop.time()
+    with pytest.raises(CommandError, match="arm refused"):
+        await fc.takeoff(5.0, retry_until_s=fc._clock() + 1.0)
+    assert loop.time() - t0 < 1.0
     await _done(fc, ap)
 
 
@@ -223,13 +296,17 @@ async def test_heartbeat_rate_independent_of_a_blocked_command() -> None:
 @async_test
 async def test_rates_requested_again_after_the_link_comes_back() -> None:
     fc, ap = await _connect(heartbeat_timeout_s=0.3)
-    await fc.request_telemetry_rates({"GLOBAL_POSITION_INT": 20.0, "ATTITUDE": 20.0})
-    assert len(ap.commands(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)) == 2
+    gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+
+    def n_gpi() -> int:
+        return sum(1 for m in ap.commands(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL) if int(m.param1) == gpi)
+
+    await until(lambda: n_gpi() == 1, what="first request")
     ap.heartbeats_on = False
     await until(lambda: not fc.link_up, what="link loss")
     assert fc.counters["link_losses"] == 1
     ap.heartbeats_on = True  # e.g. the autopilot rebooted and forgot our rates
-    await until(lambda: len(ap.commands(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)) == 4, what="re-request")
+    await until(lambda: n_gpi() == 2, what="re-request")
     assert fc.link_up
     await _done(fc, ap)
 

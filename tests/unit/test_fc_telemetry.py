@@ -16,7 +16,9 @@ from agent.fc import profiles as pf  # noqa: E402
 from agent.fc.telemetry import (  # noqa: E402
     MAV_SYS_STATUS_PREARM_CHECK,
     OwnState,
+    ReadinessGate,
     TelemetryTracker,
+    estimator_good,
     predict,
     prearm_healthy,
 )
@@ -115,6 +117,50 @@ def test_readiness_items() -> None:
     t.update(MAV.sys_status_encode(bits, bits, bits, 0, 0, 0, 50, 0, 0, 0, 0, 0, 0), 1.6)
     assert t.readiness(1.7).ready
     assert not t.readiness(3.0).position  # the position estimate went stale
+
+
+def test_ardupilot_readiness_needs_the_ekf_using_gps() -> None:
+    t = TelemetryTracker(origin=ORIGIN, profile=pf.ARDUPILOT)
+    assert "EKF using GPS" in t.readiness(0.0).missing()
+    t.update(MAV.ekf_status_report_encode(0xA7, 0, 0, 0, 0, 0), 1.0)  # seen on ArduCopter until ~41 s
+    assert not t.readiness(1.0).estimator
+    t.update(MAV.ekf_status_report_encode(0x33F, 0, 0, 0, 0, 0), 2.0)  # after "EKF3 IMU0 is using GPS"
+    assert t.readiness(2.0).estimator
+    assert TelemetryTracker(origin=ORIGIN, profile=pf.PX4).readiness(0.0).estimator  # PX4: SYS_STATUS covers it
+    assert not estimator_good(0x33F | 1024)  # uninitialised
+    assert not estimator_good(0x33F & ~16)  # no absolute horizontal position
+
+
+def test_uptime_from_the_autopilots_boot_clock() -> None:
+    t = TelemetryTracker(origin=ORIGIN)
+    assert t.uptime_s(5.0) is None
+    msg = MAV.global_position_int_encode(12_500, int(ORIGIN.lat_deg * 1e7), int(ORIGIN.lon_deg * 1e7),
+                                         int(ORIGIN.alt_m * 1000), 0, 0, 0, 0, 65535)
+    t.update(msg, 100.0)
+    assert t.uptime_s(101.0) == pytest.approx(13.5)
+
+
+def test_readiness_gate_needs_an_unbroken_hold() -> None:
+    g = ReadinessGate(2.0)
+    assert not g.update(0.0, True)
+    assert not g.update(1.9, True)
+    assert not g.update(2.0, False)  # a flap restarts the hold
+    assert g.flaps == 1
+    assert not g.update(2.5, True) and not g.update(4.4, True)
+    assert g.update(4.5, True) and g.held_s(5.0) == pytest.approx(2.5)
+    assert ReadinessGate(0.0).update(0.0, True)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 1.0), st.booleans()), min_size=1, max_size=60))
+def test_readiness_gate_is_true_only_after_hold_s_of_good_samples(samples) -> None:
+    g = ReadinessGate(1.0)
+    t = 0.0
+    good_since = None
+    for dt, ok in samples:
+        t += dt
+        good_since = (good_since if good_since is not None else t) if ok else None
+        assert g.update(t, ok) == (good_since is not None and t - good_since >= 1.0)
 
 
 def test_prearm_without_the_prearm_bit_uses_sensor_health() -> None:

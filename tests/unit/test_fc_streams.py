@@ -1,0 +1,84 @@
+"""StreamKeeper: which telemetry streams to (re)request, decided from what actually arrives."""
+
+from __future__ import annotations
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent.fc.streams import METHOD_DATA_STREAM, METHOD_INTERVAL, SETTLE_S, StreamKeeper
+
+GROUPS = {"GLOBAL_POSITION_INT": 6, "LOCAL_POSITION_NED": 6, "SYS_STATUS": 2}
+
+
+def _names(reqs, method=METHOD_INTERVAL):
+    return sorted(r.name for r in reqs if r.method == method)
+
+
+def test_everything_requested_at_once_then_nothing_while_it_arrives() -> None:
+    k = StreamKeeper({"GLOBAL_POSITION_INT": 50.0, "SYS_STATUS": 2.0}, GROUPS)
+    assert _names(k.due(0.0, {}, {})) == ["GLOBAL_POSITION_INT", "SYS_STATUS"]
+    assert k.due(1.0, {}, {}) == []  # settling
+    t = 0.0
+    counts = {"GLOBAL_POSITION_INT": 0, "SYS_STATUS": 0}
+    while t < 30.0:  # both arrive at their rates
+        t += 0.02
+        counts["GLOBAL_POSITION_INT"] += 1
+        if round(t / 0.02) % 25 == 0:
+            counts["SYS_STATUS"] += 1
+        last = {"GLOBAL_POSITION_INT": t, "SYS_STATUS": t - (t % 0.5)}
+        assert k.due(t, counts, last) == []
+
+
+def test_a_missing_stream_is_asked_for_again_then_through_its_data_stream() -> None:
+    k = StreamKeeper({"GLOBAL_POSITION_INT": 50.0, "LOCAL_POSITION_NED": 10.0}, GROUPS)
+    k.due(0.0, {}, {})
+    second = k.due(SETTLE_S, {}, {})  # nothing arrived: SET_MESSAGE_INTERVAL again
+    assert _names(second) == ["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"] and not _names(second, METHOD_DATA_STREAM)
+    third = k.due(2 * SETTLE_S, {}, {})  # still nothing: also the stack's stream group, once
+    streams = [r for r in third if r.method == METHOD_DATA_STREAM]
+    assert len(streams) == 1 and streams[0].group == 6 and streams[0].rate_hz == 50.0
+
+
+def test_a_stream_far_slower_than_asked_is_asked_for_again() -> None:
+    k = StreamKeeper({"GLOBAL_POSITION_INT": 50.0}, GROUPS)
+    k.due(0.0, {}, {})
+    n = 0
+    t = 0.0
+    reqs = []
+    while t < 20.0 and not reqs:  # arriving at 4 Hz (another client set the group rate)
+        t += 0.25
+        n += 1
+        reqs = k.due(t, {"GLOBAL_POSITION_INT": n}, {"GLOBAL_POSITION_INT": t})
+    assert _names(reqs) == ["GLOBAL_POSITION_INT"] and t < 12.0
+
+
+def test_refused_interval_uses_only_the_data_stream_and_reconnect_starts_afresh() -> None:
+    k = StreamKeeper({"SYS_STATUS": 2.0, "HOME_POSITION": 1.0}, GROUPS)
+    k.due(0.0, {}, {})
+    k.on_interval_refused("SYS_STATUS")
+    k.on_interval_refused("HOME_POSITION")  # no group: nothing else to try
+    reqs = k.due(SETTLE_S, {}, {})
+    assert [(r.name, r.method, r.group) for r in reqs] == [("SYS_STATUS", METHOD_DATA_STREAM, 2)]
+    k.link_up()
+    again = k.due(SETTLE_S + 0.1, {"SYS_STATUS": 5}, {"SYS_STATUS": SETTLE_S})
+    assert {r.name for r in again} == {"SYS_STATUS"}
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.01, 5.0), st.booleans()), min_size=1, max_size=80))
+def test_never_more_than_one_request_per_stream_within_the_settle_time(steps) -> None:
+    k = StreamKeeper({"GLOBAL_POSITION_INT": 50.0, "SYS_STATUS": 2.0, "LOCAL_POSITION_NED": 10.0}, GROUPS)
+    t = 0.0
+    last_req: dict[tuple[str, str], float] = {}
+    counts: dict[str, int] = {}
+    last_rx: dict[str, float] = {}
+    for dt, arrives in steps:
+        t += dt
+        if arrives:
+            for name in ("GLOBAL_POSITION_INT", "SYS_STATUS"):
+                counts[name] = counts.get(name, 0) + 1
+                last_rx[name] = t
+        for r in k.due(t, counts, last_rx):
+            key = (r.name, r.method)
+            assert t - last_req.get(key, -1e9) >= SETTLE_S - 1e-9
+            last_req[key] = t
