@@ -740,8 +740,7 @@ class FlightController:
             except CommandTimeout:
                 result = None  # judged by what arrives
             refused = result in (mavlink.MAV_RESULT_UNSUPPORTED, mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED)
-            if refused:
-                keeper.on_interval_refused(req.name)
+            keeper.on_interval_answer(req.name, answered=result is not None, refused=refused)
             level = logging.WARNING if refused else logging.DEBUG
             log.log(level, "%s: SET_MESSAGE_INTERVAL %s at %.1f Hz: %s", self.url, req.name, req.rate_hz,
                     "no ACK" if result is None else result_name(result))

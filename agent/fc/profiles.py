@@ -401,7 +401,7 @@ ARDUPILOT = ArduPilotProfile(
         disarm_after_land_s="DISARM_DELAY",
         speed_unit_scale=0.01,
     ),
-    startup=StartupTimings(typical_ready_s=42.0, startup_window_s=120.0, early_mode_revert_s=5.0),
+    startup=StartupTimings(typical_ready_s=42.0, startup_window_s=120.0, early_mode_revert_s=3.0),
     velocity_response=VelocityResponse(tau_xy_s=0.50, dead_time_xy_s=0.38, tau_z_s=0.25, dead_time_z_s=0.38),
     estimator_report="EKF_STATUS_REPORT",
     extra_streams_hz=MappingProxyType({"EKF_STATUS_REPORT": 2.0}),

@@ -22,9 +22,13 @@ MISSING_INTERVALS = 3.0
 MIN_SILENCE_S = 2.0
 #: Too slow: the rate seen over the last window is below this share of the rate asked for.
 SLOW_FRACTION = 0.5
-#: After this many SET_MESSAGE_INTERVAL requests without the message arriving, also try
-#: REQUEST_DATA_STREAM for its group (an ACK alone does not prove the stack honours it).
-INTERVAL_TRIES_BEFORE_DATA_STREAM = 2
+#: After this many unanswered SET_MESSAGE_INTERVAL requests without the message arriving, also
+#: try REQUEST_DATA_STREAM for its group (ArduPilot does not reliably ACK it on serial links).
+#: An ACCEPTED interval is trusted: a message that still does not come is one the stack has
+#: nothing for yet (ArduCopter sends no LOCAL_POSITION_NED before its EKF has an origin), and is
+#: only asked for again, less and less often.
+UNANSWERED_TRIES_BEFORE_DATA_STREAM = 2
+MAX_RETRY_S = 30.0
 
 METHOD_INTERVAL = "interval"
 METHOD_DATA_STREAM = "data_stream"
@@ -44,7 +48,8 @@ class StreamRequest:
 class _Stream:
     rate_hz: float
     requested_s: float | None = None
-    interval_tries: int = 0
+    tries: int = 0  # requests since the stream last worked
+    unanswered: int = 0  # SET_MESSAGE_INTERVAL requests that got no ACK
     interval_refused: bool = False
     count_at_check: int = 0
     checked_s: float | None = None
@@ -72,15 +77,18 @@ class StreamKeeper:
         """A (re)connected link: the autopilot may have rebooted and forgotten everything."""
         for s in self._streams.values():
             s.requested_s = None
-            s.interval_tries = 0
+            s.tries = s.unanswered = 0
             s.checked_s = None
 
-    def on_interval_refused(self, name: str) -> None:
-        """The stack refused SET_MESSAGE_INTERVAL for `name`: use its data stream from now on.
-        (No ACK is not a refusal: whether it worked is judged by what arrives.)"""
+    def on_interval_answer(self, name: str, answered: bool, refused: bool) -> None:
+        """SET_MESSAGE_INTERVAL's outcome for `name`: refused means use the stack's data stream from
+        now on; unanswered twice means try the data stream as well."""
         s = self._streams.get(name)
-        if s is not None:
+        if s is None:
+            return
+        if refused:
             s.interval_refused = True
+        s.unanswered = 0 if answered else s.unanswered + 1
 
     def due(self, now_s: float, counts: Mapping[str, int], last_rx_s: Mapping[str, float]) -> list[StreamRequest]:
         """The requests to send at `now_s`, given how many of each message arrived so far and when
@@ -92,12 +100,12 @@ class StreamKeeper:
                 continue
             s.requested_s = now_s
             s.checked_s = None
+            s.tries += 1
             group = self._groups.get(name)
             use_stream = group is not None and (
-                s.interval_refused or s.interval_tries >= INTERVAL_TRIES_BEFORE_DATA_STREAM
+                s.interval_refused or s.unanswered >= UNANSWERED_TRIES_BEFORE_DATA_STREAM
             )
             if not s.interval_refused:
-                s.interval_tries += 1
                 out.append(StreamRequest(name, s.rate_hz, METHOD_INTERVAL))
             if use_stream and group not in groups_done:
                 groups_done.add(group)
@@ -114,8 +122,8 @@ class StreamKeeper:
             return False
         interval_s = 1.0 / s.rate_hz
         silence_limit = max(MIN_SILENCE_S, MISSING_INTERVALS * interval_s)
-        if last_rx_s is None or now_s - last_rx_s > silence_limit:
-            return True  # missing
+        if last_rx_s is None or now_s - last_rx_s > silence_limit:  # missing: ask again, backing off
+            return since_request >= min(MAX_RETRY_S, SETTLE_S * 2.0 ** max(0, s.tries - 1))
         if s.checked_s is None:
             s.checked_s, s.count_at_check = now_s, count
             return False
@@ -126,5 +134,5 @@ class StreamKeeper:
         s.checked_s, s.count_at_check = now_s, count
         if rate < SLOW_FRACTION * s.rate_hz:
             return True  # arriving, but far slower than asked (another client changed it?)
-        s.interval_tries = 0  # the stream works: a later problem starts the escalation afresh
+        s.tries = s.unanswered = 0  # the stream works: a later problem starts afresh
         return False

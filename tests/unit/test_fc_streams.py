@@ -5,7 +5,7 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.fc.streams import METHOD_DATA_STREAM, METHOD_INTERVAL, SETTLE_S, StreamKeeper
+from agent.fc.streams import MAX_RETRY_S, METHOD_DATA_STREAM, METHOD_INTERVAL, SETTLE_S, StreamKeeper
 
 GROUPS = {"GLOBAL_POSITION_INT": 6, "LOCAL_POSITION_NED": 6, "SYS_STATUS": 2}
 
@@ -29,14 +29,33 @@ def test_everything_requested_at_once_then_nothing_while_it_arrives() -> None:
         assert k.due(t, counts, last) == []
 
 
-def test_a_missing_stream_is_asked_for_again_then_through_its_data_stream() -> None:
+def test_an_unanswered_missing_stream_is_asked_for_again_then_through_its_data_stream() -> None:
     k = StreamKeeper({"GLOBAL_POSITION_INT": 50.0, "LOCAL_POSITION_NED": 10.0}, GROUPS)
-    k.due(0.0, {}, {})
+    for r in k.due(0.0, {}, {}):
+        k.on_interval_answer(r.name, answered=False, refused=False)  # no ACK (a serial link)
     second = k.due(SETTLE_S, {}, {})  # nothing arrived: SET_MESSAGE_INTERVAL again
     assert _names(second) == ["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"] and not _names(second, METHOD_DATA_STREAM)
-    third = k.due(2 * SETTLE_S, {}, {})  # still nothing: also the stack's stream group, once
+    for r in second:
+        k.on_interval_answer(r.name, answered=False, refused=False)
+    third = k.due(3 * SETTLE_S, {}, {})  # still nothing, still no ACK: also the stack's stream group, once
     streams = [r for r in third if r.method == METHOD_DATA_STREAM]
     assert len(streams) == 1 and streams[0].group == 6 and streams[0].rate_hz == 50.0
+
+
+def test_an_accepted_stream_that_does_not_come_yet_is_asked_for_less_and_less_often() -> None:
+    # ArduCopter ACKs LOCAL_POSITION_NED at once but sends none before its EKF has an origin.
+    k = StreamKeeper({"LOCAL_POSITION_NED": 10.0}, GROUPS)
+    times = []
+    t = 0.0
+    while t < 120.0:
+        for r in k.due(t, {}, {}):
+            assert r.method == METHOD_INTERVAL  # never the data stream: the interval was accepted
+            k.on_interval_answer(r.name, answered=True, refused=False)
+            times.append(t)
+        t += 0.5
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert gaps == sorted(gaps) and gaps[0] >= SETTLE_S and max(gaps) <= MAX_RETRY_S + 0.5
+    assert len(times) < 12
 
 
 def test_a_stream_far_slower_than_asked_is_asked_for_again() -> None:
@@ -55,8 +74,8 @@ def test_a_stream_far_slower_than_asked_is_asked_for_again() -> None:
 def test_refused_interval_uses_only_the_data_stream_and_reconnect_starts_afresh() -> None:
     k = StreamKeeper({"SYS_STATUS": 2.0, "HOME_POSITION": 1.0}, GROUPS)
     k.due(0.0, {}, {})
-    k.on_interval_refused("SYS_STATUS")
-    k.on_interval_refused("HOME_POSITION")  # no group: nothing else to try
+    k.on_interval_answer("SYS_STATUS", answered=True, refused=True)
+    k.on_interval_answer("HOME_POSITION", answered=True, refused=True)  # no group: nothing else to try
     reqs = k.due(SETTLE_S, {}, {})
     assert [(r.name, r.method, r.group) for r in reqs] == [("SYS_STATUS", METHOD_DATA_STREAM, 2)]
     k.link_up()
