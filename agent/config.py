@@ -168,8 +168,6 @@ class ControlSection:
     max_accel_m_s2: float = _f(3.0, gt=0.0, hi=30.0)
     mpc_time_limit_s: float = _f(0.003, gt=0.0, hi=0.1)
     mpc_max_iter: int = _f(200, lo=1, hi=100000)
-    fc_tau_xy_s: float = _f(0.5, gt=0.0, hi=10.0)
-    fc_tau_z_s: float = _f(0.25, gt=0.0, hi=10.0)
     stage_budget_s: StageBudget = _f(factory=StageBudget)
     #: Publish own state+plan every N ticks.
     publish_divisor: int = _f(1, lo=1, hi=1000)
@@ -190,6 +188,29 @@ class SafetySection:
     geofence_ned_m: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
     #: Assumed worst-case neighbour speed, grows a stale neighbour's safety radius (m/s).
     neighbour_max_speed_m_s: float = _f(3.0, gt=0.0, hi=100.0)
+
+
+@dataclass(frozen=True, slots=True)
+class ResponsePin:
+    """A vehicle's velocity response: first order plus dead time, horizontal and vertical (s)."""
+
+    tau_xy_s: float = _f(gt=0.0, hi=10.0)
+    dead_time_xy_s: float = _f(lo=0.0, hi=2.0)
+    tau_z_s: float = _f(gt=0.0, hi=10.0)
+    dead_time_z_s: float = _f(lo=0.0, hi=2.0)
+
+
+@dataclass(frozen=True, slots=True)
+class ResponseSection:
+    """The model of the autopilot's velocity loop the MPC and the safety filter use.
+
+    Starting values per autopilot profile (null: the profile's own, fitted to the real SITL
+    binaries); `identify` fits this drone's own vehicle in flight and uses what it measures.
+    """
+
+    identify: bool = True
+    px4: ResponsePin | None = None
+    ardupilot: ResponsePin | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -322,6 +343,7 @@ SECTION_TYPES: Mapping[str, type] = MappingProxyType(
         "control": ControlSection,
         "safety": SafetySection,
         "neighbours": NeighboursSection,
+        "response": ResponseSection,
         "fc": FcSection,
         "zenoh": ZenohSection,
         "mission": MissionSection,
@@ -341,6 +363,7 @@ class DroneConfig:
     control: ControlSection
     safety: SafetySection
     neighbours: NeighboursSection
+    response: ResponseSection
     fc: FcSection
     zenoh: ZenohSection
     mission: MissionSection
@@ -358,6 +381,7 @@ class SwarmConfig:
     control: ControlSection = _f(factory=ControlSection)
     safety: SafetySection = _f(factory=SafetySection)
     neighbours: NeighboursSection = _f(factory=NeighboursSection)
+    response: ResponseSection = _f(factory=ResponseSection)
     fc: FcSection = _f(factory=FcSection)
     zenoh: ZenohSection = _f(factory=ZenohSection)
     mission: MissionSection = _f(factory=MissionSection)
@@ -778,6 +802,7 @@ def _resolve_drone(cfg: SwarmConfig, sections: Mapping[str, Any], drone_id: int,
         control=sections["control"],
         safety=sections["safety"],
         neighbours=sections["neighbours"],
+        response=sections["response"],
         fc=fc,
         zenoh=z,
         mission=cfg.mission,

@@ -34,7 +34,7 @@ import numpy as np
 from agent.fc import profiles as pf
 from agent.fc.link import MavlinkLink, mavlink
 from agent.fc.streams import METHOD_DATA_STREAM, StreamKeeper
-from agent.fc.telemetry import OwnState, Readiness, ReadinessGate, TelemetryTracker, predict
+from agent.fc.telemetry import OwnState, Readiness, ReadinessGate, TelemetryTracker, TimedVectors, predict
 from agent.fc.transport import Transport
 from agent.geo import GeoPoint
 
@@ -180,6 +180,8 @@ class FlightController:
         self._profile_error: str | None = None
         self._t0_s = clock()
         self._last_setpoint_s: float | None = None
+        #: Every velocity setpoint sent (the agent's and the keep-alive's zeros), with its send time.
+        self.setpoint_log = TimedVectors()
         self._keepalive_task: asyncio.Task | None = None
         self._keepalive_since_s = 0.0
         self._mode_change_pending = False
@@ -606,7 +608,9 @@ class FlightController:
             0.0,
             0.0,
         )
-        if not self.link.send(msg):
+        if self.link.send(msg):
+            self.setpoint_log.append(self._clock(), v)
+        else:
             self._counters["setpoints_dropped"] += 1
 
     def _start_keepalive(self) -> None:

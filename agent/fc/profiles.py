@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
+from agent.control.response import VelocityResponse
+
 # MAVLink enum values used here (common.xml), named so no magic numbers leak out.
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
@@ -111,20 +113,6 @@ class StartupTimings:
     early_mode_revert_s: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
-class VelocityResponse:
-    """How the stack's velocity loop answers a companion's velocity setpoint, as the companion
-    sees it (setpoint sent -> telemetry received): first order with dead time per axis,
-    v(t) = u(t - dead_time) filtered by 1 / (tau s + 1). Fitted to step responses of the real
-    SITL binaries (bench/step_response.py; docs/fc.md gives the figures). The agent starts from
-    these values and identifies its own vehicle in flight; the mock flies with them."""
-
-    tau_xy_s: float
-    dead_time_xy_s: float
-    tau_z_s: float
-    dead_time_z_s: float
-
-
 @dataclass(frozen=True)
 class AutopilotProfile:
     """One autopilot stack's conventions. Subclasses fill the tables; the methods are shared."""
@@ -150,6 +138,10 @@ class AutopilotProfile:
     param_encoding: str
     params: ParamNames
     startup: StartupTimings
+    #: How the stack's velocity loop answers a companion's setpoint (setpoint sent -> telemetry
+    #: received), fitted to step responses of the real SITL binaries (bench/step_response.py;
+    #: docs/fc.md gives the figures). The agent starts from it and identifies its own vehicle in
+    #: flight; the mock flies with it.
     velocity_response: VelocityResponse
     #: Flags OR-ed into HEARTBEAT.base_mode for each mode besides CUSTOM_MODE_ENABLED.
     mode_base_flags: Mapping[str, int] = field(default_factory=dict)

@@ -170,6 +170,45 @@ def predict(state: OwnState, now_s: float, max_horizon_s: float) -> OwnState:
     )
 
 
+class TimedVectors:
+    """A bounded log of (time, 3-vector) samples, oldest first: the setpoints sent and the velocities
+    measured, which the controller's dead-time prediction and the response identifier read back.
+
+    A ring written twice (at i and i + n), so the newest n samples are always one contiguous
+    slice: `since` is a binary search and one copy, cheap enough for every tick.
+    """
+
+    def __init__(self, max_len: int = 1024) -> None:
+        self._n = max_len
+        self._t = np.zeros(2 * max_len)
+        self._v = np.zeros((2 * max_len, 3))
+        self._count = 0
+
+    def __len__(self) -> int:
+        return min(self._count, self._n)
+
+    def append(self, t_s: float, vec) -> None:
+        i = self._count % self._n
+        self._t[i] = self._t[i + self._n] = t_s
+        self._v[i] = self._v[i + self._n] = vec
+        self._count += 1
+
+    def _window(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._count <= self._n:
+            return self._t[: self._count], self._v[: self._count]
+        w = self._count % self._n
+        return self._t[w: w + self._n], self._v[w: w + self._n]
+
+    def since(self, t_s: float, include_before: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the samples after `t_s` (and, by default, the one before it: the value in
+        effect at t_s)."""
+        times, vecs = self._window()
+        k = int(np.searchsorted(times, t_s, side="right"))
+        if include_before and k > 0:
+            k -= 1
+        return times[k:].copy(), vecs[k:].copy()
+
+
 class TelemetryTracker:
     """Keeps the latest of each telemetry message and builds `OwnState` from them.
 
@@ -204,6 +243,8 @@ class TelemetryTracker:
         self.local_vel_stamp_s: float | None = None
         self.global_position = None  # the last GLOBAL_POSITION_INT
         self.global_stamp_s: float | None = None
+        #: Every GLOBAL_POSITION_INT velocity (NED m/s) with its receipt time: the response identifier's input.
+        self.velocity_log = TimedVectors()
         self.counts: dict[str, int] = {}
         self.last_stamp_s: dict[str, float] = {}
         self._state: OwnState | None = None
@@ -233,6 +274,7 @@ class TelemetryTracker:
     def _on_GLOBAL_POSITION_INT(self, msg, stamp_s: float) -> None:
         self.global_position = msg
         self.global_stamp_s = stamp_s
+        self.velocity_log.append(stamp_s, (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01))
         self.boot_ms = int(msg.time_boot_ms)
         self.boot_ms_stamp_s = stamp_s
 

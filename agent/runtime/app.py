@@ -24,7 +24,8 @@ import numpy as np
 from agent.control import graph as graphs
 from agent.control.formation import formation_slots
 from agent.control.mpc import DistributedMpc, MpcConfig
-from agent.control.safety import SafetyConfig, make_safety_filter
+from agent.control.response import ResponseIdentifier, VelocityResponse
+from agent.control.safety import SafetyConfig, SafetyFilter, make_safety_filter
 from agent.coordinator import DroneView, MissionCoordinator
 from agent.runtime.clock import Clock
 from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, StepOutput, hold_output
@@ -32,6 +33,7 @@ from agent.runtime.loop import ControlLoop, Runner, TickPlan
 from agent.runtime.mission import Phase, initial_reference, mission_steps
 from agent.runtime.reference import FormationGeometry, FormationReference
 from agent.runtime.stats import LoopStats, TickTiming
+from agent.runtime.vehicle_response import ResponseModel
 from agent.wire import ControlMode, HealthMsg, MissionCmdMsg, ReferenceMsg, StateFlag, StateMsg, WirePhase
 
 log = logging.getLogger(__name__)
@@ -99,6 +101,16 @@ def reference_from_msg(
         slot_of=tuple(slot_of),
         version=msg.ref_version,
     )
+
+
+def response_prior(cfg: Any, profile_name: str) -> tuple[VelocityResponse, str]:
+    """The starting vehicle model for an autopilot profile: pinned in config, else the profile's."""
+    pin = getattr(cfg.response, profile_name, None)
+    if pin is not None:
+        return VelocityResponse(pin.tau_xy_s, pin.dead_time_xy_s, pin.tau_z_s, pin.dead_time_z_s), "config"
+    from agent.fc.profiles import profile_named
+
+    return profile_named(profile_name).velocity_response, f"profile {profile_name}"
 
 
 def build_adjacency(cfg: Any) -> np.ndarray:
@@ -190,44 +202,17 @@ class Agent:
             # differ from drone to drone cannot give: without a coordinator, slots stay in id order.
             reassign_slots=False,
         )
-        c, s = cfg.control, cfg.safety
+        c = cfg.control
         self.mpc_dt_s = c.mpc_dt_s
         self.horizon = c.horizon_steps
-        mpc = DistributedMpc(
-            MpcConfig(
-                horizon_steps=c.horizon_steps,
-                dt_s=c.mpc_dt_s,
-                max_neighbours=max(1, len(self.graph_neighbours)),
-                tracking_weight=c.tracking_weight,
-                formation_weight_rho=c.formation_weight_rho,
-                smoothness_weight=c.smoothness_weight,
-                max_speed_xy_m_s=c.max_speed_xy_m_s,
-                max_speed_z_m_s=c.max_speed_z_m_s,
-                max_accel_m_s2=c.max_accel_m_s2,
-                min_altitude_m=s.min_altitude_m,
-                max_altitude_m=s.max_altitude_m,
-                fc_tau_xy_s=c.fc_tau_xy_s,
-                fc_tau_z_s=c.fc_tau_z_s,
-                max_iter=c.mpc_max_iter,
-                time_limit_s=c.mpc_time_limit_s,
-            )
-        )
-        safety_config = (
-            SafetyConfig(
-                safety_distance_m=s.safety_distance_m,
-                max_speed_xy_m_s=c.max_speed_xy_m_s,
-                max_speed_z_m_s=c.max_speed_z_m_s,
-                cbf_rate_1_s=s.cbf_rate_1_s,
-                fc_tau_s=c.fc_tau_xy_s,
-                fc_tau_z_s=c.fc_tau_z_s,
-                neighbour_max_speed_m_s=s.neighbour_max_speed_m_s,
-                min_altitude_m=s.min_altitude_m,
-                max_altitude_m=s.max_altitude_m,
-                geofence_ned_m=s.geofence_ned_m,
-                kind=s.filter,
-            )
-        )
-        safety = make_safety_filter(safety_config)
+        # The vehicle model: the configured profile's prior (PX4's while the profile is "auto" and
+        # the autopilot has not said which it is), then what this drone measures of itself.
+        prior, source = response_prior(cfg, cfg.fc.profile if cfg.fc.profile != "auto" else "px4")
+        self.response_model = ResponseModel(prior, identify=cfg.response.identify, source=source)
+        self.identifier = ResponseIdentifier()
+        self._ident_cmd_s = -math.inf
+        self._ident_meas_s = -math.inf
+        mpc, safety = self._build_models(prior)
         self.step = ControlStep(
             mpc,
             safety,
@@ -238,7 +223,9 @@ class Agent:
             consensus_gain=c.consensus_gain,
             max_speed_m_s=c.max_speed_xy_m_s,
             mpc_budget_s=c.stage_budget_s.mpc,
-            fallback_safety=make_safety_filter(safety_config),
+            fallback_safety=self._build_models(prior)[1],
+            response=prior,
+            models=self._build_models,
         )
         self.period_s = 1.0 / c.rate_hz
         self.default_speed_m_s = min(2.0, c.max_speed_xy_m_s)
@@ -258,14 +245,55 @@ class Agent:
         self._loop_stop = asyncio.Event()
         self._publish_count = 0
 
+    def _build_models(self, response: VelocityResponse) -> tuple[DistributedMpc, SafetyFilter]:
+        """The MPC and a safety filter for a vehicle model (ControlStep rebuilds with this)."""
+        c, s = self.cfg.control, self.cfg.safety
+        mpc = DistributedMpc(
+            MpcConfig(
+                horizon_steps=c.horizon_steps,
+                dt_s=c.mpc_dt_s,
+                max_neighbours=max(1, len(self.graph_neighbours)),
+                tracking_weight=c.tracking_weight,
+                formation_weight_rho=c.formation_weight_rho,
+                smoothness_weight=c.smoothness_weight,
+                max_speed_xy_m_s=c.max_speed_xy_m_s,
+                max_speed_z_m_s=c.max_speed_z_m_s,
+                max_accel_m_s2=c.max_accel_m_s2,
+                min_altitude_m=s.min_altitude_m,
+                max_altitude_m=s.max_altitude_m,
+                fc_tau_xy_s=response.tau_xy_s,
+                fc_tau_z_s=response.tau_z_s,
+                max_iter=c.mpc_max_iter,
+                time_limit_s=c.mpc_time_limit_s,
+            )
+        )
+        safety = make_safety_filter(
+            SafetyConfig(
+                safety_distance_m=s.safety_distance_m,
+                max_speed_xy_m_s=c.max_speed_xy_m_s,
+                max_speed_z_m_s=c.max_speed_z_m_s,
+                cbf_rate_1_s=s.cbf_rate_1_s,
+                fc_tau_s=response.tau_xy_s,
+                fc_tau_z_s=response.tau_z_s,
+                neighbour_max_speed_m_s=s.neighbour_max_speed_m_s,
+                min_altitude_m=s.min_altitude_m,
+                max_altitude_m=s.max_altitude_m,
+                geofence_ned_m=s.geofence_ned_m,
+                kind=s.filter,
+            )
+        )
+        return mpc, safety
+
     # --- TickHandler -----------------------------------------------------------------------
     def plan(self, now_s: float) -> TickPlan:
         view = self.view
         if view.phase not in (Phase.FLY,):
             return TickPlan("off")
-        own = self.fc.predicted_state(now_s) if self.fc.link_up else None
-        if own is None or own.horizon_s > OWN_STATE_TIMEOUT_S:
+        own = self.fc.state() if self.fc.link_up else None
+        if own is None or now_s - own.stamp_s > OWN_STATE_TIMEOUT_S:
             return TickPlan("hold")
+        response = self.response_model.current
+        lead = response.dead_time_s
         ref = view.reference
         assert ref is not None
         snapshot = self.bus.snapshot(now_s)
@@ -313,8 +341,10 @@ class Agent:
             nb.drone_id for nb in snapshot.neighbours.values()
             if nb.status != "lost" and nb.state is not None and nb.drone_id in self.graph_neighbours
         ))
-        reference = self.geometry.slot_trajectory(ref, self.id, now_s, self.mpc_dt_s, self.horizon)
+        # Everything the MPC plans against is taken at now + dead time, where it starts planning.
+        reference = self.geometry.slot_trajectory(ref, self.id, now_s + lead, self.mpc_dt_s, self.horizon)
         offsets = self.geometry.offsets_ned_m(ref, self.id, coupled_ids)
+        cmd_t, cmds = self.fc.setpoint_log.since(own.stamp_s - lead)
         inp = StepInput(
             now_s=now_s,
             own_pos_ned_m=np.asarray(own.pos_ned_m, dtype=float),
@@ -322,6 +352,10 @@ class Agent:
             reference_ned_m=reference,
             offsets_ned_m=offsets,
             neighbours=tuple(neighbours),
+            own_stamp_s=own.stamp_s,
+            command_times_s=cmd_t,
+            commands_ned_m_s=cmds,
+            response=response,
         )
         return TickPlan("control", inp)
 
@@ -345,6 +379,9 @@ class Agent:
         own = self.fc.predicted_state(now_s)
         if own is None:
             return
+        pos, vel = own.pos_ned_m, own.vel_ned_m_s
+        if out is not None and out.state_now is not None:
+            pos, vel = out.state_now  # predicted with the setpoints already sent, not at constant velocity
         plan = out.plan_pos_ned_m if out is not None and out.plan_pos_ned_m.size else np.empty((0, 3))
         flags = 0
         if own.armed:
@@ -362,8 +399,8 @@ class Agent:
                 sender_id=self.id,
                 seq=0,
                 stamp_s=now_s,
-                pos_ned_m=tuple(float(x) for x in own.pos_ned_m),
-                vel_ned_m_s=tuple(float(x) for x in own.vel_ned_m_s),
+                pos_ned_m=tuple(float(x) for x in pos),
+                vel_ned_m_s=tuple(float(x) for x in vel),
                 plan_dt_s=self.mpc_dt_s,
                 plan_pos_ned_m=plan,
                 phase=int(WirePhase[self.view.phase.name]),
@@ -555,6 +592,9 @@ class Agent:
         self._set_phase(Phase.CONNECT)
         await fc.wait_connected(None)
         connected_s = self.clock.now()
+        if fc.profile is not None:
+            prior, source = response_prior(self.cfg, fc.profile.name)
+            self.response_model.set_prior(prior, source, connected_s)
         if self.notifier is not None:
             self.notifier.ready(f"drone {self.id}: flight controller and swarm bus up")
         self._set_phase(Phase.WAIT_READY)
@@ -671,9 +711,39 @@ class Agent:
             self.notifier.status(f"drone {self.id}: {phase.value}")
 
     # --- health ----------------------------------------------------------------------------
+    def _identify(self, now_s: float) -> None:
+        """Once a second in flight: feed the identifier what was sent and measured since the last
+        time, fit, and let the response model judge (a change rebuilds the MPC on the next tick).
+        Outside offboard flight the autopilot, not our setpoints, moves the vehicle: no data."""
+        fc = self.fc
+        profile = fc.profile
+        flying = self.view.phase is Phase.FLY and profile is not None and fc.mode == profile.offboard_mode
+        if not flying:
+            self.identifier.reset()
+            self._ident_cmd_s = self._ident_meas_s = now_s
+            return
+        cmd_t, cmds = fc.setpoint_log.since(self._ident_cmd_s, include_before=False)
+        for t, u in zip(cmd_t, cmds):
+            self.identifier.add_command(t, u)
+        meas_t, meas = fc.telemetry.velocity_log.since(self._ident_meas_s, include_before=False)
+        for t, v in zip(meas_t, meas):
+            self.identifier.add_measurement(t, v)
+        if cmd_t.size:
+            self._ident_cmd_s = float(cmd_t[-1])
+        if meas_t.size:
+            self._ident_meas_s = float(meas_t[-1])
+        if self.response_model.update(self.identifier.fit(now_s), now_s):
+            r = self.response_model.current
+            self._event("response", f"identified tau_xy {r.tau_xy_s:.2f} s, dead time {r.dead_time_xy_s:.2f} s, "
+                                    f"tau_z {r.tau_z_s:.2f} s")
+
     async def _health(self) -> None:
         while True:
             await asyncio.sleep(1.0)
+            try:
+                self._identify(self.clock.now())
+            except Exception:
+                log.exception("vehicle response identification failed")
             stats = self.loop.stats
             own = self.fc.state()
             self._subscribe_for(self.view.reference, own)
@@ -769,6 +839,8 @@ class Agent:
                 "period_s": self.period_s,
                 "late_computes": self.loop.late_computes,
                 "fc_counters": dict(getattr(self.fc, "counters", {}) or {}),
+                "vehicle_response": self.response_model.summary(),
+                "model_rebuilds": self.step.rebuilds,
                 "bus_counters": dict(self.bus.dropped()) if hasattr(self.bus, "dropped") else {},
             }
         )

@@ -9,18 +9,31 @@ thread); `fallback` is the ladder without the MPC, for the event-loop thread whe
 worker is late or busy, with its own filter instance so the two never share solver state.
 Without a fresh own state there is nothing to filter, so the answer is hold (zero
 velocity), never a repeat.
+
+Dead time (agent.control.response): a setpoint sent now acts only `dead_time` later, so
+the step plans from where the vehicle will be then. The last telemetry sample and the
+setpoints already sent give that state (`predict_path`); the reference, the neighbours'
+plans and the safety filter's picture of the neighbours are all taken at ``now + dead_time``
+too. The plan it publishes starts at now again (the already-committed path, then the MPC's),
+so neighbours read it on the usual time base. The vehicle model (time constants, dead time)
+comes in with each input; a changed one rebuilds the MPC and filters in the worker.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from agent.control.formation import consensus_velocity
 from agent.control.mpc import DistributedMpc, MpcResult
+from agent.control.response import VelocityResponse, predict_path
 from agent.control.safety import SafetyCertificate, SafetyFilter
 from agent.runtime.clock import Clock
+
+#: Builds the MPC and a safety filter for a vehicle model (called again when the model changes).
+ModelFactory = Callable[[VelocityResponse], tuple[DistributedMpc, SafetyFilter]]
 
 ZERO3 = np.zeros(3)
 
@@ -44,10 +57,18 @@ class StepInput:
     now_s: float
     own_pos_ned_m: np.ndarray | None  # None: no fresh own state
     own_vel_ned_m_s: np.ndarray | None
-    reference_ned_m: np.ndarray  # (H, 3) own slot trajectory
+    #: (H, 3) own slot trajectory at now + lead + (k+1) dt, lead = the model's dead time.
+    reference_ned_m: np.ndarray
     #: Formation offsets delta_ij for each neighbour with formation_neighbour=True, in order.
     offsets_ned_m: np.ndarray  # (k, 3)
     neighbours: tuple[NeighbourInput, ...]
+    #: When own_pos/own_vel were measured (the telemetry sample's receipt); None: at now_s.
+    own_stamp_s: float | None = None
+    #: Setpoints already sent since before that sample (send times (n,), NED m/s (n, 3)), oldest first.
+    command_times_s: np.ndarray | None = None
+    commands_ned_m_s: np.ndarray | None = None
+    #: The vehicle model for this tick; None: the step's current one.
+    response: VelocityResponse | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +83,8 @@ class StepOutput:
     certificate: SafetyCertificate | None
     mpc_s: float
     filter_s: float
+    #: Own state predicted to now (what is published), None when holding.
+    state_now: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def hold_output() -> StepOutput:
@@ -69,15 +92,14 @@ def hold_output() -> StepOutput:
     return StepOutput(ZERO3.copy(), ZERO3.copy(), np.empty((0, 3)), "hold", "none", 0, False, None, 0.0, 0.0)
 
 
-def align_plan(nb: NeighbourInput, dt_s: float, steps: int) -> np.ndarray:
-    """The neighbour's positions at my horizon times now + (k+1)*dt, from its (aged) plan.
+def plan_positions_at(nb: NeighbourInput, times_s: np.ndarray) -> np.ndarray:
+    """The neighbour's positions at times `times_s` after its message was sent (age included).
 
-    Its plan point m is at t_sent + (m+1)*plan_dt and t_sent = now - age, so my step k sits
-    at fractional plan index (age + (k+1)dt)/plan_dt - 1, interpolated linearly; before its
-    first point the segment starts at its reported position, and past the plan's end (or
-    without a plan) the neighbour is extrapolated at its last known velocity.
+    Its plan point m is at t_sent + (m+1)*plan_dt, interpolated linearly; before its first
+    point the segment starts at its reported position, and past the plan's end (or without a
+    plan) the neighbour is extrapolated at its last known velocity.
     """
-    times = nb.age_s + dt_s * np.arange(1, steps + 1)
+    times = np.asarray(times_s, dtype=float)
     plan = nb.plan_pos_ned_m
     if plan.size == 0 or nb.plan_dt_s <= 0:
         return nb.pos_ned_m + times[:, None] * nb.vel_ned_m_s
@@ -95,6 +117,36 @@ def align_plan(nb: NeighbourInput, dt_s: float, steps: int) -> np.ndarray:
     return out
 
 
+def align_plan(nb: NeighbourInput, dt_s: float, steps: int, lead_s: float = 0.0) -> np.ndarray:
+    """The neighbour's positions at my horizon times now + lead + (k+1)*dt, from its (aged) plan."""
+    return plan_positions_at(nb, nb.age_s + lead_s + dt_s * np.arange(1, steps + 1))
+
+
+_FD_S = 0.02  # finite-difference step for a neighbour's planned velocity
+
+
+def neighbour_state_at(nb: NeighbourInput, lead_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The neighbour's position and velocity at now + lead, from its plan (its reported velocity
+    without one): what the safety filter must compare with our own state at now + lead."""
+    if nb.plan_pos_ned_m.size == 0 or nb.plan_dt_s <= 0:
+        t = nb.age_s + lead_s
+        return nb.pos_ned_m + t * nb.vel_ned_m_s, nb.vel_ned_m_s
+    p = plan_positions_at(nb, np.array([nb.age_s + lead_s, nb.age_s + lead_s + _FD_S]))
+    return p[0], (p[1] - p[0]) / _FD_S
+
+
+@dataclass(frozen=True, slots=True)
+class _Predicted:
+    """Own state at now (published), the committed path until now + lead, and the state at now + lead."""
+
+    pos_now: np.ndarray
+    vel_now: np.ndarray
+    committed: np.ndarray  # (m, 3) positions at now + (j+1) dt for (j+1) dt <= lead
+    pos_eff: np.ndarray
+    vel_eff: np.ndarray
+    lead_s: float
+
+
 class ControlStep:
     def __init__(
         self,
@@ -109,10 +161,17 @@ class ControlStep:
         max_speed_m_s: float,
         mpc_budget_s: float,
         fallback_safety: SafetyFilter | None = None,
+        response: VelocityResponse | None = None,
+        models: ModelFactory | None = None,
     ) -> None:
         self._mpc = mpc
         self._safety = safety
         self._fallback_safety = fallback_safety if fallback_safety is not None else safety
+        #: The vehicle model the MPC and filters were built for, and how to build them anew.
+        self.response = response
+        self._fallback_response = response
+        self._models = models
+        self.rebuilds = 0
         self._clock = clock
         self._steps = horizon_steps
         self._dt_s = dt_s
@@ -140,16 +199,66 @@ class ControlStep:
             return [coupled[i] for i in keep], inp.offsets_ned_m[keep]
         return coupled, inp.offsets_ned_m
 
-    def _filter(self, safety: SafetyFilter, inp: StepInput, requested: np.ndarray):
+    # --- the vehicle model --------------------------------------------------------------------
+    def _model_for(self, inp: StepInput) -> VelocityResponse | None:
+        return inp.response if inp.response is not None else self.response
+
+    def _use_model(self, response: VelocityResponse | None) -> None:
+        """Worker side: rebuild the MPC and the filter when the tick brings another model."""
+        if response is None or response == self.response or self._models is None:
+            return
+        self._mpc, self._safety = self._models(response)
+        self._prev_plan = None  # planned for another model
+        self.response = response
+        self.rebuilds += 1
+
+    def _use_fallback_model(self, response: VelocityResponse | None) -> None:
+        """Event-loop side: the fallback's own filter, never shared with the worker."""
+        if response is None or response == self._fallback_response or self._models is None:
+            return
+        _, self._fallback_safety = self._models(response)
+        self._fallback_response = response
+
+    def _predict(self, inp: StepInput, response: VelocityResponse | None) -> _Predicted:
+        """Own state now, the committed path, and the state at now + dead time (module docstring)."""
+        pos, vel = inp.own_pos_ned_m, inp.own_vel_ned_m_s
+        assert pos is not None and vel is not None
+        lead = response.dead_time_s if response is not None else 0.0
+        sample = inp.now_s if inp.own_stamp_s is None else min(inp.own_stamp_s, inp.now_s)
+        n_committed = int(np.floor(lead / self._dt_s + 1e-9))
+        if response is None or (lead == 0.0 and sample == inp.now_s):
+            return _Predicted(pos, vel, np.empty((0, 3)), pos, vel, 0.0)
+        query = np.concatenate(([inp.now_s], inp.now_s + self._dt_s * np.arange(1, n_committed + 1),
+                                [inp.now_s + lead]))
+        times = inp.command_times_s if inp.command_times_s is not None else np.zeros(0)
+        cmds = inp.commands_ned_m_s if inp.commands_ned_m_s is not None else np.zeros((0, 3))
+        p, v = predict_path(pos, vel, sample, query, lead, response.tau_ned_s, times, cmds)
+        return _Predicted(p[0], v[0], p[1:-1], p[-1], v[-1], lead)
+
+    def _publishable_plan(self, pred: _Predicted, plan: np.ndarray) -> np.ndarray:
+        """The plan on the wire's time base (points at now + (m+1) dt): the committed path up to
+        now + lead, then the plan from now + lead on, interpolated."""
+        if pred.lead_s == 0.0 or plan.shape[0] == 0:
+            return plan
+        h = plan.shape[0]
+        knots_t = pred.lead_s + self._dt_s * np.arange(0, h + 1)
+        knots = np.vstack([pred.pos_eff, plan])
+        m = pred.committed.shape[0]
+        t = self._dt_s * np.arange(m + 1, h + 1)
+        rest = np.stack([np.interp(t, knots_t, knots[:, k]) for k in range(3)], axis=1)
+        return np.vstack([pred.committed, rest])
+
+    def _filter(self, safety: SafetyFilter, inp: StepInput, pred: _Predicted, requested: np.ndarray):
         nbs = inp.neighbours
         if nbs:
-            nb_pos = np.stack([nb.pos_ned_m for nb in nbs])
-            nb_vel = np.stack([nb.vel_ned_m_s for nb in nbs])
+            states = [neighbour_state_at(nb, pred.lead_s) for nb in nbs] if pred.lead_s > 0.0 else None
+            nb_pos = np.stack([st[0] for st in states] if states else [nb.pos_ned_m for nb in nbs])
+            nb_vel = np.stack([st[1] for st in states] if states else [nb.vel_ned_m_s for nb in nbs])
             nb_age = np.array([nb.age_s for nb in nbs])
         else:
             nb_pos = nb_vel = np.empty((0, 3))
             nb_age = np.empty(0)
-        return safety.filter(inp.own_pos_ned_m, inp.own_vel_ned_m_s, requested,
+        return safety.filter(pred.pos_eff, pred.vel_eff, requested,
                              [nb.drone_id for nb in nbs], nb_pos, nb_vel, nb_age)
 
     def fallback(self, inp: StepInput) -> StepOutput:
@@ -157,14 +266,17 @@ class ControlStep:
         if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
             return hold_output()
         t0 = self._clock.now()
-        coupled, offsets = self._coupled(inp, inp.own_pos_ned_m)
-        requested, plan, source = self._fallback(inp, inp.own_pos_ned_m, coupled, offsets)
-        filtered = self._filter(self._fallback_safety, inp, requested)
+        response = self._model_for(inp)
+        self._use_fallback_model(response)
+        pred = self._predict(inp, response)
+        coupled, offsets = self._coupled(inp, pred.pos_eff)
+        requested, plan, source = self._fallback(inp, pred, coupled, offsets)
+        filtered = self._filter(self._fallback_safety, inp, pred, requested)
         t1 = self._clock.now()
         return StepOutput(
             command_vel_ned_m_s=np.asarray(filtered.vel_ned_m_s, dtype=float),
             requested_vel_ned_m_s=np.asarray(requested, dtype=float),
-            plan_pos_ned_m=np.asarray(plan, dtype=float),
+            plan_pos_ned_m=self._publishable_plan(pred, np.asarray(plan, dtype=float)),
             source=source,
             mpc_status="late",
             mpc_iterations=0,
@@ -172,15 +284,18 @@ class ControlStep:
             certificate=filtered.certificate,
             mpc_s=0.0,
             filter_s=t1 - t0,
+            state_now=(pred.pos_now, pred.vel_now),
         )
 
     def run(self, inp: StepInput) -> StepOutput:
         if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
             return self.hold()
-        pos, vel = inp.own_pos_ned_m, inp.own_vel_ned_m_s
+        self._use_model(self._model_for(inp))
+        pred = self._predict(inp, self.response)
+        pos, vel = pred.pos_eff, pred.vel_eff
         coupled, offsets = self._coupled(inp, pos)
         plans = (
-            np.stack([align_plan(nb, self._dt_s, self._steps) for nb in coupled])
+            np.stack([align_plan(nb, self._dt_s, self._steps, pred.lead_s) for nb in coupled])
             if coupled
             else np.empty((0, self._steps, 3))
         )
@@ -193,20 +308,20 @@ class ControlStep:
         mpc_s = t1 - t0
         over_budget = mpc_s > self._mpc_budget_s
         if over_budget:
-            requested, plan, source = self._fallback(inp, pos, coupled, offsets)
+            requested, plan, source = self._fallback(inp, pred, coupled, offsets)
         else:
             requested, plan, source = result.command_vel_ned_m_s, result.plan_pos_ned_m, result.source
             if result.source == "mpc":
                 self._prev_plan = (result.plan_cmd_ned_m_s, result.plan_pos_ned_m, inp.now_s)
 
-        filtered = self._filter(self._safety, inp, requested)
+        filtered = self._filter(self._safety, inp, pred, requested)
         t2 = self._clock.now()
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)
         self._last_command = command
         return StepOutput(
             command_vel_ned_m_s=command,
             requested_vel_ned_m_s=np.asarray(requested, dtype=float),
-            plan_pos_ned_m=np.asarray(plan, dtype=float),
+            plan_pos_ned_m=self._publishable_plan(pred, np.asarray(plan, dtype=float)),
             source=source,
             mpc_status=result.status,
             mpc_iterations=result.iterations,
@@ -214,12 +329,15 @@ class ControlStep:
             certificate=filtered.certificate,
             mpc_s=mpc_s,
             filter_s=t2 - t1,
+            state_now=(pred.pos_now, pred.vel_now),
         )
 
     def _fallback(
-        self, inp: StepInput, pos: np.ndarray, coupled: list[NeighbourInput], offsets: np.ndarray
+        self, inp: StepInput, pred: _Predicted, coupled: list[NeighbourInput], offsets: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, str]:
-        """Next rung after a late MPC: the previous plan's setpoints shifted to now, else consensus."""
+        """Next rung after a late MPC: the previous plan's setpoints shifted to now, else consensus.
+        The plan returned is on the MPC's time base (from now + lead)."""
+        pos = pred.pos_eff
         prev = self._prev_plan
         if prev is not None:
             commands, positions, stamp_s = prev
@@ -229,7 +347,8 @@ class ControlStep:
                 return np.asarray(commands[shift], dtype=float), plan, "shifted"
         # Consensus toward the reference's first point plus the neighbour offsets.
         if coupled:
-            x_nb = np.stack([nb.pos_ned_m for nb in coupled])
+            x_nb = np.stack([neighbour_state_at(nb, pred.lead_s)[0] if pred.lead_s > 0.0 else nb.pos_ned_m
+                             for nb in coupled])
             u = consensus_velocity(pos, x_nb, offsets, self._gain, self._max_speed)
         else:
             u = np.zeros(3)

@@ -17,7 +17,7 @@ import numpy as np
 
 from agent import wire
 from agent.config import config_for_drone, load_config
-from agent.fc.telemetry import OwnState, predict
+from agent.fc.telemetry import OwnState, TimedVectors, predict
 from agent.runtime.app import Agent
 from agent.runtime.clock import VirtualClock
 from agent.runtime.mission import Phase
@@ -34,8 +34,10 @@ PHYSICS_DT_S = 0.005
 class VirtualFc:
     """The FC client's read side over a vehicle model: 50 Hz samples, predicted forward."""
 
-    def __init__(self, vehicle: Vehicle) -> None:
+    def __init__(self, vehicle: Vehicle, clock: VirtualClock | None = None) -> None:
         self.vehicle = vehicle
+        self.clock = clock
+        self.setpoint_log = TimedVectors()
         self.sample: OwnState | None = None
         self.link_up = True
         self.armed = True
@@ -55,7 +57,10 @@ class VirtualFc:
         return None if self.sample is None else predict(self.sample, now_s, 0.5)
 
     def send_velocity_ned(self, vel) -> None:
-        self.vehicle.command_velocity(np.asarray(vel, dtype=float))
+        v = np.asarray(vel, dtype=float)
+        if self.clock is not None:
+            self.setpoint_log.append(self.clock.now(), v)
+        self.vehicle.command_velocity(v)
 
 
 class VirtualBus:
@@ -139,7 +144,7 @@ def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
         vehicle = Vehicle(VehicleParams(), np.array([start[0], start[1], 0.0]), seed=i)
         vehicle.set_armed(True)
         vehicle.command_takeoff(-start[2])
-        fcs[i] = VirtualFc(vehicle)
+        fcs[i] = VirtualFc(vehicle, clock)
         bus = VirtualBus(i, ids, net)
         net.buses[i] = bus
         agents[i] = Agent(dcfg, fcs[i], bus, clock, runner=None)
@@ -189,7 +194,7 @@ def test_a_lost_neighbour_stays_an_obstacle_but_leaves_the_formation() -> None:
     ids = tuple(sorted(cfg.swarm.ids))
     clock = VirtualClock(start_s=100.0)
     vehicle = Vehicle(VehicleParams(), np.array([0.0, 0.0, -5.0]))
-    fc = VirtualFc(vehicle)
+    fc = VirtualFc(vehicle, clock)
     fc.take_sample(100.0)
     net = Network()
     bus = VirtualBus(1, ids, net)

@@ -1,0 +1,142 @@
+"""Which vehicle model the controller flies with: the prior (profile or config pin), then what this
+drone measured of itself. Pure: fits come in, a model and a record of what happened go out.
+
+Why a separate judge on top of `ResponseIdentifier`: one window's fit can be fooled (a gust, the
+filter braking, a neighbour's barrier), and every model change rebuilds the MPC. So a measured
+model replaces the current one only when the last few accepted fits agree on it and it differs
+enough to matter, and it is clamped to bounds a real multirotor's velocity loop lies in.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import statistics
+from dataclasses import dataclass, field, replace
+from typing import Mapping
+
+from agent.control.response import AxisFit, VelocityResponse
+
+log = logging.getLogger(__name__)
+
+#: Bounds of a believable velocity loop (s). Outside them the data, not the vehicle, is wrong.
+TAU_XY_BOUNDS_S = (0.1, 2.0)
+TAU_Z_BOUNDS_S = (0.05, 2.0)
+DEAD_TIME_BOUNDS_S = (0.0, 0.6)
+
+
+@dataclass(frozen=True, slots=True)
+class ResponseEvent:
+    """A model adopted (or the prior set): for the log, the flight log and the report."""
+
+    stamp_s: float
+    response: VelocityResponse
+    source: str  # "profile px4", "config", "identified"
+    fits_used: int = 0
+
+
+def _clamp(x: float, bounds: tuple[float, float]) -> float:
+    return min(bounds[1], max(bounds[0], x))
+
+
+def _weighted(fits: list[AxisFit], attr: str) -> float:
+    w = [f.excitation_m_s for f in fits]
+    return sum(getattr(f, attr) * wi for f, wi in zip(fits, w)) / sum(w)
+
+
+@dataclass
+class ResponseModel:
+    """The model in use (`current`), starting from `prior`; `identify` False pins it."""
+
+    prior: VelocityResponse
+    identify: bool = True
+    source: str = "prior"
+    #: How many agreeing accepted fits a change needs, and how big a change is worth a rebuild.
+    agree: int = 3
+    min_tau_change: float = 0.10  # relative
+    min_dead_time_change_s: float = 0.03
+    current: VelocityResponse = field(init=False)
+    events: list[ResponseEvent] = field(default_factory=list)
+    _candidates_xy: list[tuple[float, float]] = field(default_factory=list)
+    _candidates_z: list[tuple[float, float]] = field(default_factory=list)
+    last_fits: Mapping[str, AxisFit | None] = field(default_factory=dict)
+    fits_accepted: int = 0
+    fits_seen: int = 0
+
+    def __post_init__(self) -> None:
+        self.current = self.prior
+        self.events.append(ResponseEvent(0.0, self.prior, self.source))
+
+    def set_prior(self, prior: VelocityResponse, source: str, now_s: float) -> None:
+        """A better prior became known (the autopilot's profile, once its heartbeat said which)."""
+        if self.events and self.events[-1].source == "identified":
+            return  # what was measured beats any prior
+        self.prior = prior
+        self.source = source
+        if prior != self.current:
+            self.current = prior
+            self.events.append(ResponseEvent(now_s, prior, source))
+
+    def update(self, fits: Mapping[str, AxisFit | None], now_s: float) -> bool:
+        """Take one round of fits; True when the model in use changed."""
+        self.last_fits = dict(fits)
+        horizontal = [f for a in ("north", "east") if (f := fits.get(a)) is not None and f.accepted]
+        vertical = fits.get("down")
+        self.fits_seen += 1
+        if horizontal:
+            self.fits_accepted += 1
+            self._candidates_xy.append((_weighted(horizontal, "tau_s"), _weighted(horizontal, "dead_time_s")))
+            del self._candidates_xy[:-self.agree]
+        if vertical is not None and vertical.accepted:
+            self._candidates_z.append((vertical.tau_s, vertical.dead_time_s))
+            del self._candidates_z[:-self.agree]
+        if not self.identify:
+            return False
+        new = self.current
+        if len(self._candidates_xy) >= self.agree:
+            tau = _clamp(statistics.median(c[0] for c in self._candidates_xy), TAU_XY_BOUNDS_S)
+            dead = _clamp(statistics.median(c[1] for c in self._candidates_xy), DEAD_TIME_BOUNDS_S)
+            if self._differs(self.current.tau_xy_s, tau, self.current.dead_time_xy_s, dead):
+                new = replace(new, tau_xy_s=tau, dead_time_xy_s=dead)
+        if len(self._candidates_z) >= self.agree:
+            tau = _clamp(statistics.median(c[0] for c in self._candidates_z), TAU_Z_BOUNDS_S)
+            dead = _clamp(statistics.median(c[1] for c in self._candidates_z), DEAD_TIME_BOUNDS_S)
+            if self._differs(self.current.tau_z_s, tau, self.current.dead_time_z_s, dead):
+                new = replace(new, tau_z_s=tau, dead_time_z_s=dead)
+        if new == self.current:
+            return False
+        log.info("vehicle response identified: tau_xy %.2f s, dead time %.2f s, tau_z %.2f s "
+                 "(was %.2f / %.2f / %.2f, %s)", new.tau_xy_s, new.dead_time_xy_s, new.tau_z_s,
+                 self.current.tau_xy_s, self.current.dead_time_xy_s, self.current.tau_z_s, self.source)
+        self.current = new
+        self.source = "identified"
+        self.events.append(ResponseEvent(now_s, new, "identified", self.agree))
+        return True
+
+    def _differs(self, tau0: float, tau1: float, d0: float, d1: float) -> bool:
+        return abs(tau1 - tau0) > self.min_tau_change * tau0 or abs(d1 - d0) > self.min_dead_time_change_s
+
+    def summary(self) -> dict:
+        """For loop_stats.json and the report."""
+        def fit_dict(f: AxisFit | None) -> dict | None:
+            if f is None:
+                return None
+            return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                    for k, v in (("tau_s", f.tau_s), ("dead_time_s", f.dead_time_s), ("gain", f.gain),
+                                 ("nrmse", f.nrmse), ("excitation_m_s", f.excitation_m_s),
+                                 ("accepted", f.accepted), ("reason", f.reason))}
+
+        def resp(r: VelocityResponse) -> dict:
+            return {"tau_xy_s": r.tau_xy_s, "dead_time_xy_s": r.dead_time_xy_s, "tau_z_s": r.tau_z_s,
+                    "dead_time_z_s": r.dead_time_z_s}
+
+        return {
+            "identify": self.identify,
+            "source": self.source,
+            "current": resp(self.current),
+            "prior": resp(self.prior),
+            "fits_seen": self.fits_seen,
+            "fits_accepted": self.fits_accepted,
+            "last_fits": {a: fit_dict(f) for a, f in self.last_fits.items()},
+            "events": [{"t_s": e.stamp_s, "source": e.source, **resp(e.response)} for e in self.events],
+        }
