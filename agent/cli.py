@@ -135,15 +135,17 @@ def _check_config(args: list[str]) -> int:
 
 def _report(args: list[str]) -> int:
     p = argparse.ArgumentParser(prog="agent report", description="Plots and a text summary from flight logs (MCAP).")
-    p.add_argument("logdirs", nargs="+", type=Path)
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: the first LOGDIR/report)")
+    p.add_argument("logdirs", nargs="+", type=Path, help="log folders or .mcap files (one or many drones)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default: report/ in the first LOGDIR, or beside the first file)")
     try:
         ns = p.parse_args(args)
     except SystemExit as exc:
         return int(exc.code or 0) and EXIT_USAGE
     from agent.report import run_report
 
-    out = ns.out or (ns.logdirs[0] / "report")
+    first = ns.logdirs[0]
+    out = ns.out or ((first if first.is_dir() else first.parent) / "report")  # a file: beside it
     return run_report(ns.logdirs, out)
 
 

@@ -54,6 +54,8 @@ class DroneSeries:
     neighbour_states: dict[str, int] = field(default_factory=dict)
     events: list[tuple[float, str, str]] = field(default_factory=list)
     metadata: dict[str, str] = field(default_factory=dict)
+    #: The agent's record of its vehicle model (loop_stats.json beside the logs), if found.
+    vehicle_response: dict[str, Any] | None = None
 
 
 def _vec3(v: Any) -> list[float] | None:
@@ -133,6 +135,7 @@ def load_drones(paths: Iterable[str | os.PathLike[str]]) -> tuple[dict[int, Dron
             elif m.topic == "/events":
                 s.events.append((t, str(x.get("kind", "")), str(x.get("text", ""))))
     for did, s in drones.items():
+        s.vehicle_response = _vehicle_response_record(s.files)
         r = raw[did]
         order = np.argsort(np.asarray(r["tp"], dtype=float), kind="stable")
         s.t_pos_s = np.asarray(r["tp"], dtype=float)[order]
@@ -147,6 +150,19 @@ def load_drones(paths: Iterable[str | os.PathLike[str]]) -> tuple[dict[int, Dron
         s.timing_ticks, s.deadline_missed = _tick_totals(r["timing"])
         s.events.sort()
     return dict(sorted(drones.items())), problems, t0_ns
+
+
+def _vehicle_response_record(files: Sequence[str]) -> dict[str, Any] | None:
+    """The `vehicle_response` the agent wrote into loop_stats.json in its log folder, if any."""
+    for f in files:
+        stats = Path(f).parent / "loop_stats.json"
+        try:
+            record = json.loads(stats.read_text()).get("vehicle_response")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(record, dict):
+            return record
+    return None
 
 
 def _tick_totals(records: list[tuple[Any, Any, bool]]) -> tuple[int, int]:
@@ -226,6 +242,8 @@ def summarise(drones: dict[int, DroneSeries], safety_distance_m: float | None = 
             "neighbour_states": dict(sorted(s.neighbour_states.items())),
             "final_formation_error_m": round(float(s.formation_error_m[-1]), 4) if len(s.formation_error_m) else None,
             "events": len(s.events),
+            "vehicle_response_events": [text for _t, kind, text in s.events if kind == "response"],
+            "vehicle_response": s.vehicle_response,
         }
     t, pairs = pairwise_separation(drones)
     if pairs:
@@ -285,6 +303,14 @@ def format_summary(summary: dict[str, Any], problems: Sequence[str]) -> str:
             lines.append("  neighbour samples: " + ", ".join(f"{k} {v}" for k, v in d["neighbour_states"].items()))
         if d["final_formation_error_m"] is not None:
             lines.append(f"  final formation error: {d['final_formation_error_m']:.3f} m")
+        vr = d.get("vehicle_response")
+        if vr:
+            cur = vr.get("current", {})
+            lines.append(f"  vehicle response ({vr.get('source')}, {vr.get('fits_accepted', 0)}/{vr.get('fits_seen', 0)} "
+                         f"fits accepted): tau_xy {cur.get('tau_xy_s', float('nan')):.2f} s, dead time "
+                         f"{cur.get('dead_time_xy_s', float('nan')):.2f} s, tau_z {cur.get('tau_z_s', float('nan')):.2f} s")
+        for text in d.get("vehicle_response_events", []):
+            lines.append(f"  vehicle response: {text}")
     if problems:
         lines.append("")
         lines.append("problems:")

@@ -24,7 +24,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -76,6 +76,11 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
                    "--fc-urls: auto, from each autopilot's heartbeat)")
     p.add_argument("--speedup", type=float, default=1.0, help="mock physics speed-up (default 1)")
     p.add_argument("--fc-urls", help="comma-separated MAVLink URLs of external autopilots (drone i uses the i-th); no mock")
+    p.add_argument("--truth-urls",
+                   help="with --fc-urls: comma-separated passive MAVLink sources of the autopilots' own positions, "
+                        "the run's ground truth (never sent to), e.g. ArduCopter SITL monitor ports "
+                        "tcp:127.0.0.1:5762,tcp:127.0.0.1:5772 or PX4's GCS port udpin:127.0.0.1:14550; "
+                        "default: the agents' published reports")
     p.add_argument("--origin", help="shared frame origin LAT,LON,ALT (default: mock: a fixed home; external: first drone's home)")
     p.add_argument("--timeout-s", type=float, default=600.0, help="give up (land, stop, fail) after this long (default 600)")
     p.add_argument("--seed", type=int, default=0, help="mock random seed (default 0)")
@@ -84,8 +89,10 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
     p.add_argument("--no-realtime", action="store_true",
                    help="run the mock and the agents at normal priority (default: real-time scheduling where "
                         "allowed, as deployed: mock above agents above the rest)")
-    p.add_argument("--ready-timeout-s", type=float, default=60.0,
-                   help="start the mission without drones that are not ready after this long (default 60)")
+    p.add_argument("--ready-timeout-s", type=float, default=None,
+                   help="start the mission without drones that are not ready after this long (default 60 s with "
+                        "the mock; with --fc-urls the profile's start-up window, as the agents: ArduPilot 120 s, "
+                        "PX4 60 s)")
     p.add_argument("--mock-args", default="", help="extra sitl-mock arguments, e.g. \"--fault-loss-down 0.2\"")
     p.add_argument("--agent-args", default="", help="extra arguments for every agent, e.g. \"--log-level debug\"")
     a = p.parse_args(argv)
@@ -111,8 +118,11 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         p.error("--speedup must be > 0")
     if not a.timeout_s > 0:
         p.error("--timeout-s must be > 0")
-    if not a.ready_timeout_s > 0:
+    if a.ready_timeout_s is not None and not a.ready_timeout_s > 0:
         p.error("--ready-timeout-s must be > 0")
+    truth_urls = tuple(u.strip() for u in a.truth_urls.split(",") if u.strip()) if a.truth_urls else ()
+    if truth_urls and not fc_urls:
+        p.error("--truth-urls: only with --fc-urls (the mock records its own ground truth)")
     profile = a.profile or ("auto" if fc_urls else "px4")
     if profile == "auto" and not fc_urls:
         p.error("--profile auto needs --fc-urls (the mock must be told px4 or ardupilot)")
@@ -128,6 +138,7 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         profile=profile,
         speedup=a.speedup,
         fc_urls=fc_urls,
+        truth_urls=truth_urls,
         origin=origin,
         timeout_s=a.timeout_s,
         seed=a.seed,
@@ -251,6 +262,7 @@ class _Run:
         self.display = LiveDisplay(enabled=not options.headless)
         self.sup: Supervisor | None = None
         self.mock: Child | None = None
+        self.tap: Any = None  # agent.sim.autopilot_tap.AutopilotTap with --truth-urls
         self.agents: dict[int, Child] = {}
         self.bus: Any = None
         self.phases: list[_PhaseRecord] = []
@@ -296,6 +308,15 @@ class _Run:
                 self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids, listen="tcp/127.0.0.1:0",
                                                  connect=list(self.plan.agent_endpoints.values()))
             self.plan.reservation.release()
+            if self.o.truth_urls:
+                from agent.geo import GeoPoint
+                from agent.sim.autopilot_tap import AutopilotTap
+
+                assert self.plan.origin is not None
+                self.tap = AutopilotTap(self.o.truth_urls, GeoPoint(*self.plan.origin), self.plan.ids)
+                self.tap.start()
+                for err in self.tap.errors:
+                    self.reasons.append(f"ground truth: {err}")
             self._start_children()
             self._fly()
         except SimError as e:
@@ -326,7 +347,7 @@ class _Run:
                                        log_path=logs / "sitl-mock.log", env=env,
                                        rt_priority=MOCK_RT_PRIORITY if rt else None, nice=MOCK_NICE)
             self.scheduling["sitl-mock"] = _report_priority(self.mock.pid)
-            info = _wait_ready_file(self.plan.ready_file, self.mock, self.o.ready_timeout_s)
+            info = _wait_ready_file(self.plan.ready_file, self.mock, self.o.ready_wait_s)
             self.mock_ready_mono = time.monotonic()
             self.display.note(f"sitl-mock ready: {len(info.get('vehicles', []))} vehicles ({self.o.profile}), "
                               f"pid {info.get('pid')}, {self.scheduling['sitl-mock']}")
@@ -362,11 +383,11 @@ class _Run:
             views = self.bus.snapshot(now)
             if not started:
                 ready = ready_ids(views)
-                if len(ready) == len(self.plan.ids) or now - self.t0 > self.o.ready_timeout_s:
+                if len(ready) == len(self.plan.ids) or now - self.t0 > self.o.ready_wait_s:
                     started = True
                     if len(ready) < len(self.plan.ids):
                         missing = sorted(set(self.plan.ids) - set(ready))
-                        self.reasons.append(f"drones {missing} not ready after {self.o.ready_timeout_s:g} s")
+                        self.reasons.append(f"drones {missing} not ready after {self.o.ready_wait_s:g} s")
                         self.display.note(f"starting without drones {missing} (not ready)")
                     else:
                         self.display.note(f"all {len(ready)} drones ready: starting the mission")
@@ -492,25 +513,33 @@ class _Run:
             self.sup.stop(self.mock, timeout_s=self.o.stop_timeout_s)
         if self.bus is not None:
             self.bus.close()
+        if self.tap is not None:
+            self.tap.stop()
         self.sup.stop_all(timeout_s=self.o.stop_timeout_s)
         self.display.close()
 
     def _reports(self) -> rr.Truth | None:
-        """What the agents said about their own positions (recorded in every mode)."""
+        """What the agents said about their own positions (recorded in every mode), stamped on the
+        launcher's clock (with external autopilots: seconds since the run started)."""
         if self.bus is None:
             return None
         reports = self.bus.truth_from_reports()
+        if self.o.external and reports.times_s.size:
+            reports = replace(reports, times_s=reports.times_s - self.t0)
         if reports.times_s.size:
             rr.write_truth_npz(self.plan.run_dir / "reports.npz", reports)
         return reports
 
     def _truth(self) -> rr.Truth | None:
         if self.o.external:
-            # No ground truth: the autopilots' own reports stand in (truth_source says so).
-            reports = self._reports()
-            if reports is not None and reports.times_s.size:
-                rr.write_truth_npz(mock_truth_path(self.plan.truth_prefix), reports)
-            return reports
+            # The autopilots' own positions, read passively (--truth-urls); else the agents'
+            # reports stand in (truth_source says which).
+            truth = self.tap.truth(self.t0) if self.tap is not None else self._reports()
+            if self.tap is not None and not truth.times_s.size:
+                self.reasons.append(f"ground truth: no position report from {', '.join(self.o.truth_urls)}")
+            if truth is not None and truth.times_s.size:
+                rr.write_truth_npz(mock_truth_path(self.plan.truth_prefix), truth)
+            return truth
         path = mock_truth_path(self.plan.truth_prefix)
         try:
             return rr.read_truth_npz(path)
@@ -529,8 +558,11 @@ class _Run:
         return spans
 
     def _clock_map(self, truth: rr.Truth | None) -> Callable[[float], float]:
-        if self.o.external or truth is None or truth.times_s.size == 0:
-            return lambda t: t  # autopilot reports are stamped on our own clock
+        if self.o.external:
+            t0 = self.t0
+            return lambda t: t - t0  # autopilot truth is stamped in seconds since the run started
+        if truth is None or truth.times_s.size == 0:
+            return lambda t: t
         if truth.monotonic_s is not None and truth.monotonic_s.shape == truth.times_s.shape:
             # The mock stamped every sample with the shared monotonic clock: exact.
             ok = np.isfinite(truth.monotonic_s)
@@ -562,11 +594,15 @@ class _Run:
     def _report(self) -> rr.Summary:
         truth = self._truth()
         est: dict[int, dict[str, float]] = {}
-        if not self.o.external:
+        if not self.o.external or self.tap is not None:
             reports = self._reports()
-            if truth is not None and reports is not None and reports.times_s.size:
-                to_truth = self._clock_map(truth)
-                est = rr.estimate_errors(truth, reports, np.array([to_truth(t) for t in reports.times_s]))
+            if truth is not None and reports is not None and reports.times_s.size and truth.times_s.size:
+                if self.o.external:
+                    report_times = reports.times_s  # already seconds since the run started
+                else:
+                    to_truth = self._clock_map(truth)
+                    report_times = np.array([to_truth(t) for t in reports.times_s])
+                est = rr.estimate_errors(truth, reports, report_times)
         spans = self._phase_spans(truth)
         rtf, notes = self._realtime(truth)
         stats, problems = rr.load_loop_stats(self.plan.agent_log_dir, self.plan.ids)

@@ -48,6 +48,9 @@ class SimOptions:
     profile: str = "px4"
     speedup: float = 1.0
     fc_urls: tuple[str, ...] = ()
+    #: Passive MAVLink sources of the external autopilots' own position reports (ground truth):
+    #: ArduCopter SITL's monitor ports tcp:127.0.0.1:5762+10i, PX4's GCS port udpin:127.0.0.1:14550.
+    truth_urls: tuple[str, ...] = ()
     origin: tuple[float, float, float] | None = None  # lat_deg, lon_deg, alt_m
     timeout_s: float = 600.0
     seed: int = 0
@@ -58,7 +61,9 @@ class SimOptions:
     realtime: bool = True
     landing_timeout_s: float = 60.0
     stop_timeout_s: float = 10.0
-    ready_timeout_s: float = 60.0
+    #: Start without the drones not ready by then; None: 60 s with the mock, the autopilot
+    #: profile's start-up window with external autopilots (ArduPilot 120 s, PX4 60 s), as the agents.
+    ready_timeout_s: float | None = None
     mock_args: tuple[str, ...] = ()
     agent_args: tuple[str, ...] = ()
     python: str = sys.executable
@@ -72,6 +77,18 @@ class SimOptions:
     @property
     def external(self) -> bool:
         return bool(self.fc_urls)
+
+    @property
+    def ready_wait_s(self) -> float:
+        """How long to wait for the drones to be ready (see ready_timeout_s)."""
+        if self.ready_timeout_s is not None:
+            return self.ready_timeout_s
+        if not self.external:
+            return 60.0
+        from agent.fc.profiles import PROFILES
+
+        names = [self.profile] if self.profile in PROFILES else list(PROFILES)  # auto: the slowest
+        return max(PROFILES[n].startup.startup_window_s for n in names)
 
 
 @dataclass(frozen=True, slots=True)
@@ -222,7 +239,7 @@ def prepare_run(options: SimOptions) -> RunPlan:
     if options.origin is not None:
         origin = options.origin
     elif options.external:
-        origin = probe_home(options.fc_urls[0], options.profile, options.ready_timeout_s)  # the first drone's home
+        origin = probe_home(options.fc_urls[0], options.profile, options.ready_wait_s)  # the first drone's home
     elif raw["swarm"].get("origin"):
         o = raw["swarm"]["origin"]
         origin = (float(o["lat_deg"]), float(o["lon_deg"]), float(o.get("alt_m", 0.0)))

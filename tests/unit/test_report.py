@@ -143,3 +143,17 @@ def test_loop_totals_come_from_tick_spans_when_only_some_ticks_are_recorded() ->
     assert _tick_totals(records) == (110, 2)
     # an old log without the fields: counted record by record
     assert _tick_totals([(None, None, True), (None, None, False)]) == (2, 1)
+
+
+def test_agent_report_takes_a_file_and_shows_the_vehicle_response(tmp_path, capsys):
+    from agent.cli import main as agent_main
+
+    d = _write_flight(tmp_path, 1)
+    (d / "loop_stats.json").write_text(json.dumps({"vehicle_response": {
+        "source": "identified", "fits_accepted": 7, "fits_seen": 9,
+        "current": {"tau_xy_s": 0.46, "dead_time_xy_s": 0.29, "tau_z_s": 0.3, "dead_time_z_s": 0.2}}}))
+    mcap = list_flight_logs(d)[0]
+    assert agent_main(["report", str(mcap)]) == 0  # a file, not a folder: the report goes beside it
+    out = capsys.readouterr().out
+    assert "vehicle response (identified, 7/9 fits accepted): tau_xy 0.46 s, dead time 0.29 s" in out
+    assert (mcap.parent / "report" / "summary.json").is_file()
