@@ -209,6 +209,10 @@ class ResponseSection:
     """
 
     identify: bool = True
+    #: The identification probe flown right after take-off: diagonal velocity steps of this speed
+    #: (m/s; 0: no probe, the starting values are flown), each this long (s).
+    probe_speed_m_s: float = _f(0.7, lo=0.0, hi=3.0)
+    probe_step_s: float = _f(2.0, gt=0.3, hi=10.0)
     px4: ResponsePin | None = None
     ardupilot: ResponsePin | None = None
 

@@ -64,7 +64,7 @@ __all__ = [
 ]
 
 MAGIC = b"SW"
-WIRE_VERSION = 2  # 2: ReferenceMsg carries slot_of
+WIRE_VERSION = 3  # 2: ReferenceMsg carries slot_of; 3: ControlMode.PROBE
 #: Sender id of a coordinator (`swarmctl`); drone ids are 1..255.
 COORDINATOR_ID = 0
 
@@ -134,6 +134,7 @@ class ControlMode(IntEnum):
     SHIFTED = 2
     CONSENSUS = 3
     HOLD = 4
+    PROBE = 5  # the vehicle-response identification manoeuvre (filtered like every command)
 
 
 class StateFlag(IntEnum):

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import lfilter
 
-__all__ = ["AxisFit", "ResponseIdentifier", "VelocityResponse", "predict_path"]
+__all__ = ["AxisFit", "ResponseIdentifier", "ResponseProbe", "VelocityResponse", "predict_path"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -273,3 +273,33 @@ class ResponseIdentifier:
         elif j == len(delays) - 1:
             reason = f"dead time at its bound {self.max_dead_time_s} s"
         return AxisFit(tau, max(0.0, d), gain, nrmse, excitation, n, not reason, reason)
+
+
+@dataclass(frozen=True, slots=True)
+class ResponseProbe:
+    """The identification manoeuvre: a designed experiment, flown in hover right after take-off.
+
+    A moment of hover (the baseline), then a diagonal velocity step of `speed_m_s` (north and east
+    at once, so both horizontal axes are identified in one go), the opposite step for as long (so
+    the drone ends about where it began), and hover again while the response settles. Every
+    command still goes through the safety filter.
+    """
+
+    speed_m_s: float = 0.7
+    step_s: float = 2.0
+    hover_s: float = 1.0
+    settle_s: float = 1.5
+
+    @property
+    def duration_s(self) -> float:
+        return self.hover_s + 2.0 * self.step_s + self.settle_s
+
+    def command(self, elapsed_s: float) -> NDArray[np.float64] | None:
+        """The velocity to request `elapsed_s` into the probe (NED m/s), None once it is over."""
+        if elapsed_s >= self.duration_s:
+            return None
+        a = self.speed_m_s / math.sqrt(2.0)
+        t = elapsed_s - self.hover_s
+        if t < 0.0 or t >= 2.0 * self.step_s:
+            return np.zeros(3)
+        return np.array([a, a, 0.0]) if t < self.step_s else np.array([-a, -a, 0.0])

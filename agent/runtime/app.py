@@ -24,7 +24,7 @@ import numpy as np
 from agent.control import graph as graphs
 from agent.control.formation import formation_slots
 from agent.control.mpc import DistributedMpc, MpcConfig
-from agent.control.response import ResponseIdentifier, VelocityResponse
+from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
 from agent.control.safety import SafetyConfig, SafetyFilter, make_safety_filter
 from agent.coordinator import DroneView, MissionCoordinator
 from agent.runtime.clock import Clock
@@ -57,6 +57,7 @@ _CONTROL_MODES = {
     "shifted": ControlMode.SHIFTED,
     "consensus": ControlMode.CONSENSUS,
     "hold": ControlMode.HOLD,
+    "probe": ControlMode.PROBE,
 }
 
 
@@ -212,6 +213,9 @@ class Agent:
         self.identifier = ResponseIdentifier()
         self._ident_cmd_s = -math.inf
         self._ident_meas_s = -math.inf
+        r = cfg.response
+        self.probe = ResponseProbe(r.probe_speed_m_s, r.probe_step_s) if r.identify and r.probe_speed_m_s > 0 else None
+        self._probe_started_s: float | None = None  # set when offboard flight begins
         mpc, safety = self._build_models(prior)
         self.step = ControlStep(
             mpc,
@@ -294,6 +298,7 @@ class Agent:
             return TickPlan("hold")
         response = self.response_model.current
         lead = response.dead_time_s
+        override = self._probe_command(now_s)
         ref = view.reference
         assert ref is not None
         snapshot = self.bus.snapshot(now_s)
@@ -356,8 +361,29 @@ class Agent:
             command_times_s=cmd_t,
             commands_ned_m_s=cmds,
             response=response,
+            request_override_ned_m_s=override,
         )
         return TickPlan("control", inp)
+
+    def _probe_command(self, now_s: float) -> np.ndarray | None:
+        """The probe's velocity while it runs; at its end, fit it and adopt what it shows."""
+        if self.probe is None or self._probe_started_s is None:
+            return None
+        cmd = self.probe.command(now_s - self._probe_started_s)
+        if cmd is None:
+            self._probe_started_s = None
+            self._finish_probe(now_s)
+        return cmd
+
+    def _finish_probe(self, now_s: float) -> None:
+        self._feed_identifier()
+        fits = self.identifier.fit(now_s)
+        changed = self.response_model.update(fits, now_s, probe=True)
+        text = ", ".join(f"{a}: " + (f"tau {f.tau_s:.2f} s, dead time {f.dead_time_s:.2f} s, gain {f.gain:.2f}"
+                                     if f is not None and f.accepted else (f.reason if f is not None else "no data"))
+                         for a, f in fits.items())
+        log.info("response probe done: %s%s", text, "" if changed else "; model unchanged")
+        self._event("response", f"probe: {text}")
 
     def compute(self, inp: StepInput) -> StepOutput:
         return self.step.run(inp)
@@ -595,6 +621,9 @@ class Agent:
         if fc.profile is not None:
             prior, source = response_prior(self.cfg, fc.profile.name)
             self.response_model.set_prior(prior, source, connected_s)
+        r = self.response_model.current
+        self._event("response", f"starting model ({self.response_model.source}): tau_xy {r.tau_xy_s:.2f} s, "
+                                f"dead time {r.dead_time_xy_s:.2f} s, tau_z {r.tau_z_s:.2f} s")
         if self.notifier is not None:
             self.notifier.ready(f"drone {self.id}: flight controller and swarm bus up")
         self._set_phase(Phase.WAIT_READY)
@@ -614,6 +643,8 @@ class Agent:
             await fc.takeoff(self.takeoff_altitude_m, retry_until_s=connected_s + self._startup_window_s(),
                              on_retry=self._status)
             await fc.start_offboard()
+            if self.probe is not None:
+                self._probe_started_s = self.clock.now()  # plan() flies it, then fits it
             self._set_phase(Phase.FLY)
             while True:
                 self._update_mission(self.clock.now())
@@ -713,8 +744,9 @@ class Agent:
     # --- health ----------------------------------------------------------------------------
     def _identify(self, now_s: float) -> None:
         """Once a second in flight: feed the identifier what was sent and measured since the last
-        time, fit, and let the response model judge (a change rebuilds the MPC on the next tick).
-        Outside offboard flight the autopilot, not our setpoints, moves the vehicle: no data."""
+        time, fit, and let the response model record it (ResponseModel: closed-loop fits are a
+        check, the probe's are adopted). Outside offboard flight the autopilot, not our
+        setpoints, moves the vehicle: no data."""
         fc = self.fc
         profile = fc.profile
         flying = self.view.phase is Phase.FLY and profile is not None and fc.mode == profile.offboard_mode
@@ -722,6 +754,15 @@ class Agent:
             self.identifier.reset()
             self._ident_cmd_s = self._ident_meas_s = now_s
             return
+        self._feed_identifier()
+        if self.response_model.update(self.identifier.fit(now_s), now_s):
+            r = self.response_model.current
+            self._event("response", f"identified tau_xy {r.tau_xy_s:.2f} s, dead time {r.dead_time_xy_s:.2f} s, "
+                                    f"tau_z {r.tau_z_s:.2f} s")
+
+    def _feed_identifier(self) -> None:
+        """What was sent and measured since the last feed, into the identifier."""
+        fc = self.fc
         cmd_t, cmds = fc.setpoint_log.since(self._ident_cmd_s, include_before=False)
         for t, u in zip(cmd_t, cmds):
             self.identifier.add_command(t, u)
@@ -732,10 +773,6 @@ class Agent:
             self._ident_cmd_s = float(cmd_t[-1])
         if meas_t.size:
             self._ident_meas_s = float(meas_t[-1])
-        if self.response_model.update(self.identifier.fit(now_s), now_s):
-            r = self.response_model.current
-            self._event("response", f"identified tau_xy {r.tau_xy_s:.2f} s, dead time {r.dead_time_xy_s:.2f} s, "
-                                    f"tau_z {r.tau_z_s:.2f} s")
 
     async def _health(self) -> None:
         while True:

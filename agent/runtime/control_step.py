@@ -69,6 +69,8 @@ class StepInput:
     commands_ned_m_s: np.ndarray | None = None
     #: The vehicle model for this tick; None: the step's current one.
     response: VelocityResponse | None = None
+    #: A velocity to request instead of the MPC's (the identification probe); still filtered.
+    request_override_ned_m_s: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -293,6 +295,8 @@ class ControlStep:
         self._use_model(self._model_for(inp))
         pred = self._predict(inp, self.response)
         pos, vel = pred.pos_eff, pred.vel_eff
+        if inp.request_override_ned_m_s is not None:
+            return self._overridden(inp, pred)
         coupled, offsets = self._coupled(inp, pos)
         plans = (
             np.stack([align_plan(nb, self._dt_s, self._steps, pred.lead_s) for nb in coupled])
@@ -328,6 +332,30 @@ class ControlStep:
             mpc_over_budget=over_budget,
             certificate=filtered.certificate,
             mpc_s=mpc_s,
+            filter_s=t2 - t1,
+            state_now=(pred.pos_now, pred.vel_now),
+        )
+
+    def _overridden(self, inp: StepInput, pred: _Predicted) -> StepOutput:
+        """The requested override (the probe), filtered; its plan is the model's answer to holding it."""
+        requested = np.asarray(inp.request_override_ned_m_s, dtype=float)
+        plan, _ = self._mpc.predict(pred.pos_eff, pred.vel_eff, np.repeat(requested[None, :], self._steps, axis=0))
+        self._prev_plan = None
+        t1 = self._clock.now()
+        filtered = self._filter(self._safety, inp, pred, requested)
+        t2 = self._clock.now()
+        command = np.asarray(filtered.vel_ned_m_s, dtype=float)
+        self._last_command = command
+        return StepOutput(
+            command_vel_ned_m_s=command,
+            requested_vel_ned_m_s=requested,
+            plan_pos_ned_m=self._publishable_plan(pred, plan),
+            source="probe",
+            mpc_status="none",
+            mpc_iterations=0,
+            mpc_over_budget=False,
+            certificate=filtered.certificate,
+            mpc_s=0.0,
             filter_s=t2 - t1,
             state_now=(pred.pos_now, pred.vel_now),
         )

@@ -1,10 +1,15 @@
 """Which vehicle model the controller flies with: the prior (profile or config pin), then what this
 drone measured of itself. Pure: fits come in, a model and a record of what happened go out.
 
-Why a separate judge on top of `ResponseIdentifier`: one window's fit can be fooled (a gust, the
-filter braking, a neighbour's barrier), and every model change rebuilds the MPC. So a measured
-model replaces the current one only when the last few accepted fits agree on it and it differs
-enough to matter, and it is clamped to bounds a real multirotor's velocity loop lies in.
+Why a separate judge on top of `ResponseIdentifier`: a fit is only as good as its data, and every
+model change rebuilds the MPC. The data that can be trusted is a designed experiment: the probe,
+a few seconds of velocity steps the agent flies in hover right after take-off (through the safety
+filter). Closed-loop formation data is not: the autopilot's acceleration and jerk limits make its
+response amplitude-dependent, and on real ArduCopter a formation in a limit cycle fitted tau at
+1.1 s (the steps say 0.45 s), a model that fed the cycle. So probe fits are adopted (clamped to
+bounds a real multirotor's velocity loop lies in, if they differ enough to matter); closed-loop
+fits are recorded as a check on the model in flight, and adopted only when `closed_loop_agree`
+is set and that many agree.
 """
 
 from __future__ import annotations
@@ -51,8 +56,9 @@ class ResponseModel:
     prior: VelocityResponse
     identify: bool = True
     source: str = "prior"
-    #: How many agreeing accepted fits a change needs, and how big a change is worth a rebuild.
-    agree: int = 3
+    #: Closed-loop fits adopted once this many agree (None: recorded only), and how big a
+    #: change is worth a rebuild.
+    closed_loop_agree: int | None = None
     min_tau_change: float = 0.10  # relative
     min_dead_time_change_s: float = 0.03
     current: VelocityResponse = field(init=False)
@@ -60,6 +66,7 @@ class ResponseModel:
     _candidates_xy: list[tuple[float, float]] = field(default_factory=list)
     _candidates_z: list[tuple[float, float]] = field(default_factory=list)
     last_fits: Mapping[str, AxisFit | None] = field(default_factory=dict)
+    probe_fits: Mapping[str, AxisFit | None] = field(default_factory=dict)
     fits_accepted: int = 0
     fits_seen: int = 0
 
@@ -77,40 +84,52 @@ class ResponseModel:
             self.current = prior
             self.events.append(ResponseEvent(now_s, prior, source))
 
-    def update(self, fits: Mapping[str, AxisFit | None], now_s: float) -> bool:
-        """Take one round of fits; True when the model in use changed."""
-        self.last_fits = dict(fits)
+    def update(self, fits: Mapping[str, AxisFit | None], now_s: float, probe: bool = False) -> bool:
+        """Take one round of fits (`probe`: from the designed experiment); True when the model in
+        use changed."""
+        agree = 1 if probe else self.closed_loop_agree
+        if probe:
+            self.probe_fits = dict(fits)
+        else:
+            self.last_fits = dict(fits)
         horizontal = [f for a in ("north", "east") if (f := fits.get(a)) is not None and f.accepted]
         vertical = fits.get("down")
         self.fits_seen += 1
+        keep = agree or 1
+        if probe:  # a designed experiment starts the evidence afresh
+            self._candidates_xy.clear()
+            self._candidates_z.clear()
         if horizontal:
             self.fits_accepted += 1
             self._candidates_xy.append((_weighted(horizontal, "tau_s"), _weighted(horizontal, "dead_time_s")))
-            del self._candidates_xy[:-self.agree]
+            del self._candidates_xy[:-keep]
         if vertical is not None and vertical.accepted:
             self._candidates_z.append((vertical.tau_s, vertical.dead_time_s))
-            del self._candidates_z[:-self.agree]
-        if not self.identify:
+            del self._candidates_z[:-keep]
+        if not self.identify or agree is None:
             return False
+        return self._adopt(agree, now_s, "probe" if probe else "closed loop")
+
+    def _adopt(self, agree: int, now_s: float, what: str) -> bool:
         new = self.current
-        if len(self._candidates_xy) >= self.agree:
+        if len(self._candidates_xy) >= agree:
             tau = _clamp(statistics.median(c[0] for c in self._candidates_xy), TAU_XY_BOUNDS_S)
             dead = _clamp(statistics.median(c[1] for c in self._candidates_xy), DEAD_TIME_BOUNDS_S)
             if self._differs(self.current.tau_xy_s, tau, self.current.dead_time_xy_s, dead):
                 new = replace(new, tau_xy_s=tau, dead_time_xy_s=dead)
-        if len(self._candidates_z) >= self.agree:
+        if len(self._candidates_z) >= agree:
             tau = _clamp(statistics.median(c[0] for c in self._candidates_z), TAU_Z_BOUNDS_S)
             dead = _clamp(statistics.median(c[1] for c in self._candidates_z), DEAD_TIME_BOUNDS_S)
             if self._differs(self.current.tau_z_s, tau, self.current.dead_time_z_s, dead):
                 new = replace(new, tau_z_s=tau, dead_time_z_s=dead)
         if new == self.current:
             return False
-        log.info("vehicle response identified: tau_xy %.2f s, dead time %.2f s, tau_z %.2f s "
-                 "(was %.2f / %.2f / %.2f, %s)", new.tau_xy_s, new.dead_time_xy_s, new.tau_z_s,
+        log.info("vehicle response identified (%s): tau_xy %.2f s, dead time %.2f s, tau_z %.2f s "
+                 "(was %.2f / %.2f / %.2f, %s)", what, new.tau_xy_s, new.dead_time_xy_s, new.tau_z_s,
                  self.current.tau_xy_s, self.current.dead_time_xy_s, self.current.tau_z_s, self.source)
         self.current = new
         self.source = "identified"
-        self.events.append(ResponseEvent(now_s, new, "identified", self.agree))
+        self.events.append(ResponseEvent(now_s, new, "identified", agree))
         return True
 
     def _differs(self, tau0: float, tau1: float, d0: float, d1: float) -> bool:
@@ -137,6 +156,7 @@ class ResponseModel:
             "prior": resp(self.prior),
             "fits_seen": self.fits_seen,
             "fits_accepted": self.fits_accepted,
+            "probe_fits": {a: fit_dict(f) for a, f in self.probe_fits.items()},
             "last_fits": {a: fit_dict(f) for a, f in self.last_fits.items()},
             "events": [{"t_s": e.stamp_s, "source": e.source, **resp(e.response)} for e in self.events],
         }

@@ -114,6 +114,19 @@ class AutopilotTap:
                 with self._lock:
                     self._armed.append((now, sysid, bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)))
 
+    def wait_disarmed(self, timeout_s: float) -> bool:
+        """Wait (bounded) until every vehicle's latest HEARTBEAT says disarmed: the run ends when
+        the agents say so, and the monitor links' 1 Hz heartbeats may not have shown it yet."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                last = {sysid: armed for _t, sysid, armed in self._armed}
+            if all(last.get(i) is False for i in self.ids):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.1)
+
     def counts(self) -> dict[int, int]:
         with self._lock:
             return dict(self._counts)

@@ -514,6 +514,7 @@ class _Run:
         if self.bus is not None:
             self.bus.close()
         if self.tap is not None:
+            self.tap.wait_disarmed(3.0 if self.mission_completed else 0.0)
             self.tap.stop()
         self.sup.stop_all(timeout_s=self.o.stop_timeout_s)
         self.display.close()

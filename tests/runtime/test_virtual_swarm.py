@@ -14,6 +14,7 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from agent import wire
 from agent.config import config_for_drone, load_config
@@ -34,10 +35,13 @@ PHYSICS_DT_S = 0.005
 class VirtualFc:
     """The FC client's read side over a vehicle model: 50 Hz samples, predicted forward."""
 
-    def __init__(self, vehicle: Vehicle, clock: VirtualClock | None = None) -> None:
+    def __init__(self, vehicle: Vehicle, clock: VirtualClock | None = None, dead_time_s: float = 0.0) -> None:
         self.vehicle = vehicle
         self.clock = clock
+        self.dead_time_s = dead_time_s
+        self._delayed: list[tuple[float, np.ndarray]] = []  # setpoints on their way (dead time)
         self.setpoint_log = TimedVectors()
+        self.telemetry = SimpleNamespace(velocity_log=TimedVectors())
         self.sample: OwnState | None = None
         self.link_up = True
         self.armed = True
@@ -49,6 +53,7 @@ class VirtualFc:
         v = self.vehicle
         self.sample = OwnState(now_s, np.array(v.pos_ned_m), np.array(v.vel_ned_m_s), 0.0, True, "OFFBOARD",
                                False, True, -float(v.pos_ned_m[2]), 100, 3)
+        self.telemetry.velocity_log.append(now_s, np.array(v.vel_ned_m_s))
 
     def state(self) -> OwnState | None:
         return self.sample
@@ -60,7 +65,16 @@ class VirtualFc:
         v = np.asarray(vel, dtype=float)
         if self.clock is not None:
             self.setpoint_log.append(self.clock.now(), v)
-        self.vehicle.command_velocity(v)
+        if self.dead_time_s <= 0.0 or self.clock is None:
+            self.vehicle.command_velocity(v)
+        else:
+            self._delayed.append((self.clock.now() + self.dead_time_s, v))
+
+    def step(self, now_s: float, dt_s: float) -> None:
+        """Physics, applying the setpoints whose dead time has passed."""
+        while self._delayed and self._delayed[0][0] <= now_s:
+            self.vehicle.command_velocity(self._delayed.pop(0)[1])
+        self.vehicle.step(dt_s)
 
 
 class VirtualBus:
@@ -174,9 +188,9 @@ def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
             sources[out.source] = sources.get(out.source, 0) + 1
             agent.send(out, t)
             agent.publish(out, t, tick)
-        for _ in range(steps_per_tick):
+        for k in range(steps_per_tick):
             for fc in fcs.values():
-                fc.vehicle.step(PHYSICS_DT_S)
+                fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
         p = np.stack([fcs[i].vehicle.pos_ned_m for i in ids])
         d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(ids)) * 1e9
         min_sep = min(min_sep, float(d.min()))
@@ -218,3 +232,47 @@ def test_a_lost_neighbour_stays_an_obstacle_but_leaves_the_formation() -> None:
     bus.snapshot = lambda now_s: NeighbourSnapshot(now_s, {2: lost}, {}, 0, frozenset())
     agent.plan(100.01)
     assert agent.view.graph_split and agent.view.lambda_2 < 1e-9
+
+
+def test_the_probe_identifies_a_vehicle_with_dead_time_and_the_agent_flies_with_it() -> None:
+    """One agent, a vehicle whose setpoints act 0.3 s late through a 0.45 s lag (ArduCopter-like):
+    the probe after take-off is fitted and adopted, and the drone then holds its slot."""
+    cfg = load_config(REPO / "config" / "swarm.yaml")
+    dcfg = config_for_drone(cfg, 1)
+    clock = VirtualClock(start_s=0.0)
+    slot_probe = Agent(dcfg, SimpleNamespace(), SimpleNamespace(subscribe_neighbours=lambda ids: None), clock,
+                       runner=None)
+    slot = slot_probe.geometry.slots_ned_m(slot_probe.view.reference)[0]
+    vehicle = Vehicle(VehicleParams(tau_xy_s=0.45, tau_z_s=0.3), np.array([slot[0], slot[1], 0.0]), seed=1)
+    vehicle.set_armed(True)
+    vehicle.command_takeoff(-slot[2])
+    for _ in range(int(8.0 / PHYSICS_DT_S)):
+        vehicle.step(PHYSICS_DT_S)
+    fc = VirtualFc(vehicle, clock, dead_time_s=0.3)
+    fc.profile = SimpleNamespace(offboard_mode="OFFBOARD", name="px4")
+    agent = Agent(dcfg, fc, VirtualBus(1, (1,), Network()), clock, runner=None)
+    agent.view.phase = Phase.FLY
+    prior = agent.response_model.current
+    agent._probe_started_s = 0.0
+    period = agent.period_s
+    steps_per_tick = int(round(period / PHYSICS_DT_S))
+    sources: dict[str, int] = {}
+    for tick in range(int(20.0 / period)):
+        t = tick * period
+        clock._now_s = t
+        if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
+            fc.take_sample(t)
+        out = agent.compute(agent.plan(t).inp)
+        sources[out.source] = sources.get(out.source, 0) + 1
+        agent.send(out, t)
+        for k in range(steps_per_tick):
+            fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
+    model = agent.response_model
+    assert sources.get("probe", 0) * period >= agent.probe.duration_s - 0.05, sources
+    assert model.source == "identified" and model.current != prior, model.summary()
+    assert model.current.tau_xy_s == pytest.approx(0.45, rel=0.25), model.summary()
+    assert model.current.dead_time_xy_s == pytest.approx(0.3, abs=0.06), model.summary()
+    assert agent.step.rebuilds >= 1
+    err = float(np.linalg.norm(np.asarray(vehicle.pos_ned_m) - slot))
+    assert err < 0.15, err  # back on its slot after the probe, and still
+    assert float(np.linalg.norm(vehicle.vel_ned_m_s)) < 0.1
