@@ -241,7 +241,8 @@ def build_world_config(args: argparse.Namespace) -> WorldConfig:
 
 
 def vehicle_params(args: argparse.Namespace) -> VehicleParams:
-    changes: dict = {}
+    """The vehicle model: the profile's fitted velocity response (sitl_mock.params), then the options."""
+    changes: dict = dict(tables_for(profile_named(args.profile)).velocity_response)
     if args.gps_noise:
         changes.update(gps_noise_std_xy_m=0.3, gps_noise_std_z_m=0.5, vel_noise_std_m_s=0.05)
     if args.wind:

@@ -12,7 +12,7 @@ so the state machine in `autopilot.py` never branches on the autopilot's name.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
@@ -111,6 +111,33 @@ class WarmUp:
     gps_fix_type_before: int = 1
 
 
+#: How VELOCITY_RESPONSE values were obtained (docs/sitl_vehicle_model.md has the tables):
+#: bench/step_response.py flew velocity steps (0.5, 1 and 2 m/s horizontal, 0.5 m/s vertical, rise
+#: and fall, 6 s and 20 s holds) on ArduCopter 4.7-dev SITL and PX4 SIH from ../shared/sitl;
+#: bench/fit_mock_response.py then fitted this model to the recorded responses by least squares
+#: (PX4: to the mean of its 20 s steps, its estimate is noisy). Mock against real: ArduCopter
+#: horizontal 10-90 % and 90 % rise within 6.3 %, overshoot within 1 point; ArduCopter vertical
+#: 90 % rise within 5 %, 50 % within 9 %, overshoot within 1.5 points, but 10-90 % rise 21 %
+#: short; PX4 10 / 50 / 90 % rise within 8 % (its slow tail: 90 % at 6.7 s real, 7.0 s mock).
+VELOCITY_RESPONSE_NOTE = "bench/fit_mock_response.py on bench/step_response.py recordings of the kit"
+PX4_VELOCITY_RESPONSE = MappingProxyType({
+    # A fast loop carrying two thirds of a step, the rest creeping in through its velocity
+    # integrator against SIH's linear drag (MPC_XY_VEL_P_ACC 1.8, I 0.4, SIH_KDV 1.0).
+    "tau_xy_s": 0.346, "velocity_dead_time_s": 0.125, "slow_share": 0.327, "slow_tau_s": 5.53,
+    "tau_z_s": 0.21,
+})
+ARDUPILOT_VELOCITY_RESPONSE = MappingProxyType({
+    # GUIDED input shaping (PSC_JERK_XY 5, WPNAV_ACCEL 2.5 m/s^2 on the vehicle; fitted: jerk
+    # 3.7 m/s^3, no acceleration cap reached by these steps), then a 0.32 s loop: the bigger the
+    # step, the later it answers (FOPDT dead time 0.22 s at 0.5 m/s, 0.39 s at 2 m/s).
+    "tau_xy_s": 0.325, "velocity_dead_time_s": 0.056, "shaping_jerk_xy_m_s3": 3.73,
+    "shaping_accel_xy_m_s2": 6.0, "shaping_gain_xy_1_s": 2.71,
+    # Climb rate: shaped (WPNAV_ACCEL_Z 1 m/s^2 on the vehicle) and ringing (~11 % overshoot on
+    # 0.5 m/s), a second-order loop.
+    "tau_z_s": 0.165, "z_loop_zeta": 0.373, "shaping_jerk_z_m_s3": 6.70, "shaping_accel_z_m_s2": 1.19,
+    "shaping_gain_z_1_s": 4.92,
+})
+
 PX4_WARMUP = WarmUp()
 ARDUPILOT_WARMUP = WarmUp(gps_fix=9.5 / 41.3, origin=19.7 / 41.3, prearm_without_position=24.7 / 41.3,
                           ekf_aligned=5.8 / 41.3, boot_complete_s=2.2, boot_complete_text="ArduPilot Ready",
@@ -185,6 +212,9 @@ class ProfileTables:
     default_stream_rates_hz: Mapping[str, float]
     #: A mode change is announced by an immediate HEARTBEAT (ArduPilot), or only by the next 1 Hz one (PX4).
     heartbeat_on_mode_change: bool
+    #: The vehicle model's velocity-setpoint path for this stack (VehicleParams overrides), fitted
+    #: to step responses of the real SITL binary (see VELOCITY_RESPONSE_NOTE).
+    velocity_response: Mapping[str, float] = field(default_factory=dict)
     #: Chance that the ACK of the first accepted ARM / LAND after boot is lost (PX4 with several
     #: clients; the command acts, and a resend is ACKed at once).
     first_ack_loss_probability: float = 0.0
@@ -288,6 +318,7 @@ PX4_TABLES = ProfileTables(
     warmup=PX4_WARMUP,
     default_stream_rates_hz=DEFAULT_STREAM_RATES_HZ,  # PX4 streams on its links unasked
     heartbeat_on_mode_change=False,
+    velocity_response=PX4_VELOCITY_RESPONSE,
     first_ack_loss_probability=0.25,
 )
 
@@ -358,6 +389,7 @@ ARDUPILOT_TABLES = ProfileTables(
     warmup=ARDUPILOT_WARMUP,
     default_stream_rates_hz=MappingProxyType({"HEARTBEAT": 1.0}),
     heartbeat_on_mode_change=True,
+    velocity_response=ARDUPILOT_VELOCITY_RESPONSE,
 )
 
 TABLES: Mapping[str, ProfileTables] = MappingProxyType({"px4": PX4_TABLES, "ardupilot": ARDUPILOT_TABLES})

@@ -19,6 +19,7 @@ Equations and default numbers: docs/sitl_vehicle_model.md.
 from __future__ import annotations
 
 import bisect
+import collections
 import math
 from dataclasses import dataclass, fields, replace
 from enum import Enum, IntEnum
@@ -135,6 +136,26 @@ class VehicleParams:
     wind_update_hz: float = 20.0
     drag_1_s: float = 0.3
     wind_comp_tau_s: float = 1.0
+    # How a companion's velocity setpoint reaches the velocity loop (the stack's own path, fitted
+    # per profile to the real SITL binaries: sitl_mock.params.VELOCITY_RESPONSE_PARAMS):
+    #  * a dead time (the stack's processing and telemetry path);
+    #  * ArduCopter's input shaping: a kinematic target that approaches the setpoint with a
+    #    square-root law, accelerations at most shaping_accel and changing at most shaping_jerk
+    #    (0: no shaping), tracked with its acceleration as feed-forward;
+    #  * a slow share (PX4 SIH): that share of a step arrives only through a slow lag (its
+    #    velocity integrator working against the simulated drag).
+    velocity_dead_time_s: float = 0.0
+    shaping_jerk_xy_m_s3: float = 0.0
+    shaping_accel_xy_m_s2: float = 0.0
+    shaping_jerk_z_m_s3: float = 0.0
+    shaping_accel_z_m_s2: float = 0.0
+    shaping_gain_xy_1_s: float = 0.0  # velocity error -> acceleration near zero; 0: jerk / accel
+    shaping_gain_z_1_s: float = 0.0
+    #: Vertical loop damping: 0 first order (tau_z_s); > 0 second order with wn = 1 / tau_z_s and
+    #: this damping ratio (ArduCopter's climb-rate loop overshoots ~11 % on a 0.5 m/s step).
+    z_loop_zeta: float = 0.0
+    slow_share: float = 0.0
+    slow_tau_s: float = 8.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -151,12 +172,57 @@ class VehicleParams:
             "tau_xy_s", "tau_z_s", "max_accel_xy_m_s2", "max_accel_z_m_s2", "max_jerk_m_s3",
             "attitude_tau_s", "takeoff_speed_m_s", "land_speed_m_s", "battery_capacity_mah",
             "gps_noise_tau_s", "gps_update_hz", "wind_gust_tau_s", "wind_update_hz",
-            "wind_comp_tau_s", "battery_cells",
+            "wind_comp_tau_s", "battery_cells", "slow_tau_s",
         ):  # fmt: skip
             if getattr(self, name) <= 0:
                 raise ValueError(f"VehicleParams.{name} must be > 0, got {getattr(self, name)!r}")
         if self.max_accel_z_m_s2 >= GRAVITY_M_S2:
             raise ValueError("VehicleParams.max_accel_z_m_s2 must be < g (a multirotor cannot push down)")
+        if self.slow_share >= 1.0:
+            raise ValueError("VehicleParams.slow_share must be < 1")
+        for jerk, accel in (("shaping_jerk_xy_m_s3", "shaping_accel_xy_m_s2"),
+                            ("shaping_jerk_z_m_s3", "shaping_accel_z_m_s2")):
+            if (getattr(self, jerk) > 0) != (getattr(self, accel) > 0):
+                raise ValueError(f"VehicleParams.{jerk} and {accel} are set together (or both 0)")
+
+
+def _sqrt_controller(error: float, gain: float, second_order_limit: float) -> float:
+    """ArduPilot's sqrt_controller: proportional near zero, a square root further out, so the
+    approach decelerates at the limit instead of overshooting."""
+    if second_order_limit <= 0.0:
+        return gain * error
+    linear = second_order_limit / (gain * gain)
+    if error > linear:
+        return math.sqrt(2.0 * second_order_limit * (error - 0.5 * linear))
+    if error < -linear:
+        return -math.sqrt(2.0 * second_order_limit * (-error - 0.5 * linear))
+    return gain * error
+
+
+def _shape_axis2(dt: float, target: tuple[float, float], vel: tuple[float, float], acc: tuple[float, float],
+                 accel_max: float, jerk_max: float, gain: float = 0.0) -> tuple[float, float, float, float]:
+    """One step of 2D velocity shaping: (vn, ve, an, ae) of the kinematic target."""
+    en, ee = target[0] - vel[0], target[1] - vel[1]
+    err = math.hypot(en, ee)
+    gain = gain or jerk_max / accel_max
+    want = min(accel_max, _sqrt_controller(err, gain, jerk_max))
+    dn, de = (en / err * want, ee / err * want) if err > 1e-12 else (0.0, 0.0)
+    jn, je = dn - acc[0], de - acc[1]
+    j = math.hypot(jn, je)
+    if j > jerk_max * dt:
+        s = jerk_max * dt / j
+        jn, je = jn * s, je * s
+    an, ae = acc[0] + jn, acc[1] + je
+    return vel[0] + an * dt, vel[1] + ae * dt, an, ae
+
+
+def _shape_axis1(dt: float, target: float, vel: float, acc: float, accel_max: float,
+                 jerk_max: float, gain: float = 0.0) -> tuple[tuple[float], tuple[float]]:
+    """One step of 1D velocity shaping: ((v,), (a,)) of the kinematic target."""
+    want = max(-accel_max, min(accel_max, _sqrt_controller(target - vel, gain or jerk_max / accel_max, jerk_max)))
+    step = max(-jerk_max * dt, min(jerk_max * dt, want - acc))
+    a = acc + step
+    return (vel + a * dt,), (a,)
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,7 +308,7 @@ class Vehicle:
         "_p_rate", "_q_rate", "_r_rate",
         "_armed", "_on_ground", "_landed", "_land_timer", "_air_timer", "_touchdown_speed",
         "_guidance", "_yaw_sp", "_yaw_rate_sp",
-        "_vsp", "_asp", "_psp", "_vff",
+        "_vsp", "_asp", "_psp", "_vff", "_vsp_queue", "_shaped", "_slow", "_zloop",
         "_hold_target", "_takeoff_target", "_takeoff_complete", "_land_xy",
         "_home", "_return_alt_z", "_return_phase",
         "_lim_xy", "_lim_up", "_lim_down",
@@ -294,6 +360,12 @@ class Vehicle:
         self._asp = (0.0, 0.0, 0.0)
         self._psp = (0.0, 0.0, 0.0)
         self._vff = (0.0, 0.0, 0.0)
+        #: Velocity setpoints on their way through the dead time: (acting time, velocity, accel).
+        self._vsp_queue: collections.deque = collections.deque()
+        #: The shaped kinematic target [vn, ve, vd, an, ae, ad] and the slow share's state.
+        self._shaped: list[float] | None = None
+        self._slow: list[float] | None = None
+        self._zloop = 0.0  # second-order vertical loop's acceleration state (z_loop_zeta > 0)
         self._hold_target: tuple[float, float, float] | None = None
         self._takeoff_target = (0.0, 0.0, 0.0)
         self._takeoff_complete = False
@@ -427,8 +499,18 @@ class Vehicle:
             return False
         if not self._set_yaw(yaw_rad, yaw_rate_rad_s):
             return False
-        self._vsp = v
-        self._asp = a
+        if self._guidance is not Guidance.VELOCITY:
+            # entering velocity control: the path starts from what the vehicle does now
+            self._vsp_queue.clear()
+            self._vsp = (self._vn, self._ve, self._vd)
+            self._asp = (0.0, 0.0, 0.0)
+            self._shaped = [self._vn, self._ve, self._vd, self._cn, self._ce, self._cd]
+            self._slow = [self._vn, self._ve, self._vd]
+        if self._p.velocity_dead_time_s > 0.0:
+            self._vsp_queue.append((self._t + self._p.velocity_dead_time_s, v, a))
+        else:
+            self._vsp = v
+            self._asp = a
         self._guidance = Guidance.VELOCITY
         return True
 
@@ -660,11 +742,12 @@ class Vehicle:
             self._update_wind()
 
         if self._armed:
-            vn_sp, ve_sp, vd_sp, ffn, ffe, ffd = self._guidance_setpoint()
+            vn_sp, ve_sp, vd_sp, ffn, ffe, ffd = self._guidance_setpoint(dt_s)
             on_ground = self._on_ground
             if on_ground and (vd_sp >= -p.liftoff_speed_m_s or not self._wants_liftoff()):
                 # Sitting on the ground, motors at idle: nothing moves.
                 self._cn = self._ce = self._cd = 0.0
+                self._zloop = 0.0
                 an = ae = ad = 0.0
                 self._vn = self._ve = self._vd = 0.0
                 self._dhat_n = self._dhat_e = self._dhat_d = 0.0
@@ -716,14 +799,21 @@ class Vehicle:
             return self._psp[2] < self._ground_z - LIFTOFF_TARGET_HEIGHT_M
         return False
 
-    def _guidance_setpoint(self) -> tuple[float, float, float, float, float, float]:
+    def _guidance_setpoint(self, dt_s: float) -> tuple[float, float, float, float, float, float]:
         """Velocity setpoint (NED) and acceleration feed-forward of the active guidance."""
         p = self._p
         g = self._guidance
         if g is Guidance.VELOCITY:
-            vn, ve, vd = self._vsp
+            q = self._vsp_queue
+            while q and q[0][0] <= self._t + 1e-12:
+                _, self._vsp, self._asp = q.popleft()
+            vn, ve, vd = self._limit_velocity(*self._vsp)
             an, ae, ad = self._asp
-            return (*self._limit_velocity(vn, ve, vd), an, ae, ad)
+            if p.slow_share > 0.0:
+                vn, ve, vd = self._slow_path(dt_s, vn, ve, vd)
+            if p.shaping_jerk_xy_m_s3 > 0.0 or p.shaping_jerk_z_m_s3 > 0.0:
+                return self._shape(dt_s, vn, ve, vd)
+            return vn, ve, vd, an, ae, ad
         if g is Guidance.ACCEL:
             an, ae, ad = self._asp
             # Track the acceleration: the velocity setpoint leads the velocity by a * tau.
@@ -752,6 +842,41 @@ class Vehicle:
             else:
                 return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         return (*self._goto(self._hold_target, (0.0, 0.0, 0.0), en, ee, ed, self._lim_up), 0.0, 0.0, 0.0)
+
+    def _slow_path(self, dt: float, vn: float, ve: float, vd: float) -> tuple[float, float, float]:
+        """(1 - share) of the setpoint at once, the rest through a slow lag (PX4 SIH)."""
+        p = self._p
+        st = self._slow if self._slow is not None else [vn, ve, vd]
+        c = dt / (p.slow_tau_s + dt)
+        for k, u in enumerate((vn, ve, vd)):
+            st[k] += c * (u - st[k])
+        self._slow = st
+        w = p.slow_share
+        return ((1 - w) * vn + w * st[0], (1 - w) * ve + w * st[1], (1 - w) * vd + w * st[2])
+
+    def _shape(self, dt: float, vn: float, ve: float, vd: float) -> tuple[float, float, float, float, float, float]:
+        """ArduCopter's velocity input shaping: the kinematic target moves toward the setpoint with
+        a square-root law (accel at most A, changing at most J per second; horizontal as one
+        vector, vertical on its own); the loop tracks the target with its acceleration as
+        feed-forward."""
+        p = self._p
+        sh = self._shaped if self._shaped is not None else [vn, ve, vd, 0.0, 0.0, 0.0]
+        if p.shaping_jerk_xy_m_s3 > 0.0:
+            sh[0], sh[1], sh[3], sh[4] = _shape_axis2(
+                dt, (vn, ve), (sh[0], sh[1]), (sh[3], sh[4]), p.shaping_accel_xy_m_s2, p.shaping_jerk_xy_m_s3,
+                p.shaping_gain_xy_1_s)
+        else:
+            sh[0], sh[1], sh[3], sh[4] = vn, ve, 0.0, 0.0
+        if p.shaping_jerk_z_m_s3 > 0.0:
+            (sh[2],), (sh[5],) = _shape_axis1(dt, vd, sh[2], sh[5], p.shaping_accel_z_m_s2, p.shaping_jerk_z_m_s3,
+                                              p.shaping_gain_z_1_s)
+        else:
+            sh[2], sh[5] = vd, 0.0
+        self._shaped = sh
+        # A second-order vertical loop tracks the shaped climb rate without its feed-forward: that
+        # lag is what rings (ArduCopter's climb-rate overshoot).
+        ffd = 0.0 if p.z_loop_zeta > 0.0 else sh[5]
+        return sh[0], sh[1], sh[2], sh[3], sh[4], ffd
 
     def _limit_velocity(self, vn: float, ve: float, vd: float) -> tuple[float, float, float]:
         h = math.hypot(vn, ve)
@@ -828,7 +953,12 @@ class Vehicle:
         p = self._p
         an = (vn_sp - self._vn) / p.tau_xy_s + ffn
         ae = (ve_sp - self._ve) / p.tau_xy_s + ffe
-        ad = (vd_sp - self._vd) / p.tau_z_s + ffd
+        if p.z_loop_zeta > 0.0:  # second order: the loop's own acceleration state rings
+            wn = 1.0 / p.tau_z_s
+            self._zloop += dt * (wn * wn * (vd_sp - self._vd) - 2.0 * p.z_loop_zeta * wn * self._zloop)
+            ad = self._zloop + ffd
+        else:
+            ad = (vd_sp - self._vd) / p.tau_z_s + ffd
         h = math.hypot(an, ae)
         amax = p.max_accel_xy_m_s2
         if self._p.battery_capacity_mah * (1.0 - 1e-9) <= self._consumed_mah:
