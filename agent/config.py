@@ -198,6 +198,8 @@ class ResponsePin:
     dead_time_xy_s: float = _f(lo=0.0, hi=2.0)
     tau_z_s: float = _f(gt=0.0, hi=10.0)
     dead_time_z_s: float = _f(lo=0.0, hi=2.0)
+    #: The fastest setpoint change the model holds for (m/s^2); None: the profile's.
+    command_accel_m_s2: float | None = _f(None, gt=0.0, hi=30.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -209,6 +211,9 @@ class ResponseSection:
     """
 
     identify: bool = True
+    #: Also adopt a measured model with less lag than the starting values (default: only more lag;
+    #: a smaller dead time than ArduCopter's conservative prior made its formation ring).
+    adopt_faster: bool = False
     #: The identification probe flown right after take-off: diagonal velocity steps of this speed
     #: (m/s; 0: no probe, the starting values are flown), each this long (s).
     probe_speed_m_s: float = _f(0.7, lo=0.0, hi=3.0)

@@ -99,6 +99,14 @@ class MpcConfig:
     # the closed-loop bench the shift does not lower iteration counts, and it is wrong when a
     # tick re-solves (e.g. after a fresh neighbour plan) without time having advanced.
     warm_start_shift: bool = False
+    # Command slew limit (m/s^2): |u_t - u_{t-1}| <= this * dt per axis, and the first setpoint
+    # within this * command_period_s of the last one sent (the MPC re-plans every tick). An
+    # autopilot that shapes its velocity input (ArduCopter: jerk-limited) answers a faster-changing
+    # command with an amplitude-dependent lag no linear model holds, so the MPC plans only commands
+    # the autopilot can follow (both these rows and the modelled-acceleration rows act: in the
+    # ArduCopter-fitted mock the formation settled only with both). None: no slew limit.
+    max_command_accel_m_s2: float | None = None
+    command_period_s: float | None = None
 
     def __post_init__(self) -> None:
         ints = ("horizon_steps", "max_neighbours", "max_iter", "check_termination", "adaptive_rho_interval")
@@ -128,6 +136,12 @@ class MpcConfig:
         if not (math.isfinite(self.min_altitude_m) and math.isfinite(self.max_altitude_m)
                 and self.min_altitude_m < self.max_altitude_m):
             raise ValueError("MpcConfig: need finite min_altitude_m < max_altitude_m")
+        if (self.max_command_accel_m_s2 is None) != (self.command_period_s is None):
+            raise ValueError("MpcConfig: max_command_accel_m_s2 and command_period_s are set together")
+        for name in ("max_command_accel_m_s2", "command_period_s"):
+            val = getattr(self, name)
+            if val is not None and not (math.isfinite(val) and val > 0.0):
+                raise ValueError(f"MpcConfig.{name} must be finite and > 0, got {val!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -273,15 +287,21 @@ class DistributedMpc:
         indptr = np.searchsorted(cols, np.arange(n + 1))
         self._P = sp.csc_matrix((c.tracking_weight * g1 + g2, rows, indptr), shape=(n, n))
         # A: input box (3H, identity) | acceleration (3H, lower-triangular blocks) | altitude (H)
+        #    | command slew (3H, bidiagonal: u_0, u_t - u_{t-1}), only with max_command_accel.
         box = sp.identity(n, format="csc")
         acc = sp.block_diag([sp.csc_matrix(self._acc[k]) for k in range(3)], format="csc")
         alt = sp.hstack([sp.csc_matrix((h, 2 * h)), sp.csc_matrix(self._gp[2])], format="csc")
-        a_mat = sp.vstack([box, acc, alt], format="csc")
+        blocks = [box, acc, alt]
+        self._slew = c.max_command_accel_m_s2 is not None
+        if self._slew:
+            blocks.append(sp.block_diag([sp.csc_matrix(diff)] * 3, format="csc"))
+        a_mat = sp.vstack(blocks, format="csc")
         a_mat.sort_indices()
         self._A = a_mat
         self._m = a_mat.shape[0]
         self._row_acc = n
         self._row_alt = 2 * n
+        self._row_slew = 2 * n + h
         l0 = np.empty(self._m)
         u0 = np.empty(self._m)
         umax = np.repeat(self._umax, h)
@@ -291,16 +311,22 @@ class DistributedMpc:
         u0[n: 2 * n] = self._dv_max
         self._alt_lo = -c.max_altitude_m  # p_z >= -ceiling
         self._alt_hi = -c.min_altitude_m  # p_z <= -floor
-        l0[2 * n:] = self._alt_lo
-        u0[2 * n:] = self._alt_hi
+        l0[2 * n: 2 * n + h] = self._alt_lo
+        u0[2 * n: 2 * n + h] = self._alt_hi
+        if self._slew:
+            step = c.max_command_accel_m_s2 * c.dt_s
+            l0[self._row_slew:] = -step
+            u0[self._row_slew:] = step
+            self._slew_first_rows = self._row_slew + h * np.arange(3)  # u_0 of each axis
+            self._slew_first_s = c.max_command_accel_m_s2 * c.command_period_s
         self._l0, self._u0 = l0, u0
         self._umax_rows = umax
         # Row offsets that are affine in the measured state x0 = (p0, v0): bounds -= moff @ x0.
         moff = np.zeros((self._m, 6))
         for k in range(3):
             moff[n + k * h: n + (k + 1) * h, 3 + k] = self._acc_f[k]
-        moff[2 * n:, 2] = 1.0
-        moff[2 * n:, 5] = self._fp[2]
+        moff[2 * n: 2 * n + h, 2] = 1.0
+        moff[2 * n: 2 * n + h, 5] = self._fp[2]
         self._moff = moff
         rows_y = np.arange(self._m).reshape(-1, h)  # every row block is (axis or altitude) x time
         self._y_shift = np.concatenate([rows_y[:, 1:], rows_y[:, -1:]], axis=1).reshape(-1)
@@ -409,6 +435,10 @@ class DistributedMpc:
         off = self._moff @ np.concatenate([p0, v0])
         lo = self._l0 - off
         up = self._u0 - off
+        if self._slew:  # the first setpoint within one tick's slew of the last one sent
+            first = self._slew_first_rows
+            lo[first] = u_last - self._slew_first_s
+            up[first] = u_last + self._slew_first_s
         relaxed = self._repair_bounds(p0, v0, lo, up)
         if self._ws_x is not None:
             self._raw.warm_start(self._ws_x, self._ws_y)

@@ -40,9 +40,13 @@ class VelocityResponse:
     dead_time_xy_s: float
     tau_z_s: float
     dead_time_z_s: float
+    #: The fastest change of the setpoint (m/s^2) for which this linear model holds: a stack that
+    #: shapes its input (ArduCopter GUIDED: jerk-limited) answers faster changes with an
+    #: amplitude-dependent lag. The MPC plans no faster commands (MpcConfig.max_command_accel_m_s2).
+    command_accel_m_s2: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("tau_xy_s", "tau_z_s"):
+        for name in ("tau_xy_s", "tau_z_s", "command_accel_m_s2"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"VelocityResponse.{name} must be finite and > 0, got {v!r}")

@@ -394,7 +394,8 @@ ARDUPILOT = ArduPilotProfile(
         speed_unit_scale=0.01,
     ),
     startup=StartupTimings(typical_ready_s=42.0, startup_window_s=120.0, early_mode_revert_s=3.0),
-    velocity_response=VelocityResponse(tau_xy_s=0.50, dead_time_xy_s=0.38, tau_z_s=0.25, dead_time_z_s=0.38),
+    velocity_response=VelocityResponse(tau_xy_s=0.50, dead_time_xy_s=0.38, tau_z_s=0.25, dead_time_z_s=0.38,
+                                       command_accel_m_s2=1.5),
     estimator_report="EKF_STATUS_REPORT",
     extra_streams_hz=MappingProxyType({"EKF_STATUS_REPORT": 2.0}),
     data_stream_groups=MappingProxyType(

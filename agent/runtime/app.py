@@ -106,12 +106,14 @@ def reference_from_msg(
 
 def response_prior(cfg: Any, profile_name: str) -> tuple[VelocityResponse, str]:
     """The starting vehicle model for an autopilot profile: pinned in config, else the profile's."""
-    pin = getattr(cfg.response, profile_name, None)
-    if pin is not None:
-        return VelocityResponse(pin.tau_xy_s, pin.dead_time_xy_s, pin.tau_z_s, pin.dead_time_z_s), "config"
     from agent.fc.profiles import profile_named
 
-    return profile_named(profile_name).velocity_response, f"profile {profile_name}"
+    profile_model = profile_named(profile_name).velocity_response
+    pin = getattr(cfg.response, profile_name, None)
+    if pin is not None:
+        accel = profile_model.command_accel_m_s2 if pin.command_accel_m_s2 is None else pin.command_accel_m_s2
+        return VelocityResponse(pin.tau_xy_s, pin.dead_time_xy_s, pin.tau_z_s, pin.dead_time_z_s, accel), "config"
+    return profile_model, f"profile {profile_name}"
 
 
 def build_adjacency(cfg: Any) -> np.ndarray:
@@ -209,7 +211,8 @@ class Agent:
         # The vehicle model: the configured profile's prior (PX4's while the profile is "auto" and
         # the autopilot has not said which it is), then what this drone measures of itself.
         prior, source = response_prior(cfg, cfg.fc.profile if cfg.fc.profile != "auto" else "px4")
-        self.response_model = ResponseModel(prior, identify=cfg.response.identify, source=source)
+        self.response_model = ResponseModel(prior, identify=cfg.response.identify, source=source,
+                                            slower_only=not cfg.response.adopt_faster)
         self.identifier = ResponseIdentifier()
         self._ident_cmd_s = -math.inf
         self._ident_meas_s = -math.inf
@@ -230,6 +233,7 @@ class Agent:
             fallback_safety=self._build_models(prior)[1],
             response=prior,
             models=self._build_models,
+            command_period_s=1.0 / c.rate_hz,
         )
         self.period_s = 1.0 / c.rate_hz
         self.default_speed_m_s = min(2.0, c.max_speed_xy_m_s)
@@ -269,6 +273,8 @@ class Agent:
                 fc_tau_z_s=response.tau_z_s,
                 max_iter=c.mpc_max_iter,
                 time_limit_s=c.mpc_time_limit_s,
+                max_command_accel_m_s2=response.command_accel_m_s2,
+                command_period_s=1.0 / c.rate_hz,
             )
         )
         safety = make_safety_filter(

@@ -165,6 +165,7 @@ class ControlStep:
         fallback_safety: SafetyFilter | None = None,
         response: VelocityResponse | None = None,
         models: ModelFactory | None = None,
+        command_period_s: float | None = None,
     ) -> None:
         self._mpc = mpc
         self._safety = safety
@@ -173,6 +174,8 @@ class ControlStep:
         self.response = response
         self._fallback_response = response
         self._models = models
+        #: The tick period: non-MPC commands (probe, consensus) are slew-limited per tick.
+        self._command_period_s = command_period_s
         self.rebuilds = 0
         self._clock = clock
         self._steps = horizon_steps
@@ -336,9 +339,19 @@ class ControlStep:
             state_now=(pred.pos_now, pred.vel_now),
         )
 
+    def _slew(self, requested: np.ndarray) -> np.ndarray:
+        """`requested`, changed from the last command no faster than the model's command_accel
+        over one tick, as the MPC plans its own; for the commands that do not come from the MPC."""
+        if self.response is None or self._command_period_s is None:
+            return requested
+        step = self.response.command_accel_m_s2 * self._command_period_s
+        return self._last_command + np.clip(requested - self._last_command, -step, step)
+
     def _overridden(self, inp: StepInput, pred: _Predicted) -> StepOutput:
-        """The requested override (the probe), filtered; its plan is the model's answer to holding it."""
-        requested = np.asarray(inp.request_override_ned_m_s, dtype=float)
+        """The requested override (the probe), slew-limited like the MPC's commands (so what it
+        identifies is the response to the commands the MPC will send) and filtered; its plan is
+        the model's answer to holding it."""
+        requested = self._slew(np.asarray(inp.request_override_ned_m_s, dtype=float))
         plan, _ = self._mpc.predict(pred.pos_eff, pred.vel_eff, np.repeat(requested[None, :], self._steps, axis=0))
         self._prev_plan = None
         t1 = self._clock.now()
@@ -384,5 +397,6 @@ class ControlStep:
         speed = float(np.linalg.norm(u))
         if speed > self._max_speed:
             u = u * (self._max_speed / speed)
+        u = self._slew(u)
         plan = pos + np.outer(self._dt_s * np.arange(1, self._steps + 1), u)
         return u, plan, "consensus"

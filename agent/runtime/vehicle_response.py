@@ -7,9 +7,9 @@ a few seconds of velocity steps the agent flies in hover right after take-off (t
 filter). Closed-loop formation data is not: the autopilot's acceleration and jerk limits make its
 response amplitude-dependent, and on real ArduCopter a formation in a limit cycle fitted tau at
 1.1 s (the steps say 0.45 s), a model that fed the cycle. So probe fits are adopted (clamped to
-bounds a real multirotor's velocity loop lies in, if they differ enough to matter); closed-loop
-fits are recorded as a check on the model in flight, and adopted only when `closed_loop_agree`
-is set and that many agree.
+bounds a real multirotor's velocity loop lies in, if they differ enough to matter, and by default
+only where they show more lag than the prior: `slower_only`); closed-loop fits are recorded as a
+check on the model in flight, and adopted only when `closed_loop_agree` is set and that many agree.
 """
 
 from __future__ import annotations
@@ -60,6 +60,12 @@ class ResponseModel:
     #: change is worth a rebuild.
     closed_loop_agree: int | None = None
     min_tau_change: float = 0.10  # relative
+    #: Adopt a measured time constant or dead time only where it is larger than the prior's: the
+    #: prior is fitted conservatively (ArduCopter: to 2 m/s steps, where its shaped input answers
+    #: latest), and a smaller measured lag (a 0.7 m/s probe on ArduCopter: dead time 0.27 s against
+    #: 0.38 s) turned the formation into a limit cycle on the real vehicle and in the mock fitted to
+    #: it. A slower vehicle than its profile (heavier airframe, other tuning) is always adopted.
+    slower_only: bool = True
     min_dead_time_change_s: float = 0.03
     current: VelocityResponse = field(init=False)
     events: list[ResponseEvent] = field(default_factory=list)
@@ -112,14 +118,19 @@ class ResponseModel:
 
     def _adopt(self, agree: int, now_s: float, what: str) -> bool:
         new = self.current
+        floor = self.prior if self.slower_only else None
         if len(self._candidates_xy) >= agree:
             tau = _clamp(statistics.median(c[0] for c in self._candidates_xy), TAU_XY_BOUNDS_S)
             dead = _clamp(statistics.median(c[1] for c in self._candidates_xy), DEAD_TIME_BOUNDS_S)
+            if floor is not None:
+                tau, dead = max(tau, floor.tau_xy_s), max(dead, floor.dead_time_xy_s)
             if self._differs(self.current.tau_xy_s, tau, self.current.dead_time_xy_s, dead):
                 new = replace(new, tau_xy_s=tau, dead_time_xy_s=dead)
         if len(self._candidates_z) >= agree:
             tau = _clamp(statistics.median(c[0] for c in self._candidates_z), TAU_Z_BOUNDS_S)
             dead = _clamp(statistics.median(c[1] for c in self._candidates_z), DEAD_TIME_BOUNDS_S)
+            if floor is not None:
+                tau, dead = max(tau, floor.tau_z_s), max(dead, floor.dead_time_z_s)
             if self._differs(self.current.tau_z_s, tau, self.current.dead_time_z_s, dead):
                 new = replace(new, tau_z_s=tau, dead_time_z_s=dead)
         if new == self.current:

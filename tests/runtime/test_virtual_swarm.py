@@ -17,7 +17,9 @@ import numpy as np
 import pytest
 
 from agent import wire
-from agent.config import config_for_drone, load_config
+import yaml
+
+from agent.config import config_for_drone, load_config, load_config_text
 from agent.fc.telemetry import OwnState, TimedVectors, predict
 from agent.runtime.app import Agent
 from agent.runtime.clock import VirtualClock
@@ -234,10 +236,15 @@ def test_a_lost_neighbour_stays_an_obstacle_but_leaves_the_formation() -> None:
     assert agent.view.graph_split and agent.view.lambda_2 < 1e-9
 
 
-def test_the_probe_identifies_a_vehicle_with_dead_time_and_the_agent_flies_with_it() -> None:
-    """One agent, a vehicle whose setpoints act 0.3 s late through a 0.45 s lag (ArduCopter-like):
-    the probe after take-off is fitted and adopted, and the drone then holds its slot."""
-    cfg = load_config(REPO / "config" / "swarm.yaml")
+@pytest.mark.parametrize("adopt_faster", [False, True])
+def test_the_probe_identifies_a_vehicle_with_dead_time_and_the_agent_flies_with_it(adopt_faster: bool) -> None:
+    """One agent, a vehicle whose setpoints act 0.3 s late through a 0.45 s lag: the probe after
+    take-off is fitted and adopted, and the drone then holds its slot. Its prior (PX4's: tau 0.70 s,
+    dead time 0.08 s) has more lag in tau and less in dead time: by default only the larger dead
+    time is adopted; with response.adopt_faster the smaller tau too."""
+    raw = yaml.safe_load((REPO / "config" / "swarm.yaml").read_text())
+    raw["response"] = {"adopt_faster": adopt_faster}
+    cfg = load_config_text(yaml.safe_dump(raw), "test")
     dcfg = config_for_drone(cfg, 1)
     clock = VirtualClock(start_s=0.0)
     slot_probe = Agent(dcfg, SimpleNamespace(), SimpleNamespace(subscribe_neighbours=lambda ids: None), clock,
@@ -270,7 +277,8 @@ def test_the_probe_identifies_a_vehicle_with_dead_time_and_the_agent_flies_with_
     model = agent.response_model
     assert sources.get("probe", 0) * period >= agent.probe.duration_s - 0.05, sources
     assert model.source == "identified" and model.current != prior, model.summary()
-    assert model.current.tau_xy_s == pytest.approx(0.45, rel=0.25), model.summary()
+    expected_tau = 0.45 if adopt_faster else prior.tau_xy_s
+    assert model.current.tau_xy_s == pytest.approx(expected_tau, rel=0.25), model.summary()
     assert model.current.dead_time_xy_s == pytest.approx(0.3, abs=0.06), model.summary()
     assert agent.step.rebuilds >= 1
     err = float(np.linalg.norm(np.asarray(vehicle.pos_ned_m) - slot))
