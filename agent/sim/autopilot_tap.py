@@ -43,6 +43,7 @@ class AutopilotTap:
         self._lock = threading.Lock()
         self._samples: list[tuple[float, int, float, float, float]] = []
         self._armed: list[tuple[float, int, bool]] = []
+        self._landed: list[tuple[float, int, bool]] = []  # EXTENDED_SYS_STATE: on the ground?
         self._counts: dict[int, int] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -113,6 +114,9 @@ class AutopilotTap:
             elif kind == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 with self._lock:
                     self._armed.append((now, sysid, bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)))
+            elif kind == "EXTENDED_SYS_STATE" and m.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED:
+                with self._lock:
+                    self._landed.append((now, sysid, m.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND))
 
     def wait_disarmed(self, timeout_s: float) -> bool:
         """Wait (bounded) until every vehicle's latest HEARTBEAT says disarmed: the run ends when
@@ -137,7 +141,8 @@ class AutopilotTap:
         with self._lock:
             samples = list(self._samples)
             armed = list(self._armed)
-        return truth_from_reports(samples, armed, self.ids, t0_s, period_s)
+            landed = list(self._landed)
+        return truth_from_reports(samples, armed, self.ids, t0_s, period_s, landed)
 
 
 def truth_from_reports(
@@ -146,9 +151,11 @@ def truth_from_reports(
     ids: Sequence[int],
     t0_s: float,
     period_s: float = 0.05,
+    landed: Sequence[tuple[float, int, bool]] = (),
 ) -> rr.Truth:
     """(t, id, n, e, d) reports -> Truth on a `period_s` grid from the first to the last report,
-    times relative to `t0_s`; linear between two reports at most MAX_GAP_S apart, NaN elsewhere."""
+    times relative to `t0_s`; linear between two reports at most MAX_GAP_S apart, NaN elsewhere.
+    `armed` and `landed` (t, id, flag) are held from one report to the next."""
     ids = tuple(sorted(ids))
     if not samples:
         return rr.Truth(np.zeros(0), ids, np.zeros((0, len(ids), 3)), source="autopilot-monitor")
@@ -157,6 +164,7 @@ def truth_from_reports(
     grid = np.arange(t_first, t_last + 1e-9, period_s)
     pos = np.full((grid.size, len(ids), 3), np.nan)
     arm = np.zeros((grid.size, len(ids)), dtype=bool)
+    on_ground = np.full((grid.size, len(ids)), -1, dtype=np.int8)
     for k, vid in enumerate(ids):
         rows = np.array(sorted((s[0], s[2], s[3], s[4]) for s in samples if s[1] == vid)).reshape(-1, 4)
         if rows.shape[0]:
@@ -169,10 +177,11 @@ def truth_from_reports(
             gap = np.where(t_b > t_a, t_b - t_a, grid - t_a)
             ok = (grid >= rows[0, 0]) & (grid <= rows[-1, 0] + MAX_GAP_S) & (gap <= MAX_GAP_S)
             pos[ok, k] = p[ok]
-        beats = sorted((a[0], a[2]) for a in armed if a[1] == vid)
-        if beats:
-            bt = np.array([b[0] for b in beats])
-            bv = np.array([b[1] for b in beats])
-            j = np.searchsorted(bt, grid, side="right") - 1
-            arm[:, k] = np.where(j >= 0, bv[np.clip(j, 0, None)], False)
-    return rr.Truth(grid - t0_s, ids, pos, armed=arm, source="autopilot-monitor")
+        for flags, out, default in ((armed, arm, False), (landed, on_ground, -1)):
+            rows_f = sorted((a[0], a[2]) for a in flags if a[1] == vid)
+            if rows_f:
+                ft = np.array([r[0] for r in rows_f])
+                fv = np.array([r[1] for r in rows_f]).astype(out.dtype)
+                j = np.searchsorted(ft, grid, side="right") - 1
+                out[:, k] = np.where(j >= 0, fv[np.clip(j, 0, None)], default)
+    return rr.Truth(grid - t0_s, ids, pos, armed=arm, source="autopilot-monitor", on_ground=on_ground)

@@ -47,6 +47,10 @@ class Truth:
     #: CLOCK_MONOTONIC (shared by every process on the machine) at each sample, if recorded:
     #: ties the truth clock to the launcher's exactly, however much the mock lags.
     monotonic_s: NDArray[np.float64] | None = None
+    #: The autopilot's own landed verdict (EXTENDED_SYS_STATE on the ground), per sample and
+    #: vehicle: 1 on the ground, 0 not, -1 not reported. External autopilots only, whose
+    #: estimated altitude drifts (PX4 SIH: 1 m over a flight), so height alone cannot say landed.
+    on_ground: NDArray[np.int8] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -274,6 +278,8 @@ def landed_flags(truth: Truth, landed_height_m: float = LANDED_HEIGHT_M) -> dict
         ground_d = d[known[0]]
         height = ground_d - d[known[-1]]
         ok = bool(height < landed_height_m)
+        if truth.on_ground is not None and truth.on_ground.shape == p.shape[:2] and truth.on_ground[-1, k] >= 0:
+            ok = bool(truth.on_ground[-1, k] == 1)  # the autopilot's own verdict beats its drifting altitude
         if truth.armed is not None and truth.armed.shape == p.shape[:2]:
             ok = ok and not bool(truth.armed[known[-1], k])
         out[vid] = ok
@@ -435,6 +441,8 @@ def write_truth_npz(path: Path, truth: Truth) -> None:
         arrays["armed"] = truth.armed
     if truth.monotonic_s is not None:
         arrays["monotonic_s"] = truth.monotonic_s
+    if truth.on_ground is not None:
+        arrays["on_ground"] = truth.on_ground
     np.savez_compressed(path, **arrays)
 
 
@@ -454,6 +462,7 @@ def read_truth_npz(path: Path) -> Truth:
             collisions=meta.get("collisions"),
             collision_radius_m=meta.get("collision_radius_m"),
             monotonic_s=np.asarray(z["monotonic_s"], dtype=float) if "monotonic_s" in z.files else None,
+            on_ground=np.asarray(z["on_ground"], dtype=np.int8) if "on_ground" in z.files else None,
         )
 
 
