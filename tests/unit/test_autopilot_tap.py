@@ -26,7 +26,9 @@ def test_a_silent_vehicle_is_unknown_not_frozen() -> None:
 
 def test_landed_from_the_autopilots_own_verdict_despite_a_drifting_altitude() -> None:
     # PX4 SIH's altitude estimate drifted ~1 m over a flight: height alone says "not landed"
-    samples = [(0.0, 1, 0.0, 0.0, 0.4), (10.0, 1, 0.0, 0.0, -5.0), (20.0, 1, 0.0, 0.0, -0.6)]
+    times = np.arange(0.0, 20.01, 0.2)
+    heights = np.interp(times, [0.0, 10.0, 20.0], [0.4, -5.0, -0.6])
+    samples = [(float(t), 1, 0.0, 0.0, float(d)) for t, d in zip(times, heights)]
     armed = [(0.0, 1, True), (19.5, 1, False)]
     assert not landed_flags(truth_from_reports(samples, armed, [1], 0.0, 0.5))[1]
     on_ground = [(0.0, 1, True), (5.0, 1, False), (19.0, 1, True)]
