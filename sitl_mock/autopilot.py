@@ -428,8 +428,8 @@ class Autopilot:
             self._takeoff_pending = False
         if not self.armed and behaviour != tbl.BEHAVIOUR_OFFBOARD:
             return
-        if behaviour == tbl.BEHAVIOUR_HOLD:
-            self.vehicle.command_hold()
+        if behaviour == tbl.BEHAVIOUR_HOLD or (behaviour == tbl.BEHAVIOUR_NEEDS_RC and not self.vehicle.on_ground):
+            self.vehicle.command_hold()  # a pilot mode entered by a failsafe: sticks centred, it holds
         elif behaviour == tbl.BEHAVIOUR_LAND:
             self.vehicle.command_land()
         elif behaviour == tbl.BEHAVIOUR_RTL:
@@ -520,9 +520,9 @@ class Autopilot:
         # PX4 offboard loss.
         if behaviour == tbl.BEHAVIOUR_OFFBOARD and self.profile.offboard_needs_stream and not self._stream_fresh(now_s):
             action = int(self._params[self._names.offboard_loss_action or ""])
+            # Position mode by default (COM_OBL_RC_ACT 0), as PX4 SIH does without any RC: with
+            # centred (absent) sticks it holds position.
             target = pf.PX4_OFFBOARD_LOSS_ACTIONS.get(action, self.profile.hold_mode)
-            if self._behaviour(target) == tbl.BEHAVIOUR_NEEDS_RC:
-                target = self.profile.hold_mode  # no RC on this link: PX4 falls back to Hold
             self.counters.failsafes += 1
             self._failsafe = True
             self._say(SEV_CRITICAL, self.tables.text_offboard_lost)

@@ -104,6 +104,8 @@ class MavlinkLink:
         self.target_component: int = AUTOPILOT_COMPONENT_ID
         self.last_autopilot_heartbeat = None
         self.last_heartbeat_s: float | None = None
+        #: When the link was last declared lost (injected clock), None if never.
+        self.last_loss_s: float | None = None
         self.link_up = False
         self._signing_guard = None
         self._counters: dict[str, int] = {
@@ -243,6 +245,7 @@ class MavlinkLink:
             if silence_s > self.heartbeat_timeout_s:
                 self.link_up = False
                 self._counters["link_losses"] += 1
+                self.last_loss_s = now_s
                 log.warning(
                     "flight-controller link %s LOST: no autopilot heartbeat for %.1f s", self.url, silence_s
                 )

@@ -154,6 +154,9 @@ class AutopilotProfile:
     #: REQUEST_DATA_STREAM stream id carrying each message (the fallback where
     #: SET_MESSAGE_INTERVAL is refused); empty: the stack has no data streams (PX4).
     data_stream_groups: Mapping[str, int] = field(default_factory=dict)
+    #: Modes the stack's own offboard-loss failsafe may leave the vehicle in while it holds in the
+    #: air (PX4 COM_OBL_RC_ACT: POSCTL by default, seen on PX4 SIH; Hold without RC).
+    failsafe_modes: frozenset[str] = frozenset()
 
     # --- modes -------------------------------------------------------------------------
     def encode_custom_mode(self, mode: str) -> int:
@@ -316,6 +319,7 @@ PX4 = Px4Profile(
     takeoff_mode="AUTO.TAKEOFF",
     takeoff_in_offboard_mode=False,
     offboard_needs_stream=True,
+    failsafe_modes=frozenset({"POSCTL", "ALTCTL", "AUTO.LOITER"}),
     param_encoding="bytewise",
     params=ParamNames(
         takeoff_alt_m="MIS_TAKEOFF_ALT",
@@ -380,6 +384,7 @@ ARDUPILOT = ArduPilotProfile(
     takeoff_mode="GUIDED",
     takeoff_in_offboard_mode=True,
     offboard_needs_stream=False,
+    failsafe_modes=frozenset({"BRAKE", "LOITER"}),
     param_encoding="c_cast",
     params=ParamNames(
         takeoff_alt_m=None,

@@ -48,6 +48,9 @@ LOST_OBSTACLE_MEMORY_S = 60.0
 LOST_OBSTACLE_AGE_S = 0.3
 #: The compute worker running this long past a deadline counts as hung for the systemd watchdog.
 WORKER_STUCK_S = 0.5
+#: A failsafe mode entered this soon after our FC link was lost is the autopilot's offboard-loss
+#: failsafe, ours to undo (later, the same mode is a pilot's choice).
+FAILSAFE_AFTER_LOSS_S = 30.0
 #: One landing attempt may take this long (5 m at PX4's 0.7 m/s is ~7 s; generous for 60 m).
 LAND_TIMEOUT_S = 120.0
 
@@ -252,6 +255,7 @@ class Agent:
         self._stop = asyncio.Event()
         self._loop_stop = asyncio.Event()
         self._publish_count = 0
+        self._pilot_warned = False
 
     def _build_models(self, response: VelocityResponse) -> tuple[DistributedMpc, SafetyFilter]:
         """The MPC and a safety filter for a vehicle model (ControlStep rebuilds with this)."""
@@ -689,16 +693,23 @@ class Agent:
             await asyncio.sleep(MISSION_PERIOD_S)
 
     async def _watch_offboard(self) -> None:
-        """If the autopilot left the offboard mode for its hold mode (link loss failsafe), re-enter it."""
+        """If the autopilot's offboard-loss failsafe took the vehicle into a holding mode, take it
+        back: the hold mode always, one of the profile's other failsafe modes (PX4: POSCTL by
+        default, as PX4 SIH did after a 5 s link drop) only shortly after our FC link was lost,
+        since otherwise a pilot selected it and must not be fought."""
         fc = self.fc
         profile = fc.profile
         if profile is None or not fc.link_up:
             return
         mode = fc.mode
         if mode == profile.offboard_mode or mode is None:
+            self._pilot_warned = False
             return
-        if mode == profile.hold_mode and fc.armed:
-            log.warning("autopilot is in %s (failsafe?); re-entering %s", mode, profile.offboard_mode)
+        last_loss = fc.link.last_loss_s
+        after_loss = last_loss is not None and self.clock.now() - last_loss < FAILSAFE_AFTER_LOSS_S
+        if fc.armed and (mode == profile.hold_mode or (mode in profile.failsafe_modes and after_loss)):
+            log.warning("autopilot is in %s (its failsafe%s); re-entering %s", mode,
+                        " after our link loss" if after_loss else "", profile.offboard_mode)
             try:
                 await fc.start_offboard()
             except Exception:
@@ -706,6 +717,10 @@ class Agent:
         elif mode in (profile.land_mode, profile.rtl_mode):
             log.error("autopilot switched to %s by itself; the mission ends here", mode)
             self.view.command = "land"
+        elif not self._pilot_warned:
+            self._pilot_warned = True
+            log.error("autopilot is in %s, not chosen by us: a pilot or ground station has the vehicle; "
+                      "the agent's setpoints are ignored until offboard is selected again", mode)
 
     async def _land(self) -> None:
         """Land, and keep at it until the vehicle is down: a lost command must not leave it hovering."""

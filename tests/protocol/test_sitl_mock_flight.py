@@ -91,11 +91,12 @@ def test_px4_identity_startup_refusal_arm_takeoff_offboard_failsafe_land():
         lp = _stream_velocity(c, 1, (2.0, 0.0, 0.0), 0,
                               until=lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.x - x0 > 3.0)
         assert lp.vx > 1.5 and abs(lp.y) < 0.3
-        # Offboard loss: stop streaming; after COM_OF_LOSS_T (1 s) PX4 falls back to Hold (no RC).
+        # Offboard loss: stop streaming; after COM_OF_LOSS_T (1 s) PX4 switches to COM_OBL_RC_ACT's
+        # mode, position control by default, even without RC (as PX4 SIH does), and holds there.
         text = c.wait(lambda m: m.get_type() == "STATUSTEXT" and "offboard" in m.text.lower(), 5.0)
         assert text.severity <= 2
         hb = c.wait(lambda m: m.get_type() == "HEARTBEAT", 1.0)
-        assert _mode(hb) == "AUTO.LOITER"
+        assert _mode(hb) == "POSCTL"
         # When, in the vehicle's own time: last setpoint received -> failsafe (exact to a physics step).
         ap = mock.autopilot()
         t_last = mock.call(lambda: ap._setpoint.stamp_s)
