@@ -272,6 +272,13 @@ async def link_drop(v: Vehicle) -> dict[str, Any]:
     cfg["logging"]["dir"] = str(v.run_dir / "agent")
     path = v.run_dir / "swarm.yaml"
     path.write_text(yaml.safe_dump(cfg))
+    import threading
+
+    modes: list[tuple[float, str]] = []  # the autopilot's mode changes, read passively where it streams to a GCS
+    watching = threading.Event()
+    watching.set()
+    if v.target == "real":
+        threading.Thread(target=_watch_gcs_modes, args=(modes, watching), daemon=True).start()
     log = open(v.run_dir / "agent.log", "wb")
     agent = subprocess.Popen([sys.executable, "-c", "import sys; from agent.cli import main; sys.exit(main())",
                               "--id", "1", "--config", str(path)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
@@ -287,14 +294,17 @@ async def link_drop(v: Vehicle) -> dict[str, Any]:
             await asyncio.sleep(0.2)
         await asyncio.sleep(6.0)
         proxy.up = False
+        t_cut = time.monotonic()
         await asyncio.sleep(5.0)
         proxy.up = True
+        t_restored = time.monotonic()
         t_up = loop.time()
         while "phase landing -> landed" not in (text := (v.run_dir / "agent.log").read_text(errors="replace")):
             if loop.time() - t_up > 120 or agent.poll() is not None:
                 raise RuntimeError("the agent did not finish:\n" + text[-3000:])
             await asyncio.sleep(0.5)
     finally:
+        watching.clear()
         if agent.poll() is None:
             agent.send_signal(signal.SIGTERM)
             try:
@@ -304,16 +314,38 @@ async def link_drop(v: Vehicle) -> dict[str, Any]:
     text = (v.run_dir / "agent.log").read_text(errors="replace")
     stats_path = v.run_dir / "agent" / "agent-1" / "loop_stats.json"
     stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+    during = [m for t, m in modes if t_cut <= t < t_restored + 1.0]
+    after = [m for t, m in modes if t_restored + 1.0 <= t]
     return {
         "exit_code": agent.returncode,
         "lost": "LOST" in text,
         "recovered": "RECOVERED" in text,
         "reentered_offboard": "re-entering OFFBOARD" in text,
+        "modes_during_drop": sorted(set(during)),
+        "offboard_again": "re-entering OFFBOARD" in text or "OFFBOARD" in after,
         "landed": "phase landing -> landed" in text,
         "link_losses": stats.get("fc_counters", {}).get("link_losses"),
         "dropped_datagrams": proxy.dropped,
         "mission_failed": "mission failed" in text,
     }
+
+
+def _watch_gcs_modes(out: list[tuple[float, str]], watching: Any) -> None:
+    """PX4's mode changes from the heartbeats it sends to the GCS port (never sending there),
+    while `watching` (a threading.Event) is set."""
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection("udpin:127.0.0.1:14550")
+    last = None
+    while watching.is_set():
+        m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+        if m is None or m.get_srcComponent() != 1:
+            continue
+        mode = pf.PX4.decode_custom_mode(m.custom_mode) or str(m.custom_mode)
+        if mode != last:
+            out.append((time.monotonic(), mode))
+            last = mode
+    conn.close()
 
 
 def _free_tcp_port() -> int:

@@ -85,5 +85,8 @@ def test_agent_recovers_its_vehicle_after_the_fc_link_drops_for_5_s(kit: Path, n
     r = run_scenario(netns, kit, "link_drop", "real", tmp_path)
     assert r["dropped_datagrams"] > 50, r  # the link really was cut
     assert r["lost"] and r["recovered"] and r["link_losses"] == 1, r
-    assert r["reentered_offboard"], r  # PX4's failsafe took the vehicle into hold; the agent took it back
+    # PX4's failsafe took the vehicle out of offboard during the drop (POSCTL); afterwards it flies
+    # offboard again (PX4 main restores the mode once setpoints return; the agent re-enters otherwise)
+    assert "POSCTL" in r["modes_during_drop"] or r["reentered_offboard"], r
+    assert r["offboard_again"], r
     assert r["landed"] and not r["mission_failed"] and r["exit_code"] == 0, r
