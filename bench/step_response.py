@@ -17,7 +17,7 @@ model, TWO_LAG (unity gain, fast lag + slow tail), catches PI-loop-against-drag 
 neither FOPDT nor SOPDT describes; `preferred_model` names the simplest model that fits.
 
 Targets: `arducopter` and `px4` start the SITL kit (`--kit`, default $SWARM_SITL_KIT else
-/work/shared/sitl); `mock-px4` / `mock-ardupilot` start `sitl-mock --id 1 --profile ...`.
+../shared/sitl beside the repository); `mock-px4` / `mock-ardupilot` start `sitl-mock --id 1 --profile ...`.
 Every flight runs inside a private network namespace: the script re-executes itself under
 `unshare -n` (root) or `unshare -rn`, brings lo up, and flies there (`--no-unshare`: the caller
 already did so; checked: lo must be the only interface).
@@ -945,7 +945,8 @@ def latency_stats(t_recv_s: np.ndarray, time_boot_ms: np.ndarray,
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--target", choices=["arducopter", "px4", "mock-px4", "mock-ardupilot"])
-    p.add_argument("--kit", default=os.environ.get("SWARM_SITL_KIT", "/work/shared/sitl"), help="SITL kit folder")
+    default_kit = os.environ.get("SWARM_SITL_KIT") or str(Path(__file__).resolve().parents[2] / "shared" / "sitl")
+    p.add_argument("--kit", default=default_kit, help="SITL kit folder (default: $SWARM_SITL_KIT, else ../shared/sitl)")
     p.add_argument("--out", help="output folder (default /tmp/steps/<target>)")
     p.add_argument("--analyse", metavar="CSV", help="re-fit an existing samples.csv; no flight")
     p.add_argument("--alt-m", type=float, default=10.0, help="take-off altitude, relative (>= 0.5 m/s x hold + 3)")

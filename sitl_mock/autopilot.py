@@ -232,6 +232,7 @@ class Autopilot:
         self._landed_since_s: float | None = None
         self._takeoff_pending = False
         self._failsafe = False
+        self._offboard_lost_mode: str | None = None  # the mode PX4's offboard-loss failsafe chose
         self._setpoint: Setpoint | None = None
         self._setpoint_applied: Setpoint | None = None
         self._guided_braked = False
@@ -517,6 +518,16 @@ class Autopilot:
                 self._enter_mode(self.tables.after_takeoff_mode, now_s)
             elif self._behaviour() == tbl.BEHAVIOUR_OFFBOARD:
                 self.vehicle.command_hold()
+        # PX4 main: the offboard-loss failsafe ends when the setpoints come back, and the vehicle
+        # returns to OFFBOARD by itself (seen on PX4 SIH after a 5 s link drop).
+        if (self._offboard_lost_mode is not None and self.mode == self._offboard_lost_mode
+                and self.tables.restores_offboard_after_loss and self._stream_fresh(now_s)):
+            self._offboard_lost_mode = None
+            self._say(SEV_INFO, "Failsafe deactivated: offboard signal regained")
+            self._enter_mode(self.profile.offboard_mode, now_s)
+            behaviour = self._behaviour()
+        elif self._offboard_lost_mode is not None and self.mode != self._offboard_lost_mode:
+            self._offboard_lost_mode = None  # someone chose another mode: the failsafe is over
         # PX4 offboard loss.
         if behaviour == tbl.BEHAVIOUR_OFFBOARD and self.profile.offboard_needs_stream and not self._stream_fresh(now_s):
             action = int(self._params[self._names.offboard_loss_action or ""])
@@ -527,6 +538,7 @@ class Autopilot:
             self._failsafe = True
             self._say(SEV_CRITICAL, self.tables.text_offboard_lost)
             self._enter_mode(target, now_s)
+            self._offboard_lost_mode = target
         # ArduPilot GUIDED velocity timeout: brake and hover, stay in GUIDED.
         elif (
             behaviour == tbl.BEHAVIOUR_OFFBOARD

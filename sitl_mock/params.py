@@ -215,6 +215,8 @@ class ProfileTables:
     #: The vehicle model's velocity-setpoint path for this stack (VehicleParams overrides), fitted
     #: to step responses of the real SITL binary (see VELOCITY_RESPONSE_NOTE).
     velocity_response: Mapping[str, float] = field(default_factory=dict)
+    #: The offboard-loss failsafe ends when setpoints come back: back to offboard by itself (PX4 main).
+    restores_offboard_after_loss: bool = False
     #: Chance that the ACK of the first accepted ARM / LAND after boot is lost (PX4 with several
     #: clients; the command acts, and a resend is ACKed at once).
     first_ack_loss_probability: float = 0.0
@@ -319,6 +321,7 @@ PX4_TABLES = ProfileTables(
     default_stream_rates_hz=DEFAULT_STREAM_RATES_HZ,  # PX4 streams on its links unasked
     heartbeat_on_mode_change=False,
     velocity_response=PX4_VELOCITY_RESPONSE,
+    restores_offboard_after_loss=True,
     first_ack_loss_probability=0.25,
 )
 

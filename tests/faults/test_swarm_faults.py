@@ -90,10 +90,11 @@ def test_kill9_one_agent_in_flight_failsafe_neighbours_mark_lost_keep_away_and_r
         assert t_lost is not None and 0.0 <= t_lost - t_kill < 1.0, (i, t_lost and t_lost - t_kill)
         print(f"drone {i} marked drone {victim} lost {t_lost - t_kill:.3f} s after kill -9 (log stamps, ms)")
 
-    # Its vehicle entered the offboard-loss failsafe (PX4 default: Hold, no RC on this link).
+    # Its vehicle entered the offboard-loss failsafe (PX4 default COM_OBL_RC_ACT 0: Position mode,
+    # also without RC, holding where it is; seen on PX4 SIH).
     mock = run.mock_log()
     assert _lines(mock, "Failsafe activated: offboard signal lost") or _lines(mock, f"sys {victim}: mode OFFBOARD -> "), mock[-2000:]
-    assert _lines(mock, f"sys {victim}: mode OFFBOARD -> AUTO.LOITER"), _lines(mock, f"sys {victim}:")
+    assert _lines(mock, f"sys {victim}: mode OFFBOARD -> POSCTL"), _lines(mock, f"sys {victim}:")
     assert summary["agent_exit_codes"][str(victim)] == -signal.SIGKILL
 
     # Ground truth: no collision, nobody ever closer than the safety distance.
@@ -208,10 +209,11 @@ def test_link_drop_on_one_drone_packet_loss_and_zenoh_garbage_swarm_still_flies_
     # (3 s without a 1 Hz heartbeat, the last one up to ~1-2 s before the cut with 20 % loss)
     assert any(t is not None and t_drop + 0.5 <= t <= t_restore + 1.0 for t in lost), (t_drop, lost)
     assert any(t is not None and t_restore <= t <= t_restore + 10.0 for t in back), (t_restore, back)
-    # The vehicle's own offboard-loss failsafe fired during the drop, and the agent took it back.
+    # The vehicle's own offboard-loss failsafe fired during the drop, and it flies offboard again
+    # (PX4 main returns to OFFBOARD once setpoints come back; else the agent re-enters it).
     mock = run.mock_log()
-    assert _lines(mock, f"sys {dropped_id}: mode OFFBOARD -> AUTO.LOITER"), _lines(mock, f"sys {dropped_id}:")
-    back_lines = _lines(mock, f"sys {dropped_id}: mode AUTO.LOITER -> OFFBOARD")
+    assert _lines(mock, f"sys {dropped_id}: mode OFFBOARD -> POSCTL"), _lines(mock, f"sys {dropped_id}:")
+    back_lines = _lines(mock, f"sys {dropped_id}: mode POSCTL -> OFFBOARD")
     assert back_lines, _lines(mock, f"sys {dropped_id}:")
     # 20 % loss really happened (the mock counts it) and the swarm flew through it.
     assert "dropped_up_loss" in mock and "dropped_down_loss" in mock, _lines(mock, "counters")
