@@ -142,8 +142,8 @@ class VehicleParams:
     #  * ArduCopter's input shaping: a kinematic target that approaches the setpoint with a
     #    square-root law, accelerations at most shaping_accel and changing at most shaping_jerk
     #    (0: no shaping), tracked with its acceleration as feed-forward;
-    #  * a slow share (PX4 SIH): that share of a step arrives only through a slow lag (its
-    #    velocity integrator working against the simulated drag).
+    #  * a slow share (PX4 SIH, horizontal): that share of a step arrives only through a slow
+    #    lag (its velocity integrator working against the simulated drag).
     velocity_dead_time_s: float = 0.0
     shaping_jerk_xy_m_s3: float = 0.0
     shaping_accel_xy_m_s2: float = 0.0
@@ -844,15 +844,16 @@ class Vehicle:
         return (*self._goto(self._hold_target, (0.0, 0.0, 0.0), en, ee, ed, self._lim_up), 0.0, 0.0, 0.0)
 
     def _slow_path(self, dt: float, vn: float, ve: float, vd: float) -> tuple[float, float, float]:
-        """(1 - share) of the setpoint at once, the rest through a slow lag (PX4 SIH)."""
+        """Horizontally, (1 - share) of the setpoint at once, the rest through a slow lag (PX4 SIH:
+        its vertical answer has no such tail)."""
         p = self._p
         st = self._slow if self._slow is not None else [vn, ve, vd]
         c = dt / (p.slow_tau_s + dt)
-        for k, u in enumerate((vn, ve, vd)):
-            st[k] += c * (u - st[k])
+        st[0] += c * (vn - st[0])
+        st[1] += c * (ve - st[1])
         self._slow = st
         w = p.slow_share
-        return ((1 - w) * vn + w * st[0], (1 - w) * ve + w * st[1], (1 - w) * vd + w * st[2])
+        return (1 - w) * vn + w * st[0], (1 - w) * ve + w * st[1], vd
 
     def _shape(self, dt: float, vn: float, ve: float, vd: float) -> tuple[float, float, float, float, float, float]:
         """ArduCopter's velocity input shaping: the kinematic target moves toward the setpoint with

@@ -74,6 +74,9 @@ async def _fly(profile: str, log_path: Path) -> None:
             await _first(tel.subscribe_armed(), bool, 5.0)
             await action.takeoff()
             await _first(tel.subscribe_position(), lambda p: p.relative_altitude_m > 1.5, 20.0)
+            # then the climb settles, so offboard starts from a hover (the stacks answer a setpoint
+            # only after their dead time: stopping a 1.5 m/s climb takes half a metre)
+            await _first(tel.subscribe_position_velocity_ned(), lambda pv: abs(pv.velocity.down_m_s) < 0.15, 20.0)
             await offboard.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
             await offboard.start()
             start = await _first(tel.subscribe_position_velocity_ned(), lambda pv: True, 5.0)

@@ -6,9 +6,10 @@ the stack behaviours it relies on hold on them and on the mock alike.
   position reports read passively (ArduCopter's monitor ports, PX4's GCS port), never on what
   the agents say: every step completes well inside its timeout, the final formation error, the
   true separation, every vehicle landed and disarmed.
-* Single vehicle, real and mock (tests/real_autopilot/scenarios.py): ArduPilot's GUIDED timeout
-  and its early-GUIDED revert, PX4's offboard-loss failsafe, and the whole agent getting its
-  vehicle back after the FC link drops for 5 s.
+* Single vehicle (tests/real_autopilot/scenarios.py): ArduPilot's GUIDED timeout and its
+  early-GUIDED revert (this one parameterised over the real binary and the mock), PX4's
+  offboard-loss failsafe, and the whole agent getting its vehicle back after the FC link drops
+  for 5 s.
 """
 
 from __future__ import annotations
@@ -45,11 +46,11 @@ def test_three_real_autopilots_fly_the_default_mission(stack: str, kit: Path, ne
     assert proc.returncode == 0, why
 
 
-@pytest.mark.parametrize("target", ["mock", "real"])
-def test_ardupilot_guided_timeout_brakes_and_stays_guided(target: str, kit: Path, netns, tmp_path: Path) -> None:
-    if target == "real":
-        need_stack(kit, "ardupilot")
-    r = run_scenario(netns, kit, "guided_timeout", target, tmp_path)
+# The mock's side of these two is in tests/protocol/test_sitl_mock_flight.py (at 4x speed);
+# scenarios.py runs them against the mock too (--target mock) for a side-by-side check.
+def test_ardupilot_guided_timeout_brakes_and_stays_guided(kit: Path, netns, tmp_path: Path) -> None:
+    need_stack(kit, "ardupilot")
+    r = run_scenario(netns, kit, "guided_timeout", "real", tmp_path)
     speeds = r["speed_after_s"]
     assert speeds["1.5"] > 0.7 and speeds["2.5"] > 0.5, r  # flies on after the last setpoint ...
     assert speeds["5.0"] < 0.3 and speeds["6.5"] < 0.15, r  # ... until GUID_TIMEOUT (3 s), then brakes
@@ -68,11 +69,9 @@ def test_ardupilot_reverts_a_guided_set_right_after_boot(target: str, kit: Path,
     assert r["second_ack"] == 0 and r["second_modes"] and all(m == guided for m in r["second_modes"]), r
 
 
-@pytest.mark.parametrize("target", ["mock", "real"])
-def test_px4_leaves_offboard_when_the_setpoints_stop(target: str, kit: Path, netns, tmp_path: Path) -> None:
-    if target == "real":
-        need_stack(kit, "px4")
-    r = run_scenario(netns, kit, "offboard_loss", target, tmp_path)
+def test_px4_leaves_offboard_when_the_setpoints_stop(kit: Path, netns, tmp_path: Path) -> None:
+    need_stack(kit, "px4")
+    r = run_scenario(netns, kit, "offboard_loss", "real", tmp_path)
     # COM_OF_LOSS_T 1 s, seen in the next 1 Hz heartbeat: the agent's keep-alive window must be shorter
     assert 0.8 <= r["left_offboard_after_s"] <= 3.0, r
     # COM_OBL_RC_ACT 0: position control, also without RC (seen on PX4 SIH), holding position
