@@ -14,8 +14,16 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# The real-autopilot tests (skipped without a SITL kit) mostly wait for real-time simulators:
+# they run beside the CPU-bound unit tests, then the multi-process SITL tests run alone, so the
+# whole suite stays under 15 minutes on 2 cores.
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	@rm -f .real_autopilot.log; \
+	$(PY) -m pytest -q -p no:cacheprovider tests/real_autopilot > .real_autopilot.log 2>&1 & real=$$!; \
+	$(PY) -m pytest -q tests/unit tests/runtime; unit=$$?; \
+	wait $$real; realrc=$$?; echo "--- tests/real_autopilot:"; cat .real_autopilot.log; \
+	$(PY) -m pytest -q tests --ignore=tests/unit --ignore=tests/runtime --ignore=tests/real_autopilot; rest=$$?; \
+	test $$unit -eq 0 -a $$realrc -eq 0 -a $$rest -eq 0
 
 demo: $(STAMP)
 	$(VENV)/bin/swarm-sim --drones 5

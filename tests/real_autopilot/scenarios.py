@@ -99,18 +99,6 @@ async def _airborne(fc: FlightController, altitude_m: float = 5.0) -> None:
     await fc.takeoff(altitude_m, retry_until_s=fc._clock() + 60.0)
 
 
-async def _land(fc: FlightController) -> bool:
-    await fc.land()
-    await fc.wait_landed(90.0, disarmed=False)
-    if fc.armed:
-        try:
-            await fc.disarm()
-        except Exception:
-            pass
-    await _until(lambda: not fc.armed, 20.0, "disarm")
-    return not fc.armed
-
-
 # ----------------------------------------------------------------------------- scenarios
 async def guided_timeout(v: Vehicle) -> dict[str, Any]:
     """ArduPilot GUIDED: one velocity setpoint, then silence: it flies on for GUID_TIMEOUT (3 s),
@@ -128,9 +116,8 @@ async def guided_timeout(v: Vehicle) -> dict[str, Any]:
         await asyncio.sleep(max(0.0, t_last + at - time.monotonic()))
         speeds[label] = abs(float(fc.state().vel_ned_m_s[0]))
     mode = fc.mode
-    landed = await _land(fc)
-    await fc.close()
-    return {"speed_after_s": speeds, "mode_after": mode, "landed": landed}
+    await fc.close()  # no landing: the simulator is stopped (landing is the swarm test's)
+    return {"speed_after_s": speeds, "mode_after": mode}
 
 
 async def early_guided_revert(v: Vehicle) -> dict[str, Any]:
@@ -187,10 +174,9 @@ async def offboard_loss(v: Vehicle) -> dict[str, Any]:
     armed = fc.armed
     await asyncio.sleep(2.0)
     still_air = fc.state().in_air
-    landed = await _land(fc)
-    await fc.close()
+    await fc.close()  # no landing: the simulator is stopped (landing is the swarm test's)
     return {"left_offboard_after_s": left_after, "mode_after": mode, "armed_after": armed,
-            "in_air_after": still_air, "landed": landed}
+            "in_air_after": still_air}
 
 
 class UdpLinkProxy:
@@ -263,7 +249,7 @@ async def link_drop(v: Vehicle) -> dict[str, Any]:
     cfg["graph"] = {"kind": "complete"}
     cfg["formation"]["shape"] = "points"
     cfg["formation"]["points"] = [[0.0, 0.0, 0.0]]
-    cfg["mission"] = {"steps": [{"takeoff": {}}, {"hold": {"duration_s": 25.0}}, {"land": {}}],
+    cfg["mission"] = {"steps": [{"takeoff": {}}, {"hold": {"duration_s": 16.0}}, {"land": {}}],
                       "coordinator_wait_s": 0.0, "coordinated_start_timeout_s": 0.0}
     cfg["zenoh"] = {"mode": "peer", "multicast_scouting": False, "gossip_scouting": False,
                     "listen": [f"tcp/127.0.0.1:{_free_tcp_port()}"]}

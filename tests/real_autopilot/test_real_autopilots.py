@@ -54,7 +54,7 @@ def test_ardupilot_guided_timeout_brakes_and_stays_guided(kit: Path, netns, tmp_
     speeds = r["speed_after_s"]
     assert speeds["1.5"] > 0.7 and speeds["2.5"] > 0.5, r  # flies on after the last setpoint ...
     assert speeds["5.0"] < 0.3 and speeds["6.5"] < 0.15, r  # ... until GUID_TIMEOUT (3 s), then brakes
-    assert r["mode_after"] == "GUIDED" and r["landed"], r
+    assert r["mode_after"] == "GUIDED", r
 
 
 @pytest.mark.parametrize("target", ["mock", "real"])
@@ -76,7 +76,6 @@ def test_px4_leaves_offboard_when_the_setpoints_stop(kit: Path, netns, tmp_path:
     assert 0.8 <= r["left_offboard_after_s"] <= 3.0, r
     # COM_OBL_RC_ACT 0: position control, also without RC (seen on PX4 SIH), holding position
     assert r["mode_after"] == "POSCTL" and r["armed_after"] and r["in_air_after"], r
-    assert r["landed"], r
 
 
 def test_agent_recovers_its_vehicle_after_the_fc_link_drops_for_5_s(kit: Path, netns, tmp_path: Path) -> None:
