@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from agent.fc import profiles as pf  # noqa: E402
 from agent.fc.client import FlightController  # noqa: E402
+from agent.sim.ports import free_tcp_port, free_udp_port  # noqa: E402
 
 ARDUCOPTER_URL = "tcp:127.0.0.1:5760"
 PX4_URL = "udpin:127.0.0.1:14540"
@@ -226,21 +227,13 @@ class UdpLinkProxy:
         loop.add_reader(self.sock_agent, from_agent)
 
 
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 async def link_drop(v: Vehicle) -> dict[str, Any]:
     """The whole agent, one drone, its FC link through a relay that is cut for 5 s while it holds
     in the air: the agent must see the link go and come back, get its vehicle back from the
     autopilot's failsafe into offboard, finish the mission and land."""
     import yaml
 
-    agent_port = _free_udp_port()
+    agent_port = free_udp_port()
     proxy = UdpLinkProxy(14540, ("127.0.0.1", 14580), agent_port)
     await proxy.run()
     cfg = yaml.safe_load((REPO / "config" / "swarm.yaml").read_text())
@@ -252,7 +245,7 @@ async def link_drop(v: Vehicle) -> dict[str, Any]:
     cfg["mission"] = {"steps": [{"takeoff": {}}, {"hold": {"duration_s": 16.0}}, {"land": {}}],
                       "coordinator_wait_s": 0.0, "coordinated_start_timeout_s": 0.0}
     cfg["zenoh"] = {"mode": "peer", "multicast_scouting": False, "gossip_scouting": False,
-                    "listen": [f"tcp/127.0.0.1:{_free_tcp_port()}"]}
+                    "listen": [f"tcp/127.0.0.1:{free_tcp_port()}"]}
     cfg["fc"]["url"] = f"udpin:127.0.0.1:{agent_port}"
     cfg["fc"]["profile"] = "px4"
     cfg["logging"]["dir"] = str(v.run_dir / "agent")
@@ -332,14 +325,6 @@ def _watch_gcs_modes(out: list[tuple[float, str]], watching: Any) -> None:
             out.append((time.monotonic(), mode))
             last = mode
     conn.close()
-
-
-def _free_tcp_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 SCENARIOS = {
