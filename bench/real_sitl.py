@@ -40,16 +40,14 @@ def _stamp(line: str) -> float | None:
     return datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp() if m else None
 
 
-def time_to_ready_s(log: Path) -> float | None:
-    """From the agent's first log line to 'flight controller ... is ready'."""
-    first = None
+def time_to_ready_s(log: Path, started_s: float) -> float | None:
+    """From `started_s` (wall clock, the simulators' start) to the agent's 'flight controller ...
+    is ready' (swarm-sim's own wait for drone 1's home comes first, so the agents' logs alone
+    would say seconds)."""
     for line in log.read_text(errors="replace").splitlines():
         t = _stamp(line)
-        if t is None:
-            continue
-        first = t if first is None else first
-        if "is ready (checks held" in line:
-            return t - first
+        if t is not None and "is ready (checks held" in line:
+            return t - started_s
     return None
 
 
@@ -88,20 +86,34 @@ def response_error(stack: str, csv: Path) -> dict[str, Any]:
 
     params = replace(VehicleParams(), **tables_for(profile_named(stack)).velocity_response)
     out: dict[str, Any] = {"recording": str(csv)}
+    # PX4 SIH's velocity estimate is noisy (+-0.1-0.2 m/s, single steps' 90 % times scatter from 3
+    # to 18 s): compare the mean normalised response of its steps (it is linear); ArduCopter's is
+    # clean but amplitude-dependent: compare step by step.
+    mean_only = stack == "px4"
     for label, axes in (("horizontal", (0, 1)), ("vertical", (2,))):
         hold = 20.0 if stack == "px4" else 6.0
-        steps = fit.real_steps(csv, axes, hold)
+        steps = [st for st in fit.real_steps(csv, axes, hold) if st["hold_s"] >= hold - 0.5]
         if not steps:
             continue
+        sims = fit.simulate(params, steps)
+        pairs = []
+        if mean_only:
+            grid = np.arange(0.0, hold - 0.5, 0.02)
+            r = np.mean([np.interp(grid, st["t_s"], (st["y"] - st["y0"]) / st["step"]) for st in steps], axis=0)
+            m = np.mean([np.interp(grid, st["t_s"], (y - st["u0"]) / st["step"]) for st, y in zip(steps, sims)], axis=0)
+            pairs.append((fit.figures(grid, r, 0.0, 1.0, hold - 0.5, fopdt=False),
+                          fit.figures(grid, m, 0.0, 1.0, hold - 0.5, fopdt=False)))
+        else:
+            for st, y in zip(steps, sims):
+                pairs.append((st["figures"], fit.figures(st["t_s"], y, st["u0"], st["step"], st["hold_s"], fopdt=False)))
         rise, over = [], []
-        for st, y in zip(steps, fit.simulate(params, steps)):
-            real = st["figures"]
-            mock = fit.figures(st["t_s"], y, st["u0"], st["step"], st["hold_s"], fopdt=False)
+        for real, mock in pairs:
             for k in ("rise_10_90_s", "rise_90_from_cmd_s", "rise_50_from_cmd_s"):
                 if real[k] and mock[k]:
                     rise.append(abs(mock[k] - real[k]) / real[k])
             over.append(abs(mock["overshoot_pct"] - real["overshoot_pct"]))
-        out[label] = {"steps": len(steps), "worst_rise_time_error_rel": max(rise) if rise else None,
+        out[label] = {"steps": len(steps), "compared": "mean response" if mean_only else "each step",
+                      "worst_rise_time_error_rel": max(rise) if rise else None,
                       "median_rise_time_error_rel": float(np.median(rise)) if rise else None,
                       "worst_overshoot_diff_pct": max(over) if over else None}
     return out
@@ -111,13 +123,14 @@ def fly(stack: str, kit: Path, netns: Netns, work: Path) -> dict[str, Any]:
     d = work / stack
     d.mkdir(parents=True)
     t0 = time.monotonic()
+    started_wall = time.time()
     proc = netns.run(swarm_script(stack, kit, d / "sitl", d / "run", d / "summary.json"), 900.0, d / "run.log")
     wall = time.monotonic() - t0
     if not (d / "summary.json").is_file():
         return {"error": f"no summary (rc {proc.returncode})", "log_tail": (d / "run.log").read_text()[-2000:]}
     s = json.loads((d / "summary.json").read_text())
     agents = sorted((d / "run" / "agents").glob("agent-*"))
-    ready = [time_to_ready_s(d / "run" / "logs" / f"{a.name}.log") for a in agents]
+    ready = [time_to_ready_s(d / "run" / "logs" / f"{a.name}.log", started_wall) for a in agents]
     responses, spreads = {}, {}
     for a in agents:
         stats_path = a / "loop_stats.json"
@@ -153,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps-px4", type=Path, help="bench/step_response.py samples.csv (20 s holds) of PX4")
     ap.add_argument("--record-steps", action="store_true", help="record fresh step responses first")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    ap.add_argument("--no-fly", action="store_true", help="only the mock-versus-real response comparison")
     a = ap.parse_args(argv)
     kit = (a.kit or kit_path()).resolve()
     prefix = _netns_prefix()
@@ -166,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tempfile.mkdtemp(prefix="real-sitl-"))
     result: dict[str, Any] = {"kit": str(kit), "work_dir": str(work)}
     for stack in [s.strip() for s in a.stacks.split(",") if s.strip()]:
-        entry = fly(stack, kit, netns, work)
+        entry = {} if a.no_fly else fly(stack, kit, netns, work)
         csv = getattr(a, f"steps_{stack}")
         if csv is None and a.record_steps:
             target = "arducopter" if stack == "ardupilot" else "px4"
