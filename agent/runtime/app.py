@@ -233,7 +233,7 @@ class Agent:
             consensus_gain=c.consensus_gain,
             max_speed_m_s=c.max_speed_xy_m_s,
             mpc_budget_s=c.stage_budget_s.mpc,
-            fallback_safety=self._build_models(prior)[1],
+            fallback_safety=self._build_filter(prior),
             response=prior,
             models=self._build_models,
             command_period_s=1.0 / c.rate_hz,
@@ -259,8 +259,11 @@ class Agent:
 
     def _build_models(self, response: VelocityResponse) -> tuple[DistributedMpc, SafetyFilter]:
         """The MPC and a safety filter for a vehicle model (ControlStep rebuilds with this)."""
+        return self._build_mpc(response), self._build_filter(response)
+
+    def _build_mpc(self, response: VelocityResponse) -> DistributedMpc:
         c, s = self.cfg.control, self.cfg.safety
-        mpc = DistributedMpc(
+        return DistributedMpc(
             MpcConfig(
                 horizon_steps=c.horizon_steps,
                 dt_s=c.mpc_dt_s,
@@ -281,7 +284,10 @@ class Agent:
                 command_period_s=1.0 / c.rate_hz,
             )
         )
-        safety = make_safety_filter(
+
+    def _build_filter(self, response: VelocityResponse) -> SafetyFilter:
+        c, s = self.cfg.control, self.cfg.safety
+        return make_safety_filter(
             SafetyConfig(
                 safety_distance_m=s.safety_distance_m,
                 max_speed_xy_m_s=c.max_speed_xy_m_s,
@@ -296,7 +302,6 @@ class Agent:
                 kind=s.filter,
             )
         )
-        return mpc, safety
 
     # --- TickHandler -----------------------------------------------------------------------
     def plan(self, now_s: float) -> TickPlan:
