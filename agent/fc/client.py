@@ -19,6 +19,9 @@ Why it is shaped like this:
 * Ready means every check has held for `ready_hold_s` (ArduCopter's checks flap while its EKF
   settles); during start-up a refused arm, mode change or takeoff is retried until the
   profile's start-up window closes (`takeoff(retry_until_s=)`).
+* Waits use `asyncio.timeout`, never `asyncio.wait_for`: on Python 3.11, wait_for returns the
+  result when the awaited future completes in the same step as a cancel (CPython gh-86296), so
+  a task cancelled while an ACK arrived ran on, and `close()` (an agent's shutdown) hung.
 """
 
 from __future__ import annotations
@@ -260,8 +263,9 @@ class FlightController:
                     )
                 step = min(step, timeout_s - waited)
             try:
-                await asyncio.wait_for(self.link.wait_connected(), step)
-            except asyncio.TimeoutError:
+                async with asyncio.timeout(step):
+                    await self.link.wait_connected()
+            except TimeoutError:
                 log.warning(
                     "waiting for flight controller at %s (%.0f s so far; still retrying)",
                     self.url,
@@ -355,8 +359,9 @@ class FlightController:
                         if remaining <= 0:
                             break
                         try:
-                            ack = await asyncio.wait_for(queue.get(), remaining)
-                        except asyncio.TimeoutError:
+                            async with asyncio.timeout(remaining):  # not wait_for (module docstring)
+                                ack = await queue.get()
+                        except TimeoutError:
                             break
                         if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
                             in_progress = True
@@ -387,8 +392,9 @@ class FlightController:
                 if remaining <= 0:
                     return False
                 try:
-                    armed, mode = await asyncio.wait_for(queue.get(), remaining)
-                except asyncio.TimeoutError:
+                    async with asyncio.timeout(remaining):
+                        armed, mode = await queue.get()
+                except TimeoutError:
                     return False
                 beats += 1
                 run = run + 1 if predicate(armed, mode) else 0

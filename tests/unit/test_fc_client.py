@@ -353,3 +353,29 @@ async def test_autopilot_statustext_is_logged_with_its_severity(caplog) -> None:
     rec = [r for r in caplog.records if "PreArm" in r.getMessage()][0]
     assert rec.levelno == logging.ERROR
     await _done(fc, ap)
+
+
+@async_test
+async def test_a_cancel_that_meets_an_arriving_ack_is_not_swallowed() -> None:
+    # CPython 3.11's asyncio.wait_for returns the result when the awaited future completes in the
+    # same step as the cancel (gh-86296): the stream keeper then ran on after close() cancelled it,
+    # and close() hung. The ACK and the cancel here land in the same loop step, every time.
+    fc, ap = await _connect()
+    cmd = mavlink.MAV_CMD_REQUEST_MESSAGE
+    ap.ignore_first_n[cmd] = 1  # the real ACK never comes: we inject it at the right moment
+    for lag_steps in range(4):  # the race window is a loop step or two wide: cover each position
+        task = asyncio.get_running_loop().create_task(fc.command_long(cmd, (0,), timeout_s=5.0, retries=0))
+        await until(lambda: cmd in fc._ack_queues, what="command outstanding")
+        ap.ignore_first_n[cmd] = 1
+        ack = fc.link.mav.command_ack_encode(cmd, mavlink.MAV_RESULT_ACCEPTED)
+        fc._ack_queues[cmd].put_nowait(ack)
+        for _ in range(lag_steps):
+            await asyncio.sleep(0)
+        pending = task.cancel()  # False: it had already finished, and the result stands
+        try:
+            result = await task
+        except asyncio.CancelledError:
+            assert pending
+            continue
+        assert not pending, f"cancel swallowed (lag {lag_steps} steps): returned {result}"
+    await _done(fc, ap)
