@@ -161,7 +161,12 @@ def truth_from_reports(
         return rr.Truth(np.zeros(0), ids, np.zeros((0, len(ids), 3)), source="autopilot-monitor")
     t_first = min(s[0] for s in samples)
     t_last = max(s[0] for s in samples)
-    grid = np.arange(t_first, t_last + 1e-9, period_s)
+    # A disarm or landed report just after the last position (the run ends on the agents' word,
+    # and a 1 Hz heartbeat may be the last thing heard) still counts: the grid runs on to it,
+    # the last position held, as any position is held across a gap up to MAX_GAP_S.
+    t_flags = [f[0] for f in (*armed, *landed) if t_last < f[0] <= t_last + MAX_GAP_S]
+    t_last = max([t_last, *t_flags])
+    grid = np.arange(t_first, t_last + period_s, period_s)  # the last point at or after every report
     pos = np.full((grid.size, len(ids), 3), np.nan)
     arm = np.zeros((grid.size, len(ids)), dtype=bool)
     on_ground = np.full((grid.size, len(ids)), -1, dtype=np.int8)

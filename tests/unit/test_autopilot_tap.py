@@ -36,3 +36,16 @@ def test_landed_from_the_autopilots_own_verdict_despite_a_drifting_altitude() ->
     assert landed_flags(t)[1]
     still_armed = truth_from_reports(samples, [(0.0, 1, True)], [1], 0.0, 0.5, on_ground)
     assert not landed_flags(still_armed)[1]
+
+
+def test_a_disarm_heard_after_the_last_position_still_counts() -> None:
+    # Seen on real ArduCopter: the run ended right after the disarm heartbeats, before the next
+    # position report; the vehicles were down and disarmed but judged "armed" at the grid's end.
+    samples = [(t, 1, 0.0, 0.0, -0.02) for t in np.arange(0.0, 10.01, 0.25)]
+    armed = [(0.0, 1, True), (10.13, 1, False)]  # off the 0.05 s grid, as real ones are
+    t = truth_from_reports(samples, armed, [1], 0.0, 0.05)
+    assert t.times_s[-1] >= 10.13 and not t.armed[-1, 0]
+    assert np.isfinite(t.pos_ned_m[-1, 0]).all()  # the last position held over the short tail
+    assert landed_flags(t)[1]
+    late = truth_from_reports(samples, [(0.0, 1, True), (10.0 + 2 * MAX_GAP_S, 1, False)], [1], 0.0, 0.05)
+    assert late.times_s[-1] < 10.0 + 0.05 and not landed_flags(late)[1]  # too late to vouch for
