@@ -6,7 +6,7 @@ multicast scouting off), opens its own Zenoh peer session to watch every drone a
 as the mission coordinator, shows live progress, and at the end writes a run folder with
 `summary.json`, plots and every child's log. `run_sim(SimOptions(...)) -> Summary` is the
 same thing as a function, for tests. Exit code 0 only if the mission completed, there was
-no collision and every drone landed.
+no collision, the true separation never went below the safety distance, and every drone landed.
 
 Shutdown order matters: the agents are stopped first (SIGTERM: their safe ending), then the
 mock (SIGTERM: it writes its ground truth), then the report is computed from those files.
@@ -61,7 +61,8 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         prog="swarm-sim",
         description="Fly a SITL swarm with one command: K mock vehicles (or external autopilots) + K agents, "
         "a mission, live progress, and a run folder with summary.json and plots.",
-        epilog="Exit status: 0 = mission completed, no collision, every drone landed; 1 = the run failed "
+        epilog="Exit status: 0 = mission completed, no collision, no true separation below the safety "
+        "distance, every drone landed; 1 = the run failed "
         "(see the report and RUN/summary.json); 2 = bad arguments, config or mission. Ctrl-C once: land "
         "everybody and write the report; twice: stop now. Docs: docs/sim.md.",
     )

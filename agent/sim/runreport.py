@@ -121,7 +121,10 @@ class Summary:
 
     @property
     def ok(self) -> bool:
-        return self.mission_completed and self.collisions == 0 and self.all_landed
+        """A dip below the safety distance fails the run like a collision: for a safety
+        product, the distance the filter guarantees is the pass mark, not the crash radius."""
+        return (self.mission_completed and self.collisions == 0 and self.separation_violations == 0
+                and self.all_landed)
 
     def to_json_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -336,6 +339,8 @@ def compute_summary(
         elif truth.collision_radius_m is not None:
             collisions = count_episodes_below(seps, truth.collision_radius_m)
         violations = count_episodes_below(seps, safety_distance_m)
+        if violations == 0 and min_sep is not None and min_sep < safety_distance_m:
+            violations = 1  # the recorder's own (denser) minimum went below where the samples did not
         landed = landed_flags(truth)
         final_best, final_id, final_shape = final_formation_errors(truth, phases)
     all_landed = bool(landed) and all(landed.get(i, False) for i in drone_ids)
@@ -343,6 +348,11 @@ def compute_summary(
         reasons.append("not landed: " + ", ".join(str(i) for i in drone_ids if not landed.get(i, False)))
     if collisions > 0:
         reasons.append(f"{collisions} collision(s)")
+    if violations > 0:
+        where = f", drones {pair[0]}-{pair[1]}" if pair else ""
+        when = f" at {t_min:.1f} s" if t_min is not None else ""
+        reasons.append(f"{violations} dip(s) below the safety distance {safety_distance_m:g} m "
+                       f"(min {min_sep:.2f} m{where}{when})")
     if not mission_completed:
         reasons.append("mission not completed")
     stats = [loop_stats[i] for i in drone_ids if i in loop_stats]

@@ -355,7 +355,10 @@ def test_close_pass_and_collision_are_counted_from_truth() -> None:
     s = _summary(truth, phases)
     assert s.min_separation_m == pytest.approx(1.0, abs=1e-6)
     assert s.min_separation_pair == (1, 2)
-    assert s.separation_violations == 1 and s.collisions == 0 and s.ok
+    # Below the safety distance without touching: no collision, but the run fails all the same.
+    assert s.separation_violations == 1 and s.collisions == 0 and not s.ok
+    assert any("below the safety distance 1.5 m" in r and "drones 1-2" in r for r in s.failure_reasons)
+    assert "FAILED" in rr.format_report(s)
     truth, phases = _synthetic_flight(squeeze_pair_to_m=0.2)
     s = _summary(truth, phases)
     assert s.collisions == 1 and not s.ok
@@ -368,6 +371,8 @@ def test_recorder_min_separation_wins_when_finer_than_samples() -> None:
                      min_separation_pair=(2, 3), min_separation_time_s=7.25, collisions=0)
     s = _summary(finer, phases)
     assert s.min_separation_m == pytest.approx(0.9) and s.min_separation_pair == (2, 3)
+    # The samples never went below 1.5 m, the recorder did: that is a dip and fails the run.
+    assert s.separation_violations == 1 and not s.ok
 
 
 def test_not_landed_and_incomplete_mission_fail() -> None:
