@@ -86,7 +86,11 @@ def test_px4_identity_startup_refusal_arm_takeoff_offboard_failsafe_land():
         # ...accepted while streaming; then the vehicle flies north.
         _stream_velocity(c, 1, (2.0, 0.0, 0.0), 5)
         assert c.ack(1, 176, *px4_mode_params("OFFBOARD")).result == ACCEPTED
-        assert _mode(c.heartbeat_from(1, 0.5)) == "OFFBOARD"
+        # The mode shows in the next 1 Hz heartbeat; keep streaming meanwhile, as a real client
+        # must (at speedup 4 the 1 s offboard-loss timeout is 0.25 s of wall time).
+        hb = _stream_velocity(c, 1, (2.0, 0.0, 0.0), 0, timeout_s=2.0,
+                              until=lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1)
+        assert _mode(hb) == "OFFBOARD"
         x0 = _local(c).x
         lp = _stream_velocity(c, 1, (2.0, 0.0, 0.0), 0,
                               until=lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.x - x0 > 3.0)

@@ -76,13 +76,24 @@ async def test_own_heartbeat_keeps_its_rate_while_the_autopilot_never_answers() 
     ap.send(ap.mav.system_time_encode(0, 0))  # lets udpin learn the peer address
     await until(lambda: link.transport.peer is not None)
     blocked = asyncio.get_running_loop().create_future()  # a "command" that never completes
-    t0 = asyncio.get_running_loop().time()
-    await asyncio.sleep(1.0)
-    elapsed = asyncio.get_running_loop().time() - t0
-    hbs = [m for m in ap.received if m.get_type() == "HEARTBEAT"]
+
+    def n_hbs() -> int:
+        return sum(1 for m in ap.received if m.get_type() == "HEARTBEAT")
+
+    # Judged against what this event loop could do meanwhile, not against the wall clock: a
+    # reference ticker on the heartbeat's own schedule counts the 50 ms slots the loop got to run
+    # (a 2-core machine running real-time SITL beside the tests can stall a process for a second).
+    n0, slots = n_hbs(), 0
+    loop = asyncio.get_running_loop()
+    next_s, give_up_s = loop.time(), loop.time() + 15.0
+    while slots < 20 and loop.time() < give_up_s:
+        next_s = max(next_s + 0.05, loop.time())
+        await asyncio.sleep(next_s - loop.time())
+        slots += 1
     assert not blocked.done()
-    # 20 expected; allow for a loaded 2-core machine but demand a steady stream.
-    assert len(hbs) >= 0.6 * elapsed / 0.05, len(hbs)
+    assert slots == 20
+    assert n_hbs() - n0 >= 0.75 * slots - 1, (n_hbs() - n0, slots)  # a steady stream, not a trickle
+    hbs = [m for m in ap.received if m.get_type() == "HEARTBEAT"]
     hb = hbs[-1]
     assert hb.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
     assert hb.autopilot == mavlink.MAV_AUTOPILOT_INVALID

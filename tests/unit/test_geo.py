@@ -21,6 +21,8 @@ from agent.geo import (
 )
 
 ZURICH = GeoPoint(47.397742, 8.545594, 488.0)
+#: Mean Earth radius, for error bounds only (the frame itself is exact WGS84).
+EARTH_RADIUS_M = 6371e3
 
 origins = st.builds(
     GeoPoint,
@@ -152,13 +154,17 @@ def _ecef_m(p: GeoPoint) -> np.ndarray:
 @given(origins, offsets, offsets)
 def test_distances_at_altitude_are_true_straight_line_distances(origin: GeoPoint, a, b) -> None:
     """Two vehicles at the origin's altitude (any, e.g. 488 m AMSL): frame distance = true chord
-    in ECEF to 1 mm. (At dh above the origin's altitude, true horizontal distances are longer by
-    the factor 1 + dh/R: 1.6 cm per km at 100 m. The frame keeps "vertical motion changes only
-    down" instead; see the module docstring.)"""
+    in ECEF to within each point's orthographic foreshortening, rho^3 / (6 R^2) at a distance rho
+    from the origin, plus 0.1 mm: 0.1 mm within 1 km, 1.1 mm for a point 7 km out (hypothesis
+    found a 6.9 km pair 1.0 mm off, so a flat 1 mm did not hold on this domain). (At dh above
+    the origin's altitude, true horizontal distances are longer by the factor 1 + dh/R: 1.6 cm
+    per km at 100 m. The frame keeps "vertical motion changes only down" instead; see the module
+    docstring.)"""
     a = (a[0], a[1], 0.0)
     b = (b[0], b[1], 0.0)
     chord = np.linalg.norm(_ecef_m(ned_to_geodetic(origin, a)) - _ecef_m(ned_to_geodetic(origin, b)))
-    assert math.dist(a, b) == pytest.approx(chord, abs=1e-3)
+    foreshortening_m = (math.hypot(a[0], a[1]) ** 3 + math.hypot(b[0], b[1]) ** 3) / (6 * EARTH_RADIUS_M**2)
+    assert math.dist(a, b) == pytest.approx(chord, abs=1e-4 + foreshortening_m)
 
 
 def test_vectorised_versions_agree_with_scalar() -> None:
