@@ -188,6 +188,11 @@ class SafetySection:
     geofence_ned_m: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
     #: Assumed worst-case neighbour speed, grows a stale neighbour's safety radius (m/s).
     neighbour_max_speed_m_s: float = _f(3.0, gt=0.0, hi=100.0)
+    #: Overload: the farthest a drone may fly on stale information (own-state age plus the time
+    #: its command stays in force); its requested speed is capped to keep within it (m).
+    blind_travel_m: float = _f(0.4, gt=0.0, hi=100.0)
+    #: Overload: own state older than this, or ticks this late, and the drone holds (s).
+    overload_hold_s: float = _f(0.3, gt=0.0, hi=10.0)
 
 
 @dataclass(frozen=True, slots=True)

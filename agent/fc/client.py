@@ -55,6 +55,10 @@ MAV_RESULT_NAMES = {
 _FORCE_ARM_MAGIC = 21196.0
 
 
+def _msg_id(name: str) -> int:
+    return getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+
+
 def result_name(result: int) -> str:
     return MAV_RESULT_NAMES.get(result, f"MAV_RESULT({result})")
 
@@ -105,6 +109,13 @@ class FlightController:
         "GPS_RAW_INT": 5.0,
         "HOME_POSITION": 1.0,
     }
+
+    #: What the agent reads besides the streams it asks for; the link skips every other message
+    #: by its header, undecoded.
+    EVENT_MESSAGES = ("HEARTBEAT", "COMMAND_ACK", "STATUSTEXT", "HOME_POSITION")
+    #: Samples of a state: of a backlog read at once only the newest one is decoded.
+    STATE_MESSAGES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE",
+                      "SYS_STATUS", "GPS_RAW_INT", "EKF_STATUS_REPORT")
 
     def __init__(
         self,
@@ -192,6 +203,9 @@ class FlightController:
         self.streams: StreamKeeper | None = None  # built once the profile is known
         self._streams_task: asyncio.Task | None = None
         self.link.subscribe(self._on_message)
+        self.link.latest_only_ids = frozenset(_msg_id(n) for n in self.STATE_MESSAGES)
+        self.link.on_superseded = self._on_superseded
+        self._update_decode_ids()
 
     # --- properties ----------------------------------------------------------------------
     @property
@@ -705,6 +719,7 @@ class FlightController:
             if not hz > 0:
                 raise ValueError(f"stream rate for {name} must be > 0 Hz, got {hz!r}")
         self._rate_overrides.update(rates_hz)
+        self._update_decode_ids()
         if self.streams is not None:
             self.streams = self._new_stream_keeper()
 
@@ -743,7 +758,7 @@ class FlightController:
                     self.link.send(self.link.mav.request_data_stream_encode(
                         target, self.link.target_component, req.group, max(1, round(req.rate_hz)), 1))
                 continue
-            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{req.name}")
+            msg_id = _msg_id(req.name)
             try:
                 result = await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / req.rate_hz),
                                                  retries=0)
@@ -756,6 +771,17 @@ class FlightController:
                     "no ACK" if result is None else result_name(result))
 
     # --- reception (runs in the transport callback: keep it short) -----------------------------
+    def _update_decode_ids(self) -> None:
+        """Decode what telemetry, commands and the stream requests use; skip the rest unread."""
+        names = set(self.EVENT_MESSAGES) | set(self.STATE_MESSAGES) | set(self.telemetry_rates_hz())
+        names |= {n.removeprefix("_on_") for n in dir(TelemetryTracker) if n.startswith("_on_")}
+        self.link.decode_ids = frozenset(_msg_id(n) for n in names)
+
+    def _on_superseded(self, msg_id: int, stamp_s: float) -> None:
+        entry = mavlink.mavlink_map.get(msg_id)
+        if entry is not None:
+            self.telemetry.note_superseded(entry.msgname)
+
     def _on_message(self, msg: object, stamp_s: float) -> None:
         if msg.get_srcComponent() != self.link.target_component:
             return  # another component of the vehicle (gimbal, camera): not the autopilot's state
@@ -800,4 +826,5 @@ class FlightController:
             return
         self.profile = found
         self.telemetry.profile = found
+        self._update_decode_ids()
         log.info("%s: autopilot profile %s", self.url, found.name)

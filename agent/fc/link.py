@@ -3,9 +3,12 @@
 Why this layer exists: link-keeping must never depend on anything else in the agent. It owns
 three things and nothing more:
 
-* reception: every received chunk goes straight into ``MAVLink.parse_buffer`` in the
-  transport callback; malformed, corrupt or wrongly signed frames are dropped, counted and
-  logged (rate-limited), never raised;
+* reception, in the transport callback: frames are found by their headers (`agent.fc.frames`);
+  those the agent does not read (`decode_ids`) are counted and skipped, and of a batch of
+  datagrams read together only the newest sample of each state message is decoded
+  (`latest_only_ids`), so a backlog is never worked through in order. The rest go through
+  pymavlink's parser, which checks CRC and signature; malformed, corrupt or wrongly signed
+  frames are dropped, counted and logged (rate-limited), never raised;
 * our own 1 Hz HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, component 191)
   from its own task, so a slow planner or a command waiting for its ACK cannot stop it;
 * link health: the autopilot's system id is latched from its first HEARTBEAT (component 1);
@@ -26,6 +29,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the v2 codec directly, no mavutil
 
+from agent.fc.frames import MAGIC_V1, MAGIC_V2, FrameHeader, next_magic, scan
 from agent.fc.transport import Transport, make_transport
 
 log = logging.getLogger(__name__)
@@ -34,6 +38,8 @@ OWN_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
 
 MessageCallback = Callable[[object, float], None]
+#: A frame found in received bytes: its header, the buffer it is in, arrival stamp, sender.
+_Item = tuple[FrameHeader, bytes, float, "tuple | None"]
 
 
 class _RateLimitedLog:
@@ -118,7 +124,16 @@ class MavlinkLink:
             "autopilot_heartbeats": 0,
             "link_losses": 0,
             "rx_lost": 0,
+            "rx_skipped": 0,
+            "rx_superseded": 0,
         }
+        #: Message ids worth decoding (None: all). Other frames are counted and skipped by header.
+        self.decode_ids: frozenset[int] | None = None
+        #: State messages: of these only the newest sample in one batch of datagrams is decoded.
+        self.latest_only_ids: frozenset[int] = frozenset()
+        #: Called (msg_id, arrival stamp) for an autopilot frame skipped as superseded.
+        self.on_superseded: Callable[[int, float], None] | None = None
+        self._stream_buf = bytearray()
         self._last_seq: int | None = None
         self._subscribers: list[MessageCallback] = []
         self._link_callbacks: list[Callable[[bool], None]] = []
@@ -155,6 +170,7 @@ class MavlinkLink:
     # --- lifecycle --------------------------------------------------------------------------
     async def start(self) -> None:
         """Open the transport and start the heartbeat and link-watch tasks; returns at once."""
+        self.transport.on_batch = self._on_batch
         await self.transport.open(self._on_data)
         loop = asyncio.get_running_loop()
         self._tasks = [
@@ -254,54 +270,117 @@ class MavlinkLink:
 
     # --- receive ----------------------------------------------------------------------------
     def _on_data(self, data: bytes, boundary: bool) -> None:
+        """One chunk from the transport: a whole datagram (`boundary`) or a slice of a byte stream."""
+        if boundary:
+            self._on_batch([(data, 0.0, None)])
+            return
         now_s = self._clock()
-        if boundary and self.mav.buf_len() > 0:
-            # A datagram ended mid-frame: drop the fragment so it cannot eat the next datagram.
-            self._bad("truncated", "dropped a truncated MAVLink frame (%d bytes)", self.mav.buf_len())
-            self.mav.buf = bytearray()
-            self.mav.buf_index = 0
-            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        buf = self._stream_buf
+        buf += data
+        frames: list[FrameHeader] = []
+        i = 0
+        while i < len(buf):
+            found, i = scan(buf, i)
+            frames.extend(found)
+            if i >= len(buf) or buf[i] in (MAGIC_V2, MAGIC_V1):
+                break  # all used, or a frame still arriving
+            j = next_magic(buf, i + 1)
+            self._bad("junk", "dropped %d bytes of non-MAVLink data", j - i)
+            i = j
+        view = bytes(buf[:i])
+        del buf[:i]
+        self._dispatch([(h, view, now_s, None) for h in frames])
+
+    def _on_batch(self, datagrams: list[tuple[bytes, float, tuple | None]]) -> None:
+        """Datagrams read together (each with its age since arrival): the frames in them are
+        decoded in order, but of a state message only the newest sample (`latest_only_ids`)."""
+        now_s = self._clock()
+        items: list[_Item] = []
+        for data, age_s, addr in datagrams:
+            stamp_s = now_s - age_s
+            frames, end = scan(data)
+            items.extend((h, data, stamp_s, addr) for h in frames)
+            if end < len(data):  # junk or a truncated frame: pymavlink's parser judges and counts it
+                self._parse_raw(data[end:], stamp_s, addr)
+        self._dispatch(items)
+
+    def _dispatch(self, items: list[_Item]) -> None:
+        newest: dict[tuple[int, int, int], int] = {}
+        if len(items) > 1 and self.latest_only_ids:
+            for k, (h, _, _, _) in enumerate(items):
+                if h.msg_id in self.latest_only_ids:
+                    newest[(h.msg_id, h.system_id, h.component_id)] = k
+        counters = self._counters
+        decode = self.decode_ids
+        for k, (h, buf, stamp_s, addr) in enumerate(items):
+            counters["rx_frames"] += 1
+            from_target = h.system_id == self.target_system and h.component_id == self.target_component
+            if decode is not None and h.msg_id not in decode:
+                counters["rx_skipped"] += 1
+                if from_target:
+                    self._count_sequence(h.seq)
+                continue
+            if newest and newest.get((h.msg_id, h.system_id, h.component_id), k) != k:
+                counters["rx_superseded"] += 1
+                if from_target:
+                    self._count_sequence(h.seq)
+                    if self.on_superseded is not None:
+                        self.on_superseded(h.msg_id, stamp_s)
+                continue
+            try:
+                msgs = self.mav.parse_buffer(buf[h.start:h.start + h.size])
+            except Exception as exc:  # robust_parsing should prevent this; never let it escape
+                self._bad("parser", "MAVLink parser error: %s", exc)
+                msgs = None
+            if self.mav.buf_len() > 0:  # cannot happen for a whole frame; never carry a fragment on
+                self._reset_parser()
+            for msg in msgs or ():
+                self._handle(msg, stamp_s, addr)
+            if h.system_id == self.target_system and h.component_id == self.target_component:
+                self._count_sequence(h.seq)  # after _handle: the first heartbeat latches the target
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+    def _parse_raw(self, data: bytes, now_s: float, addr: tuple | None) -> None:
+        """The rest of a datagram that is not whole frames, through pymavlink's own parser."""
         try:
             msgs = self.mav.parse_buffer(data)
         except Exception as exc:  # robust_parsing should prevent this; never let it escape
             self._bad("parser", "MAVLink parser error: %s", exc)
-            self.mav.buf = bytearray()
-            self.mav.buf_index = 0
-            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            self._reset_parser()
             return
-        if boundary and self.mav.buf_len() > 0:
+        if self.mav.buf_len() > 0:
             self._bad("truncated", "dropped a truncated MAVLink frame (%d bytes)", self.mav.buf_len())
-            self.mav.buf = bytearray()
-            self.mav.buf_index = 0
-            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-        if not msgs:
-            return
-        for msg in msgs:
-            self._handle(msg, now_s)
+            self._reset_parser()
+        for msg in msgs or ():
+            self._counters["rx_frames"] += 1
+            if msg.get_srcSystem() == self.target_system and msg.get_srcComponent() == self.target_component:
+                self._count_sequence(msg.get_seq())
+            self._handle(msg, now_s, addr)
 
     def _bad(self, key: str, fmt: str, *args: object) -> None:
         self._counters["rx_bad"] += 1
         self._bad_log(key, logging.WARNING, "%s: " + fmt, self.url, *args)
 
-    def _handle(self, msg: object, now_s: float) -> None:
+    def _handle(self, msg: object, now_s: float, addr: tuple | None = None) -> None:
+        """One decoded message, received at `now_s` from `addr` (None: the stream's one peer)."""
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             reason = getattr(msg, "reason", "")
             self._bad(reason.split(" ")[0] if reason else "bad", "dropped malformed MAVLink data: %s", reason)
             return
         if mtype.startswith("UNKNOWN_"):
-            self._counters["rx_frames"] += 1
             return
-        self._counters["rx_frames"] += 1
         src_system = msg.get_srcSystem()
         src_component = msg.get_srcComponent()
         if mtype == "HEARTBEAT":
-            self._on_heartbeat(msg, src_system, src_component, now_s)
+            self._on_heartbeat(msg, src_system, src_component, now_s, addr)
         if self.target_system is None or src_system != self.target_system:
             self._counters["rx_foreign"] += 1
             return
-        if src_component == self.target_component:
-            self._count_sequence(msg.get_seq())
         for callback in self._subscribers:
             try:
                 callback(msg, now_s)
@@ -319,7 +398,8 @@ class MavlinkLink:
         if 0 < gap < 128:  # larger: a reordered or duplicated frame, or the autopilot restarted
             self._counters["rx_lost"] += gap
 
-    def _on_heartbeat(self, msg: object, src_system: int, src_component: int, now_s: float) -> None:
+    def _on_heartbeat(self, msg: object, src_system: int, src_component: int, now_s: float,
+                      addr: tuple | None = None) -> None:
         if src_component != AUTOPILOT_COMPONENT_ID or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
             return  # a GCS, a camera, another companion computer
         if self.target_system is None:
@@ -341,7 +421,7 @@ class MavlinkLink:
         self.last_heartbeat_s = now_s
         pin = getattr(self.transport, "pin_peer", None)
         if pin is not None:
-            pin()  # replies go to where the autopilot's heartbeats come from, nobody else
+            pin(addr)  # replies go to where the autopilot's heartbeats come from, nobody else
         if not self.link_up:
             recovered = self._connected.is_set()
             if recovered:

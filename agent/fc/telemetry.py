@@ -264,6 +264,11 @@ class TelemetryTracker:
             handler(msg, stamp_s)
             self._dirty = True
 
+    def note_superseded(self, mtype: str) -> None:
+        """A sample read in a backlog behind a newer one of its kind: it counts for the stream's
+        rate (agent.fc.streams) but is not used."""
+        self.counts[mtype] = self.counts.get(mtype, 0) + 1
+
     # --- per-message handlers ------------------------------------------------------------
     def _on_HEARTBEAT(self, msg, stamp_s: float) -> None:
         self.heartbeat_count += 1

@@ -21,6 +21,9 @@ import asyncio
 import logging
 import os
 import socket
+import struct
+import sys
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -30,9 +33,18 @@ log = logging.getLogger(__name__)
 #: `boundary` is True when the chunk is a self-contained datagram (the parser may discard a
 #: partial frame left over from the previous chunk), False for byte streams.
 DataCallback = Callable[[bytes, bool], None]
+#: Called with datagrams read in one go, oldest first: (data, age in seconds since the kernel
+#: received it (0 where the kernel does not stamp arrivals), sender address).
+Datagram = tuple[bytes, float, tuple]
+BatchCallback = Callable[[list[Datagram]], None]
 
 _SCHEMES = ("udpin", "udpout", "tcp", "serial")
 _MAX_TCP_WRITE_BUFFER_BYTES = 64 * 1024
+_MAX_DATAGRAM = 65535
+#: Datagrams read per readiness at most, so one flood cannot starve the loop; the rest next time.
+_MAX_DRAIN = 256
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux" else None)  # not exported by Python
+_MAX_ARRIVAL_AGE_S = 10.0
 
 
 class TransportUrlError(ValueError):
@@ -91,6 +103,8 @@ class Transport:
     def __init__(self, endpoint: Endpoint) -> None:
         self.endpoint = endpoint
         self.on_data: DataCallback | None = None
+        #: Optional: datagram transports hand a drained batch here instead of to `on_data`.
+        self.on_batch: BatchCallback | None = None
         self.tx_bytes = 0
         self.tx_dropped = 0
         self.rx_bytes = 0
@@ -115,53 +129,116 @@ class Transport:
         if self.on_data is not None:
             self.on_data(data, boundary)
 
+    def _deliver_batch(self, datagrams: list[Datagram]) -> None:
+        """Datagrams read together: to `on_batch` when set (the link keeps the newest of each
+        message), else one by one to `on_data`."""
+        self.rx_bytes += sum(len(d[0]) for d in datagrams)
+        if self.on_batch is not None:
+            self.on_batch(datagrams)
+        elif self.on_data is not None:
+            for data, _age, _addr in datagrams:
+                self.on_data(data, True)
 
-class _DatagramProtocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: "_UdpTransport") -> None:
-        self._owner = owner
 
-    def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self._owner._datagram(data, addr)
+def _kernel_stamping(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram on arrival (SO_TIMESTAMPNS); False where it cannot."""
+    if _SO_TIMESTAMPNS is None:
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
 
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable on loopback when the autopilot is not up yet: expected, not fatal.
-        log.debug("udp error on %s: %s", self._owner.endpoint, exc)
+
+def _arrival_age_s(ancdata: list, now_ns: int) -> float:
+    """Seconds between the kernel's arrival stamp and `now_ns` (both CLOCK_REALTIME); 0 without one."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+            sec, nsec = struct.unpack("qq" if len(data) >= 16 else "ii", data[:16] if len(data) >= 16 else data[:8])
+            age_s = (now_ns - (sec * 1_000_000_000 + nsec)) * 1e-9
+            # a wall-clock step between arrival and now must not make a sample look ancient or new
+            return min(max(age_s, 0.0), _MAX_ARRIVAL_AGE_S)
+    return 0.0
 
 
 class _UdpTransport(Transport):
+    """A non-blocking UDP socket read by the event loop's reader.
+
+    On every readiness it drains the socket (up to `_MAX_DRAIN` datagrams) and hands the whole
+    batch over at once, each datagram with its age since the kernel received it. asyncio's own
+    datagram transport reads one datagram per loop iteration, so a busy loop falls behind and
+    works through old telemetry in order; here the link sees the backlog as one batch and keeps
+    only the newest sample of each message.
+    """
+
     def __init__(self, endpoint: Endpoint) -> None:
         super().__init__(endpoint)
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
         self._peer: tuple | None = None
+        self._stamped = False
+        self.drains = 0
+        self.max_batch = 0
 
     @property
     def connected(self) -> bool:
-        return self._transport is not None and self._peer is not None
+        return self._sock is not None and self._peer is not None
 
     @property
     def local_address(self) -> tuple | None:
-        if self._transport is None:
-            return None
-        return self._transport.get_extra_info("sockname")
+        return None if self._sock is None else self._sock.getsockname()
 
     @property
     def peer(self) -> tuple | None:
         return self._peer
 
-    def _datagram(self, data: bytes, addr: tuple) -> None:
-        self._on_sender(addr)
-        self._deliver(data, True)
+    def _accept(self, addr: tuple) -> bool:
+        """Whether a datagram from `addr` is ours (and note its sender)."""
+        return True
 
-    def _on_sender(self, addr: tuple) -> None:
-        pass
+    def _open_socket(self, family: int, local: tuple) -> None:
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            sock.bind(local)
+        except OSError:
+            sock.close()
+            raise
+        self._stamped = _kernel_stamping(sock)
+        self._sock = sock
+        asyncio.get_running_loop().add_reader(sock.fileno(), self._readable)
+
+    def _readable(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        batch: list[tuple[bytes, list, tuple]] = []
+        anc_size = socket.CMSG_SPACE(16) if self._stamped else 0
+        for _ in range(_MAX_DRAIN):
+            try:
+                data, ancdata, _flags, addr = sock.recvmsg(_MAX_DATAGRAM, anc_size)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # ICMP port unreachable and the like: not fatal
+                log.debug("udp receive error on %s: %s", self.endpoint, exc)
+                break
+            if not self._accept(addr):
+                continue
+            batch.append((data, ancdata, addr))
+        if not batch:
+            return
+        now_ns = time.time_ns()
+        self.drains += 1
+        self.max_batch = max(self.max_batch, len(batch))
+        self._deliver_batch([(data, _arrival_age_s(anc, now_ns), addr) for data, anc, addr in batch])
 
     def send(self, data: bytes) -> bool:
-        if self._transport is None or self._peer is None or self._transport.is_closing():
+        if self._sock is None or self._peer is None:
             self.tx_dropped += 1
             return False
         try:
-            self._transport.sendto(data, self._peer)
-        except OSError as exc:  # pragma: no cover - kernel refused, e.g. ENOBUFS
+            self._sock.sendto(data, self._peer)
+        except OSError as exc:  # full send buffer (a stale setpoint is better dropped) or ICMP error
             log.debug("udp send failed on %s: %s", self.endpoint, exc)
             self.tx_dropped += 1
             return False
@@ -169,9 +246,13 @@ class _UdpTransport(Transport):
         return True
 
     async def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sock is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._sock.fileno())
+            except RuntimeError:  # pragma: no cover - no running loop at interpreter exit
+                pass
+            self._sock.close()
+            self._sock = None
 
 
 class UdpInTransport(_UdpTransport):
@@ -187,13 +268,14 @@ class UdpInTransport(_UdpTransport):
         self.last_sender: tuple | None = None
         self._pinned = False
 
-    def _on_sender(self, addr: tuple) -> None:
+    def _accept(self, addr: tuple) -> bool:
         self.last_sender = addr
         if not self._pinned and addr != self._peer:
             self._peer = addr
+        return True
 
     def pin_peer(self, addr: tuple | None = None) -> None:
-        """Reply only to `addr` (default: the sender of the datagram being handled)."""
+        """Reply only to `addr` (default: the sender of the newest datagram read)."""
         addr = self.last_sender if addr is None else addr
         if addr is None:
             return
@@ -205,13 +287,9 @@ class UdpInTransport(_UdpTransport):
 
     async def open(self, on_data: DataCallback) -> None:
         self.on_data = on_data
-        loop = asyncio.get_running_loop()
+        host = self.endpoint.host or "0.0.0.0"
         try:
-            self._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _DatagramProtocol(self),
-                local_addr=(self.endpoint.host or "0.0.0.0", self.endpoint.port),
-                family=socket.AF_INET6 if ":" in self.endpoint.host else socket.AF_INET,
-            )
+            self._open_socket(socket.AF_INET6 if ":" in host else socket.AF_INET, (host, self.endpoint.port))
         except OSError as exc:
             raise OSError(exc.errno, f"cannot bind {self.endpoint}: {exc.strerror}") from exc
 
@@ -226,17 +304,11 @@ class UdpOutTransport(_UdpTransport):
         if not infos:  # pragma: no cover - getaddrinfo raises instead
             raise OSError(f"cannot resolve {self.endpoint}")
         family, _, _, _, addr = infos[0]
-        self._transport, _ = await loop.create_datagram_endpoint(
-            lambda: _DatagramProtocol(self),
-            local_addr=("::" if family == socket.AF_INET6 else "0.0.0.0", 0),
-            family=family,
-        )
+        self._open_socket(family, ("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
         self._peer = addr
 
-    def _datagram(self, data: bytes, addr: tuple) -> None:
-        if self._peer is not None and addr[:2] != self._peer[:2]:
-            return  # not from the autopilot we talk to
-        self._deliver(data, True)
+    def _accept(self, addr: tuple) -> bool:
+        return self._peer is None or addr[:2] == self._peer[:2]  # only the autopilot we talk to
 
 
 class _StreamProtocol(asyncio.Protocol):

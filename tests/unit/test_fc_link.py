@@ -108,9 +108,9 @@ async def test_link_lost_after_3_s_of_silence_and_recovers() -> None:
     link, ap = await _pair(clock=clock, heartbeat_timeout_s=3.0)
     await asyncio.wait_for(link.wait_connected(), 2.0)
     ap.heartbeats_on = False
-    await asyncio.sleep(0.1)  # drain in-flight heartbeats (all stamped at clock.t)
+    await asyncio.sleep(0.1)  # drain in-flight heartbeats (stamped at clock.t minus their real arrival age)
     last = link.last_heartbeat_s
-    assert last == clock.t
+    assert clock.t - 0.5 < last <= clock.t
     clock.t = last + 2.9
     assert link.check_link(clock.t) is True
     clock.t = last + 3.01
