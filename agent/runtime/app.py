@@ -24,6 +24,7 @@ import numpy as np
 from agent.control import graph as graphs
 from agent.control.formation import formation_slots
 from agent.control.mpc import DistributedMpc, MpcConfig
+from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max
 from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
 from agent.control.safety import SafetyConfig, SafetyFilter, make_safety_filter
 from agent.coordinator import DroneView, MissionCoordinator
@@ -39,7 +40,6 @@ from agent.wire import ControlMode, HealthMsg, MissionCmdMsg, ReferenceMsg, Stat
 log = logging.getLogger(__name__)
 
 #: Own state older than this (since the last real telemetry sample) is not fresh: hold.
-OWN_STATE_TIMEOUT_S = 0.3
 MISSION_PERIOD_S = 0.1
 #: How long a lost neighbour's last position is still avoided, and the data age its safety
 #: radius is grown with (its autopilot's failsafe keeps it near there; a longer memory would
@@ -241,6 +241,11 @@ class Agent:
         self.period_s = 1.0 / c.rate_hz
         self.default_speed_m_s = min(2.0, c.max_speed_xy_m_s)
         self.loop = ControlLoop(self, clock, self.period_s, runner, LoopStats(), on_tick=self._on_tick)
+        self.overload = OverloadPolicy(cfg.safety.blind_travel_m, cfg.safety.overload_hold_s)
+        self.max_speed_m_s = max(c.max_speed_xy_m_s, c.max_speed_z_m_s)
+        self._recent_lateness_s = 0.0
+        self._lateness_at_s = 0.0
+        self._overload_kind = ""
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
         self._last_neighbours: list[dict[str, Any]] = []
@@ -309,7 +314,10 @@ class Agent:
         if view.phase not in (Phase.FLY,):
             return TickPlan("off")
         own = self.fc.state() if self.fc.link_up else None
-        if own is None or now_s - own.stamp_s > OWN_STATE_TIMEOUT_S:
+        if own is None:
+            return TickPlan("hold")
+        caution = self._caution(now_s, now_s - own.stamp_s)
+        if caution.hold:
             return TickPlan("hold")
         response = self.response_model.current
         lead = response.dead_time_s
@@ -377,8 +385,28 @@ class Agent:
             commands_ned_m_s=cmds,
             response=response,
             request_override_ned_m_s=override,
+            speed_cap_m_s=caution.speed_cap_m_s,
+            extra_age_s=caution.extra_age_s,
         )
         return TickPlan("control", inp)
+
+    def _caution(self, now_s: float, own_age_s: float) -> Caution:
+        """How careful this tick must be (agent.control.overload); says so when that changes."""
+        lateness_s = self.loop.lateness_s
+        self._recent_lateness_s = decayed_max(self._recent_lateness_s, now_s - self._lateness_at_s, lateness_s)
+        self._lateness_at_s = now_s
+        caution = assess(own_age_s, self._recent_lateness_s, self.period_s, self.max_speed_m_s, self.overload)
+        self.loop.stats.record_own_state_age(own_age_s, caution.overloaded, caution.hold)
+        kind = "hold" if caution.hold else "cap" if caution.overloaded else ""
+        if kind != self._overload_kind:
+            if kind:
+                log.warning("overloaded: %s%s", caution.reason, "; holding" if caution.hold else "")
+                self._event("overload", caution.reason + ("; holding" if caution.hold else ""))
+            else:
+                log.info("overload over: flying normally again")
+                self._event("overload", "over")
+            self._overload_kind = kind
+        return caution
 
     def _probe_command(self, now_s: float) -> np.ndarray | None:
         """The probe's velocity while it runs; at its end, fit it and adopt what it shows."""

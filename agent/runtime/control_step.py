@@ -21,6 +21,7 @@ comes in with each input; a changed one rebuilds the MPC and filters in the work
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -28,6 +29,7 @@ import numpy as np
 
 from agent.control.formation import consensus_velocity
 from agent.control.mpc import DistributedMpc, MpcResult
+from agent.control.overload import cap_speed
 from agent.control.response import VelocityResponse, predict_path
 from agent.control.safety import SafetyCertificate, SafetyFilter
 from agent.runtime.clock import Clock
@@ -71,6 +73,11 @@ class StepInput:
     response: VelocityResponse | None = None
     #: A velocity to request instead of the MPC's (the identification probe); still filtered.
     request_override_ned_m_s: np.ndarray | None = None
+    #: Overload caution (agent.control.overload): the requested speed is capped here before the
+    #: filter (which may still exceed it to keep separation), and `extra_age_s` (the own state's
+    #: age) is added to every neighbour's age in the filter.
+    speed_cap_m_s: float = math.inf
+    extra_age_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -259,10 +266,12 @@ class ControlStep:
             states = [neighbour_state_at(nb, pred.lead_s) for nb in nbs] if pred.lead_s > 0.0 else None
             nb_pos = np.stack([st[0] for st in states] if states else [nb.pos_ned_m for nb in nbs])
             nb_vel = np.stack([st[1] for st in states] if states else [nb.vel_ned_m_s for nb in nbs])
-            nb_age = np.array([nb.age_s for nb in nbs])
+            nb_age = np.array([nb.age_s for nb in nbs]) + inp.extra_age_s
         else:
             nb_pos = nb_vel = np.empty((0, 3))
             nb_age = np.empty(0)
+        if inp.speed_cap_m_s < math.inf:
+            requested = np.array(cap_speed(requested, inp.speed_cap_m_s))
         return safety.filter(pred.pos_eff, pred.vel_eff, requested,
                              [nb.drone_id for nb in nbs], nb_pos, nb_vel, nb_age)
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
+import time
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
@@ -94,6 +95,8 @@ class ControlLoop:
         self._busy_since_s: float | None = None
         self.schedule: DeadlineSchedule | None = None
         self.late_computes = 0
+        #: How late the tick being run started (s): the handler's plan reads it.
+        self.lateness_s = 0.0
 
     def worker_stuck_s(self, now_s: float) -> float:
         """How long the compute worker has been running past a deadline (0 if it is not)."""
@@ -114,6 +117,7 @@ class ControlLoop:
     async def run_tick(self, slot: TickSlot) -> None:
         clock, handler = self._clock, self._handler
         start = clock.now()
+        self.lateness_s = start - slot.start_s
         plan = handler.plan(start)
         t_snap = clock.now()
         out: StepOutput | None = None
@@ -148,6 +152,7 @@ class ControlLoop:
         if timing.deadline_missed:
             log.debug("tick %d missed its deadline by %.2f ms", slot.index, (end - slot.deadline_s) * 1e3)
         self.stats.record(timing, source)
+        self.stats.record_cpu(time.process_time(), time.monotonic(), in_flight=source != "off")
         if self._on_tick is not None:
             self._on_tick(timing, source)
 

@@ -58,6 +58,14 @@ class LoopStats:
         self.lateness_s = RingBuffer(window)
         self.compute_s = RingBuffer(window)
         self.neighbour_age_s = RingBuffer(window)
+        #: Age of the own state (its telemetry sample's arrival) when a tick used it.
+        self.own_state_age_s = RingBuffer(window)
+        #: Ticks flown with an overload caution (speed capped), and ticks it made the drone hold.
+        self.overload_ticks = 0
+        self.overload_holds = 0
+        #: CPU time of the process and wall time at the first and latest recorded tick.
+        self._cpu_first: tuple[float, float] | None = None
+        self._cpu_last: tuple[float, float] | None = None
         self.stage_s = {name: RingBuffer(window) for name in STAGES}
         self.last_timing: TickTiming | None = None
 
@@ -77,6 +85,27 @@ class LoopStats:
                 self.in_flight.skipped_ticks += self.skipped_ticks - self._skipped_seen
                 self.in_flight.record(timing, source)
             self._skipped_seen = self.skipped_ticks
+
+    def record_own_state_age(self, age_s: float, overloaded: bool, held: bool) -> None:
+        for target in (self, self.in_flight):
+            if target is not None:
+                target.own_state_age_s.append(age_s)
+                target.overload_ticks += int(overloaded and not held)
+                target.overload_holds += int(held)
+
+    def record_cpu(self, cpu_s: float, wall_s: float, in_flight: bool) -> None:
+        """The process's CPU time at a tick: its share of one core over the ticks recorded."""
+        for target in (self, self.in_flight if in_flight else None):
+            if target is not None:
+                if target._cpu_first is None:
+                    target._cpu_first = (cpu_s, wall_s)
+                target._cpu_last = (cpu_s, wall_s)
+
+    @property
+    def cpu_share(self) -> float | None:
+        if self._cpu_first is None or self._cpu_last is None or self._cpu_last[1] <= self._cpu_first[1]:
+            return None
+        return (self._cpu_last[0] - self._cpu_first[0]) / (self._cpu_last[1] - self._cpu_first[1])
 
     def record_neighbour_ages(self, ages_s: np.ndarray) -> None:
         for age in ages_s:
@@ -106,6 +135,12 @@ class LoopStats:
             "lateness_max_ms": self.lateness_s.max() * ms,
             "neighbour_age_p50_ms": self.neighbour_age_s.percentile(50) * ms,
             "neighbour_age_p99_ms": self.neighbour_age_s.percentile(99) * ms,
+            "own_state_age_p50_ms": self.own_state_age_s.percentile(50) * ms if self.own_state_age_s.values().size else None,
+            "own_state_age_p99_ms": self.own_state_age_s.percentile(99) * ms if self.own_state_age_s.values().size else None,
+            "own_state_age_max_ms": self.own_state_age_s.max() * ms if self.own_state_age_s.values().size else None,
+            "overload_ticks": self.overload_ticks,
+            "overload_holds": self.overload_holds,
+            "cpu_share_of_core": self.cpu_share,
             "stage_p99_ms": {name: buf.percentile(99) * ms for name, buf in self.stage_s.items()},
             **({"in_flight": self.in_flight.summary()} if self.in_flight is not None else {}),
         }

@@ -120,3 +120,21 @@ def test_fallback_without_the_worker_is_filtered_and_uses_the_last_plan() -> Non
     assert late.source == "shifted" and late.certificate is not None and late.mpc_over_budget
     no_state = step.fallback(StepInput(clock.now(), None, None, np.zeros((H, 3)), np.empty((0, 3)), ()))
     assert no_state.source == "hold"
+
+
+def test_an_overload_cap_slows_the_request_and_the_own_age_widens_the_margin() -> None:
+    from dataclasses import replace
+
+    clock = VirtualClock()
+    step, _ = _step(clock)
+    free = step.run(_input(clock.now(), [0.0, 0.0, -5.0]))
+    assert np.linalg.norm(free.command_vel_ned_m_s) > 1.0
+    step2, _ = _step(clock)
+    capped = step2.run(replace(_input(clock.now(), [0.0, 0.0, -5.0]), speed_cap_m_s=0.5))
+    assert np.linalg.norm(capped.command_vel_ned_m_s) <= 0.5 + 1e-6
+    # a neighbour 2.5 m ahead: with the own state 0.2 s old the filter keeps more distance
+    nb = NeighbourInput(2, np.array([2.5, 0.0, -5.0]), np.zeros(3), np.empty((0, 3)), 0.0, 0.0, False)
+    fresh = _step(clock)[0].run(_input(clock.now(), [0.0, 0.0, -5.0], [nb]))
+    stale = _step(clock)[0].run(replace(_input(clock.now(), [0.0, 0.0, -5.0], [nb]), extra_age_s=0.2))
+    assert stale.command_vel_ned_m_s[0] < fresh.command_vel_ned_m_s[0]
+    assert stale.certificate.clearances_m[0][1] < fresh.certificate.clearances_m[0][1]
