@@ -59,6 +59,8 @@ from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from agent.threads import name_os_thread, run_below_control_loop
+
 __all__ = [
     "FlightLog",
     "FlightLogStats",
@@ -306,6 +308,8 @@ class FlightLog:
         self._last_error: str | None = None
         self._failed = False
         self._closed = False
+        #: Where the writer thread runs (agent.threads.run_below_control_loop), once started.
+        self.writer_priority = "not started"
         self._lock = threading.Lock()  # guards the file between writer thread and flush()/close()
         self._file: _McapFile | None = self._open_part()  # raises here: a bad log dir is a start-up error
         now = clock()
@@ -398,7 +402,8 @@ class FlightLog:
 
     def _run(self) -> None:
         assert self._queue is not None
-        _leave_realtime()
+        name_os_thread(f"flightlog-{self.drone_id}")
+        self.writer_priority = run_below_control_loop()
         while True:
             try:
                 item = self._queue.get(timeout=self.flush_interval_s / 4)
@@ -502,24 +507,6 @@ class FlightLog:
         self._errors += 1
         self._last_error = f"{type(exc).__name__}: {exc}"
         self._failed = True
-
-
-#: Nice value of the writer thread: below the control loop's threads at normal priority too.
-WRITER_NICE = 10
-
-
-def _leave_realtime() -> None:
-    """Run this (writer) thread below the control loop: at normal priority even when the agent
-    runs real time (as deployed, deploy/systemd/realtime.conf), and niced, so serialising,
-    compressing and writing never compete with a tick. Lowering one's own priority needs no
-    privilege."""
-    try:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):  # 0: this thread (Linux)
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        tid = threading.get_native_id()  # Linux nice is per thread
-        os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid), WRITER_NICE))
-    except (OSError, AttributeError):  # not Linux, or not allowed: keep the inherited policy
-        pass
 
 
 def _location_fix(stamp_ns: int, drone_id: int, own: Mapping[str, Any]) -> dict[str, Any] | None:

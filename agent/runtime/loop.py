@@ -27,6 +27,7 @@ from agent.runtime.clock import Clock, DeadlineExceeded
 from agent.runtime.control_step import StepInput, StepOutput
 from agent.runtime.schedule import DeadlineSchedule, TickSlot
 from agent.runtime.stats import LoopStats, TickTiming
+from agent.threads import name_os_thread
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +62,8 @@ Runner = Callable[[Callable[[StepInput], StepOutput], StepInput], "concurrent.fu
 
 def thread_runner() -> tuple[Runner, Callable[[], None]]:
     """A one-thread executor for the compute stage, and its shutdown."""
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="control")
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="control",
+                                                 initializer=name_os_thread, initargs=("control",))
     return pool.submit, lambda: pool.shutdown(wait=False, cancel_futures=True)
 
 

@@ -1,0 +1,59 @@
+"""Kernel-visible thread names and the background-thread priority rule (Linux)."""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+
+import pytest
+
+from agent.threads import BACKGROUND_NICE, name_os_thread, run_below_control_loop
+
+linux = pytest.mark.skipif(sys.platform != "linux", reason="Linux thread names and priorities")
+
+
+def _in_thread(fn):
+    out: dict = {}
+
+    def run() -> None:
+        out["value"] = fn()
+        out["tid"] = threading.get_native_id()
+        out["policy"] = os.sched_getscheduler(0)
+        out["param"] = os.sched_getparam(0).sched_priority
+        out["nice"] = os.getpriority(os.PRIO_PROCESS, out["tid"])
+        with open(f"/proc/self/task/{out['tid']}/comm") as f:
+            out["comm"] = f.read().strip()
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join()
+    return out
+
+
+@linux
+def test_name_shows_in_proc() -> None:
+    got = _in_thread(lambda: name_os_thread("control-worker-long-name"))
+    assert got["comm"] == "control-worker-"  # the kernel keeps 15 bytes
+
+
+@linux
+def test_at_normal_priority_a_background_thread_is_niced() -> None:
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        pytest.skip("the test process itself runs real time")
+    got = _in_thread(run_below_control_loop)
+    assert got["value"].startswith("nice") and got["nice"] >= BACKGROUND_NICE
+
+
+@linux
+def test_real_time_background_thread_takes_the_lowest_real_time_priority() -> None:
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(10))
+    except PermissionError:
+        pytest.skip("no permission for real-time scheduling here")
+    try:
+        got = _in_thread(run_below_control_loop)  # the thread inherits RR 10
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    assert got["policy"] == os.SCHED_RR and got["param"] == os.sched_get_priority_min(os.SCHED_RR)
+    assert got["value"] == f"SCHED_RR {os.sched_get_priority_min(os.SCHED_RR)}"
