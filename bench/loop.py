@@ -41,7 +41,7 @@ is used (p50/p99) is recorded in flight. From the swarm-sim summary: `min_separa
 `estimate_error_p95_m` (the worst drone's p95 distance between its published position and the
 truth) and `mock_realtime_factor`.
 
-CPU from /proc ("cpu" per agent and per case; bench/_proc.py): user+system CPU time
+CPU from /proc ("cpu" per agent and per case; agent/sim/procstat.py): user+system CPU time
 (/proc/<pid>/stat utime+stime, clock ticks of SC_CLK_TCK) of each agent process, of the
 sitl-mock process, of this bench process (the launcher, with the sampler in it) and of the
 hogs, as a share of one core (`cpu_share_of_core`: 0.21 = 21 % of one core) over the
@@ -94,7 +94,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from agent.sim.launcher import SimOptions, SimError, run_sim  # noqa: E402
-from bench._proc import CpuSampler, ProcSample, window_cpu, window_open  # noqa: E402  (bench/: a namespace package)
+from agent.sim.procstat import CpuSampler, ProcSample, window_cpu, window_open  # noqa: E402
 
 FLOOR_SINGLE_200_HZ = 0.001
 FLOOR_FIVE_100_HZ = 0.005

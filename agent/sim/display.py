@@ -32,6 +32,7 @@ class DroneRow:
     tick_p99_ms: float | None = None
     alive: bool = True
     note: str = ""
+    cpu_share: float | None = None  # the agent process's CPU, share of one core (from /proc)
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,7 +68,7 @@ def render(frame: DisplayFrame, *, color: bool = False) -> list[str]:
         f"formation error {_f(frame.formation_error_m, '.2f', 6).strip()} m (vs the reference)   "
         f"min separation {sep_txt}   [agents' own positions; ground truth in the report]",
         f"{'id':>3} {'state':<10} {'north':>7} {'east':>7} {'alt':>6} {'speed':>6} {'age':>6} "
-        f"{'miss%':>6} {'p99ms':>6}  note",
+        f"{'miss%':>6} {'p99ms':>6} {'cpu%':>5}  note",
     ]
     for d in frame.drones:
         n = e = alt = None
@@ -78,7 +79,7 @@ def render(frame: DisplayFrame, *, color: bool = False) -> list[str]:
             f"{d.drone_id:>3} {state[:10]:<10} {_f(n, '.1f', 7)} {_f(e, '.1f', 7)} {_f(alt, '.1f', 6)} "
             f"{_f(d.speed_m_s, '.1f', 6)} {_f(d.age_s, '.2f', 6)} "
             f"{_f(None if d.miss_ratio is None else 100.0 * d.miss_ratio, '.2f', 6)} "
-            f"{_f(d.tick_p99_ms, '.1f', 6)}  {d.note}"
+            f"{_f(d.tick_p99_ms, '.1f', 6)} {_f(None if d.cpu_share is None else 100.0 * d.cpu_share, '.0f', 5)}  {d.note}"
         )
         if not d.alive:
             row = red + row + reset

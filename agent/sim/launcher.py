@@ -34,6 +34,7 @@ from agent.sim import ports as ports_mod
 from agent.sim import runreport as rr
 from agent.sim.display import DisplayFrame, DroneRow, LiveDisplay
 from agent.sim.processes import Child, Supervisor
+from agent.sim.procstat import ProcSample, cpu_share, read_process
 from agent.sim.runplan import (  # re-exported: the launcher's public API
     DEFAULT_CONFIG,
     DEFAULT_MISSION,
@@ -54,6 +55,9 @@ __all__ = [
 log = logging.getLogger("swarm-sim")
 
 COORDINATOR_RATE_HZ = 5.0
+#: The live display's CPU column: each agent's share of one core over about this long (/proc).
+CPU_WINDOW_S = 1.0
+CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
@@ -265,6 +269,8 @@ class _Run:
         self.mock: Child | None = None
         self.tap: Any = None  # agent.sim.autopilot_tap.AutopilotTap with --truth-urls
         self.agents: dict[int, Child] = {}
+        self._cpu_samples: dict[int, ProcSample] = {}
+        self._cpu_shown: dict[int, float | None] = {}
         self.bus: Any = None
         self.phases: list[_PhaseRecord] = []
         self.reasons: list[str] = []
@@ -477,6 +483,20 @@ class _Run:
         if self._snapshot_wanted:
             self._request_snapshot(time.monotonic())
 
+    def _cpu_share(self, drone_id: int) -> float | None:
+        """The agent process's CPU over the last second or so, as a share of one core (/proc)."""
+        child = self.agents.get(drone_id)
+        sample = read_process(child.pid) if child is not None else None
+        if sample is None:
+            return None
+        last = self._cpu_samples.get(drone_id)
+        if last is None or sample.mono_s - last.mono_s >= CPU_WINDOW_S:
+            if last is not None:
+                self._cpu_shown[drone_id] = cpu_share(last.stat.cpu_ticks, sample.stat.cpu_ticks, last.mono_s,
+                                                      sample.mono_s, CLK_TCK)
+            self._cpu_samples[drone_id] = sample
+        return self._cpu_shown.get(drone_id)
+
     def _frame(self, now: float, status: Any, views: Mapping[int, Any]) -> DisplayFrame:
         rows = []
         for i in self.plan.ids:
@@ -488,7 +508,7 @@ class _Run:
                 i, v.state, tuple(float(x) for x in v.pos_ned_m),
                 float(np.linalg.norm(v.vel_ned_m_s[:2])) if v.vel_ned_m_s is not None else None,
                 now - v.rx_mono_s, v.miss_ratio, v.tick_p99_ms, alive=v.alive and i not in self.exited_agents,
-                note=v.mode if v.mode != "none" else "",
+                note=v.mode if v.mode != "none" else "", cpu_share=self._cpu_share(i),
             ))
         positions = [v.pos_ned_m for v in views.values() if v.alive]
         min_sep = None

@@ -1,4 +1,4 @@
-"""CPU time of processes and their threads from /proc, over a window: for bench/loop.py.
+"""CPU time of processes and their threads from /proc, over a window: for bench/loop.py and the swarm-sim display.
 
 A functional core and a thin shell:
   * pure: `parse_stat` (one /proc/<pid>/stat or /proc/<pid>/task/<tid>/stat text),

@@ -118,6 +118,8 @@ class Summary:
     scheduling: Mapping[str, str] = field(default_factory=dict)
     #: Caveats that do not fail the run (e.g. an approximate clock alignment).
     notes: tuple[str, ...] = ()
+    #: How close the agents ran to their limits in flight (`overload_figures`).
+    overload: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -132,6 +134,7 @@ class Summary:
         d["agent_exit_codes"] = {str(k): v for k, v in self.agent_exit_codes.items()}
         d["estimate_errors"] = {str(k): dict(v) for k, v in self.estimate_errors.items()}
         d["scheduling"] = dict(self.scheduling)
+        d["overload"] = dict(self.overload)
         d["ok"] = self.ok
         return _json_clean(d)
 
@@ -390,7 +393,30 @@ def compute_summary(
         mock_realtime_factor=mock_realtime_factor,
         scheduling=dict(scheduling or {}),
         notes=tuple(notes),
+        overload=overload_figures(loop_stats),
     )
+
+
+def overload_figures(loop_stats: Mapping[int, AgentLoopStats]) -> dict[str, Any]:
+    """The worst agent's in-flight figures that say whether it kept up (misses, own-state and
+    neighbour ages, CPU share of one core) and the ticks its overload caution capped or held."""
+    flights = {i: (s.raw.get("in_flight") or {}) for i, s in loop_stats.items()}
+
+    def worst(key: str) -> tuple[float | None, int | None]:
+        vals = [(float(f[key]), i) for i, f in flights.items() if isinstance(f.get(key), (int, float))]
+        return max(vals) if vals else (None, None)
+
+    out: dict[str, Any] = {}
+    for key in ("deadline_miss_ratio", "own_state_age_p99_ms", "neighbour_age_p99_ms", "cpu_share_of_core"):
+        value, drone = worst(key)
+        out[f"max_in_flight_{key}"] = value
+        out[f"max_in_flight_{key}_drone"] = drone
+    capped = {i: int(f.get("overload_ticks") or 0) for i, f in flights.items()}
+    held = {i: int(f.get("overload_holds") or 0) for i, f in flights.items()}
+    out["overload_ticks"] = sum(capped.values())
+    out["overload_holds"] = sum(held.values())
+    out["overloaded_drones"] = sorted(i for i in flights if capped[i] or held[i])
+    return out
 
 
 # --- files ------------------------------------------------------------------------------
@@ -674,6 +700,20 @@ def format_report(summary: Summary) -> str:
     ]
     if summary.estimate_error_p95_m is not None:
         lines.append(f"  agents' position vs truth p95 {f(summary.estimate_error_p95_m, ' m')} (worst drone)")
+    ov = summary.overload
+    if ov.get("max_in_flight_deadline_miss_ratio") is not None:
+        def worst(key: str, scale: float, unit: str, fmt: str) -> str:
+            v = ov.get(f"max_in_flight_{key}")
+            return "n/a" if v is None else f"{v * scale:{fmt}}{unit} (drone {ov.get(f'max_in_flight_{key}_drone')})"
+        lines.append(f"  worst agent in flight    misses {worst('deadline_miss_ratio', 100, ' %', '.2f')}, "
+                     f"own state p99 {worst('own_state_age_p99_ms', 1, ' ms', '.0f')}, "
+                     f"neighbours p99 {worst('neighbour_age_p99_ms', 1, ' ms', '.0f')}, "
+                     f"CPU {worst('cpu_share_of_core', 100, ' % of a core', '.0f')}")
+        if ov.get("overloaded_drones"):
+            lines.append(f"  overload                 speed capped {ov['overload_ticks']} ticks, held {ov['overload_holds']} "
+                         f"ticks (drones {', '.join(map(str, ov['overloaded_drones']))})")
+        else:
+            lines.append("  overload                 none")
     if summary.agents_exited_early:
         lines.append(f"  agents exited early      {', '.join(map(str, summary.agents_exited_early))}")
     if summary.agents_missing_stats:

@@ -324,6 +324,27 @@ def test_summary_of_a_clean_flight() -> None:
         assert key in d
 
 
+def test_summary_reports_the_worst_agents_load_and_its_overload_caution() -> None:
+    truth, phases = _synthetic_flight()
+    stats = {i: _stats(i) for i in truth.ids}
+    raw = dict(stats[3].raw, in_flight={"deadline_miss_ratio": 0.02, "own_state_age_p99_ms": 140.0,
+                                        "neighbour_age_p99_ms": 60.0, "cpu_share_of_core": 0.41,
+                                        "overload_ticks": 25, "overload_holds": 3})
+    stats[3] = rr.parse_loop_stats(raw)
+    stats[1] = rr.parse_loop_stats(dict(stats[1].raw, in_flight={"deadline_miss_ratio": 0.001,
+                                                                 "own_state_age_p99_ms": 20.0,
+                                                                 "cpu_share_of_core": 0.2}))
+    s = rr.compute_summary(truth, phases, stats, drone_ids=truth.ids, safety_distance_m=1.5,
+                           mission_completed=True)
+    ov = s.overload
+    assert ov["max_in_flight_own_state_age_p99_ms"] == 140.0 and ov["max_in_flight_own_state_age_p99_ms_drone"] == 3
+    assert ov["max_in_flight_cpu_share_of_core"] == 0.41 and ov["overloaded_drones"] == [3]
+    assert ov["overload_ticks"] == 25 and ov["overload_holds"] == 3
+    text = rr.format_report(s)
+    assert "own state p99 140 ms (drone 3)" in text and "held 3 ticks (drones 3)" in text
+    json.dumps(s.to_json_dict(), allow_nan=False)
+
+
 def test_formation_error_is_translation_aligned_rms_and_measured_before_landing() -> None:
     truth, phases = _synthetic_flight(jitter_m=0.05, seed=3)
     best, by_id, name = rr.final_formation_errors(truth, phases)
@@ -562,7 +583,7 @@ def test_display_render_and_headless_notes() -> None:
     import io
 
     frame = DisplayFrame(12.3, "form polygon", 1, 6, (
-        DroneRow(1, "fly", (1.0, 2.0, -5.0), 0.5, 0.01, 0.001, 2.5),
+        DroneRow(1, "fly", (1.0, 2.0, -5.0), 0.5, 0.01, 0.001, 2.5, cpu_share=0.27),
         DroneRow(2, "no data"),
         DroneRow(3, "fly", (0.0, 0.0, -5.0), alive=False),
     ), formation_error_m=0.42, min_separation_m=1.2, safety_distance_m=1.5, messages=("step 2/6",))
@@ -571,6 +592,7 @@ def test_display_render_and_headless_notes() -> None:
     assert "form polygon" in text and "step 2/6" in text and "0.42" in text and "1.20 m" in text
     assert any(line.split()[:2] == ["3", "lost"] for line in lines[3:])
     assert any(line.split()[:2] == ["1", "fly"] and "5.0" in line for line in lines[3:])
+    assert "cpu%" in lines[2] and lines[3].split()[-1] == "27"  # the agent's CPU, % of one core
     out = io.StringIO()  # not a TTY: no redraw, notes as plain lines
     d = LiveDisplay(enabled=True, stream=out)
     assert not d.enabled

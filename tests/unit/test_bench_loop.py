@@ -1,4 +1,4 @@
-"""The pure parts of bench/loop.py and bench/_proc.py: /proc stat parsing, CPU share over a
+"""The pure parts of bench/loop.py and agent/sim/procstat.py: /proc stat parsing, CPU share over a
 window (processes and threads), the in-flight window rule, case names with @loadK, the case
 config, and the loop_stats.json fields. Fake /proc text only; no process is started."""
 
@@ -25,7 +25,7 @@ def _load(name: str, path: Path):
 
 
 loop = _load("bench_loop_under_test", ROOT / "bench" / "loop.py")
-proc = sys.modules["bench._proc"]  # bench/loop.py imports its helper from the repo root
+from agent.sim import procstat as proc  # noqa: E402
 
 CLK = 100
 
