@@ -175,6 +175,7 @@ class _BusBase:
         self._dropped: dict[str, int] = {}
         self._drop_log: dict[str, tuple[float, int]] = {}
         self._received = 0
+        self._received_bytes = 0
         self._alive: dict[int, tuple[bool, float]] = {}
         self._closed = False
         self._declared: list[Any] = []
@@ -241,9 +242,15 @@ class _BusBase:
             return None
         with self._lock:
             self._received += 1
+            self._received_bytes += len(payload)
         return msg, now
 
     # -- queries ---------------------------------------------------------------------------
+
+    def received(self) -> tuple[int, int]:
+        """Messages and payload bytes accepted so far (what this drone decodes)."""
+        with self._lock:
+            return self._received, self._received_bytes
 
     def dropped(self) -> dict[str, int]:
         with self._lock:

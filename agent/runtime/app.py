@@ -480,6 +480,9 @@ class Agent:
 
     def _on_tick(self, timing: TickTiming, source: str) -> None:
         now = self.clock.now()
+        msgs, nbytes = self.bus.received()
+        self.loop.stats.record_counters(time.monotonic(), source != "off", cpu_s=time.process_time(),
+                                        bus_rx_messages=msgs, bus_rx_bytes=nbytes)
         if self.watchdog is not None:
             # a tick that only held because the compute worker is hung is on time, but the loop
             # is not doing its job: let systemd's watchdog see it (a restart may recover it)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
-import time
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
@@ -154,7 +153,6 @@ class ControlLoop:
         if timing.deadline_missed:
             log.debug("tick %d missed its deadline by %.2f ms", slot.index, (end - slot.deadline_s) * 1e3)
         self.stats.record(timing, source)
-        self.stats.record_cpu(time.process_time(), time.monotonic(), in_flight=source != "off")
         if self._on_tick is not None:
             self._on_tick(timing, source)
 

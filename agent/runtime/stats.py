@@ -42,6 +42,35 @@ class RingBuffer:
         return float(values.max()) if values.size else 0.0
 
 
+class CounterWindow:
+    """Running totals at the first and the latest tick: their rates over that window."""
+
+    def __init__(self) -> None:
+        self._first: tuple[float, dict[str, float]] | None = None
+        self._last: tuple[float, dict[str, float]] | None = None
+
+    def note(self, wall_s: float, totals: dict[str, float]) -> None:
+        if self._first is None:
+            self._first = (wall_s, dict(totals))
+        self._last = (wall_s, dict(totals))
+
+    def rates(self) -> dict[str, float] | None:
+        """Per second of wall time, per counter; None before two distinct ticks."""
+        if self._first is None or self._last is None or self._last[0] <= self._first[0]:
+            return None
+        dt = self._last[0] - self._first[0]
+        return {k: (v - self._first[1].get(k, 0.0)) / dt for k, v in self._last[1].items()}
+
+    def summary(self) -> dict[str, object]:
+        """cpu_share_of_core (CPU seconds per second) and bus_rx (messages/s, bytes/s in)."""
+        r = self.rates() or {}
+        return {
+            "cpu_share_of_core": r.get("cpu_s"),
+            "bus_rx": {"messages_per_s": r.get("bus_rx_messages"), "bytes_per_s": r.get("bus_rx_bytes")}
+            if "bus_rx_messages" in r else None,
+        }
+
+
 class LoopStats:
     """Figures over every tick, and (`in_flight`) over the ticks that computed a command: the
     ones that matter, not diluted by ground time. A skipped tick is counted in flight when the
@@ -63,9 +92,8 @@ class LoopStats:
         #: Ticks flown with an overload caution (speed capped), and ticks it made the drone hold.
         self.overload_ticks = 0
         self.overload_holds = 0
-        #: CPU time of the process and wall time at the first and latest recorded tick.
-        self._cpu_first: tuple[float, float] | None = None
-        self._cpu_last: tuple[float, float] | None = None
+        #: Process counters (CPU time, bus messages and bytes received) over the recorded ticks.
+        self.counters = CounterWindow()
         self.stage_s = {name: RingBuffer(window) for name in STAGES}
         self.last_timing: TickTiming | None = None
 
@@ -93,19 +121,11 @@ class LoopStats:
                 target.overload_ticks += int(overloaded and not held)
                 target.overload_holds += int(held)
 
-    def record_cpu(self, cpu_s: float, wall_s: float, in_flight: bool) -> None:
-        """The process's CPU time at a tick: its share of one core over the ticks recorded."""
-        for target in (self, self.in_flight if in_flight else None):
-            if target is not None:
-                if target._cpu_first is None:
-                    target._cpu_first = (cpu_s, wall_s)
-                target._cpu_last = (cpu_s, wall_s)
-
-    @property
-    def cpu_share(self) -> float | None:
-        if self._cpu_first is None or self._cpu_last is None or self._cpu_last[1] <= self._cpu_first[1]:
-            return None
-        return (self._cpu_last[0] - self._cpu_first[0]) / (self._cpu_last[1] - self._cpu_first[1])
+    def record_counters(self, wall_s: float, in_flight: bool, **totals: float) -> None:
+        """Running totals at a tick (CPU seconds, messages, bytes): rates over the ticks recorded."""
+        self.counters.note(wall_s, totals)
+        if in_flight and self.in_flight is not None:
+            self.in_flight.counters.note(wall_s, totals)
 
     def record_neighbour_ages(self, ages_s: np.ndarray) -> None:
         for age in ages_s:
@@ -140,7 +160,7 @@ class LoopStats:
             "own_state_age_max_ms": self.own_state_age_s.max() * ms if self.own_state_age_s.values().size else None,
             "overload_ticks": self.overload_ticks,
             "overload_holds": self.overload_holds,
-            "cpu_share_of_core": self.cpu_share,
+            **self.counters.summary(),
             "stage_p99_ms": {name: buf.percentile(99) * ms for name, buf in self.stage_s.items()},
             **({"in_flight": self.in_flight.summary()} if self.in_flight is not None else {}),
         }

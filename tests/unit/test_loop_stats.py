@@ -1,0 +1,42 @@
+"""Loop bookkeeping: in-flight split, own-state age, overload counts, counter rates."""
+
+from __future__ import annotations
+
+import pytest
+
+from agent.runtime.stats import CounterWindow, LoopStats, TickTiming
+
+
+def _timing(i: int) -> TickTiming:
+    return TickTiming(i, 0.0005, 0.002, (0.0,) * 5, False)
+
+
+def test_counter_rates_over_the_window_and_in_flight_apart() -> None:
+    stats = LoopStats(window=100)
+    for i in range(11):  # 1 s on the ground, then 1 s in flight
+        in_flight = i >= 5
+        stats.record(_timing(i), "mpc" if in_flight else "off")
+        stats.record_counters(i * 0.2, in_flight, cpu_s=i * 0.05 if i < 5 else 0.2 + (i - 4) * 0.02,
+                              bus_rx_messages=i * 10.0, bus_rx_bytes=i * 3000.0)
+    whole, flight = stats.summary(), stats.summary()["in_flight"]
+    assert flight["cpu_share_of_core"] == pytest.approx(0.1)  # 0.02 s of CPU per 0.2 s in flight
+    assert flight["bus_rx"] == {"messages_per_s": pytest.approx(50.0), "bytes_per_s": pytest.approx(15000.0)}
+    assert whole["cpu_share_of_core"] == pytest.approx((0.2 + 6 * 0.02) / 2.0)
+
+
+def test_own_state_age_and_overload_counts() -> None:
+    stats = LoopStats(window=100)
+    assert stats.summary()["own_state_age_p99_ms"] is None  # never flew: no figure, not zero
+    for i, (age, over, held) in enumerate([(0.01, False, False), (0.2, True, False), (0.4, True, True)]):
+        stats.record(_timing(i), "mpc")
+        stats.record_own_state_age(age, over, held)
+    s = stats.summary()["in_flight"]
+    assert s["own_state_age_max_ms"] == pytest.approx(400.0)
+    assert s["overload_ticks"] == 1 and s["overload_holds"] == 1
+
+
+def test_a_window_needs_two_ticks() -> None:
+    w = CounterWindow()
+    assert w.rates() is None
+    w.note(1.0, {"cpu_s": 0.5})
+    assert w.rates() is None and w.summary()["cpu_share_of_core"] is None
