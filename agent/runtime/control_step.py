@@ -134,14 +134,27 @@ def align_plan(nb: NeighbourInput, dt_s: float, steps: int, lead_s: float = 0.0)
 _FD_S = 0.02  # finite-difference step for a neighbour's planned velocity
 
 
+def _plan_point_at(nb: NeighbourInput, t_s: float) -> np.ndarray:
+    """`plan_positions_at` for one time (the filter asks for two per neighbour per tick: one
+    interpolation, not a vectorised call on arrays of one)."""
+    plan, dt = nb.plan_pos_ned_m, nb.plan_dt_s
+    n = plan.shape[0]
+    x = max(t_s, 0.0) / dt
+    if x >= n:  # past the plan's end: its last point, moving at the last known velocity
+        return plan[n - 1] + (t_s - n * dt) * nb.vel_ned_m_s
+    i = int(x)
+    start = nb.pos_ned_m if i == 0 else plan[i - 1]
+    return start + (x - i) * (plan[i] - start)
+
+
 def neighbour_state_at(nb: NeighbourInput, lead_s: float) -> tuple[np.ndarray, np.ndarray]:
     """The neighbour's position and velocity at now + lead, from its plan (its reported velocity
     without one): what the safety filter must compare with our own state at now + lead."""
+    t = nb.age_s + lead_s
     if nb.plan_pos_ned_m.size == 0 or nb.plan_dt_s <= 0:
-        t = nb.age_s + lead_s
         return nb.pos_ned_m + t * nb.vel_ned_m_s, nb.vel_ned_m_s
-    p = plan_positions_at(nb, np.array([nb.age_s + lead_s, nb.age_s + lead_s + _FD_S]))
-    return p[0], (p[1] - p[0]) / _FD_S
+    p0 = _plan_point_at(nb, t)
+    return p0, (_plan_point_at(nb, t + _FD_S) - p0) / _FD_S
 
 
 @dataclass(frozen=True, slots=True)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agent.control.mpc import DistributedMpc, MpcConfig
 from agent.control.safety import SafetyConfig, make_safety_filter
@@ -138,3 +140,17 @@ def test_an_overload_cap_slows_the_request_and_the_own_age_widens_the_margin() -
     stale = _step(clock)[0].run(replace(_input(clock.now(), [0.0, 0.0, -5.0], [nb]), extra_age_s=0.2))
     assert stale.command_vel_ned_m_s[0] < fresh.command_vel_ned_m_s[0]
     assert stale.certificate.clearances_m[0][1] < fresh.certificate.clearances_m[0][1]
+
+
+@settings(max_examples=200, deadline=None)
+@given(age=st.floats(0.0, 1.5), lead=st.floats(0.0, 0.6), n=st.integers(1, 25), seed=st.integers(0, 10_000))
+def test_neighbour_state_at_matches_the_vectorised_plan_interpolation(age: float, lead: float, n: int,
+                                                                      seed: int) -> None:
+    from agent.runtime.control_step import _FD_S, neighbour_state_at, plan_positions_at
+
+    rng = np.random.default_rng(seed)
+    nb = NeighbourInput(2, rng.normal(size=3), rng.normal(size=3), rng.normal(size=(n, 3)), 0.05, age, True)
+    p, v = neighbour_state_at(nb, lead)
+    ref = plan_positions_at(nb, np.array([age + lead, age + lead + _FD_S]))
+    assert np.allclose(p, ref[0], atol=1e-9)
+    assert np.allclose(v, (ref[1] - ref[0]) / _FD_S, atol=1e-6)
