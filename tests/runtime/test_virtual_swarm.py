@@ -236,6 +236,39 @@ def test_a_lost_neighbour_stays_an_obstacle_but_leaves_the_formation() -> None:
     assert agent.view.graph_split and agent.view.lambda_2 < 1e-9
 
 
+def test_an_overloaded_agent_slows_down_then_holds_and_counts_it(caplog) -> None:
+    """Own state 0.2 s old: the request is capped to keep within the blind travel; 0.35 s old, or
+    ticks 0.35 s late lately: hold. Deterministic (virtual time, injected lateness)."""
+    caplog.set_level("INFO", logger="agent.runtime.app")
+    cfg = load_config(REPO / "config" / "swarm.yaml")
+    ids = tuple(sorted(cfg.swarm.ids))
+    clock = VirtualClock(start_s=100.0)
+    fc = VirtualFc(Vehicle(VehicleParams(), np.array([0.0, 0.0, -5.0])), clock)
+    fc.take_sample(100.0)
+    agent = Agent(config_for_drone(cfg, 1), fc, VirtualBus(1, ids, Network()), clock, runner=None)
+    agent.view.phase = Phase.FLY
+    fresh = agent.plan(100.01)
+    assert fresh.mode == "control" and fresh.inp.speed_cap_m_s == math.inf
+    assert fresh.inp.extra_age_s == pytest.approx(0.01)
+    stale = agent.plan(100.2)
+    assert stale.mode == "control" and stale.inp.speed_cap_m_s < 2.0 and stale.inp.extra_age_s == pytest.approx(0.2)
+    blind_s = 0.2 + agent.period_s
+    assert stale.inp.speed_cap_m_s == pytest.approx(cfg.safety.blind_travel_m / blind_s, rel=1e-6)
+    out = agent.compute(stale.inp)
+    assert np.linalg.norm(out.requested_vel_ned_m_s) >= 0.0 and out.source in ("mpc", "shifted", "consensus")
+    assert agent.plan(100.35).mode == "hold"
+    fc.take_sample(100.4)
+    agent.loop.lateness_s = 0.35  # this tick started 350 ms late
+    assert agent.plan(100.41).mode == "hold"
+    agent.loop.lateness_s = 0.0
+    assert agent.plan(100.42).mode == "hold"  # it remembers a stall for a while (forgets at 1 s)
+    fc.take_sample(102.0)
+    assert agent.plan(102.01).mode == "control"
+    s = agent.loop.stats.summary()
+    assert s["overload_ticks"] == 1 and s["overload_holds"] == 3
+    assert "overloaded" in caplog.text and "overload over" in caplog.text
+
+
 @pytest.mark.parametrize("adopt_faster", [False, True])
 def test_the_probe_identifies_a_vehicle_with_dead_time_and_the_agent_flies_with_it(adopt_faster: bool) -> None:
     """One agent, a vehicle whose setpoints act 0.3 s late through a 0.45 s lag: the probe after
