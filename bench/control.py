@@ -15,6 +15,11 @@ constraints, solved by cvxpy's default QP solver, followed by the same filter.
 
 Usage: ``python bench/control.py [--quick] [--rt] [--ticks N] [--cvxpy-ticks N] [--seed S]``.
 
+Per case: ``p50_us``/``p99_us`` the whole tick; ``solve_only_*`` OSQP's own solve time;
+``mpc_*`` the wall time of ``DistributedMpc.solve`` (OSQP plus building q and the bounds, warm
+start, result); ``mpc_overhead_*`` = mpc - solve_only per tick, the Python/numpy part around
+OSQP; ``filter_*`` the safety filter (``SafetyFilter.filter``).
+
 Timings on a shared, loaded machine are pessimistic: a tick that the scheduler preempts takes
 a whole time slice (~4 ms) longer. ``cpu_*`` (the thread's CPU time for the same ticks) and
 ``preempted_ticks`` (wall - CPU > 200 us) show how much of a wall-clock tail is the machine's.
@@ -90,6 +95,7 @@ class CaseResult:
     tick_cpu_us: list[float] = field(default_factory=list)
     warmup_us: list[float] = field(default_factory=list)
     solve_us: list[float] = field(default_factory=list)
+    mpc_us: list[float] = field(default_factory=list)
     filter_us: list[float] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)
     sources: dict[str, int] = field(default_factory=dict)
@@ -151,6 +157,7 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
             out.tick_us.append((t2 - t0) * 1e6)
             out.tick_cpu_us.append((c2 - c0) * 1e6)
             out.filter_us.append((t2 - t1) * 1e6)
+            out.mpc_us.append((t1 - t0) * 1e6)
             out.solve_us.append(res.solve_time_s * 1e6)
             out.iterations.append(res.iterations)
             out.sources[res.source] = out.sources.get(res.source, 0) + 1
@@ -231,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
             r = simulate(h, k, ticks, args.seed, record_every=rec)
             if h == 20 and k == 6:
                 ref_case = r
+            overhead = [m - s for m, s in zip(r.mpc_us, r.solve_us)]
             cases.append({
                 "horizon": h, "neighbours": k, "samples": len(r.tick_us),
                 "p50_us": _pct(r.tick_us, 50), "p99_us": _pct(r.tick_us, 99), "max_us": max(r.tick_us),
@@ -239,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
                 "preempted_ticks": int(sum(w - c > 200.0 for w, c in zip(r.tick_us, r.tick_cpu_us))),
                 "solve_only_p50_us": _pct(r.solve_us, 50), "solve_only_p99_us": _pct(r.solve_us, 99),
                 "filter_p50_us": _pct(r.filter_us, 50), "filter_p99_us": _pct(r.filter_us, 99),
+                "mpc_p50_us": _pct(r.mpc_us, 50), "mpc_p99_us": _pct(r.mpc_us, 99),
+                "mpc_overhead_p50_us": _pct(overhead, 50), "mpc_overhead_p99_us": _pct(overhead, 99),
                 "iterations_p50": _pct(r.iterations, 50), "iterations_p99": _pct(r.iterations, 99),
                 "sources": r.sources, "min_separation_m": r.min_sep_m,
             })

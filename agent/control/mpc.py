@@ -214,6 +214,7 @@ class DistributedMpc:
         )
         self.setup_count += 1
         self._raw = _RawSolver(self._solver)
+        self._build_hot()
         self._ones = [np.ones(k) for k in range(c.max_neighbours + 1)]  # default weights, read-only
         for arr in self._ones:
             arr.flags.writeable = False
@@ -341,6 +342,47 @@ class DistributedMpc:
         self._mq = np.hstack([-2.0 * self._gtm, 2.0 * alpha * self._gf, -2.0 * r_w * self._e0])
         self._alpha = alpha
 
+    def _build_hot(self) -> None:
+        """Buffers and matrices of the per-tick path, laid out so a tick is a few numpy calls.
+
+        z = [lin_tm (3H); v0; u_last; p0]: q is ``mq @ z[:3H+6]``, both bound vectors come from
+        one product of the stacked row offsets with z's tail. X (row 0: reference - p0, rows
+        1..k: where each neighbour wants us, time-major) holds the targets, whose weighted
+        squares give the constant, sum_i ww_i |X_i|^2 with ww = [q_w, rho w_1, ..]. The q, bound
+        and plan arithmetic is the same, operation for operation, as the straightforward
+        formulation (so OSQP gets bit-identical data); only allocations and calls are saved.
+        """
+        c = self.config
+        h, n, m = self._h, self._n, self._m
+        kmax = c.max_neighbours
+        self._x_buf = np.zeros((kmax + 1, n))
+        self._x_buf3 = self._x_buf.reshape(kmax + 1, h, 3)  # a view of the same memory
+        self._z = np.zeros(n + 9)
+        self._z_lin = self._z[:n]
+        self._z_q = self._z[:n + 6]
+        self._z_tail = self._z[n:]
+        self._ftm_t = np.ascontiguousarray(self._ftm.T)
+        self._ww_default = []
+        for k in range(kmax + 1):
+            ww = np.empty(k + 1)
+            ww[0] = c.tracking_weight
+            ww[1:] = c.formation_weight_rho
+            ww.flags.writeable = False
+            self._ww_default.append(ww)
+        self._ww_uniform = c.tracking_weight == c.formation_weight_rho
+        moff9 = np.zeros((m, 9))  # row offsets on z's tail (v0, u_last, p0)
+        moff9[:, 0:3] = self._moff[:, 3:6]
+        moff9[:, 6:9] = self._moff[:, 0:3]
+        self._moff_lu = np.vstack([moff9, moff9])
+        self._lu0 = np.concatenate([self._l0, self._u0])
+        self._neg_umax_rows = -self._umax_rows
+        self._free2 = [float(self._fp[k] @ self._fp[k]) for k in range(3)]  # |ftm e_k|^2
+        # floats of the bound repair's no-op test (the common case)
+        bv = self._bv.tolist()
+        self._repair_floats = (
+            float(self._umax[0]), float(self._umax[2]), bv, float(self._a[2]), float(self._apv[2]),
+            float(self._bp[2]), float(c.dt_s))
+
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
         """Forget the previous plan and the warm start (e.g. after a mode change or a long gap)."""
@@ -394,47 +436,79 @@ class DistributedMpc:
         ``last_command_ned_m_s``: u_{-1} for the smoothness term; defaults to the measured velocity.
         """
         c = self.config
-        h = self._h
+        h, n = self._h, self._n
         p0 = _vec3(pos_ned_m, "pos_ned_m")
         v0 = _vec3(vel_ned_m_s, "vel_ned_m_s")
         ref = np.asarray(reference_ned_m, dtype=np.float64)
-        if ref.shape == (3,):
-            ref = np.repeat(ref[None, :], h, axis=0)
-        elif ref.shape != (h, 3):
+        if ref.shape != (h, 3) and ref.shape != (3,):
             raise ValueError(f"reference must be (3,) or ({h}, 3), got {ref.shape}")
-        if not math.isfinite(float(ref.sum())):
-            raise ValueError("reference contains non-finite values")
-        plans, offs, w = self._neighbours(neighbour_plans_ned_m, neighbour_offsets_ned_m, neighbour_weights)
-        u_last = v0 if last_command_ned_m_s is None else _vec3(last_command_ned_m_s, "last_command_ned_m_s")
+        # Finiteness of the reference and the plans is checked through the targets built from
+        # them below (one test instead of three reductions); errors keep their order and text.
+        try:
+            plans, offs, w = self._neighbours(neighbour_plans_ned_m, neighbour_offsets_ned_m,
+                                              neighbour_weights, check_finite=False)
+        except ValueError:
+            _check_finite_reference(ref)
+            raise
 
         # Posed relative to p0 (translation invariance): the data stay O(1) wherever the swarm
         # is, which keeps OSQP's tolerances and scaling meaningful.
-        rho = c.formation_weight_rho
-        wq = c.tracking_weight
-        ref_rel = ref - p0
-        lin = wq * ref_rel  # (H, 3): sum over the position terms of weight x target
-        c0 = wq * float(np.vdot(ref_rel, ref_rel))
+        # lin (H, 3) = sum over the position terms of weight x target:
+        #   q_w (r_t - p0) + rho sum_j w_j (pj_t + delta_j - p0);  X holds those targets row-wise.
         k = w.shape[0]
+        xb = self._x_buf[:k + 1]
+        np.subtract(ref, p0, out=self._x_buf3[0])  # a (3,) reference is held over the horizon
+        lin = self._z_lin  # lin_tm, written in place: z = [lin_tm; v0; u_last; p0]
+        np.multiply(self._x_buf[0], c.tracking_weight, out=lin)
         if k:
-            d = (plans + (offs - p0)[:, None, :]).reshape(k, 3 * h)  # where each neighbour wants us
-            lin = lin + (rho * (w @ d)).reshape(h, 3)
-            c0 += rho * float(w @ np.einsum("ij,ij->i", d, d))
-        wsum = float(w.sum())
+            d = self._x_buf[1:k + 1]  # (k, 3H): where each neighbour wants us
+            np.add(plans, (offs - p0)[:, None, :], out=self._x_buf3[1:k + 1])
+            lin += c.formation_weight_rho * (w @ d)
+            if w is self._ones[k]:
+                ww = self._ww_default[k]
+                wsum = float(k)
+            else:
+                ww = np.empty(k + 1)
+                ww[0] = c.tracking_weight
+                np.multiply(w, c.formation_weight_rho, out=ww[1:])
+                wsum = float(w.sum())
+        else:
+            ww = self._ww_default[0]
+            wsum = 0.0
+        # constant of the objective (for the reported cost): sum_i ww_i |X_i|^2 + ...
+        if ww is self._ww_default[k] and self._ww_uniform:
+            c0 = c.tracking_weight * float(np.vdot(xb, xb))
+        else:
+            c0 = float(ww @ np.einsum("ij,ij->i", xb, xb))
+        if not math.isfinite(c0):  # a non-finite input makes c0 NaN/inf (weights are finite, >= 0)
+            _check_finite_reference(ref)
+            if k and not math.isfinite(float(plans.sum()) + float(offs.sum())):
+                raise ValueError("neighbour plans/offsets contain non-finite values")
+        u_last = v0 if last_command_ned_m_s is None else _vec3(last_command_ned_m_s, "last_command_ned_m_s")
         if abs(wsum - self._weight_sum) > 1e-12:
-            alpha = wq + rho * wsum
+            alpha = c.tracking_weight + c.formation_weight_rho * wsum
             self._solver.update(Px=alpha * self._g1 + self._g2)
             self._set_alpha(alpha)
             self._weight_sum = wsum
             self.matrix_update_count += 1
-        lin_tm = lin.reshape(-1)
-        q = self._mq @ np.concatenate([lin_tm, v0, u_last])
-        free = self._ftm @ v0
-        const = c0 + c.smoothness_weight * float(u_last @ u_last) + self._alpha * float(free @ free) \
-            - 2.0 * float(free @ lin_tm)
+        z = self._z
+        z[n:n + 3] = v0
+        z[n + 3:n + 6] = u_last
+        z[n + 6:] = p0
+        q = self._mq @ self._z_q  # = mq @ [lin_tm; v0; u_last]
+        g0, g1, g2 = (self._ftm_t @ lin).tolist()
+        vx, vy, vz = v0.tolist()
+        ux, uy, uz = u_last.tolist()
+        f2 = self._free2
+        # ... + R |u_-1|^2 + alpha |free|^2 - 2 free . lin_tm, with free = ftm v0
+        const = c0 + c.smoothness_weight * (ux * ux + uy * uy + uz * uz) \
+            + self._alpha * (f2[0] * vx * vx + f2[1] * vy * vy + f2[2] * vz * vz) \
+            - 2.0 * (vx * g0 + vy * g1 + vz * g2)
 
-        off = self._moff @ np.concatenate([p0, v0])
-        lo = self._l0 - off
-        up = self._u0 - off
+        lu = self._lu0 - self._moff_lu @ self._z_tail  # nominal bounds minus the state offsets
+        m = self._m
+        lo = lu[:m]
+        up = lu[m:]
         if self._slew:  # the first setpoint within one tick's slew of the last one sent
             first = self._slew_first_rows
             lo[first] = u_last - self._slew_first_s
@@ -449,11 +523,12 @@ class DistributedMpc:
         status_val = int(info.status_val)
         iters = int(info.iter)
         solve_time = float(info.solve_time)
-        x = self._raw.solution.x  # a fresh copy
+        sol = self._raw.solution
+        x = sol.x  # a fresh copy
         finite = math.isfinite(float(x.sum()))
         if status_val == _STATUS_SOLVED and finite:
             # Exactly inside the box (OSQP meets it only to its tolerance).
-            np.minimum(np.maximum(x, -self._umax_rows, out=x), self._umax_rows, out=x)
+            np.minimum(np.maximum(x, self._neg_umax_rows, out=x), self._umax_rows, out=x)
             states = (self._gbig @ x + self._fbig @ v0).reshape(h, 6)
             x.flags.writeable = False  # shared by the result and the shifted fallback
             states.flags.writeable = False
@@ -462,9 +537,9 @@ class DistributedMpc:
             self._shifts = 0
             if c.warm_start_shift:
                 self._ws_x = x[self._x_shift]
-                self._ws_y = self._raw.solution.y[self._y_shift] * self._y_keep
+                self._ws_y = sol.y[self._y_shift] * self._y_keep
             else:
-                self._ws_x, self._ws_y = x, self._raw.solution.y
+                self._ws_x, self._ws_y = x, sol.y
             return MpcResult(
                 command_vel_ned_m_s=x[::h].copy(),
                 plan_pos_ned_m=states[:, :3] + p0,
@@ -481,11 +556,13 @@ class DistributedMpc:
         if status_val in _STATUS_BAD or not finite:
             # Do not warm-start the next tick from a diverged or infeasible iterate.
             self._raw.warm_start(np.zeros(self._n), np.zeros(self._m))
-        return self._fallback(p0, v0, ref, plans, offs, w, str(info.status), iters, solve_time, relaxed)
+        ref0 = ref if ref.ndim == 1 else ref[0]
+        return self._fallback(p0, v0, ref0, plans, offs, w, str(info.status), iters, solve_time, relaxed)
 
     # ------------------------------------------------------------------ internals
     def _neighbours(
-        self, plans: ArrayLike | None, offs: ArrayLike | None, weights: ArrayLike | None
+        self, plans: ArrayLike | None, offs: ArrayLike | None, weights: ArrayLike | None,
+        check_finite: bool = True,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         h = self._h
         if plans is None or offs is None:
@@ -509,7 +586,7 @@ class DistributedMpc:
                 raise ValueError(f"neighbour weights must be ({k},), got {w.shape}")
             if not math.isfinite(float(w.sum())) or (k and float(w.min()) < 0.0):
                 raise ValueError("neighbour weights must be finite and >= 0")
-        if not math.isfinite(float(pl.sum()) + float(of.sum())):
+        if check_finite and not math.isfinite(float(pl.sum()) + float(of.sum())):
             raise ValueError("neighbour plans/offsets contain non-finite values")
         return pl, of, w
 
@@ -524,9 +601,17 @@ class DistributedMpc:
         relaxed = False
         vx, vy, vz0 = v0.tolist()
         pz0 = float(p0[2])
-        umax_xy, umax_z = float(self._umax[0]), float(self._umax[2])
+        umax_xy, umax_z, bv, a, apv, bp, dt = self._repair_floats
         dv = self._dv_max
-        bv = self._bv.tolist()
+        if (abs(vx) - umax_xy) * bv[0] <= dv and (abs(vy) - umax_xy) * bv[1] <= dv \
+                and (abs(vz0) - umax_z) * bv[2] <= dv:
+            # the common case: no axis needs its acceleration bound widened (test as below)
+            decel = max(min(dv, bv[2] * umax_z), 1e-12)
+            vdn = vz0 if vz0 > 0.0 else 0.0
+            vup = -vz0 if vz0 < 0.0 else 0.0
+            if (pz0 + dt * vdn * (vdn / decel + 1.0) < self._alt_hi - 1e-9
+                    and -pz0 + dt * vup * (vup / decel + 1.0) < -self._alt_lo - 1e-9):
+                return False
         dvs = [dv, dv, dv]
         # Box + accel are jointly feasible iff |v0_k| <= umax_k + dv/(1-a_k) (braking at the box).
         for k, (vk, um) in enumerate(((vx, umax_xy), (vy, umax_xy), (vz0, umax_z))):
@@ -537,7 +622,7 @@ class DistributedMpc:
                 lo[rows] -= dvs[k] - dv
                 up[rows] += dvs[k] - dv
                 relaxed = True
-        a, bvz, apv, bp = float(self._a[2]), bv[2], float(self._apv[2]), float(self._bp[2])
+        bvz = bv[2]
         dvz = dvs[2]
         decel = max(min(dvz, bvz * umax_z), 1e-12)
         cprime = dvz / bvz
@@ -546,7 +631,7 @@ class DistributedMpc:
             pz, vz = sign * pz0, sign * vz0
             vpos = vz if vz > 0.0 else 0.0
             # Upper bound on how far the fastest reversal still travels toward the bound.
-            if pz + self.config.dt_s * vpos * (vpos / decel + 1.0) < sign * bound - 1e-9:
+            if pz + dt * vpos * (vpos / decel + 1.0) < sign * bound - 1e-9:
                 continue
             # Greedy reversal (as hard as box and accel allow) minimises every sign*p_z,t at once.
             shift = pz0 + self._fp[2] * vz0  # the row offset already applied to this bound
@@ -562,7 +647,7 @@ class DistributedMpc:
         return relaxed
 
     def _fallback(
-        self, p0: NDArray, v0: NDArray, ref: NDArray, plans: NDArray, offs: NDArray, w: NDArray,
+        self, p0: NDArray, v0: NDArray, ref0: NDArray, plans: NDArray, offs: NDArray, w: NDArray,
         status: str, iters: int, solve_time: float, relaxed: bool,
     ) -> MpcResult:
         c = self.config
@@ -573,7 +658,7 @@ class DistributedMpc:
             u_seq = np.concatenate([self._prev_u[s:], np.repeat(self._prev_u[-1:], s, axis=0)])
             source = "shifted"
         else:
-            err = c.tracking_weight * (p0 - ref[0])
+            err = c.tracking_weight * (p0 - ref0)
             if w.size:
                 err = err + c.formation_weight_rho * (w @ ((p0[None, :] - plans[:, 0, :]) - offs))
             u = -c.fallback_gain_1_s * err
@@ -614,6 +699,10 @@ class _RawSolver:
         needed = ("update_data_vec", "solve", "warm_start", "info", "solution")
         self._ext = ext if ext is not None and all(hasattr(ext, n) for n in needed) else None
         self._res = None
+        if self._ext is not None:  # the extension's own bound methods: no Python frame per call
+            self.update_data_vec = self._ext.update_data_vec
+            self.warm_start = self._ext.warm_start
+            self.solve = self._ext.solve
 
     def update_data_vec(self, q: NDArray, l: NDArray, u: NDArray) -> None:
         if self._ext is not None:
@@ -642,10 +731,16 @@ class _RawSolver:
         return self._ext.solution if self._ext is not None else self._res
 
 
+def _check_finite_reference(ref: NDArray[np.float64]) -> None:
+    if not math.isfinite(float(ref.sum())):
+        raise ValueError("reference contains non-finite values")
+
+
 def _vec3(x: ArrayLike, name: str) -> NDArray[np.float64]:
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (3,):
         raise ValueError(f"{name} must be a (3,) NED vector, got shape {a.shape}")
-    if not math.isfinite(float(a.sum())):  # any NaN/inf makes the sum non-finite
+    e0, e1, e2 = a.tolist()
+    if not math.isfinite(e0 + e1 + e2):  # any NaN/inf makes the sum non-finite
         raise ValueError(f"{name} contains non-finite values")
     return a

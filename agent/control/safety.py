@@ -1,4 +1,4 @@
-"""Always-on safety filter: reciprocal CBF (default) or ORCA, with a certificate (pure numpy).
+"""Always-on safety filter: reciprocal CBF (default) or ORCA, with a certificate (pure Python).
 
 Velocity-level filter for a velocity-controlled multirotor, frame NED (north, east, down), SI units.
 Every tick: the command closest to the requested one that satisfies, for every neighbour, a
@@ -12,7 +12,11 @@ q (a perfect integrator of the command), and the pairwise radius is inflated by 
 which bounds |p_ij - q_ij| by the triangle inequality, so |q_ij| >= D_eff implies
 |p_ij| >= D0 + age margin for the real, lagging vehicle.
 
-No I/O, no clock, no allocation-heavy work: called at 100-200 Hz.
+No I/O, no clock, no allocation-heavy work: called at 100-200 Hz.  The QP has 3 variables and a
+few rows, so the rows, the solve and the tie-break are computed on Python floats (one numpy call
+costs more than a row's arithmetic); numpy only converts the inputs and holds the result, and
+the ORCA construction stays vectorised (agent.control.orca).  tests/unit/test_safety.py checks
+the float code against the vectorised numpy formulation it replaced.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from agent.control._active_set import VIOLATION_TOL, Row, lp3, minimax
+from agent.control._active_set import VIOLATION_TOL, Row, Vec, lp3, minimax
 from agent.control.orca import orca_halfspaces
 
 __all__ = [
@@ -136,14 +140,14 @@ class SafetyConstraints:
 
 
 class _Problem(NamedTuple):
-    rows: np.ndarray            # (m, 4): n . u >= b; speed rows, accel rows, neighbours, boxes
+    rows: list[Row]             # n . u >= b: speed rows, accel rows, neighbours, boxes
     n_speed: int
     n_hard: int
-    ud: np.ndarray              # requested velocity (finite)
+    ud: Vec                     # requested velocity (finite)
     degenerate: bool
-    ids: list
-    nb_index: np.ndarray        # neighbour index of each neighbour row
-    rel: np.ndarray             # q_i - q_j of each neighbour row
+    ids: list[int]
+    nb_index: list[int]         # neighbour index of each neighbour row
+    rel: list[Vec]              # q_i - q_j of each neighbour row
     min_barrier: float
     clearances: tuple[tuple[int, float], ...]
 
@@ -155,17 +159,35 @@ def _as_vec3(x: object, name: str) -> np.ndarray:
     return a
 
 
-class SafetyFilter:
-    """Reciprocal CBF or ORCA filter (per `config.kind`); one instance per drone, stateless per call."""
+def _desc(viol: list[float], base: int = 0) -> list[int]:
+    """Indices of viol, largest first, ties in index order (= np.argsort(-viol, kind="stable"))."""
+    order = sorted(range(len(viol)), key=viol.__getitem__, reverse=True)  # reverse keeps stability
+    return [i + base for i in order] if base else order
 
-    __slots__ = ("config", "_tau", "_speed_arr", "_radius", "_box_names", "_box_ax", "_box_sign",
-                 "_box_lim", "_box_n", "_accel_delta", "_aranges")
+
+class SafetyFilter:
+    """Reciprocal CBF or ORCA filter (per `config.kind`); one instance per drone, stateless per call.
+
+    The per-tick work is on Python floats: the QP has 3 variables and a few rows, for which one
+    numpy call costs more than the whole arithmetic of a row (see _active_set).  Everything that
+    depends only on the config is computed here, once.
+    """
+
+    __slots__ = ("config", "_tau_xy", "_tau_z", "_speed_rows", "_radius", "_box_names", "_box",
+                 "_accel_delta", "_cbf", "_d0", "_eps2", "_nb_speed", "_gamma", "_share", "_inside2",
+                 "_inside_z", "_clear2", "_clear_z")
 
     def __init__(self, config: SafetyConfig) -> None:
         self.config = config
-        self._aranges: dict[int, np.ndarray] = {}
         tz = config.fc_tau_s if config.fc_tau_z_s is None else config.fc_tau_z_s
-        self._tau = np.array([config.fc_tau_s, config.fc_tau_s, tz])
+        self._tau_xy = float(config.fc_tau_s)
+        self._tau_z = float(tz)
+        self._cbf = config.kind == "cbf"
+        self._d0 = float(config.safety_distance_m)
+        self._eps2 = float(config.lag_margin_floor_m) ** 2
+        self._nb_speed = float(config.neighbour_max_speed_m_s)
+        self._gamma = float(config.cbf_rate_1_s)
+        self._share = float(config.reciprocal_share)
         m = int(config.speed_polygon_sides)
         r_in = config.max_speed_xy_m_s * cos(pi / m)  # vertices on the circle, at 0, 2pi/m, ...
         rows: list[Row] = []
@@ -174,29 +196,35 @@ class SafetyFilter:
             rows.append((-cos(th), -sin(th), 0.0, -r_in))  # (cos, sin) . u_xy <= r_in
         rows.append((0.0, 0.0, -1.0, -config.max_speed_z_m_s))
         rows.append((0.0, 0.0, 1.0, -config.max_speed_z_m_s))
-        self._speed_arr = np.array(rows)
+        self._speed_rows = tuple(tuple(float(x) for x in r) for r in rows)
+        # Inside the polygon's inscribed disc and the vertical limits no speed row is violated
+        # (|n . u_xy| <= |u_xy| <= r_in); 1e-6 further in, none is within _ACTIVE_TOL of active.
+        # These tests let the common tick skip the speed rows' dot products.
+        self._inside2, self._inside_z = r_in * r_in, float(config.max_speed_z_m_s)
+        r_clear = max(r_in - 1e-6, 0.0)
+        self._clear2, self._clear_z = r_clear * r_clear, float(config.max_speed_z_m_s) - 1e-6
         # auxiliary ball of the LP: strictly contains the speed polytope, so never active
         self._radius = 1.01 * sqrt(config.max_speed_xy_m_s ** 2 + config.max_speed_z_m_s ** 2) + 1e-6
-        # position barriers as (axis, sign, limit, name): h = sign * (q[axis] - limit) >= 0
-        box: list[tuple[int, float, float]] = []
+        # position barriers as (axis, sign, limit, normal): h = sign * (q[axis] - limit) >= 0
+        box: list[tuple[int, float, float, Vec]] = []
         names: list[str] = []
+
+        def add(ax: int, sign: float, lim: float, name: str) -> None:
+            nrm = [0.0, 0.0, 0.0]
+            nrm[ax] = sign
+            box.append((ax, sign, float(lim), (nrm[0], nrm[1], nrm[2])))
+            names.append(name)
+
         if config.min_altitude_m is not None:   # -q_d - alt_min >= 0
-            box.append((2, -1.0, -config.min_altitude_m)); names.append("floor")
+            add(2, -1.0, -config.min_altitude_m, "floor")
         if config.max_altitude_m is not None:   # q_d + alt_max >= 0
-            box.append((2, 1.0, -config.max_altitude_m)); names.append("ceiling")
+            add(2, 1.0, -config.max_altitude_m, "ceiling")
         if config.geofence_ned_m is not None:
             for ax, (lo, hi) in enumerate(config.geofence_ned_m):
-                box.append((ax, 1.0, float(lo))); names.append(_GEOFENCE_NAMES[ax][0])
-                box.append((ax, -1.0, float(hi))); names.append(_GEOFENCE_NAMES[ax][1])
+                add(ax, 1.0, lo, _GEOFENCE_NAMES[ax][0])
+                add(ax, -1.0, hi, _GEOFENCE_NAMES[ax][1])
         self._box_names = tuple(names)
-        if box:
-            self._box_ax = np.array([b[0] for b in box])
-            self._box_sign = np.array([b[1] for b in box])
-            self._box_lim = np.array([b[2] for b in box])
-            self._box_n = np.zeros((len(box), 3))
-            self._box_n[np.arange(len(box)), self._box_ax] = self._box_sign
-        else:
-            self._box_ax = self._box_sign = self._box_lim = self._box_n = None
+        self._box = tuple(box)
         if config.fc_max_accel_xy_m_s2 is None and config.fc_max_accel_z_m_s2 is None:
             self._accel_delta = None
         else:
@@ -219,29 +247,34 @@ class SafetyFilter:
         """
         pr = self._build(pos_ned_m, vel_ned_m_s, desired_vel_ned_m_s, nb_ids, nb_pos_ned_m,
                          nb_vel_ned_m_s, nb_age_s)
-        res, feasible, rows_arr, n_hard, _ = self._solve_with_tie_break(pr)
+        res, feasible, rows, n_hard, _ = self._solve_with_tie_break(pr)
+        ux, uy, uz = res
         u = np.array(res)
         u.flags.writeable = False                          # results are values, not buffers
         n_speed = pr.n_speed
-        slack = rows_arr[:, :3] @ u - rows_arr[:, 3]
+        n_nb = len(pr.nb_index)
         active: list[str] = []
-        n_nb = pr.nb_index.shape[0]
-        for i in np.flatnonzero(slack <= _ACTIVE_TOL).tolist():
-            if i < n_speed:
-                name = "speed"
-            elif i < n_hard:
-                name = "accel"
-            elif i < n_hard + n_nb:
-                name = f"neighbour:{pr.ids[pr.nb_index[i - n_hard]]}"
-            else:
-                name = self._box_names[i - n_hard - n_nb]
-            if name not in active:
-                active.append(name)
-        corr = u - pr.ud
+        first = 0
+        if ux * ux + uy * uy <= self._clear2 and -self._clear_z <= uz <= self._clear_z:
+            first = n_speed                                # no speed row can be active
+        for i in range(first, len(rows)):
+            nx, ny, nz, b = rows[i]
+            if nx * ux + ny * uy + nz * uz - b <= _ACTIVE_TOL:
+                if i < n_speed:
+                    name = "speed"
+                elif i < n_hard:
+                    name = "accel"
+                elif i < n_hard + n_nb:
+                    name = f"neighbour:{pr.ids[pr.nb_index[i - n_hard]]}"
+                else:
+                    name = self._box_names[i - n_hard - n_nb]
+                if name not in active:
+                    active.append(name)
+        dx, dy, dz = ux - pr.ud[0], uy - pr.ud[1], uz - pr.ud[2]
         cert = SafetyCertificate(
             min_barrier=pr.min_barrier,
             active=tuple(active),
-            correction_m_s=sqrt(float(corr @ corr)),
+            correction_m_s=sqrt(dx * dx + dy * dy + dz * dz),
             feasible=feasible,
             braking=not feasible,
             clearances_m=pr.clearances,
@@ -256,8 +289,9 @@ class SafetyFilter:
                          nb_vel_ned_m_s, nb_age_s)
         _, _, _, _, target = self._solve_with_tie_break(pr)
         names = (["speed"] * pr.n_speed + ["accel"] * (pr.n_hard - pr.n_speed)
-                 + [f"neighbour:{pr.ids[j]}" for j in pr.nb_index.tolist()] + list(self._box_names))
-        return SafetyConstraints(normals=pr.rows[:, :3].copy(), lower=pr.rows[:, 3].copy(),
+                 + [f"neighbour:{pr.ids[j]}" for j in pr.nb_index] + list(self._box_names))
+        rows = np.array(pr.rows, dtype=float).reshape(-1, 4)
+        return SafetyConstraints(normals=rows[:, :3].copy(), lower=rows[:, 3].copy(),
                                  names=tuple(names), n_hard=pr.n_hard, target_ned_m_s=np.array(target),
                                  degenerate=pr.degenerate)
 
@@ -265,164 +299,180 @@ class SafetyFilter:
                nb_ids: Sequence[int], nb_pos_ned_m: object, nb_vel_ned_m_s: object,
                nb_age_s: object) -> _Problem:
         """Validate inputs and assemble every constraint row  n . u >= b  (hard rows first)."""
-        cfg = self.config
-        p = _as_vec3(pos_ned_m, "pos_ned_m")
-        v = _as_vec3(vel_ned_m_s, "vel_ned_m_s")
-        ud = _as_vec3(desired_vel_ned_m_s, "desired_vel_ned_m_s")
-        if not isfinite(float(p.sum() + v.sum())):
+        px, py, pz = _as_vec3(pos_ned_m, "pos_ned_m").tolist()
+        vx, vy, vz = _as_vec3(vel_ned_m_s, "vel_ned_m_s").tolist()
+        udx, udy, udz = _as_vec3(desired_vel_ned_m_s, "desired_vel_ned_m_s").tolist()
+        if not isfinite(px + py + pz + (vx + vy + vz)):
             raise ValueError("own position/velocity must be finite")
-        if not isfinite(float(ud.sum())):
-            ud = np.zeros(3)                               # no usable request: hold
-        ids = [int(i) for i in nb_ids]
+        if not isfinite(udx + udy + udz):
+            udx = udy = udz = 0.0                          # no usable request: hold
+        ids = list(map(int, nb_ids))
         k = len(ids)
         if k:
             nbp = np.asarray(nb_pos_ned_m, dtype=float)
             nbv = np.asarray(nb_vel_ned_m_s, dtype=float)
-            age = np.asarray(nb_age_s, dtype=float)
-            if nbp.shape != (k, 3) or nbv.shape != (k, 3) or age.shape != (k,):
+            age_a = np.asarray(nb_age_s, dtype=float)
+            if nbp.shape != (k, 3) or nbv.shape != (k, 3) or age_a.shape != (k,):
                 raise ValueError(f"neighbour arrays must be ({k},3), ({k},3), ({k},) for {k} ids: got "
-                                 f"{nbp.shape}, {nbv.shape}, {age.shape}")
-            if not isfinite(float(nbp.sum() + nbv.sum() + age.sum())):
+                                 f"{nbp.shape}, {nbv.shape}, {age_a.shape}")
+            fp = nbp.ravel().tolist()
+            fv = nbv.ravel().tolist()
+            age = age_a.tolist()
+            if not isfinite(sum(fp) + sum(fv) + sum(age)):
                 raise ValueError("neighbour positions/velocities/ages must be finite")
-            age = np.maximum(age, 0.0)
 
-        tau = self._tau
-        qi = p + tau * v                                   # own lead point, q' = u
+        txy, tz = self._tau_xy, self._tau_z
+        qx, qy, qz = px + txy * vx, py + txy * vy, pz + tz * vz   # own lead point, q' = u
         degenerate = False
-        blocks = [self._speed_arr]
-        n_speed = self._speed_arr.shape[0]
-        if self._accel_delta is not None:
-            dl = self._accel_delta
-            blocks.append(np.array([[1.0, 0.0, 0.0, v[0] - dl[0]], [-1.0, 0.0, 0.0, -v[0] - dl[0]],
-                                    [0.0, 1.0, 0.0, v[1] - dl[1]], [0.0, -1.0, 0.0, -v[1] - dl[1]],
-                                    [0.0, 0.0, 1.0, v[2] - dl[2]], [0.0, 0.0, -1.0, -v[2] - dl[2]]]))
-        n_hard = n_speed + (6 if self._accel_delta is not None else 0)
+        rows: list[Row] = list(self._speed_rows)
+        n_speed = len(rows)
+        dl = self._accel_delta
+        if dl is not None:
+            rows += ((1.0, 0.0, 0.0, vx - dl[0]), (-1.0, 0.0, 0.0, -vx - dl[0]),
+                     (0.0, 1.0, 0.0, vy - dl[1]), (0.0, -1.0, 0.0, -vy - dl[1]),
+                     (0.0, 0.0, 1.0, vz - dl[2]), (0.0, 0.0, -1.0, -vz - dl[2]))
+        n_hard = len(rows)
         min_barrier = inf
         clearances: tuple[tuple[int, float], ...] = ()
-        nb_index = np.zeros(0, dtype=int)
-        rel = np.zeros((0, 3))
+        nb_index: list[int] = []
+        rel: list[Vec] = []
         if k:
-            qj = nbp + tau * nbv
-            r = qi - qj                                    # q_i - q_j, (k, 3)
-            vr = v - nbv                                   # v_i - v_j
-            tv = tau * vr
-            s = np.sqrt((tv * tv).sum(1) + cfg.lag_margin_floor_m ** 2)
-            d_eff = cfg.safety_distance_m + s + age * cfg.neighbour_max_speed_m_s
-            dist2 = (r * r).sum(1)
-            dist = np.sqrt(dist2)
-            h = dist2 - d_eff * d_eff
-            clear = dist - d_eff
-            min_barrier = float(h.min())
-            clearances = tuple(zip(ids, clear.tolist()))
-            if cfg.kind == "cbf":
-                nrm, b, ok, degenerate = self._cbf_rows(r, vr, tv, s, d_eff, h)
-            else:
-                nrm, b, ok, degenerate = self._orca_rows(v, r, vr, d_eff, dist2)
-            nb_rows = np.concatenate([nrm, b[:, None]], axis=1)
-            if degenerate or not ok.all():
-                nb_rows = nb_rows[ok]
-                nb_index = np.flatnonzero(ok)
-            else:
-                nb_index = self._arange(k)
-            blocks.append(nb_rows)
-            rel = r if nb_index.shape[0] == k else r[nb_index]
-        if self._box_n is not None:
+            d0, eps2, vnb = self._d0, self._eps2, self._nb_speed
+            gamma, share, cbf = self._gamma, self._share, self._cbf
+            clear: list[float] = []
+            geo: list[tuple[float, ...]] = []              # per neighbour, for ORCA
+            add_row, add_index, add_rel, add_clear = rows.append, nb_index.append, rel.append, clear.append
+            ip, iv = iter(fp), iter(fv)
+            for j, ((pjx, pjy, pjz), (wjx, wjy, wjz), a_j) in enumerate(zip(zip(ip, ip, ip),
+                                                                            zip(iv, iv, iv), age)):
+                rx = qx - (pjx + txy * wjx)                 # q_i - q_j
+                ry = qy - (pjy + txy * wjy)
+                rz = qz - (pjz + tz * wjz)
+                vrx = vx - wjx                              # v_i - v_j
+                vry = vy - wjy
+                vrz = vz - wjz
+                tvx = txy * vrx
+                tvy = txy * vry
+                tvz = tz * vrz
+                s = sqrt(tvx * tvx + tvy * tvy + tvz * tvz + eps2)
+                d_eff = d0 + s + (a_j if a_j > 0.0 else 0.0) * vnb
+                dist2 = rx * rx + ry * ry + rz * rz
+                h = dist2 - d_eff * d_eff
+                add_clear(sqrt(dist2) - d_eff)
+                if h < min_barrier:
+                    min_barrier = h
+                if not cbf:
+                    geo.append((rx, ry, rz, vrx, vry, vrz, d_eff, dist2))
+                    continue
+                # reciprocal CBF row  a . u_i >= -share * c  (normalised), see docs/control.md;
+                # w = tau v_ij / s:  d/dt sqrt(|tau v_ij|^2 + eps^2) = w . (u_ij - v_ij)
+                wx = tvx / s
+                wy = tvy / s
+                wz = tvz / s
+                ax = 2.0 * (rx - d_eff * wx)
+                ay = 2.0 * (ry - d_eff * wy)
+                az = 2.0 * (rz - d_eff * wz)
+                rhs = -share * (gamma * h + 2.0 * d_eff * (wx * vrx + wy * vry + wz * vrz))
+                na = sqrt(ax * ax + ay * ay + az * az)
+                if na > _DEGENERATE:
+                    add_row((ax / na, ay / na, az / na, rhs / na))
+                    add_index(j)
+                    add_rel((rx, ry, rz))
+                elif rhs > 0.0:
+                    # a degenerate row with rhs <= 0 is satisfied by any u: just drop it, not a failure
+                    degenerate = True
+            clearances = tuple(zip(ids, clear))
+            if geo:
+                degenerate = self._orca_rows((vx, vy, vz), geo, rows, nb_index, rel)
+        if self._box:
             # altitude floor / ceiling / geofence on the lead point: h = sign*(q[ax]-lim), hdot = sign*u[ax]
-            hb = self._box_sign * (qi[self._box_ax] - self._box_lim)
-            min_barrier = min(min_barrier, float(hb.min()))
-            blocks.append(np.concatenate([self._box_n, (-cfg.cbf_rate_1_s * hb)[:, None]], axis=1))
-        rows_arr = np.concatenate(blocks, axis=0)
-
-        return _Problem(rows_arr, n_speed, n_hard, ud, degenerate, ids, nb_index, rel,
+            q = (qx, qy, qz)
+            neg_gamma = -self._gamma
+            for ax_i, sign, lim, nrm in self._box:
+                hb = sign * (q[ax_i] - lim)
+                if hb < min_barrier:
+                    min_barrier = hb
+                rows.append((nrm[0], nrm[1], nrm[2], neg_gamma * hb))
+        return _Problem(rows, n_speed, n_hard, (udx, udy, udz), degenerate, ids, nb_index, rel,
                         min_barrier, clearances)
 
-    def _solve_with_tie_break(self, pr: _Problem
-                              ) -> tuple[tuple[float, float, float], bool, np.ndarray, int, np.ndarray]:
+    def _solve_with_tie_break(self, pr: _Problem) -> tuple[Vec, bool, list[Row], int, Vec]:
         """Solve; if a neighbour barrier blocks the request, turn it right and solve again."""
-        res, feasible, rows_arr, n_hard = self._solve(pr.rows, pr.n_speed, pr.n_hard, pr.ud, pr.degenerate)
+        res, feasible, rows, n_hard = self._solve(pr.rows, pr.n_speed, pr.n_hard, pr.ud, pr.degenerate)
         target = pr.ud
-        if feasible and pr.nb_index.shape[0] and self.config.tie_break_bias > 0.0:
-            turned = self._tie_break(pr, res, rows_arr, n_hard)
+        if feasible and pr.nb_index and self.config.tie_break_bias > 0.0:
+            turned = self._tie_break(pr, res, rows, n_hard)
             if turned is not None:
                 target = turned
-                res, feasible, rows_arr, n_hard = self._solve(pr.rows, pr.n_speed, pr.n_hard, turned,
-                                                              pr.degenerate)
-        return res, feasible, rows_arr, n_hard, target
+                res, feasible, rows, n_hard = self._solve(pr.rows, pr.n_speed, pr.n_hard, turned,
+                                                          pr.degenerate)
+        return res, feasible, rows, n_hard, target
 
     # ------------------------------------------------------------------ internals
-    def _arange(self, k: int) -> np.ndarray:
-        a = self._aranges.get(k)
-        if a is None:
-            a = self._aranges[k] = np.arange(k)
-            a.flags.writeable = False
-        return a
-
-    def _solve(self, rows_arr: np.ndarray, n_speed: int, n_hard: int, u_opt: np.ndarray,
-               degenerate: bool) -> tuple[tuple[float, float, float], bool, np.ndarray, int]:
+    def _solve(self, rows: list[Row], n_speed: int, n_hard: int, opt: Vec,
+               degenerate: bool) -> tuple[Vec, bool, list[Row], int]:
         """Closest point over all rows; infeasible -> minimax brake over the soft (barrier) rows.
 
         Rows are offered to the incremental solver most-violated first (any order is exact; this
         one usually makes the first rows the active ones, so later rows need no recursion).
+        Returns (u, feasible, rows, n_hard), rows without the acceleration box if it was dropped.
         """
         radius = self._radius
-        opt = (float(u_opt[0]), float(u_opt[1]), float(u_opt[2]))
-        viol = rows_arr[:, 3] - rows_arr[:, :3] @ u_opt
-        if viol.max() <= VIOLATION_TOL:                    # request already safe: untouched
-            return opt, not degenerate, rows_arr, n_hard
-        m = rows_arr.shape[0]
-        rows = rows_arr[np.argsort(-viol, kind="stable")].tolist()
-        res, fail = lp3(rows, radius, opt)
+        ox, oy, oz = opt
+        if ox * ox + oy * oy <= self._inside2 and -self._inside_z <= oz <= self._inside_z:
+            # no speed row is violated: test the others first
+            viol = [b - (nx * ox + ny * oy + nz * oz) for nx, ny, nz, b in rows[n_speed:]]
+            if not viol or max(viol) <= VIOLATION_TOL:     # request already safe: untouched
+                return opt, not degenerate, rows, n_hard
+            viol = [b - (nx * ox + ny * oy + nz * oz) for nx, ny, nz, b in rows[:n_speed]] + viol
+        else:
+            viol = [b - (nx * ox + ny * oy + nz * oz) for nx, ny, nz, b in rows]
+            if max(viol) <= VIOLATION_TOL:                 # request already safe: untouched
+                return opt, not degenerate, rows, n_hard
+        m = len(rows)
+        res, fail = lp3([rows[i] for i in _desc(viol)], radius, opt)
         if fail == m:
-            return res, not degenerate, rows_arr, n_hard
+            return res, not degenerate, rows, n_hard
         # infeasible: hard rows first (each group most-violated first), so lp3's partial result
         # satisfies every hard row and minimax can start from it
         for attempt in range(2):
-            vh, vs = viol[:n_hard], viol[n_hard:]
-            rows = (rows_arr[:n_hard][np.argsort(-vh, kind="stable")].tolist()
-                    + rows_arr[n_hard:][np.argsort(-vs, kind="stable")].tolist())
-            res, fail = lp3(rows, radius, opt)
+            order = _desc(viol[:n_hard]) + _desc(viol[n_hard:], n_hard)
+            ordered = [rows[i] for i in order]
+            res, fail = lp3(ordered, radius, opt)
             if fail < n_hard and n_hard > n_speed and attempt == 0:
                 # speed and acceleration boxes conflict (|v| above the limit): drop the accel box
-                rows_arr = np.concatenate([rows_arr[:n_speed], rows_arr[n_hard:]], axis=0)
-                viol = np.concatenate([viol[:n_speed], viol[n_hard:]])
+                rows = rows[:n_speed] + rows[n_hard:]
+                viol = viol[:n_speed] + viol[n_hard:]
                 n_hard = n_speed
                 continue
             break
-        if fail == len(rows):
-            return res, not degenerate, rows_arr, n_hard
-        res = minimax(rows, n_hard, max(fail, n_hard), radius, res)
-        return res, False, rows_arr, n_hard
+        if fail == len(ordered):
+            return res, not degenerate, rows, n_hard
+        res = minimax(ordered, n_hard, max(fail, n_hard), radius, res)
+        return res, False, rows, n_hard
 
-    def _cbf_rows(self, r: np.ndarray, vr: np.ndarray, tv: np.ndarray, s: np.ndarray,
-                  d_eff: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """Reciprocal CBF rows  a . u_i >= -share * c  (normalised), see docs/control.md."""
-        cfg = self.config
-        w = tv / s[:, None]                                # d/dt sqrt(|tau v_ij|^2+eps^2) = w.(u_ij - v_ij)
-        a = 2.0 * (r - d_eff[:, None] * w)
-        c = cfg.cbf_rate_1_s * h + 2.0 * d_eff * (w * vr).sum(1)
-        rhs = -cfg.reciprocal_share * c
-        na = np.sqrt((a * a).sum(1))
-        ok = na > _DEGENERATE
-        if ok.all():                                       # the normal case
-            return a / na[:, None], rhs / na, ok, False
-        # a degenerate row with rhs <= 0 is satisfied by any u: just drop it, not a failure
-        bad = ~ok & (rhs > 0.0)
-        safe_na = np.where(ok, na, 1.0)
-        return a / safe_na[:, None], rhs / safe_na, ok, bool(bad.any())
+    def _orca_rows(self, v: Vec, geo: list[tuple[float, ...]], rows: list[Row], nb_index: list[int],
+                   rel: list[Vec]) -> bool:
+        """Append the ORCA half-spaces (RVO2-3D construction) on the lead points, radius D_eff.
 
-    def _orca_rows(self, v: np.ndarray, r: np.ndarray, vr: np.ndarray, d_eff: np.ndarray,
-                   dist2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """ORCA half-spaces (RVO2-3D construction) on the lead points, radius D_eff."""
+        Vectorised over the neighbours (agent.control.orca); returns True if a row was dropped.
+        """
         cfg = self.config
+        g = np.array(geo)
+        r = g[:, 0:3]
         nrm, point, ok = orca_halfspaces(
-            rel_pos=-r, rel_vel=vr, own_vel=v, radius=d_eff, dist2=dist2,
+            rel_pos=-r, rel_vel=g[:, 3:6], own_vel=np.array(v), radius=g[:, 6], dist2=g[:, 7],
             time_horizon_s=cfg.orca_time_horizon_s, recovery_time_s=cfg.orca_recovery_time_s,
             share=cfg.reciprocal_share)
         b = (nrm * point).sum(1)
-        return nrm, b, ok, bool((~ok).any())
+        for j, (n3, bj, okj) in enumerate(zip(nrm.tolist(), b.tolist(), ok.tolist())):
+            if okj:
+                rows.append((n3[0], n3[1], n3[2], bj))
+                nb_index.append(j)
+                rel.append(geo[j][:3])
+        return not all(ok.tolist())
 
-    def _tie_break(self, pr: _Problem, res: tuple[float, float, float], rows_arr: np.ndarray,
-                   n_hard: int) -> np.ndarray | None:
+    def _tie_break(self, pr: _Problem, res: Vec, rows: list[Row], n_hard: int) -> Vec | None:
         """Consistent right-hand turn of a request that a neighbour barrier blocks.
 
         A projection filter stops a symmetric jam dead: two drones head-on, or a ring converging
@@ -436,35 +486,45 @@ class SafetyFilter:
         or below, |ud| b unit(north x n_j) is added (odd in n_j).  Only the request changes,
         never a constraint: the safety guarantee is untouched.
         """
-        ud = pr.ud
-        sp2 = float(ud @ ud)
+        udx, udy, udz = pr.ud
+        sp2 = udx * udx + udy * udy + udz * udz
         if sp2 < 1e-12:
             return None
-        b = 1.0 - sqrt(res[0] * res[0] + res[1] * res[1] + res[2] * res[2]) / sqrt(sp2)
+        ux, uy, uz = res
+        b = 1.0 - sqrt(ux * ux + uy * uy + uz * uz) / sqrt(sp2)
         if b < 0.02:
             return None
         b = min(b, 1.0)
-        n_nb = pr.nb_index.shape[0]
-        nb = rows_arr[n_hard:n_hard + n_nb]
-        act = (nb[:, :3] @ np.asarray(res) - nb[:, 3]) <= 1e-6
-        if not act.any():
+        horizontal = False
+        vertical: list[tuple[float, float]] = []           # (n_d, n_e) of near-vertical active rows
+        for j, (nx, ny, nz, bj) in enumerate(rows[n_hard:n_hard + len(pr.nb_index)]):
+            if nx * ux + ny * uy + nz * uz - bj <= 1e-6:   # active at u1
+                rx, ry, rz = pr.rel[j]
+                ln = max(sqrt(rx * rx + ry * ry + rz * rz), 1e-12)
+                n0, n1, n2 = -rx / ln, -ry / ln, -rz / ln   # unit, towards j
+                if n0 * n0 + n1 * n1 < 0.09:
+                    vertical.append((n2, n1))
+                else:
+                    horizontal = True
+        if not horizontal and not vertical:
             return None
         bias = self.config.tie_break_bias
-        rel = pr.rel[act]
-        n = -rel / np.maximum(np.sqrt((rel * rel).sum(1)), 1e-12)[:, None]   # unit, towards j
-        vert = n[:, 0] ** 2 + n[:, 1] ** 2 < 0.09
-        out = ud.copy()
-        if not vert.all():
+        ox, oy, oz = udx, udy, udz
+        if horizontal:
             th = bias * (0.5 * pi) * b
             c, s_ = cos(th), sin(th)
-            out[0] = c * ud[0] - s_ * ud[1]
-            out[1] = s_ * ud[0] + c * ud[1]
-        if vert.any():
-            nv = n[vert]
-            side = np.stack([np.zeros(nv.shape[0]), -nv[:, 2], nv[:, 1]], axis=1)   # north x n
-            sl = np.sqrt((side * side).sum(1))
-            out += ((bias * b * sqrt(sp2) / np.maximum(sl, 1e-12))[:, None] * side).sum(0)
-        return out
+            ox = c * udx - s_ * udy
+            oy = s_ * udx + c * udy
+        if vertical:
+            sy = sz = 0.0
+            scale = bias * b * sqrt(sp2)
+            for n2, n1 in vertical:                        # side = north x n = (0, -n_d, n_e)
+                f = scale / max(sqrt(n2 * n2 + n1 * n1), 1e-12)
+                sy += f * -n2
+                sz += f * n1
+            oy += sy
+            oz += sz
+        return (ox, oy, oz)
 
 
 def make_safety_filter(config: SafetyConfig) -> SafetyFilter:

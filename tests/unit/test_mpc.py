@@ -10,7 +10,7 @@ import numpy as np
 import osqp
 import pytest
 import scipy.linalg
-from hypothesis import given, settings, strategies as st
+from hypothesis import event, given, settings, strategies as st
 
 from agent.control.mpc import DistributedMpc, MpcConfig, MpcResult, discretise_lag
 
@@ -263,3 +263,111 @@ def test_bad_input_is_a_clear_error() -> None:
         MpcConfig(dt_s=-0.1)
     # A good call after bad ones still works: nothing was left half-updated.
     assert isinstance(mpc.solve(p, np.zeros(3), p), MpcResult)
+
+
+# ------------------------------------------------------------------ vs the straightforward formulation
+# ``solve`` builds q and the bounds in preallocated buffers, the objective's constant on floats,
+# checks finiteness through the built targets and skips the bound repair with a float test. The
+# references below are the allocating numpy formulation it replaced (q = mq @ [lin; v0; u_-1],
+# bounds = nominal - moff @ x0, then the repair loop): OSQP must get the same data, bit for bit.
+def _reference_repair(mpc: DistributedMpc, p0: np.ndarray, v0: np.ndarray, lo: np.ndarray,
+                      up: np.ndarray) -> bool:
+    c = mpc.config
+    h, n = c.horizon_steps, 3 * c.horizon_steps
+    a_z, bv, apv, bp = discretise_lag(c.fc_tau_z_s, c.dt_s)
+    bvs = [discretise_lag(t, c.dt_s)[1] for t in (c.fc_tau_xy_s, c.fc_tau_xy_s, c.fc_tau_z_s)]
+    umax = _umax(c)
+    dv = c.max_accel_m_s2 * c.dt_s
+    dvs = [dv, dv, dv]
+    relaxed = False
+    for k in range(3):
+        need = (abs(float(v0[k])) - umax[k]) * bvs[k]
+        if need > dv:
+            dvs[k] = need * (1.0 + 1e-9) + 1e-9
+            lo[n + k * h: n + (k + 1) * h] -= dvs[k] - dv
+            up[n + k * h: n + (k + 1) * h] += dvs[k] - dv
+            relaxed = True
+    decel = max(min(dvs[2], bv * umax[2]), 1e-12)
+    shift = float(p0[2]) + mpc._fp[2] * float(v0[2])
+    for sign, arr, bound in ((1.0, up, -c.min_altitude_m), (-1.0, lo, -c.max_altitude_m)):
+        pz, vz = sign * float(p0[2]), sign * float(v0[2])
+        vpos = max(vz, 0.0)
+        if pz + c.dt_s * vpos * (vpos / decel + 1.0) < sign * bound - 1e-9:
+            continue
+        for t in range(h):
+            u = max(-umax[2], vz - dvs[2] / bv)
+            pz, vz = pz + apv * vz + bp * u, a_z * vz + bv * u
+            reach = sign * (pz + 1e-7) - shift[t]
+            if (sign > 0 and reach > arr[2 * n + t]) or (sign < 0 and reach < arr[2 * n + t]):
+                arr[2 * n + t] = reach
+                relaxed = True
+    return relaxed
+
+
+def _reference_data(mpc: DistributedMpc, p0, v0, ref, plans, offs, w, u_last):  # noqa: ANN001, ANN202
+    """(q, lower, upper, relaxed, constant of the objective) of one tick."""
+    c = mpc.config
+    h = c.horizon_steps
+    ref = np.repeat(ref[None], h, axis=0) if ref.shape == (3,) else ref
+    ref_rel = ref - p0
+    lin = c.tracking_weight * ref_rel
+    c0 = c.tracking_weight * float(np.vdot(ref_rel, ref_rel))
+    k = plans.shape[0]
+    if k:
+        d = (plans + (offs - p0)[:, None, :]).reshape(k, 3 * h)
+        lin = lin + (c.formation_weight_rho * (w @ d)).reshape(h, 3)
+        c0 += c.formation_weight_rho * float(w @ np.einsum("ij,ij->i", d, d))
+    lin_tm = lin.reshape(-1)
+    q = mpc._mq @ np.concatenate([lin_tm, v0, u_last])
+    free = mpc._ftm @ v0
+    const = c0 + c.smoothness_weight * float(u_last @ u_last) + mpc._alpha * float(free @ free) \
+        - 2.0 * float(free @ lin_tm)
+    off = mpc._moff @ np.concatenate([p0, v0])
+    lo, up = mpc._l0 - off, mpc._u0 - off
+    if c.max_command_accel_m_s2 is not None:
+        first = 2 * 3 * h + h + h * np.arange(3)
+        lo[first] = u_last - c.max_command_accel_m_s2 * c.command_period_s
+        up[first] = u_last + c.max_command_accel_m_s2 * c.command_period_s
+    relaxed = _reference_repair(mpc, p0, v0, lo, up)
+    return q, lo, up, relaxed, const
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    h=st.sampled_from([3, 10, 20]),
+    rho=st.sampled_from([1.0, 0.7]),
+    slew=st.booleans(),
+    weights=st.sampled_from(["default", "random", "zeros"]),
+    ticks=st.lists(st.tuples(
+        st.tuples(st.floats(-30, 30), st.floats(-30, 30),                           # pos: near floor/ceiling
+                  st.one_of(st.floats(-101.0, 0.5), st.floats(-2.5, -0.5), st.floats(-100.5, -98.5))),
+        st.tuples(st.floats(-9, 9), st.floats(-9, 9), st.floats(-5, 5)),            # vel: overspeed
+        st.integers(0, 4), st.booleans(), st.booleans(), st.integers(0, 2**31 - 1)), min_size=1, max_size=4),
+)
+def test_osqp_gets_the_straightforward_formulation_bit_for_bit(h, rho, slew, weights, ticks) -> None:  # noqa: ANN001
+    kw = dict(max_command_accel_m_s2=4.0, command_period_s=0.05) if slew else {}
+    cfg = MpcConfig(horizon_steps=h, max_neighbours=4, tracking_weight=0.5 if weights == "zeros" else 1.0,
+                    formation_weight_rho=rho, **EXACT, **kw)
+    mpc = DistributedMpc(cfg)
+    sent: list[tuple[np.ndarray, ...]] = []
+    real = mpc._raw.update_data_vec
+    mpc._raw.update_data_vec = lambda q, l, u: (sent.append((q.copy(), l.copy(), u.copy())), real(q, l, u))[1]
+    for pos, vel, k, held_ref, with_last, seed in ticks:
+        rng = np.random.default_rng(seed)
+        p0, v0 = np.array(pos), np.array(vel)
+        ref = p0 + rng.normal(scale=8.0, size=3 if held_ref else (h, 3))
+        plans = p0 + rng.normal(scale=6.0, size=(k, h, 3))
+        offs = rng.normal(scale=4.0, size=(k, 3))
+        w = {"default": None, "random": rng.uniform(0.0, 2.0, k), "zeros": np.zeros(k)}[weights]
+        last = rng.normal(scale=2.0, size=3) if with_last else None
+        res = mpc.solve(p0, v0, ref, plans, offs, w, last)
+        # the reference after the tick: it reads the (possibly just updated) q matrix
+        q, lo, up, relaxed, const = _reference_data(mpc, p0, v0, ref, plans, offs,
+                                                    np.ones(k) if w is None else w, v0 if last is None else last)
+        got_q, got_lo, got_up = sent[-1]
+        assert np.array_equal(got_q, q) and np.array_equal(got_lo, lo) and np.array_equal(got_up, up)
+        assert res.bounds_relaxed == relaxed
+        event(f"source {res.source}, bounds relaxed {relaxed}")
+        if res.source == "mpc":
+            obj = float(mpc._raw.info.obj_val)
+            assert res.cost == pytest.approx(obj + const, rel=1e-12, abs=1e-9)

@@ -8,7 +8,7 @@ import numpy as np
 import osqp
 import pytest
 import scipy.sparse as sp
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
@@ -377,3 +377,196 @@ def test_acceleration_box_keeps_the_fc_linear_and_is_dropped_when_it_conflicts()
     r = f.filter([0, 0, -5], [9.0, 0, 0], [0.0, 0, 0], [], z, z, [])          # |v| way above the limit
     assert r.certificate.feasible and "accel" not in r.certificate.active
     np.testing.assert_allclose(r.vel_ned_m_s, np.zeros(3), atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- vs the numpy formulation
+# The filter builds its rows and its tie-break on Python floats (a numpy call per 3-vector costs
+# more than the arithmetic).  These references are the vectorised numpy formulation it replaced,
+# kept here so the two can be checked against each other on random scenes.
+def _reference_rows(cfg: SafetyConfig, s: dict) -> tuple[np.ndarray, list[str], int, bool, np.ndarray]:
+    """(rows (m, 4): n . u >= b, names, n_hard, degenerate, q_i - q_j of each neighbour row)."""
+    from agent.control.orca import orca_halfspaces
+
+    tz = cfg.fc_tau_s if cfg.fc_tau_z_s is None else cfg.fc_tau_z_s
+    tau = np.array([cfg.fc_tau_s, cfg.fc_tau_s, tz])
+    m = cfg.speed_polygon_sides
+    th = np.pi / m + 2.0 * np.pi * np.arange(m) / m
+    r_in = cfg.max_speed_xy_m_s * np.cos(np.pi / m)
+    blocks = [np.column_stack([-np.cos(th), -np.sin(th), np.zeros(m), np.full(m, -r_in)]),
+              np.array([[0.0, 0.0, -1.0, -cfg.max_speed_z_m_s], [0.0, 0.0, 1.0, -cfg.max_speed_z_m_s]])]
+    names = ["speed"] * (m + 2)
+    p, v = np.asarray(s["pos"], float), np.asarray(s["vel"], float)
+    if cfg.fc_max_accel_xy_m_s2 is not None or cfg.fc_max_accel_z_m_s2 is not None:
+        axy, az = cfg.fc_max_accel_xy_m_s2, cfg.fc_max_accel_z_m_s2
+        dxy = 1e6 if axy is None else cfg.fc_tau_s * axy / math.sqrt(2.0)
+        dl = np.maximum([dxy, dxy, 1e6 if az is None else tz * az], 1e-3)
+        eye = np.eye(3)
+        blocks.append(np.column_stack([np.vstack([eye, -eye]), np.concatenate([v - dl, -v - dl])])
+                      [[0, 3, 1, 4, 2, 5]])
+        names += ["accel"] * 6
+    n_hard = len(names)
+    qi = p + tau * v
+    degenerate = False
+    rel = np.zeros((0, 3))
+    k = len(s["ids"])
+    if k:
+        nbp, nbv = np.asarray(s["nb_pos"], float), np.asarray(s["nb_vel"], float)
+        age = np.maximum(np.asarray(s["nb_age"], float), 0.0)
+        r = qi - (nbp + tau * nbv)
+        vr = v - nbv
+        tv = tau * vr
+        lag = np.sqrt((tv * tv).sum(1) + cfg.lag_margin_floor_m ** 2)
+        d_eff = cfg.safety_distance_m + lag + age * cfg.neighbour_max_speed_m_s
+        dist2 = (r * r).sum(1)
+        h = dist2 - d_eff * d_eff
+        if cfg.kind == "cbf":
+            w = tv / lag[:, None]
+            a = 2.0 * (r - d_eff[:, None] * w)
+            rhs = -cfg.reciprocal_share * (cfg.cbf_rate_1_s * h + 2.0 * d_eff * (w * vr).sum(1))
+            na = np.sqrt((a * a).sum(1))
+            ok = na > 1e-9
+            degenerate = bool((~ok & (rhs > 0.0)).any())
+            safe = np.where(ok, na, 1.0)
+            nb = np.column_stack([a / safe[:, None], rhs / safe])
+        else:
+            nrm, point, ok = orca_halfspaces(
+                rel_pos=-r, rel_vel=vr, own_vel=v, radius=d_eff, dist2=dist2,
+                time_horizon_s=cfg.orca_time_horizon_s, recovery_time_s=cfg.orca_recovery_time_s,
+                share=cfg.reciprocal_share)
+            degenerate = bool((~ok).any())
+            nb = np.column_stack([nrm, (nrm * point).sum(1)])
+        blocks.append(nb[ok])
+        names += [f"neighbour:{s['ids'][j]}" for j in np.flatnonzero(ok)]
+        rel = r[ok]
+    box = []
+    if cfg.min_altitude_m is not None:
+        box.append((2, -1.0, -cfg.min_altitude_m, "floor"))
+    if cfg.max_altitude_m is not None:
+        box.append((2, 1.0, -cfg.max_altitude_m, "ceiling"))
+    if cfg.geofence_ned_m is not None:
+        for ax, (lo, hi) in enumerate(cfg.geofence_ned_m):
+            box += [(ax, 1.0, lo, ("geofence:n_min", "geofence:e_min", "geofence:d_min")[ax]),
+                    (ax, -1.0, hi, ("geofence:n_max", "geofence:e_max", "geofence:d_max")[ax])]
+    for ax, sign, lim, name in box:
+        row = np.zeros(4)
+        row[ax] = sign
+        row[3] = -cfg.cbf_rate_1_s * sign * (qi[ax] - lim)
+        blocks.append(row[None])
+        names.append(name)
+    return np.vstack(blocks), names, n_hard, degenerate, rel
+
+
+def _reference_turn(cfg: SafetyConfig, ud: np.ndarray, u1: np.ndarray, nb_rows: np.ndarray,
+                    rel: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The tie-break (docs/control.md) in numpy; also says whether u1 sits near one of its thresholds."""
+    sp2 = float(ud @ ud)
+    if sp2 < 1e-12 or not len(nb_rows) or cfg.tie_break_bias <= 0.0:
+        return ud, False
+    b = 1.0 - float(np.linalg.norm(u1)) / math.sqrt(sp2)
+    slack = nb_rows[:, :3] @ u1 - nb_rows[:, 3]
+    near = abs(b - 0.02) < 1e-5 or bool((np.abs(slack - 1e-6) < 5e-7).any())
+    if b < 0.02:
+        return ud, near
+    b = min(b, 1.0)
+    act = slack <= 1e-6
+    if not act.any():
+        return ud, near
+    n = -rel[act] / np.maximum(np.linalg.norm(rel[act], axis=1), 1e-12)[:, None]
+    vert = n[:, 0] ** 2 + n[:, 1] ** 2 < 0.09
+    near = near or bool((np.abs(n[:, 0] ** 2 + n[:, 1] ** 2 - 0.09) < 1e-9).any())
+    if vert.any():
+        event("vertical neighbour active")
+    out = ud.copy()
+    if not vert.all():
+        t = cfg.tie_break_bias * 0.5 * np.pi * b
+        out[:2] = [math.cos(t) * ud[0] - math.sin(t) * ud[1], math.sin(t) * ud[0] + math.cos(t) * ud[1]]
+    for nv in n[vert]:
+        side = np.array([0.0, -nv[2], nv[1]])                 # north x n
+        out += cfg.tie_break_bias * b * math.sqrt(sp2) * side / max(float(np.linalg.norm(side)), 1e-12)
+    return out, near
+
+
+def _margin(normals: np.ndarray, lower: np.ndarray) -> float:
+    """max t  s.t.  normals @ u >= lower + t  (t <= 1): > 0 feasible with room, < 0 infeasible."""
+    m = len(lower)
+    res = linprog(np.array([0.0, 0.0, 0.0, -1.0]), A_ub=np.column_stack([-normals, np.ones(m)]),
+                  b_ub=-lower, bounds=[(None, None)] * 3 + [(None, 1.0)], method="highs")
+    assert res.status == 0, res.message
+    return float(res.x[3])
+
+
+@st.composite
+def close_scene(draw: st.DrawFn) -> dict:
+    """A scene() whose neighbours are often in the way of the request, close, coincident or moving
+    with us (degenerate rows)."""
+    s = draw(scene(max_k=6))
+    k = len(s["ids"])
+    kinds = ["far"] * 3 + ["ahead"] * 5 + ["above", "close", "same_pos", "same_state"]
+    ahead = s["des"] / max(float(np.linalg.norm(s["des"])), 1e-9)
+    for j, kind in enumerate(draw(st.lists(st.sampled_from(kinds), min_size=k, max_size=k))):
+        if kind == "ahead":
+            s["nb_pos"][j] = s["pos"] + draw(_finite(2.5, 6.0)) * ahead + 0.3 * draw(vec(-1, 1))
+        elif kind == "above":                                # straight above/below, where we go
+            s["nb_pos"][j] = s["pos"] + 0.2 * draw(vec(-1, 1)) + [0.0, 0.0, math.copysign(
+                draw(_finite(2.5, 5.0)), s["des"][2])]
+        elif kind == "close":
+            s["nb_pos"][j] = s["pos"] + draw(vec(-2.5, 2.5))
+        elif kind in ("same_pos", "same_state"):
+            s["nb_pos"][j] = s["pos"]
+            if kind == "same_state":
+                s["nb_vel"][j] = s["vel"]
+    s["nb_age"] = s["nb_age"] - 0.05                        # some negative ages (clamped to 0)
+    return s
+
+
+@pytest.mark.parametrize("kind,accel,bias", [("cbf", None, 1.0), ("orca", None, 1.0), ("cbf", 3.0, 1.0),
+                                             ("cbf", None, 0.0)])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(s=close_scene())
+def test_float_rows_and_tie_break_match_the_numpy_formulation_and_osqp(kind: str, accel: float | None,
+                                                                       bias: float, s: dict) -> None:
+    cfg = SafetyConfig(kind=kind, fc_tau_z_s=0.25, max_altitude_m=30.0, tie_break_bias=bias,
+                       geofence_ned_m=((-20, 20), (-20, 20), (-30, 0)),
+                       fc_max_accel_xy_m_s2=accel, fc_max_accel_z_m_s2=accel)
+    f = make_safety_filter(cfg)
+    args = (s["pos"], s["vel"], s["des"], s["ids"], s["nb_pos"], s["nb_vel"], s["nb_age"])
+    rows, names, n_hard, degenerate, rel = _reference_rows(cfg, s)
+    cons = f.constraints(*args)
+    assert cons.names == tuple(names) and cons.n_hard == n_hard and cons.degenerate == degenerate
+    np.testing.assert_allclose(cons.normals, rows[:, :3], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cons.lower, rows[:, 3], rtol=1e-12, atol=1e-12)
+    # the QP the filter solves: without the accel box if that conflicts with the speed limits
+    if n_hard > 10:
+        hard = _margin(rows[:n_hard, :3], rows[:n_hard, 3])
+        assume(abs(hard) > 1e-7)
+        if hard < 0.0:
+            rows = np.vstack([rows[:10], rows[n_hard:]])
+            n_hard = 10
+    margin = _margin(rows[:, :3], rows[:, 3])
+    assume(abs(margin) > 1e-7)                              # clear-cut feasible or infeasible
+    if degenerate:
+        event("degenerate")
+    res = f.filter(*args)
+    u = res.vel_ned_m_s
+    feasible = margin > 0.0 and not degenerate
+    assert res.certificate.feasible == feasible
+    if margin < 0.0:                                         # braking: the best minimax command
+        assert (rows[:n_hard, :3] @ u - rows[:n_hard, 3]).min() >= -1e-9
+        worst = float((rows[n_hard:, 3] - rows[n_hard:, :3] @ u).max())
+        assert worst <= lp_minimax(rows[:, :3], rows[:, 3], n_hard) + 1e-6
+        event("braking")
+        return
+    ud = np.asarray(s["des"], float)
+    u1, status = osqp_project(ud, rows[:, :3], rows[:, 3])
+    assert status == "solved"
+    n_nb = sum(nm.startswith("neighbour:") for nm in names)
+    if degenerate:                                            # reported infeasible: no tie-break
+        target, near = ud, False
+    else:
+        target, near = _reference_turn(cfg, ud, u1, rows[n_hard:n_hard + n_nb], rel)
+    assume(not near)                                          # OSQP's u1 is exact to ~1e-8 only
+    event("turned" if not np.array_equal(target, ud) else "not turned")
+    np.testing.assert_allclose(cons.target_ned_m_s, target, rtol=0, atol=1e-6)
+    ref_u, status = osqp_project(target, rows[:, :3], rows[:, 3])
+    assert status == "solved"
+    np.testing.assert_allclose(u, ref_u, rtol=0, atol=1e-6)
