@@ -1,0 +1,3 @@
+"""sitl-mock: the built-in mock autopilot."""
+
+from agent import _blas  # noqa: F401  (one BLAS thread, before numpy is imported)

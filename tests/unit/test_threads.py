@@ -57,3 +57,13 @@ def test_real_time_background_thread_takes_the_lowest_real_time_priority() -> No
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     assert got["policy"] == os.SCHED_RR and got["param"] == os.sched_get_priority_min(os.SCHED_RR)
     assert got["value"] == f"SCHED_RR {os.sched_get_priority_min(os.SCHED_RR)}"
+
+
+@linux
+def test_importing_the_agent_keeps_blas_to_one_thread() -> None:
+    import subprocess
+
+    code = "import os, agent, numpy; numpy.ones((50, 50)) @ numpy.ones((50, 3)); print(len(os.listdir('/proc/self/task')))"
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.strip() == "1"  # no BLAS worker thread spinning beside the control loop
