@@ -5,7 +5,8 @@ state, its neighbours') and its commands stay in force longer than a tick (the n
 late). Both are distance flown blind. The rule bounds that distance instead of ignoring it:
 
 * blind time = the own state's age when the tick uses it + the time the command will be in
-  force (one period plus the recent worst lateness, the best guess of the next tick's);
+  force (one period plus the recent worst lateness, the best guess of the next tick's; a stall
+  counts by the gap between ticks beyond one period, since the loop skips the slots it missed);
 * the requested speed is capped so that blind time x speed <= `blind_travel_m`;
 * the own state's age is added to every neighbour's age in the safety filter, whose radius
   already grows with age at the worst-case speed: our own position is that much less certain;

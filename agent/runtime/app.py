@@ -245,6 +245,8 @@ class Agent:
         self.max_speed_m_s = max(c.max_speed_xy_m_s, c.max_speed_z_m_s)
         self._recent_lateness_s = 0.0
         self._lateness_at_s = 0.0
+        self._last_tick_s: float | None = None
+        self._tick_gap_s = self.period_s
         self._overload_kind = ""
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
@@ -310,6 +312,10 @@ class Agent:
 
     # --- TickHandler -----------------------------------------------------------------------
     def plan(self, now_s: float) -> TickPlan:
+        # How long the previous command was in force: a stalled loop skips slots, so the tick
+        # after a stall starts almost on time and only this gap shows the stall.
+        self._tick_gap_s = now_s - self._last_tick_s if self._last_tick_s is not None else self.period_s
+        self._last_tick_s = now_s
         view = self.view
         if view.phase not in (Phase.FLY,):
             return TickPlan("off")
@@ -392,7 +398,7 @@ class Agent:
 
     def _caution(self, now_s: float, own_age_s: float) -> Caution:
         """How careful this tick must be (agent.control.overload); says so when that changes."""
-        lateness_s = self.loop.lateness_s
+        lateness_s = max(self.loop.lateness_s, self._tick_gap_s - self.period_s)
         self._recent_lateness_s = decayed_max(self._recent_lateness_s, now_s - self._lateness_at_s, lateness_s)
         self._lateness_at_s = now_s
         caution = assess(own_age_s, self._recent_lateness_s, self.period_s, self.max_speed_m_s, self.overload)

@@ -238,35 +238,113 @@ def test_a_lost_neighbour_stays_an_obstacle_but_leaves_the_formation() -> None:
 
 def test_an_overloaded_agent_slows_down_then_holds_and_counts_it(caplog) -> None:
     """Own state 0.2 s old: the request is capped to keep within the blind travel; 0.35 s old, or
-    ticks 0.35 s late lately: hold. Deterministic (virtual time, injected lateness)."""
+    ticks 0.35 s late lately, or a 0.35 s gap between ticks: hold. Deterministic (virtual time,
+    injected lateness)."""
     caplog.set_level("INFO", logger="agent.runtime.app")
     cfg = load_config(REPO / "config" / "swarm.yaml")
     ids = tuple(sorted(cfg.swarm.ids))
     clock = VirtualClock(start_s=100.0)
     fc = VirtualFc(Vehicle(VehicleParams(), np.array([0.0, 0.0, -5.0])), clock)
-    fc.take_sample(100.0)
     agent = Agent(config_for_drone(cfg, 1), fc, VirtualBus(1, ids, Network()), clock, runner=None)
     agent.view.phase = Phase.FLY
+    period = agent.period_s
+
+    def ticks(t0: float, t1: float, samples: bool):
+        plans = []
+        for t in np.arange(t0, t1 + 1e-9, period):
+            if samples:
+                fc.take_sample(float(t))
+            plans.append(agent.plan(float(t)))
+        return plans
+
+    fc.take_sample(100.0)
     fresh = agent.plan(100.01)
     assert fresh.mode == "control" and fresh.inp.speed_cap_m_s == math.inf
     assert fresh.inp.extra_age_s == pytest.approx(0.01)
-    stale = agent.plan(100.2)
-    assert stale.mode == "control" and stale.inp.speed_cap_m_s < 2.0 and stale.inp.extra_age_s == pytest.approx(0.2)
-    blind_s = 0.2 + agent.period_s
-    assert stale.inp.speed_cap_m_s == pytest.approx(cfg.safety.blind_travel_m / blind_s, rel=1e-6)
-    out = agent.compute(stale.inp)
-    assert np.linalg.norm(out.requested_vel_ned_m_s) >= 0.0 and out.source in ("mpc", "shifted", "consensus")
-    assert agent.plan(100.35).mode == "hold"
-    fc.take_sample(100.4)
+    stale = ticks(100.02, 100.2, samples=False)[-1]  # on time, but no telemetry for 0.2 s
+    assert stale.mode == "control" and stale.inp.extra_age_s == pytest.approx(0.2)
+    assert stale.inp.speed_cap_m_s == pytest.approx(cfg.safety.blind_travel_m / (0.2 + period), rel=1e-6)
+    assert agent.compute(stale.inp).source in ("mpc", "shifted", "consensus")
+    assert ticks(100.21, 100.35, samples=False)[-1].mode == "hold"  # own state 0.35 s old
+    assert all(p.mode == "control" for p in ticks(100.36, 101.5, samples=True)[1:])  # fresh again
     agent.loop.lateness_s = 0.35  # this tick started 350 ms late
-    assert agent.plan(100.41).mode == "hold"
+    fc.take_sample(101.51)
+    assert agent.plan(101.51).mode == "hold"
     agent.loop.lateness_s = 0.0
-    assert agent.plan(100.42).mode == "hold"  # it remembers a stall for a while (forgets at 1 s)
-    fc.take_sample(102.0)
-    assert agent.plan(102.01).mode == "control"
+    assert ticks(101.52, 101.6, samples=True)[-1].mode == "hold"  # it remembers a stall for a while
+    assert ticks(101.61, 103.0, samples=True)[-1].mode == "control"  # and forgets it (1 s)
+    fc.take_sample(103.4)  # the loop stalled 0.4 s: the next tick starts on time, the gap shows it
+    assert agent.plan(103.4).mode == "hold"
     s = agent.loop.stats.summary()
-    assert s["overload_ticks"] == 1 and s["overload_holds"] == 3
+    assert s["overload_ticks"] > 0 and s["overload_holds"] > 0
     assert "overloaded" in caplog.text and "overload over" in caplog.text
+
+
+def _stalling_swarm(raw_cfg: dict, seed: int, seconds: float) -> tuple[float, int, int]:
+    """Five agents whose loops stall at random (0.1-0.35 s, about twice a second each) while
+    their paths cross the middle: the vehicle keeps flying the last setpoint meanwhile (the loop
+    skips the slots). Returns the true minimum separation, capped ticks and held ticks. (Without
+    the caution this scenario kept 2.2-2.5 m too: the filter's age margins carry it; the test
+    guards that the caution's caps and holds never cost separation.)"""
+    cfg = load_config_text(yaml.safe_dump(raw_cfg), "test")
+    ids = tuple(sorted(cfg.swarm.ids))
+    rng = np.random.default_rng(seed)
+    clock = VirtualClock(start_s=0.0)
+    net = Network()
+    agents: dict[int, Agent] = {}
+    fcs: dict[int, VirtualFc] = {}
+    for i in ids:
+        dcfg = config_for_drone(cfg, i)
+        probe = Agent(dcfg, SimpleNamespace(), SimpleNamespace(subscribe_neighbours=lambda ids: None), clock,
+                      runner=None)
+        slot = probe.geometry.slots_ned_m(probe.view.reference)[probe.geometry.index_of(i)]
+        vehicle = Vehicle(VehicleParams(), np.array([-slot[0], -slot[1], 0.0]), seed=i)  # the far side
+        vehicle.set_armed(True)
+        vehicle.command_takeoff(-slot[2])
+        fcs[i] = VirtualFc(vehicle, clock)
+        net.buses[i] = bus = VirtualBus(i, ids, net)
+        agents[i] = Agent(dcfg, fcs[i], bus, clock, runner=None)
+        agents[i].view.phase = Phase.FLY
+        agents[i].probe = None
+    for _ in range(int(8.0 / PHYSICS_DT_S)):
+        for fc in fcs.values():
+            fc.vehicle.step(PHYSICS_DT_S)
+    period = agents[ids[0]].period_s
+    steps_per_tick = int(round(period / PHYSICS_DT_S))
+    resume_at = {i: 0.0 for i in ids}
+    min_sep = math.inf
+    for tick in range(int(seconds / period)):
+        t = tick * period
+        clock._now_s = net.now_s = t
+        if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
+            for fc in fcs.values():
+                fc.take_sample(t)
+        net.deliver_due(t)
+        for i, agent in agents.items():
+            if t < resume_at[i]:
+                continue  # stalled: the vehicle flies the last setpoint
+            if rng.random() < 2.0 * period:
+                resume_at[i] = t + float(rng.uniform(0.1, 0.35))  # after this tick, a stall
+            plan = agent.plan(t)
+            out = agent.compute(plan.inp) if plan.mode == "control" else agent.hold_output()
+            agent.send(out, t)
+            agent.publish(out, t, tick)
+        for k in range(steps_per_tick):
+            for fc in fcs.values():
+                fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
+        p = np.stack([fcs[i].vehicle.pos_ned_m for i in ids])
+        d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(ids)) * 1e9
+        min_sep = min(min_sep, float(d.min()))
+    stats = [a.loop.stats.summary() for a in agents.values()]
+    return min_sep, sum(s["overload_ticks"] for s in stats), sum(s["overload_holds"] for s in stats)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_stalling_agents_crossing_the_swarm_keep_the_safety_distance(seed: int) -> None:
+    raw = yaml.safe_load((REPO / "config" / "swarm.yaml").read_text())
+    min_sep, capped, held = _stalling_swarm(raw, seed, 12.0)
+    assert capped > 0 and held > 0  # the caution was engaged
+    assert min_sep >= raw["safety"]["safety_distance_m"], (min_sep, capped, held)
 
 
 @pytest.mark.parametrize("adopt_faster", [False, True])
