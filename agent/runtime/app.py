@@ -24,10 +24,11 @@ import numpy as np
 from agent.control import graph as graphs
 from agent.control.formation import formation_slots
 from agent.control.mpc import DistributedMpc, MpcConfig
-from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max
+from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max, landing_spot_velocity
 from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
 from agent.control.safety import SafetyConfig, SafetyFilter, make_safety_filter
 from agent.coordinator import DroneView, MissionCoordinator
+from agent.fc.telemetry import OwnState
 from agent.runtime.clock import Clock
 from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, StepOutput, hold_output
 from agent.runtime.loop import ControlLoop, Runner, TickPlan
@@ -53,6 +54,11 @@ WORKER_STUCK_S = 0.5
 FAILSAFE_AFTER_LOSS_S = 30.0
 #: One landing attempt may take this long (5 m at PX4's 0.7 m/s is ~7 s; generous for 60 m).
 LAND_TIMEOUT_S = 120.0
+#: Before landing straight down a drone moves off any other drone's spot: horizontally clear of
+#: every neighbour by the safety distance plus this margin (m), at this speed, for at most this long.
+LANDING_CLEAR_MARGIN_M = 0.5
+LANDING_CLEAR_SPEED_M_S = 0.5
+LANDING_CLEAR_TIMEOUT_S = 15.0
 
 
 _CONTROL_MODES = {
@@ -248,6 +254,9 @@ class Agent:
         self._last_tick_s: float | None = None
         self._tick_gap_s = self.period_s
         self._overload_kind = ""
+        self._clearing_spot = False
+        self._spot_clear = False
+        self._spot_warned = False
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
         self._last_neighbours: list[dict[str, Any]] = []
@@ -363,6 +372,9 @@ class Agent:
                 ages.append(nb.age_s)
             if is_formation:
                 coupled_ids.append(nb.drone_id)
+        override_source = "probe"
+        if self._clearing_spot:
+            override, override_source = self._landing_spot_command(own, neighbours), "clear_spot"
         # formation neighbours first, in the order the offsets are built
         neighbours.sort(key=lambda n: (not n.formation_neighbour, coupled_ids.index(n.drone_id) if n.formation_neighbour else 0))
         self.loop.stats.record_neighbour_ages(np.asarray(ages))
@@ -391,10 +403,27 @@ class Agent:
             commands_ned_m_s=cmds,
             response=response,
             request_override_ned_m_s=override,
+            override_source=override_source,
             speed_cap_m_s=caution.speed_cap_m_s,
             extra_age_s=caution.extra_age_s,
         )
         return TickPlan("control", inp)
+
+    def _landing_spot_command(self, own: OwnState, neighbours: list[NeighbourInput]) -> np.ndarray:
+        """While clearing the landing spot: the velocity off the others' spots, zero once clear."""
+        vel = landing_spot_velocity(own.pos_ned_m, [(nb.drone_id, nb.pos_ned_m) for nb in neighbours], self.id,
+                                    self.cfg.safety.safety_distance_m + LANDING_CLEAR_MARGIN_M,
+                                    LANDING_CLEAR_SPEED_M_S)
+        if vel is None:
+            if not self._spot_clear:
+                log.info("landing spot clear")
+            self._spot_clear = True
+            return np.zeros(3)
+        if not self._spot_warned:
+            self._spot_warned = True
+            log.warning("another drone is over or under this one: moving off its landing spot first")
+            self._event("landing", "moving off another drone's landing spot")
+        return np.asarray(vel)
 
     def _caution(self, now_s: float, own_age_s: float) -> Caution:
         """How careful this tick must be (agent.control.overload); says so when that changes."""
@@ -764,8 +793,23 @@ class Agent:
             log.error("autopilot is in %s, not chosen by us: a pilot or ground station has the vehicle; "
                       "the agent's setpoints are ignored until offboard is selected again", mode)
 
+    async def _clear_landing_spot(self) -> None:
+        """Before landing straight down, move off any other drone's spot (bounded, filtered)."""
+        self._spot_clear = False
+        self._clearing_spot = True
+        deadline_s = self.clock.now() + LANDING_CLEAR_TIMEOUT_S
+        try:
+            while not self._spot_clear and self.clock.now() < deadline_s and self.fc.link_up:
+                await asyncio.sleep(MISSION_PERIOD_S)
+        finally:
+            self._clearing_spot = False
+        if not self._spot_clear:
+            log.warning("landing spot not clear after %.0f s; landing anyway", LANDING_CLEAR_TIMEOUT_S)
+
     async def _land(self) -> None:
         """Land, and keep at it until the vehicle is down: a lost command must not leave it hovering."""
+        if self.view.phase == Phase.FLY:
+            await self._clear_landing_spot()
         self._set_phase(Phase.LANDING)
         attempt = 0
         while True:

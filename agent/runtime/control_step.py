@@ -71,8 +71,10 @@ class StepInput:
     commands_ned_m_s: np.ndarray | None = None
     #: The vehicle model for this tick; None: the step's current one.
     response: VelocityResponse | None = None
-    #: A velocity to request instead of the MPC's (the identification probe); still filtered.
+    #: A velocity to request instead of the MPC's (the identification probe, or moving off another
+    #: drone's landing spot); still filtered. `override_source` names it in the output.
     request_override_ned_m_s: np.ndarray | None = None
+    override_source: str = "probe"
     #: Overload caution (agent.control.overload): the requested speed is capped here before the
     #: filter (which may still exceed it to keep separation), and `extra_age_s` (the own state's
     #: age) is added to every neighbour's age in the filter.
@@ -385,7 +387,7 @@ class ControlStep:
             command_vel_ned_m_s=command,
             requested_vel_ned_m_s=requested,
             plan_pos_ned_m=self._publishable_plan(pred, plan),
-            source="probe",
+            source=inp.override_source,
             mpc_status="none",
             mpc_iterations=0,
             mpc_over_budget=False,

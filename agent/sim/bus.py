@@ -27,6 +27,15 @@ log = logging.getLogger(__name__)
 
 #: Collision radius applied to autopilot-reported positions (the mock's default radius).
 REPORTS_COLLISION_RADIUS_M = 0.5
+#: A state's own stamp is trusted as the time it describes when it is at most this old on arrival.
+MAX_REPORT_DELAY_S = 2.0
+
+
+def report_time(stamp_s: float, received_s: float) -> float:
+    """The time a drone's state report describes: its own stamp (the same host's monotonic
+    clock in SITL), not its arrival. Under load the bus delay made a true estimate look metres
+    off. A stamp that is not on this clock (another host, or nonsense) falls back to arrival."""
+    return stamp_s if received_s - MAX_REPORT_DELAY_S <= stamp_s <= received_s + 0.05 else received_s
 
 
 def keys(swarm: str) -> dict[str, str]:
@@ -156,16 +165,17 @@ class SwarmObserver:
             return
         drone_id, msg = got
         now = self._clock()
+        t = report_time(msg.stamp_s, now)
         with self._lock:
             self._state[drone_id] = (msg, now)
             self._alive.setdefault(drone_id, True)
             # Decimated record, but never lose the newest state (e.g. the final "landed, disarmed").
-            self._newest[drone_id] = ((now, drone_id, *map(float, msg.pos_ned_m)),
-                                      (now, drone_id, msg.has_flag(wire.StateFlag.ARMED)))
-            if now - self._last_rec.get(drone_id, -1e9) >= self._record_period_s:
-                self._last_rec[drone_id] = now
-                self.samples.append((now, drone_id, *map(float, msg.pos_ned_m)))
-                self.armed_samples.append((now, drone_id, msg.has_flag(wire.StateFlag.ARMED)))
+            self._newest[drone_id] = ((t, drone_id, *map(float, msg.pos_ned_m)),
+                                      (t, drone_id, msg.has_flag(wire.StateFlag.ARMED)))
+            if t - self._last_rec.get(drone_id, -1e9) >= self._record_period_s:
+                self._last_rec[drone_id] = t
+                self.samples.append((t, drone_id, *map(float, msg.pos_ned_m)))
+                self.armed_samples.append((t, drone_id, msg.has_flag(wire.StateFlag.ARMED)))
 
     def _on_health(self, sample: Any) -> None:
         got = self._decode(sample, wire.MsgType.HEALTH)
@@ -231,6 +241,12 @@ class SwarmObserver:
                 mode=mode,
             )
         return out
+
+    def report_samples(self) -> list[tuple[float, int, float, float, float]]:
+        """The recorded reports (t, id, n, e, d), each at the time it describes, oldest first."""
+        with self._lock:
+            return sorted(self.samples + [row for i, (row, _) in self._newest.items()
+                                          if row[0] > self._last_rec.get(i, -1e9)])
 
     def truth_from_reports(self) -> rr.Truth:
         with self._lock:

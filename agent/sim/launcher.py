@@ -619,12 +619,13 @@ class _Run:
         if not self.o.external or self.tap is not None:
             reports = self._reports()
             if truth is not None and reports is not None and reports.times_s.size and truth.times_s.size:
+                own = rr.reports_at_own_times(self.bus.report_samples(), self.plan.ids)
                 if self.o.external:
-                    report_times = reports.times_s  # already seconds since the run started
+                    report_times = own.times_s - self.t0  # seconds since the run started
                 else:
                     to_truth = self._clock_map(truth)
-                    report_times = np.array([to_truth(t) for t in reports.times_s])
-                est = rr.estimate_errors(truth, reports, report_times)
+                    report_times = np.array([to_truth(t) for t in own.times_s])
+                est = rr.estimate_errors(truth, own, report_times)
         spans = self._phase_spans(truth)
         rtf, notes = self._realtime(truth)
         stats, problems = rr.load_loop_stats(self.plan.agent_log_dir, self.plan.ids)

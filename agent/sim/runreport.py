@@ -242,6 +242,21 @@ def final_formation_errors(
     return math.sqrt(best_sq / n), math.sqrt(id_sq / n), ph.name
 
 
+def reports_at_own_times(samples: Sequence[tuple[float, int, float, float, float]], ids: Sequence[int]) -> Truth:
+    """Reports (t, id, n, e, d) on their own times, not resampled: one row per distinct time, NaN
+    for the drones without a report at it. What `estimate_errors` compares with the truth (a
+    resampled grid holds each report until the next and adds that hold to the error)."""
+    ids = tuple(sorted(ids))
+    times = np.array(sorted({s[0] for s in samples}), dtype=float)
+    pos = np.full((times.size, len(ids), 3), np.nan)
+    col = {v: k for k, v in enumerate(ids)}
+    row = {t: k for k, t in enumerate(times.tolist())}
+    for t, vid, n, e, d in samples:
+        if vid in col:
+            pos[row[t], col[vid]] = (n, e, d)
+    return Truth(times, ids, pos, source="autopilot-reports")
+
+
 def estimate_errors(truth: Truth, reports: Truth, report_times_truth_s: NDArray[np.float64]) -> dict[int, dict[str, float]]:
     """How far each agent's published position was from the truth at the same moment.
 

@@ -347,6 +347,65 @@ def test_stalling_agents_crossing_the_swarm_keep_the_safety_distance(seed: int) 
     assert min_sep >= raw["safety"]["safety_distance_m"], (min_sep, capped, held)
 
 
+def test_stacked_drones_move_off_each_others_landing_spot_before_landing() -> None:
+    """Drones 1 and 2 end a step 3 m above each other (the 3-D filter allows it); landing straight
+    down, the upper one would come down on the lower. Clearing the spot first, both move apart
+    horizontally, filtered, until the safety distance (plus margin) separates their spots."""
+    raw = yaml.safe_load((REPO / "config" / "swarm.yaml").read_text())
+    raw["swarm"]["ids"] = [1, 2]
+    raw["graph"] = {"kind": "complete"}
+    raw["formation"]["shape"] = "line"
+    raw["mission"] = {"steps": [{"takeoff": {}}, {"form": {"shape": "line", "spacing_m": 4.0}}]}
+    cfg = load_config_text(yaml.safe_dump(raw), "test")
+    ids = (1, 2)
+    clock = VirtualClock(start_s=0.0)
+    net = Network()
+    agents: dict[int, Agent] = {}
+    fcs: dict[int, VirtualFc] = {}
+    for i, alt in ((1, 8.0), (2, 5.0)):
+        vehicle = Vehicle(VehicleParams(), np.array([0.1 * i, 0.0, 0.0]), seed=i)
+        vehicle.set_armed(True)
+        vehicle.command_takeoff(alt)
+        fcs[i] = VirtualFc(vehicle, clock)
+        net.buses[i] = bus = VirtualBus(i, ids, net)
+        agents[i] = Agent(config_for_drone(cfg, i), fcs[i], bus, clock, runner=None)
+        agents[i].view.phase = Phase.FLY
+        agents[i].probe = None
+    for _ in range(int(10.0 / PHYSICS_DT_S)):
+        for fc in fcs.values():
+            fc.vehicle.step(PHYSICS_DT_S)
+    period = agents[1].period_s
+    sources: dict[str, int] = {}
+    at_switch_m = None
+    for tick in range(int(12.0 / period)):
+        t = tick * period
+        clock._now_s = net.now_s = t
+        if at_switch_m is None and t >= 0.05:
+            at_switch_m = float(np.hypot(*(fcs[1].vehicle.pos_ned_m - fcs[2].vehicle.pos_ned_m)[:2]))
+        if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
+            for fc in fcs.values():
+                fc.take_sample(t)
+        net.deliver_due(t)
+        for i, agent in agents.items():
+            # once each has heard the other (what _land() sets before handing over to the autopilot)
+            agent._clearing_spot = t >= 0.05
+            plan = agent.plan(t)
+            out = agent.compute(plan.inp) if plan.mode == "control" else agent.hold_output()
+            sources[out.source] = sources.get(out.source, 0) + 1
+            agent.send(out, t)
+            agent.publish(out, t, tick)
+        for k in range(int(round(period / PHYSICS_DT_S))):
+            for fc in fcs.values():
+                fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
+        if all(a._spot_clear for a in agents.values()):
+            break
+    assert all(a._spot_clear for a in agents.values()), sources
+    assert at_switch_m is not None and at_switch_m < 1.0  # still stacked when landing was asked for
+    p1, p2 = (np.asarray(fcs[i].vehicle.pos_ned_m) for i in ids)
+    assert np.hypot(*(p1 - p2)[:2]) >= cfg.safety.safety_distance_m
+    assert sources.get("clear_spot", 0) > 0
+
+
 @pytest.mark.parametrize("adopt_faster", [False, True])
 def test_the_probe_identifies_a_vehicle_with_dead_time_and_the_agent_flies_with_it(adopt_faster: bool) -> None:
     """One agent, a vehicle whose setpoints act 0.3 s late through a 0.45 s lag: the probe after

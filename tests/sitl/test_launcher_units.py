@@ -742,6 +742,25 @@ def test_estimate_error_compares_reports_with_truth_on_the_truth_clock() -> None
     assert s.estimate_error_p95_m == pytest.approx(0.5, abs=1e-6)
 
 
+def test_estimate_error_uses_each_report_at_the_time_it_describes() -> None:
+    from agent.sim.bus import report_time
+
+    # A drone flying north at 2 m/s knows exactly where it is; its reports arrive 0.3 s late.
+    t = np.arange(0.0, 10.0, 0.02)
+    truth = rr.Truth(t, (1,), np.stack([2.0 * t, 0 * t, 0 * t - 5.0], axis=1)[:, None, :], source="sitl-mock")
+    stamps = t[::5]
+    arrivals = stamps + 0.3
+    samples = [(report_time(s, a), 1, 2.0 * s, 0.0, -5.0) for s, a in zip(stamps, arrivals)]
+    own = rr.reports_at_own_times(samples, (1,))
+    assert rr.estimate_errors(truth, own, own.times_s)[1]["p95_m"] == pytest.approx(0.0, abs=1e-9)
+    # stamped on arrival (what the report did before), the 0.3 s delay reads as 0.6 m of error
+    late = rr.reports_at_own_times([(a, 1, n, e, d) for a, (_, _, n, e, d) in zip(arrivals, samples)], (1,))
+    assert rr.estimate_errors(truth, late, late.times_s)[1]["p50_m"] == pytest.approx(0.6, abs=1e-6)
+    assert report_time(1000.0, 5.0) == 5.0  # a stamp from another clock: arrival time instead
+    two = rr.reports_at_own_times([(1.0, 1, 0.0, 0.0, -5.0), (1.5, 2, 1.0, 0.0, -5.0)], (1, 2))
+    assert two.times_s.tolist() == [1.0, 1.5] and np.isnan(two.pos_ned_m[0, 1, 0]) and np.isnan(two.pos_ned_m[1, 0, 0])
+
+
 def test_driver_announces_itself_before_the_start_and_ready_gate() -> None:
     from agent import wire
     from agent.config import load_config
