@@ -144,6 +144,37 @@ class Network:
                     bus.deliver(sender, payload, now_s)
 
 
+def _swarm_tick(agents: dict[int, Agent], fcs: dict[int, VirtualFc], net: "Network", clock: VirtualClock,
+                tick: int, runs=lambda i, t: True) -> dict[int, object]:
+    """One control period of the virtual swarm: the clock, 50 Hz telemetry, bus delivery, the
+    real tick path of every agent that `runs(i, t)`, then the physics. Returns their outputs."""
+    period = next(iter(agents.values())).period_s
+    t = tick * period
+    clock._now_s = net.now_s = t  # the agents' clock is the simulation's
+    if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
+        for fc in fcs.values():
+            fc.take_sample(t)
+    net.deliver_due(t)
+    outs = {}
+    for i, agent in agents.items():
+        if not runs(i, t):
+            continue
+        plan = agent.plan(t)
+        outs[i] = out = agent.compute(plan.inp) if plan.mode == "control" else agent.hold_output()
+        agent.send(out, t)
+        agent.publish(out, t, tick)
+    for k in range(int(round(period / PHYSICS_DT_S))):
+        for fc in fcs.values():
+            fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
+    return outs
+
+
+def _true_min_separation(fcs: dict[int, VirtualFc]) -> float:
+    p = np.stack([fc.vehicle.pos_ned_m for fc in fcs.values()])
+    d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p)) * 1e9
+    return float(d.min())
+
+
 def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
     cfg = load_config(REPO / "config" / "swarm.yaml")
     ids = tuple(sorted(cfg.swarm.ids))
@@ -169,33 +200,14 @@ def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
         for fc in fcs.values():
             fc.vehicle.step(PHYSICS_DT_S)
     period = agents[ids[0]].period_s
-    steps_per_tick = int(round(period / PHYSICS_DT_S))
     min_sep = math.inf
     sources: dict[str, int] = {}
     t = 0.0
     for tick in range(int(14.0 / period)):
         t = tick * period
-        clock._now_s = t  # the agents' clock is the simulation's
-        net.now_s = t
-        if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
-            for fc in fcs.values():
-                fc.take_sample(t)
-        net.deliver_due(t)
-        for i, agent in agents.items():
-            plan = agent.plan(t)
-            if plan.mode == "control":
-                out = agent.compute(plan.inp)
-            else:
-                out = agent.hold_output()
+        for out in _swarm_tick(agents, fcs, net, clock, tick).values():
             sources[out.source] = sources.get(out.source, 0) + 1
-            agent.send(out, t)
-            agent.publish(out, t, tick)
-        for k in range(steps_per_tick):
-            for fc in fcs.values():
-                fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
-        p = np.stack([fcs[i].vehicle.pos_ned_m for i in ids])
-        d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(ids)) * 1e9
-        min_sep = min(min_sep, float(d.min()))
+        min_sep = min(min_sep, _true_min_separation(fcs))
     first = agents[ids[0]]
     truth = {i: np.asarray(fcs[i].vehicle.pos_ned_m) for i in ids}
     error = first.geometry.formation_error_m(first.view.reference, truth, t)
@@ -310,31 +322,19 @@ def _stalling_swarm(raw_cfg: dict, seed: int, seconds: float) -> tuple[float, in
         for fc in fcs.values():
             fc.vehicle.step(PHYSICS_DT_S)
     period = agents[ids[0]].period_s
-    steps_per_tick = int(round(period / PHYSICS_DT_S))
     resume_at = {i: 0.0 for i in ids}
+
+    def runs(i: int, t: float) -> bool:
+        if t < resume_at[i]:
+            return False  # stalled: the vehicle flies the last setpoint
+        if rng.random() < 2.0 * period:
+            resume_at[i] = t + float(rng.uniform(0.1, 0.35))  # after this tick, a stall
+        return True
+
     min_sep = math.inf
     for tick in range(int(seconds / period)):
-        t = tick * period
-        clock._now_s = net.now_s = t
-        if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
-            for fc in fcs.values():
-                fc.take_sample(t)
-        net.deliver_due(t)
-        for i, agent in agents.items():
-            if t < resume_at[i]:
-                continue  # stalled: the vehicle flies the last setpoint
-            if rng.random() < 2.0 * period:
-                resume_at[i] = t + float(rng.uniform(0.1, 0.35))  # after this tick, a stall
-            plan = agent.plan(t)
-            out = agent.compute(plan.inp) if plan.mode == "control" else agent.hold_output()
-            agent.send(out, t)
-            agent.publish(out, t, tick)
-        for k in range(steps_per_tick):
-            for fc in fcs.values():
-                fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
-        p = np.stack([fcs[i].vehicle.pos_ned_m for i in ids])
-        d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(ids)) * 1e9
-        min_sep = min(min_sep, float(d.min()))
+        _swarm_tick(agents, fcs, net, clock, tick, runs)
+        min_sep = min(min_sep, _true_min_separation(fcs))
     stats = [a.loop.stats.summary() for a in agents.values()]
     return min_sep, sum(s["overload_ticks"] for s in stats), sum(s["overload_holds"] for s in stats)
 
@@ -379,24 +379,13 @@ def test_stacked_drones_move_off_each_others_landing_spot_before_landing() -> No
     at_switch_m = None
     for tick in range(int(12.0 / period)):
         t = tick * period
-        clock._now_s = net.now_s = t
         if at_switch_m is None and t >= 0.05:
             at_switch_m = float(np.hypot(*(fcs[1].vehicle.pos_ned_m - fcs[2].vehicle.pos_ned_m)[:2]))
-        if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
-            for fc in fcs.values():
-                fc.take_sample(t)
-        net.deliver_due(t)
-        for i, agent in agents.items():
+        for agent in agents.values():
             # once each has heard the other (what _land() sets before handing over to the autopilot)
             agent._clearing_spot = t >= 0.05
-            plan = agent.plan(t)
-            out = agent.compute(plan.inp) if plan.mode == "control" else agent.hold_output()
+        for out in _swarm_tick(agents, fcs, net, clock, tick).values():
             sources[out.source] = sources.get(out.source, 0) + 1
-            agent.send(out, t)
-            agent.publish(out, t, tick)
-        for k in range(int(round(period / PHYSICS_DT_S))):
-            for fc in fcs.values():
-                fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
         if all(a._spot_clear for a in agents.values()):
             break
     assert all(a._spot_clear for a in agents.values()), sources
