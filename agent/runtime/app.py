@@ -28,7 +28,6 @@ from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max,
 from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
 from agent.control.safety import SafetyConfig, SafetyFilter, make_safety_filter
 from agent.coordinator import DroneView, MissionCoordinator
-from agent.fc.telemetry import OwnState
 from agent.runtime.clock import Clock
 from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, StepOutput, hold_output
 from agent.runtime.loop import ControlLoop, Runner, TickPlan
@@ -254,9 +253,8 @@ class Agent:
         self._last_tick_s: float | None = None
         self._tick_gap_s = self.period_s
         self._overload_kind = ""
-        self._clearing_spot = False
-        self._spot_clear = False
-        self._spot_warned = False
+        #: While moving off another drone's landing spot: the velocity plan() requests instead.
+        self._spot_override: np.ndarray | None = None
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
         self._last_neighbours: list[dict[str, Any]] = []
@@ -373,8 +371,8 @@ class Agent:
             if is_formation:
                 coupled_ids.append(nb.drone_id)
         override_source = "probe"
-        if self._clearing_spot:
-            override, override_source = self._landing_spot_command(own, neighbours), "clear_spot"
+        if self._spot_override is not None:
+            override, override_source = self._spot_override, "clear_spot"
         # formation neighbours first, in the order the offsets are built
         neighbours.sort(key=lambda n: (not n.formation_neighbour, coupled_ids.index(n.drone_id) if n.formation_neighbour else 0))
         self.loop.stats.record_neighbour_ages(np.asarray(ages))
@@ -409,21 +407,19 @@ class Agent:
         )
         return TickPlan("control", inp)
 
-    def _landing_spot_command(self, own: OwnState, neighbours: list[NeighbourInput]) -> np.ndarray:
-        """While clearing the landing spot: the velocity off the others' spots, zero once clear."""
-        vel = landing_spot_velocity(own.pos_ned_m, [(nb.drone_id, nb.pos_ned_m) for nb in neighbours], self.id,
+    def landing_spot_velocity(self, now_s: float) -> np.ndarray | None:
+        """The velocity off every other drone's landing spot (agent.control.overload), None when
+        the spot is clear; from the own state and everyone the bus knows of, lost ones included."""
+        own = self.fc.state()
+        if own is None:
+            return None  # nothing to move with: the autopilot lands where it is
+        snapshot = self.bus.snapshot(now_s)
+        others = [(nb.drone_id, tuple(nb.state.pos_ned_m)) for nb in snapshot.neighbours.values()
+                  if nb.state is not None and (nb.status != "lost" or nb.age_s <= LOST_OBSTACLE_MEMORY_S)]
+        vel = landing_spot_velocity(own.pos_ned_m, others, self.id,
                                     self.cfg.safety.safety_distance_m + LANDING_CLEAR_MARGIN_M,
                                     LANDING_CLEAR_SPEED_M_S)
-        if vel is None:
-            if not self._spot_clear:
-                log.info("landing spot clear")
-            self._spot_clear = True
-            return np.zeros(3)
-        if not self._spot_warned:
-            self._spot_warned = True
-            log.warning("another drone is over or under this one: moving off its landing spot first")
-            self._event("landing", "moving off another drone's landing spot")
-        return np.asarray(vel)
+        return None if vel is None else np.asarray(vel)
 
     def _caution(self, now_s: float, own_age_s: float) -> Caution:
         """How careful this tick must be (agent.control.overload); says so when that changes."""
@@ -794,17 +790,28 @@ class Agent:
                       "the agent's setpoints are ignored until offboard is selected again", mode)
 
     async def _clear_landing_spot(self) -> None:
-        """Before landing straight down, move off any other drone's spot (bounded, filtered)."""
-        self._spot_clear = False
-        self._clearing_spot = True
+        """Before landing straight down, move off any other drone's spot (bounded, filtered). Judged
+        here, at the mission's rate, so a drone that holds under overload still judges it."""
         deadline_s = self.clock.now() + LANDING_CLEAR_TIMEOUT_S
+        warned = False
         try:
-            while not self._spot_clear and self.clock.now() < deadline_s and self.fc.link_up:
+            while self.fc.link_up:
+                vel = self.landing_spot_velocity(self.clock.now())
+                if vel is None:
+                    if warned:
+                        log.info("landing spot clear")
+                    return
+                if self.clock.now() >= deadline_s:
+                    log.warning("landing spot not clear after %.0f s; landing anyway", LANDING_CLEAR_TIMEOUT_S)
+                    return
+                if not warned:
+                    warned = True
+                    log.warning("another drone is over or under this one: moving off its landing spot first")
+                    self._event("landing", "moving off another drone's landing spot")
+                self._spot_override = vel
                 await asyncio.sleep(MISSION_PERIOD_S)
         finally:
-            self._clearing_spot = False
-        if not self._spot_clear:
-            log.warning("landing spot not clear after %.0f s; landing anyway", LANDING_CLEAR_TIMEOUT_S)
+            self._spot_override = None
 
     async def _land(self) -> None:
         """Land, and keep at it until the vehicle is down: a lost command must not leave it hovering."""

@@ -376,19 +376,21 @@ def test_stacked_drones_move_off_each_others_landing_spot_before_landing() -> No
             fc.vehicle.step(PHYSICS_DT_S)
     period = agents[1].period_s
     sources: dict[str, int] = {}
+    clear = {i: False for i in ids}
     at_switch_m = None
     for tick in range(int(12.0 / period)):
         t = tick * period
         if at_switch_m is None and t >= 0.05:
             at_switch_m = float(np.hypot(*(fcs[1].vehicle.pos_ned_m - fcs[2].vehicle.pos_ned_m)[:2]))
-        for agent in agents.values():
-            # once each has heard the other (what _land() sets before handing over to the autopilot)
-            agent._clearing_spot = t >= 0.05
+        if t >= 0.05:  # once each has heard the other: what _land()'s mission task does first
+            for i, agent in agents.items():
+                agent._spot_override = agent.landing_spot_velocity(t)
+                clear[i] = agent._spot_override is None
+        if all(clear.values()):
+            break
         for out in _swarm_tick(agents, fcs, net, clock, tick).values():
             sources[out.source] = sources.get(out.source, 0) + 1
-        if all(a._spot_clear for a in agents.values()):
-            break
-    assert all(a._spot_clear for a in agents.values()), sources
+    assert all(clear.values()), sources
     assert at_switch_m is not None and at_switch_m < 1.0  # still stacked when landing was asked for
     p1, p2 = (np.asarray(fcs[i].vehicle.pos_ned_m) for i in ids)
     assert np.hypot(*(p1 - p2)[:2]) >= cfg.safety.safety_distance_m
