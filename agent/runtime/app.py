@@ -39,7 +39,6 @@ from agent.wire import ControlMode, HealthMsg, MissionCmdMsg, ReferenceMsg, Stat
 
 log = logging.getLogger(__name__)
 
-#: Own state older than this (since the last real telemetry sample) is not fresh: hold.
 MISSION_PERIOD_S = 0.1
 #: How long a lost neighbour's last position is still avoided, and the data age its safety
 #: radius is grown with (its autopilot's failsafe keeps it near there; a longer memory would
