@@ -59,7 +59,7 @@ from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from agent.threads import name_os_thread, run_below_control_loop
+from agent.threads import name_os_thread, run_background_thread
 
 __all__ = [
     "FlightLog",
@@ -308,7 +308,7 @@ class FlightLog:
         self._last_error: str | None = None
         self._failed = False
         self._closed = False
-        #: Where the writer thread runs (agent.threads.run_below_control_loop), once started.
+        #: Where the writer thread runs (agent.threads.run_background_thread), once started.
         self.writer_priority = "not started"
         self._lock = threading.Lock()  # guards the file between writer thread and flush()/close()
         self._file: _McapFile | None = self._open_part()  # raises here: a bad log dir is a start-up error
@@ -403,7 +403,7 @@ class FlightLog:
     def _run(self) -> None:
         assert self._queue is not None
         name_os_thread(f"flightlog-{self.drone_id}")
-        self.writer_priority = run_below_control_loop()
+        self.writer_priority = run_background_thread()
         while True:
             try:
                 item = self._queue.get(timeout=self.flush_interval_s / 4)

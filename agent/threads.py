@@ -2,8 +2,8 @@
 
 Why: `ps -L`, `top -H` and /proc show which thread uses the CPU only if the threads are named
 for the kernel (CPython 3.11 names them for Python alone); and a thread that shares the GIL
-with the control loop must not be preemptible by ordinary work while it holds the GIL, or the
-loop waits for it (priority inversion).
+with the control loop must not be preemptible by ordinary work while it holds the GIL, nor
+starved by other real-time work, or the loop waits for it (priority inversion).
 """
 
 from __future__ import annotations
@@ -33,20 +33,23 @@ def name_os_thread(name: str) -> None:
         pass
 
 
-def run_below_control_loop() -> str:
-    """Put the calling (background) thread below the control loop, and say where.
+def run_background_thread() -> str:
+    """Schedule the calling background thread (one that shares the GIL with the control loop),
+    and say how.
 
-    Real time (as deployed): the lowest real-time priority of the same policy. Ordinary work
-    (cameras, SLAM, logging daemons) then never preempts it while it holds the GIL, so it
-    cannot stall the loop; the loop's own threads still preempt it. At normal priority it is
-    niced, as a real-time slot is not there to take.
+    Real time (as deployed): it keeps the loop's own real-time priority. Ordinary work (cameras,
+    SLAM, CPU hogs) then never preempts it while it holds the GIL the loop waits for. Any lower
+    priority is unbounded inversion when real-time work saturates the cores: a thread at the
+    lowest real-time priority holding the GIL got no CPU at all while 20 agents at priority 10
+    shared 2 cores, and its own loop stood still for 50 s. The kernel's real-time throttling
+    leaves its 5 % only to normal threads. At normal priority it is niced, as measured in
+    session 2 (its bursts had cost five time-shared agents 16.8 % of their deadlines).
     """
     try:
         policy = os.sched_getscheduler(0)  # 0: this thread (Linux)
         if policy in (os.SCHED_FIFO, os.SCHED_RR):
-            low = os.sched_get_priority_min(policy)
-            os.sched_setscheduler(0, policy, os.sched_param(low))
-            return f"{'SCHED_FIFO' if policy == os.SCHED_FIFO else 'SCHED_RR'} {low}"
+            name = "SCHED_FIFO" if policy == os.SCHED_FIFO else "SCHED_RR"
+            return f"{name} {os.sched_getparam(0).sched_priority} (the loop's)"
         tid = threading.get_native_id()  # Linux nice is per thread
         nice = max(os.getpriority(os.PRIO_PROCESS, tid), BACKGROUND_NICE)
         os.setpriority(os.PRIO_PROCESS, tid, nice)

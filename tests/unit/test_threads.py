@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from agent.threads import BACKGROUND_NICE, name_os_thread, run_below_control_loop
+from agent.threads import BACKGROUND_NICE, name_os_thread, run_background_thread
 
 linux = pytest.mark.skipif(sys.platform != "linux", reason="Linux thread names and priorities")
 
@@ -41,22 +41,22 @@ def test_name_shows_in_proc() -> None:
 def test_at_normal_priority_a_background_thread_is_niced() -> None:
     if os.sched_getscheduler(0) != os.SCHED_OTHER:
         pytest.skip("the test process itself runs real time")
-    got = _in_thread(run_below_control_loop)
+    got = _in_thread(run_background_thread)
     assert got["value"].startswith("nice") and got["nice"] >= BACKGROUND_NICE
 
 
 @linux
-def test_real_time_background_thread_takes_the_lowest_real_time_priority() -> None:
+def test_real_time_background_thread_keeps_the_loops_priority() -> None:
     try:
         os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(10))
     except PermissionError:
         pytest.skip("no permission for real-time scheduling here")
     try:
-        got = _in_thread(run_below_control_loop)  # the thread inherits RR 10
+        got = _in_thread(run_background_thread)  # the thread inherits RR 10 and keeps it
     finally:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    assert got["policy"] == os.SCHED_RR and got["param"] == os.sched_get_priority_min(os.SCHED_RR)
-    assert got["value"] == f"SCHED_RR {os.sched_get_priority_min(os.SCHED_RR)}"
+    assert got["policy"] == os.SCHED_RR and got["param"] == 10
+    assert got["value"] == "SCHED_RR 10 (the loop's)"
 
 
 @linux
