@@ -57,6 +57,9 @@ LAND_TIMEOUT_S = 120.0
 LANDING_CLEAR_MARGIN_M = 0.5
 LANDING_CLEAR_SPEED_M_S = 0.5
 LANDING_CLEAR_TIMEOUT_S = 15.0
+#: An overload is said to be over once the loop stayed normal this long (s).
+OVERLOAD_LOG_PERIOD_S = 5.0
+_OVERLOAD_RANK = {"": 0, "cap": 1, "hold": 2}
 
 
 _CONTROL_MODES = {
@@ -251,7 +254,8 @@ class Agent:
         self._lateness_at_s = 0.0
         self._last_tick_s: float | None = None
         self._tick_gap_s = self.period_s
-        self._overload_kind = ""
+        self._overload_said = ""  # the worst overload state the log has been told of since it was over
+        self._overload_last_s = 0.0
         #: While moving off another drone's landing spot: the velocity plan() requests instead.
         self._spot_override: np.ndarray | None = None
         self.subscribed: frozenset[int] = frozenset()
@@ -428,14 +432,20 @@ class Agent:
         caution = assess(own_age_s, self._recent_lateness_s, self.period_s, self.max_speed_m_s, self.overload)
         self.loop.stats.record_own_state_age(own_age_s, caution.overloaded, caution.hold)
         kind = "hold" if caution.hold else "cap" if caution.overloaded else ""
-        if kind != self._overload_kind:
-            if kind:
-                log.warning("overloaded: %s%s", caution.reason, "; holding" if caution.hold else "")
-                self._event("overload", caution.reason + ("; holding" if caution.hold else ""))
-            else:
-                log.info("overload over: flying normally again")
-                self._event("overload", "over")
-            self._overload_kind = kind
+        # An overloaded loop flips between capped and not many times a second. Say it when it gets
+        # worse (capped, then holding), and that it is over once it stayed normal for
+        # OVERLOAD_LOG_PERIOD_S; the tick counts are in loop_stats.
+        if kind:
+            self._overload_last_s = now_s
+        if _OVERLOAD_RANK[kind] > _OVERLOAD_RANK[self._overload_said]:
+            text = caution.reason + ("; holding" if caution.hold else "")
+            log.warning("overload: %s", text)
+            self._event("overload", text)
+            self._overload_said = kind
+        elif not kind and self._overload_said and now_s - self._overload_last_s >= OVERLOAD_LOG_PERIOD_S:
+            log.info("overload over: flying normally for %.0f s", now_s - self._overload_last_s)
+            self._event("overload", "over")
+            self._overload_said = ""
         return caution
 
     def _probe_command(self, now_s: float) -> np.ndarray | None:

@@ -289,7 +289,11 @@ def test_an_overloaded_agent_slows_down_then_holds_and_counts_it(caplog) -> None
     assert agent.plan(103.4).mode == "hold"
     s = agent.loop.stats.summary()
     assert s["overload_ticks"] > 0 and s["overload_holds"] > 0
-    assert "overloaded" in caplog.text and "overload over" in caplog.text
+    said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("overload")]
+    # said when it got worse, once each (not at every flip), and not yet over
+    assert len(said) == 2 and "speed capped" in said[0] and "holding" in said[1], said
+    ticks(103.41, 111.0, samples=True)
+    assert "overload over" in caplog.records[-1].getMessage()
 
 
 def _stalling_swarm(raw_cfg: dict, seed: int, seconds: float) -> tuple[float, int, int]:
