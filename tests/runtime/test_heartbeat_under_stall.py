@@ -90,6 +90,9 @@ def test_heartbeat_keeps_1_hz_while_the_mpc_is_stalled() -> None:
     gcs.close()
     during = [b for b in beats if b > t0 + 0.5]
     assert len(during) >= 3, beats
-    assert max(np.diff(during)) < 1.5
+    # A heartbeat held up by the 4.5 s stall would leave a gap of 4 s or more. The suite runs this
+    # beside the real-autopilot tests, whose simulators and agents run real time: a gap of 1.88 s
+    # was seen from that alone (this process not scheduled), so the bound is the period plus 1.5 s.
+    assert max(np.diff(during)) < 2.5, np.diff(during)
     # and no stale command went out while the solver hung: only the in-tick fallback
     assert sources and set(sources) == {"consensus"}
