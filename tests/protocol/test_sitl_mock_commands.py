@@ -77,7 +77,9 @@ def test_every_command_acked_over_udp_px4():
 
 
 def test_retry_with_confirmation_is_reacked_not_reapplied():
-    with start_mock(speedup=2.0) as mock:
+    # No simulated first-ACK loss: the one retry counted must be this test's own, not the client's
+    # resend after the ARM ACK the PX4 profile loses with p 0.25 (seen once in a CI run: 2 retries).
+    with start_mock("--first-ack-loss", "0", speedup=2.0) as mock:
         c = mock.client()
         c.wait("HOME_POSITION", 5.0)
         a1 = c.ack(1, 400, 1, confirmation=0)
