@@ -23,8 +23,9 @@ import numpy as np
 
 from agent.control import graph as graphs
 from agent.control.formation import formation_slots
+from agent.control.landing import landing_spot_velocity
 from agent.control.mpc import DistributedMpc, MpcConfig
-from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max, landing_spot_velocity
+from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max
 from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
 from agent.control.safety import SafetyConfig, SafetyFilter, make_safety_filter
 from agent.coordinator import DroneView, MissionCoordinator
@@ -411,7 +412,7 @@ class Agent:
         return TickPlan("control", inp)
 
     def landing_spot_velocity(self, now_s: float) -> np.ndarray | None:
-        """The velocity off every other drone's landing spot (agent.control.overload), None when
+        """The velocity off every other drone's landing spot (agent.control.landing), None when
         the spot is clear; from the own state and everyone the bus knows of, lost ones included."""
         own = self.fc.state()
         if own is None:

@@ -11,6 +11,7 @@ distance.
 from __future__ import annotations
 
 import math
+from typing import Callable
 from types import SimpleNamespace
 
 import numpy as np
@@ -175,30 +176,41 @@ def _true_min_separation(fcs: dict[int, VirtualFc]) -> float:
     return float(d.min())
 
 
-def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
-    cfg = load_config(REPO / "config" / "swarm.yaml")
+def _flying_swarm(cfg, clock: VirtualClock, start_ne: Callable[[np.ndarray], tuple[float, float]],
+                  probe: bool = True) -> tuple[dict[int, Agent], dict[int, VirtualFc], "Network"]:
+    """Every drone of `cfg` taken off on its model at its slot's altitude from `start_ne(slot)`,
+    its agent in phase fly (without the identification probe unless `probe`)."""
     ids = tuple(sorted(cfg.swarm.ids))
-    clock = VirtualClock(start_s=0.0)
     net = Network()
     agents: dict[int, Agent] = {}
     fcs: dict[int, VirtualFc] = {}
     for i in ids:
         dcfg = config_for_drone(cfg, i)
-        geometry_probe = Agent(dcfg, SimpleNamespace(), SimpleNamespace(subscribe_neighbours=lambda ids: None),
-                               clock, runner=None)
-        slot = geometry_probe.geometry.slots_ned_m(geometry_probe.view.reference)[geometry_probe.geometry.index_of(i)]
-        start = np.array([1.5 * slot[0], 1.5 * slot[1], slot[2]])  # 1.5x out on its slot's ray, at altitude
-        vehicle = Vehicle(VehicleParams(), np.array([start[0], start[1], 0.0]), seed=i)
+        probe_agent = Agent(dcfg, SimpleNamespace(), SimpleNamespace(subscribe_neighbours=lambda ids: None), clock,
+                            runner=None)
+        geometry = probe_agent.geometry
+        slot = geometry.slots_ned_m(probe_agent.view.reference)[geometry.index_of(i)]
+        vehicle = Vehicle(VehicleParams(), np.array([*start_ne(slot), 0.0]), seed=i)
         vehicle.set_armed(True)
-        vehicle.command_takeoff(-start[2])
+        vehicle.command_takeoff(-slot[2])
         fcs[i] = VirtualFc(vehicle, clock)
-        bus = VirtualBus(i, ids, net)
-        net.buses[i] = bus
+        net.buses[i] = bus = VirtualBus(i, ids, net)
         agents[i] = Agent(dcfg, fcs[i], bus, clock, runner=None)
         agents[i].view.phase = Phase.FLY
+        if not probe:
+            agents[i].probe = None
     for _ in range(int(8.0 / PHYSICS_DT_S)):  # climb to altitude on the model's own takeoff
         for fc in fcs.values():
             fc.vehicle.step(PHYSICS_DT_S)
+    return agents, fcs, net
+
+
+def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
+    cfg = load_config(REPO / "config" / "swarm.yaml")
+    ids = tuple(sorted(cfg.swarm.ids))
+    clock = VirtualClock(start_s=0.0)
+    # each 1.5x out on its slot's ray
+    agents, fcs, net = _flying_swarm(cfg, clock, lambda slot: (1.5 * slot[0], 1.5 * slot[1]))
     period = agents[ids[0]].period_s
     min_sep = math.inf
     sources: dict[str, int] = {}
@@ -306,25 +318,8 @@ def _stalling_swarm(raw_cfg: dict, seed: int, seconds: float) -> tuple[float, in
     ids = tuple(sorted(cfg.swarm.ids))
     rng = np.random.default_rng(seed)
     clock = VirtualClock(start_s=0.0)
-    net = Network()
-    agents: dict[int, Agent] = {}
-    fcs: dict[int, VirtualFc] = {}
-    for i in ids:
-        dcfg = config_for_drone(cfg, i)
-        probe = Agent(dcfg, SimpleNamespace(), SimpleNamespace(subscribe_neighbours=lambda ids: None), clock,
-                      runner=None)
-        slot = probe.geometry.slots_ned_m(probe.view.reference)[probe.geometry.index_of(i)]
-        vehicle = Vehicle(VehicleParams(), np.array([-slot[0], -slot[1], 0.0]), seed=i)  # the far side
-        vehicle.set_armed(True)
-        vehicle.command_takeoff(-slot[2])
-        fcs[i] = VirtualFc(vehicle, clock)
-        net.buses[i] = bus = VirtualBus(i, ids, net)
-        agents[i] = Agent(dcfg, fcs[i], bus, clock, runner=None)
-        agents[i].view.phase = Phase.FLY
-        agents[i].probe = None
-    for _ in range(int(8.0 / PHYSICS_DT_S)):
-        for fc in fcs.values():
-            fc.vehicle.step(PHYSICS_DT_S)
+    # each on the far side of the pentagon: every path crosses the middle
+    agents, fcs, net = _flying_swarm(cfg, clock, lambda slot: (-slot[0], -slot[1]), probe=False)
     period = agents[ids[0]].period_s
     resume_at = {i: 0.0 for i in ids}
 
