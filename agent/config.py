@@ -196,6 +196,24 @@ class SafetySection:
 
 
 @dataclass(frozen=True, slots=True)
+class TrafficSection:
+    """Other drones in the way (docs/control.md "Traffic"): the MPC plans around them, and a
+    drone that stays jammed is given way by the drones it outranks."""
+
+    #: Drones the MPC keeps clear of in its plan, the nearest first (0: only the safety filter avoids).
+    avoid_max_drones: int = _f(10, lo=0, hi=64)
+    #: Planned clearance beyond the safety filter's radius at rest (m).
+    avoid_margin_m: float = _f(0.3, lo=0.0, hi=10.0)
+    #: Jammed: farther than jam_distance_m from a goal that stands still, and not jam_progress_m
+    #: nearer to it than jam_after_s ago.
+    jam_after_s: float = _f(2.0, gt=0.0, hi=60.0)
+    jam_distance_m: float = _f(0.5, gt=0.0, hi=1000.0)
+    jam_progress_m: float = _f(0.2, gt=0.0, hi=1000.0)
+    #: Giving way: how far beyond the avoidance radius a drone steps clear of a jammed drone's path (m).
+    give_way_clearance_m: float = _f(0.7, lo=0.0, hi=100.0)
+
+
+@dataclass(frozen=True, slots=True)
 class ResponsePin:
     """A vehicle's velocity response: first order plus dead time, horizontal and vertical (s)."""
 
@@ -357,6 +375,7 @@ SECTION_TYPES: Mapping[str, type] = MappingProxyType(
         "control": ControlSection,
         "safety": SafetySection,
         "neighbours": NeighboursSection,
+        "traffic": TrafficSection,
         "response": ResponseSection,
         "fc": FcSection,
         "zenoh": ZenohSection,
@@ -377,6 +396,7 @@ class DroneConfig:
     control: ControlSection
     safety: SafetySection
     neighbours: NeighboursSection
+    traffic: TrafficSection
     response: ResponseSection
     fc: FcSection
     zenoh: ZenohSection
@@ -395,6 +415,7 @@ class SwarmConfig:
     control: ControlSection = _f(factory=ControlSection)
     safety: SafetySection = _f(factory=SafetySection)
     neighbours: NeighboursSection = _f(factory=NeighboursSection)
+    traffic: TrafficSection = _f(factory=TrafficSection)
     response: ResponseSection = _f(factory=ResponseSection)
     fc: FcSection = _f(factory=FcSection)
     zenoh: ZenohSection = _f(factory=ZenohSection)
@@ -816,6 +837,7 @@ def _resolve_drone(cfg: SwarmConfig, sections: Mapping[str, Any], drone_id: int,
         control=sections["control"],
         safety=sections["safety"],
         neighbours=sections["neighbours"],
+        traffic=sections["traffic"],
         response=sections["response"],
         fc=fc,
         zenoh=z,

@@ -65,6 +65,8 @@ _STATUS_BAD = {
     int(osqp.SolverStatus.OSQP_UNSOLVED),
 }
 
+_OSQP_INF = 1.0e30  # OSQP_INFTY: what OSQP takes for an infinite bound
+
 
 @dataclass(frozen=True, slots=True)
 class MpcConfig:
@@ -107,9 +109,18 @@ class MpcConfig:
     # ArduCopter-fitted mock the formation settled only with both). None: no slew limit.
     max_command_accel_m_s2: float | None = None
     command_period_s: float | None = None
+    # Collision avoidance against other drones' plans (class docstring, docs/control.md
+    # "Avoidance in the MPC"). 0: no avoidance rows at all (the QP of formation flight alone).
+    max_obstacles: int = 0
+    avoid_stride: int = 4              # constrained steps: every this many horizon steps, and the last
+    avoid_rows_per_step: int = 6       # drones kept clear of at one step (the nearest, if more)
+    avoid_activation_m: float = 2.0    # a drone gets a row where the linearisation plan passes within radius + this
+    avoid_slack_weight: float = 100.0  # quadratic penalty of the per-step slack (soft rows: always feasible)
+    avoid_slack_linear: float = 30.0   # linear penalty: the slack stays 0 unless the rows cannot be met
 
     def __post_init__(self) -> None:
-        ints = ("horizon_steps", "max_neighbours", "max_iter", "check_termination", "adaptive_rho_interval")
+        ints = ("horizon_steps", "max_neighbours", "max_iter", "check_termination", "adaptive_rho_interval",
+                "max_obstacles", "avoid_stride", "avoid_rows_per_step")
         for name in ints:
             val = getattr(self, name)
             if not isinstance(val, (int, np.integer)) or isinstance(val, bool):
@@ -120,6 +131,12 @@ class MpcConfig:
             raise ValueError("MpcConfig: max_neighbours >= 0, max_iter >= 1, check_termination >= 1")
         if self.adaptive_rho_interval < 1:
             raise ValueError("MpcConfig.adaptive_rho_interval must be >= 1")
+        if self.max_obstacles < 0 or self.avoid_stride < 1 or self.avoid_rows_per_step < 1:
+            raise ValueError("MpcConfig: max_obstacles >= 0, avoid_stride >= 1, avoid_rows_per_step >= 1")
+        for name in ("avoid_activation_m", "avoid_slack_weight", "avoid_slack_linear"):
+            val = float(getattr(self, name))
+            if not (math.isfinite(val) and val > 0.0):
+                raise ValueError(f"MpcConfig.{name} must be finite and > 0, got {val!r}")
         positive = ("dt_s", "max_speed_xy_m_s", "max_speed_z_m_s", "max_accel_m_s2", "fc_tau_xy_s",
                     "fc_tau_z_s", "time_limit_s", "eps_abs", "eps_rel")
         for name in positive:
@@ -164,6 +181,10 @@ class MpcResult:
     cost: float
     bounds_relaxed: bool = False
     plan_cmd_ned_m_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+    #: Avoidance rows in use this tick, and the largest slack the solution needed (m; 0: every
+    #: row met, i.e. the plan keeps every given radius at every constrained step).
+    avoid_rows: int = 0
+    avoid_slack_m: float = 0.0
 
 
 def discretise_lag(tau_s: float, dt_s: float) -> tuple[float, float, float, float]:
@@ -206,7 +227,7 @@ class DistributedMpc:
         self.matrix_update_count = 0
         self._solver = osqp.OSQP()
         self._solver.setup(
-            self._P, np.zeros(self._n), self._A, self._l0.copy(), self._u0.copy(),
+            self._P, np.zeros(self._nx), self._A, self._l0.copy(), self._u0.copy(),
             verbose=False, warm_starting=True, polishing=False,
             eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, time_limit=c.time_limit_s,
             check_termination=c.check_termination, adaptive_rho=True,
@@ -214,6 +235,8 @@ class DistributedMpc:
         )
         self.setup_count += 1
         self._raw = _RawSolver(self._solver)
+        if self._avoid:  # the avoidance slots start unused: zero normals (the slack's 1 stays)
+            self._raw.update_data_mat(self._av_vals, self._av_all_idx)
         self._build_hot()
         self._ones = [np.ones(k) for k in range(c.max_neighbours + 1)]  # default weights, read-only
         for arr in self._ones:
@@ -268,7 +291,7 @@ class DistributedMpc:
             self._fbig[3 + k::6, k] = self._fv[k]
         # Receding-horizon shift of the axis-major solution (last step repeated).
         idx = np.arange(n).reshape(3, h)
-        self._x_shift = np.concatenate([idx[:, 1:], idx[:, -1:]], axis=1).reshape(-1)
+        self._x_shift_u = np.concatenate([idx[:, 1:], idx[:, -1:]], axis=1).reshape(-1)
 
     def _build_qp(self) -> None:
         c = self.config
@@ -282,11 +305,25 @@ class DistributedMpc:
         g1 = np.concatenate([(2.0 * self._gp[k].T @ self._gp[k])[tri_r, tri_c] for k in range(3)])
         g2_blk = 2.0 * (c.smoothness_weight * diff.T @ diff + c.effort_weight * np.eye(h))
         g2 = np.tile(g2_blk[tri_r, tri_c], 3)
+        # Avoidance: one slack variable per constrained step, after the 3H setpoints.
+        self._avoid = c.max_obstacles > 0
+        steps = np.arange(c.avoid_stride - 1, h, c.avoid_stride) if self._avoid else np.zeros(0, dtype=int)
+        if self._avoid and steps[-1] != h - 1:
+            steps = np.append(steps, h - 1)
+        self._av_steps = steps
+        n_slack = len(steps)
+        nx = n + n_slack
+        self._nx = nx
+        slack_idx = np.arange(n, nx)
+        rows = np.concatenate([rows, slack_idx])
+        cols = np.concatenate([cols, slack_idx])
+        g1 = np.concatenate([g1, np.zeros(n_slack)])
+        g2 = np.concatenate([g2, np.full(n_slack, 2.0 * c.avoid_slack_weight)])
         order = np.lexsort((rows, cols))  # CSC order: by column, then row
         rows, cols, g1, g2 = rows[order], cols[order], g1[order], g2[order]
         self._g1, self._g2 = g1, g2
-        indptr = np.searchsorted(cols, np.arange(n + 1))
-        self._P = sp.csc_matrix((c.tracking_weight * g1 + g2, rows, indptr), shape=(n, n))
+        indptr = np.searchsorted(cols, np.arange(nx + 1))
+        self._P = sp.csc_matrix((c.tracking_weight * g1 + g2, rows, indptr), shape=(nx, nx))
         # A: input box (3H, identity) | acceleration (3H, lower-triangular blocks) | altitude (H)
         #    | command slew (3H, bidiagonal: u_0, u_t - u_{t-1}), only with max_command_accel.
         box = sp.identity(n, format="csc")
@@ -297,14 +334,27 @@ class DistributedMpc:
         if self._slew:
             blocks.append(sp.block_diag([sp.csc_matrix(diff)] * 3, format="csc"))
         a_mat = sp.vstack(blocks, format="csc")
+        m_base = a_mat.shape[0]
+        if self._avoid:
+            a_mat = sp.vstack([sp.hstack([a_mat, sp.csc_matrix((m_base, n_slack))]), self._avoid_rows()],
+                              format="csc")
         a_mat.sort_indices()
         self._A = a_mat
         self._m = a_mat.shape[0]
+        self._m_base = m_base
+        if self._avoid:
+            self._row_slack = m_base
+            self._row_avoid = m_base + n_slack
+            self._map_avoid_entries()
         self._row_acc = n
         self._row_alt = 2 * n
         self._row_slew = 2 * n + h
         l0 = np.empty(self._m)
         u0 = np.empty(self._m)
+        if self._avoid:  # slacks >= 0; the avoidance rows start unused (a bound no plan reaches)
+            l0[m_base:self._row_avoid] = 0.0
+            l0[self._row_avoid:] = -_OSQP_INF
+            u0[m_base:] = _OSQP_INF
         umax = np.repeat(self._umax, h)
         l0[:n] = -umax
         u0[:n] = umax
@@ -316,8 +366,8 @@ class DistributedMpc:
         u0[2 * n: 2 * n + h] = self._alt_hi
         if self._slew:
             step = c.max_command_accel_m_s2 * c.dt_s
-            l0[self._row_slew:] = -step
-            u0[self._row_slew:] = step
+            l0[self._row_slew:m_base] = -step
+            u0[self._row_slew:m_base] = step
             self._slew_first_rows = self._row_slew + h * np.arange(3)  # u_0 of each axis
             self._slew_first_s = c.max_command_accel_m_s2 * c.command_period_s
         self._l0, self._u0 = l0, u0
@@ -329,12 +379,82 @@ class DistributedMpc:
         moff[2 * n: 2 * n + h, 2] = 1.0
         moff[2 * n: 2 * n + h, 5] = self._fp[2]
         self._moff = moff
-        rows_y = np.arange(self._m).reshape(-1, h)  # every row block is (axis or altitude) x time
-        self._y_shift = np.concatenate([rows_y[:, 1:], rows_y[:, -1:]], axis=1).reshape(-1)
-        self._y_keep = np.ones((rows_y.shape[0], h))
-        self._y_keep[:, -1] = 0.0
-        self._y_keep = self._y_keep.reshape(-1)
+        rows_y = np.arange(m_base).reshape(-1, h)  # every base row block is (axis or altitude) x time
+        rest = np.arange(m_base, self._m)  # slack and avoidance rows: not carried over by a shift
+        self._y_shift = np.concatenate([np.concatenate([rows_y[:, 1:], rows_y[:, -1:]], axis=1).reshape(-1), rest])
+        y_keep = np.ones((rows_y.shape[0], h))
+        y_keep[:, -1] = 0.0
+        self._y_keep = np.concatenate([y_keep.reshape(-1), np.zeros(rest.size)])
         self._set_alpha(c.tracking_weight)
+
+    def _avoid_rows(self) -> sp.csc_matrix:
+        """The slack box (T rows), then S row slots per constrained step t for
+        ``n . (p_t - p0) + s_t >= b``, ``n`` a unit normal away from one drone.
+
+        A slot's pattern is fixed (all three axes of u_0..u_t, and s_t) and its values start at
+        zero; a tick that uses slots writes their normals into A (``_avoid_bounds``), which OSQP
+        refactors numerically on the same pattern. Unused slots keep zero normals and a bound no
+        plan reaches.
+        """
+        c = self.config
+        h, n = self._h, self._n
+        steps = self._av_steps
+        n_slack = len(steps)
+        per = c.avoid_rows_per_step
+        ri: list[NDArray] = []
+        ci: list[NDArray] = []
+        self._av_coef = []  # per step: (3, t+1) the position rows gp[k, t, :t+1]
+        for ti, t in enumerate(steps):
+            self._av_coef.append(self._gp[:, t, :t + 1])
+            for slot in range(per):
+                r = ti * per + slot
+                for k in range(3):
+                    ri.append(np.full(t + 1, r))
+                    ci.append(k * h + np.arange(t + 1))
+                ri.append(np.array([r]))
+                ci.append(np.array([n + ti]))
+        r_all, c_all = np.concatenate(ri), np.concatenate(ci)
+        rows = sp.csc_matrix((np.ones(r_all.size), (r_all, c_all)), shape=(n_slack * per, n + n_slack))
+        rows.sort_indices()
+        slack_box = sp.hstack([sp.csc_matrix((n_slack, n)), sp.identity(n_slack, format="csc")])
+        self._av_pattern = (r_all, c_all)  # mapped to A's data positions once A is assembled
+        # Positions at the constrained steps, for the linearisation: p_t - p0 = G u + F v0.
+        pos_rows = (6 * steps[:, None] + np.arange(3)[None, :]).reshape(-1)
+        self._av_g = np.ascontiguousarray(self._gbig[pos_rows])
+        self._av_f = np.ascontiguousarray(self._fbig[pos_rows])
+        self._av_fp = np.ascontiguousarray(self._fp[:, steps].T)  # (T, 3): free response per unit v0
+        self._av_t_s = (steps + 1) * c.dt_s
+        return sp.vstack([slack_box, rows], format="csc")
+
+    def _map_avoid_entries(self) -> None:
+        """Where each slot's normal coefficients sit in A.data (CSC), for ``update_data_mat``."""
+        c = self.config
+        a_mat = self._A
+        per = c.avoid_rows_per_step
+        pos = {}
+        for col in range(a_mat.shape[1]):
+            for j in range(a_mat.indptr[col], a_mat.indptr[col + 1]):
+                pos[(int(a_mat.indices[j]), col)] = j
+        h = self._h
+        self._av_idx = []  # per step: (per, 3, t+1) positions of the normal's coefficients
+        base = self._row_avoid
+        for ti, t in enumerate(self._av_steps):
+            idx = np.empty((per, 3, t + 1), dtype=np.int64)
+            for slot in range(per):
+                r = base + ti * per + slot
+                for k in range(3):
+                    for s_ in range(t + 1):
+                        idx[slot, k, s_] = pos[(r, k * h + s_)]
+            self._av_idx.append(idx)
+        # Set up with a representative normal in every slot, so OSQP's row scaling (computed
+        # once, at setup) fits the rows as they will be used; __init__ then zeroes them.
+        zero_at = np.concatenate([i.reshape(-1) for i in self._av_idx])
+        for ti, idx in enumerate(self._av_idx):
+            a_mat.data[idx] = (self._av_coef[ti] / math.sqrt(2.0))[None, :, :] * np.array([1.0, 1.0, 0.0])[None, :, None]
+        self._av_all_idx = zero_at.astype(np.int32)
+        self._av_vals = np.zeros(zero_at.size)
+        self._av_offsets = np.cumsum([0] + [i.size for i in self._av_idx])
+        self._av_in_use = False
 
     def _set_alpha(self, alpha: float) -> None:
         """q = mq @ [lin_tm; v0; u_last] for the current weight alpha of |p_t|^2."""
@@ -376,6 +496,9 @@ class DistributedMpc:
         self._moff_lu = np.vstack([moff9, moff9])
         self._lu0 = np.concatenate([self._l0, self._u0])
         self._neg_umax_rows = -self._umax_rows
+        self._x_shift = np.concatenate([self._x_shift_u, np.arange(n, self._nx)])
+        self._q_full = np.full(self._nx, c.avoid_slack_linear)  # [q of the setpoints; slack penalty]
+        self._no_obstacles = (np.zeros((0, h, 3)), np.zeros(0))
         self._free2 = [float(self._fp[k] @ self._fp[k]) for k in range(3)]  # |ftm e_k|^2
         # floats of the bound repair's no-op test (the common case)
         bv = self._bv.tolist()
@@ -390,7 +513,7 @@ class DistributedMpc:
         self._shifts = 0
         self._ws_x: NDArray[np.float64] | None = None
         self._ws_y: NDArray[np.float64] | None = None
-        self._raw.warm_start(np.zeros(self._n), np.zeros(self._m))
+        self._raw.warm_start(np.zeros(self._nx), np.zeros(self._m))
 
     def set_solver_limits(self, max_iter: int | None = None, time_limit_s: float | None = None) -> None:
         """Change OSQP's iteration cap / time limit in place (e.g. to the tick's remaining budget).
@@ -427,6 +550,8 @@ class DistributedMpc:
         neighbour_offsets_ned_m: ArrayLike | None = None,
         neighbour_weights: ArrayLike | None = None,
         last_command_ned_m_s: ArrayLike | None = None,
+        obstacle_plans_ned_m: ArrayLike | None = None,
+        obstacle_radii_m: ArrayLike | None = None,
     ) -> MpcResult:
         """One tick. Raises ValueError on malformed/non-finite input (the runtime validates upstream).
 
@@ -434,6 +559,9 @@ class DistributedMpc:
         ``neighbour_plans_ned_m``: (k, H, 3), row t at the same instant as our p_{t+1}.
         ``neighbour_offsets_ned_m``: (k, 3), delta_ij = slot_i - slot_j.
         ``last_command_ned_m_s``: u_{-1} for the smoothness term; defaults to the measured velocity.
+        ``obstacle_plans_ned_m``: (k, H, 3) other drones' plans aligned like the neighbours' (any
+        drone to keep clear of, formation neighbour or not), with ``obstacle_radii_m`` (k,) the
+        centre distance to keep from each; needs ``max_obstacles >= k``.
         """
         c = self.config
         h, n = self._h, self._n
@@ -495,7 +623,11 @@ class DistributedMpc:
         z[n:n + 3] = v0
         z[n + 3:n + 6] = u_last
         z[n + 6:] = p0
-        q = self._mq @ self._z_q  # = mq @ [lin_tm; v0; u_last]
+        if self._avoid:
+            q = self._q_full
+            np.matmul(self._mq, self._z_q, out=q[:n])
+        else:
+            q = self._mq @ self._z_q  # = mq @ [lin_tm; v0; u_last]
         g0, g1, g2 = (self._ftm_t @ lin).tolist()
         vx, vy, vz = v0.tolist()
         ux, uy, uz = u_last.tolist()
@@ -514,6 +646,13 @@ class DistributedMpc:
             lo[first] = u_last - self._slew_first_s
             up[first] = u_last + self._slew_first_s
         relaxed = self._repair_bounds(p0, v0, lo, up)
+        avoid_rows = 0
+        if self._avoid:
+            obs, radii = self._obstacles(obstacle_plans_ned_m, obstacle_radii_m)
+            if obs.shape[0]:
+                avoid_rows = self._avoid_bounds(p0, v0, obs, radii, lo)
+        elif obstacle_plans_ned_m is not None and np.asarray(obstacle_plans_ned_m).size:
+            raise ValueError("obstacle plans given to an MPC built with max_obstacles=0")
         if self._ws_x is not None:
             self._raw.warm_start(self._ws_x, self._ws_y)
             self._ws_x = None
@@ -527,12 +666,13 @@ class DistributedMpc:
         x = sol.x  # a fresh copy
         finite = math.isfinite(float(x.sum()))
         if status_val == _STATUS_SOLVED and finite:
+            xu = x[:n] if self._avoid else x  # the setpoints (then the slacks)
             # Exactly inside the box (OSQP meets it only to its tolerance).
-            np.minimum(np.maximum(x, self._neg_umax_rows, out=x), self._umax_rows, out=x)
-            states = (self._gbig @ x + self._fbig @ v0).reshape(h, 6)
+            np.minimum(np.maximum(xu, self._neg_umax_rows, out=xu), self._umax_rows, out=xu)
+            states = (self._gbig @ xu + self._fbig @ v0).reshape(h, 6)
             x.flags.writeable = False  # shared by the result and the shifted fallback
             states.flags.writeable = False
-            u_plan = x.reshape(3, h).T
+            u_plan = xu.reshape(3, h).T
             self._prev_u = u_plan
             self._shifts = 0
             if c.warm_start_shift:
@@ -541,7 +681,7 @@ class DistributedMpc:
             else:
                 self._ws_x, self._ws_y = x, sol.y
             return MpcResult(
-                command_vel_ned_m_s=x[::h].copy(),
+                command_vel_ned_m_s=xu[::h].copy(),
                 plan_pos_ned_m=states[:, :3] + p0,
                 plan_vel_ned_m_s=states[:, 3:],
                 converged=True,
@@ -552,14 +692,92 @@ class DistributedMpc:
                 cost=float(info.obj_val) + const,
                 bounds_relaxed=relaxed,
                 plan_cmd_ned_m_s=u_plan,
+                avoid_rows=avoid_rows,
+                avoid_slack_m=float(x[n:].max()) if avoid_rows else 0.0,
             )
         if status_val in _STATUS_BAD or not finite:
             # Do not warm-start the next tick from a diverged or infeasible iterate.
-            self._raw.warm_start(np.zeros(self._n), np.zeros(self._m))
+            self._raw.warm_start(np.zeros(self._nx), np.zeros(self._m))
         ref0 = ref if ref.ndim == 1 else ref[0]
         return self._fallback(p0, v0, ref0, plans, offs, w, str(info.status), iters, solve_time, relaxed)
 
     # ------------------------------------------------------------------ internals
+    def _obstacles(self, plans: ArrayLike | None, radii: ArrayLike | None
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        if plans is None or radii is None:
+            if plans is not None or radii is not None:
+                raise ValueError("obstacle plans and radii must be given together")
+            return self._no_obstacles
+        pl = np.asarray(plans, dtype=np.float64)
+        rad = np.asarray(radii, dtype=np.float64).reshape(-1)
+        if pl.ndim != 3 or pl.shape[1:] != (self._h, 3):
+            raise ValueError(f"obstacle plans must be (k, {self._h}, 3), got {pl.shape}")
+        k = pl.shape[0]
+        if rad.shape != (k,):
+            raise ValueError(f"obstacle radii must be ({k},), got {rad.shape}")
+        if k > self.config.max_obstacles:
+            raise ValueError(f"{k} obstacles exceed max_obstacles={self.config.max_obstacles}")
+        if not math.isfinite(float(pl.sum()) + float(rad.sum())) or (k and float(rad.min()) < 0.0):
+            raise ValueError("obstacle plans/radii must be finite, radii >= 0")
+        return pl, rad
+
+    def _avoid_bounds(self, p0: NDArray, v0: NDArray, obs: NDArray, radii: NDArray, lo: NDArray) -> int:
+        """Fill this tick's avoidance slots (normals into A, bounds into ``lo``); returns how
+        many are in use.
+
+        Linearised about the previous plan re-propagated from the measured state (constant
+        velocity without one): where that plan passes within radius + activation of a drone at
+        a constrained step, the step gets the half-space ``n . p_t >= n . pj_t + radius``, n the
+        unit vector from the drone's plan point to ours (the tangent plane of the radius sphere,
+        so a plan can slide along it). Such a half-space is a sufficient condition for
+        ``|p_t - pj_t| >= radius`` and keeps the QP convex.
+        """
+        c = self.config
+        if self._prev_u is not None:
+            pbar = (self._av_g @ self._prev_u.T.reshape(-1) + self._av_f @ v0).reshape(-1, 3) + p0
+        else:
+            pbar = p0 + self._av_t_s[:, None] * v0
+        pj = obs[:, self._av_steps, :]  # (k, T, 3)
+        diff = pbar[None, :, :] - pj
+        dist = np.sqrt(np.einsum("kti,kti->kt", diff, diff))
+        gap = dist - radii[:, None]
+        near = gap < c.avoid_activation_m
+        if not near.any():
+            if self._av_in_use:  # back to the QP without avoidance rows: zero normals
+                self._av_vals[:] = 0.0
+                self._raw.update_data_mat(self._av_vals, self._av_all_idx)
+                self._av_in_use = False
+                self.matrix_update_count += 1
+            return 0
+        per = c.avoid_rows_per_step
+        vals = self._av_vals
+        vals[:] = 0.0
+        free = p0 + self._av_fp * v0  # (T, 3) the free response: the rows are relative to it
+        used = 0
+        for ti in np.nonzero(near.any(axis=0))[0].tolist():
+            ks = np.nonzero(near[:, ti])[0]
+            if ks.size > per:
+                ks = ks[np.argsort(gap[ks, ti], kind="stable")[:per]]
+            d = diff[ks, ti]
+            length = dist[ks, ti][:, None]
+            # A plan point on the drone's own point has no direction: push away from where it is now.
+            flat = length[:, 0] < 1e-9
+            if flat.any():
+                d[flat] = p0 - pj[ks[flat], ti]
+                length[flat, 0] = np.maximum(np.linalg.norm(d[flat], axis=1), 1e-9)
+            nrm = d / length
+            coef = self._av_coef[ti]  # (3, t+1)
+            seg = nrm[:, :, None] * coef[None, :, :]  # (s, 3, t+1)
+            start = self._av_offsets[ti]
+            vals[start:start + seg.size] = seg.reshape(-1)
+            rows = self._row_avoid + ti * per + np.arange(ks.size)
+            lo[rows] = np.einsum("si,si->s", nrm, pj[ks, ti] - free[ti]) + radii[ks]
+            used += ks.size
+        self._raw.update_data_mat(vals, self._av_all_idx)
+        self._av_in_use = True
+        self.matrix_update_count += 1
+        return used
+
     def _neighbours(
         self, plans: ArrayLike | None, offs: ArrayLike | None, weights: ArrayLike | None,
         check_finite: bool = True,
@@ -709,6 +927,13 @@ class _RawSolver:
             self._ext.update_data_vec(q, l, u)
         else:
             self._pub.update(q=q, l=l, u=u)
+
+    def update_data_mat(self, a_x: NDArray, a_idx: NDArray) -> None:
+        """Replace the A entries at data positions ``a_idx`` (same pattern; OSQP refactors)."""
+        if self._ext is not None:
+            self._ext.update_data_mat(None, None, a_x, a_idx)
+        else:
+            self._pub.update(Ax=a_x, Ax_idx=a_idx)
 
     def warm_start(self, x: NDArray, y: NDArray | None) -> None:
         if self._ext is not None:

@@ -41,6 +41,8 @@ __all__ = [
 
 _DEGENERATE = 1e-9      # |constraint normal| below this: the row has no usable direction
 _ACTIVE_TOL = 1e-7      # slack (m/s, normalised rows) under which a row is reported active
+#: The filter's default lag margin at zero relative velocity (m): its radius at rest is D0 + this.
+LAG_MARGIN_FLOOR_M = 0.5
 _GEOFENCE_NAMES = (("geofence:n_min", "geofence:n_max"), ("geofence:e_min", "geofence:e_max"),
                    ("geofence:d_min", "geofence:d_max"))
 
@@ -64,7 +66,7 @@ class SafetyConfig:
     orca_time_horizon_s: float = 2.0
     # --- additions (all optional, defaults keep the API above) ---
     fc_tau_z_s: float | None = None       # FC vertical lag; None -> fc_tau_s
-    lag_margin_floor_m: float = 0.5       # eps in sqrt(|tau v_ij|^2 + eps^2): >= |tau v_ij|, smooth, buffer
+    lag_margin_floor_m: float = LAG_MARGIN_FLOOR_M  # eps in sqrt(|tau v_ij|^2 + eps^2): >= |tau v_ij|, smooth, buffer
     speed_polygon_sides: int = 8          # horizontal speed disc -> inscribed regular polygon
     fc_max_accel_xy_m_s2: float | None = None  # if set: keep |u - v| <= tau*a per axis (FC stays linear)
     fc_max_accel_z_m_s2: float | None = None

@@ -27,7 +27,7 @@ from agent.control.landing import landing_spot_velocity
 from agent.control.mpc import DistributedMpc, MpcConfig
 from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max
 from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
-from agent.control.safety import SafetyConfig, SafetyFilter, make_safety_filter
+from agent.control.safety import LAG_MARGIN_FLOOR_M, SafetyConfig, SafetyFilter, make_safety_filter
 from agent.coordinator import DroneView, MissionCoordinator
 from agent.runtime.clock import Clock
 from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, StepOutput, hold_output
@@ -230,6 +230,10 @@ class Agent:
         r = cfg.response
         self.probe = ResponseProbe(r.probe_speed_m_s, r.probe_step_s) if r.identify and r.probe_speed_m_s > 0 else None
         self._probe_started_s: float | None = None  # set when offboard flight begins
+        #: The centre distance the MPC plans to keep from every other drone: the safety filter's
+        #: radius at rest (safety distance + its lag margin floor) plus the planning margin.
+        self.avoid_radius_m = (cfg.safety.safety_distance_m + LAG_MARGIN_FLOOR_M
+                               + cfg.traffic.avoid_margin_m)
         mpc, safety = self._build_models(prior)
         self.step = ControlStep(
             mpc,
@@ -245,6 +249,8 @@ class Agent:
             response=prior,
             models=self._build_models,
             command_period_s=1.0 / c.rate_hz,
+            max_obstacles=cfg.traffic.avoid_max_drones,
+            avoid_radius_m=self.avoid_radius_m,
         )
         self.period_s = 1.0 / c.rate_hz
         self.default_speed_m_s = min(2.0, c.max_speed_xy_m_s)
@@ -300,6 +306,7 @@ class Agent:
                 time_limit_s=c.mpc_time_limit_s,
                 max_command_accel_m_s2=response.command_accel_m_s2,
                 command_period_s=1.0 / c.rate_hz,
+                max_obstacles=self.cfg.traffic.avoid_max_drones,
             )
         )
 

@@ -188,6 +188,8 @@ class ControlStep:
         response: VelocityResponse | None = None,
         models: ModelFactory | None = None,
         command_period_s: float | None = None,
+        max_obstacles: int = 0,
+        avoid_radius_m: float = 0.0,
     ) -> None:
         self._mpc = mpc
         self._safety = safety
@@ -206,6 +208,12 @@ class ControlStep:
         self._gain = consensus_gain
         self._max_speed = max_speed_m_s
         self._mpc_budget_s = mpc_budget_s
+        #: Drones the MPC plans around (the nearest), and the centre distance it plans to keep.
+        self._max_obstacles = max_obstacles
+        self._avoid_radius_m = avoid_radius_m
+        #: Farther than this now, a drone cannot come within the radius (+ the MPC's activation
+        #: margin) inside the horizon, both flying flat out: not worth aligning its plan.
+        self._avoid_reach_m = avoid_radius_m + 2.0 + 2.0 * max_speed_m_s * horizon_steps * dt_s
         #: The last good plan, replaced (never mutated) as one tuple so a reader on another
         #: thread sees a consistent (commands, positions, stamp).
         self._prev_plan: tuple[np.ndarray, np.ndarray, float] | None = None
@@ -325,15 +333,18 @@ class ControlStep:
         if inp.request_override_ned_m_s is not None:
             return self._overridden(inp, pred)
         coupled, offsets = self._coupled(inp, pos)
+        aligned: dict[int, np.ndarray] = {}
         plans = (
-            np.stack([align_plan(nb, self._dt_s, self._steps, pred.lead_s) for nb in coupled])
+            np.stack([self._aligned(nb, pred, aligned) for nb in coupled])
             if coupled
             else np.empty((0, self._steps, 3))
         )
+        obstacles, radii = self._obstacles(inp, pred, aligned)
 
         t0 = self._clock.now()
         result: MpcResult = self._mpc.solve(
-            pos, vel, inp.reference_ned_m, plans, offsets, None, last_command_ned_m_s=self._last_command
+            pos, vel, inp.reference_ned_m, plans, offsets, None, last_command_ned_m_s=self._last_command,
+            obstacle_plans_ned_m=obstacles, obstacle_radii_m=radii,
         )
         t1 = self._clock.now()
         mpc_s = t1 - t0
@@ -362,6 +373,33 @@ class ControlStep:
             filter_s=t2 - t1,
             state_now=(pred.pos_now, pred.vel_now),
         )
+
+    def _aligned(self, nb: NeighbourInput, pred: _Predicted, cache: dict[int, np.ndarray]) -> np.ndarray:
+        """The neighbour's plan at my horizon times, aligned once per tick."""
+        plan = cache.get(nb.drone_id)
+        if plan is None:
+            plan = cache[nb.drone_id] = align_plan(nb, self._dt_s, self._steps, pred.lead_s)
+        return plan
+
+    def _obstacles(self, inp: StepInput, pred: _Predicted, cache: dict[int, np.ndarray]
+                   ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Every drone the MPC plans around: the nearest max_obstacles within reach, formation
+        neighbour or not, lost ones included (a still obstacle), with their aligned plans."""
+        if self._max_obstacles == 0 or not inp.neighbours:
+            return None, None
+        px, py, pz = pred.pos_eff.tolist()
+        near = []
+        for nb in inp.neighbours:
+            nx, ny, nz = nb.pos_ned_m.tolist()
+            d = math.sqrt((nx - px) ** 2 + (ny - py) ** 2 + (nz - pz) ** 2)
+            if d < self._avoid_reach_m:
+                near.append((d, nb.drone_id, nb))
+        if not near:
+            return None, None
+        near.sort(key=lambda e: (e[0], e[1]))
+        chosen = near[: self._max_obstacles]
+        plans = np.stack([self._aligned(nb, pred, cache) for _, _, nb in chosen])
+        return plans, np.full(len(chosen), self._avoid_radius_m)
 
     def _slew(self, requested: np.ndarray) -> np.ndarray:
         """`requested`, changed from the last command no faster than the model's command_accel
