@@ -64,7 +64,7 @@ __all__ = [
 ]
 
 MAGIC = b"SW"
-WIRE_VERSION = 3  # 2: ReferenceMsg carries slot_of; 3: ControlMode.PROBE
+WIRE_VERSION = 4  # 2: ReferenceMsg carries slot_of; 3: ControlMode.PROBE; 4: StateMsg goal + JAMMED
 #: Sender id of a coordinator (`swarmctl`); drone ids are 1..255.
 COORDINATOR_ID = 0
 
@@ -143,6 +143,9 @@ class StateFlag(IntEnum):
     FC_LINK_UP = 4
     PLAN_VALID = 8
     LANDED = 16
+    #: No progress towards a goal that stands still (agent.control.traffic): drones it outranks
+    #: give way; `goal_ned_m` says where it is going.
+    JAMMED = 32
 
 
 _ALL_FLAGS = sum(int(f) for f in StateFlag)
@@ -180,6 +183,7 @@ class StateMsg:
     """A drone's state and predicted plan, shared NED frame.
 
     plan_pos_ned_m: (H, 3) positions at t = stamp + (k+1) * plan_dt_s, k = 0..H-1; float32 on the wire.
+    goal_ned_m: where the drone is going (its slot now); None encodes its position.
     """
 
     sender_id: int
@@ -193,15 +197,16 @@ class StateMsg:
     mode: int = ControlMode.NONE
     flags: int = 0
     boot_id: int = 0
+    goal_ned_m: tuple[float, float, float] | None = None
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, StateMsg):
             return NotImplemented
         return (
             (self.sender_id, self.seq, self.stamp_s, tuple(self.pos_ned_m), tuple(self.vel_ned_m_s),
-             self.plan_dt_s, self.phase, self.mode, self.flags, self.boot_id)
+             self.plan_dt_s, self.phase, self.mode, self.flags, self.boot_id, self.goal())
             == (other.sender_id, other.seq, other.stamp_s, tuple(other.pos_ned_m), tuple(other.vel_ned_m_s),
-                other.plan_dt_s, other.phase, other.mode, other.flags, other.boot_id)
+                other.plan_dt_s, other.phase, other.mode, other.flags, other.boot_id, other.goal())
             and np.array_equal(np.asarray(self.plan_pos_ned_m), np.asarray(other.plan_pos_ned_m))
         )
 
@@ -209,6 +214,10 @@ class StateMsg:
 
     def has_flag(self, flag: StateFlag) -> bool:
         return bool(self.flags & flag)
+
+    def goal(self) -> tuple[float, float, float]:
+        """The goal as sent: the position when none was given."""
+        return _vec3(self.goal_ned_m if self.goal_ned_m is not None else self.pos_ned_m)
 
 
 @dataclass(frozen=True, slots=True)
@@ -290,7 +299,7 @@ Msg = Union[StateMsg, HealthMsg, ReferenceMsg, MissionCmdMsg]
 # ----------------------------------------------------------------------------- layouts
 
 _HEADER = struct.Struct("<2sBBHIId")
-_STATE = struct.Struct("<3d3ddBBHH")
+_STATE = struct.Struct("<3d3ddBBHH3d")
 _HEALTH = struct.Struct("<dddHdBBBBHHIId3d3d")
 _REFERENCE = struct.Struct("<Q2dddddBH")
 _POINT = struct.Struct("<3d")
@@ -329,8 +338,12 @@ def _within(name: str, value: float, lo: float, hi: float) -> None:
 
 
 def _check_state(pos: Sequence[float], vel: Sequence[float], plan_dt_s: float, plan: NDArray[Any],
-                 phase: int, mode: int, flags: int, max_plan_len: int) -> None:
+                 phase: int, mode: int, flags: int, max_plan_len: int, goal: Sequence[float]) -> None:
     _finite("pos_ned_m", *pos)
+    _finite("goal_ned_m", *goal)
+    for v in goal:
+        if abs(v) > MAX_ABS_POS_M:
+            raise WireError("out_of_range", f"goal_ned_m component {v!r}")
     _finite("vel_ned_m_s", *vel)
     _finite("plan_dt_s", plan_dt_s)
     for v in pos:
@@ -451,13 +464,13 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
             plan = plan.reshape(0, 3)
         if plan.ndim != 2 or plan.shape[1] != 3:
             raise WireError("out_of_range", f"plan_pos_ned_m must be (H, 3), got {plan.shape}")
-        pos, vel = _vec3(msg.pos_ned_m), _vec3(msg.vel_ned_m_s)
+        pos, vel, goal = _vec3(msg.pos_ned_m), _vec3(msg.vel_ned_m_s), msg.goal()
         _check_state(pos, vel, float(msg.plan_dt_s), plan, int(msg.phase), int(msg.mode), int(msg.flags),
-                     max_plan_len)
+                     max_plan_len, goal)
         return b"".join((
             _header(MsgType.STATE, sid, bid, sq, float(msg.stamp_s)),
             _STATE.pack(*pos, *vel, float(msg.plan_dt_s), int(msg.phase), int(msg.mode), int(msg.flags),
-                        plan.shape[0]),
+                        plan.shape[0], *goal),
             plan.astype("<f4").tobytes(),
         ))
     if isinstance(msg, HealthMsg):
@@ -604,7 +617,7 @@ def _decode(key_id: int | None, payload: bytes, allowed_ids: Collection[int], ma
     off = HEADER_SIZE
     if mtype == MsgType.STATE:
         _need(payload, off + _STATE.size)
-        n, e, d, vn, ve, vd, plan_dt_s, phase, mode, flags, h = _STATE.unpack_from(payload, off)
+        n, e, d, vn, ve, vd, plan_dt_s, phase, mode, flags, h, gn, ge, gd = _STATE.unpack_from(payload, off)
         if h > max_plan_len:
             raise WireError("out_of_range", f"plan length {h} > {max_plan_len}")
         off += _STATE.size
@@ -612,9 +625,9 @@ def _decode(key_id: int | None, payload: bytes, allowed_ids: Collection[int], ma
         with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf are refused just below
             plan = np.frombuffer(payload, dtype="<f4", count=3 * h, offset=off).astype(np.float64).reshape(h, 3)
         plan.flags.writeable = False
-        _check_state((n, e, d), (vn, ve, vd), plan_dt_s, plan, phase, mode, flags, max_plan_len)
+        _check_state((n, e, d), (vn, ve, vd), plan_dt_s, plan, phase, mode, flags, max_plan_len, (gn, ge, gd))
         return StateMsg(sender_id, seq, stamp_s, (n, e, d), (vn, ve, vd), plan_dt_s, plan, phase, mode, flags,
-                        boot_id)
+                        boot_id, (gn, ge, gd))
     if mtype == MsgType.HEALTH:
         _exact(payload, off + _HEALTH.size)
         (rate, miss, p99, fresh, lam, link, armed, phase, mode, stale, lost, skipped, fallbacks,

@@ -641,11 +641,10 @@ class DistributedMpc:
         m = self._m
         lo = lu[:m]
         up = lu[m:]
+        relaxed = False
         if self._slew:  # the first setpoint within one tick's slew of the last one sent
-            first = self._slew_first_rows
-            lo[first] = u_last - self._slew_first_s
-            up[first] = u_last + self._slew_first_s
-        relaxed = self._repair_bounds(p0, v0, lo, up)
+            relaxed = self._first_slew_bounds(v0, u_last, lo, up)
+        relaxed = self._repair_bounds(p0, v0, lo, up) or relaxed
         avoid_rows = 0
         if self._avoid:
             obs, radii = self._obstacles(obstacle_plans_ned_m, obstacle_radii_m)
@@ -807,6 +806,29 @@ class DistributedMpc:
         if check_finite and not math.isfinite(float(pl.sum()) + float(of.sum())):
             raise ValueError("neighbour plans/offsets contain non-finite values")
         return pl, of, w
+
+    def _first_slew_bounds(self, v0: NDArray, u_last: NDArray, lo: NDArray, up: NDArray) -> bool:
+        """The first setpoint's slew window, u_last +- one tick's slew, reaching at least to the
+        setpoints the acceleration rows allow from the measured velocity (v0 +- dv / bv, in the
+        box). A last command far from the velocity (the safety filter braked hard, or the vehicle
+        was pushed) would otherwise leave slew and acceleration rows with nothing in common, and
+        every tick infeasible. Returns True when a window was widened."""
+        first = self._slew_first_rows
+        s1 = self._slew_first_s
+        widened = False
+        for k, (vk, uk) in enumerate(zip(v0.tolist(), u_last.tolist())):
+            umax = float(self._umax[k])
+            reach = self._dv_max / float(self._bv[k])
+            acc_lo = max(vk - reach, -umax)
+            acc_hi = min(vk + reach, umax)
+            lo_k, up_k = uk - s1, uk + s1
+            if up_k < acc_lo:
+                up_k, widened = acc_lo, True
+            elif lo_k > acc_hi:
+                lo_k, widened = acc_hi, True
+            lo[first[k]] = lo_k
+            up[first[k]] = up_k
+        return widened
 
     def _repair_bounds(self, p0: NDArray, v0: NDArray, lo: NDArray, up: NDArray) -> bool:
         """Repair the per-tick state-constraint bounds so they are satisfiable from (p0, v0).

@@ -28,6 +28,7 @@ from agent.control.mpc import DistributedMpc, MpcConfig
 from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max
 from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
 from agent.control.safety import LAG_MARGIN_FLOOR_M, SafetyConfig, SafetyFilter, make_safety_filter
+from agent.control.traffic import JamConfig, JamDetector, Peer, give_way_target, in_path, outranks
 from agent.coordinator import DroneView, MissionCoordinator
 from agent.runtime.clock import Clock
 from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, StepOutput, hold_output
@@ -265,6 +266,12 @@ class Agent:
         self._overload_last_s = 0.0
         #: While moving off another drone's landing spot: the velocity plan() requests instead.
         self._spot_override: np.ndarray | None = None
+        t = cfg.traffic
+        self.jam = JamDetector(JamConfig(t.jam_after_s, t.jam_distance_m, t.jam_progress_m,
+                                         release_m=2.0 * self.avoid_radius_m))
+        self._give_way_width_m = self.avoid_radius_m + t.give_way_clearance_m
+        self._goal: tuple[float, float, float] | None = None  # published with the state
+        self._giving_way_to: int | None = None
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
         self._last_neighbours: list[dict[str, Any]] = []
@@ -336,6 +343,9 @@ class Agent:
         self._last_tick_s = now_s
         view = self.view
         if view.phase not in (Phase.FLY,):
+            if self.jam.jammed or self._goal is not None:
+                self.jam.reset()  # jams are judged in flight only
+                self._goal = None
             return TickPlan("off")
         own = self.fc.state() if self.fc.link_up else None
         if own is None:
@@ -398,6 +408,7 @@ class Agent:
         ))
         # Everything the MPC plans against is taken at now + dead time, where it starts planning.
         reference = self.geometry.slot_trajectory(ref, self.id, now_s + lead, self.mpc_dt_s, self.horizon)
+        reference = self._traffic(now_s, own.pos_ned_m, reference, snapshot)
         offsets = self.geometry.offsets_ned_m(ref, self.id, coupled_ids)
         cmd_t, cmds = self.fc.setpoint_log.since(own.stamp_s - lead)
         inp = StepInput(
@@ -417,6 +428,41 @@ class Agent:
             extra_age_s=caution.extra_age_s,
         )
         return TickPlan("control", inp)
+
+    def _traffic(self, now_s: float, own_pos: np.ndarray, reference: np.ndarray, snapshot) -> np.ndarray:
+        """Judge this drone's jam on its goal, and while it stands in the path of a jammed drone
+        that outranks it, hold a point beside that path instead (agent.control.traffic)."""
+        goal = reference[0]
+        self._goal = (float(goal[0]), float(goal[1]), float(goal[2]))
+        jammed_peers = [
+            Peer(nb.drone_id, nb.state.pos_ned_m, nb.state.goal(), True)
+            for nb in snapshot.neighbours.values()
+            if nb.state is not None and nb.status != "lost" and nb.state.flags & StateFlag.JAMMED
+        ]
+        target = None
+        if jammed_peers:
+            target = give_way_target(self.id, self.jam.jammed, own_pos, jammed_peers, self.avoid_radius_m,
+                                     self._give_way_width_m, self._goal)
+        to = None
+        if target is not None:
+            to = min(p.drone_id for p in jammed_peers if outranks(p.drone_id, True, self.id, self.jam.jammed)
+                     and (in_path(own_pos, p, self.avoid_radius_m) or in_path(self._goal, p, self.avoid_radius_m)))
+        if to != self._giving_way_to:
+            text = f"giving way to drone {to}" if to is not None else f"done giving way to drone {self._giving_way_to}"
+            log.info("traffic: %s", text)
+            self._event("traffic", text)
+            self._giving_way_to = to
+        if target is not None:
+            # Away from its goal on purpose: not a jam. The detector starts over afterwards.
+            self.jam.reset()
+            return np.repeat(np.asarray(target, dtype=float)[None, :], reference.shape[0], axis=0)
+        was = self.jam.jammed
+        if self.jam.update(now_s, own_pos, self._goal) != was:
+            text = (f"jammed {math.dist(own_pos, self._goal):.1f} m from the goal" if not was
+                    else f"jam over, {math.dist(own_pos, self._goal):.1f} m from the goal")
+            log.info("traffic: %s", text)
+            self._event("traffic", text)
+        return reference
 
     def landing_spot_velocity(self, now_s: float) -> np.ndarray | None:
         """The velocity off every other drone's landing spot (agent.control.landing), None when
@@ -511,6 +557,8 @@ class Agent:
             flags |= StateFlag.FC_LINK_UP
         if plan.size:
             flags |= StateFlag.PLAN_VALID
+        if self.jam.jammed:
+            flags |= StateFlag.JAMMED
         self.bus.publish_state(
             StateMsg(
                 sender_id=self.id,
@@ -523,6 +571,7 @@ class Agent:
                 phase=int(WirePhase[self.view.phase.name]),
                 mode=int(_CONTROL_MODES.get(out.source if out is not None else "none", ControlMode.NONE)),
                 flags=int(flags),
+                goal_ned_m=self._goal,
             )
         )
 

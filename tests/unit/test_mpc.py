@@ -324,11 +324,20 @@ def _reference_data(mpc: DistributedMpc, p0, v0, ref, plans, offs, w, u_last):  
         - 2.0 * float(free @ lin_tm)
     off = mpc._moff @ np.concatenate([p0, v0])
     lo, up = mpc._l0 - off, mpc._u0 - off
+    widened = False
     if c.max_command_accel_m_s2 is not None:
         first = 2 * 3 * h + h + h * np.arange(3)
         lo[first] = u_last - c.max_command_accel_m_s2 * c.command_period_s
         up[first] = u_last + c.max_command_accel_m_s2 * c.command_period_s
-    relaxed = _reference_repair(mpc, p0, v0, lo, up)
+        # ... but reaching to the setpoints the first acceleration row allows from v0
+        umax = np.array([c.max_speed_xy_m_s, c.max_speed_xy_m_s, c.max_speed_z_m_s])
+        reach = c.max_accel_m_s2 * c.dt_s / mpc._bv
+        acc_lo, acc_hi = np.maximum(v0 - reach, -umax), np.minimum(v0 + reach, umax)
+        below, above = up[first] < acc_lo, lo[first] > acc_hi
+        up[first] = np.where(below, acc_lo, up[first])
+        lo[first] = np.where(above & ~below, acc_hi, lo[first])
+        widened = bool(below.any() or above.any())
+    relaxed = _reference_repair(mpc, p0, v0, lo, up) or widened
     return q, lo, up, relaxed, const
 
 

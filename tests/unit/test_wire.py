@@ -46,13 +46,14 @@ vec3 = st.tuples(finite, finite, finite)
     stamp=st.floats(allow_nan=False, allow_infinity=False), pos=vec3,
     vel=st.tuples(*[st.floats(-100, 100)] * 3), dt=st.floats(0.001, 10.0),
     plan=st.lists(vec3, min_size=0, max_size=40), phase=st.sampled_from(list(WirePhase)),
-    mode=st.sampled_from(list(ControlMode)), flags=st.integers(0, 31),
+    mode=st.sampled_from(list(ControlMode)), flags=st.integers(0, 63), goal=st.none() | vec3,
 )
-def test_state_round_trip_is_exact(sender, seq, boot, stamp, pos, vel, dt, plan, phase, mode, flags) -> None:
+def test_state_round_trip_is_exact(sender, seq, boot, stamp, pos, vel, dt, plan, phase, mode, flags, goal) -> None:
     msg = StateMsg(sender, seq, stamp, pos, vel, dt, W.plan_from_array(np.array(plan).reshape(-1, 3)),
-                   phase, mode, flags, boot)
+                   phase, mode, flags, boot, goal)
     out = decode(sender, encode(msg), IDS, max_plan_len=40, expect=MsgType.STATE)
     assert out == msg
+    assert out.goal_ned_m == (goal if goal is not None else tuple(pos))  # no goal travels as the position
     assert out.plan_pos_ned_m.shape == (len(plan), 3) and out.plan_pos_ned_m.dtype == np.float64
 
 
@@ -66,7 +67,7 @@ def test_plan_travels_as_float32() -> None:
 
 
 def test_state_size_is_compact() -> None:
-    assert len(encode(_state())) == W.HEADER_SIZE + 62 + 20 * 12 == 324
+    assert len(encode(_state())) == W.HEADER_SIZE + 86 + 20 * 12 == 348
 
 
 @settings(deadline=None)
@@ -183,8 +184,10 @@ H = W.HEADER_SIZE
         (H + 58, "<H", 0x8000, "out_of_range"),  # unknown flag bit
         (H + 60, "<H", 21, "truncated"),  # plan length says 21, payload has 20
         (H + 60, "<H", 60000, "out_of_range"),  # plan length above max_plan_len: refused before allocation
-        (H + 62 + 4, "<f", math.nan, "non_finite"),  # inside the plan
-        (H + 62 + 8, "<f", 3e5, "out_of_range"),
+        (H + 62, "<d", math.nan, "non_finite"),  # goal n
+        (H + 78, "<d", -2e5, "out_of_range"),  # goal d beyond 100 km
+        (H + 86 + 4, "<f", math.nan, "non_finite"),  # inside the plan
+        (H + 86 + 8, "<f", 3e5, "out_of_range"),
     ],
 )
 def test_state_value_refusals(offset: int, fmt: str, value: object, reason: str) -> None:
