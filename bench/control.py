@@ -98,15 +98,28 @@ class CaseResult:
     mpc_us: list[float] = field(default_factory=list)
     filter_us: list[float] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)
+    avoid_rows: list[int] = field(default_factory=list)
     sources: dict[str, int] = field(default_factory=dict)
     min_sep_m: float = math.inf
     instances: list[Instance] = field(default_factory=list)
 
 
+AVOID_RADIUS_M = 2.3  # the shipped config's avoidance radius (safety 1.5 + filter margin 0.5 + 0.3)
+AVOID_RING_M = 9.5    # the avoidance-only drones fly a ring this far out round the formation centre: 3.7 m outside its drones
+
+
 def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
-             use_filter: bool = True, record_all: bool = False) -> CaseResult:
-    """Run the closed loop for ``ticks`` ticks of every drone and time each drone's tick."""
-    cfg = MpcConfig(horizon_steps=horizon, max_neighbours=max(12, k))
+             use_filter: bool = True, record_all: bool = False, avoid: int | None = None) -> CaseResult:
+    """Run the closed loop for ``ticks`` ticks of every drone and time each drone's tick.
+
+    ``avoid``: None, the MPC without avoidance rows (the cases kept from before issue 10); an
+    integer, the MPC as shipped (avoidance rows on) planning round every other drone: its k
+    formation neighbours and ``avoid`` more drones that fly a ring round the formation (their
+    slots on the same moving centre), in the plans and the filter as avoidance-only neighbours.
+    """
+    extra = avoid or 0
+    cfg = MpcConfig(horizon_steps=horizon, max_neighbours=max(12, k),
+                    max_obstacles=0 if avoid is None else k + extra)
     n = k + 1
     rng = np.random.default_rng(seed)
     dt = cfg.dt_s
@@ -126,6 +139,8 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
         return np.stack([40.0 * np.sin(w * t_s), 40.0 * (1.0 - np.cos(w * t_s)),
                          np.full_like(t_s, -ALTITUDE_M)], axis=-1)
 
+    ring = formation_slots("polygon", extra, 2 * AVOID_RING_M * math.sin(math.pi / extra),
+                           altitude_m=ALTITUDE_M) - np.array([0.0, 0.0, -ALTITUDE_M]) if extra else np.zeros((0, 3))
     plans = pos[:, None, :] + np.zeros((n, horizon, 3))
     out = CaseResult()
     for tick in range(ticks):
@@ -135,17 +150,27 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
         cmds = np.empty((n, 3))
         # Neighbours' plans were made one tick ago: advance them one step to align in time.
         shifted = np.concatenate([plans[:, 1:], plans[:, -1:]], axis=1)
+        ring_pos = centre(np.array([t_s]))[0] + ring
+        ring_plans = ref_c[None, :, :] + ring[:, None, :]
+        ring_vel = (centre(np.array([t_s + dt]))[0] - centre(np.array([t_s]))[0]) / dt + 0.0 * ring
         for i in range(n):
             nb = [j for j in range(n) if j != i]
             ref = ref_c + rel_slots[i]
             offs = slots[i] - slots[nb]
+            obstacles = radii = None
+            if avoid is not None:
+                obstacles = np.concatenate([shifted[nb], ring_plans])
+                radii = np.full(obstacles.shape[0], AVOID_RADIUS_M)
             c0 = time.thread_time()
             t0 = time.perf_counter()
-            res = mpcs[i].solve(pos[i], vel[i], ref, shifted[nb], offs, None, last[i])
+            res = mpcs[i].solve(pos[i], vel[i], ref, shifted[nb], offs, None, last[i],
+                                obstacle_plans_ned_m=obstacles, obstacle_radii_m=radii)
             t1 = time.perf_counter()
             cmd = res.command_vel_ned_m_s
             if filt is not None:
-                fr = filt.filter(pos[i], vel[i], cmd, nb, pos[nb], vel[nb], np.full(k, dt))
+                ids = nb + list(range(n, n + extra))
+                fr = filt.filter(pos[i], vel[i], cmd, ids, np.concatenate([pos[nb], ring_pos]),
+                                 np.concatenate([vel[nb], ring_vel]), np.full(k + extra, dt))
                 cmd = fr.vel_ned_m_s
             t2 = time.perf_counter()
             c2 = time.thread_time()
@@ -160,6 +185,7 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
             out.mpc_us.append((t1 - t0) * 1e6)
             out.solve_us.append(res.solve_time_s * 1e6)
             out.iterations.append(res.iterations)
+            out.avoid_rows.append(res.avoid_rows)
             out.sources[res.source] = out.sources.get(res.source, 0) + 1
             if record_every and (record_all or i == 0) and tick % record_every == 0 and tick > 20:
                 out.instances.append(Instance(pos[i].copy(), vel[i].copy(), ref.copy(), shifted[nb].copy(),
@@ -171,7 +197,8 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
         last = cmds
         pos = pos + apv * vel + bp * cmds
         vel = a * vel + bv * cmds + rng.normal(scale=0.02, size=(n, 3))
-        d = np.sqrt(np.sum((pos[:, None] - pos[None]) ** 2, axis=2)) + np.eye(n) * 1e9
+        every = np.concatenate([pos, centre(np.array([t_s + dt]))[0] + ring])
+        d = np.sqrt(np.sum((every[:, None] - every[None]) ** 2, axis=2)) + np.eye(n + extra) * 1e9
         out.min_sep_m = min(out.min_sep_m, float(d.min()))
     return out
 
@@ -231,16 +258,19 @@ def main(argv: list[str] | None = None) -> int:
 
     cases = []
     ref_case: CaseResult | None = None
-    for h in HORIZONS:
-        for k in NEIGHBOURS:
+    grid = [(h, k, None) for h in HORIZONS for k in NEIGHBOURS] + [(20, 6, 0), (20, 6, 10)]
+    for h, k, avoid in grid:
             ticks = WARMUP_TICKS + max(30, ticks_target // (k + 1))
-            rec = max(1, (ticks - 25) // cvx_ticks) if (h == 20 and k == 6) else 0
-            r = simulate(h, k, ticks, args.seed, record_every=rec)
-            if h == 20 and k == 6:
+            rec = max(1, (ticks - 25) // cvx_ticks) if (h == 20 and k == 6 and avoid is None) else 0
+            r = simulate(h, k, ticks, args.seed, record_every=rec, avoid=avoid)
+            if h == 20 and k == 6 and avoid is None:
                 ref_case = r
             overhead = [m - s for m, s in zip(r.mpc_us, r.solve_us)]
             cases.append({
                 "horizon": h, "neighbours": k, "samples": len(r.tick_us),
+                # None: no avoidance rows; n: the MPC as shipped, round its k neighbours and n more drones
+                "avoidance_only_neighbours": avoid,
+                "avoid_rows_p50": _pct(r.avoid_rows, 50), "avoid_rows_max": max(r.avoid_rows),
                 "p50_us": _pct(r.tick_us, 50), "p99_us": _pct(r.tick_us, 99), "max_us": max(r.tick_us),
                 "cpu_p50_us": _pct(r.tick_cpu_us, 50), "cpu_p99_us": _pct(r.tick_cpu_us, 99),
                 "warmup_max_us": max(r.warmup_us),
@@ -266,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
         cvx_us.append((time.perf_counter() - t0) * 1e6)
         if math.isfinite(inst.mpc_cost):
             cost_rel.append(abs(cost - inst.mpc_cost) / max(1.0, abs(cost)))
-    mpc_p50 = next(c["p50_us"] for c in cases if c["horizon"] == 20 and c["neighbours"] == 6)
+    mpc_p50 = next(c["p50_us"] for c in cases if c["horizon"] == 20 and c["neighbours"] == 6
+                   and c["avoidance_only_neighbours"] is None)
     cvx_p50 = _pct(cvx_us, 50)
     result = {
         "cases": cases,

@@ -33,7 +33,7 @@ the acceleration bound on an axis is widened to what braking at the box limit ne
 altitude bound is moved out to the fastest achievable climb (descent) trajectory. The result
 reports ``bounds_relaxed``.
 
-Fallback ladder: if OSQP does not return "solved" (iteration cap, time limit, inaccurate,
+Fallback ladder: if OSQP does not return "solved" or "solved inaccurate" (iteration cap, time limit,
 infeasible), the previous accepted plan's inputs shifted by one step are used (``shifted``,
 for up to H-1 consecutive ticks), else the saturated consensus/tracking law
 ``u = -g [q_w (p - r_0) + rho sum_j w_j ((p - pj_0) - delta_ij)]`` (``consensus``). The command
@@ -56,6 +56,11 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = ["DistributedMpc", "MpcConfig", "MpcResult", "discretise_lag"]
 
 _STATUS_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+#: OSQP's verdict when its cap ends a solve with the residuals within 10x the tolerances. Taken
+#: as an answer (converged=False): the command is clipped to the box and filtered like any other,
+#: and in dense traffic (long chains of active slew rows) it was most of the capped solves, each
+#: of which otherwise fell back to the previous plan.
+_STATUS_NEARLY = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 _STATUS_BAD = {
     int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE),
     int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE),
@@ -165,7 +170,7 @@ class MpcConfig:
 class MpcResult:
     """One tick's answer. Arrays are NED. ``plan_*`` has H rows: t+1 .. t+H steps ahead.
 
-    ``source``: "mpc" (OSQP solved), "shifted" (previous plan, one step on) or "consensus".
+    ``source``: "mpc" (OSQP solved, or nearly: ``converged`` False), "shifted" (previous plan, one step on) or "consensus".
     ``cost`` is the full objective (constants included) of the OSQP solution; NaN for fallbacks.
     ``solve_time_s`` is OSQP's own reported solve time (0 when no solve ran).
     """
@@ -664,7 +669,7 @@ class DistributedMpc:
         sol = self._raw.solution
         x = sol.x  # a fresh copy
         finite = math.isfinite(float(x.sum()))
-        if status_val == _STATUS_SOLVED and finite:
+        if (status_val == _STATUS_SOLVED or status_val == _STATUS_NEARLY) and finite:
             xu = x[:n] if self._avoid else x  # the setpoints (then the slacks)
             # Exactly inside the box (OSQP meets it only to its tolerance).
             np.minimum(np.maximum(xu, self._neg_umax_rows, out=xu), self._umax_rows, out=xu)
@@ -683,7 +688,7 @@ class DistributedMpc:
                 command_vel_ned_m_s=xu[::h].copy(),
                 plan_pos_ned_m=states[:, :3] + p0,
                 plan_vel_ned_m_s=states[:, 3:],
-                converged=True,
+                converged=status_val == _STATUS_SOLVED,
                 status=str(info.status),
                 source="mpc",
                 iterations=iters,
