@@ -1,208 +1,42 @@
 """Five real `Agent` tick paths (plan -> MPC -> filter -> send -> publish) flying five vehicle models.
 
-Deterministic and load-independent: virtual time, the mock's multirotor model for physics,
-telemetry sampled at 50 Hz and predicted forward by the FC client's own `predict`, state
-messages encoded and decoded through the real wire format and delivered with a delay. The
-boundary fakes are only the two transports (no UDP, no Zenoh). Judged on the models' true
-positions: the pentagon is reached and the true separation never drops below the safety
-distance.
+Deterministic and load-independent: the virtual swarm of `agent.sim.virtual` (virtual time, the
+mock's multirotor model for physics, telemetry sampled at 50 Hz and predicted forward by the FC
+client's own `predict`, state messages encoded and decoded through the real wire format and
+delivered with a delay). The boundary fakes are only the two transports (no UDP, no Zenoh).
+Judged on the models' true positions: the pentagon is reached and the true separation never
+drops below the safety distance.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Callable
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-from agent import wire
 import yaml
 
+from agent import wire
 from agent.config import config_for_drone, load_config, load_config_text
-from agent.fc.telemetry import OwnState, TimedVectors, predict
 from agent.runtime.app import Agent
 from agent.runtime.clock import VirtualClock
 from agent.runtime.mission import Phase
+from agent.sim.virtual import (
+    PHYSICS_DT_S,
+    TELEMETRY_PERIOD_S,
+    Network,
+    VirtualBus,
+    VirtualFc,
+    flying_swarm,
+    swarm_tick,
+    true_min_separation,
+)
 from agent.swarm_bus import NeighbourSnapshot, NeighbourStatus, NeighbourView
 from sitl_mock.vehicle import Vehicle, VehicleParams
-from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-TELEMETRY_PERIOD_S = 0.02
-LINK_DELAY_S = 0.005
-PHYSICS_DT_S = 0.005
-
-
-class VirtualFc:
-    """The FC client's read side over a vehicle model: 50 Hz samples, predicted forward."""
-
-    def __init__(self, vehicle: Vehicle, clock: VirtualClock | None = None, dead_time_s: float = 0.0) -> None:
-        self.vehicle = vehicle
-        self.clock = clock
-        self.dead_time_s = dead_time_s
-        self._delayed: list[tuple[float, np.ndarray]] = []  # setpoints on their way (dead time)
-        self.setpoint_log = TimedVectors()
-        self.telemetry = SimpleNamespace(velocity_log=TimedVectors())
-        self.sample: OwnState | None = None
-        self.link_up = True
-        self.armed = True
-        self.mode = "OFFBOARD"
-        self.profile = None
-        self.sent: list[np.ndarray] = []
-
-    def take_sample(self, now_s: float) -> None:
-        v = self.vehicle
-        self.sample = OwnState(now_s, np.array(v.pos_ned_m), np.array(v.vel_ned_m_s), 0.0, True, "OFFBOARD",
-                               False, True, -float(v.pos_ned_m[2]), 100, 3)
-        self.telemetry.velocity_log.append(now_s, np.array(v.vel_ned_m_s))
-
-    def state(self) -> OwnState | None:
-        return self.sample
-
-    def predicted_state(self, now_s: float) -> OwnState | None:
-        return None if self.sample is None else predict(self.sample, now_s, 0.5)
-
-    def send_velocity_ned(self, vel) -> None:
-        v = np.asarray(vel, dtype=float)
-        if self.clock is not None:
-            self.setpoint_log.append(self.clock.now(), v)
-        if self.dead_time_s <= 0.0 or self.clock is None:
-            self.vehicle.command_velocity(v)
-        else:
-            self._delayed.append((self.clock.now() + self.dead_time_s, v))
-
-    def step(self, now_s: float, dt_s: float) -> None:
-        """Physics, applying the setpoints whose dead time has passed."""
-        while self._delayed and self._delayed[0][0] <= now_s:
-            self.vehicle.command_velocity(self._delayed.pop(0)[1])
-        self.vehicle.step(dt_s)
-
-
-class VirtualBus:
-    """Latest-value slots fed through the real wire format, delivered after a delay."""
-
-    def __init__(self, own_id: int, ids: tuple[int, ...], network: "Network") -> None:
-        self.own_id, self.ids, self.network = own_id, ids, network
-        self.slots: dict[int, tuple[wire.StateMsg, float]] = {}
-        self.subscribed: set[int] = set()
-        self.seq = 0
-
-    def subscribe_neighbours(self, ids) -> None:
-        self.subscribed = set(ids)
-
-    def publish_state(self, msg: wire.StateMsg) -> bool:
-        self.seq += 1
-        payload = wire.encode(msg, sender_id=self.own_id, boot_id=1, seq=self.seq)
-        self.network.send(self.own_id, payload)
-        return True
-
-    def publish_health(self, msg) -> bool:
-        return True
-
-    def deliver(self, sender: int, payload: bytes, now_s: float) -> None:
-        if sender in self.subscribed:
-            self.slots[sender] = (wire.decode(sender, payload, self.ids), now_s)
-
-    def snapshot(self, now_s: float) -> NeighbourSnapshot:
-        views = {}
-        for i in sorted(self.subscribed):
-            if i not in self.slots:
-                views[i] = NeighbourView(i, NeighbourStatus.LOST, None, None, math.inf, None)
-                continue
-            msg, received = self.slots[i]
-            age = now_s - received
-            status = NeighbourStatus.FRESH if age <= 0.15 else NeighbourStatus.STALE
-            views[i] = NeighbourView(i, status, msg, received, age, True)
-        return NeighbourSnapshot(now_s, views, {}, 0, frozenset(self.ids))
-
-    def latest_reference(self):
-        return None
-
-    def pop_mission_cmds(self):
-        return []
-
-    def latest_health(self):
-        return {}
-
-
-class Network:
-    def __init__(self) -> None:
-        self.in_flight: list[tuple[float, int, bytes]] = []
-        self.buses: dict[int, VirtualBus] = {}
-        self.now_s = 0.0
-
-    def send(self, sender: int, payload: bytes) -> None:
-        self.in_flight.append((self.now_s + LINK_DELAY_S, sender, payload))
-
-    def deliver_due(self, now_s: float) -> None:
-        due = [m for m in self.in_flight if m[0] <= now_s]
-        self.in_flight = [m for m in self.in_flight if m[0] > now_s]
-        for _, sender, payload in due:
-            for bus in self.buses.values():
-                if bus.own_id != sender:
-                    bus.deliver(sender, payload, now_s)
-
-
-def _swarm_tick(agents: dict[int, Agent], fcs: dict[int, VirtualFc], net: "Network", clock: VirtualClock,
-                tick: int, runs=lambda i, t: True) -> dict[int, object]:
-    """One control period of the virtual swarm: the clock, 50 Hz telemetry, bus delivery, the
-    real tick path of every agent that `runs(i, t)`, then the physics. Returns their outputs."""
-    period = next(iter(agents.values())).period_s
-    t = tick * period
-    clock._now_s = net.now_s = t  # the agents' clock is the simulation's
-    if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
-        for fc in fcs.values():
-            fc.take_sample(t)
-    net.deliver_due(t)
-    outs = {}
-    for i, agent in agents.items():
-        if not runs(i, t):
-            continue
-        plan = agent.plan(t)
-        outs[i] = out = agent.compute(plan.inp) if plan.mode == "control" else agent.hold_output()
-        agent.send(out, t)
-        agent.publish(out, t, tick)
-    for k in range(int(round(period / PHYSICS_DT_S))):
-        for fc in fcs.values():
-            fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
-    return outs
-
-
-def _true_min_separation(fcs: dict[int, VirtualFc]) -> float:
-    p = np.stack([fc.vehicle.pos_ned_m for fc in fcs.values()])
-    d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p)) * 1e9
-    return float(d.min())
-
-
-def _flying_swarm(cfg, clock: VirtualClock, start_ne: Callable[[np.ndarray], tuple[float, float]],
-                  probe: bool = True) -> tuple[dict[int, Agent], dict[int, VirtualFc], "Network"]:
-    """Every drone of `cfg` taken off on its model at its slot's altitude from `start_ne(slot)`,
-    its agent in phase fly (without the identification probe unless `probe`)."""
-    ids = tuple(sorted(cfg.swarm.ids))
-    net = Network()
-    agents: dict[int, Agent] = {}
-    fcs: dict[int, VirtualFc] = {}
-    for i in ids:
-        dcfg = config_for_drone(cfg, i)
-        probe_agent = Agent(dcfg, SimpleNamespace(), SimpleNamespace(subscribe_neighbours=lambda ids: None), clock,
-                            runner=None)
-        geometry = probe_agent.geometry
-        slot = geometry.slots_ned_m(probe_agent.view.reference)[geometry.index_of(i)]
-        vehicle = Vehicle(VehicleParams(), np.array([*start_ne(slot), 0.0]), seed=i)
-        vehicle.set_armed(True)
-        vehicle.command_takeoff(-slot[2])
-        fcs[i] = VirtualFc(vehicle, clock)
-        net.buses[i] = bus = VirtualBus(i, ids, net)
-        agents[i] = Agent(dcfg, fcs[i], bus, clock, runner=None)
-        agents[i].view.phase = Phase.FLY
-        if not probe:
-            agents[i].probe = None
-    for _ in range(int(8.0 / PHYSICS_DT_S)):  # climb to altitude on the model's own takeoff
-        for fc in fcs.values():
-            fc.vehicle.step(PHYSICS_DT_S)
-    return agents, fcs, net
 
 
 def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
@@ -210,16 +44,16 @@ def test_five_agents_reach_the_pentagon_without_losing_separation() -> None:
     ids = tuple(sorted(cfg.swarm.ids))
     clock = VirtualClock(start_s=0.0)
     # each 1.5x out on its slot's ray
-    agents, fcs, net = _flying_swarm(cfg, clock, lambda slot: (1.5 * slot[0], 1.5 * slot[1]))
+    agents, fcs, net = flying_swarm(cfg, clock, lambda slot: (1.5 * slot[0], 1.5 * slot[1]))
     period = agents[ids[0]].period_s
     min_sep = math.inf
     sources: dict[str, int] = {}
     t = 0.0
     for tick in range(int(14.0 / period)):
         t = tick * period
-        for out in _swarm_tick(agents, fcs, net, clock, tick).values():
+        for out in swarm_tick(agents, fcs, net, clock, tick).values():
             sources[out.source] = sources.get(out.source, 0) + 1
-        min_sep = min(min_sep, _true_min_separation(fcs))
+        min_sep = min(min_sep, true_min_separation(fcs))
     first = agents[ids[0]]
     truth = {i: np.asarray(fcs[i].vehicle.pos_ned_m) for i in ids}
     error = first.geometry.formation_error_m(first.view.reference, truth, t)
@@ -319,7 +153,7 @@ def _stalling_swarm(raw_cfg: dict, seed: int, seconds: float) -> tuple[float, in
     rng = np.random.default_rng(seed)
     clock = VirtualClock(start_s=0.0)
     # each on the far side of the pentagon: every path crosses the middle
-    agents, fcs, net = _flying_swarm(cfg, clock, lambda slot: (-slot[0], -slot[1]), probe=False)
+    agents, fcs, net = flying_swarm(cfg, clock, lambda slot: (-slot[0], -slot[1]), probe=False)
     period = agents[ids[0]].period_s
     resume_at = {i: 0.0 for i in ids}
 
@@ -332,8 +166,8 @@ def _stalling_swarm(raw_cfg: dict, seed: int, seconds: float) -> tuple[float, in
 
     min_sep = math.inf
     for tick in range(int(seconds / period)):
-        _swarm_tick(agents, fcs, net, clock, tick, runs)
-        min_sep = min(min_sep, _true_min_separation(fcs))
+        swarm_tick(agents, fcs, net, clock, tick, runs)
+        min_sep = min(min_sep, true_min_separation(fcs))
     stats = [a.loop.stats.summary() for a in agents.values()]
     return min_sep, sum(s["overload_ticks"] for s in stats), sum(s["overload_holds"] for s in stats)
 
@@ -387,7 +221,7 @@ def test_stacked_drones_move_off_each_others_landing_spot_before_landing() -> No
                 clear[i] = agent._spot_override is None
         if all(clear.values()):
             break
-        for out in _swarm_tick(agents, fcs, net, clock, tick).values():
+        for out in swarm_tick(agents, fcs, net, clock, tick).values():
             sources[out.source] = sources.get(out.source, 0) + 1
     assert all(clear.values()), sources
     assert at_switch_m is not None and at_switch_m < 1.0  # still stacked when landing was asked for
