@@ -167,7 +167,7 @@ class ControlSection:
     max_speed_z_m_s: float = _f(1.5, gt=0.0, hi=10.0)
     max_accel_m_s2: float = _f(3.0, gt=0.0, hi=30.0)
     mpc_time_limit_s: float = _f(0.003, gt=0.0, hi=0.1)
-    mpc_max_iter: int = _f(200, lo=1, hi=100000)
+    mpc_max_iter: int = _f(400, lo=1, hi=100000)
     stage_budget_s: StageBudget = _f(factory=StageBudget)
     #: Publish own state+plan every N ticks.
     publish_divisor: int = _f(1, lo=1, hi=1000)
