@@ -17,7 +17,7 @@ import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -77,6 +77,16 @@ def _phase_of(code: int) -> Phase:
         return Phase[WirePhase(code).name]
     except (ValueError, KeyError):
         return Phase.CONNECT
+
+
+def neighbour_log_rows(views: Iterable[Any]) -> list[dict[str, Any]]:
+    """The flight log's row per neighbour view of a bus snapshot. Built only for the ticks the log
+    takes (one in `logging.mcap_every_ticks`), not in every plan."""
+    return [
+        {"id": nb.drone_id, "age_s": nb.age_s if math.isfinite(nb.age_s) else None, "state": str(nb.status.value)
+         if hasattr(nb.status, "value") else str(nb.status), "used": nb.status != "lost" and nb.state is not None}
+        for nb in views
+    ]
 
 
 def reference_from_msg(
@@ -261,7 +271,8 @@ class Agent:
         self._spot_override: np.ndarray | None = None
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
-        self._last_neighbours: list[dict[str, Any]] = []
+        #: The last plan's neighbour views (agent.swarm_bus.NeighbourView by id), for the flight log.
+        self._last_neighbours: Mapping[int, Any] = {}
         self.origin = origin
         self._last_command_key: tuple | None = None
         self._subscribe_for(self.view.reference)
@@ -379,12 +390,8 @@ class Agent:
             override, override_source = self._spot_override, "clear_spot"
         # formation neighbours first, in the order the offsets are built
         neighbours.sort(key=lambda n: (not n.formation_neighbour, coupled_ids.index(n.drone_id) if n.formation_neighbour else 0))
-        self.loop.stats.record_neighbour_ages(np.asarray(ages))
-        self._last_neighbours = [
-            {"id": nb.drone_id, "age_s": nb.age_s if math.isfinite(nb.age_s) else None, "state": str(nb.status.value)
-             if hasattr(nb.status, "value") else str(nb.status), "used": nb.status != "lost" and nb.state is not None}
-            for nb in snapshot.neighbours.values()
-        ]
+        self.loop.stats.record_neighbour_ages(ages)
+        self._last_neighbours = snapshot.neighbours
         self._check_graph(frozenset(
             nb.drone_id for nb in snapshot.neighbours.values()
             if nb.status != "lost" and nb.state is not None and nb.drone_id in self.graph_neighbours
@@ -537,7 +544,7 @@ class Agent:
                 self.flightlog.log_step(
                     time.time_ns(), own, self.view.last_output if source != "off" else None, self.view,
                     timing=timing, period_s=self.period_s, deadline_misses_total=self.loop.stats.deadline_misses,
-                    neighbours=self._last_neighbours, origin=self.origin,
+                    neighbours=neighbour_log_rows(self._last_neighbours.values()), origin=self.origin,
                     formation_error_m=self._formation_error_m(own, now),
                 )
 

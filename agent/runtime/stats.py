@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -29,6 +30,14 @@ class RingBuffer:
     def append(self, value: float) -> None:
         self._data[self._count % self._data.size] = value
         self._count += 1
+
+    def extend(self, values: Sequence[float]) -> None:
+        """append() each value in order (one call per tick for all the neighbours' ages)."""
+        data, size, count = self._data, self._data.size, self._count
+        for value in values:
+            data[count % size] = value
+            count += 1
+        self._count = count
 
     def values(self) -> np.ndarray:
         return self._data[: min(self._count, self._data.size)]
@@ -127,11 +136,10 @@ class LoopStats:
         if in_flight and self.in_flight is not None:
             self.in_flight.counters.note(wall_s, totals)
 
-    def record_neighbour_ages(self, ages_s: np.ndarray) -> None:
-        for age in ages_s:
-            self.neighbour_age_s.append(float(age))
-            if self.in_flight is not None:
-                self.in_flight.neighbour_age_s.append(float(age))
+    def record_neighbour_ages(self, ages_s: Sequence[float]) -> None:
+        self.neighbour_age_s.extend(ages_s)
+        if self.in_flight is not None:
+            self.in_flight.neighbour_age_s.extend(ages_s)
 
     @property
     def deadline_miss_ratio(self) -> float:

@@ -4,11 +4,20 @@ from __future__ import annotations
 
 import pytest
 
-from agent.runtime.stats import CounterWindow, LoopStats, TickTiming
+from agent.runtime.stats import CounterWindow, LoopStats, RingBuffer, TickTiming
 
 
 def _timing(i: int) -> TickTiming:
     return TickTiming(i, 0.0005, 0.002, (0.0,) * 5, False)
+
+
+def test_ring_buffer_extend_is_append_in_order_across_the_wrap() -> None:
+    appended, extended = RingBuffer(5), RingBuffer(5)
+    for chunk in ([1.0, 2.0], [], [3.0, 4.0, 5.0, 6.0], [7.0]):
+        for v in chunk:
+            appended.append(v)
+        extended.extend(chunk)
+    assert extended.values().tolist() == appended.values().tolist() == [6.0, 7.0, 3.0, 4.0, 5.0]
 
 
 def test_counter_rates_over_the_window_and_in_flight_apart() -> None:
