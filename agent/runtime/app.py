@@ -493,12 +493,14 @@ class Agent:
         self._publish_count += 1
         if self._publish_count % self.cfg.control.publish_divisor:
             return
-        own = self.fc.predicted_state(now_s)
+        own = self.fc.state()  # its flags; a prediction copies them
         if own is None:
             return
-        pos, vel = own.pos_ned_m, own.vel_ned_m_s
         if out is not None and out.state_now is not None:
             pos, vel = out.state_now  # predicted with the setpoints already sent, not at constant velocity
+        else:
+            predicted = self.fc.predicted_state(now_s)
+            pos, vel = predicted.pos_ned_m, predicted.vel_ned_m_s
         plan = out.plan_pos_ned_m if out is not None and out.plan_pos_ned_m.size else np.empty((0, 3))
         flags = 0
         if own.armed:
