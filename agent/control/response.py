@@ -93,26 +93,29 @@ def predict_path(
         n = query.size
         return (np.repeat(np.asarray(pos_ned_m, dtype=np.float64).reshape(1, 3), n, axis=0),
                 np.repeat(np.asarray(vel_ned_m_s, dtype=np.float64).reshape(1, 3), n, axis=0))
-    # Segment boundaries: the sample, every command's acting time inside the span, every query.
+    # Segment boundaries: the sample, every command's acting time inside the span, every query;
+    # sorted and without repeats (np.unique's steps, spelled out: this runs every tick).
     inside = acts[(acts > sample_s) & (acts < t_end)]
-    bounds = np.unique(np.concatenate(([sample_s], inside, query)))
+    bounds = np.concatenate(([sample_s], inside, query))
+    bounds.sort()
+    bounds = bounds[np.concatenate(([True], bounds[1:] != bounds[:-1]))]
     starts = bounds[:-1]
-    durations = np.diff(bounds)[:, None]  # (n, 1)
+    durations = (bounds[1:] - starts)[:, None]  # (n, 1)
     # The input in effect on each segment: the last command acting at or before its start.
-    idx = np.searchsorted(acts, starts, side="right") - 1
+    idx = acts.searchsorted(starts, side="right") - 1
     held = np.asarray(vel_ned_m_s, dtype=np.float64).reshape(1, 3)
     u = np.where((idx >= 0)[:, None], cmds[np.maximum(idx, 0)] if cmds.size else held, held)
     a = np.exp(-durations / tau)  # (n, 3)
+    one_minus_a = 1.0 - a
     # v_i = a_i v_{i-1} + (1 - a_i) u_i  with cumulative products A_i = prod_{k<=i} a_k.
-    big_a = np.cumprod(a, axis=0)
-    v0 = held.reshape(3)
-    vel = big_a * (v0 + np.cumsum((1.0 - a) * u / big_a, axis=0))
-    vel_prev = np.vstack([v0, vel[:-1]])
-    step = tau * (1.0 - a)
-    pos = np.asarray(pos_ned_m, dtype=np.float64).reshape(1, 3) + np.cumsum(
-        step * vel_prev + (durations - step) * u, axis=0)
+    big_a = a.cumprod(axis=0)
+    vel = big_a * (held + (one_minus_a * u / big_a).cumsum(axis=0))
+    vel_prev = np.concatenate((held, vel[:-1]))
+    step = tau * one_minus_a
+    pos = np.asarray(pos_ned_m, dtype=np.float64).reshape(1, 3) + (
+        step * vel_prev + (durations - step) * u).cumsum(axis=0)
     # Rows of the boundaries after the sample; pick the queries.
-    at = np.searchsorted(bounds[1:], query)
+    at = bounds[1:].searchsorted(query)
     out_p = np.where((query <= sample_s)[:, None], pos_ned_m, pos[np.minimum(at, len(pos) - 1)])
     out_v = np.where((query <= sample_s)[:, None], vel_ned_m_s, vel[np.minimum(at, len(vel) - 1)])
     return out_p, out_v
