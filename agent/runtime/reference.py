@@ -17,6 +17,33 @@ from agent.control.formation import formation_slots
 
 
 @dataclass(frozen=True, slots=True)
+class _CentreMotion:
+    """A reference's centre motion as arrays, worked out once per reference: `centres_at` runs in
+    every tick's plan, and the norms and conversions here would otherwise run there each time."""
+
+    centre_ne_m: np.ndarray
+    vel_ne_m_s: np.ndarray
+    #: How long the centre moves before it reaches its goal (s); None: no goal, it moves on.
+    travel_s: float | None
+    #: A goal but no speed: the centre stays where it is.
+    still: bool
+
+
+def _centre_motion(ref: "FormationReference") -> _CentreMotion:
+    centre = np.array(ref.centre_ne_m, dtype=float)
+    vel = np.array(ref.centre_vel_ne_m_s, dtype=float)
+    centre.setflags(write=False)
+    vel.setflags(write=False)
+    if ref.centre_goal_ne_m is None:
+        return _CentreMotion(centre, vel, None, False)
+    speed = float(np.linalg.norm(vel))
+    if speed <= 0.0:
+        return _CentreMotion(centre, vel, None, True)
+    remaining = float(np.linalg.norm(np.array(ref.centre_goal_ne_m) - centre))
+    return _CentreMotion(centre, vel, remaining / speed, False)
+
+
+@dataclass(frozen=True, slots=True)
 class FormationReference:
     shape: str
     spacing_m: float
@@ -33,6 +60,10 @@ class FormationReference:
     #: slot_of[k] = slot index of the k-th drone id (sorted ids); empty = identity.
     slot_of: tuple[int, ...] = field(default=())
     version: int = 0
+    _motion: _CentreMotion = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_motion", _centre_motion(self))
 
     def centre_at(self, t_s: float) -> np.ndarray:
         """Centre (north, east) at local time t_s, moving toward the goal and stopping there."""
@@ -51,17 +82,12 @@ class FormationReference:
 
     def centres_at(self, times_s: np.ndarray) -> np.ndarray:
         """centre_at for many times at once: (len(times), 2)."""
-        centre = np.array(self.centre_ne_m, dtype=float)
-        vel = np.array(self.centre_vel_ne_m_s, dtype=float)
+        motion = self._motion
         dt = np.maximum(0.0, np.asarray(times_s, dtype=float) - self.stamp_s)
-        travelled = dt
-        if self.centre_goal_ne_m is not None:
-            speed = float(np.linalg.norm(vel))
-            if speed <= 0.0:
-                return np.tile(centre, (dt.size, 1))
-            remaining = float(np.linalg.norm(np.array(self.centre_goal_ne_m) - centre))
-            travelled = np.minimum(dt, remaining / speed)
-        return centre + travelled[:, None] * vel
+        if motion.still:
+            return np.tile(motion.centre_ne_m, (dt.size, 1))
+        travelled = dt if motion.travel_s is None else np.minimum(dt, motion.travel_s)
+        return motion.centre_ne_m + travelled[:, None] * motion.vel_ne_m_s
 
     def rebased(self, t_s: float) -> FormationReference:
         """Same motion, with the centre expressed at time t_s (stamps stay local)."""
@@ -80,6 +106,8 @@ class FormationGeometry:
         self._index = {drone_id: k for k, drone_id in enumerate(self.ids)}
         self._cache_key: tuple | None = None
         self._slots: np.ndarray | None = None
+        #: (dt_s, steps) -> dt_s * [1..steps]: the horizon's time offsets, the same every tick.
+        self._horizon_offsets: dict[tuple[float, int], np.ndarray] = {}
 
     def index_of(self, drone_id: int) -> int:
         return self._index[drone_id]
@@ -108,7 +136,10 @@ class FormationGeometry:
     ) -> np.ndarray:
         """(steps, 3) reference positions for one drone at t0 + (k+1)*dt, k = 0..steps-1."""
         slot = self.slots_ned_m(ref)[self._index[drone_id]]
-        times = t0_s + dt_s * np.arange(1, steps + 1)
+        offsets = self._horizon_offsets.get((dt_s, steps))
+        if offsets is None:
+            offsets = self._horizon_offsets[(dt_s, steps)] = dt_s * np.arange(1, steps + 1)
+        times = t0_s + offsets
         out = np.empty((steps, 3))
         out[:, :2] = ref.centres_at(times) + slot[:2]
         out[:, 2] = slot[2]
