@@ -597,7 +597,7 @@ class FlightController:
     def send_velocity_ned(self, vel_ned_m_s: Iterable[float]) -> None:
         """Send one velocity setpoint (NED, m/s, LOCAL_NED frame). Never blocks; raises on NaN/inf."""
         v = np.asarray(vel_ned_m_s, dtype=float).reshape(-1)
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
+        if v.shape != (3,) or not np.isfinite(v).all():  # the method: np.all() costs 3 us more a tick
             raise ValueError(f"velocity setpoint must be 3 finite numbers (NED m/s), got {vel_ned_m_s!r}")
         self._last_setpoint_s = self._clock()
         self._send_velocity(v)
