@@ -17,7 +17,7 @@ import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -78,6 +78,16 @@ def _phase_of(code: int) -> Phase:
         return Phase[WirePhase(code).name]
     except (ValueError, KeyError):
         return Phase.CONNECT
+
+
+def neighbour_log_rows(views: Iterable[Any]) -> list[dict[str, Any]]:
+    """The flight log's row per neighbour view of a bus snapshot. Built only for the ticks the log
+    takes (one in `logging.mcap_every_ticks`), not in every plan."""
+    return [
+        {"id": nb.drone_id, "age_s": nb.age_s if math.isfinite(nb.age_s) else None, "state": str(nb.status.value)
+         if hasattr(nb.status, "value") else str(nb.status), "used": nb.status != "lost" and nb.state is not None}
+        for nb in views
+    ]
 
 
 def reference_from_msg(
@@ -274,7 +284,8 @@ class Agent:
         self._giving_way_to: int | None = None
         self.subscribed: frozenset[int] = frozenset()
         self._ref_version_seen = -1
-        self._last_neighbours: list[dict[str, Any]] = []
+        #: The last plan's neighbour views (agent.swarm_bus.NeighbourView by id), for the flight log.
+        self._last_neighbours: Mapping[int, Any] = {}
         self.origin = origin
         self._last_command_key: tuple | None = None
         self._subscribe_for(self.view.reference)
@@ -396,12 +407,8 @@ class Agent:
             override, override_source = self._spot_override, "clear_spot"
         # formation neighbours first, in the order the offsets are built
         neighbours.sort(key=lambda n: (not n.formation_neighbour, coupled_ids.index(n.drone_id) if n.formation_neighbour else 0))
-        self.loop.stats.record_neighbour_ages(np.asarray(ages))
-        self._last_neighbours = [
-            {"id": nb.drone_id, "age_s": nb.age_s if math.isfinite(nb.age_s) else None, "state": str(nb.status.value)
-             if hasattr(nb.status, "value") else str(nb.status), "used": nb.status != "lost" and nb.state is not None}
-            for nb in snapshot.neighbours.values()
-        ]
+        self.loop.stats.record_neighbour_ages(ages)
+        self._last_neighbours = snapshot.neighbours
         self._check_graph(frozenset(
             nb.drone_id for nb in snapshot.neighbours.values()
             if nb.status != "lost" and nb.state is not None and nb.drone_id in self.graph_neighbours
@@ -539,12 +546,14 @@ class Agent:
         self._publish_count += 1
         if self._publish_count % self.cfg.control.publish_divisor:
             return
-        own = self.fc.predicted_state(now_s)
+        own = self.fc.state()  # its flags; a prediction copies them
         if own is None:
             return
-        pos, vel = own.pos_ned_m, own.vel_ned_m_s
         if out is not None and out.state_now is not None:
             pos, vel = out.state_now  # predicted with the setpoints already sent, not at constant velocity
+        else:
+            predicted = self.fc.predicted_state(now_s)
+            pos, vel = predicted.pos_ned_m, predicted.vel_ned_m_s
         plan = out.plan_pos_ned_m if out is not None and out.plan_pos_ned_m.size else np.empty((0, 3))
         flags = 0
         if own.armed:
@@ -593,7 +602,7 @@ class Agent:
                 self.flightlog.log_step(
                     time.time_ns(), own, self.view.last_output if source != "off" else None, self.view,
                     timing=timing, period_s=self.period_s, deadline_misses_total=self.loop.stats.deadline_misses,
-                    neighbours=self._last_neighbours, origin=self.origin,
+                    neighbours=neighbour_log_rows(self._last_neighbours.values()), origin=self.origin,
                     formation_error_m=self._formation_error_m(own, now),
                 )
 
