@@ -361,15 +361,26 @@ class Trace:
     final_vel: np.ndarray | None = None
 
 
+def setup(sc: Scenario, raw_config: Mapping[str, Any] | None = None):
+    """The scenario's swarm hovering at its starts, at t = 0, the goals just given: (cfg, agents,
+    fcs, net, clock). Everyone's health has been heard (a swarm that has hovered a while has), and
+    the coordinator's first reference (the goals, or for line goals the starts) is on every bus."""
+    cfg = scenario_config(sc, raw_config)
+    clock = VirtualClock(start_s=0.0)
+    starts_ned = {i: tuple(sc.starts[k]) for k, i in enumerate(sc.ids)}
+    agents, fcs, net = flying_swarm(cfg, clock, starts_ned, probe=False, coupled=False, deterministic=True)
+    net.now_s = 0.0
+    health_tick(agents, 0.0, prime=True)
+    net.publish_reference(_reference(1, goals_at(sc, 0.0), 0.0), at_once=True)
+    return cfg, agents, fcs, net, clock
+
+
 def run(sc: Scenario, raw_config: Mapping[str, Any] | None = None, deadline_factor: float = 1.0,
         progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Fly one scenario to its deadline (or until every drone has settled) and score it."""
     wall0, cpu0 = time.perf_counter(), time.process_time()
-    cfg = scenario_config(sc, raw_config)
+    cfg, agents, fcs, net, clock = setup(sc, raw_config)
     ids = sc.ids
-    clock = VirtualClock(start_s=0.0)
-    starts_ned = {i: tuple(sc.starts[k]) for k, i in enumerate(ids)}
-    agents, fcs, net = flying_swarm(cfg, clock, starts_ned, probe=False, coupled=False, deterministic=True)
     period = agents[ids[0]].period_s
     horizon_s = deadline_s(sc, cfg) * deadline_factor
     n_ticks = int(math.ceil(horizon_s / period - 1e-9))
@@ -393,8 +404,6 @@ def run(sc: Scenario, raw_config: Mapping[str, Any] | None = None, deadline_fact
     first_within = np.full(sc.n, np.nan)
     settled_since: float | None = None
     version = 1
-    net.now_s = 0.0
-    net.publish_reference(_reference(version, goals_at(sc, 0.0), 0.0), at_once=True)
     last_published = goals_at(sc, 0.0)
     loss_done = False
     liveliness_dropped = False

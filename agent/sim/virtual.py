@@ -142,9 +142,10 @@ class VirtualBus:
         self.network.send(self.own_id, payload)
         return True
 
-    def publish_health(self, msg: wire.HealthMsg) -> bool:
+    def publish_health(self, msg: wire.HealthMsg, at_once: bool = False) -> bool:
         self.health_seq += 1
-        self.network.send(self.own_id, wire.encode(msg, sender_id=self.own_id, boot_id=1, seq=self.health_seq))
+        self.network.send(self.own_id, wire.encode(msg, sender_id=self.own_id, boot_id=1, seq=self.health_seq),
+                          at_once)
         return True
 
     def deliver(self, sender: int, msg: wire.Msg, now_s: float, size: int = 0) -> None:
@@ -208,17 +209,17 @@ class Network:
         self.now_s = 0.0
         self.coordinator_seq = 0
 
-    def send(self, sender: int, payload: bytes) -> None:
-        self.in_flight.append((self.now_s + self.delay_s, sender, payload))
+    def send(self, sender: int, payload: bytes, at_once: bool = False) -> None:
+        if at_once:
+            self._deliver(sender, payload, self.now_s)
+        else:
+            self.in_flight.append((self.now_s + self.delay_s, sender, payload))
 
     def publish_reference(self, msg: wire.ReferenceMsg, at_once: bool = False) -> None:
         """A coordinator's reference (sender COORDINATOR_ID) through the wire; `at_once`: delivered now."""
         self.coordinator_seq += 1
         payload = wire.encode(msg, sender_id=wire.COORDINATOR_ID, boot_id=1, seq=self.coordinator_seq)
-        if at_once:
-            self._deliver(wire.COORDINATOR_ID, payload, self.now_s)
-        else:
-            self.send(wire.COORDINATOR_ID, payload)
+        self.send(wire.COORDINATOR_ID, payload, at_once)
 
     def drop_liveliness(self, drone_id: int, now_s: float) -> None:
         """The drone's liveliness token goes (its process died, or its link lease expired)."""
@@ -268,19 +269,28 @@ def swarm_tick(agents: dict[int, Agent], fcs: dict[int, VirtualFc], net: Network
     return outs
 
 
-def health_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, float], bool] = lambda i, t: True
-                ) -> None:
-    """What each running agent's 1 Hz health task does for the swarm: publish its coarse position
-    (wire HealthMsg) and re-subscribe to the drones near it (`Agent._subscribe_for`)."""
+def health_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, float], bool] = lambda i, t: True,
+                *, prime: bool = False) -> None:
+    """What each running agent's 1 Hz health task does for the swarm: re-subscribe to the drones
+    near it (`Agent._subscribe_for`, from the health positions received so far) and publish its
+    coarse position (wire HealthMsg).
+
+    `prime`: only publish, delivered at once, own state sampled now: the health a swarm that has
+    been flying for a while has already exchanged. Without it, the first re-subscription of a run
+    sees nobody's health and drops every drone whose slot is far from its own, however near."""
     for i, agent in agents.items():
         if not runs(i, now_s):
             continue
+        if prime:
+            agent.fc.take_sample(now_s)
         own = agent.fc.state()
-        agent._subscribe_for(agent.view.reference, own)
+        if not prime:
+            agent._subscribe_for(agent.view.reference, own)
         pos = tuple(float(x) for x in own.pos_ned_m) if own is not None else (0.0, 0.0, 0.0)
         vel = tuple(float(x) for x in own.vel_ned_m_s) if own is not None else (0.0, 0.0, 0.0)
         agent.bus.publish_health(wire.HealthMsg(sender_id=i, seq=0, stamp_s=now_s, tick_rate_hz=1.0 / agent.period_s,
-                                                fc_link_up=True, armed=True, pos_ned_m=pos, vel_ned_m_s=vel))
+                                                fc_link_up=True, armed=True, pos_ned_m=pos, vel_ned_m_s=vel),
+                                 at_once=prime)
 
 
 def mission_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, float], bool] = lambda i, t: True

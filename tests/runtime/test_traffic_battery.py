@@ -16,7 +16,7 @@ import pytest
 from agent import wire
 from agent.runtime.clock import VirtualClock
 from agent.sim import traffic
-from agent.sim.virtual import Network, VirtualBus
+from agent.sim.virtual import Network, VirtualBus, health_tick, mission_tick
 from agent.swarm_bus import NeighbourStatus
 
 QUICK = {
@@ -85,6 +85,26 @@ def test_a_drone_that_stops_making_progress_is_one_jam_episode() -> None:
     assert traffic.jam_episodes(t, stuck, 40.0, 30.0) == []
     # steady progress, or sitting on the goal, is no jam
     assert traffic.jam_episodes(t, np.maximum(20.0 - 0.5 * t, 0.1), 0.0, 30.0) == []
+
+
+def test_when_the_goals_are_given_every_drone_near_another_still_hears_it() -> None:
+    """The goals move the slots far apart; subscriptions follow the slots and the health positions
+    (Agent._subscribe_for): a drone must not drop a neighbour that is near it now. (Without the
+    health a hovering swarm has exchanged, the first re-subscription dropped them, and two drones
+    4.3 m apart flew at each other unseen for a second, to 1.15 m.)"""
+    sc = traffic.shuffle(16, 2)
+    cfg, agents, fcs, net, clock = traffic.setup(sc)
+    mission_tick(agents, 0.0)
+    health_tick(agents, 0.0)
+    pos = {i: np.asarray(fcs[i].vehicle.pos_ned_m) for i in sc.ids}
+    moved = 0
+    for i, agent in agents.items():
+        slot = agent.geometry.slots_ned_m(agent.view.reference)[agent.geometry.index_of(i)]
+        moved += np.linalg.norm(slot - pos[i]) > 1.0
+        for j in sc.ids:
+            if j != i and np.linalg.norm(pos[i] - pos[j]) <= cfg.neighbours.proximity_radius_m:
+                assert j in agent.bus.subscribed, (i, j)
+    assert moved == sc.n  # the goals were taken
 
 
 @pytest.mark.parametrize("liveliness", ["silent", "token gone"])
