@@ -101,11 +101,14 @@ class CaseResult:
     avoid_rows: list[int] = field(default_factory=list)
     sources: dict[str, int] = field(default_factory=dict)
     min_sep_m: float = math.inf
+    #: to the avoidance-only drones, which fly their ring regardless (they neither avoid nor give
+    #: way: the filter's reciprocal share assumes they would, so this can dip below its distance)
+    min_sep_to_ring_m: float = math.inf
     instances: list[Instance] = field(default_factory=list)
 
 
 AVOID_RADIUS_M = 2.3  # the shipped config's avoidance radius (safety 1.5 + filter margin 0.5 + 0.3)
-AVOID_RING_M = 9.5    # the avoidance-only drones fly a ring this far out round the formation centre: 3.7 m outside its drones
+AVOID_RING_M = 9.5    # the avoidance-only drones fly a ring round the formation centre, 3.7 m outside its drones
 
 
 def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
@@ -197,9 +200,12 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
         last = cmds
         pos = pos + apv * vel + bp * cmds
         vel = a * vel + bv * cmds + rng.normal(scale=0.02, size=(n, 3))
-        every = np.concatenate([pos, centre(np.array([t_s + dt]))[0] + ring])
-        d = np.sqrt(np.sum((every[:, None] - every[None]) ** 2, axis=2)) + np.eye(n + extra) * 1e9
+        d = np.sqrt(np.sum((pos[:, None] - pos[None]) ** 2, axis=2)) + np.eye(n) * 1e9
         out.min_sep_m = min(out.min_sep_m, float(d.min()))
+        if extra:
+            ring_next = centre(np.array([t_s + dt]))[0] + ring
+            d_ring = np.sqrt(np.sum((pos[:, None] - ring_next[None]) ** 2, axis=2))
+            out.min_sep_to_ring_m = min(out.min_sep_to_ring_m, float(d_ring.min()))
     return out
 
 
@@ -281,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
                 "mpc_overhead_p50_us": _pct(overhead, 50), "mpc_overhead_p99_us": _pct(overhead, 99),
                 "iterations_p50": _pct(r.iterations, 50), "iterations_p99": _pct(r.iterations, 99),
                 "sources": r.sources, "min_separation_m": r.min_sep_m,
+                "min_separation_to_avoidance_only_m": r.min_sep_to_ring_m if avoid else None,
             })
     assert ref_case is not None
     cfg20 = MpcConfig(horizon_steps=20)

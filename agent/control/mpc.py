@@ -119,7 +119,7 @@ class MpcConfig:
     max_obstacles: int = 0
     avoid_stride: int = 4              # constrained steps: every this many horizon steps, and the last
     avoid_rows_per_step: int = 6       # drones kept clear of at one step (the nearest, if more)
-    avoid_activation_m: float = 2.0    # a drone gets a row where the linearisation plan passes within radius + this
+    avoid_activation_m: float = 1.0    # a drone gets a row where the linearisation plan passes within radius + this
     avoid_slack_weight: float = 100.0  # quadratic penalty of the per-step slack (soft rows: always feasible)
     avoid_slack_linear: float = 30.0   # linear penalty: the slack stays 0 unless the rows cannot be met
 
@@ -230,18 +230,14 @@ class DistributedMpc:
         self._build_qp()
         self.setup_count = 0
         self.matrix_update_count = 0
-        self._solver = osqp.OSQP()
-        self._solver.setup(
-            self._P, np.zeros(self._nx), self._A, self._l0.copy(), self._u0.copy(),
-            verbose=False, warm_starting=True, polishing=False,
-            eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, time_limit=c.time_limit_s,
-            check_termination=c.check_termination, adaptive_rho=True,
-            adaptive_rho_interval=c.adaptive_rho_interval, rho=c.osqp_rho, alpha=c.osqp_alpha,
-        )
-        self.setup_count += 1
+        #: Which QP solved last (the one with avoidance rows, or without), for the warm start.
+        self._last_av = False
+        self._solver = self._setup(self._P, self._A, self._l0, self._u0)
         self._raw = _RawSolver(self._solver)
-        if self._avoid:  # the avoidance slots start unused: zero normals (the slack's 1 stays)
-            self._raw.update_data_mat(self._av_vals, self._av_all_idx)
+        self._solver_av: osqp.OSQP | None = None
+        if self._avoid:  # the QP with avoidance rows, for the ticks a drone comes near
+            self._solver_av = self._setup(self._P_av, self._A_av, self._l0_av, self._u0_av)
+            self._raw_av = _RawSolver(self._solver_av)
         self._build_hot()
         self._ones = [np.ones(k) for k in range(c.max_neighbours + 1)]  # default weights, read-only
         for arr in self._ones:
@@ -324,11 +320,15 @@ class DistributedMpc:
         cols = np.concatenate([cols, slack_idx])
         g1 = np.concatenate([g1, np.zeros(n_slack)])
         g2 = np.concatenate([g2, np.full(n_slack, 2.0 * c.avoid_slack_weight)])
-        order = np.lexsort((rows, cols))  # CSC order: by column, then row
+        order = np.lexsort((rows, cols))  # CSC order: by column, then row (the slacks last)
         rows, cols, g1, g2 = rows[order], cols[order], g1[order], g2[order]
-        self._g1, self._g2 = g1, g2
-        indptr = np.searchsorted(cols, np.arange(nx + 1))
-        self._P = sp.csc_matrix((c.tracking_weight * g1 + g2, rows, indptr), shape=(nx, nx))
+        nnz = rows.size - n_slack  # the setpoints' entries; the slack diagonal follows them
+        self._g1, self._g2 = g1[:nnz], g2[:nnz]
+        self._g1_av, self._g2_av = g1, g2
+        indptr = np.searchsorted(cols[:nnz], np.arange(n + 1))
+        self._P = sp.csc_matrix((c.tracking_weight * self._g1 + self._g2, rows[:nnz], indptr), shape=(n, n))
+        indptr_av = np.searchsorted(cols, np.arange(nx + 1))
+        self._P_av = sp.csc_matrix((c.tracking_weight * g1 + g2, rows, indptr_av), shape=(nx, nx))
         # A: input box (3H, identity) | acceleration (3H, lower-triangular blocks) | altitude (H)
         #    | command slew (3H, bidiagonal: u_0, u_t - u_{t-1}), only with max_command_accel.
         box = sp.identity(n, format="csc")
@@ -339,15 +339,16 @@ class DistributedMpc:
         if self._slew:
             blocks.append(sp.block_diag([sp.csc_matrix(diff)] * 3, format="csc"))
         a_mat = sp.vstack(blocks, format="csc")
-        m_base = a_mat.shape[0]
-        if self._avoid:
-            a_mat = sp.vstack([sp.hstack([a_mat, sp.csc_matrix((m_base, n_slack))]), self._avoid_rows()],
-                              format="csc")
         a_mat.sort_indices()
+        m_base = a_mat.shape[0]
         self._A = a_mat
-        self._m = a_mat.shape[0]
-        self._m_base = m_base
+        self._m = m_base
         if self._avoid:
+            a_av = sp.vstack([sp.hstack([a_mat, sp.csc_matrix((m_base, n_slack))]), self._avoid_rows()],
+                             format="csc")
+            a_av.sort_indices()
+            self._A_av = a_av
+            self._m_av = a_av.shape[0]
             self._row_slack = m_base
             self._row_avoid = m_base + n_slack
             self._map_avoid_entries()
@@ -356,10 +357,6 @@ class DistributedMpc:
         self._row_slew = 2 * n + h
         l0 = np.empty(self._m)
         u0 = np.empty(self._m)
-        if self._avoid:  # slacks >= 0; the avoidance rows start unused (a bound no plan reaches)
-            l0[m_base:self._row_avoid] = 0.0
-            l0[self._row_avoid:] = -_OSQP_INF
-            u0[m_base:] = _OSQP_INF
         umax = np.repeat(self._umax, h)
         l0[:n] = -umax
         u0[:n] = umax
@@ -376,6 +373,9 @@ class DistributedMpc:
             self._slew_first_rows = self._row_slew + h * np.arange(3)  # u_0 of each axis
             self._slew_first_s = c.max_command_accel_m_s2 * c.command_period_s
         self._l0, self._u0 = l0, u0
+        if self._avoid:  # slacks >= 0; the slots start unused (no bound at all)
+            self._l0_av = np.concatenate([l0, np.zeros(n_slack), np.full(self._m_av - self._row_avoid, -_OSQP_INF)])
+            self._u0_av = np.concatenate([u0, np.full(self._m_av - m_base, _OSQP_INF)])
         self._umax_rows = umax
         # Row offsets that are affine in the measured state x0 = (p0, v0): bounds -= moff @ x0.
         moff = np.zeros((self._m, 6))
@@ -391,6 +391,19 @@ class DistributedMpc:
         y_keep[:, -1] = 0.0
         self._y_keep = np.concatenate([y_keep.reshape(-1), np.zeros(rest.size)])
         self._set_alpha(c.tracking_weight)
+
+    def _setup(self, p_mat: sp.csc_matrix, a_mat: sp.csc_matrix, l0: NDArray, u0: NDArray) -> osqp.OSQP:
+        c = self.config
+        solver = osqp.OSQP()
+        solver.setup(
+            p_mat, np.zeros(p_mat.shape[0]), a_mat, l0.copy(), u0.copy(),
+            verbose=False, warm_starting=True, polishing=False,
+            eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, time_limit=c.time_limit_s,
+            check_termination=c.check_termination, adaptive_rho=True,
+            adaptive_rho_interval=c.adaptive_rho_interval, rho=c.osqp_rho, alpha=c.osqp_alpha,
+        )
+        self.setup_count += 1
+        return solver
 
     def _avoid_rows(self) -> sp.csc_matrix:
         """The slack box (T rows), then S row slots per constrained step t for
@@ -434,7 +447,7 @@ class DistributedMpc:
     def _map_avoid_entries(self) -> None:
         """Where each slot's normal coefficients sit in A.data (CSC), for ``update_data_mat``."""
         c = self.config
-        a_mat = self._A
+        a_mat = self._A_av
         per = c.avoid_rows_per_step
         pos = {}
         for col in range(a_mat.shape[1]):
@@ -459,7 +472,6 @@ class DistributedMpc:
         self._av_all_idx = zero_at.astype(np.int32)
         self._av_vals = np.zeros(zero_at.size)
         self._av_offsets = np.cumsum([0] + [i.size for i in self._av_idx])
-        self._av_in_use = False
 
     def _set_alpha(self, alpha: float) -> None:
         """q = mq @ [lin_tm; v0; u_last] for the current weight alpha of |p_t|^2."""
@@ -501,8 +513,10 @@ class DistributedMpc:
         self._moff_lu = np.vstack([moff9, moff9])
         self._lu0 = np.concatenate([self._l0, self._u0])
         self._neg_umax_rows = -self._umax_rows
-        self._x_shift = np.concatenate([self._x_shift_u, np.arange(n, self._nx)])
-        self._q_full = np.full(self._nx, c.avoid_slack_linear)  # [q of the setpoints; slack penalty]
+        self._x_shift = self._x_shift_u
+        if self._avoid:  # the avoidance QP's buffers: [setpoints; slacks], [base rows; slacks; slots]
+            self._q_av = np.full(self._nx, c.avoid_slack_linear)
+            self._lo_av, self._up_av = self._l0_av.copy(), self._u0_av.copy()
         self._no_obstacles = (np.zeros((0, h, 3)), np.zeros(0))
         self._free2 = [float(self._fp[k] @ self._fp[k]) for k in range(3)]  # |ftm e_k|^2
         # floats of the bound repair's no-op test (the common case)
@@ -518,7 +532,9 @@ class DistributedMpc:
         self._shifts = 0
         self._ws_x: NDArray[np.float64] | None = None
         self._ws_y: NDArray[np.float64] | None = None
-        self._raw.warm_start(np.zeros(self._nx), np.zeros(self._m))
+        self._raw.warm_start(np.zeros(self._n), np.zeros(self._m))
+        if self._solver_av is not None:
+            self._raw_av.warm_start(np.zeros(self._nx), np.zeros(self._m_av))
 
     def set_solver_limits(self, max_iter: int | None = None, time_limit_s: float | None = None) -> None:
         """Change OSQP's iteration cap / time limit in place (e.g. to the tick's remaining budget).
@@ -536,6 +552,8 @@ class DistributedMpc:
             kw["time_limit"] = float(time_limit_s)
         if kw:
             self._solver.update_settings(**kw)
+            if self._solver_av is not None:
+                self._solver_av.update_settings(**kw)
 
     def predict(self, pos_ned_m: NDArray, vel_ned_m_s: NDArray, inputs_ned_m_s: NDArray
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -621,6 +639,8 @@ class DistributedMpc:
         if abs(wsum - self._weight_sum) > 1e-12:
             alpha = c.tracking_weight + c.formation_weight_rho * wsum
             self._solver.update(Px=alpha * self._g1 + self._g2)
+            if self._solver_av is not None:
+                self._solver_av.update(Px=alpha * self._g1_av + self._g2_av)
             self._set_alpha(alpha)
             self._weight_sum = wsum
             self.matrix_update_count += 1
@@ -628,11 +648,7 @@ class DistributedMpc:
         z[n:n + 3] = v0
         z[n + 3:n + 6] = u_last
         z[n + 6:] = p0
-        if self._avoid:
-            q = self._q_full
-            np.matmul(self._mq, self._z_q, out=q[:n])
-        else:
-            q = self._mq @ self._z_q  # = mq @ [lin_tm; v0; u_last]
+        q = self._mq @ self._z_q  # = mq @ [lin_tm; v0; u_last]
         g0, g1, g2 = (self._ftm_t @ lin).tolist()
         vx, vy, vz = v0.tolist()
         ux, uy, uz = u_last.tolist()
@@ -654,23 +670,33 @@ class DistributedMpc:
         if self._avoid:
             obs, radii = self._obstacles(obstacle_plans_ned_m, obstacle_radii_m)
             if obs.shape[0]:
-                avoid_rows = self._avoid_bounds(p0, v0, obs, radii, lo)
+                avoid_rows = self._avoid_bounds(p0, v0, obs, radii)
         elif obstacle_plans_ned_m is not None and np.asarray(obstacle_plans_ned_m).size:
             raise ValueError("obstacle plans given to an MPC built with max_obstacles=0")
+        # Ticks without a drone near solve the QP without avoidance rows (formation flight costs
+        # what it did before them); the others the QP with them, same base data.
+        use_av = avoid_rows > 0
+        raw = self._raw_av if use_av else self._raw
+        if use_av:
+            self._q_av[:n] = q
+            self._lo_av[:m] = lo
+            self._up_av[:m] = up
+            q, lo, up = self._q_av, self._lo_av, self._up_av
         if self._ws_x is not None:
-            self._raw.warm_start(self._ws_x, self._ws_y)
+            raw.warm_start(*self._warm_start_for(use_av))
             self._ws_x = None
-        self._raw.update_data_vec(q, lo, up)
-        self._raw.solve()
-        info = self._raw.info
+        raw.update_data_vec(q, lo, up)
+        raw.solve()
+        self._last_av = use_av
+        info = raw.info
         status_val = int(info.status_val)
         iters = int(info.iter)
         solve_time = float(info.solve_time)
-        sol = self._raw.solution
+        sol = raw.solution
         x = sol.x  # a fresh copy
         finite = math.isfinite(float(x.sum()))
         if (status_val == _STATUS_SOLVED or status_val == _STATUS_NEARLY) and finite:
-            xu = x[:n] if self._avoid else x  # the setpoints (then the slacks)
+            xu = x[:n] if use_av else x  # the setpoints (then the slacks)
             # Exactly inside the box (OSQP meets it only to its tolerance).
             np.minimum(np.maximum(xu, self._neg_umax_rows, out=xu), self._umax_rows, out=xu)
             states = (self._gbig @ xu + self._fbig @ v0).reshape(h, 6)
@@ -679,10 +705,10 @@ class DistributedMpc:
             u_plan = xu.reshape(3, h).T
             self._prev_u = u_plan
             self._shifts = 0
-            if c.warm_start_shift:
+            if c.warm_start_shift and not use_av:
                 self._ws_x = x[self._x_shift]
                 self._ws_y = sol.y[self._y_shift] * self._y_keep
-            else:
+            elif not c.warm_start_shift:
                 self._ws_x, self._ws_y = x, sol.y
             return MpcResult(
                 command_vel_ned_m_s=xu[::h].copy(),
@@ -701,11 +727,23 @@ class DistributedMpc:
             )
         if status_val in _STATUS_BAD or not finite:
             # Do not warm-start the next tick from a diverged or infeasible iterate.
-            self._raw.warm_start(np.zeros(self._nx), np.zeros(self._m))
+            self._ws_x, self._ws_y = np.zeros(x.size), np.zeros(sol.y.size)
         ref0 = ref if ref.ndim == 1 else ref[0]
         return self._fallback(p0, v0, ref0, plans, offs, w, str(info.status), iters, solve_time, relaxed)
 
     # ------------------------------------------------------------------ internals
+    def _warm_start_for(self, use_av: bool) -> tuple[NDArray, NDArray]:
+        """The kept warm start, in the shape of the QP about to be solved: the setpoints' part
+        and the base rows' duals carry over between the two QPs; slacks and slots start at 0."""
+        wx, wy = self._ws_x, self._ws_y
+        assert wx is not None and wy is not None
+        if use_av and wx.size == self._n:
+            wx = np.concatenate([wx, np.zeros(self._nx - self._n)])
+            wy = np.concatenate([wy, np.zeros(self._m_av - self._m)])
+        elif not use_av and wx.size != self._n:
+            wx, wy = wx[:self._n], wy[:self._m]
+        return wx, wy
+
     def _obstacles(self, plans: ArrayLike | None, radii: ArrayLike | None
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if plans is None or radii is None:
@@ -725,9 +763,9 @@ class DistributedMpc:
             raise ValueError("obstacle plans/radii must be finite, radii >= 0")
         return pl, rad
 
-    def _avoid_bounds(self, p0: NDArray, v0: NDArray, obs: NDArray, radii: NDArray, lo: NDArray) -> int:
-        """Fill this tick's avoidance slots (normals into A, bounds into ``lo``); returns how
-        many are in use.
+    def _avoid_bounds(self, p0: NDArray, v0: NDArray, obs: NDArray, radii: NDArray) -> int:
+        """Fill this tick's avoidance slots (normals into the avoidance QP's A, bounds into its
+        lower bounds); returns how many are in use (0: this tick solves the QP without them).
 
         Linearised about the previous plan re-propagated from the measured state (constant
         velocity without one): where that plan passes within radius + activation of a drone at
@@ -747,15 +785,12 @@ class DistributedMpc:
         gap = dist - radii[:, None]
         near = gap < c.avoid_activation_m
         if not near.any():
-            if self._av_in_use:  # back to the QP without avoidance rows: zero normals
-                self._av_vals[:] = 0.0
-                self._raw.update_data_mat(self._av_vals, self._av_all_idx)
-                self._av_in_use = False
-                self.matrix_update_count += 1
             return 0
         per = c.avoid_rows_per_step
         vals = self._av_vals
         vals[:] = 0.0
+        lo = self._lo_av
+        lo[self._row_avoid:] = -_OSQP_INF  # unused slots: zero normals, no bound
         free = p0 + self._av_fp * v0  # (T, 3) the free response: the rows are relative to it
         used = 0
         for ti in np.nonzero(near.any(axis=0))[0].tolist():
@@ -777,8 +812,7 @@ class DistributedMpc:
             rows = self._row_avoid + ti * per + np.arange(ks.size)
             lo[rows] = np.einsum("si,si->s", nrm, pj[ks, ti] - free[ti]) + radii[ks]
             used += ks.size
-        self._raw.update_data_mat(vals, self._av_all_idx)
-        self._av_in_use = True
+        self._raw_av.update_data_mat(vals, self._av_all_idx)
         self.matrix_update_count += 1
         return used
 
