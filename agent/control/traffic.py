@@ -22,12 +22,9 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 
-__all__ = ["JamConfig", "JamDetector", "Peer", "outranks", "in_path", "give_way"]
+__all__ = ["JamConfig", "JamDetector", "Peer", "outranks", "in_path", "give_way_target"]
 
 Vec3 = tuple[float, float, float]
-
-#: How far beyond the give-way width a drone that already gives way must be before it stops (m).
-_KEEP_MARGIN_M = 0.5
 
 #: How often the detector keeps a sample of the distance to the goal (s): the window needs a
 #: handful of points, not one per tick.
@@ -110,17 +107,11 @@ def in_path(point: Sequence[float], peer: Peer, radius_m: float) -> bool:
     return s > 0.0 and _dist(point, closest) < radius_m
 
 
-def give_way(own_id: int, own_jammed: bool, own_pos_ned_m: Sequence[float], peers: Sequence[Peer],
-             radius_m: float, width_m: float, own_goal_ned_m: Sequence[float] | None = None,
-             giving_way_to: int | None = None) -> tuple[Vec3 | None, int | None]:
-    """(where this drone holds while it gives way, to whom); (None, None) when no jammed drone
-    that outranks it has it, or its goal, in its path (a drone stepped aside would otherwise fly
-    straight back in).
-
-    The drone it already gives way to (``giving_way_to``) keeps it until it is clear of that
-    path by ``width_m`` plus half a metre, not just ``radius_m``: the path moves with the jammed
-    drone, and without this margin a drone standing aside flips between giving way and going
-    home several times a second.
+def give_way_target(own_id: int, own_jammed: bool, own_pos_ned_m: Sequence[float], peers: Sequence[Peer],
+                    radius_m: float, width_m: float, own_goal_ned_m: Sequence[float] | None = None
+                    ) -> Vec3 | None:
+    """Where this drone holds while it gives way; None when no jammed drone that outranks it has
+    it, or its goal, in its path (a drone stepped aside would otherwise fly straight back in).
 
     The point is ``width_m`` to the side of the highest-ranked such drone's path, at this drone's
     altitude, on the side this drone already is (or the path's right, seen along it, when it
@@ -128,13 +119,10 @@ def give_way(own_id: int, own_jammed: bool, own_pos_ned_m: Sequence[float], peer
     that outranks this one.
     """
     above = [p for p in peers if p.jammed and outranks(p.drone_id, p.jammed, own_id, own_jammed)]
-    def needs(p: Peer) -> bool:
-        r = width_m + _KEEP_MARGIN_M if p.drone_id == giving_way_to else radius_m
-        return in_path(own_pos_ned_m, p, r) or (own_goal_ned_m is not None and in_path(own_goal_ned_m, p, r))
-
-    blocking = [p for p in above if needs(p)]
+    blocking = [p for p in above if in_path(own_pos_ned_m, p, radius_m)
+                or (own_goal_ned_m is not None and in_path(own_goal_ned_m, p, radius_m))]
     if not blocking:
-        return None, None
+        return None
     top = min(blocking, key=lambda p: p.drone_id)  # all jammed: the lowest id ranks highest
     _, closest = _on_segment(own_pos_ned_m, top.pos_ned_m, top.goal_ned_m)
     away_n = float(own_pos_ned_m[0]) - closest[0]
@@ -153,8 +141,8 @@ def give_way(own_id: int, own_jammed: bool, own_pos_ned_m: Sequence[float], peer
              (closest[0] - away_n * width_m, closest[1] - away_e * width_m, alt)]
     for side in sides:
         if not any(in_path(side, p, radius_m) for p in above):
-            return side, top.drone_id
-    return sides[0], top.drone_id
+            return side
+    return sides[0]
 
 
 def _on_segment(point: Sequence[float], a: Sequence[float], b: Sequence[float]) -> tuple[float, Vec3]:

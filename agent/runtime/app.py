@@ -28,7 +28,7 @@ from agent.control.mpc import DistributedMpc, MpcConfig
 from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max
 from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
 from agent.control.safety import LAG_MARGIN_FLOOR_M, SafetyConfig, SafetyFilter, make_safety_filter
-from agent.control.traffic import JamConfig, JamDetector, Peer, give_way
+from agent.control.traffic import JamConfig, JamDetector, Peer, give_way_target, in_path, outranks
 from agent.coordinator import DroneView, MissionCoordinator
 from agent.runtime.clock import Clock
 from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, StepOutput, hold_output
@@ -446,12 +446,14 @@ class Agent:
             for nb in snapshot.neighbours.values()
             if nb.state is not None and nb.status != "lost" and nb.state.flags & StateFlag.JAMMED
         ]
-        target: tuple[float, float, float] | None = None
+        target = None
         if jammed_peers:
-            target, to = give_way(self.id, self.jam.jammed, own_pos, jammed_peers, self.avoid_radius_m,
-                                  self._give_way_width_m, self._goal, self._giving_way_to)
-        else:
-            to = None
+            target = give_way_target(self.id, self.jam.jammed, own_pos, jammed_peers, self.avoid_radius_m,
+                                     self._give_way_width_m, self._goal)
+        to = None
+        if target is not None:
+            to = min(p.drone_id for p in jammed_peers if outranks(p.drone_id, True, self.id, self.jam.jammed)
+                     and (in_path(own_pos, p, self.avoid_radius_m) or in_path(self._goal, p, self.avoid_radius_m)))
         if to != self._giving_way_to:
             text = f"giving way to drone {to}" if to is not None else f"done giving way to drone {self._giving_way_to}"
             log.info("traffic: %s", text)

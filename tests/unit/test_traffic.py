@@ -7,7 +7,7 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.control.traffic import JamConfig, JamDetector, Peer, give_way, in_path, outranks
+from agent.control.traffic import JamConfig, JamDetector, Peer, give_way_target, in_path, outranks
 
 RADIUS_M = 2.3
 WIDTH_M = 3.0
@@ -68,22 +68,22 @@ def test_rank_is_a_strict_total_order_jammed_first_then_lower_id() -> None:
 def test_a_parked_drone_in_a_jammed_drones_path_steps_aside_on_its_side() -> None:
     jammed = Peer(5, (0.0, 0.0, -5.0), (10.0, 0.0, -5.0), True)
     parked = (5.0, 0.4, -5.0)  # on its own goal, 0.4 m right of the path
-    target = give_way(1, False, parked, [jammed], RADIUS_M, WIDTH_M)[0]
+    target = give_way_target(1, False, parked, [jammed], RADIUS_M, WIDTH_M)
     assert target is not None
     assert math.isclose(target[0], 5.0) and math.isclose(target[1], WIDTH_M) and target[2] == -5.0
     assert not in_path(target, jammed, RADIUS_M)
     # behind the jammed drone, or beside its path: nothing to do
-    assert give_way(1, False, (-2.0, 0.0, -5.0), [jammed], RADIUS_M, WIDTH_M)[0] is None
-    assert give_way(1, False, (5.0, 2.5, -5.0), [jammed], RADIUS_M, WIDTH_M)[0] is None
+    assert give_way_target(1, False, (-2.0, 0.0, -5.0), [jammed], RADIUS_M, WIDTH_M) is None
+    assert give_way_target(1, False, (5.0, 2.5, -5.0), [jammed], RADIUS_M, WIDTH_M) is None
     # exactly on the line: to the path's right (flying north, right is east)
-    on_line = give_way(1, False, (5.0, 0.0, -5.0), [jammed], RADIUS_M, WIDTH_M)[0]
+    on_line = give_way_target(1, False, (5.0, 0.0, -5.0), [jammed], RADIUS_M, WIDTH_M)
     assert on_line is not None and on_line[1] > 0.0
 
 
 def test_the_side_chosen_avoids_the_path_of_another_drone_that_outranks_it() -> None:
     a = Peer(2, (0.0, 0.0, -5.0), (10.0, 0.0, -5.0), True)
     b = Peer(3, (0.0, 3.0, -5.0), (10.0, 3.0, -5.0), True)  # a parallel path 3 m to the east
-    target = give_way(7, False, (5.0, 0.3, -5.0), [a, b], RADIUS_M, WIDTH_M)[0]
+    target = give_way_target(7, False, (5.0, 0.3, -5.0), [a, b], RADIUS_M, WIDTH_M)
     assert target is not None and target[1] < 0.0  # west: east of a's path lies b's
     assert not in_path(target, a, RADIUS_M) and not in_path(target, b, RADIUS_M)
 
@@ -100,8 +100,8 @@ def test_two_jammed_drones_never_both_give_way_to_each_other(ia, ib, an, ae, bn,
         return
     a = Peer(ia, (an, ae, -5.0), (gan, gae, -5.0), True)
     b = Peer(ib, (bn, be, -5.0), (gbn, gbe, -5.0), True)
-    a_gives = give_way(a.drone_id, True, a.pos_ned_m, [b], RADIUS_M, WIDTH_M)[0] is not None
-    b_gives = give_way(b.drone_id, True, b.pos_ned_m, [a], RADIUS_M, WIDTH_M)[0] is not None
+    a_gives = give_way_target(a.drone_id, True, a.pos_ned_m, [b], RADIUS_M, WIDTH_M) is not None
+    b_gives = give_way_target(b.drone_id, True, b.pos_ned_m, [a], RADIUS_M, WIDTH_M) is not None
     assert not (a_gives and b_gives)
     if a_gives:
         assert ib < ia  # only to the higher-ranked one
@@ -114,13 +114,4 @@ def test_the_highest_ranked_jammed_drone_gives_way_to_nobody(ids, pts) -> None:
     peers = [Peer(i, (p[0], p[1], -5.0), (p[2], p[3], -5.0), True) for i, p in zip(ids, pts)]
     top = min(peers, key=lambda p: p.drone_id)
     others = [p for p in peers if p is not top]
-    assert give_way(top.drone_id, True, top.pos_ned_m, others, RADIUS_M, WIDTH_M)[0] is None
-
-
-def test_a_drone_giving_way_keeps_at_it_until_clear_by_the_width() -> None:
-    jammed = Peer(5, (0.0, 0.0, -5.0), (10.0, 0.0, -5.0), True)
-    beside = (5.0, 2.6, -5.0)  # out of the path (radius 2.3), short of the give-way width (3.0)
-    assert give_way(1, False, beside, [jammed], RADIUS_M, WIDTH_M) == (None, None)
-    target, to = give_way(1, False, beside, [jammed], RADIUS_M, WIDTH_M, giving_way_to=5)
-    assert to == 5 and target is not None and abs(target[1] - WIDTH_M) < 1e-9
-    assert give_way(1, False, (5.0, 3.6, -5.0), [jammed], RADIUS_M, WIDTH_M, giving_way_to=5) == (None, None)
+    assert give_way_target(top.drone_id, True, top.pos_ned_m, others, RADIUS_M, WIDTH_M) is None
