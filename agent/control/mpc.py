@@ -26,6 +26,10 @@ neighbours only changes ``q`` (every tick) and, when W changes, the values of P 
 ``update(Px=)`` on the same sparsity pattern (OSQP refactors numerically; no new ``setup``).
 ``max_neighbours`` only bounds the input.
 
+Avoidance (``max_obstacles > 0``): a second QP with one slack per constrained step and row slots
+for soft, linearised separating half-spaces against other drones' aligned plans; a tick with a
+drone near solves it, any other tick the QP above (``_avoid_bounds``, docs/control.md).
+
 State constraints can be unsatisfiable from the measured state (a gust pushed the drone
 faster than the box allows, or it is below the altitude floor / descending into it too fast).
 Rather than fail every tick, the bounds are *repaired* for that tick only, deterministically:
@@ -230,8 +234,6 @@ class DistributedMpc:
         self._build_qp()
         self.setup_count = 0
         self.matrix_update_count = 0
-        #: Which QP solved last (the one with avoidance rows, or without), for the warm start.
-        self._last_av = False
         self._solver = self._setup(self._P, self._A, self._l0, self._u0)
         self._raw = _RawSolver(self._solver)
         self._solver_av: osqp.OSQP | None = None
@@ -292,7 +294,7 @@ class DistributedMpc:
             self._fbig[3 + k::6, k] = self._fv[k]
         # Receding-horizon shift of the axis-major solution (last step repeated).
         idx = np.arange(n).reshape(3, h)
-        self._x_shift_u = np.concatenate([idx[:, 1:], idx[:, -1:]], axis=1).reshape(-1)
+        self._x_shift = np.concatenate([idx[:, 1:], idx[:, -1:]], axis=1).reshape(-1)
 
     def _build_qp(self) -> None:
         c = self.config
@@ -349,7 +351,6 @@ class DistributedMpc:
             a_av.sort_indices()
             self._A_av = a_av
             self._m_av = a_av.shape[0]
-            self._row_slack = m_base
             self._row_avoid = m_base + n_slack
             self._map_avoid_entries()
         self._row_acc = n
@@ -384,12 +385,11 @@ class DistributedMpc:
         moff[2 * n: 2 * n + h, 2] = 1.0
         moff[2 * n: 2 * n + h, 5] = self._fp[2]
         self._moff = moff
-        rows_y = np.arange(m_base).reshape(-1, h)  # every base row block is (axis or altitude) x time
-        rest = np.arange(m_base, self._m)  # slack and avoidance rows: not carried over by a shift
-        self._y_shift = np.concatenate([np.concatenate([rows_y[:, 1:], rows_y[:, -1:]], axis=1).reshape(-1), rest])
-        y_keep = np.ones((rows_y.shape[0], h))
-        y_keep[:, -1] = 0.0
-        self._y_keep = np.concatenate([y_keep.reshape(-1), np.zeros(rest.size)])
+        rows_y = np.arange(self._m).reshape(-1, h)  # every row block is (axis or altitude) x time
+        self._y_shift = np.concatenate([rows_y[:, 1:], rows_y[:, -1:]], axis=1).reshape(-1)
+        self._y_keep = np.ones((rows_y.shape[0], h))
+        self._y_keep[:, -1] = 0.0
+        self._y_keep = self._y_keep.reshape(-1)
         self._set_alpha(c.tracking_weight)
 
     def _setup(self, p_mat: sp.csc_matrix, a_mat: sp.csc_matrix, l0: NDArray, u0: NDArray) -> osqp.OSQP:
@@ -435,7 +435,6 @@ class DistributedMpc:
         rows = sp.csc_matrix((np.ones(r_all.size), (r_all, c_all)), shape=(n_slack * per, n + n_slack))
         rows.sort_indices()
         slack_box = sp.hstack([sp.csc_matrix((n_slack, n)), sp.identity(n_slack, format="csc")])
-        self._av_pattern = (r_all, c_all)  # mapped to A's data positions once A is assembled
         # Positions at the constrained steps, for the linearisation: p_t - p0 = G u + F v0.
         pos_rows = (6 * steps[:, None] + np.arange(3)[None, :]).reshape(-1)
         self._av_g = np.ascontiguousarray(self._gbig[pos_rows])
@@ -513,7 +512,6 @@ class DistributedMpc:
         self._moff_lu = np.vstack([moff9, moff9])
         self._lu0 = np.concatenate([self._l0, self._u0])
         self._neg_umax_rows = -self._umax_rows
-        self._x_shift = self._x_shift_u
         if self._avoid:  # the avoidance QP's buffers: [setpoints; slacks], [base rows; slacks; slots]
             self._q_av = np.full(self._nx, c.avoid_slack_linear)
             self._lo_av, self._up_av = self._l0_av.copy(), self._u0_av.copy()
@@ -687,7 +685,6 @@ class DistributedMpc:
             self._ws_x = None
         raw.update_data_vec(q, lo, up)
         raw.solve()
-        self._last_av = use_av
         info = raw.info
         status_val = int(info.status_val)
         iters = int(info.iter)
