@@ -89,6 +89,19 @@ def mission_key(swarm: str) -> str:
 LIVELINESS_IN_FLIGHT_S = 0.2
 
 
+def neighbour_status(age_s: float, received_s: float, live: tuple[bool, float] | None,
+                     stale_after_s: float, lost_after_s: float) -> NeighbourStatus:
+    """Fresh, stale or lost, on receipt age; lost at once when the liveliness token went after
+    the last message (``live``: (alive, when it last changed), None when never seen)."""
+    if live is not None and not live[0] and live[1] >= received_s - LIVELINESS_IN_FLIGHT_S:
+        return NeighbourStatus.LOST
+    if age_s <= stale_after_s:
+        return NeighbourStatus.FRESH
+    if age_s <= lost_after_s:
+        return NeighbourStatus.STALE
+    return NeighbourStatus.LOST
+
+
 class BusError(RuntimeError):
     """The Zenoh session could not be opened (bad endpoint, port in use, bad json5 file)."""
 
@@ -432,14 +445,7 @@ class SwarmBus(_BusBase):
                 views[i] = NeighbourView(i, NeighbourStatus.LOST, None, None, float("inf"), alive_flag)
                 continue
             age = max(0.0, now - slot.received_s)
-            if live is not None and not live[0] and live[1] >= slot.received_s - LIVELINESS_IN_FLIGHT_S:
-                status = NeighbourStatus.LOST  # token gone after the last message: lost at once
-            elif age <= self.stale_after_s:
-                status = NeighbourStatus.FRESH
-            elif age <= self.lost_after_s:
-                status = NeighbourStatus.STALE
-            else:
-                status = NeighbourStatus.LOST
+            status = neighbour_status(age, slot.received_s, live, self.stale_after_s, self.lost_after_s)
             views[i] = NeighbourView(i, status, slot.msg, slot.received_s, age, alive_flag)
         return NeighbourSnapshot(now, MappingProxyType(views), dropped, received,
                                  frozenset(i for i, (a, _) in alive.items() if a))

@@ -34,7 +34,7 @@ from agent.fc.telemetry import OwnState, TimedVectors, predict
 from agent.runtime.app import Agent
 from agent.runtime.clock import VirtualClock
 from agent.runtime.mission import Phase
-from agent.swarm_bus import NeighbourSnapshot, NeighbourStatus, NeighbourView, Received
+from agent.swarm_bus import NeighbourSnapshot, NeighbourStatus, NeighbourView, Received, neighbour_status
 from sitl_mock.vehicle import Vehicle, VehicleParams
 
 __all__ = [
@@ -59,8 +59,6 @@ PHYSICS_DT_S = 0.005
 #: The agent's health task (1 Hz) and mission task (10 Hz), as `Agent._health` / `Agent._mission` run them.
 HEALTH_PERIOD_S = 1.0
 MISSION_PERIOD_S = 0.1
-#: What `SwarmBus` allows a state message overtaken by its sender's liveliness loss (s).
-LIVELINESS_IN_FLIGHT_S = 0.2
 TAKEOFF_S = 8.0
 
 
@@ -172,14 +170,7 @@ class VirtualBus:
                 continue
             msg, received = self.slots[i]
             age = max(0.0, now_s - received)
-            if token is not None and not token[0] and token[1] >= received - LIVELINESS_IN_FLIGHT_S:
-                status = NeighbourStatus.LOST
-            elif age <= self.stale_after_s:
-                status = NeighbourStatus.FRESH
-            elif age <= self.lost_after_s:
-                status = NeighbourStatus.STALE
-            else:
-                status = NeighbourStatus.LOST
+            status = neighbour_status(age, received, token, self.stale_after_s, self.lost_after_s)
             views[i] = NeighbourView(i, status, msg, received, age, alive_flag)
         return NeighbourSnapshot(now_s, views, {}, 0, frozenset(i for i, (a, _) in alive.items() if a))
 
