@@ -126,6 +126,10 @@ class MpcConfig:
     avoid_activation_m: float = 1.0    # a drone gets a row where the linearisation plan passes within radius + this
     avoid_slack_weight: float = 100.0  # quadratic penalty of the per-step slack (soft rows: always feasible)
     avoid_slack_linear: float = 30.0   # linear penalty: the slack stays 0 unless the rows cannot be met
+    #: Keep right: a row's normal is turned left (about down) by up to this angle, in full when the
+    #: drone lies straight between the plan and its reference, so the plan slides round it on the
+    #: right, as every drone's does (a head-on pair or a ring would otherwise stop dead). 0: off.
+    avoid_keep_right_rad: float = 0.0
 
     def __post_init__(self) -> None:
         ints = ("horizon_steps", "max_neighbours", "max_iter", "check_termination", "adaptive_rho_interval",
@@ -153,7 +157,7 @@ class MpcConfig:
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f"MpcConfig.{name} must be finite and > 0, got {val!r}")
         for name in ("tracking_weight", "formation_weight_rho", "smoothness_weight", "effort_weight",
-                     "fallback_gain_1_s"):
+                     "fallback_gain_1_s", "avoid_keep_right_rad"):
             val = float(getattr(self, name))
             if not (math.isfinite(val) and val >= 0.0):
                 raise ValueError(f"MpcConfig.{name} must be finite and >= 0, got {val!r}")
@@ -668,7 +672,7 @@ class DistributedMpc:
         if self._avoid:
             obs, radii = self._obstacles(obstacle_plans_ned_m, obstacle_radii_m)
             if obs.shape[0]:
-                avoid_rows = self._avoid_bounds(p0, v0, obs, radii)
+                avoid_rows = self._avoid_bounds(p0, v0, obs, radii, self._x_buf3[0])
         elif obstacle_plans_ned_m is not None and np.asarray(obstacle_plans_ned_m).size:
             raise ValueError("obstacle plans given to an MPC built with max_obstacles=0")
         # Ticks without a drone near solve the QP without avoidance rows (formation flight costs
@@ -760,7 +764,7 @@ class DistributedMpc:
             raise ValueError("obstacle plans/radii must be finite, radii >= 0")
         return pl, rad
 
-    def _avoid_bounds(self, p0: NDArray, v0: NDArray, obs: NDArray, radii: NDArray) -> int:
+    def _avoid_bounds(self, p0: NDArray, v0: NDArray, obs: NDArray, radii: NDArray, ref_rel: NDArray) -> int:
         """Fill this tick's avoidance slots (normals into the avoidance QP's A, bounds into its
         lower bounds); returns how many are in use (0: this tick solves the QP without them).
 
@@ -769,7 +773,10 @@ class DistributedMpc:
         a constrained step, the step gets the half-space ``n . p_t >= n . pj_t + radius``, n the
         unit vector from the drone's plan point to ours (the tangent plane of the radius sphere,
         so a plan can slide along it). Such a half-space is a sufficient condition for
-        ``|p_t - pj_t| >= radius`` and keeps the QP convex.
+        ``|p_t - pj_t| >= radius`` and keeps the QP convex. With ``avoid_keep_right_rad`` the
+        normal's horizontal part is turned left by that angle times how squarely the drone stands
+        between the plan point and the reference (``ref_rel``, (H, 3) relative to p0): any unit
+        normal keeps the condition sufficient, and this one makes the plan pass it on the right.
         """
         c = self.config
         if self._prev_u is not None:
@@ -802,6 +809,8 @@ class DistributedMpc:
                 d[flat] = p0 - pj[ks[flat], ti]
                 length[flat, 0] = np.maximum(np.linalg.norm(d[flat], axis=1), 1e-9)
             nrm = d / length
+            if c.avoid_keep_right_rad > 0.0:
+                _keep_right(nrm, ref_rel[self._av_steps[ti]] + p0 - pbar[ti], c.avoid_keep_right_rad)
             coef = self._av_coef[ti]  # (3, t+1)
             seg = nrm[:, :, None] * coef[None, :, :]  # (s, 3, t+1)
             start = self._av_offsets[ti]
@@ -1012,6 +1021,26 @@ class _RawSolver:
     @property
     def solution(self):  # noqa: ANN201 - osqp's solution object (x, y)
         return self._ext.solution if self._ext is not None else self._res
+
+
+def _keep_right(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], max_rad: float) -> None:
+    """Turn each row normal (s, 3; unit, from the drone to the plan point) left about the down
+    axis, in place, by max_rad x how squarely the drone blocks the way to the reference: 1 when
+    the normal points straight back along `to_ref` (horizontal parts), 0 when it is beside it or
+    behind. Turning the normal left tilts the tangent plane so the reference's pull slides the
+    plan round the drone's right side; the normal stays unit, so the row stays sufficient."""
+    gx, gy = float(to_ref[0]), float(to_ref[1])
+    glen = math.hypot(gx, gy)
+    if glen < 1e-9:
+        return
+    nh = np.hypot(nrm[:, 0], nrm[:, 1])
+    ok = nh > 1e-9
+    squarely = np.where(ok, -(nrm[:, 0] * gx + nrm[:, 1] * gy) / (np.where(ok, nh, 1.0) * glen), 0.0)
+    ang = -max_rad * np.clip(squarely, 0.0, 1.0)  # negative: a left turn about down (NED)
+    cs, sn = np.cos(ang), np.sin(ang)
+    n0 = nrm[:, 0].copy()
+    nrm[:, 0] = cs * n0 - sn * nrm[:, 1]
+    nrm[:, 1] = sn * n0 + cs * nrm[:, 1]
 
 
 def _check_finite_reference(ref: NDArray[np.float64]) -> None:

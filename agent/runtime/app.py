@@ -325,6 +325,7 @@ class Agent:
                 max_command_accel_m_s2=response.command_accel_m_s2,
                 command_period_s=1.0 / c.rate_hz,
                 max_obstacles=self.cfg.traffic.avoid_max_drones,
+                avoid_keep_right_rad=math.radians(self.cfg.traffic.keep_right_deg),
             )
         )
 

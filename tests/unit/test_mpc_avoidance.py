@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.control.mpc import DistributedMpc, MpcConfig
+from agent.control.mpc import DistributedMpc, MpcConfig, _keep_right
 
 H = 20
 RADIUS_M = 2.3
@@ -99,3 +102,66 @@ def test_obstacle_input_is_validated() -> None:
     except ValueError:
         return
     raise AssertionError("an MPC without avoidance rows accepted obstacles")
+
+
+def _keep_right_mpc(keep_right_deg: float) -> DistributedMpc:
+    return DistributedMpc(MpcConfig(max_speed_xy_m_s=3.0, max_obstacles=4, time_limit_s=1.0,
+                                    avoid_keep_right_rad=math.radians(keep_right_deg)))
+
+
+def test_without_keep_right_a_drone_dead_ahead_stops_the_plan_short() -> None:
+    # the tangent plane of a drone straight ahead faces straight back: nothing slides the plan round
+    end, closest, _ = _fly(_keep_right_mpc(0.0), np.array([0.0, 0.0, -5.0]), np.array([10.0, 0.0, -5.0]),
+                           np.array([4.0, 0.0, -5.0]), 500)
+    assert np.linalg.norm(end - [10.0, 0.0, -5.0]) > 5.0
+
+
+@pytest.mark.parametrize("start, goal, obstacle, right_sign", [
+    ((0.0, 0.0), (10.0, 0.0), (4.0, 0.0), +1.0),    # north-bound: its right is east
+    ((10.0, 0.0), (0.0, 0.0), (6.0, 0.0), -1.0),    # south-bound: west
+    ((0.0, 0.0), (0.0, -10.0), (0.0, -4.0), +1.0),  # west-bound: north
+])
+def test_keep_right_passes_a_drone_dead_ahead_on_its_right(start, goal, obstacle, right_sign) -> None:
+    p0, g, ob = (np.array([*xy, -5.0]) for xy in (start, goal, obstacle))
+    mpc = _keep_right_mpc(30.0)
+    p, v = p0.copy(), np.zeros(3)
+    plans = np.repeat(ob[None, None, :], H, axis=1)
+    along = (g - p0) / np.linalg.norm(g - p0)
+    right = np.array([-along[1], along[0], 0.0])  # NED: the right of (n, e) is (-e, n)
+    sides, closest = [], np.inf
+    for _ in range(500):
+        r = mpc.solve(p, v, g, obstacle_plans_ned_m=plans, obstacle_radii_m=np.array([RADIUS_M]))
+        pos, vel = mpc.predict(p, v, np.repeat(r.command_vel_ned_m_s[None], H, axis=0))
+        p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
+        closest = min(closest, float(np.linalg.norm(p - ob)))
+        if abs(float((p - ob) @ along)) < 0.5:  # abreast of the drone
+            sides.append(float((p - ob) @ right))
+    assert np.linalg.norm(p - g) < 0.3  # through, to the goal
+    assert closest > RADIUS_M - 0.15, closest
+    assert sides and min(sides) > 1.5, sides  # abreast of it, on its right side and clear
+    east_or_north = right[1] if abs(right[1]) > 0.5 else right[0]
+    assert np.sign(east_or_north) == right_sign  # the table's side is the right computed here
+
+
+@settings(max_examples=200, deadline=None)
+@given(n=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
+       g=st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(-10, 10)),
+       deg=st.floats(0.0, 60.0))
+def test_keep_right_turns_a_normal_left_by_at_most_the_angle_and_keeps_it_unit(n, g, deg) -> None:
+    v = np.array(n)
+    if np.linalg.norm(v) < 1e-3:
+        return
+    v = v / np.linalg.norm(v)
+    to_ref = np.array(g)
+    nrm = v[None, :].copy()
+    _keep_right(nrm, to_ref, math.radians(deg))
+    out = nrm[0]
+    assert abs(np.linalg.norm(out) - 1.0) < 1e-12  # still a unit normal: the row stays sufficient
+    assert out[2] == v[2]  # turned about the down axis only
+    h_in, h_out = v[:2], out[:2]
+    cross = h_in[0] * h_out[1] - h_in[1] * h_out[0]  # > 0: turned right (north to east), NED
+    assert cross <= 1e-12  # never to the right
+    turned = math.atan2(abs(cross), float(h_in @ h_out)) if np.linalg.norm(h_in) > 1e-9 else 0.0
+    assert turned <= math.radians(deg) + 1e-9
+    if float(h_in @ to_ref[:2]) >= 0.0:  # the drone is not in the way to the reference
+        assert np.array_equal(out, v)
