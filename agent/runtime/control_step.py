@@ -21,9 +21,10 @@ comes in with each input; a changed one rebuilds the MPC and filters in the work
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -103,60 +104,101 @@ def hold_output() -> StepOutput:
     return StepOutput(ZERO3.copy(), ZERO3.copy(), np.empty((0, 3)), "hold", "none", 0, False, None, 0.0, 0.0)
 
 
-def plan_positions_at(nb: NeighbourInput, times_s: np.ndarray) -> np.ndarray:
-    """The neighbour's positions at times `times_s` after its message was sent (age included).
-
-    Its plan point m is at t_sent + (m+1)*plan_dt, interpolated linearly; before its first
-    point the segment starts at its reported position, and past the plan's end (or without a
-    plan) the neighbour is extrapolated at its last known velocity.
-    """
-    times = np.asarray(times_s, dtype=float)
-    plan = nb.plan_pos_ned_m
-    if plan.size == 0 or nb.plan_dt_s <= 0:
-        return nb.pos_ned_m + times[:, None] * nb.vel_ned_m_s
-    # knots: the reported position at t = 0, then plan point m at (m+1)*plan_dt
-    knots = np.vstack([nb.pos_ned_m, plan])
-    last = knots.shape[0] - 1
-    x = times / nb.plan_dt_s
-    i0 = np.minimum(np.floor(x).astype(int), last)
-    i1 = np.minimum(i0 + 1, last)
-    frac = np.clip(x - i0, 0.0, 1.0)[:, None]
-    out = knots[i0] + frac * (knots[i1] - knots[i0])
-    beyond = x > last
-    if beyond.any():
-        out[beyond] = knots[last] + (times[beyond] - last * nb.plan_dt_s)[:, None] * nb.vel_ned_m_s
-    return out
-
-
-def align_plan(nb: NeighbourInput, dt_s: float, steps: int, lead_s: float = 0.0) -> np.ndarray:
-    """The neighbour's positions at my horizon times now + lead + (k+1)*dt, from its (aged) plan."""
-    return plan_positions_at(nb, nb.age_s + lead_s + dt_s * np.arange(1, steps + 1))
-
-
 _FD_S = 0.02  # finite-difference step for a neighbour's planned velocity
 
 
-def _plan_point_at(nb: NeighbourInput, t_s: float) -> np.ndarray:
-    """`plan_positions_at` for one time (the filter asks for two per neighbour per tick: one
-    interpolation, not a vectorised call on arrays of one)."""
-    plan, dt = nb.plan_pos_ned_m, nb.plan_dt_s
-    n = plan.shape[0]
-    x = max(t_s, 0.0) / dt
-    if x >= n:  # past the plan's end: its last point, moving at the last known velocity
-        return plan[n - 1] + (t_s - n * dt) * nb.vel_ned_m_s
-    i = int(x)
-    start = nb.pos_ned_m if i == 0 else plan[i - 1]
-    return start + (x - i) * (plan[i] - start)
+@dataclass(frozen=True, slots=True)
+class NeighbourPicture:
+    """What a tick takes from its neighbours' messages, row j for neighbour j.
+
+    ``aligned_ned_m``: (k, steps, 3) each one's positions at my horizon times now + lead +
+    (m+1) dt, from its (aged) plan. ``pos_ned_m``/``vel_ned_m_s``: (k, 3) its position and
+    velocity at now + lead from its plan (velocity by finite difference), what the safety filter
+    compares with our own state at now + lead; with lead 0, as reported.
+    """
+
+    aligned_ned_m: np.ndarray
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    age_s: np.ndarray  # (k,)
 
 
-def neighbour_state_at(nb: NeighbourInput, lead_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """The neighbour's position and velocity at now + lead, from its plan (its reported velocity
-    without one): what the safety filter must compare with our own state at now + lead."""
-    t = nb.age_s + lead_s
-    if nb.plan_pos_ned_m.size == 0 or nb.plan_dt_s <= 0:
-        return nb.pos_ned_m + t * nb.vel_ned_m_s, nb.vel_ned_m_s
-    p0 = _plan_point_at(nb, t)
-    return p0, (_plan_point_at(nb, t + _FD_S) - p0) / _FD_S
+@functools.lru_cache(maxsize=16)
+def _query_offsets(dt_s: float, steps: int) -> np.ndarray:
+    """Times after now + lead that a picture reads: my horizon steps, then the filter's two."""
+    out = np.concatenate((dt_s * np.arange(1, steps + 1), (0.0, _FD_S)))
+    out.flags.writeable = False
+    return out
+
+
+def neighbour_picture(nbs: Sequence[NeighbourInput], dt_s: float, steps: int,
+                      lead_s: float = 0.0) -> NeighbourPicture:
+    """Every neighbour's plan read at my horizon times and at now + lead, in one batch.
+
+    A plan point m is at t_sent + (m+1)*plan_dt (the age says how long ago t_sent was),
+    interpolated linearly; before the first point the segment starts at the reported position,
+    and past the plan's end (or without a plan) the neighbour moves at its last known velocity.
+    One numpy expression over all neighbours and times: a Python loop per neighbour cost more
+    than the arithmetic. Ages are >= 0 (the bus clamps them), so every time read is >= 0.
+    """
+    k = len(nbs)
+    if k == 0:
+        return NeighbourPicture(np.empty((0, steps, 3)), np.empty((0, 3)), np.empty((0, 3)), np.empty(0))
+    lengths = [0 if nb.plan_pos_ned_m.size == 0 or nb.plan_dt_s <= 0 else nb.plan_pos_ned_m.shape[0] for nb in nbs]
+    pos = np.array([nb.pos_ned_m for nb in nbs], dtype=float)
+    vel = np.array([nb.vel_ned_m_s for nb in nbs], dtype=float)
+    age = np.array([nb.age_s for nb in nbs], dtype=float)
+    times = (age + lead_s)[:, None] + _query_offsets(dt_s, steps)  # (k, steps + 2)
+    planned = np.array(lengths, dtype=bool)[:, None]
+    if all(lengths):
+        out = _interpolate(nbs, lengths, pos, vel, times, steps)
+    else:  # rows without a plan drift at their velocity
+        out = pos[:, None, :] + times[:, :, None] * vel[:, None, :]
+        if any(lengths):
+            out = np.where(planned[:, :, None], _interpolate(nbs, lengths, pos, vel, times, steps), out)
+    if lead_s > 0.0:
+        at = out[:, steps]
+        vel_at = (out[:, steps + 1] - at) / _FD_S
+        if not all(lengths):
+            vel_at = np.where(planned, vel_at, vel)
+    else:
+        at, vel_at = pos, vel
+    return NeighbourPicture(out[:, :steps], at, vel_at, age)
+
+
+def _interpolate(nbs: Sequence[NeighbourInput], lengths: list[int], pos: np.ndarray, vel: np.ndarray,
+                 times: np.ndarray, steps: int) -> np.ndarray:
+    """`neighbour_picture`'s reading of the rows with a plan (the caller replaces the others).
+
+    Knot 0 of a row is the reported position, knot i its plan point i-1. At a time exactly on
+    the last knot, the horizon columns take the knot and the filter's two the extrapolation:
+    the two formulations before the batch differed there, and both are kept bit for bit.
+    """
+    k = len(nbs)
+    width = max(lengths) + 1
+    knots = np.zeros((k, width, 3))
+    knots[:, 0] = pos
+    end_pos = pos.copy()  # each row's last knot
+    for j, (nb, n) in enumerate(zip(nbs, lengths)):
+        if n:
+            knots[j, 1:n + 1] = nb.plan_pos_ned_m
+            end_pos[j] = knots[j, n]
+    flat = knots.reshape(-1, 3)
+    last = np.array(lengths)[:, None]
+    plan_dt = np.array([nb.plan_dt_s if n else 1.0 for nb, n in zip(nbs, lengths)])[:, None]
+    x = times / plan_dt
+    i0 = np.minimum(x.astype(int), last)  # x >= 0: truncation is the floor
+    i1 = np.minimum(i0 + 1, last)
+    base = np.arange(0, k * width, width)[:, None]
+    k0 = flat.take(i0 + base, axis=0)
+    # x - i0 is in [0, 1) wherever the interpolation is kept, so it needs no clipping
+    out = k0 + (x - i0)[:, :, None] * (flat.take(i1 + base, axis=0) - k0)
+    beyond = x > last
+    beyond[:, steps:] |= x[:, steps:] == last
+    if beyond.any():
+        end = end_pos[:, None, :] + (times - last * plan_dt)[:, :, None] * vel[:, None, :]
+        out = np.where(beyond[:, :, None], end, out)
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,11 +267,13 @@ class ControlStep:
         self._last_command = ZERO3.copy()
         return hold_output()
 
-    def _coupled(self, inp: StepInput, pos: np.ndarray) -> tuple[list[NeighbourInput], np.ndarray]:
-        """Formation neighbours (the nearest max_neighbours) and their offsets, in order."""
-        coupled = [nb for nb in inp.neighbours if nb.formation_neighbour]
+    def _coupled(self, inp: StepInput, pos: np.ndarray) -> tuple[list[int], np.ndarray]:
+        """Formation neighbours (the nearest max_neighbours; their indices in inp.neighbours)
+        and their offsets, in order."""
+        nbs = inp.neighbours
+        coupled = [j for j, nb in enumerate(nbs) if nb.formation_neighbour]
         if len(coupled) > self._max_neighbours:
-            order = np.argsort([np.linalg.norm(nb.pos_ned_m - pos) for nb in coupled])
+            order = np.argsort([np.linalg.norm(nbs[j].pos_ned_m - pos) for j in coupled])
             keep = order[: self._max_neighbours]
             return [coupled[i] for i in keep], inp.offsets_ned_m[keep]
         return coupled, inp.offsets_ned_m
@@ -283,20 +327,12 @@ class ControlStep:
         rest = np.stack([np.interp(t, knots_t, knots[:, k]) for k in range(3)], axis=1)
         return np.vstack([pred.committed, rest])
 
-    def _filter(self, safety: SafetyFilter, inp: StepInput, pred: _Predicted, requested: np.ndarray):
-        nbs = inp.neighbours
-        if nbs:
-            states = [neighbour_state_at(nb, pred.lead_s) for nb in nbs] if pred.lead_s > 0.0 else None
-            nb_pos = np.stack([st[0] for st in states] if states else [nb.pos_ned_m for nb in nbs])
-            nb_vel = np.stack([st[1] for st in states] if states else [nb.vel_ned_m_s for nb in nbs])
-            nb_age = np.array([nb.age_s for nb in nbs]) + inp.extra_age_s
-        else:
-            nb_pos = nb_vel = np.empty((0, 3))
-            nb_age = np.empty(0)
+    def _filter(self, safety: SafetyFilter, inp: StepInput, pred: _Predicted, seen: NeighbourPicture,
+                requested: np.ndarray):
         if inp.speed_cap_m_s < math.inf:
             requested = np.array(cap_speed(requested, inp.speed_cap_m_s))
-        return safety.filter(pred.pos_eff, pred.vel_eff, requested,
-                             [nb.drone_id for nb in nbs], nb_pos, nb_vel, nb_age)
+        return safety.filter(pred.pos_eff, pred.vel_eff, requested, [nb.drone_id for nb in inp.neighbours],
+                             seen.pos_ned_m, seen.vel_ned_m_s, seen.age_s + inp.extra_age_s)
 
     def fallback(self, inp: StepInput) -> StepOutput:
         """The ladder below the MPC, filtered: for a tick whose worker is late or busy."""
@@ -306,9 +342,10 @@ class ControlStep:
         response = self._model_for(inp)
         self._use_fallback_model(response)
         pred = self._predict(inp, response)
+        seen = neighbour_picture(inp.neighbours, self._dt_s, self._steps, pred.lead_s)
         coupled, offsets = self._coupled(inp, pred.pos_eff)
-        requested, plan, source = self._fallback(inp, pred, coupled, offsets)
-        filtered = self._filter(self._fallback_safety, inp, pred, requested)
+        requested, plan, source = self._fallback(inp, pred, seen, coupled, offsets)
+        filtered = self._filter(self._fallback_safety, inp, pred, seen, requested)
         t1 = self._clock.now()
         return StepOutput(
             command_vel_ned_m_s=np.asarray(filtered.vel_ned_m_s, dtype=float),
@@ -330,16 +367,11 @@ class ControlStep:
         self._use_model(self._model_for(inp))
         pred = self._predict(inp, self.response)
         pos, vel = pred.pos_eff, pred.vel_eff
+        seen = neighbour_picture(inp.neighbours, self._dt_s, self._steps, pred.lead_s)
         if inp.request_override_ned_m_s is not None:
-            return self._overridden(inp, pred)
+            return self._overridden(inp, pred, seen)
         coupled, offsets = self._coupled(inp, pos)
-        aligned: dict[int, np.ndarray] = {}
-        plans = (
-            np.stack([self._aligned(nb, pred, aligned) for nb in coupled])
-            if coupled
-            else np.empty((0, self._steps, 3))
-        )
-        obstacles, radii = self._obstacles(inp, pred, aligned)
+        plans, obstacles, radii = self._aligned(seen, coupled, self._obstacles(inp, pred))
 
         t0 = self._clock.now()
         result: MpcResult = self._mpc.solve(
@@ -350,13 +382,13 @@ class ControlStep:
         mpc_s = t1 - t0
         over_budget = mpc_s > self._mpc_budget_s
         if over_budget:
-            requested, plan, source = self._fallback(inp, pred, coupled, offsets)
+            requested, plan, source = self._fallback(inp, pred, seen, coupled, offsets)
         else:
             requested, plan, source = result.command_vel_ned_m_s, result.plan_pos_ned_m, result.source
             if result.source == "mpc":
                 self._prev_plan = (result.plan_cmd_ned_m_s, result.plan_pos_ned_m, inp.now_s)
 
-        filtered = self._filter(self._safety, inp, pred, requested)
+        filtered = self._filter(self._safety, inp, pred, seen, requested)
         t2 = self._clock.now()
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)
         self._last_command = command
@@ -374,32 +406,29 @@ class ControlStep:
             state_now=(pred.pos_now, pred.vel_now),
         )
 
-    def _aligned(self, nb: NeighbourInput, pred: _Predicted, cache: dict[int, np.ndarray]) -> np.ndarray:
-        """The neighbour's plan at my horizon times, aligned once per tick."""
-        plan = cache.get(nb.drone_id)
-        if plan is None:
-            plan = cache[nb.drone_id] = align_plan(nb, self._dt_s, self._steps, pred.lead_s)
-        return plan
+    def _aligned(self, seen: NeighbourPicture, coupled: list[int], obstacles: list[int]
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """The coupled neighbours' and the obstacles' aligned plans, and the obstacles' radii
+        (None: no obstacle)."""
+        plans = seen.aligned_ned_m[coupled] if coupled else np.empty((0, self._steps, 3))
+        if not obstacles:
+            return plans, None, None
+        return plans, seen.aligned_ned_m[obstacles], np.full(len(obstacles), self._avoid_radius_m)
 
-    def _obstacles(self, inp: StepInput, pred: _Predicted, cache: dict[int, np.ndarray]
-                   ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Every drone the MPC plans around: the nearest max_obstacles within reach, formation
-        neighbour or not, lost ones included (a still obstacle), with their aligned plans."""
+    def _obstacles(self, inp: StepInput, pred: _Predicted) -> list[int]:
+        """Every drone the MPC plans around (indices in inp.neighbours): the nearest max_obstacles
+        within reach, formation neighbour or not, lost ones included (a still obstacle)."""
         if self._max_obstacles == 0 or not inp.neighbours:
-            return None, None
+            return []
         px, py, pz = pred.pos_eff.tolist()
         near = []
-        for nb in inp.neighbours:
+        for j, nb in enumerate(inp.neighbours):
             nx, ny, nz = nb.pos_ned_m.tolist()
             d = math.sqrt((nx - px) ** 2 + (ny - py) ** 2 + (nz - pz) ** 2)
             if d < self._avoid_reach_m:
-                near.append((d, nb.drone_id, nb))
-        if not near:
-            return None, None
+                near.append((d, nb.drone_id, j))
         near.sort(key=lambda e: (e[0], e[1]))
-        chosen = near[: self._max_obstacles]
-        plans = np.stack([self._aligned(nb, pred, cache) for _, _, nb in chosen])
-        return plans, np.full(len(chosen), self._avoid_radius_m)
+        return [j for _, _, j in near[: self._max_obstacles]]
 
     def _slew(self, requested: np.ndarray) -> np.ndarray:
         """`requested`, changed from the last command no faster than the model's command_accel
@@ -409,7 +438,7 @@ class ControlStep:
         step = self.response.command_accel_m_s2 * self._command_period_s
         return self._last_command + np.clip(requested - self._last_command, -step, step)
 
-    def _overridden(self, inp: StepInput, pred: _Predicted) -> StepOutput:
+    def _overridden(self, inp: StepInput, pred: _Predicted, seen: NeighbourPicture) -> StepOutput:
         """The requested override (the probe), slew-limited like the MPC's commands (so what it
         identifies is the response to the commands the MPC will send) and filtered; its plan is
         the model's answer to holding it."""
@@ -417,7 +446,7 @@ class ControlStep:
         plan, _ = self._mpc.predict(pred.pos_eff, pred.vel_eff, np.repeat(requested[None, :], self._steps, axis=0))
         self._prev_plan = None
         t1 = self._clock.now()
-        filtered = self._filter(self._safety, inp, pred, requested)
+        filtered = self._filter(self._safety, inp, pred, seen, requested)
         t2 = self._clock.now()
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)
         self._last_command = command
@@ -436,7 +465,7 @@ class ControlStep:
         )
 
     def _fallback(
-        self, inp: StepInput, pred: _Predicted, coupled: list[NeighbourInput], offsets: np.ndarray
+        self, inp: StepInput, pred: _Predicted, seen: NeighbourPicture, coupled: list[int], offsets: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, str]:
         """Next rung after a late MPC: the previous plan's setpoints shifted to now, else consensus.
         The plan returned is on the MPC's time base (from now + lead)."""
@@ -450,9 +479,7 @@ class ControlStep:
                 return np.asarray(commands[shift], dtype=float), plan, "shifted"
         # Consensus toward the reference's first point plus the neighbour offsets.
         if coupled:
-            x_nb = np.stack([neighbour_state_at(nb, pred.lead_s)[0] if pred.lead_s > 0.0 else nb.pos_ned_m
-                             for nb in coupled])
-            u = consensus_velocity(pos, x_nb, offsets, self._gain, self._max_speed)
+            u = consensus_velocity(pos, seen.pos_ned_m[coupled], offsets, self._gain, self._max_speed)
         else:
             u = np.zeros(3)
         u = u + self._gain * (inp.reference_ned_m[0] - pos)

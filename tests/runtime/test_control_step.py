@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from agent.control.mpc import DistributedMpc, MpcConfig
 from agent.control.safety import SafetyConfig, make_safety_filter
 from agent.runtime.clock import VirtualClock
-from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, align_plan
+from agent.runtime.control_step import _FD_S, ControlStep, NeighbourInput, StepInput, neighbour_picture
 
 H, DT = 20, 0.05
 
@@ -101,12 +101,12 @@ def test_filter_overrides_an_mpc_command_toward_a_neighbour() -> None:
 def test_align_plan_shifts_by_age_and_extrapolates() -> None:
     plan = np.array([[float(k + 1), 0.0, 0.0] for k in range(H)])  # 1 m per plan step of 0.05 s
     nb = NeighbourInput(2, np.zeros(3), np.array([20.0, 0.0, 0.0]), plan, DT, 0.1, True)
-    aligned = align_plan(nb, DT, H)
+    aligned = neighbour_picture([nb], DT, H).aligned_ned_m[0]
     # my step 0 is at age + dt = 0.15 s after its send time: its plan index 2 (3 m)
     assert aligned[0, 0] == pytest.approx(3.0)
     assert aligned[-1, 0] == pytest.approx(plan[-1, 0] + 20.0 * 0.1)
     no_plan = NeighbourInput(2, np.zeros(3), np.array([1.0, 0.0, 0.0]), np.empty((0, 3)), DT, 0.0, True)
-    assert align_plan(no_plan, DT, H)[0, 0] == pytest.approx(DT)
+    assert neighbour_picture([no_plan], DT, H).aligned_ned_m[0, 0, 0] == pytest.approx(DT)
 
 
 def test_fallback_without_the_worker_is_filtered_and_uses_the_last_plan() -> None:
@@ -142,15 +142,65 @@ def test_an_overload_cap_slows_the_request_and_the_own_age_widens_the_margin() -
     assert stale.certificate.clearances_m[0][1] < fresh.certificate.clearances_m[0][1]
 
 
-@settings(max_examples=200, deadline=None)
-@given(age=st.floats(0.0, 1.5), lead=st.floats(0.0, 0.6), n=st.integers(1, 25), seed=st.integers(0, 10_000))
-def test_neighbour_state_at_matches_the_vectorised_plan_interpolation(age: float, lead: float, n: int,
-                                                                      seed: int) -> None:
-    from agent.runtime.control_step import _FD_S, neighbour_state_at, plan_positions_at
+def _plan_positions_at(nb: NeighbourInput, times: np.ndarray) -> np.ndarray:
+    """Reference: one neighbour's plan read at `times`, the formulation before the batch."""
+    plan = nb.plan_pos_ned_m
+    if plan.size == 0 or nb.plan_dt_s <= 0:
+        return nb.pos_ned_m + times[:, None] * nb.vel_ned_m_s
+    knots = np.vstack([nb.pos_ned_m, plan])
+    last = knots.shape[0] - 1
+    x = times / nb.plan_dt_s
+    i0 = np.minimum(np.floor(x).astype(int), last)
+    i1 = np.minimum(i0 + 1, last)
+    frac = np.clip(x - i0, 0.0, 1.0)[:, None]
+    out = knots[i0] + frac * (knots[i1] - knots[i0])
+    beyond = x > last
+    out[beyond] = knots[last] + (times[beyond] - last * nb.plan_dt_s)[:, None] * nb.vel_ned_m_s
+    return out
 
-    rng = np.random.default_rng(seed)
-    nb = NeighbourInput(2, rng.normal(size=3), rng.normal(size=3), rng.normal(size=(n, 3)), 0.05, age, True)
-    p, v = neighbour_state_at(nb, lead)
-    ref = plan_positions_at(nb, np.array([age + lead, age + lead + _FD_S]))
-    assert np.allclose(p, ref[0], atol=1e-9)
-    assert np.allclose(v, (ref[1] - ref[0]) / _FD_S, atol=1e-6)
+
+def _plan_point_at(nb: NeighbourInput, t_s: float) -> np.ndarray:
+    """Reference: the filter's reading of one plan at one time, before the batch."""
+    plan, dt = nb.plan_pos_ned_m, nb.plan_dt_s
+    n = plan.shape[0]
+    x = max(t_s, 0.0) / dt
+    if x >= n:
+        return plan[n - 1] + (t_s - n * dt) * nb.vel_ned_m_s
+    i = int(x)
+    start = nb.pos_ned_m if i == 0 else plan[i - 1]
+    return start + (x - i) * (plan[i] - start)
+
+
+def _state_at(nb: NeighbourInput, lead: float) -> tuple[np.ndarray, np.ndarray]:
+    t = nb.age_s + lead
+    if nb.plan_pos_ned_m.size == 0 or nb.plan_dt_s <= 0:
+        return nb.pos_ned_m + t * nb.vel_ned_m_s, nb.vel_ned_m_s
+    p0 = _plan_point_at(nb, t)
+    return p0, (_plan_point_at(nb, t + _FD_S) - p0) / _FD_S
+
+
+@st.composite
+def _neighbours(draw: st.DrawFn) -> list[NeighbourInput]:
+    rng = np.random.default_rng(draw(st.integers(0, 10_000)))
+    out = []
+    for j in range(draw(st.integers(1, 8))):
+        n = draw(st.sampled_from([0, 1, 5, H, H, 2 * H]))
+        plan_dt = draw(st.sampled_from([DT, DT, 0.02, 0.1, 0.0]))
+        # ages on the knots (whole plan steps) as well as between them
+        age = draw(st.one_of(st.floats(0.0, 1.5), st.integers(0, 45).map(lambda m: m * DT)))
+        out.append(NeighbourInput(j, rng.normal(size=3), rng.normal(size=3), rng.normal(size=(n, 3)), plan_dt, age,
+                                  True))
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(nbs=_neighbours(), lead=st.one_of(st.floats(0.0, 0.6), st.sampled_from([0.0, 0.05, 0.1, 0.38])))
+def test_the_batched_picture_is_the_per_neighbour_formulation_bit_for_bit(nbs: list[NeighbourInput],
+                                                                         lead: float) -> None:
+    pic = neighbour_picture(nbs, DT, H, lead)
+    for j, nb in enumerate(nbs):
+        want = _plan_positions_at(nb, nb.age_s + lead + DT * np.arange(1, H + 1))
+        assert np.array_equal(pic.aligned_ned_m[j], want)
+        p, v = _state_at(nb, lead) if lead > 0.0 else (nb.pos_ned_m, nb.vel_ned_m_s)
+        assert np.array_equal(pic.pos_ned_m[j], p) and np.array_equal(pic.vel_ned_m_s[j], v)
+    assert np.array_equal(pic.age_s, [nb.age_s for nb in nbs])
