@@ -202,6 +202,35 @@ def _interpolate(nbs: Sequence[NeighbourInput], lengths: list[int], pos: np.ndar
 
 
 @dataclass(frozen=True, slots=True)
+class _Resampling:
+    """np.interp's arithmetic from knots at lead + i dt (i = 0..h) to samples at (j+1) dt
+    (j = m..h-1), all but the knot values worked out once: a tick does the rest in a few array
+    operations, with np.interp's cases and operations (so its bits)."""
+
+    start: np.ndarray  # (n,) knot index where each sample's segment starts
+    offset: np.ndarray  # (n, 1) sample time - that knot's time
+    width: np.ndarray  # (n, 1) the segment's length
+    exact: np.ndarray  # (n,) bool: the sample takes a knot's value as is (on a knot, or outside)
+    knot: np.ndarray  # that knot, for each exact sample
+    any_exact: bool
+
+
+@functools.lru_cache(maxsize=16)
+def _resampling(lead_s: float, dt_s: float, h: int, m: int) -> _Resampling:
+    knots_t = lead_s + dt_s * np.arange(0, h + 1)
+    t = dt_s * np.arange(m + 1, h + 1)
+    j = np.searchsorted(knots_t, t, side="right") - 1  # knots_t[j] <= t < knots_t[j + 1]
+    start = np.clip(j, 0, h - 1)
+    # np.interp: below the first knot the first value, from the last knot on the last value,
+    # exactly on a knot that knot's value; otherwise slope * (t - t_j) + y_j
+    below, above = j < 0, j >= h
+    exact = below | above | (knots_t[start] == t)
+    knot = np.where(below, 0, np.where(above, h, start))[exact]
+    return _Resampling(start, (t - knots_t[start])[:, None], (knots_t[start + 1] - knots_t[start])[:, None],
+                       exact, knot, bool(exact.any()))
+
+
+@dataclass(frozen=True, slots=True)
 class _Predicted:
     """Own state at now (published), the committed path until now + lead, and the state at now + lead."""
 
@@ -319,13 +348,18 @@ class ControlStep:
         now + lead, then the plan from now + lead on, interpolated."""
         if pred.lead_s == 0.0 or plan.shape[0] == 0:
             return plan
-        h = plan.shape[0]
-        knots_t = pred.lead_s + self._dt_s * np.arange(0, h + 1)
-        knots = np.vstack([pred.pos_eff, plan])
-        m = pred.committed.shape[0]
-        t = self._dt_s * np.arange(m + 1, h + 1)
-        rest = np.stack([np.interp(t, knots_t, knots[:, k]) for k in range(3)], axis=1)
-        return np.vstack([pred.committed, rest])
+        h, m = plan.shape[0], pred.committed.shape[0]
+        knots = np.concatenate((pred.pos_eff[None, :], plan))
+        at = _resampling(pred.lead_s, self._dt_s, h, m)
+        y0 = knots[at.start]
+        rest = (knots[at.start + 1] - y0) / at.width * at.offset + y0
+        if at.any_exact:
+            rest[at.exact] = knots[at.knot]
+        if math.isnan(float(rest.sum())):  # np.interp's own NaN handling (non-finite plans only)
+            t = self._dt_s * np.arange(m + 1, h + 1)
+            knots_t = pred.lead_s + self._dt_s * np.arange(0, h + 1)
+            rest = np.stack([np.interp(t, knots_t, knots[:, k]) for k in range(3)], axis=1)
+        return np.concatenate((pred.committed, rest))
 
     def _filter(self, safety: SafetyFilter, inp: StepInput, pred: _Predicted, seen: NeighbourPicture,
                 requested: np.ndarray):
