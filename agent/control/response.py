@@ -104,7 +104,10 @@ def predict_path(
     # The input in effect on each segment: the last command acting at or before its start.
     idx = acts.searchsorted(starts, side="right") - 1
     held = np.asarray(vel_ned_m_s, dtype=np.float64).reshape(1, 3)
-    u = np.where((idx >= 0)[:, None], cmds[np.maximum(idx, 0)] if cmds.size else held, held)
+    if idx[0] >= 0:  # a command acts from the sample on (idx is sorted): no segment holds
+        u = cmds[idx]
+    else:
+        u = np.where((idx >= 0)[:, None], cmds[np.maximum(idx, 0)] if cmds.size else held, held)
     a = np.exp(-durations / tau)  # (n, 3)
     one_minus_a = 1.0 - a
     # v_i = a_i v_{i-1} + (1 - a_i) u_i  with cumulative products A_i = prod_{k<=i} a_k.
@@ -115,10 +118,11 @@ def predict_path(
     pos = np.asarray(pos_ned_m, dtype=np.float64).reshape(1, 3) + (
         step * vel_prev + (durations - step) * u).cumsum(axis=0)
     # Rows of the boundaries after the sample; pick the queries.
-    at = bounds[1:].searchsorted(query)
-    out_p = np.where((query <= sample_s)[:, None], pos_ned_m, pos[np.minimum(at, len(pos) - 1)])
-    out_v = np.where((query <= sample_s)[:, None], vel_ned_m_s, vel[np.minimum(at, len(vel) - 1)])
-    return out_p, out_v
+    at = np.minimum(bounds[1:].searchsorted(query), len(pos) - 1)
+    early = query <= sample_s
+    if not early.any():
+        return pos[at], vel[at]
+    return (np.where(early[:, None], pos_ned_m, pos[at]), np.where(early[:, None], vel_ned_m_s, vel[at]))
 
 
 # ----------------------------------------------------------------------------- identification

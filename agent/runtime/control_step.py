@@ -333,7 +333,7 @@ class ControlStep:
         assert pos is not None and vel is not None
         lead = response.dead_time_s if response is not None else 0.0
         sample = inp.now_s if inp.own_stamp_s is None else min(inp.own_stamp_s, inp.now_s)
-        n_committed = int(np.floor(lead / self._dt_s + 1e-9))
+        n_committed = math.floor(lead / self._dt_s + 1e-9)
         if response is None or (lead == 0.0 and sample == inp.now_s):
             return _Predicted(pos, vel, np.empty((0, 3)), pos, vel, 0.0)
         query = np.concatenate(([inp.now_s], inp.now_s + self._dt_s * np.arange(1, n_committed + 1),
