@@ -371,8 +371,10 @@ class DistributedMpc:
             step = c.max_command_accel_m_s2 * c.dt_s
             l0[self._row_slew:m_base] = -step
             u0[self._row_slew:m_base] = step
-            self._slew_first_rows = self._row_slew + h * np.arange(3)  # u_0 of each axis
             self._slew_first_s = c.max_command_accel_m_s2 * c.command_period_s
+            # per axis, as Python numbers: the row of u_0, the box, the reach of one step's accel
+            self._slew_first_axes = tuple(
+                (self._row_slew + h * k, float(self._umax[k]), self._dv_max / float(self._bv[k])) for k in range(3))
         self._l0, self._u0 = l0, u0
         if self._avoid:  # slacks >= 0; the slots start unused (no bound at all)
             self._l0_av = np.concatenate([l0, np.zeros(n_slack), np.full(self._m_av - self._row_avoid, -_OSQP_INF)])
@@ -849,12 +851,9 @@ class DistributedMpc:
         box). A last command far from the velocity (the safety filter braked hard, or the vehicle
         was pushed) would otherwise leave slew and acceleration rows with nothing in common, and
         every tick infeasible. Returns True when a window was widened."""
-        first = self._slew_first_rows
         s1 = self._slew_first_s
         widened = False
-        for k, (vk, uk) in enumerate(zip(v0.tolist(), u_last.tolist())):
-            umax = float(self._umax[k])
-            reach = self._dv_max / float(self._bv[k])
+        for (row, umax, reach), vk, uk in zip(self._slew_first_axes, v0.tolist(), u_last.tolist()):
             acc_lo = max(vk - reach, -umax)
             acc_hi = min(vk + reach, umax)
             lo_k, up_k = uk - s1, uk + s1
@@ -862,8 +861,8 @@ class DistributedMpc:
                 up_k, widened = acc_lo, True
             elif lo_k > acc_hi:
                 lo_k, widened = acc_hi, True
-            lo[first[k]] = lo_k
-            up[first[k]] = up_k
+            lo[row] = lo_k
+            up[row] = up_k
         return widened
 
     def _repair_bounds(self, p0: NDArray, v0: NDArray, lo: NDArray, up: NDArray) -> bool:
