@@ -176,13 +176,18 @@ def _interpolate(nbs: Sequence[NeighbourInput], lengths: list[int], pos: np.ndar
     """
     k = len(nbs)
     width = max(lengths) + 1
-    knots = np.zeros((k, width, 3))
-    knots[:, 0] = pos
-    end_pos = pos.copy()  # each row's last knot
-    for j, (nb, n) in enumerate(zip(nbs, lengths)):
-        if n:
-            knots[j, 1:n + 1] = nb.plan_pos_ned_m
-            end_pos[j] = knots[j, n]
+    if min(lengths) == width - 1:  # plans of one length (the usual swarm): no padding
+        plans = np.array([nb.plan_pos_ned_m for nb in nbs], dtype=float)
+        knots = np.concatenate((pos[:, None, :], plans), axis=1)
+        end_pos = plans[:, -1]  # each row's last knot
+    else:
+        knots = np.zeros((k, width, 3))
+        knots[:, 0] = pos
+        end_pos = pos.copy()
+        for j, (nb, n) in enumerate(zip(nbs, lengths)):
+            if n:
+                knots[j, 1:n + 1] = nb.plan_pos_ned_m
+                end_pos[j] = knots[j, n]
     flat = knots.reshape(-1, 3)
     last = np.array(lengths)[:, None]
     plan_dt = np.array([nb.plan_dt_s if n else 1.0 for nb, n in zip(nbs, lengths)])[:, None]
