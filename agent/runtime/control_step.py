@@ -176,7 +176,10 @@ def _interpolate(nbs: Sequence[NeighbourInput], lengths: list[int], pos: np.ndar
     """
     k = len(nbs)
     width = max(lengths) + 1
-    if min(lengths) == width - 1:  # plans of one length (the usual swarm): no padding
+    # Plans of one length and one step (the usual swarm) take the fast path: no padding, and
+    # Python scalars for the length and the step, which broadcast to the same arithmetic.
+    last: int | np.ndarray = width - 1
+    if min(lengths) == last:
         plans = np.array([nb.plan_pos_ned_m for nb in nbs], dtype=float)
         knots = np.concatenate((pos[:, None, :], plans), axis=1)
         end_pos = plans[:, -1]  # each row's last knot
@@ -188,9 +191,10 @@ def _interpolate(nbs: Sequence[NeighbourInput], lengths: list[int], pos: np.ndar
             if n:
                 knots[j, 1:n + 1] = nb.plan_pos_ned_m
                 end_pos[j] = knots[j, n]
+        last = np.array(lengths)[:, None]
     flat = knots.reshape(-1, 3)
-    last = np.array(lengths)[:, None]
-    plan_dt = np.array([nb.plan_dt_s if n else 1.0 for nb, n in zip(nbs, lengths)])[:, None]
+    steps_s = [nb.plan_dt_s if n else 1.0 for nb, n in zip(nbs, lengths)]
+    plan_dt = steps_s[0] if steps_s.count(steps_s[0]) == k else np.array(steps_s)[:, None]
     x = times / plan_dt
     i0 = np.minimum(x.astype(int), last)  # x >= 0: truncation is the floor
     i1 = np.minimum(i0 + 1, last)
