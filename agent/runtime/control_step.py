@@ -149,17 +149,18 @@ def neighbour_picture(nbs: Sequence[NeighbourInput], dt_s: float, steps: int,
     vel = np.array([nb.vel_ned_m_s for nb in nbs], dtype=float)
     age = np.array([nb.age_s for nb in nbs], dtype=float)
     times = (age + lead_s)[:, None] + _query_offsets(dt_s, steps)  # (k, steps + 2)
-    planned = np.array(lengths, dtype=bool)[:, None]
-    if all(lengths):
+    every = all(lengths)
+    if every:
         out = _interpolate(nbs, lengths, pos, vel, times, steps)
     else:  # rows without a plan drift at their velocity
+        planned = np.array(lengths, dtype=bool)[:, None]
         out = pos[:, None, :] + times[:, :, None] * vel[:, None, :]
         if any(lengths):
             out = np.where(planned[:, :, None], _interpolate(nbs, lengths, pos, vel, times, steps), out)
     if lead_s > 0.0:
         at = out[:, steps]
         vel_at = (out[:, steps + 1] - at) / _FD_S
-        if not all(lengths):
+        if not every:
             vel_at = np.where(planned, vel_at, vel)
     else:
         at, vel_at = pos, vel

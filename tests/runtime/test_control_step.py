@@ -6,6 +6,8 @@ time, which is how an over-budget solve is produced deterministically.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -14,7 +16,8 @@ from hypothesis import strategies as st
 from agent.control.mpc import DistributedMpc, MpcConfig
 from agent.control.safety import SafetyConfig, make_safety_filter
 from agent.runtime.clock import VirtualClock
-from agent.runtime.control_step import _FD_S, ControlStep, NeighbourInput, StepInput, neighbour_picture
+from agent.runtime.control_step import (_FD_S, ControlStep, NeighbourInput, StepInput, _Predicted,
+                                        neighbour_picture)
 
 H, DT = 20, 0.05
 
@@ -200,7 +203,27 @@ def test_the_batched_picture_is_the_per_neighbour_formulation_bit_for_bit(nbs: l
     pic = neighbour_picture(nbs, DT, H, lead)
     for j, nb in enumerate(nbs):
         want = _plan_positions_at(nb, nb.age_s + lead + DT * np.arange(1, H + 1))
-        assert np.array_equal(pic.aligned_ned_m[j], want)
+        assert pic.aligned_ned_m[j].tobytes() == want.tobytes()  # bits, signed zeros included
         p, v = _state_at(nb, lead) if lead > 0.0 else (nb.pos_ned_m, nb.vel_ned_m_s)
-        assert np.array_equal(pic.pos_ned_m[j], p) and np.array_equal(pic.vel_ned_m_s[j], v)
+        assert pic.pos_ned_m[j].tobytes() == p.tobytes() and pic.vel_ned_m_s[j].tobytes() == v.tobytes()
     assert np.array_equal(pic.age_s, [nb.age_s for nb in nbs])
+
+
+@settings(max_examples=300, deadline=None)
+@given(lead=st.one_of(st.floats(0.0, 1.2), st.integers(0, 25).map(lambda m: m * DT)),
+       h=st.sampled_from([1, 5, H, 40]), seed=st.integers(0, 10_000))
+def test_the_published_plan_is_np_interp_bit_for_bit(lead: float, h: int, seed: int) -> None:
+    """The resampling onto the wire's time base keeps np.interp's arithmetic, on the knots too."""
+    rng = np.random.default_rng(seed)
+    step, _ = _step(VirtualClock())
+    plan, pos = rng.normal(size=(h, 3)), rng.normal(size=3)
+    m = math.floor(lead / DT + 1e-9)
+    pred = _Predicted(pos, pos, rng.normal(size=(m, 3)), pos, pos, lead)
+    got = step._publishable_plan(pred, plan)
+    if lead == 0.0:
+        assert got is plan
+        return
+    knots_t, knots = lead + DT * np.arange(h + 1), np.vstack([pos, plan])
+    t = DT * np.arange(m + 1, h + 1)
+    want = np.vstack([pred.committed, np.stack([np.interp(t, knots_t, knots[:, k]) for k in range(3)], axis=1)])
+    assert got.tobytes() == want.tobytes()
