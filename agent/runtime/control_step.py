@@ -236,8 +236,10 @@ def _resampling(lead_s: float, dt_s: float, h: int, m: int) -> _Resampling:
     below, above = j < 0, j >= h
     exact = below | above | (knots_t[start] == t)
     knot = np.where(below, 0, np.where(above, h, start))[exact]
-    return _Resampling(start, (t - knots_t[start])[:, None], (knots_t[start + 1] - knots_t[start])[:, None],
-                       exact, knot, bool(exact.any()))
+    arrays = (start, (t - knots_t[start])[:, None], (knots_t[start + 1] - knots_t[start])[:, None], exact, knot)
+    for arr in arrays:  # shared by every tick (and both threads): read-only
+        arr.flags.writeable = False
+    return _Resampling(*arrays, bool(exact.any()))
 
 
 @dataclass(frozen=True, slots=True)
