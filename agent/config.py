@@ -206,7 +206,7 @@ class TrafficSection:
     avoid_margin_m: float = _f(0.3, lo=0.0, hi=10.0)
     #: Keep right: the MPC plans past a drone in its way on that drone's right; how far a plan
     #: row's normal turns for a drone straight ahead (deg; 0: the plain tangent plane).
-    keep_right_deg: float = _f(0.0, lo=0.0, hi=60.0)
+    keep_right_deg: float = _f(30.0, lo=0.0, hi=60.0)
     #: Jammed: farther than jam_distance_m from a goal that stands still, and not jam_progress_m
     #: nearer to it than jam_after_s ago.
     jam_after_s: float = _f(2.0, gt=0.0, hi=60.0)

@@ -62,7 +62,6 @@ class SafetyConfig:
     geofence_ned_m: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
     reciprocal_share: float = 0.5         # this drone's share of each pairwise barrier budget
     tie_break_bias: float = 1.0           # right turn of a fully blocked request, in quarter turns (0: off)
-    tie_break_min_stall: float = 0.02     # turn only a request cut by at least this share (see _tie_break)
     kind: str = "cbf"                     # "cbf" | "orca"
     orca_time_horizon_s: float = 2.0
     # --- additions (all optional, defaults keep the API above) ---
@@ -85,7 +84,7 @@ class SafetyConfig:
             if not (np.isfinite(val) and val > 0.0):
                 raise ValueError(f"SafetyConfig.{name} must be finite and > 0, got {val!r}")
         nonneg = {"fc_tau_s": self.fc_tau_s, "neighbour_max_speed_m_s": self.neighbour_max_speed_m_s,
-                  "tie_break_bias": self.tie_break_bias, "tie_break_min_stall": self.tie_break_min_stall}
+                  "tie_break_bias": self.tie_break_bias}
         if self.fc_tau_z_s is not None:
             nonneg["fc_tau_z_s"] = self.fc_tau_z_s
         for name, val in nonneg.items():
@@ -495,7 +494,7 @@ class SafetyFilter:
             return None
         ux, uy, uz = res
         b = 1.0 - sqrt(ux * ux + uy * uy + uz * uz) / sqrt(sp2)
-        if b < self.config.tie_break_min_stall:
+        if b < 0.02:
             return None
         b = min(b, 1.0)
         horizontal = False
