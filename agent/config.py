@@ -204,8 +204,9 @@ class TrafficSection:
     avoid_max_drones: int = _f(10, lo=0, hi=64)
     #: Planned clearance beyond the safety filter's radius at rest (m).
     avoid_margin_m: float = _f(0.3, lo=0.0, hi=10.0)
-    #: Keep right: the MPC plans past a drone in its way on that drone's right; how far a plan
-    #: row's normal turns for a drone straight ahead (deg; 0: the plain tangent plane).
+    #: Keep right: the MPC plans to swerve right of a drone in its way (that drone passes on its
+    #: left); how far a plan row's normal turns for a drone straight ahead (deg; 0: the plain
+    #: tangent plane).
     keep_right_deg: float = _f(30.0, lo=0.0, hi=60.0)
     #: Jammed: farther than jam_distance_m from a goal that stands still, and not jam_progress_m
     #: nearer to it than jam_after_s ago.

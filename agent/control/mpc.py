@@ -127,8 +127,8 @@ class MpcConfig:
     avoid_slack_weight: float = 100.0  # quadratic penalty of the per-step slack (soft rows: always feasible)
     avoid_slack_linear: float = 30.0   # linear penalty: the slack stays 0 unless the rows cannot be met
     #: Keep right: a row's normal is turned left (about down) by up to this angle, in full when the
-    #: drone lies straight between the plan and its reference, so the plan slides round it on the
-    #: right, as every drone's does (a head-on pair or a ring would otherwise stop dead). 0: off.
+    #: drone lies straight between the plan and its reference, so the plan swerves right of it,
+    #: as every drone's does (a head-on pair or a ring would otherwise stop dead). 0: off.
     avoid_keep_right_rad: float = 0.0
 
     def __post_init__(self) -> None:
@@ -778,7 +778,7 @@ class DistributedMpc:
         ``|p_t - pj_t| >= radius`` and keeps the QP convex. With ``avoid_keep_right_rad`` the
         normal's horizontal part is turned left by that angle times how squarely the drone stands
         between the plan point and the reference (``ref_rel``, (H, 3) relative to p0): any unit
-        normal keeps the condition sufficient, and this one makes the plan pass it on the right.
+        normal keeps the condition sufficient, and this one makes the plan swerve right of it.
         """
         c = self.config
         if self._prev_u is not None:
@@ -1027,7 +1027,7 @@ def _keep_right(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], max_rad: 
     axis, in place, by max_rad x how squarely the drone blocks the way to the reference: 1 when
     the normal points straight back along `to_ref` (horizontal parts), 0 when it is beside it or
     behind. Turning the normal left tilts the tangent plane so the reference's pull slides the
-    plan round the drone's right side; the normal stays unit, so the row stays sufficient."""
+    plan to its own right, past the drone; the normal stays unit, so the row stays sufficient."""
     gx, gy = float(to_ref[0]), float(to_ref[1])
     glen = math.hypot(gx, gy)
     if glen < 1e-9:

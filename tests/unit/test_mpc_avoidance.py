@@ -121,7 +121,7 @@ def test_without_keep_right_a_drone_dead_ahead_stops_the_plan_short() -> None:
     ((10.0, 0.0), (0.0, 0.0), (6.0, 0.0), -1.0),    # south-bound: west
     ((0.0, 0.0), (0.0, -10.0), (0.0, -4.0), +1.0),  # west-bound: north
 ])
-def test_keep_right_passes_a_drone_dead_ahead_on_its_right(start, goal, obstacle, right_sign) -> None:
+def test_keep_right_swerves_right_of_a_drone_dead_ahead(start, goal, obstacle, right_sign) -> None:
     p0, g, ob = (np.array([*xy, -5.0]) for xy in (start, goal, obstacle))
     mpc = _keep_right_mpc(30.0)
     p, v = p0.copy(), np.zeros(3)
