@@ -87,7 +87,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-import numpy as np
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -95,6 +94,7 @@ sys.path.insert(0, str(REPO))
 
 from agent.sim.launcher import SimOptions, SimError, run_sim  # noqa: E402
 from agent.sim.procstat import CpuSampler, ProcSample, window_cpu, window_open  # noqa: E402
+from agent.sim.runreport import json_clean  # noqa: E402
 
 FLOOR_SINGLE_200_HZ = 0.001
 FLOOR_FIVE_100_HZ = 0.005
@@ -426,19 +426,6 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None, real
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def _clean(x: Any) -> Any:
-    """NaN/inf -> None (JSON has no NaN); numpy scalars -> Python numbers."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
-
-
 def _interrupted(result: Mapping[str, Any]) -> bool:
     """The launcher turned a Ctrl-C into a landing ("stopped early (signal)"): run no further case."""
     return any("(signal)" in str(r) or "second signal" in str(r) for r in result.get("failure_reasons", ()))
@@ -496,7 +483,7 @@ def main(argv: Sequence[str] | None = None) -> int:
            "note": "in_flight = the agents' own count over the ticks that computed a command (loop_stats.json "
                    "in_flight); whole_run = every tick of the agent's life; cpu = /proc utime+stime over the hold "
                    "step with every agent in fly, as a share of one core; shared 2-core machine: pessimistic"}
-    print(json.dumps(_clean(out), indent=2, allow_nan=False, default=str))
+    print(json.dumps(json_clean(out), indent=2, allow_nan=False, default=str))
     return 0
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing
 import os
 import platform
@@ -42,9 +41,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import numpy as np  # noqa: E402
-
 from agent.sim import traffic  # noqa: E402
+from agent.sim.runreport import json_clean  # noqa: E402
 
 QUICK = ("headon_pair_held", "circle_4_held", "cross_2x3_held", "shuffle_8_s0_held")
 
@@ -65,21 +63,6 @@ def _git_rev() -> dict[str, Any] | None:
     if rev.returncode != 0:
         return None
     return {"commit": rev.stdout.strip(), "modified": [line[3:] for line in dirty.stdout.splitlines()]}
-
-
-def _clean(x: Any) -> Any:
-    """NaN/inf -> None (JSON has no NaN); numpy scalars -> Python numbers."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def _run_one(args: tuple[str, float]) -> dict[str, Any]:
@@ -195,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                     "table": lines},
         "scenarios": ordered,
     }
-    text = json.dumps(_clean(out), indent=2, allow_nan=False, default=str)
+    text = json.dumps(json_clean(out), indent=2, allow_nan=False, default=str)
     if a.out is not None:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(text + "\n")

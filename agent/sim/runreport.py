@@ -136,19 +136,20 @@ class Summary:
         d["scheduling"] = dict(self.scheduling)
         d["overload"] = dict(self.overload)
         d["ok"] = self.ok
-        return _json_clean(d)
+        return json_clean(d)
 
 
-def _json_clean(x: Any) -> Any:
-    """NaN/inf are not JSON: write null instead."""
+def json_clean(x: Any) -> Any:
+    """A value as JSON can hold it (the run summary's and the benches'): NaN/inf -> null, numpy
+    scalars -> Python ones, dict keys -> str, tuples -> lists."""
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _json_clean(v) for k, v in x.items()}
+        return {str(k): json_clean(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_json_clean(v) for v in x]
+        return [json_clean(v) for v in x]
     if isinstance(x, np.generic):
-        return _json_clean(x.item())
+        return json_clean(x.item())
     return x
 
 
