@@ -427,9 +427,7 @@ class DistributedMpc:
         per = c.avoid_rows_per_step
         ri: list[NDArray] = []
         ci: list[NDArray] = []
-        self._av_coef = []  # per step: (3, t+1) the position rows gp[k, t, :t+1]
         for ti, t in enumerate(steps):
-            self._av_coef.append(self._gp[:, t, :t + 1])
             for slot in range(per):
                 r = ti * per + slot
                 for k in range(3):
@@ -450,7 +448,8 @@ class DistributedMpc:
         return sp.vstack([slack_box, rows], format="csc")
 
     def _map_avoid_entries(self) -> None:
-        """Where each slot's normal coefficients sit in A.data (CSC), for ``update_data_mat``."""
+        """Where each slot's normal coefficients sit in A.data (CSC), for ``update_data_mat``, and
+        the padded index arrays that let a tick fill every slot in use with one scatter."""
         c = self.config
         a_mat = self._A_av
         per = c.avoid_rows_per_step
@@ -459,24 +458,36 @@ class DistributedMpc:
             for j in range(a_mat.indptr[col], a_mat.indptr[col + 1]):
                 pos[(int(a_mat.indices[j]), col)] = j
         h = self._h
-        self._av_idx = []  # per step: (per, 3, t+1) positions of the normal's coefficients
+        steps = self._av_steps
+        av_idx = []  # per step: (per, 3, t+1) positions of the normal's coefficients
         base = self._row_avoid
-        for ti, t in enumerate(self._av_steps):
+        for ti, t in enumerate(steps):
             idx = np.empty((per, 3, t + 1), dtype=np.int64)
             for slot in range(per):
                 r = base + ti * per + slot
                 for k in range(3):
                     for s_ in range(t + 1):
                         idx[slot, k, s_] = pos[(r, k * h + s_)]
-            self._av_idx.append(idx)
+            av_idx.append(idx)
+        all_idx = np.concatenate([i.reshape(-1) for i in av_idx])
+        # A slot g = ti * per + slot: its coefficients n_k gp[k, t, s] (k < 3, s <= t) go to
+        # vals[pos_pad[g, k, s]]; the padding (s > t) to one spare element past the end.
+        self._av_coef_pad = np.zeros((len(steps), 3, h))
+        self._av_pos_pad = np.full((len(steps) * per, 3, h), all_idx.size, dtype=np.intp)
+        start = 0
+        for ti, t in enumerate(steps):
+            self._av_coef_pad[ti, :, :t + 1] = self._gp[:, t, :t + 1]
+            seg = start + np.arange(per * 3 * (t + 1)).reshape(per, 3, t + 1)
+            self._av_pos_pad[ti * per:(ti + 1) * per, :, :t + 1] = seg
+            start += seg.size
         # Set up with a representative normal in every slot, so OSQP's row scaling (computed
         # once, at setup) fits the rows as they will be used; __init__ then zeroes them.
-        zero_at = np.concatenate([i.reshape(-1) for i in self._av_idx])
-        for ti, idx in enumerate(self._av_idx):
-            a_mat.data[idx] = (self._av_coef[ti] / math.sqrt(2.0))[None, :, :] * np.array([1.0, 1.0, 0.0])[None, :, None]
-        self._av_all_idx = zero_at.astype(np.int32)
-        self._av_vals = np.zeros(zero_at.size)
-        self._av_offsets = np.cumsum([0] + [i.size for i in self._av_idx])
+        for ti, idx in enumerate(av_idx):
+            coef = self._av_coef_pad[ti, :, :idx.shape[2]]
+            a_mat.data[idx] = (coef / math.sqrt(2.0))[None, :, :] * np.array([1.0, 1.0, 0.0])[None, :, None]
+        self._av_all_idx = all_idx.astype(np.int32)
+        self._av_vals_pad = np.zeros(all_idx.size + 1)
+        self._av_vals = self._av_vals_pad[:-1]  # a view: what OSQP gets
 
     def _set_alpha(self, alpha: float) -> None:
         """q = mq @ [lin_tm; v0; u_last] for the current weight alpha of |p_t|^2."""
@@ -521,6 +532,8 @@ class DistributedMpc:
         if self._avoid:  # the avoidance QP's buffers: [setpoints; slacks], [base rows; slacks; slots]
             self._q_av = np.full(self._nx, c.avoid_slack_linear)
             self._lo_av, self._up_av = self._l0_av.copy(), self._u0_av.copy()
+            self._lo_av_slots = self._lo_av[self._row_avoid:]  # a view: the slots' lower bounds
+            self._av_count = np.arange(c.max_obstacles * len(self._av_steps))
         self._no_obstacles = (np.zeros((0, h, 3)), np.zeros(0))
         self._free2 = [float(self._fp[k] @ self._fp[k]) for k in range(3)]  # |ftm e_k|^2
         # floats of the bound repair's no-op test (the common case)
@@ -792,37 +805,61 @@ class DistributedMpc:
         near = gap < c.avoid_activation_m
         if not near.any():
             return 0
-        per = c.avoid_rows_per_step
-        vals = self._av_vals
-        vals[:] = 0.0
-        lo = self._lo_av
-        lo[self._row_avoid:] = -_OSQP_INF  # unused slots: zero normals, no bound
-        free = p0 + self._av_fp * v0  # (T, 3) the free response: the rows are relative to it
-        used = 0
-        for ti in np.nonzero(near.any(axis=0))[0].tolist():
-            ks = np.nonzero(near[:, ti])[0]
-            if ks.size > per:
-                ks = ks[np.argsort(gap[ks, ti], kind="stable")[:per]]
-            d = diff[ks, ti]
-            length = dist[ks, ti][:, None]
-            # A plan point on the drone's own point has no direction: push away from where it is now.
-            flat = length[:, 0] < 1e-9
-            if flat.any():
-                d[flat] = p0 - pj[ks[flat], ti]
-                length[flat, 0] = np.maximum(np.linalg.norm(d[flat], axis=1), 1e-9)
-            nrm = d / length
-            if c.avoid_keep_right_rad > 0.0:
-                _keep_right(nrm, ref_rel[self._av_steps[ti]] + p0 - pbar[ti], c.avoid_keep_right_rad)
-            coef = self._av_coef[ti]  # (3, t+1)
-            seg = nrm[:, :, None] * coef[None, :, :]  # (s, 3, t+1)
-            start = self._av_offsets[ti]
-            vals[start:start + seg.size] = seg.reshape(-1)
-            rows = self._row_avoid + ti * per + np.arange(ks.size)
-            lo[rows] = np.einsum("si,si->s", nrm, pj[ks, ti] - free[ti]) + radii[ks]
-            used += ks.size
-        self._raw_av.update_data_mat(vals, self._av_all_idx)
+        ks, ti, slots = self._avoid_selection(near, gap)
+        # Gathers by ndarray.take (a fraction of fancy indexing's per-call cost at these sizes).
+        at = ks * len(self._av_steps) + ti  # each row's (drone, step) in the flattened (k, T) arrays
+        pj_rows = pj.reshape(-1, 3).take(at, axis=0)
+        nrm = self._avoid_normals(p0, pbar, diff.reshape(-1, 3).take(at, axis=0), dist.reshape(-1).take(at),
+                                  pj_rows, ti, ref_rel)
+        pad = self._av_vals_pad
+        pad.fill(0.0)  # unused slots: zero normals
+        pad[self._av_pos_pad.take(slots, axis=0)] = nrm[:, :, None] * self._av_coef_pad.take(ti, axis=0)
+        lo = self._lo_av_slots
+        lo.fill(-_OSQP_INF)  # unused slots: no bound
+        free = p0 + self._av_fp.take(ti, axis=0) * v0  # the free response at the rows' steps: rows are relative to it
+        lo[slots] = np.einsum("si,si->s", nrm, pj_rows - free) + radii.take(ks)
+        self._raw_av.update_data_mat(self._av_vals, self._av_all_idx)
         self.matrix_update_count += 1
-        return used
+        return int(slots.size)
+
+    def _avoid_selection(self, near: NDArray, gap: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """The rows of this tick, step by step: (drone, constrained step, slot) per row.
+
+        At a step with at most ``avoid_rows_per_step`` drones near, all of them in index order;
+        with more, the ones of smallest gap (ties in index order: a stable sort). Batched over the
+        steps: a per-step loop cost more in numpy calls than the arithmetic.
+        """
+        per = self.config.avoid_rows_per_step
+        ti, ks = np.nonzero(near.T)  # step-major, each step's drones in index order
+        rank = self._av_count[:ti.size] - np.searchsorted(ti, ti)  # place among its step's near drones
+        if ti.size > per and int(rank.max()) >= per:
+            return self._crowded_selection(near, gap)
+        return ks, ti, ti * per + rank
+
+    def _crowded_selection(self, near: NDArray, gap: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """`_avoid_selection` when a step has more drones near than rows: one stable argsort
+        over all steps, by gap at the crowded steps, by index (a tie everywhere) at the others."""
+        per = self.config.avoid_rows_per_step
+        count = near.sum(axis=0)  # (T,)
+        key = np.where(near, np.where(count > per, gap, 0.0), np.inf)
+        order = np.argsort(key, axis=0, kind="stable")[:per]  # (s, T): row r of each step
+        ti, rank = np.nonzero(np.arange(order.shape[0])[None, :] < count[:, None])  # step-major
+        return order[rank, ti], ti, ti * per + rank
+
+    def _avoid_normals(self, p0: NDArray, pbar: NDArray, d: NDArray, length: NDArray, pj_rows: NDArray,
+                       ti: NDArray, ref_rel: NDArray) -> NDArray:
+        """(s, 3) unit normals of the rows, from the drone's plan point to the linearisation point
+        (``d``, ``length``: that difference and its length, copies, changed here), turned for keep right."""
+        # A plan point on the drone's own point has no direction: push away from where it is now.
+        flat = length < 1e-9
+        if flat.any():
+            d[flat] = p0 - pj_rows[flat]
+            length[flat] = np.maximum(np.linalg.norm(d[flat], axis=1), 1e-9)
+        nrm = d / length[:, None]
+        if self.config.avoid_keep_right_rad > 0.0:
+            to_ref = ref_rel[self._av_steps] + p0 - pbar  # (T, 3)
+            _keep_right(nrm, to_ref.take(ti, axis=0), self.config.avoid_keep_right_rad)
+        return nrm
 
     def _neighbours(
         self, plans: ArrayLike | None, offs: ArrayLike | None, weights: ArrayLike | None,
@@ -1027,11 +1064,25 @@ def _keep_right(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], max_rad: 
     axis, in place, by max_rad x how squarely the drone blocks the way to the reference: 1 when
     the normal points straight back along `to_ref` (horizontal parts), 0 when it is beside it or
     behind. Turning the normal left tilts the tangent plane so the reference's pull slides the
-    plan to its own right, past the drone; the normal stays unit, so the row stays sufficient."""
-    gx, gy = float(to_ref[0]), float(to_ref[1])
-    glen = math.hypot(gx, gy)
-    if glen < 1e-9:
-        return
+    plan to its own right, past the drone; the normal stays unit, so the row stays sufficient.
+    ``to_ref``: (3,) for every row, or (s, 3) one per row; a row whose way to the reference has
+    no horizontal length is left as it is."""
+    ref = np.broadcast_to(to_ref, nrm.shape)
+    # math.hypot, not np.hypot: the two differ in the last bit, and the rows were made with this
+    glen = np.array([math.hypot(gx, gy) for gx, gy in ref[:, :2].tolist()])
+    turn = glen >= 1e-9
+    if turn.all():
+        _turn_left(nrm, ref[:, 0], ref[:, 1], glen, max_rad)
+    elif turn.any():
+        part = nrm[turn]
+        _turn_left(part, ref[turn, 0], ref[turn, 1], glen[turn], max_rad)
+        nrm[turn] = part
+
+
+def _turn_left(nrm: NDArray[np.float64], gx: NDArray[np.float64], gy: NDArray[np.float64],
+               glen: NDArray[np.float64], max_rad: float) -> None:
+    """`_keep_right`'s rotation of the rows, in place, for ways to the reference (gx, gy) of
+    horizontal length glen > 0."""
     nh = np.hypot(nrm[:, 0], nrm[:, 1])
     ok = nh > 1e-9
     squarely = np.where(ok, -(nrm[:, 0] * gx + nrm[:, 1] * gy) / (np.where(ok, nh, 1.0) * glen), 0.0)

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from agent.control.mpc import DistributedMpc, MpcConfig, _keep_right
@@ -165,3 +165,241 @@ def test_keep_right_turns_a_normal_left_by_at_most_the_angle_and_keeps_it_unit(n
     assert turned <= math.radians(deg) + 1e-9
     if float(h_in @ to_ref[:2]) >= 0.0:  # the drone is not in the way to the reference
         assert np.array_equal(out, v)
+
+
+# ---------------------------------------------------------------- the batched rows = the per-step loop
+_INF = 1.0e30  # OSQP_INFTY
+
+
+def _keep_right_before(nrm: np.ndarray, to_ref: np.ndarray, max_rad: float) -> None:
+    """Reference: `_keep_right` before the batch, one way to the reference for all rows."""
+    gx, gy = float(to_ref[0]), float(to_ref[1])
+    glen = math.hypot(gx, gy)
+    if glen < 1e-9:
+        return
+    nh = np.hypot(nrm[:, 0], nrm[:, 1])
+    ok = nh > 1e-9
+    squarely = np.where(ok, -(nrm[:, 0] * gx + nrm[:, 1] * gy) / (np.where(ok, nh, 1.0) * glen), 0.0)
+    ang = -max_rad * np.clip(squarely, 0.0, 1.0)
+    cs, sn = np.cos(ang), np.sin(ang)
+    n0 = nrm[:, 0].copy()
+    nrm[:, 0] = cs * n0 - sn * nrm[:, 1]
+    nrm[:, 1] = sn * n0 + cs * nrm[:, 1]
+
+
+def _avoid_bounds_before(mpc: DistributedMpc, p0: np.ndarray, v0: np.ndarray, obs: np.ndarray,
+                         radii: np.ndarray, ref_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """Reference: `DistributedMpc._avoid_bounds` before the batch (a Python loop over the constrained
+    steps), as (the A values of every slot, the slots' lower bounds, rows used) without touching
+    OSQP; None when no drone is near (the tick leaves A and the bounds alone)."""
+    c = mpc.config
+    steps = mpc._av_steps
+    per = c.avoid_rows_per_step
+    if mpc._prev_u is not None:
+        pbar = (mpc._av_g @ mpc._prev_u.T.reshape(-1) + mpc._av_f @ v0).reshape(-1, 3) + p0
+    else:
+        pbar = p0 + mpc._av_t_s[:, None] * v0
+    pj = obs[:, steps, :]
+    diff = pbar[None, :, :] - pj
+    dist = np.sqrt(np.einsum("kti,kti->kt", diff, diff))
+    gap = dist - radii[:, None]
+    near = gap < c.avoid_activation_m
+    if not near.any():
+        return None
+    offsets = np.cumsum([0] + [per * 3 * (t + 1) for t in steps])
+    vals = np.zeros(offsets[-1])
+    lo = np.full(len(steps) * per, -_INF)
+    free = p0 + mpc._av_fp * v0
+    used = 0
+    for ti in np.nonzero(near.any(axis=0))[0].tolist():
+        ks = np.nonzero(near[:, ti])[0]
+        if ks.size > per:
+            ks = ks[np.argsort(gap[ks, ti], kind="stable")[:per]]
+        d = diff[ks, ti]
+        length = dist[ks, ti][:, None]
+        flat = length[:, 0] < 1e-9
+        if flat.any():
+            d[flat] = p0 - pj[ks[flat], ti]
+            length[flat, 0] = np.maximum(np.linalg.norm(d[flat], axis=1), 1e-9)
+        nrm = d / length
+        if c.avoid_keep_right_rad > 0.0:
+            _keep_right_before(nrm, ref_rel[steps[ti]] + p0 - pbar[ti], c.avoid_keep_right_rad)
+        t = steps[ti]
+        seg = nrm[:, :, None] * mpc._gp[None, :, t, :t + 1]
+        vals[offsets[ti]:offsets[ti] + seg.size] = seg.reshape(-1)
+        lo[ti * per + np.arange(ks.size)] = np.einsum("si,si->s", nrm, pj[ks, ti] - free[ti]) + radii[ks]
+        used += ks.size
+    return vals, lo, used
+
+
+class _MatRecorder:
+    """Stands in for OSQP's matrix update: keeps what the MPC would have written into A."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def __call__(self, a_x: np.ndarray, a_idx: np.ndarray) -> None:
+        self.calls.append((a_x.copy(), a_idx.copy()))
+
+
+_MPCS: dict[tuple, DistributedMpc] = {}
+
+
+def _linearisation_points(mpc: DistributedMpc, p0: np.ndarray, v0: np.ndarray) -> np.ndarray:
+    """(T, 3) the plan points the rows are linearised about, as `_avoid_bounds` makes them."""
+    if mpc._prev_u is not None:
+        return (mpc._av_g @ mpc._prev_u.T.reshape(-1) + mpc._av_f @ v0).reshape(-1, 3) + p0
+    return p0 + mpc._av_t_s[:, None] * v0
+
+
+def _recording_mpc(h: int, stride: int, per: int, max_obstacles: int, keep_right: bool) -> DistributedMpc:
+    key = (h, stride, per, max_obstacles, keep_right)
+    if key not in _MPCS:
+        mpc = DistributedMpc(MpcConfig(horizon_steps=h, max_obstacles=max_obstacles, avoid_stride=stride,
+                                       avoid_rows_per_step=per,
+                                       avoid_keep_right_rad=math.radians(30.0) if keep_right else 0.0))
+        mpc._raw_av.update_data_mat = _MatRecorder()
+        _MPCS[key] = mpc
+    return _MPCS[key]
+
+
+@st.composite
+def _obstacle_sets(draw: st.DrawFn) -> tuple:
+    h = draw(st.sampled_from([6, 20]))
+    stride = draw(st.sampled_from([1, 3, 4]))
+    per = draw(st.integers(1, 6))
+    k = draw(st.integers(1, 16))
+    keep_right = draw(st.booleans())
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    grid = draw(st.booleans())  # integer coordinates and speeds: exact ties in distance and gap
+    spread_m = draw(st.sampled_from([1.0, 3.0, 40.0]))  # 40: mostly no drone near
+    mpc = _recording_mpc(h, stride, per, k + 2, keep_right)
+    p0 = rng.integers(-3, 4, 3).astype(float) if grid else rng.normal(size=3) * 5.0
+    still = draw(st.booleans())  # at rest, no plan: the plan points are the drone's own point
+    v0 = np.zeros(3) if still else rng.integers(-1, 2, 3).astype(float) if grid else rng.normal(size=3)
+    prev_u = None if still or grid or draw(st.booleans()) else rng.normal(size=(h, 3))
+    mpc._prev_u = prev_u
+    pbar = _linearisation_points(mpc, p0, v0)
+    pbar_h = np.zeros((h, 3))
+    pbar_h[mpc._av_steps] = pbar
+    if grid:
+        obs = pbar_h[None] + rng.integers(-2, 3, (k, h, 3)).astype(float)
+        radii = rng.integers(0, 3, k).astype(float)
+    else:
+        obs = pbar_h[None] + rng.normal(size=(k, h, 3)) * spread_m
+        radii = rng.uniform(0.0, 3.0, k)
+    for j in range(k):  # some drones a copy of another (tied gaps), some on the plan point (flat)
+        kind = draw(st.sampled_from(["own", "own", "copy", "flat"]))
+        if kind == "copy" and j:
+            obs[j], radii[j] = obs[j - 1], radii[j - 1]
+        elif kind == "flat":
+            obs[j, mpc._av_steps] = pbar
+    ref_rel = rng.normal(size=(h, 3)) * draw(st.sampled_from([0.0, 1.0, 10.0]))
+    above = rng.random(h) < draw(st.sampled_from([0.0, 0.5, 1.0]))
+    ref_rel[above, :2] = pbar_h[above, :2] - p0[:2]  # straight above or below: no way to turn for
+    return mpc, p0, v0, obs, radii, ref_rel
+
+
+def _what_it_covers(mpc: DistributedMpc, p0: np.ndarray, v0: np.ndarray, obs: np.ndarray, radii: np.ndarray,
+                    ref_rel: np.ndarray) -> list[str]:
+    """Labels for hypothesis' statistics: the cases the batch has to get right."""
+    pbar = _linearisation_points(mpc, p0, v0)
+    dist = np.linalg.norm(pbar[None] - obs[:, mpc._av_steps], axis=2)
+    gap = dist - radii[:, None]
+    near = gap < mpc.config.avoid_activation_m
+    crowded = near.sum(axis=0) > mpc.config.avoid_rows_per_step
+    if not near.any():
+        return ["no drone near"]
+    out = []
+    if crowded.any():
+        out.append("more drones near than rows at a step")
+        tied = [len(set(gap[near[:, t], t].tolist())) < near[:, t].sum() for t in np.nonzero(crowded)[0]]
+        if any(tied):
+            out.append("tied gaps at a crowded step")
+    if (near & (dist < 1e-9)).any():
+        out.append("a drone's plan point on the linearisation point (no direction)")
+    if near.any(axis=0).sum() > 1:
+        out.append("rows at more than one step")
+    if mpc.config.avoid_keep_right_rad > 0.0:
+        to_ref = ref_rel[mpc._av_steps] + p0 - pbar
+        level = np.hypot(to_ref[:, 0], to_ref[:, 1])[near.any(axis=0)] < 1e-9
+        out.append("keep right, " + ("some steps without a way to turn for" if level.any() else "every step turns"))
+    return out
+
+
+@settings(max_examples=400, deadline=None)
+@given(case=_obstacle_sets())
+def test_the_batched_avoidance_rows_are_the_per_step_loop_bit_for_bit(case: tuple) -> None:
+    mpc, p0, v0, obs, radii, ref_rel = case
+    want = _avoid_bounds_before(mpc, p0, v0, obs, radii, ref_rel)
+    recorder = mpc._raw_av.update_data_mat
+    recorder.calls.clear()
+    lo_before = mpc._lo_av.copy()
+    used = mpc._avoid_bounds(p0, v0, obs, radii, ref_rel)
+    for label in _what_it_covers(mpc, p0, v0, obs, radii, ref_rel):
+        event(label)
+    if want is None:
+        assert used == 0 and not recorder.calls
+        assert mpc._lo_av.tobytes() == lo_before.tobytes()
+        return
+    vals, lo, used_want = want
+    assert used == used_want
+    (a_x, a_idx), = recorder.calls
+    assert np.array_equal(a_idx, mpc._av_all_idx)
+    assert a_x.tobytes() == vals.tobytes()  # bits, signed zeros included
+    assert mpc._lo_av[mpc._row_avoid:].tobytes() == lo.tobytes()
+    assert mpc._lo_av[:mpc._row_avoid].tobytes() == lo_before[:mpc._row_avoid].tobytes()
+
+
+@settings(max_examples=200, deadline=None)
+@given(rows=st.integers(1, 12), seed=st.integers(0, 2**32 - 1), deg=st.floats(0.0, 60.0),
+       scale=st.sampled_from([0.0, 1e-10, 1.0, 10.0]))
+def test_keep_right_with_one_way_per_row_is_the_rows_one_at_a_time(rows: int, seed: int, deg: float,
+                                                                    scale: float) -> None:
+    rng = np.random.default_rng(seed)
+    nrm = rng.normal(size=(rows, 3))
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    nrm[rng.random(rows) < 0.2, :2] = 0.0  # straight up or down: no horizontal part
+    to_ref = rng.normal(size=(rows, 3)) * scale
+    got = nrm.copy()
+    _keep_right(got, to_ref, math.radians(deg))
+    for r in range(rows):
+        want = nrm[r:r + 1].copy()
+        _keep_right_before(want, to_ref[r], math.radians(deg))
+        assert got[r].tobytes() == want[0].tobytes()
+
+
+def test_a_flight_with_the_batched_rows_is_the_flight_with_the_per_step_loop() -> None:
+    """End to end, keep right on, a drone dead ahead and two beside the way: the same QP data every
+    tick, so OSQP's answers are the same bits."""
+    def make() -> DistributedMpc:
+        return DistributedMpc(MpcConfig(max_speed_xy_m_s=3.0, max_obstacles=4, avoid_rows_per_step=2,
+                                        time_limit_s=1.0, avoid_keep_right_rad=math.radians(30.0)))
+
+    new, old = make(), make()
+
+    def before(p0, v0, obs, radii, ref_rel) -> int:  # noqa: ANN001 - _avoid_bounds' signature
+        out = _avoid_bounds_before(old, p0, v0, obs, radii, ref_rel)
+        if out is None:
+            return 0
+        vals, lo, used = out
+        old._lo_av[old._row_avoid:] = lo
+        old._raw_av.update_data_mat(vals, old._av_all_idx)
+        return used
+
+    old._avoid_bounds = before
+    goal = np.array([10.0, 0.0, -5.0])
+    drones = np.array([[4.0, 0.0, -5.0], [5.0, 1.5, -5.0], [5.0, -1.5, -5.2]])
+    plans = np.repeat(drones[:, None, :], H, axis=1)
+    radii = np.full(3, RADIUS_M)
+    p, v = np.array([0.0, 0.0, -5.0]), np.zeros(3)
+    rows = 0
+    for _ in range(150):
+        a = new.solve(p, v, goal, obstacle_plans_ned_m=plans, obstacle_radii_m=radii)
+        b = old.solve(p, v, goal, obstacle_plans_ned_m=plans, obstacle_radii_m=radii)
+        assert (a.source, a.status, a.iterations, a.avoid_rows) == (b.source, b.status, b.iterations, b.avoid_rows)
+        assert a.plan_cmd_ned_m_s.tobytes() == b.plan_cmd_ned_m_s.tobytes()
+        rows += a.avoid_rows
+        pos, vel = new.predict(p, v, np.repeat(a.command_vel_ned_m_s[None], H, axis=0))
+        p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
+    assert rows > 150  # the rows were in use: more than one per tick on average
