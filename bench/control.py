@@ -23,6 +23,10 @@ OSQP; ``filter_*`` the safety filter (``SafetyFilter.filter``).
 Timings on a shared, loaded machine are pessimistic: a tick that the scheduler preempts takes
 a whole time slice (~4 ms) longer. ``cpu_*`` (the thread's CPU time for the same ticks) and
 ``preempted_ticks`` (wall - CPU > 200 us) show how much of a wall-clock tail is the machine's.
+``control_step_cases``: the agent's whole control step, ``ControlStep.run`` (neighbour picture,
+dead-time prediction, obstacle choice, MPC, filter, published plan), built as the agent builds it
+from the shipped config, at H = 20 with 6 formation neighbours, with 0 and 10 avoidance-only ones
+(``simulate_control_step``); ``glue_*`` is run minus its MPC and filter stages.
 ``--rt`` runs the process as a deployed control loop would be (SCHED_FIFO priority 10, if
 permitted; single-threaded; the kernel's RT throttling leaves the core 5 % to others) and says so
 in ``scheduling``. BLAS is single-threaded either way (the matrices are tiny).
@@ -107,8 +111,24 @@ class CaseResult:
     instances: list[Instance] = field(default_factory=list)
 
 
+STEP_HORIZON = 20  # the shipped control.horizon_steps: the ControlStep cases run the shipped config
 AVOID_RADIUS_M = 2.3  # the shipped config's avoidance radius (safety 1.5 + filter margin 0.5 + 0.3)
 AVOID_RING_M = 9.5    # the avoidance-only drones fly a ring round the formation centre, 3.7 m outside its drones
+
+
+def _centre(t_s: np.ndarray) -> np.ndarray:
+    """The formation centre at times t_s (...,): a 40 m radius circle in NE at 2 m/s, 10 m up."""
+    w = 0.05  # rad/s
+    return np.stack([40.0 * np.sin(w * t_s), 40.0 * (1.0 - np.cos(w * t_s)),
+                     np.full_like(t_s, -ALTITUDE_M)], axis=-1)
+
+
+def _ring(extra: int) -> np.ndarray:
+    """(extra, 3) the avoidance-only drones' offsets from the centre: a ring AVOID_RING_M round it."""
+    if not extra:
+        return np.zeros((0, 3))
+    return formation_slots("polygon", extra, 2 * AVOID_RING_M * math.sin(math.pi / extra),
+                           altitude_m=ALTITUDE_M) - np.array([0.0, 0.0, -ALTITUDE_M])
 
 
 def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
@@ -137,13 +157,8 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
     last = np.zeros((n, 3))
     steps_ahead = np.arange(1, horizon + 1)
 
-    def centre(t_s: np.ndarray) -> np.ndarray:
-        w = 0.05  # rad/s: a 40 m radius circle at 2 m/s
-        return np.stack([40.0 * np.sin(w * t_s), 40.0 * (1.0 - np.cos(w * t_s)),
-                         np.full_like(t_s, -ALTITUDE_M)], axis=-1)
-
-    ring = formation_slots("polygon", extra, 2 * AVOID_RING_M * math.sin(math.pi / extra),
-                           altitude_m=ALTITUDE_M) - np.array([0.0, 0.0, -ALTITUDE_M]) if extra else np.zeros((0, 3))
+    centre = _centre
+    ring = _ring(extra)
     plans = pos[:, None, :] + np.zeros((n, horizon, 3))
     out = CaseResult()
     for tick in range(ticks):
@@ -207,6 +222,159 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
             d_ring = np.sqrt(np.sum((pos[:, None] - ring_next[None]) ** 2, axis=2))
             out.min_sep_to_ring_m = min(out.min_sep_to_ring_m, float(d_ring.min()))
     return out
+
+
+class _AgentModels:
+    """What the Agent's model builders read (``cfg``, ``graph_neighbours``), so the bench builds
+    the MPC and the safety filters with agent.runtime.app's own code, not a copy of it (imported
+    when used, like the filter in ``_load_filter``)."""
+
+    def __init__(self, cfg, k: int) -> None:  # noqa: ANN001 - a SwarmConfig (its sections are a drone's)
+        self.cfg = cfg
+        self.graph_neighbours = tuple(range(k))
+
+    def _build_models(self, response):  # noqa: ANN001, ANN202 - VelocityResponse -> (DistributedMpc, SafetyFilter)
+        from agent.runtime.app import Agent
+
+        return Agent._build_models(self, response)
+
+    def _build_mpc(self, response):  # noqa: ANN001, ANN202
+        from agent.runtime.app import Agent
+
+        return Agent._build_mpc(self, response)
+
+    def _build_filter(self, response):  # noqa: ANN001, ANN202
+        from agent.runtime.app import Agent
+
+        return Agent._build_filter(self, response)
+
+
+def _agent_control_step(cfg, k: int):  # noqa: ANN001, ANN202 - SwarmConfig -> (ControlStep, VelocityResponse)
+    """A drone's ControlStep as agent.runtime.app.Agent.__init__ builds it (the PX4 prior, the
+    shipped config: avoidance of the nearest traffic.avoid_max_drones, keep right, slew limit)."""
+    from agent.control.safety import LAG_MARGIN_FLOOR_M
+    from agent.runtime.app import response_prior
+    from agent.runtime.clock import MonotonicClock
+    from agent.runtime.control_step import ControlStep
+
+    c = cfg.control
+    prior, _ = response_prior(cfg, "px4")
+    models = _AgentModels(cfg, k)
+    mpc, safety = models._build_models(prior)
+    step = ControlStep(
+        mpc, safety, MonotonicClock(), horizon_steps=c.horizon_steps, dt_s=c.mpc_dt_s,
+        max_neighbours=max(1, k), consensus_gain=c.consensus_gain, max_speed_m_s=c.max_speed_xy_m_s,
+        mpc_budget_s=c.stage_budget_s.mpc, fallback_safety=models._build_filter(prior), response=prior,
+        models=models._build_models, command_period_s=1.0 / c.rate_hz, max_obstacles=cfg.traffic.avoid_max_drones,
+        avoid_radius_m=cfg.safety.safety_distance_m + LAG_MARGIN_FLOOR_M + cfg.traffic.avoid_margin_m,
+    )
+    return step, prior
+
+
+@dataclass
+class StepCaseResult:
+    """Per drone-tick timings of ``ControlStep.run`` (us) and what the ticks did."""
+
+    tick_us: list[float] = field(default_factory=list)
+    tick_cpu_us: list[float] = field(default_factory=list)
+    mpc_us: list[float] = field(default_factory=list)
+    filter_us: list[float] = field(default_factory=list)
+    sources: dict[str, int] = field(default_factory=dict)
+    over_budget: int = 0
+    min_sep_m: float = math.inf
+    min_sep_to_ring_m: float = math.inf
+
+
+def simulate_control_step(k: int, ticks: int, seed: int, extra: int) -> StepCaseResult:
+    """The closed loop of ``simulate``, each drone ticking the agent's whole ControlStep.run.
+
+    At the shipped rate (100 Hz) and horizon, with the PX4 prior (dead time 0.08 s) as the
+    vehicle: a first-order lag per axis acting on the setpoint sent a dead time ago (plus small
+    velocity noise). A tick reads the other drones' state and plan as published one tick before
+    (age: one period), and the ``extra`` avoidance-only drones flying their ring, fresh; its own
+    state is measured at the tick, with the setpoints sent since a dead time before.
+    """
+    from agent.config import default_config
+    from agent.runtime.control_step import NeighbourInput, StepInput
+
+    cfg = default_config()
+    period_s, dt, h = 1.0 / cfg.control.rate_hz, cfg.control.mpc_dt_s, cfg.control.horizon_steps
+    assert h == STEP_HORIZON, f"the shipped horizon is {h}, the case is named for {STEP_HORIZON}"
+    n = k + 1
+    built = [_agent_control_step(cfg, k) for _ in range(n)]
+    prior = built[0][1]
+    lead_s, lag_ticks = prior.dead_time_s, round(prior.dead_time_s / period_s)
+    coef = np.array([discretise_lag(t, period_s) for t in prior.tau_ned_s])
+    a, bv, apv, bp = (coef[:, i] for i in range(4))
+    rng = np.random.default_rng(seed)
+    slots = formation_slots("polygon", n, 5.0, altitude_m=ALTITUDE_M)
+    rel_slots = slots - np.array([0.0, 0.0, -ALTITUDE_M])
+    pos = slots + rng.normal(scale=0.5, size=(n, 3)) * np.array([1.0, 1.0, 0.3])
+    vel = np.zeros((n, 3))
+    published = [(pos[i].copy(), vel[i].copy(), np.empty((0, 3))) for i in range(n)]
+    sent: list[list[np.ndarray]] = [[] for _ in range(n)]  # setpoints by tick
+    ring = _ring(extra)
+    ahead_s = dt * np.arange(1, h + 1)
+    out = StepCaseResult()
+    for tick in range(ticks):
+        now_s = tick * period_s
+        ring_pos = _centre(np.array([now_s]))[0] + ring
+        ring_vel = (_centre(np.array([now_s + period_s]))[0] - _centre(np.array([now_s]))[0]) / period_s
+        ring_plans = _centre(now_s + ahead_s)[None, :, :] + ring[:, None, :]
+        ref_c = _centre(now_s + lead_s + ahead_s)
+        others = [NeighbourInput(n + r, ring_pos[r], ring_vel, ring_plans[r], dt, 0.0, False) for r in range(extra)]
+        new_published = []
+        for i, (step, _) in enumerate(built):
+            nb = [j for j in range(n) if j != i]
+            mates = [NeighbourInput(j, *published[j], dt, period_s, True) for j in nb]
+            first = max(0, tick - lag_ticks - 1)
+            inp = StepInput(now_s, pos[i], vel[i], ref_c + rel_slots[i], slots[i] - slots[nb], tuple(mates + others),
+                            own_stamp_s=now_s, command_times_s=period_s * np.arange(first, tick),
+                            commands_ned_m_s=np.array(sent[i][first:tick]).reshape(-1, 3))
+            c0 = time.thread_time()
+            t0 = time.perf_counter()
+            res = step.run(inp)
+            t1 = time.perf_counter()
+            c1 = time.thread_time()
+            sent[i].append(res.command_vel_ned_m_s)
+            new_published.append((*res.state_now, res.plan_pos_ned_m))
+            if tick < WARMUP_TICKS:
+                continue
+            out.tick_us.append((t1 - t0) * 1e6)
+            out.tick_cpu_us.append((c1 - c0) * 1e6)
+            out.mpc_us.append(res.mpc_s * 1e6)
+            out.filter_us.append(res.filter_s * 1e6)
+            out.sources[res.source] = out.sources.get(res.source, 0) + 1
+            out.over_budget += bool(res.mpc_over_budget)
+        published = new_published
+        acting = np.array([sent[i][tick - lag_ticks] if tick >= lag_ticks else np.zeros(3) for i in range(n)])
+        pos = pos + apv * vel + bp * acting
+        vel = a * vel + bv * acting + rng.normal(scale=0.01, size=(n, 3))
+        d = np.sqrt(np.sum((pos[:, None] - pos[None]) ** 2, axis=2)) + np.eye(n) * 1e9
+        out.min_sep_m = min(out.min_sep_m, float(d.min()))
+        if extra:
+            ring_next = _centre(np.array([now_s + period_s]))[0] + ring
+            out.min_sep_to_ring_m = min(out.min_sep_to_ring_m,
+                                        float(np.sqrt(np.sum((pos[:, None] - ring_next[None]) ** 2, axis=2)).min()))
+    return out
+
+
+def _step_case(horizon: int, k: int, extra: int, r: StepCaseResult) -> dict:
+    """The JSON of one ControlStep case; ``glue`` = the whole run minus the MPC's and the filter's stages."""
+    cfg_note = "shipped config (default_config), PX4 prior, ControlStep built as agent.runtime.app builds it"
+    glue = [t - m - f for t, m, f in zip(r.tick_us, r.mpc_us, r.filter_us)]
+    return {
+        "horizon": horizon, "neighbours": k, "avoidance_only_neighbours": extra, "what": cfg_note,
+        "samples": len(r.tick_us),
+        "p50_us": _pct(r.tick_us, 50), "p99_us": _pct(r.tick_us, 99), "max_us": max(r.tick_us),
+        "cpu_p50_us": _pct(r.tick_cpu_us, 50), "cpu_p99_us": _pct(r.tick_cpu_us, 99),
+        "preempted_ticks": int(sum(w - c > 200.0 for w, c in zip(r.tick_us, r.tick_cpu_us))),
+        "mpc_p50_us": _pct(r.mpc_us, 50), "mpc_p99_us": _pct(r.mpc_us, 99),
+        "filter_p50_us": _pct(r.filter_us, 50), "filter_p99_us": _pct(r.filter_us, 99),
+        "glue_p50_us": _pct(glue, 50), "glue_p99_us": _pct(glue, 99),
+        "mpc_over_budget_ticks": r.over_budget, "sources": r.sources, "min_separation_m": r.min_sep_m,
+        "min_separation_to_avoidance_only_m": r.min_sep_to_ring_m if extra else None,
+    }
 
 
 def chapter_cvxpy_tick(cfg: MpcConfig, inst: Instance):  # noqa: ANN201
@@ -290,6 +458,10 @@ def main(argv: list[str] | None = None) -> int:
                 "min_separation_to_avoidance_only_m": r.min_sep_to_ring_m if avoid else None,
             })
     assert ref_case is not None
+    step_cases = []
+    for extra in (0, 10):  # the agent's whole control step, H = 20, 6 formation neighbours
+        r = simulate_control_step(6, WARMUP_TICKS + max(30, ticks_target // 7), args.seed, extra)
+        step_cases.append(_step_case(STEP_HORIZON, 6, extra, r))
     cfg20 = MpcConfig(horizon_steps=20)
     filt = _load_filter(cfg20)
     cvx_us: list[float] = []
@@ -308,6 +480,7 @@ def main(argv: list[str] | None = None) -> int:
     cvx_p50 = _pct(cvx_us, 50)
     result = {
         "cases": cases,
+        "control_step_cases": step_cases,
         "speedup_vs_cvxpy": cvx_p50 / mpc_p50,
         "cvxpy_p50_us": cvx_p50,
         "cvxpy_p99_us": _pct(cvx_us, 99),

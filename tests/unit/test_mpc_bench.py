@@ -29,5 +29,11 @@ def test_bench_quick_prints_one_json_object_with_every_case() -> None:
         assert 0 < c["p50_us"] <= c["p99_us"]
         assert c["solve_only_p50_us"] > 0
         assert sum(c["sources"].values()) == c["samples"]
+    steps = {c["avoidance_only_neighbours"]: c for c in result["control_step_cases"]}
+    assert set(steps) == {0, 10}  # the agent's whole ControlStep.run, H = 20, 6 formation neighbours
+    for c in steps.values():
+        assert c["samples"] > 0 and 0 < c["p50_us"] <= c["p99_us"]
+        assert c["mpc_p50_us"] > 0 and c["glue_p50_us"] > 0
+        assert sum(c["sources"].values()) == c["samples"]
     assert result["speedup_vs_cvxpy"] > 0 and result["cvxpy_p50_us"] > 0
     assert result["cvxpy_vs_mpc_cost_rel_diff_max"] is None or result["cvxpy_vs_mpc_cost_rel_diff_max"] < 1e-2
