@@ -1067,13 +1067,13 @@ def _keep_right(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], max_rad: 
     plan to its own right, past the drone; the normal stays unit, so the row stays sufficient.
     ``to_ref``: (3,) for every row, or (s, 3) one per row; a row whose way to the reference has
     no horizontal length is left as it is."""
-    ref = np.broadcast_to(to_ref, nrm.shape)
+    ref = to_ref.reshape(-1, 3)  # one row broadcasts over all the normals
     # math.hypot, not np.hypot: the two differ in the last bit, and the rows were made with this
     glen = np.array([math.hypot(gx, gy) for gx, gy in ref[:, :2].tolist()])
     turn = glen >= 1e-9
     if turn.all():
         _turn_left(nrm, ref[:, 0], ref[:, 1], glen, max_rad)
-    elif turn.any():
+    elif turn.any():  # only with one way per row
         part = nrm[turn]
         _turn_left(part, ref[turn, 0], ref[turn, 1], glen[turn], max_rad)
         nrm[turn] = part
