@@ -480,8 +480,9 @@ class DistributedMpc:
             seg = start + np.arange(per * 3 * (t + 1)).reshape(per, 3, t + 1)
             self._av_pos_pad[ti * per:(ti + 1) * per, :, :t + 1] = seg
             start += seg.size
-        # Set up with a representative normal in every slot, so OSQP's row scaling (computed
-        # once, at setup) fits the rows as they will be used; __init__ then zeroes them.
+        # Set up with a representative normal in every slot; the first tick with rows overwrites
+        # them all. OSQP 1.x re-runs its scaling on every matrix update (unscale, update, Ruiz,
+        # full refactorisation), so the scaling fitted to these at setup does not stay.
         for ti, idx in enumerate(av_idx):
             coef = self._av_coef_pad[ti, :, :idx.shape[2]]
             a_mat.data[idx] = (coef / math.sqrt(2.0))[None, :, :] * np.array([1.0, 1.0, 0.0])[None, :, None]
