@@ -5,6 +5,7 @@ Key expressions (all under `swarm/<swarm>/`):
     agent/<id>/state    StateMsg (state + predicted plan), at the tick rate / publish_divisor
     agent/<id>/alive    liveliness token, held for the life of the process
     agent/<id>/health   HealthMsg at 1 Hz
+    agent/<id>/seen/<j> queryable: drone <id>'s last StateMsg from drone j, its age in the attachment
     cmd/reference       ReferenceMsg from the coordinator (swarmctl)
     cmd/mission         MissionCmdMsg from the coordinator
 
@@ -20,11 +21,18 @@ Why it is built like this:
   the TCP link drops; hung: the 1 s link lease expires), or when nothing came for lost_after_s.
 - Every refused payload is dropped, counted per reason and logged (rate-limited); nothing
   raised in a callback can reach Zenoh.
+- A drone whose agent died stops publishing, but its autopilot holds it in the air: a drone
+  that subscribes to it later would never hear of it. So every drone answers queries for the
+  last state it holds of others (`agent/<id>/seen/<j>`, the message as received and its age),
+  and asks the swarm whenever it subscribes to a drone. The answer enters the slot with its
+  true age, so the drone is lost (a still obstacle) or stale as it really is.
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import struct
 import threading
 import time
 from collections import deque
@@ -53,6 +61,7 @@ __all__ = [
     "state_key",
     "alive_key",
     "health_key",
+    "seen_key",
     "reference_key",
     "mission_key",
 ]
@@ -73,6 +82,17 @@ def alive_key(swarm: str, drone_id: int | str) -> str:
 
 def health_key(swarm: str, drone_id: int | str) -> str:
     return f"swarm/{swarm}/agent/{drone_id}/health"
+
+
+def seen_key(swarm: str, holder_id: int | str, drone_id: int | str) -> str:
+    """Where `holder_id` answers with the last state it holds of `drone_id`."""
+    return f"swarm/{swarm}/agent/{holder_id}/seen/{drone_id}"
+
+
+#: The age (s) that comes with a state answered from another drone's memory: little-endian float64.
+_SEEN_AGE = struct.Struct("<d")
+#: An answered state older than this is refused (nobody avoids a drone on hour-old news).
+SEEN_MAX_AGE_S = 3600.0
 
 
 def reference_key(swarm: str) -> str:
@@ -118,6 +138,8 @@ class Received:
 
     msg: Any
     received_s: float
+    #: The payload as it arrived (states only): what this drone answers when asked what it saw.
+    payload: bytes | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -245,11 +267,15 @@ class _BusBase:
             log.info("drone %d is back (liveliness token present)", drone_id)
 
     def _admit(self, key: str, key_id: int | None, payload: bytes, allowed: Collection[int], expect: MsgType,
-               max_plan_len: int = 200) -> tuple[Any, float] | None:
-        """Decode + validate + replay check; None if dropped (counted)."""
+               max_plan_len: int = 200, replay_check: bool = True) -> tuple[Any, float] | None:
+        """Decode + validate + replay check (off for a message retold from memory, which may be
+        one this bus took before); None if dropped (counted)."""
         now = self._clock()
         try:
-            msg = self._receiver.accept(key_id, payload, allowed, expect=expect, max_plan_len=max_plan_len)
+            if replay_check:
+                msg = self._receiver.accept(key_id, payload, allowed, expect=expect, max_plan_len=max_plan_len)
+            else:
+                msg = wire.decode(key_id, payload, allowed, max_plan_len=max_plan_len, expect=expect)
         except WireError as exc:
             self._drop(exc.reason, key, exc.detail)
             return None
@@ -298,6 +324,19 @@ class _BusBase:
         self.close()
 
 
+#: How long a query for others' memory of a drone waits for answers (s).
+SEEN_QUERY_TIMEOUT_S = 2.0
+
+
+def _parse_ids(parameters: str) -> list[int]:
+    """`ids=3,7` -> [3, 7]; anything else in the parameters is ignored, bad ids are skipped."""
+    for item in parameters.split(";"):
+        name, _, value = item.partition("=")
+        if name == "ids":
+            return [int(v) for v in value.split(",") if v.isdigit() and len(v) <= 5]
+    return []
+
+
 class SwarmBus(_BusBase):
     """One drone's view of the swarm bus. Thread-safe; callbacks never block the loop."""
 
@@ -334,6 +373,8 @@ class SwarmBus(_BusBase):
             self._declared.append(self._health_pub)
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/cmd/**", self._guarded(self._on_cmd)))
+            self._declared.append(self.session.declare_queryable(
+                seen_key(swarm_name, own_id, "*"), self._guarded(self._on_seen_query)))
             if watch_health:
                 self._declared.append(self.session.declare_subscriber(
                     f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_health)))
@@ -364,9 +405,12 @@ class SwarmBus(_BusBase):
                     pass
                 with self._lock:
                     self._slots.pop(drone_id, None)
-            for drone_id in sorted(wanted - set(self._subs)):
+            added = sorted(wanted - set(self._subs))
+            for drone_id in added:
                 self._subs[drone_id] = self.session.declare_subscriber(
                     state_key(self.swarm, drone_id), self._guarded(self._state_callback(drone_id)))
+        if added:
+            self._ask_seen(added)
 
     def subscribed_ids(self) -> frozenset[int]:
         with self._subs_lock:
@@ -375,15 +419,67 @@ class SwarmBus(_BusBase):
     def _state_callback(self, drone_id: int) -> Callable[[zenoh.Sample], None]:
         def on_state(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, MsgType.STATE,
-                              self.max_plan_len)
+            payload = sample.payload.to_bytes()
+            got = self._admit(key, drone_id, payload, self.allowed_ids, MsgType.STATE, self.max_plan_len)
             if got is None:
                 return
             msg, now = got
             with self._lock:
                 if drone_id in self._subs:  # a late callback after unsubscribe must not refill the slot
-                    self._slots[drone_id] = Received(msg, now)
+                    self._slots[drone_id] = Received(msg, now, payload)
         return on_state
+
+    def _ask_seen(self, ids: Iterable[int]) -> None:
+        """Ask every drone for the last state it holds of these (answers: `_on_seen_reply`)."""
+        try:
+            self.session.get(f"{seen_key(self.swarm, '*', '*')}?ids={','.join(map(str, ids))}",
+                             self._guarded(self._on_seen_reply), consolidation=zenoh.ConsolidationMode.NONE,
+                             timeout=SEEN_QUERY_TIMEOUT_S)
+        except Exception as exc:  # noqa: BLE001 - a closed session: nothing to ask
+            self._drop("query_error", "seen", repr(exc))
+
+    def _on_seen_query(self, query: zenoh.Query) -> None:
+        """Answer with the last state held of each drone asked for (none of our own)."""
+        wanted = _parse_ids(str(query.parameters))
+        now = self._clock()
+        with self._lock:
+            held = [(i, self._slots[i]) for i in wanted if i in self._slots and self._slots[i].payload is not None]
+        for drone_id, rec in held:
+            query.reply(seen_key(self.swarm, self.own_id, drone_id), rec.payload,
+                        attachment=_SEEN_AGE.pack(max(0.0, now - rec.received_s)))
+
+    def _on_seen_reply(self, reply: zenoh.Reply) -> None:
+        """Take another drone's memory of a drone only where it is newer than ours."""
+        sample = reply.ok
+        if sample is None:
+            return  # the query's own errors (a replier gone meanwhile): nothing to take
+        key = str(sample.key_expr)
+        parts = key.split("/")
+        if len(parts) != 6 or parts[4] != "seen" or not parts[5].isdigit() or len(parts[5]) > 5:
+            self._drop("bad_key", key, "not agent/<id>/seen/<id>")
+            return
+        drone_id = int(parts[5])
+        att = sample.attachment
+        raw_age = att.to_bytes() if att is not None else b""
+        age = _SEEN_AGE.unpack(raw_age)[0] if len(raw_age) == _SEEN_AGE.size else math.nan
+        if not 0.0 <= age <= SEEN_MAX_AGE_S:
+            self._drop("bad_seen_age", key, f"age {age!r} s")
+            return
+        received = self._clock() - age
+        with self._lock:
+            mine = self._slots.get(drone_id)
+            if drone_id not in self._subs or (mine is not None and mine.received_s >= received):
+                return  # not wanted any more, or we know something as new
+        payload = sample.payload.to_bytes()
+        got = self._admit(key, drone_id, payload, self.allowed_ids, MsgType.STATE, self.max_plan_len,
+                          replay_check=False)
+        if got is None:
+            return
+        with self._lock:
+            mine = self._slots.get(drone_id)
+            if drone_id in self._subs and (mine is None or mine.received_s < received):
+                self._slots[drone_id] = Received(got[0], received, payload)
+        log.info("drone %d: its last state (%.1f s old) from drone %s's memory", drone_id, age, parts[3])
 
     def _on_health(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

@@ -6,6 +6,7 @@ import json
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -299,6 +300,81 @@ def test_staleness_classification_under_an_injected_clock(net: Net) -> None:
     a.publish_state(_state(4.0, stamp_s=time.monotonic() + 1000.0))
     _arrived(b, 1, lambda m: m.pos_ned_m[0] == 4.0)
     assert b.snapshot(201.5).neighbours[1].status == NeighbourStatus.LOST
+
+
+def test_a_drone_that_went_silent_is_learnt_from_another_drones_memory_with_its_true_age(net: Net) -> None:
+    """Drone 3's agent dies while its autopilot holds it in the air. Drone 4 starts later and
+    subscribes to 3: it hears nothing from 3 itself, so it takes the last state drone 2 holds,
+    with the age drone 2 gives (30 s here), and sees 3 lost at its last position."""
+    old = FakeClock(100.0)
+    keeper = net.bus(2, clock=old)
+    dead = net.bus(3)
+    _connected(keeper, dead)
+    keeper.subscribe_neighbours([3])
+    sent = _publish_until(dead, keeper, _state(7.5))
+    dead.close()
+    wait_for(lambda: 3 not in keeper.alive_ids())
+    old.t = 130.0  # drone 2 heard from 3 thirty seconds ago
+    late_clock = FakeClock(500.0)
+    late = net.bus(4, clock=late_clock)
+    _connected(keeper, late)
+    late.subscribe_neighbours([3])
+    view = _arrived(late, 3) and late.snapshot().neighbours[3]
+    assert view.state.pos_ned_m == sent.pos_ned_m and view.state.sender_id == 3
+    assert view.received_s == pytest.approx(470.0) and view.age_s == pytest.approx(30.0)
+    assert view.status == NeighbourStatus.LOST
+    # Drone 2's own slot is untouched by answering, and asking again changes nothing.
+    assert keeper.snapshot().neighbours[3].received_s == 100.0
+    late.subscribe_neighbours([])
+    late.subscribe_neighbours([3])
+    assert _arrived(late, 3).pos_ned_m == sent.pos_ned_m
+    assert late.dropped() == {}
+
+
+def test_a_live_drones_own_state_is_not_replaced_by_older_memory(net: Net) -> None:
+    """Drone 1 publishes; drone 2 remembers it from long ago (its clock says 60 s); drone 4
+    has 1's fresh state already: what 2 answers later is older and is not taken."""
+    old = FakeClock(100.0)
+    a, keeper = net.bus(1), net.bus(2, clock=old)
+    _connected(a, keeper)
+    keeper.subscribe_neighbours([1])
+    _publish_until(a, keeper, _state(1.0))
+    old.t = 160.0
+    b = net.bus(4)
+    _connected(a, b)
+    wait_for(lambda: 2 in b.alive_ids())
+    b.subscribe_neighbours([1])  # may take 2's 60 s old memory first, until 1's own state comes
+
+    def live() -> bool:
+        a.publish_state(_state(2.0))
+        v = b.snapshot().neighbours[1]
+        return v.state is not None and v.state.pos_ned_m[0] == 2.0
+    wait_for(live)
+    b._ask_seen([1])  # 2's answer (a 60 s old state at x = 1) arrives now
+    time.sleep(0.5)
+    view = b.snapshot().neighbours[1]
+    assert view.state.pos_ned_m[0] == 2.0 and view.age_s < 1.0  # still its own, not 60 s old
+    assert b.dropped() == {}  # skipped as older, not a drop
+
+
+@pytest.mark.parametrize("attachment", [None, b"x", struct.pack("<d", -1.0), struct.pack("<d", math.nan),
+                                        struct.pack("<d", 1e9)])
+def test_an_answer_with_a_bad_age_is_dropped_and_counted(net: Net, attachment: bytes | None) -> None:
+    b = net.bus(4)
+    liar = net.raw()
+    good = W.encode(_state(9.0), sender_id=3, boot_id=7, seq=1)
+
+    def answer(query: zenoh.Query) -> None:
+        query.reply("swarm/t/agent/5/seen/3", good, attachment=attachment)
+
+    q = liar.declare_queryable("swarm/t/agent/5/seen/*", answer)
+    try:
+        time.sleep(0.3)
+        b.subscribe_neighbours([3])
+        wait_for(lambda: b.dropped().get("bad_seen_age", 0) >= 1)
+        assert b.snapshot().neighbours[3].state is None
+    finally:
+        q.undeclare()
 
 
 def test_invalid_own_message_is_refused_not_raised(net: Net) -> None:
