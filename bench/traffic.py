@@ -8,8 +8,12 @@ docstring defines every figure). Deterministic: the same code gives the same JSO
 shuffles; OSQP's wall-clock time limit lifted, so only its iteration cap ends a solve early).
 
 Usage: ``python bench/traffic.py [--scenario NAME_GLOB[,GLOB...]] [--quick] [--jobs 2] [--out FILE]
-[--list] [--deadline-factor F] [--note TEXT]``. Scenarios run in parallel processes (`--jobs`,
-default 2), the longest first. ``--quick``: the pytest subset's four scenarios.
+[--list] [--deadline-factor F] [--perturb K [--jitter-m M]] [--note TEXT]``. Scenarios run in
+parallel processes (`--jobs`, default 2), the longest first. ``--quick``: the pytest subset's four
+scenarios. ``--perturb K`` also flies K copies of each scenario with every start moved by up to
+``--jitter-m`` (0.1 m; ``agent.sim.traffic.perturbed``), named ``<name>~p<k>``, and adds
+``summary.pass_rates``: per scenario, the share of its K + 1 runs that passed and their mean arrived
+share. The battery is chaotic, so a change is better judged on these than on one run each.
 
 Per scenario: ``min_separation_m`` (true, over every pair, every control tick),
 ``samples_below_safety`` (ticks with some pair below `safety.safety_distance_m`),
@@ -65,10 +69,14 @@ def _git_rev() -> dict[str, Any] | None:
     return {"commit": rev.stdout.strip(), "modified": [line[3:] for line in dirty.stdout.splitlines()]}
 
 
-def _run_one(args: tuple[str, float]) -> dict[str, Any]:
-    name, factor = args
-    sc = next(s for s in traffic.battery() if s.name == name)
+def _run_one(args: tuple[str, int, float, float]) -> dict[str, Any]:
+    base, copy, jitter_m, factor = args
+    sc = next(s for s in traffic.battery() if s.name == base)
+    name = sc.name
     try:
+        if copy:
+            sc = traffic.perturbed(sc, copy, jitter_m)
+            name = sc.name
         return traffic.run(sc, deadline_factor=factor)
     except Exception as exc:  # noqa: BLE001 - one broken scenario must not lose the others
         return {"name": name, "error": f"{type(exc).__name__}: {exc}", "pass": False}
@@ -90,6 +98,17 @@ def table_line(r: dict[str, Any]) -> dict[str, Any]:
             "last_arrival_s": r["last_arrival_s"], "deadline_s": r["deadline_s"], "pass": r["pass"]}
 
 
+def _pass_rates(names: dict[str, list[str]], results: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per scenario, over the original and its perturbed copies: the share that passed, the mean arrived share."""
+    out = {}
+    for base, runs in names.items():
+        rs = [results[n] for n in runs]
+        shares = [r["arrived_share"] for r in rs if "arrived_share" in r]
+        out[base] = {"runs": len(rs), "pass_rate": round(sum(1 for r in rs if r.get("pass")) / len(rs), 3),
+                     "arrived_share_mean": round(sum(shares) / len(shares), 3) if shares else None}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=None, help="name glob(s), comma-separated (default: all)")
@@ -99,6 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--list", action="store_true", help="list the scenario names and exit")
     ap.add_argument("--deadline-factor", type=float, default=1.0,
                     help="fly to this many times the deadline T (pass is still judged at T; default 1)")
+    ap.add_argument("--perturb", type=int, default=0,
+                    help="also fly this many perturbed copies of each scenario (default 0)")
+    ap.add_argument("--jitter-m", type=float, default=traffic.PERTURB_JITTER_M,
+                    help=f"how far a perturbed copy moves each start (default {traffic.PERTURB_JITTER_M} m)")
     ap.add_argument("--note", default="", help="free text recorded in the JSON")
     a = ap.parse_args(argv)
     scenarios = traffic.battery()
@@ -115,12 +138,17 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--jobs must be >= 1")
     if a.deadline_factor < 1.0:
         ap.error("--deadline-factor must be >= 1")
+    if a.perturb < 0:
+        ap.error("--perturb must be >= 0")
+    if not (a.jitter_m > 0.0 and a.jitter_m < traffic.MIN_SPACING_M / 4):
+        ap.error(f"--jitter-m must be in (0, {traffic.MIN_SPACING_M / 4}) m")
     order = sorted(scenarios, key=_cost, reverse=True)
     env = {"nproc": os.cpu_count(), "python": platform.python_version(), "machine": platform.machine(),
            "jobs": a.jobs, "start": _env(), "code": _git_rev()}
     wall0 = time.perf_counter()
     results: dict[str, dict[str, Any]] = {}
-    work = [(s.name, a.deadline_factor) for s in order]
+    copies = range(a.perturb + 1)
+    work = [(s.name, k, a.jitter_m, a.deadline_factor) for s in order for k in copies]
     if a.jobs == 1 or len(work) == 1:
         done = map(_run_one, work)
         pool = None
@@ -138,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
             pool.join()
     wall = time.perf_counter() - wall0
     env["end"] = _env()
-    ordered = {s.name: results[s.name] for s in scenarios}
+    names = {s.name: [s.name] + [f"{s.name}~p{k}" for k in copies if k] for s in scenarios}
+    ordered = {n: results[n] for s in scenarios for n in names[s.name]}
     lines = [table_line(r) for r in ordered.values()]
     passed = sum(1 for r in ordered.values() if r.get("pass"))
     cfg0 = traffic.scenario_config(scenarios[0])
@@ -175,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
                           f"slower than {traffic.SETTLE_SPEED_M_S} m/s for {traffic.SETTLE_S} s",
         },
         "summary": {"passed": passed, "total": len(ordered), "failed": [n for n, r in ordered.items() if not r.get("pass")],
-                    "table": lines},
+                    "table": lines, **({"pass_rates": _pass_rates(names, ordered)} if a.perturb else {})},
+        "perturb": {"copies": a.perturb, "jitter_m": a.jitter_m} if a.perturb else None,
         "scenarios": ordered,
     }
     text = json.dumps(json_clean(out), indent=2, allow_nan=False, default=str)

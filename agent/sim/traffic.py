@@ -30,9 +30,11 @@ Pure of any clock: everything here is deterministic for a given scenario (seeded
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 import math
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -73,6 +75,8 @@ DEADLINE_BASE_S = 20.0
 LINE_SPEED_M_S = 2.0
 BASE_ALTITUDE_M = 5.0
 MIN_SPACING_M = 3.0
+#: A perturbed copy of a scenario moves each start by up to this much, horizontally (m).
+PERTURB_JITTER_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -256,6 +260,29 @@ def battery() -> list[Scenario]:
     out.append(lost_in_crossing("hung"))
     out.append(lost_in_crossing("crashed"))
     return out
+
+
+def perturbed(sc: Scenario, copy: int, jitter_m: float = PERTURB_JITTER_M) -> Scenario:
+    """Copy `copy` (>= 1) of a scenario with every start moved by up to `jitter_m` horizontally,
+    the goals unchanged; seeded by the name and the copy, so it is the same copy every run.
+
+    Why: the battery is chaotic. Whether a crowded scenario gets through turns on small
+    differences (a solver that stops one iteration earlier), so one run per scenario says little
+    about a change; the pass rate over a few perturbed copies says more.
+    """
+    if copy < 1:
+        raise ValueError(f"perturbed copies are numbered from 1, got {copy}")
+    if not (math.isfinite(jitter_m) and jitter_m > 0.0):
+        raise ValueError(f"jitter_m must be finite and > 0, got {jitter_m!r}")
+    rng = np.random.default_rng([zlib.crc32(sc.name.encode()), copy])
+    radius = jitter_m * np.sqrt(rng.uniform(size=sc.n))  # uniform in the disc
+    angle = rng.uniform(0.0, 2.0 * math.pi, size=sc.n)
+    starts = sc.starts.copy()
+    starts[:, 0] += radius * np.cos(angle)
+    starts[:, 1] += radius * np.sin(angle)
+    note = f"{sc.note}; " if sc.note else ""
+    return dataclasses.replace(sc, name=f"{sc.name}~p{copy}", starts=starts,
+                               note=f"{note}starts moved by up to {jitter_m} m (copy {copy})")
 
 
 def select(scenarios: list[Scenario], pattern: str | None) -> list[Scenario]:

@@ -71,6 +71,20 @@ def test_the_deadline_follows_the_cruise_speed() -> None:
     assert np.allclose(traffic.goals_at(line, 100.0), line.goals)
 
 
+def test_a_perturbed_copy_moves_only_the_starts_within_the_jitter_and_is_reproducible() -> None:
+    base = traffic.circle_swap(8)
+    one, again, two = traffic.perturbed(base, 1), traffic.perturbed(base, 1), traffic.perturbed(base, 2)
+    assert one.name == "circle_8_held~p1" and two.name == "circle_8_held~p2"
+    assert np.array_equal(one.starts, again.starts) and not np.array_equal(one.starts, two.starts)
+    moved = one.starts - base.starts
+    assert np.all(np.hypot(moved[:, 0], moved[:, 1]) <= traffic.PERTURB_JITTER_M + 1e-12)
+    assert np.all(moved[:, 2] == 0.0) and np.any(moved[:, :2] != 0.0)
+    assert np.array_equal(one.goals, base.goals) and one.mode == base.mode and one.loss == base.loss
+    for bad_copy, bad_jitter in ((0, 0.1), (1, 0.0), (1, math.nan)):
+        with pytest.raises(ValueError):
+            traffic.perturbed(base, bad_copy, bad_jitter)
+
+
 def test_a_drone_that_stops_making_progress_is_one_jam_episode() -> None:
     t = np.arange(1, 301) * traffic.SAMPLE_PERIOD_S  # 30 s
     dist = np.maximum(10.0 - 1.0 * t, 4.0)  # 1 m/s until 4 m short (t = 6 s), then still
