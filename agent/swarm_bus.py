@@ -477,9 +477,11 @@ class SwarmBus(_BusBase):
             return
         with self._lock:
             mine = self._slots.get(drone_id)
-            if drone_id in self._subs and (mine is None or mine.received_s < received):
+            taken = drone_id in self._subs and (mine is None or mine.received_s < received)
+            if taken:
                 self._slots[drone_id] = Received(got[0], received, payload)
-        log.info("drone %d: its last state (%.1f s old) from drone %s's memory", drone_id, age, parts[3])
+        if taken and age > self.stale_after_s:  # a live drone's own messages follow at once: not news
+            log.info("drone %d: its last state, %.1f s old, from drone %s's memory", drone_id, age, parts[3])
 
     def _on_health(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
