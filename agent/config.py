@@ -209,8 +209,9 @@ class TrafficSection:
     #: tangent plane).
     keep_right_deg: float = _f(30.0, lo=0.0, hi=60.0)
     #: Jammed: farther than jam_distance_m from a goal that stands still, and not jam_progress_m
-    #: nearer to it than jam_after_s ago.
-    jam_after_s: float = _f(2.0, gt=0.0, hi=60.0)
+    #: nearer to it than jam_after_s ago. 3 s, not 2: a crowd that is still sorting itself out
+    #: is not stopped to give way one drone at a time (docs/control.md "Traffic").
+    jam_after_s: float = _f(3.0, gt=0.0, hi=60.0)
     jam_distance_m: float = _f(0.5, gt=0.0, hi=1000.0)
     jam_progress_m: float = _f(0.2, gt=0.0, hi=1000.0)
     #: Giving way: how far beyond the avoidance radius a drone steps clear of a jammed drone's path (m).

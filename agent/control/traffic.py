@@ -39,7 +39,7 @@ class JamConfig:
     Released on arrival (within ``distance_m``) or after ``release_m`` of progress from where
     the jam began."""
 
-    after_s: float = 2.0
+    after_s: float = 3.0
     distance_m: float = 0.5
     progress_m: float = 0.2
     release_m: float = 4.0

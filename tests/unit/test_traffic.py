@@ -52,7 +52,7 @@ def test_a_jam_holds_until_arrival_or_real_progress() -> None:
     assert _feed(det2, 0.0, 2.5, lambda t: (8.0, 0.0, -5.0))
     assert not _feed(det2, 2.51, 3.0, lambda t: (9.8, 0.0, -5.0))  # arrived
     # a new goal starts over
-    det3 = JamDetector(JamConfig())
+    det3 = JamDetector(JamConfig(after_s=2.0))
     assert _feed(det3, 0.0, 2.5, lambda t: (0.0, 0.0, -5.0))
     det3.update(2.6, (0.0, 0.0, -5.0), (-10.0, 0.0, -5.0))
     assert not det3.jammed
