@@ -252,8 +252,7 @@ class _AgentModels:
 def _agent_control_step(cfg, k: int):  # noqa: ANN001, ANN202 - SwarmConfig -> (ControlStep, VelocityResponse)
     """A drone's ControlStep as agent.runtime.app.Agent.__init__ builds it (the PX4 prior, the
     shipped config: avoidance of the nearest traffic.avoid_max_drones, keep right, slew limit)."""
-    from agent.control.safety import LAG_MARGIN_FLOOR_M
-    from agent.runtime.app import response_prior
+    from agent.runtime.app import avoid_radius_m, response_prior
     from agent.runtime.clock import MonotonicClock
     from agent.runtime.control_step import ControlStep
 
@@ -266,7 +265,7 @@ def _agent_control_step(cfg, k: int):  # noqa: ANN001, ANN202 - SwarmConfig -> (
         max_neighbours=max(1, k), consensus_gain=c.consensus_gain, max_speed_m_s=c.max_speed_xy_m_s,
         mpc_budget_s=c.stage_budget_s.mpc, fallback_safety=models._build_filter(prior), response=prior,
         models=models._build_models, command_period_s=1.0 / c.rate_hz, max_obstacles=cfg.traffic.avoid_max_drones,
-        avoid_radius_m=cfg.safety.safety_distance_m + LAG_MARGIN_FLOOR_M + cfg.traffic.avoid_margin_m,
+        avoid_radius_m=avoid_radius_m(cfg),
     )
     return step, prior
 

@@ -126,6 +126,12 @@ def reference_from_msg(
     )
 
 
+def avoid_radius_m(cfg: Any) -> float:
+    """The centre distance the MPC plans to keep from every other drone: the safety filter's
+    radius at rest (safety distance + its lag margin floor) plus the planning margin."""
+    return cfg.safety.safety_distance_m + LAG_MARGIN_FLOOR_M + cfg.traffic.avoid_margin_m
+
+
 def response_prior(cfg: Any, profile_name: str) -> tuple[VelocityResponse, str]:
     """The starting vehicle model for an autopilot profile: pinned in config, else the profile's."""
     from agent.fc.profiles import profile_named
@@ -241,10 +247,7 @@ class Agent:
         r = cfg.response
         self.probe = ResponseProbe(r.probe_speed_m_s, r.probe_step_s) if r.identify and r.probe_speed_m_s > 0 else None
         self._probe_started_s: float | None = None  # set when offboard flight begins
-        #: The centre distance the MPC plans to keep from every other drone: the safety filter's
-        #: radius at rest (safety distance + its lag margin floor) plus the planning margin.
-        self.avoid_radius_m = (cfg.safety.safety_distance_m + LAG_MARGIN_FLOOR_M
-                               + cfg.traffic.avoid_margin_m)
+        self.avoid_radius_m = avoid_radius_m(cfg)
         mpc, safety = self._build_models(prior)
         self.step = ControlStep(
             mpc,
