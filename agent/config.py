@@ -214,7 +214,8 @@ class TrafficSection:
     jam_after_s: float = _f(3.0, gt=0.0, hi=60.0)
     jam_distance_m: float = _f(0.5, gt=0.0, hi=1000.0)
     jam_progress_m: float = _f(0.2, gt=0.0, hi=1000.0)
-    #: Giving way: how far beyond the avoidance radius a drone steps clear of a jammed drone's path (m).
+    #: Giving way: how far beyond the avoidance radius a drone climbs, sinks or steps aside
+    #: clear of a jammed drone's path (m).
     give_way_clearance_m: float = _f(0.7, lo=0.0, hi=100.0)
 
 

@@ -265,7 +265,7 @@ def _agent_control_step(cfg, k: int):  # noqa: ANN001, ANN202 - SwarmConfig -> (
         max_neighbours=max(1, k), consensus_gain=c.consensus_gain, max_speed_m_s=c.max_speed_xy_m_s,
         mpc_budget_s=c.stage_budget_s.mpc, fallback_safety=models._build_filter(prior), response=prior,
         models=models._build_models, command_period_s=1.0 / c.rate_hz, max_obstacles=cfg.traffic.avoid_max_drones,
-        avoid_radius_m=avoid_radius_m(cfg),
+        avoid_radius_m=avoid_radius_m(cfg), avoid_age_speed_m_s=cfg.safety.neighbour_max_speed_m_s,
     )
     return step, prior
 

@@ -4,15 +4,16 @@ The MPC plans around every drone in range and the safety filter keeps them apart
 can get a drone past drones that stand in its way: two barriers leave a local minimum, and a
 drone parked on its own goal pulls itself straight back into the gap. So a drone that makes no
 progress towards a goal that stands still says so on the wire (``StateFlag.JAMMED``, with its
-goal), and the drones it outranks that stand in its path step aside until it is through.
+goal), and the drones it outranks that stand in its path get out of the way until it is through.
 
 Rank is a strict total order every drone computes alike from what is on the wire:
 a jammed drone outranks every drone that is not jammed, and between two drones of the same kind
 the lower id ranks higher. A drone gives way to the highest-ranked jammed drone whose path (the
-segment from its position to its goal, ahead of it) passes within ``radius_m`` of it, by holding
-a point ``width_m`` to the side of that path, clear of every path of a jammed drone that outranks
-it. The highest-ranked jammed drone gives way to nobody, so every drone in its path steps aside
-and it gets through; the argument is in docs/control.md.
+segment from its position to its goal, ahead of it) passes within ``radius_m`` of it: it holds
+``width_m`` above a level path (below it when there is no room above), else beside the path,
+clear of every path of a jammed drone that outranks it. The highest-ranked jammed drone gives
+way to nobody, so every drone in its path gets out of the way and it gets through; the argument
+is in docs/control.md.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 
-__all__ = ["JamConfig", "JamDetector", "Peer", "outranks", "in_path", "give_way_target"]
+__all__ = ["GiveWay", "JamConfig", "JamDetector", "Peer", "give_way", "in_path", "level", "outranks", "under_path"]
 
 Vec3 = tuple[float, float, float]
 
@@ -107,23 +108,76 @@ def in_path(point: Sequence[float], peer: Peer, radius_m: float) -> bool:
     return s > 0.0 and _dist(point, closest) < radius_m
 
 
-def give_way_target(own_id: int, own_jammed: bool, own_pos_ned_m: Sequence[float], peers: Sequence[Peer],
-                    radius_m: float, width_m: float, own_goal_ned_m: Sequence[float] | None = None
-                    ) -> Vec3 | None:
-    """Where this drone holds while it gives way; None when no jammed drone that outranks it has
-    it, or its goal, in its path (a drone stepped aside would otherwise fly straight back in).
+def level(peer: Peer) -> bool:
+    """Is the peer's path mostly level (it climbs or sinks less than it travels across)? Drones
+    give way to a level path by changing altitude, to a steep one by stepping aside."""
+    dn, de = peer.goal_ned_m[0] - peer.pos_ned_m[0], peer.goal_ned_m[1] - peer.pos_ned_m[1]
+    return abs(peer.goal_ned_m[2] - peer.pos_ned_m[2]) < math.hypot(dn, de)
 
-    The point is ``width_m`` to the side of the highest-ranked such drone's path, at this drone's
-    altitude, on the side this drone already is (or the path's right, seen along it, when it
-    is on the line), or on the other side when that one lies in the path of another jammed drone
-    that outranks this one.
+
+def under_path(point: Sequence[float], peer: Peer, radius_m: float, reach_m: float) -> bool:
+    """Is `point` within radius_m of the peer's path seen from above, ahead of the peer, and
+    less than reach_m above or below it? (A drone that climbed clear of the path is still
+    `under_path`, so it stays up until the path is clear.)"""
+    flat = (float(point[0]), float(point[1]), 0.0)
+    a = (peer.pos_ned_m[0], peer.pos_ned_m[1], 0.0)
+    b = (peer.goal_ned_m[0], peer.goal_ned_m[1], 0.0)
+    s, closest = _on_segment(flat, a, b)
+    if not (s > 0.0 and _dist(flat, closest) < radius_m):
+        return False
+    t = min(max(s, 0.0), 1.0)
+    path_d = peer.pos_ned_m[2] + t * (peer.goal_ned_m[2] - peer.pos_ned_m[2])
+    return abs(float(point[2]) - path_d) < reach_m
+
+
+@dataclass(frozen=True, slots=True)
+class GiveWay:
+    """Where a drone holds while it gives way, and to which drone."""
+
+    target_ned_m: Vec3
+    to_id: int
+
+
+def give_way(own_id: int, own_jammed: bool, own_pos_ned_m: Sequence[float], peers: Sequence[Peer],
+             radius_m: float, width_m: float, own_goal_ned_m: Sequence[float] | None = None,
+             band_d_m: tuple[float, float] = (-math.inf, math.inf)) -> GiveWay | None:
+    """Whom this drone gives way to and where it holds meanwhile; None when no jammed drone
+    that outranks it has it, or its goal, in its path (a drone stepped aside would otherwise
+    fly straight back in). The highest-ranked such drone is given way to.
+
+    A level path (`level`) is given way to upwards: the drone holds where it is, ``width_m``
+    above the path (below it when that is above the band ``band_d_m``, the down coordinates it
+    may hold at, or in another such drone's way), since a crowd at one altitude leaves room
+    above it and seldom beside a path. A steep path, or one with no room above or below, is
+    given way to sideways: ``width_m`` beside it at this drone's altitude, on the side this
+    drone already is (the path's right, seen along it, when it is on the line), or the other
+    side when that one lies in the path of another jammed drone that outranks this one.
     """
+    reach_m = width_m + 0.5 * radius_m  # holding width_m above a path is still "in its way"
+
+    def blocks(point: Sequence[float], p: Peer) -> bool:
+        return under_path(point, p, radius_m, reach_m) if level(p) else in_path(point, p, radius_m)
+
     above = [p for p in peers if p.jammed and outranks(p.drone_id, p.jammed, own_id, own_jammed)]
-    blocking = [p for p in above if in_path(own_pos_ned_m, p, radius_m)
-                or (own_goal_ned_m is not None and in_path(own_goal_ned_m, p, radius_m))]
+    blocking = [p for p in above if blocks(own_pos_ned_m, p)
+                or (own_goal_ned_m is not None and blocks(own_goal_ned_m, p))]
     if not blocking:
         return None
     top = min(blocking, key=lambda p: p.drone_id)  # all jammed: the lowest id ranks highest
+    if level(top):
+        n, e = float(own_pos_ned_m[0]), float(own_pos_ned_m[1])
+        high_d, low_d = min(top.pos_ned_m[2], top.goal_ned_m[2]), max(top.pos_ned_m[2], top.goal_ned_m[2])
+        for d in (high_d - width_m, low_d + width_m):
+            point = (n, e, d)
+            if band_d_m[0] <= d <= band_d_m[1] and not any(
+                    p is not top and level(p) and under_path(point, p, radius_m, radius_m) for p in above):
+                return GiveWay(point, top.drone_id)
+    return GiveWay(_beside(own_pos_ned_m, top, above, radius_m, width_m), top.drone_id)
+
+
+def _beside(own_pos_ned_m: Sequence[float], top: Peer, above: Sequence[Peer], radius_m: float,
+            width_m: float) -> Vec3:
+    """The point width_m beside top's path, at this drone's altitude (`give_way`)."""
     _, closest = _on_segment(own_pos_ned_m, top.pos_ned_m, top.goal_ned_m)
     away_n = float(own_pos_ned_m[0]) - closest[0]
     away_e = float(own_pos_ned_m[1]) - closest[1]

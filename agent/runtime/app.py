@@ -28,7 +28,7 @@ from agent.control.mpc import DistributedMpc, MpcConfig
 from agent.control.overload import Caution, OverloadPolicy, assess, decayed_max
 from agent.control.response import ResponseIdentifier, ResponseProbe, VelocityResponse
 from agent.control.safety import LAG_MARGIN_FLOOR_M, SafetyConfig, SafetyFilter, make_safety_filter
-from agent.control.traffic import JamConfig, JamDetector, Peer, give_way_target, in_path, outranks
+from agent.control.traffic import JamConfig, JamDetector, Peer, give_way
 from agent.coordinator import DroneView, MissionCoordinator
 from agent.runtime.clock import Clock
 from agent.runtime.control_step import ControlStep, NeighbourInput, StepInput, StepOutput, hold_output
@@ -130,6 +130,16 @@ def avoid_radius_m(cfg: Any) -> float:
     """The centre distance the MPC plans to keep from every other drone: the safety filter's
     radius at rest (safety distance + its lag margin floor) plus the planning margin."""
     return cfg.safety.safety_distance_m + LAG_MARGIN_FLOOR_M + cfg.traffic.avoid_margin_m
+
+
+def give_way_band_d_m(safety: Any) -> tuple[float, float]:
+    """The down coordinates a drone may climb or sink to while it gives way: the altitude limits
+    and the geofence's down range, LAG_MARGIN_FLOOR_M inside them (the filter's position
+    barriers act on the lead point, so a hold point on a limit would press against it)."""
+    lo_d, hi_d = -safety.max_altitude_m, -safety.min_altitude_m
+    if safety.geofence_ned_m is not None:
+        lo_d, hi_d = max(lo_d, safety.geofence_ned_m[2][0]), min(hi_d, safety.geofence_ned_m[2][1])
+    return lo_d + LAG_MARGIN_FLOOR_M, hi_d - LAG_MARGIN_FLOOR_M
 
 
 def response_prior(cfg: Any, profile_name: str) -> tuple[VelocityResponse, str]:
@@ -265,6 +275,7 @@ class Agent:
             command_period_s=1.0 / c.rate_hz,
             max_obstacles=cfg.traffic.avoid_max_drones,
             avoid_radius_m=self.avoid_radius_m,
+            avoid_age_speed_m_s=cfg.safety.neighbour_max_speed_m_s,
         )
         self.period_s = 1.0 / c.rate_hz
         self.default_speed_m_s = min(2.0, c.max_speed_xy_m_s)
@@ -283,6 +294,7 @@ class Agent:
         self.jam = JamDetector(JamConfig(t.jam_after_s, t.jam_distance_m, t.jam_progress_m,
                                          release_m=2.0 * self.avoid_radius_m))
         self._give_way_width_m = self.avoid_radius_m + t.give_way_clearance_m
+        self._give_way_band_d_m = give_way_band_d_m(cfg.safety)
         self._goal: tuple[float, float, float] | None = None  # published with the state
         self._giving_way_to: int | None = None
         self.subscribed: frozenset[int] = frozenset()
@@ -442,7 +454,7 @@ class Agent:
 
     def _traffic(self, now_s: float, own_pos: np.ndarray, reference: np.ndarray, snapshot) -> np.ndarray:
         """Judge this drone's jam on its goal, and while it stands in the path of a jammed drone
-        that outranks it, hold a point beside that path instead (agent.control.traffic)."""
+        that outranks it, hold a point above (or beside) that path instead (agent.control.traffic)."""
         goal = reference[0]
         self._goal = (float(goal[0]), float(goal[1]), float(goal[2]))
         jammed_peers = [
@@ -450,23 +462,20 @@ class Agent:
             for nb in snapshot.neighbours.values()
             if nb.state is not None and nb.status != "lost" and nb.state.flags & StateFlag.JAMMED
         ]
-        target = None
+        gw = None
         if jammed_peers:
-            target = give_way_target(self.id, self.jam.jammed, own_pos, jammed_peers, self.avoid_radius_m,
-                                     self._give_way_width_m, self._goal)
-        to = None
-        if target is not None:
-            to = min(p.drone_id for p in jammed_peers if outranks(p.drone_id, True, self.id, self.jam.jammed)
-                     and (in_path(own_pos, p, self.avoid_radius_m) or in_path(self._goal, p, self.avoid_radius_m)))
+            gw = give_way(self.id, self.jam.jammed, own_pos, jammed_peers, self.avoid_radius_m,
+                          self._give_way_width_m, self._goal, self._give_way_band_d_m)
+        to = gw.to_id if gw is not None else None
         if to != self._giving_way_to:
             text = f"giving way to drone {to}" if to is not None else f"done giving way to drone {self._giving_way_to}"
             log.info("traffic: %s", text)
             self._event("traffic", text)
             self._giving_way_to = to
-        if target is not None:
+        if gw is not None:
             # Away from its goal on purpose: not a jam. The detector starts over afterwards.
             self.jam.reset()
-            return np.repeat(np.asarray(target, dtype=float)[None, :], reference.shape[0], axis=0)
+            return np.repeat(np.asarray(gw.target_ned_m, dtype=float)[None, :], reference.shape[0], axis=0)
         was = self.jam.jammed
         if self.jam.update(now_s, own_pos, self._goal) != was:
             text = (f"jammed {math.dist(own_pos, self._goal):.1f} m from the goal" if not was

@@ -273,6 +273,7 @@ class ControlStep:
         command_period_s: float | None = None,
         max_obstacles: int = 0,
         avoid_radius_m: float = 0.0,
+        avoid_age_speed_m_s: float = 0.0,
     ) -> None:
         self._mpc = mpc
         self._safety = safety
@@ -294,6 +295,10 @@ class ControlStep:
         #: Drones the MPC plans around (the nearest), and the centre distance it plans to keep.
         self._max_obstacles = max_obstacles
         self._avoid_radius_m = avoid_radius_m
+        #: The safety filter grows a drone's radius by its data age times this (its
+        #: neighbour_max_speed_m_s); the MPC plans to the same radius, or the filter would hold
+        #: the drone short of a plan that passes a stale or lost drone at the radius at rest.
+        self._avoid_age_speed_m_s = avoid_age_speed_m_s
         #: Farther than this now, a drone cannot come within the radius (+ the MPC's activation
         #: margin) inside the horizon, both flying flat out: not worth aligning its plan.
         self._avoid_reach_m = avoid_radius_m + 2.0 + 2.0 * max_speed_m_s * horizon_steps * dt_s
@@ -417,7 +422,7 @@ class ControlStep:
         if inp.request_override_ned_m_s is not None:
             return self._overridden(inp, pred, seen)
         coupled, offsets = self._coupled(inp, pos)
-        plans, obstacles, radii = self._aligned(seen, coupled, self._obstacles(inp, pred))
+        plans, obstacles, radii = self._aligned(seen, coupled, self._obstacles(inp, pred), inp.extra_age_s)
 
         t0 = self._clock.now()
         result: MpcResult = self._mpc.solve(
@@ -452,14 +457,15 @@ class ControlStep:
             state_now=(pred.pos_now, pred.vel_now),
         )
 
-    def _aligned(self, seen: NeighbourPicture, coupled: list[int], obstacles: list[int]
+    def _aligned(self, seen: NeighbourPicture, coupled: list[int], obstacles: list[int], extra_age_s: float
                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """The coupled neighbours' and the obstacles' aligned plans, and the obstacles' radii
-        (None: no obstacle)."""
+        (None: no obstacle): the radius at rest, grown with the age the filter sees."""
         plans = seen.aligned_ned_m[coupled] if coupled else np.empty((0, self._steps, 3))
         if not obstacles:
             return plans, None, None
-        return plans, seen.aligned_ned_m[obstacles], np.full(len(obstacles), self._avoid_radius_m)
+        ages = seen.age_s.take(obstacles) + extra_age_s
+        return plans, seen.aligned_ned_m[obstacles], self._avoid_radius_m + self._avoid_age_speed_m_s * ages
 
     def _obstacles(self, inp: StepInput, pred: _Predicted) -> list[int]:
         """Every drone the MPC plans around (indices in inp.neighbours): the nearest max_obstacles

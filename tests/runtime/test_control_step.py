@@ -227,3 +227,49 @@ def test_the_published_plan_is_np_interp_bit_for_bit(lead: float, h: int, seed: 
     t = DT * np.arange(m + 1, h + 1)
     want = np.vstack([pred.committed, np.stack([np.interp(t, knots_t, knots[:, k]) for k in range(3)], axis=1)])
     assert got.tobytes() == want.tobytes()
+
+
+def test_the_mpc_plans_round_a_drone_at_the_radius_the_filter_grows_with_its_data_age() -> None:
+    """A lost drone is avoided at its last position with a 0.3 s age: the filter keeps
+    D0 + 0.5 + 0.3 x neighbour_max_speed from it, so the MPC must plan to that radius too,
+    or the filter holds the drone short of a plan that passes it at the radius at rest."""
+    radius_m, speed_m_s, age_s = 2.3, 3.0, 0.3
+    clock = VirtualClock()
+    mpc = DistributedMpc(MpcConfig(horizon_steps=H, dt_s=DT, max_neighbours=2, max_speed_xy_m_s=3.0,
+                                   max_iter=4000, time_limit_s=0.5, max_obstacles=4))
+    seen: list[np.ndarray] = []
+    solve = mpc.solve
+
+    def recording_solve(*args, **kwargs):
+        seen.append(np.array(kwargs["obstacle_radii_m"]))
+        return solve(*args, **kwargs)
+
+    mpc.solve = recording_solve  # type: ignore[method-assign]
+    safety = make_safety_filter(SafetyConfig(safety_distance_m=1.5, max_speed_xy_m_s=3.0, min_altitude_m=1.0,
+                                             neighbour_max_speed_m_s=speed_m_s))
+    step = ControlStep(mpc, safety, clock, horizon_steps=H, dt_s=DT, max_neighbours=2, consensus_gain=1.0,
+                       max_speed_m_s=3.0, mpc_budget_s=1.0, max_obstacles=4, avoid_radius_m=radius_m,
+                       avoid_age_speed_m_s=speed_m_s)
+    lost = NeighbourInput(9, np.array([5.0, 0.3, -5.0]), np.zeros(3), np.empty((0, 3)), DT, age_s, False)
+    fresh = NeighbourInput(8, np.array([4.0, -4.0, -5.0]), np.zeros(3), np.empty((0, 3)), DT, 0.02, False)
+    pos = np.array([0.0, 0.0, -5.0])
+    inp = _input(clock.now(), pos, [lost, fresh])
+    out = step.run(StepInput(**{**{f: getattr(inp, f) for f in inp.__dataclass_fields__}, "extra_age_s": 0.1}))
+    assert np.allclose(seen[-1], radius_m + speed_m_s * (np.array([age_s, 0.02]) + 0.1))
+    # Flown closed loop, the command followed exactly: the drone gets past, and its plans keep
+    # the grown radius from the lost drone, not the radius at rest.
+    vel = np.zeros(3)
+    closest_m = math.inf
+    plan_closest_m = math.inf
+    ref = np.tile([10.0, 0.0, -5.0], (H, 1))
+    for _ in range(300):
+        out = step.run(StepInput(clock.now(), pos, vel, ref, np.zeros((0, 3)), (lost,)))
+        vel = out.command_vel_ned_m_s
+        pos = pos + vel * DT
+        closest_m = min(closest_m, float(np.linalg.norm(pos - lost.pos_ned_m)))
+        plan_closest_m = min(plan_closest_m, float(np.linalg.norm(out.plan_pos_ned_m - lost.pos_ned_m, axis=1).min()))
+        clock.advance(DT)
+    assert np.linalg.norm(pos - ref[0]) < 0.5  # past it, at the reference
+    assert closest_m > radius_m + speed_m_s * age_s - 0.1
+    # (soft rows: the plans came to 3.05 m of the 3.2; 2.10 without the growth)
+    assert plan_closest_m > radius_m + 0.5 * speed_m_s * age_s
