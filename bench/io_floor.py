@@ -1,0 +1,234 @@
+"""The agent's CPU floor: its loop and I/O with no control work; prints ONE JSON object.
+
+What does an agent cost at 100 Hz before any MPC, filter, mission or flight log? This bench
+runs the agent's own pieces, real, with a handler that computes nothing:
+
+* ``loop``: `agent.runtime.loop.ControlLoop` with its compute worker thread (`thread_runner`):
+  absolute deadlines, a hand-off to the worker and back every tick, a zero command;
+* ``loop+fc``: the same plus a real `FlightController` against a real `sitl-mock` vehicle over
+  loopback UDP (its telemetry streams at `fc.telemetry_rate_hz` 50, its heartbeat): every tick
+  reads the own state and sends the velocity setpoint (SET_POSITION_TARGET_LOCAL_NED);
+* ``loop+fc+bus``: the same plus a real `SwarmBus` (Zenoh peer on loopback, multicast off) that
+  subscribes to 4 neighbours publishing state + 20-point plans at 50 Hz from another process,
+  snapshots them every tick and publishes its own state every 2nd tick (publish_divisor 2).
+
+CPU: user + system time of this process (all its threads: event loop, worker, pymavlink,
+Zenoh's Rust and Python callback threads) over the measured window, as a share of one core,
+and per thread from /proc/self/task. The mock and the neighbour publishers run in other
+processes and are not counted. bench/loop.py's figure for a whole agent in the same 5x100
+formation (event loop, worker, flight log, Zenoh) is the comparison.
+
+    .venv/bin/python bench/io_floor.py [--seconds 15] [--rate-hz 100] [--cases loop,loop+fc,loop+fc+bus]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # as the agent runs
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agent.runtime.clock import MonotonicClock  # noqa: E402
+from agent.runtime.control_step import StepInput, StepOutput, hold_output  # noqa: E402
+from agent.runtime.loop import ControlLoop, TickPlan, thread_runner  # noqa: E402
+
+NEIGHBOURS = 4
+HORIZON = 20
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _threads() -> dict[int, tuple[str, int]]:
+    """tid -> (comm, utime + stime in clock ticks) of this process's threads."""
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            raw = Path(f"/proc/self/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        comm = raw[raw.index("(") + 1: raw.rindex(")")]
+        fields = raw[raw.rindex(")") + 2:].split()
+        out[int(tid)] = (comm, int(fields[11]) + int(fields[12]))
+    return out
+
+
+class FloorHandler:
+    """A tick handler doing the agent's I/O and nothing else: reads, a zero command, publishes."""
+
+    def __init__(self, fc: Any | None, bus: Any | None) -> None:
+        self.fc, self.bus = fc, bus
+        self._ref = np.zeros((HORIZON, 3))
+        self._offsets = np.zeros((0, 3))
+        self._zero_plan = np.zeros((HORIZON, 3))
+        self.ticks = 0
+        self.states_seen = 0
+        self.neighbours_seen = 0
+
+    def plan(self, now_s: float) -> TickPlan:
+        pos, vel = np.zeros(3), np.zeros(3)
+        if self.fc is not None:
+            own = self.fc.state()
+            if own is not None:
+                pos, vel = np.asarray(own.pos_ned_m, dtype=float), np.asarray(own.vel_ned_m_s, dtype=float)
+                self.states_seen += 1
+        if self.bus is not None:
+            snap = self.bus.snapshot(now_s)
+            self.neighbours_seen += sum(1 for nb in snap.neighbours.values() if nb.state is not None)
+        return TickPlan("control", StepInput(now_s, pos, vel, self._ref, self._offsets, ()))
+
+    def compute(self, inp: StepInput) -> StepOutput:
+        return hold_output()
+
+    def fallback(self, inp: StepInput) -> StepOutput:
+        return hold_output()
+
+    def hold_output(self) -> StepOutput:
+        return hold_output()
+
+    def send(self, out: StepOutput, now_s: float) -> None:
+        self.ticks += 1
+        if self.fc is not None:
+            self.fc.send_velocity_ned(out.command_vel_ned_m_s)
+
+    def publish(self, out: StepOutput | None, now_s: float, tick: int) -> None:
+        if self.bus is None or tick % 2:
+            return
+        from agent.wire import ControlMode, StateMsg, WirePhase
+
+        self.bus.publish_state(StateMsg(0, 0, now_s, (0.0, 0.0, -5.0), (0.0, 0.0, 0.0), 0.05, self._zero_plan,
+                                        WirePhase.FLY, ControlMode.MPC, 3, 7))
+
+
+def _neighbours_main(listen_ports: list[int], connect_port: int, seconds: float) -> None:
+    """Another process: drones 2-5 publishing state + plans at 50 Hz."""
+    from agent.swarm_bus import SwarmBus
+    from agent.wire import ControlMode, StateMsg, WirePhase
+    from agent.zenoh_config import loopback_section
+
+    ids = tuple(range(1, NEIGHBOURS + 2))
+    bus_ids = ids[1:]
+    buses = [SwarmBus(loopback_section(p, [connect_port]), "floor", i, ids, time.monotonic)
+             for p, i in zip(listen_ports, bus_ids)]
+    plan = np.zeros((HORIZON, 3))
+    t_next, end = time.monotonic(), time.monotonic() + seconds
+    while t_next < end:
+        for k, b in enumerate(buses):
+            b.publish_state(StateMsg(0, 0, time.monotonic(), (4.0 * (k + 1), 0.0, -5.0), (0.0, 0.0, 0.0), 0.05,
+                                     plan, WirePhase.FLY, ControlMode.MPC, 3, 7))
+        t_next += 0.02
+        time.sleep(max(0.0, t_next - time.monotonic()))
+    for b in buses:
+        b.close()
+
+
+async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
+    from agent.sim.ports import free_tcp_port
+
+    fc = bus = None
+    procs: list[subprocess.Popen] = []
+    try:
+        if "fc" in name:
+            from agent.fc.client import FlightController
+
+            fc = FlightController("udpin:127.0.0.1:0", command_timeout_s=1.0, telemetry_rate_hz=50.0)
+            await fc.start()
+            port = fc.link.transport.local_address[1]
+            tmp = tempfile.mkdtemp(prefix="bench-floor-")
+            exe = Path(sys.executable).parent / "sitl-mock"
+            cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "sitl_mock.cli"]
+            cmd += ["--id", "1", "--remote-port-base", str(port - 1), "--local-port-base", "0",
+                    "--startup-delay-s", "0.5", "--ready-file", os.path.join(tmp, "ready.json"),
+                    "--log-level", "WARNING"]
+            procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True))
+            await fc.wait_connected(20.0)
+            await fc.wait_ready(30.0)
+        if "bus" in name:
+            from agent.swarm_bus import SwarmBus
+            from agent.zenoh_config import loopback_section
+
+            own_port = free_tcp_port()
+            ports = [free_tcp_port() for _ in range(NEIGHBOURS)]
+            bus = SwarmBus(loopback_section(own_port), "floor", 1, tuple(range(1, NEIGHBOURS + 2)), time.monotonic)
+            bus.subscribe_neighbours(range(2, NEIGHBOURS + 2))
+            procs.append(subprocess.Popen(
+                [sys.executable, __file__, "--neighbours-only", ",".join(map(str, ports)), str(own_port),
+                 str(seconds + warmup_s + 10.0)], start_new_session=True))
+        handler = FloorHandler(fc, bus)
+        runner, shutdown = thread_runner()
+        clock = MonotonicClock()
+        loop = ControlLoop(handler, clock, 1.0 / rate_hz, runner)
+        stop = asyncio.Event()
+        task = asyncio.create_task(loop.run(stop))
+        await asyncio.sleep(warmup_s)
+        t0, c0, th0, n0 = time.monotonic(), os.times(), _threads(), handler.ticks
+        s0, nb0 = handler.states_seen, handler.neighbours_seen
+        await asyncio.sleep(seconds)
+        t1, c1, th1, n1 = time.monotonic(), os.times(), _threads(), handler.ticks
+        stop.set()
+        await task
+        shutdown()
+        wall = t1 - t0
+        cpu = (c1.user - c0.user) + (c1.system - c0.system)
+        per_thread = sorted(
+            ({"comm": th1[t][0], "main": t == os.getpid(),
+              "cpu_share_of_core": round((th1[t][1] - th0.get(t, (None, 0))[1]) / CLK_TCK / wall, 4)}
+             for t in th1), key=lambda r: -r["cpu_share_of_core"])
+        stats = loop.stats.summary() if hasattr(loop.stats, "summary") else {}
+        return {
+            "case": name,
+            "rate_hz": rate_hz,
+            "window_s": round(wall, 2),
+            "ticks": n1 - n0,
+            "cpu_share_of_core": round(cpu / wall, 4),
+            "cpu_us_per_tick": round(cpu / max(1, n1 - n0) * 1e6, 1),
+            "own_states_per_tick": round((handler.states_seen - s0) / max(1, n1 - n0), 3),
+            "neighbours_seen_per_tick": round((handler.neighbours_seen - nb0) / max(1, n1 - n0), 3),
+            "threads_top": [r for r in per_thread if r["cpu_share_of_core"] > 0.0][:8],
+            "deadline_miss_ratio": stats.get("deadline_miss_ratio"),
+        }
+    finally:
+        if bus is not None:
+            bus.close()
+        if fc is not None:
+            await fc.close()
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            p.wait(10.0)
+
+
+def main() -> int:
+    if len(sys.argv) == 5 and sys.argv[1] == "--neighbours-only":
+        _neighbours_main([int(p) for p in sys.argv[2].split(",")], int(sys.argv[3]), float(sys.argv[4]))
+        return 0
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--rate-hz", type=float, default=100.0)
+    ap.add_argument("--warmup-s", type=float, default=3.0)
+    ap.add_argument("--cases", default="loop,loop+fc,loop+fc+bus")
+    a = ap.parse_args()
+    results = [asyncio.run(_case(c, a.seconds, a.rate_hz, a.warmup_s)) for c in a.cases.split(",")]
+    load = os.getloadavg()
+    print(json.dumps({"bench": "io_floor", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+                      "loadavg_at_end": [round(x, 2) for x in load], "cases": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
