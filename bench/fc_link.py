@@ -78,16 +78,21 @@ async def offline(n: int) -> dict[str, dict[str, float]]:
     return {"rx_parse_us": stats(rx), "tx_setpoint_us": stats(tx)}
 
 
-async def online(n_commands: int, seconds: float) -> dict[str, dict[str, float]]:
-    fc = FlightController("udpin:127.0.0.1:0", command_timeout_s=1.0, telemetry_rate_hz=50.0)
-    await fc.start()
-    port = fc.link.transport.local_address[1]
+def start_mock_vehicle(fc_port: int) -> subprocess.Popen:
+    """One `sitl-mock` vehicle (own process group) streaming to 127.0.0.1:fc_port, where a
+    FlightController listens."""
     tmp = tempfile.mkdtemp(prefix="bench-fc-")
     exe = Path(sys.executable).parent / "sitl-mock"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "sitl_mock.cli"]
-    cmd += ["--id", "1", "--remote-port-base", str(port - 1), "--local-port-base", "0",
+    cmd += ["--id", "1", "--remote-port-base", str(fc_port - 1), "--local-port-base", "0",
             "--startup-delay-s", "0.5", "--ready-file", os.path.join(tmp, "ready.json"), "--log-level", "WARNING"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+
+async def online(n_commands: int, seconds: float) -> dict[str, dict[str, float]]:
+    fc = FlightController("udpin:127.0.0.1:0", command_timeout_s=1.0, telemetry_rate_hz=50.0)
+    await fc.start()
+    proc = start_mock_vehicle(fc.link.transport.local_address[1])
     try:
         await fc.wait_connected(20.0)
         await fc.wait_ready(30.0)  # the streams were asked for at connect

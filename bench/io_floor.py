@@ -30,7 +30,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -41,10 +40,12 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/fc_link.py's mock launcher
 
 from agent.runtime.clock import MonotonicClock  # noqa: E402
 from agent.runtime.control_step import StepInput, StepOutput, hold_output  # noqa: E402
 from agent.runtime.loop import ControlLoop, TickPlan, thread_runner  # noqa: E402
+from fc_link import start_mock_vehicle  # noqa: E402
 
 NEIGHBOURS = 4
 HORIZON = 20
@@ -145,15 +146,7 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
 
             fc = FlightController("udpin:127.0.0.1:0", command_timeout_s=1.0, telemetry_rate_hz=50.0)
             await fc.start()
-            port = fc.link.transport.local_address[1]
-            tmp = tempfile.mkdtemp(prefix="bench-floor-")
-            exe = Path(sys.executable).parent / "sitl-mock"
-            cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "sitl_mock.cli"]
-            cmd += ["--id", "1", "--remote-port-base", str(port - 1), "--local-port-base", "0",
-                    "--startup-delay-s", "0.5", "--ready-file", os.path.join(tmp, "ready.json"),
-                    "--log-level", "WARNING"]
-            procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                          start_new_session=True))
+            procs.append(start_mock_vehicle(fc.link.transport.local_address[1]))
             await fc.wait_connected(20.0)
             await fc.wait_ready(30.0)
         if "bus" in name:
