@@ -146,8 +146,8 @@ def give_way(own_id: int, own_jammed: bool, own_pos_ned_m: Sequence[float], peer
     fly straight back in). The highest-ranked such drone is given way to.
 
     A level path (`level`) is given way to upwards: the drone holds where it is, ``width_m``
-    above the path (below it when that is above the band ``band_d_m``, the down coordinates it
-    may hold at, or in another such drone's way), since a crowd at one altitude leaves room
+    above the path (below it when the point above is outside ``band_d_m``, the down coordinates
+    it may hold at, or in another such drone's way), since a crowd at one altitude leaves room
     above it and seldom beside a path. A steep path, or one with no room above or below, is
     given way to sideways: ``width_m`` beside it at this drone's altitude, on the side this
     drone already is (the path's right, seen along it, when it is on the line), or the other

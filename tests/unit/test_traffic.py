@@ -99,6 +99,18 @@ def test_with_no_room_above_a_drone_gives_way_below_and_with_none_beside() -> No
     assert beside is not None and beside[2] == -5.0 and math.isclose(beside[1], WIDTH_M)
 
 
+def test_the_band_a_drone_may_climb_or_sink_to_lies_inside_the_altitude_limits_and_the_geofence() -> None:
+    from types import SimpleNamespace
+
+    from agent.runtime.app import give_way_band_d_m
+
+    limits = SimpleNamespace(min_altitude_m=1.0, max_altitude_m=60.0, geofence_ned_m=None)
+    assert give_way_band_d_m(limits) == (-59.5, -1.5)  # 0.5 m inside, in down coordinates
+    fenced = SimpleNamespace(min_altitude_m=1.0, max_altitude_m=60.0,
+                             geofence_ned_m=((-50.0, 50.0), (-50.0, 50.0), (-20.0, -2.0)))
+    assert give_way_band_d_m(fenced) == (-19.5, -2.5)
+
+
 def test_a_steep_path_is_given_way_to_sideways() -> None:
     climbing = Peer(5, (0.0, 0.0, -2.0), (1.0, 0.0, -12.0), True)
     assert not level(climbing) and level(Peer(5, (0.0, 0.0, -2.0), (10.0, 0.0, -4.0), True))
