@@ -180,7 +180,6 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
             ({"comm": th1[t][0], "main": t == os.getpid(),
               "cpu_share_of_core": round((th1[t][1] - th0.get(t, (None, 0))[1]) / CLK_TCK / wall, 4)}
              for t in th1), key=lambda r: -r["cpu_share_of_core"])
-        stats = loop.stats.summary() if hasattr(loop.stats, "summary") else {}
         return {
             "case": name,
             "rate_hz": rate_hz,
@@ -191,7 +190,7 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
             "own_states_per_tick": round((handler.states_seen - s0) / max(1, n1 - n0), 3),
             "neighbours_seen_per_tick": round((handler.neighbours_seen - nb0) / max(1, n1 - n0), 3),
             "threads_top": [r for r in per_thread if r["cpu_share_of_core"] > 0.0][:8],
-            "deadline_miss_ratio": stats.get("deadline_miss_ratio"),
+            "deadline_miss_ratio": loop.stats.deadline_miss_ratio,
         }
     finally:
         if bus is not None:
