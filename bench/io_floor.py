@@ -14,7 +14,7 @@ runs the agent's own pieces, real, with a handler that computes nothing:
 
 CPU: user + system time of this process (all its threads: event loop, worker, pymavlink,
 Zenoh's Rust and Python callback threads) over the measured window, as a share of one core,
-and per thread from /proc/self/task. The mock and the neighbour publishers run in other
+and per thread, from /proc as bench/loop.py reads it (agent.sim.procstat). The mock and the neighbour publishers run in other
 processes and are not counted. bench/loop.py's figure for a whole agent in the same 5x100
 formation (event loop, worker, flight log, Zenoh) is the comparison.
 
@@ -45,25 +45,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/fc_link.py's m
 from agent.runtime.clock import MonotonicClock  # noqa: E402
 from agent.runtime.control_step import StepInput, StepOutput, hold_output  # noqa: E402
 from agent.runtime.loop import ControlLoop, TickPlan, thread_runner  # noqa: E402
+from agent.sim.procstat import read_process, window_cpu  # noqa: E402
 from fc_link import start_mock_vehicle  # noqa: E402
 
 NEIGHBOURS = 4
 HORIZON = 20
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def _threads() -> dict[int, tuple[str, int]]:
-    """tid -> (comm, utime + stime in clock ticks) of this process's threads."""
-    out = {}
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            raw = Path(f"/proc/self/task/{tid}/stat").read_text()
-        except OSError:
-            continue
-        comm = raw[raw.index("(") + 1: raw.rindex(")")]
-        fields = raw[raw.rindex(")") + 2:].split()
-        out[int(tid)] = (comm, int(fields[11]) + int(fields[12]))
-    return out
 
 
 class FloorHandler:
@@ -167,29 +154,26 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
         stop = asyncio.Event()
         task = asyncio.create_task(loop.run(stop))
         await asyncio.sleep(warmup_s)
-        t0, c0, th0, n0 = time.monotonic(), os.times(), _threads(), handler.ticks
+        first, n0 = read_process(os.getpid(), threads=True), handler.ticks
         s0, nb0 = handler.states_seen, handler.neighbours_seen
         await asyncio.sleep(seconds)
-        t1, c1, th1, n1 = time.monotonic(), os.times(), _threads(), handler.ticks
+        last, n1 = read_process(os.getpid(), threads=True), handler.ticks
         stop.set()
         await task
         shutdown()
-        wall = t1 - t0
-        cpu = (c1.user - c0.user) + (c1.system - c0.system)
-        per_thread = sorted(
-            ({"comm": th1[t][0], "main": t == os.getpid(),
-              "cpu_share_of_core": round((th1[t][1] - th0.get(t, (None, 0))[1]) / CLK_TCK / wall, 4)}
-             for t in th1), key=lambda r: -r["cpu_share_of_core"])
+        assert first is not None and last is not None  # our own process
+        cpu = window_cpu([first, last], CLK_TCK)
+        ticks = max(1, n1 - n0)
         return {
             "case": name,
             "rate_hz": rate_hz,
-            "window_s": round(wall, 2),
+            "window_s": cpu["window_s"],
             "ticks": n1 - n0,
-            "cpu_share_of_core": round(cpu / wall, 4),
-            "cpu_us_per_tick": round(cpu / max(1, n1 - n0) * 1e6, 1),
-            "own_states_per_tick": round((handler.states_seen - s0) / max(1, n1 - n0), 3),
-            "neighbours_seen_per_tick": round((handler.neighbours_seen - nb0) / max(1, n1 - n0), 3),
-            "threads_top": [r for r in per_thread if r["cpu_share_of_core"] > 0.0][:8],
+            "cpu_share_of_core": cpu["cpu_share_of_core"],
+            "cpu_us_per_tick": round(cpu["cpu_share_of_core"] * cpu["window_s"] / ticks * 1e6, 1),
+            "own_states_per_tick": round((handler.states_seen - s0) / ticks, 3),
+            "neighbours_seen_per_tick": round((handler.neighbours_seen - nb0) / ticks, 3),
+            "threads_top": [r for r in cpu.get("threads_top", []) if r["cpu_share_of_core"] > 0.0],
             "deadline_miss_ratio": loop.stats.deadline_miss_ratio,
         }
     finally:

@@ -6,6 +6,7 @@ time, which is how an over-budget solve is produced deterministically.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -254,7 +255,7 @@ def test_the_mpc_plans_round_a_drone_at_the_radius_the_filter_grows_with_its_dat
     fresh = NeighbourInput(8, np.array([4.0, -4.0, -5.0]), np.zeros(3), np.empty((0, 3)), DT, 0.02, False)
     pos = np.array([0.0, 0.0, -5.0])
     inp = _input(clock.now(), pos, [lost, fresh])
-    out = step.run(StepInput(**{**{f: getattr(inp, f) for f in inp.__dataclass_fields__}, "extra_age_s": 0.1}))
+    out = step.run(dataclasses.replace(inp, extra_age_s=0.1))
     assert np.allclose(seen[-1], radius_m + speed_m_s * (np.array([age_s, 0.02]) + 0.1))
     # Flown closed loop, the command followed exactly: the drone gets past, and its plans keep
     # the grown radius from the lost drone, not the radius at rest.
