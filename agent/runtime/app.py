@@ -1077,6 +1077,7 @@ class Agent:
                 "phase": self.view.phase.value,
                 "period_s": self.period_s,
                 "late_computes": self.loop.late_computes,
+                "late_results": self.loop.late_results,
                 "fc_counters": dict(getattr(self.fc, "counters", {}) or {}),
                 "vehicle_response": self.response_model.summary(),
                 "model_rebuilds": self.step.rebuilds,

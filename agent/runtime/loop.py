@@ -9,8 +9,9 @@ period; the other tasks run in the rest of it.
 If the compute does not come back by its share of the tick, the tick falls back in that
 same tick, on the event-loop thread: the previous plan shifted to now, else the consensus
 law, through the safety filter (a fresh, filtered command, so the reciprocal avoidance
-never stops). While the worker stays busy every tick falls back the same way. A late
-result is thrown away, never sent. Only when even the fallback cannot run (no own state,
+never stops). While the worker stays busy every tick falls back the same way. A result
+done inside the period but seen after the share is sent (it answers this tick's input); one
+that finishes after the period is thrown away, never sent. Only when even the fallback cannot run (no own state,
 or it raises) does the tick send hold (zero velocity).
 """
 
@@ -96,6 +97,8 @@ class ControlLoop:
         self._busy_since_s: float | None = None
         self.schedule: DeadlineSchedule | None = None
         self.late_computes = 0
+        #: Computes that finished past their share of the period and were still sent.
+        self.late_results = 0
         #: How late the tick being run started (s): the handler's plan reads it.
         self.lateness_s = 0.0
 
@@ -173,8 +176,16 @@ class ControlLoop:
         except Exception:
             log.exception("tick %d: control compute failed", slot.index)
             return self._fallback(inp, slot, "compute failed")
-        if self._clock.now() > compute_deadline:
-            return self._fallback(inp, slot, "compute finished past its deadline")
+        now = self._clock.now()
+        if now > slot.deadline_s:
+            return self._fallback(inp, slot, "compute finished past the tick's deadline")
+        if now > compute_deadline:
+            # Done inside the period, but seen past the compute share (this thread was
+            # preempted, or the compute overran a little). The answer is for this tick's input,
+            # the input a fallback would use, and it is better than a fallback; computing one
+            # would only add work to a tick that is already late, the feedback that turns a
+            # busy machine into an overloaded one.
+            self.late_results += 1
         return out
 
     def _fallback(self, inp: StepInput, slot: TickSlot, why: str) -> StepOutput:

@@ -88,9 +88,10 @@ def test_slow_tick_is_counted_falls_back_in_the_same_tick_and_causes_no_burst() 
     # the late result is not sent: that tick sends the (filtered) fallback instead
     assert handler.sent[3][1] == "fallback"
     assert np.array_equal(handler.sent[3][2], [0.0, 0.5, 0.0])
-    # the first tick after the stall starts 5 ms into its slot: its compute share is gone too
-    assert handler.sent[4][1] == "fallback"
-    assert loop.late_computes == 2
+    # the first tick after the stall starts 5 ms into its slot: its compute ends past the share
+    # but inside the period, so its own answer is sent
+    assert handler.sent[4][1] == "mpc"
+    assert loop.late_computes == 1 and loop.late_results == 1
     assert loop.stats.deadline_misses == 1
     assert loop.stats.skipped_ticks == 2  # slots 4 and 5 passed during the stall
     starts = np.array(handler.tick_starts)
@@ -103,12 +104,16 @@ def test_slow_tick_is_counted_falls_back_in_the_same_tick_and_causes_no_burst() 
     assert loop.stats.deadline_miss_ratio > 0
 
 
-def test_compute_that_finishes_just_past_its_share_falls_back() -> None:
+def test_compute_that_finishes_just_past_its_share_is_sent_not_replaced_by_a_fallback() -> None:
+    """The answer exists and is for this tick's input: a fallback would only add work to a late tick."""
     clock = VirtualClock(start_s=0.0)
     handler = ScriptedHandler(clock, {2: 0.0065})  # on time for the tick, late for the compute share
     loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
     asyncio.run(_run_ticks(loop, handler, 5))
-    assert [s for _, s, _ in handler.sent[:4]] == ["mpc", "mpc", "fallback", "mpc"]
+    assert [s for _, s, _ in handler.sent[:4]] == ["mpc", "mpc", "mpc", "mpc"]
+    assert np.array_equal(handler.sent[2][2], [1.0, 0.0, 0.0])
+    assert abs(handler.sent[2][0] - (0.02 + 0.0065)) < 1e-9  # sent as soon as it was there
+    assert loop.late_results == 1 and loop.late_computes == 0
     assert loop.stats.deadline_misses == 0
 
 
