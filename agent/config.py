@@ -208,6 +208,9 @@ class TrafficSection:
     #: left); how far a plan row's normal turns for a drone straight ahead (deg; 0: the plain
     #: tangent plane).
     keep_right_deg: float = _f(30.0, lo=0.0, hi=60.0)
+    #: Climb over: the MPC plans to pass over a drone of higher id in its way (that drone keeps
+    #: level), raising a plan row's normal by up to this angle (deg; 0: off).
+    climb_over_deg: float = _f(30.0, lo=0.0, hi=60.0)
     #: Jammed: farther than jam_distance_m from a goal that stands still, and not jam_progress_m
     #: nearer to it than jam_after_s ago. 3 s, not 2: a crowd that is still sorting itself out
     #: is not stopped to give way one drone at a time (docs/control.md "Traffic").

@@ -130,6 +130,11 @@ class MpcConfig:
     #: drone lies straight between the plan and its reference, so the plan swerves right of it,
     #: as every drone's does (a head-on pair or a ring would otherwise stop dead). 0: off.
     avoid_keep_right_rad: float = 0.0
+    #: Climb over: a row against a drone marked to be passed over (``obstacle_climb``) has its
+    #: normal's elevation raised by up to this angle, in full when that drone lies straight in the
+    #: way to the reference, so the plan goes over it while the other drone's rows stay level
+    #: (the pair splits vertically as well as sideways). 0: off.
+    avoid_climb_rad: float = 0.0
 
     def __post_init__(self) -> None:
         ints = ("horizon_steps", "max_neighbours", "max_iter", "check_termination", "adaptive_rho_interval",
@@ -157,7 +162,7 @@ class MpcConfig:
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f"MpcConfig.{name} must be finite and > 0, got {val!r}")
         for name in ("tracking_weight", "formation_weight_rho", "smoothness_weight", "effort_weight",
-                     "fallback_gain_1_s", "avoid_keep_right_rad"):
+                     "fallback_gain_1_s", "avoid_keep_right_rad", "avoid_climb_rad"):
             val = float(getattr(self, name))
             if not (math.isfinite(val) and val >= 0.0):
                 raise ValueError(f"MpcConfig.{name} must be finite and >= 0, got {val!r}")
@@ -593,6 +598,7 @@ class DistributedMpc:
         last_command_ned_m_s: ArrayLike | None = None,
         obstacle_plans_ned_m: ArrayLike | None = None,
         obstacle_radii_m: ArrayLike | None = None,
+        obstacle_climb: ArrayLike | None = None,
     ) -> MpcResult:
         """One tick. Raises ValueError on malformed/non-finite input (the runtime validates upstream).
 
@@ -602,7 +608,8 @@ class DistributedMpc:
         ``last_command_ned_m_s``: u_{-1} for the smoothness term; defaults to the measured velocity.
         ``obstacle_plans_ned_m``: (k, H, 3) other drones' plans aligned like the neighbours' (any
         drone to keep clear of, formation neighbour or not), with ``obstacle_radii_m`` (k,) the
-        centre distance to keep from each; needs ``max_obstacles >= k``.
+        centre distance to keep from each; needs ``max_obstacles >= k``. ``obstacle_climb``: (k,)
+        bool, the drones whose rows climb over them (``avoid_climb_rad``); None: none.
         """
         c = self.config
         h, n = self._h, self._n
@@ -688,7 +695,10 @@ class DistributedMpc:
         if self._avoid:
             obs, radii = self._obstacles(obstacle_plans_ned_m, obstacle_radii_m)
             if obs.shape[0]:
-                avoid_rows = self._avoid_bounds(p0, v0, obs, radii, self._x_buf3[0])
+                climb = None if obstacle_climb is None else np.asarray(obstacle_climb, dtype=bool).reshape(-1)
+                if climb is not None and climb.shape != (obs.shape[0],):
+                    raise ValueError(f"obstacle_climb must be ({obs.shape[0]},), got {climb.shape}")
+                avoid_rows = self._avoid_bounds(p0, v0, obs, radii, self._x_buf3[0], climb)
         elif obstacle_plans_ned_m is not None and np.asarray(obstacle_plans_ned_m).size:
             raise ValueError("obstacle plans given to an MPC built with max_obstacles=0")
         # Ticks without a drone near solve the QP without avoidance rows (formation flight costs
@@ -780,7 +790,8 @@ class DistributedMpc:
             raise ValueError("obstacle plans/radii must be finite, radii >= 0")
         return pl, rad
 
-    def _avoid_bounds(self, p0: NDArray, v0: NDArray, obs: NDArray, radii: NDArray, ref_rel: NDArray) -> int:
+    def _avoid_bounds(self, p0: NDArray, v0: NDArray, obs: NDArray, radii: NDArray, ref_rel: NDArray,
+                      climb: NDArray | None = None) -> int:
         """Fill this tick's avoidance slots (normals into the avoidance QP's A, bounds into its
         lower bounds); returns how many are in use (0: this tick solves the QP without them).
 
@@ -793,6 +804,8 @@ class DistributedMpc:
         normal's horizontal part is turned left by that angle times how squarely the drone stands
         between the plan point and the reference (``ref_rel``, (H, 3) relative to p0): any unit
         normal keeps the condition sufficient, and this one makes the plan swerve right of it.
+        With ``avoid_climb_rad`` the rows against the drones ``climb`` marks are raised the same
+        way (`_climb_over`), so the plan passes over them.
         """
         c = self.config
         if self._prev_u is not None:
@@ -811,7 +824,7 @@ class DistributedMpc:
         at = ks * len(self._av_steps) + ti  # each row's (drone, step) in the flattened (k, T) arrays
         pj_rows = pj.reshape(-1, 3).take(at, axis=0)
         nrm = self._avoid_normals(p0, pbar, diff.reshape(-1, 3).take(at, axis=0), dist.reshape(-1).take(at),
-                                  pj_rows, ti, ref_rel)
+                                  pj_rows, ti, ref_rel, None if climb is None else climb.take(ks))
         pad = self._av_vals_pad
         pad.fill(0.0)  # unused slots: zero normals
         pad[self._av_pos_pad.take(slots, axis=0)] = nrm[:, :, None] * self._av_coef_pad.take(ti, axis=0)
@@ -848,7 +861,7 @@ class DistributedMpc:
         return order[rank, ti], ti, ti * per + rank
 
     def _avoid_normals(self, p0: NDArray, pbar: NDArray, d: NDArray, length: NDArray, pj_rows: NDArray,
-                       ti: NDArray, ref_rel: NDArray) -> NDArray:
+                       ti: NDArray, ref_rel: NDArray, climb_rows: NDArray | None = None) -> NDArray:
         """(s, 3) unit normals of the rows, from the drone's plan point to the linearisation point
         (``d``, ``length``: that difference and its length, copies, changed here), turned for keep right."""
         # A plan point on the drone's own point has no direction: push away from where it is now.
@@ -857,9 +870,14 @@ class DistributedMpc:
             d[flat] = p0 - pj_rows[flat]
             length[flat] = np.maximum(np.linalg.norm(d[flat], axis=1), 1e-9)
         nrm = d / length[:, None]
-        if self.config.avoid_keep_right_rad > 0.0:
-            to_ref = ref_rel[self._av_steps] + p0 - pbar  # (T, 3)
-            _keep_right(nrm, to_ref.take(ti, axis=0), self.config.avoid_keep_right_rad)
+        c = self.config
+        climbing = c.avoid_climb_rad > 0.0 and climb_rows is not None and bool(climb_rows.any())
+        if c.avoid_keep_right_rad > 0.0 or climbing:
+            to_ref = (ref_rel[self._av_steps] + p0 - pbar).take(ti, axis=0)  # (s, 3)
+            if climbing:  # before keep right: how squarely the drone blocks the way, unturned
+                _climb_over(nrm, to_ref, climb_rows, c.avoid_climb_rad)
+            if c.avoid_keep_right_rad > 0.0:
+                _keep_right(nrm, to_ref, c.avoid_keep_right_rad)
         return nrm
 
     def _neighbours(
@@ -1092,6 +1110,29 @@ def _turn_left(nrm: NDArray[np.float64], gx: NDArray[np.float64], gy: NDArray[np
     n0 = nrm[:, 0].copy()
     nrm[:, 0] = cs * n0 - sn * nrm[:, 1]
     nrm[:, 1] = sn * n0 + cs * nrm[:, 1]
+
+
+def _climb_over(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], rows: NDArray[np.bool_],
+                max_rad: float) -> None:
+    """Raise the elevation of the marked row normals (s, 3; unit, from the drone to the plan
+    point) by max_rad x how squarely the drone blocks the way to the reference (as `_keep_right`
+    judges it, horizontally), in place, capped at straight up. The normal stays unit, so the row
+    stays sufficient; raised, it lets the reference's pull lift the plan over the drone. A row
+    with no horizontal part (already above or below) or no horizontal way is left as it is."""
+    nh = np.hypot(nrm[:, 0], nrm[:, 1])
+    glen = np.hypot(to_ref[:, 0], to_ref[:, 1])
+    ok = rows & (nh > 1e-9) & (glen > 1e-9)
+    if not ok.any():
+        return
+    nh_s = np.where(ok, nh, 1.0)
+    squarely = np.where(ok, -(nrm[:, 0] * to_ref[:, 0] + nrm[:, 1] * to_ref[:, 1]) / (nh_s * np.where(ok, glen, 1.0)), 0.0)
+    rise = max_rad * np.clip(squarely, 0.0, 1.0)
+    ok &= rise > 0.0  # a row not in the way keeps its bits
+    elev = np.minimum(np.arctan2(-nrm[:, 2], nh) + rise, 0.5 * math.pi)  # up is -z (NED)
+    scale = np.where(ok, np.cos(elev) / nh_s, 1.0)
+    nrm[:, 0] *= scale
+    nrm[:, 1] *= scale
+    nrm[:, 2] = np.where(ok, -np.sin(elev), nrm[:, 2])
 
 
 def _check_finite_reference(ref: NDArray[np.float64]) -> None:

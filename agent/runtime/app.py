@@ -276,6 +276,7 @@ class Agent:
             max_obstacles=cfg.traffic.avoid_max_drones,
             avoid_radius_m=self.avoid_radius_m,
             avoid_age_speed_m_s=cfg.safety.neighbour_max_speed_m_s,
+            drone_id=self.id,
         )
         self.period_s = 1.0 / c.rate_hz
         self.default_speed_m_s = min(2.0, c.max_speed_xy_m_s)
@@ -341,6 +342,7 @@ class Agent:
                 command_period_s=1.0 / c.rate_hz,
                 max_obstacles=self.cfg.traffic.avoid_max_drones,
                 avoid_keep_right_rad=math.radians(self.cfg.traffic.keep_right_deg),
+                avoid_climb_rad=math.radians(self.cfg.traffic.climb_over_deg),
             )
         )
 

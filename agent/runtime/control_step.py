@@ -274,6 +274,7 @@ class ControlStep:
         max_obstacles: int = 0,
         avoid_radius_m: float = 0.0,
         avoid_age_speed_m_s: float = 0.0,
+        drone_id: int = 0,
     ) -> None:
         self._mpc = mpc
         self._safety = safety
@@ -299,6 +300,9 @@ class ControlStep:
         #: neighbour_max_speed_m_s); the MPC plans to the same radius, or the filter would hold
         #: the drone short of a plan that passes a stale or lost drone at the radius at rest.
         self._avoid_age_speed_m_s = avoid_age_speed_m_s
+        #: The MPC's plan climbs over the drones of higher id (MpcConfig.avoid_climb_rad): a
+        #: strict order, so of any two drones exactly one passes over the other.
+        self._drone_id = drone_id
         #: Farther than this now, a drone cannot come within the radius (+ the MPC's activation
         #: margin) inside the horizon, both flying flat out: not worth aligning its plan.
         self._avoid_reach_m = avoid_radius_m + 2.0 + 2.0 * max_speed_m_s * horizon_steps * dt_s
@@ -422,12 +426,14 @@ class ControlStep:
         if inp.request_override_ned_m_s is not None:
             return self._overridden(inp, pred, seen)
         coupled, offsets = self._coupled(inp, pos)
-        plans, obstacles, radii = self._aligned(seen, coupled, self._obstacles(inp, pred), inp.extra_age_s)
+        near = self._obstacles(inp, pred)
+        plans, obstacles, radii = self._aligned(seen, coupled, near, inp.extra_age_s)
+        climb = [inp.neighbours[j].drone_id > self._drone_id for j in near] if near else None
 
         t0 = self._clock.now()
         result: MpcResult = self._mpc.solve(
             pos, vel, inp.reference_ned_m, plans, offsets, None, last_command_ned_m_s=self._last_command,
-            obstacle_plans_ned_m=obstacles, obstacle_radii_m=radii,
+            obstacle_plans_ned_m=obstacles, obstacle_radii_m=radii, obstacle_climb=climb,
         )
         t1 = self._clock.now()
         mpc_s = t1 - t0

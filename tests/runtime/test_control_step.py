@@ -274,3 +274,26 @@ def test_the_mpc_plans_round_a_drone_at_the_radius_the_filter_grows_with_its_dat
     assert closest_m > radius_m + speed_m_s * age_s - 0.1
     # (soft rows: the plans came to 3.05 m of the 3.2; 2.10 without the growth)
     assert plan_closest_m > radius_m + 0.5 * speed_m_s * age_s
+
+
+def test_the_mpc_climbs_over_the_drones_of_higher_id_only() -> None:
+    """Of any two drones exactly one climbs over the other: the climb marks go by id."""
+    clock = VirtualClock()
+    mpc = DistributedMpc(MpcConfig(horizon_steps=H, dt_s=DT, max_neighbours=2, max_speed_xy_m_s=3.0,
+                                   max_iter=4000, time_limit_s=0.5, max_obstacles=4,
+                                   avoid_climb_rad=math.radians(30.0)))
+    marks: list[list[bool]] = []
+    solve = mpc.solve
+
+    def recording_solve(*args, **kwargs):
+        marks.append(list(kwargs["obstacle_climb"]))
+        return solve(*args, **kwargs)
+
+    mpc.solve = recording_solve  # type: ignore[method-assign]
+    safety = make_safety_filter(SafetyConfig(safety_distance_m=1.5, max_speed_xy_m_s=3.0, min_altitude_m=1.0))
+    step = ControlStep(mpc, safety, clock, horizon_steps=H, dt_s=DT, max_neighbours=2, consensus_gain=1.0,
+                       max_speed_m_s=3.0, mpc_budget_s=1.0, max_obstacles=4, avoid_radius_m=2.3, drone_id=5)
+    lower = NeighbourInput(2, np.array([4.0, 0.5, -5.0]), np.zeros(3), np.empty((0, 3)), DT, 0.02, False)
+    higher = NeighbourInput(9, np.array([4.0, -3.0, -5.0]), np.zeros(3), np.empty((0, 3)), DT, 0.02, False)
+    step.run(_input(clock.now(), [0.0, 0.0, -5.0], [lower, higher]))
+    assert marks[-1] == [False, True]  # nearest first: drone 2 (not climbed over), then drone 9

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
-from agent.control.mpc import DistributedMpc, MpcConfig, _keep_right
+from agent.control.mpc import DistributedMpc, MpcConfig, _climb_over, _keep_right
 
 H = 20
 RADIUS_M = 2.3
@@ -378,7 +378,8 @@ def test_a_flight_with_the_batched_rows_is_the_flight_with_the_per_step_loop() -
 
     new, old = make(), make()
 
-    def before(p0, v0, obs, radii, ref_rel) -> int:  # noqa: ANN001 - _avoid_bounds' signature
+    def before(p0, v0, obs, radii, ref_rel, climb=None) -> int:  # noqa: ANN001 - _avoid_bounds' signature
+        assert climb is None  # no climb marks in this flight
         out = _avoid_bounds_before(old, p0, v0, obs, radii, ref_rel)
         if out is None:
             return 0
@@ -403,3 +404,65 @@ def test_a_flight_with_the_batched_rows_is_the_flight_with_the_per_step_loop() -
         pos, vel = new.predict(p, v, np.repeat(a.command_vel_ned_m_s[None], H, axis=0))
         p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
     assert rows > 150  # the rows were in use: more than one per tick on average
+
+
+# ---------------------------------------------------------------- climb over
+@settings(max_examples=200, deadline=None)
+@given(n=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
+       g=st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(-10, 10)),
+       deg=st.floats(0.0, 60.0), marked=st.booleans())
+def test_climb_over_raises_a_marked_normal_by_at_most_the_angle_and_keeps_it_unit(n, g, deg, marked) -> None:
+    v = np.array(n)
+    if np.linalg.norm(v) < 1e-3:
+        return
+    v = v / np.linalg.norm(v)
+    to_ref = np.array(g)[None, :]
+    nrm = v[None, :].copy()
+    _climb_over(nrm, to_ref, np.array([marked]), math.radians(deg))
+    out = nrm[0]
+    assert abs(np.linalg.norm(out) - 1.0) < 1e-12  # still a unit normal: the row stays sufficient
+    assert out[2] <= v[2] + 1e-12  # never lowered (up is -z)
+    h_in, h_out = v[:2], out[:2]
+    if np.linalg.norm(h_out) > 1e-9 and np.linalg.norm(h_in) > 1e-9:  # same horizontal heading
+        assert abs(h_in[0] * h_out[1] - h_in[1] * h_out[0]) < 1e-9 and float(h_in @ h_out) > 0.0
+    rise = math.asin(min(1.0, -out[2])) - math.asin(max(-1.0, min(1.0, -v[2])))
+    assert rise <= math.radians(deg) + 1e-9
+    if not marked or float(h_in @ to_ref[0, :2]) >= 0.0:  # not marked, or not in the way
+        assert np.array_equal(out, v)
+
+
+def _climb_mpc(climb_deg: float) -> DistributedMpc:
+    return DistributedMpc(MpcConfig(max_speed_xy_m_s=3.0, max_obstacles=4, time_limit_s=1.0,
+                                    avoid_keep_right_rad=math.radians(30.0),
+                                    avoid_climb_rad=math.radians(climb_deg)))
+
+
+@pytest.mark.parametrize("climb", [True, False])
+def test_climb_over_passes_over_a_drone_marked_and_keeps_level_past_one_not_marked(climb: bool) -> None:
+    p, g, ob = np.array([0.0, 0.0, -5.0]), np.array([10.0, 0.0, -5.0]), np.array([4.0, 0.0, -5.0])
+    mpc = _climb_mpc(30.0)
+    v = np.zeros(3)
+    plans = np.repeat(ob[None, None, :], H, axis=1)
+    highest, closest = 0.0, np.inf
+    for _ in range(500):
+        r = mpc.solve(p, v, g, obstacle_plans_ned_m=plans, obstacle_radii_m=np.array([RADIUS_M]),
+                      obstacle_climb=np.array([climb]))
+        pos, vel = mpc.predict(p, v, np.repeat(r.command_vel_ned_m_s[None], H, axis=0))
+        p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
+        highest = max(highest, -5.0 - float(p[2]))
+        closest = min(closest, float(np.linalg.norm(p - ob)))
+    assert np.linalg.norm(p - g) < 0.3  # through, to the goal, and back down to its altitude
+    assert closest > RADIUS_M - 0.15, closest
+    if climb:
+        assert highest > 0.5, highest  # went over it, not only round it
+    else:
+        assert highest < 0.05, highest  # the plain rows: level
+
+
+def test_climb_over_marks_are_validated() -> None:
+    mpc = _climb_mpc(30.0)
+    p = np.array([0.0, 0.0, -5.0])
+    plans = np.repeat(np.array([[4.0, 0.0, -5.0]])[:, None, :], H, axis=1)
+    with pytest.raises(ValueError, match="obstacle_climb"):
+        mpc.solve(p, np.zeros(3), p + [10.0, 0.0, 0.0], obstacle_plans_ned_m=plans,
+                  obstacle_radii_m=np.array([RADIUS_M]), obstacle_climb=np.array([True, False]))
