@@ -132,8 +132,8 @@ class MpcConfig:
     avoid_keep_right_rad: float = 0.0
     #: Climb over: a row against a drone marked to be passed over (``obstacle_climb``) has its
     #: normal's elevation raised by up to this angle, in full when that drone lies straight in the
-    #: way to the reference, so the plan goes over it while the other drone's rows stay level
-    #: (the pair splits vertically as well as sideways). 0: off.
+    #: way to the reference and the reference is beyond it, so the plan goes over it while the
+    #: other drone's rows stay level (the pair splits vertically as well as sideways). 0: off.
     avoid_climb_rad: float = 0.0
 
     def __post_init__(self) -> None:
@@ -875,7 +875,7 @@ class DistributedMpc:
         if c.avoid_keep_right_rad > 0.0 or climbing:
             to_ref = (ref_rel[self._av_steps] + p0 - pbar).take(ti, axis=0)  # (s, 3)
             if climbing:  # before keep right: how squarely the drone blocks the way, unturned
-                _climb_over(nrm, to_ref, climb_rows, c.avoid_climb_rad)
+                _climb_over(nrm, to_ref, climb_rows, c.avoid_climb_rad, d)
             if c.avoid_keep_right_rad > 0.0:
                 _keep_right(nrm, to_ref, c.avoid_keep_right_rad)
         return nrm
@@ -1113,12 +1113,17 @@ def _turn_left(nrm: NDArray[np.float64], gx: NDArray[np.float64], gy: NDArray[np
 
 
 def _climb_over(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], rows: NDArray[np.bool_],
-                max_rad: float) -> None:
+                max_rad: float, from_drone: NDArray[np.float64]) -> None:
     """Raise the elevation of the marked row normals (s, 3; unit, from the drone to the plan
-    point) by max_rad x how squarely the drone blocks the way to the reference (as `_keep_right`
-    judges it, horizontally), in place, capped at straight up. The normal stays unit, so the row
-    stays sufficient; raised, it lets the reference's pull lift the plan over the drone. A row
-    with no horizontal part (already above or below) or no horizontal way is left as it is."""
+    point, which lies ``from_drone`` (s, 3) from it) in place, capped at straight up, by max_rad x
+    how squarely the drone blocks the way to the reference (as `_keep_right` judges it,
+    horizontally) x how far that way reaches towards it (its horizontal length over the drone's
+    horizontal distance, at most 1). The normal stays unit, so the row stays sufficient; raised,
+    it lets the reference's pull lift the plan over the drone. The reach matters at the goal: a
+    drone parked next to a higher id's goal has a short way that points anywhere, and a raised
+    normal there asks for more room than the level one (the radius over cos of the angle), so
+    without it the parked drone hovers above its goal instead of on it. A row with no
+    horizontal part (already above or below) or no horizontal way is left as it is."""
     nh = np.hypot(nrm[:, 0], nrm[:, 1])
     glen = np.hypot(to_ref[:, 0], to_ref[:, 1])
     ok = rows & (nh > 1e-9) & (glen > 1e-9)
@@ -1126,7 +1131,8 @@ def _climb_over(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], rows: NDA
         return
     nh_s = np.where(ok, nh, 1.0)
     squarely = np.where(ok, -(nrm[:, 0] * to_ref[:, 0] + nrm[:, 1] * to_ref[:, 1]) / (nh_s * np.where(ok, glen, 1.0)), 0.0)
-    rise = max_rad * np.clip(squarely, 0.0, 1.0)
+    reach = glen / np.maximum(np.hypot(from_drone[:, 0], from_drone[:, 1]), 1e-9)
+    rise = max_rad * np.clip(squarely, 0.0, 1.0) * np.minimum(reach, 1.0)
     ok &= rise > 0.0  # a row not in the way keeps its bits
     elev = np.minimum(np.arctan2(-nrm[:, 2], nh) + rise, 0.5 * math.pi)  # up is -z (NED)
     scale = np.where(ok, np.cos(elev) / nh_s, 1.0)

@@ -410,15 +410,16 @@ def test_a_flight_with_the_batched_rows_is_the_flight_with_the_per_step_loop() -
 @settings(max_examples=200, deadline=None)
 @given(n=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
        g=st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(-10, 10)),
-       deg=st.floats(0.0, 60.0), marked=st.booleans())
-def test_climb_over_raises_a_marked_normal_by_at_most_the_angle_and_keeps_it_unit(n, g, deg, marked) -> None:
+       deg=st.floats(0.0, 60.0), marked=st.booleans(), dist_m=st.floats(0.1, 6.0))
+def test_climb_over_raises_a_marked_normal_by_at_most_the_angle_and_keeps_it_unit(n, g, deg, marked,
+                                                                                  dist_m) -> None:
     v = np.array(n)
     if np.linalg.norm(v) < 1e-3:
         return
     v = v / np.linalg.norm(v)
     to_ref = np.array(g)[None, :]
     nrm = v[None, :].copy()
-    _climb_over(nrm, to_ref, np.array([marked]), math.radians(deg))
+    _climb_over(nrm, to_ref, np.array([marked]), math.radians(deg), v[None, :] * dist_m)
     out = nrm[0]
     assert abs(np.linalg.norm(out) - 1.0) < 1e-12  # still a unit normal: the row stays sufficient
     assert out[2] <= v[2] + 1e-12  # never lowered (up is -z)
@@ -427,6 +428,9 @@ def test_climb_over_raises_a_marked_normal_by_at_most_the_angle_and_keeps_it_uni
         assert abs(h_in[0] * h_out[1] - h_in[1] * h_out[0]) < 1e-9 and float(h_in @ h_out) > 0.0
     rise = math.asin(min(1.0, -out[2])) - math.asin(max(-1.0, min(1.0, -v[2])))
     assert rise <= math.radians(deg) + 1e-9
+    if np.linalg.norm(h_in) > 1e-9:  # a way shorter than the drone is far reaches it only in part
+        reach = min(1.0, float(np.linalg.norm(to_ref[0, :2])) / (dist_m * float(np.linalg.norm(h_in))))
+        assert rise <= math.radians(deg) * reach + 1e-9
     if not marked or float(h_in @ to_ref[0, :2]) >= 0.0:  # not marked, or not in the way
         assert np.array_equal(out, v)
 
@@ -457,6 +461,24 @@ def test_climb_over_passes_over_a_drone_marked_and_keeps_level_past_one_not_mark
         assert highest > 0.5, highest  # went over it, not only round it
     else:
         assert highest < 0.05, highest  # the plain rows: level
+
+
+def test_a_drone_parked_next_to_a_higher_id_stays_level_on_its_goal() -> None:
+    """The goal is 2.45 m from a still drone it must climb over: the level row is met there, a
+    row raised by the full 30 deg would need 2.3 / cos 30 = 2.66 m and hold the drone 0.3 m up."""
+    g, ob = np.array([0.0, 0.0, -5.0]), np.array([2.45, 0.0, -5.0])
+    mpc = _climb_mpc(30.0)
+    p, v = np.array([-1.5, 0.0, -5.0]), np.zeros(3)
+    plans = np.repeat(ob[None, None, :], H, axis=1)
+    for _ in range(400):
+        r = mpc.solve(p, v, g, obstacle_plans_ned_m=plans, obstacle_radii_m=np.array([RADIUS_M]),
+                      obstacle_climb=np.array([True]))
+        pos, vel = mpc.predict(p, v, np.repeat(r.command_vel_ned_m_s[None], H, axis=0))
+        p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
+    # Arrived (the battery's 0.3 m) and level. Without the reach it ended 0.55 m off, 0.29 m up;
+    # the 0.16 m left is keep right's tilted row, which asks for the same extra room sideways.
+    assert np.linalg.norm(p - g) < 0.3, p
+    assert abs(p[2] - g[2]) < 0.05, p
 
 
 def test_climb_over_marks_are_validated() -> None:
