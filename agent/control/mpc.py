@@ -863,7 +863,8 @@ class DistributedMpc:
     def _avoid_normals(self, p0: NDArray, pbar: NDArray, d: NDArray, length: NDArray, pj_rows: NDArray,
                        ti: NDArray, ref_rel: NDArray, climb_rows: NDArray | None = None) -> NDArray:
         """(s, 3) unit normals of the rows, from the drone's plan point to the linearisation point
-        (``d``, ``length``: that difference and its length, copies, changed here), turned for keep right."""
+        (``d``, ``length``: that difference and its length, copies, changed here), raised for
+        climb over (the rows ``climb_rows`` marks) and turned for keep right."""
         # A plan point on the drone's own point has no direction: push away from where it is now.
         flat = length < 1e-9
         if flat.any():
