@@ -1105,12 +1105,19 @@ def _turn_left(nrm: NDArray[np.float64], gx: NDArray[np.float64], gy: NDArray[np
     horizontal length glen > 0."""
     nh = np.hypot(nrm[:, 0], nrm[:, 1])
     ok = nh > 1e-9
-    squarely = np.where(ok, -(nrm[:, 0] * gx + nrm[:, 1] * gy) / (np.where(ok, nh, 1.0) * glen), 0.0)
-    ang = -max_rad * np.clip(squarely, 0.0, 1.0)  # negative: a left turn about down (NED)
+    ang = -max_rad * np.clip(_squarely(nrm, gx, gy, nh, glen, ok), 0.0, 1.0)  # negative: a left turn about down (NED)
     cs, sn = np.cos(ang), np.sin(ang)
     n0 = nrm[:, 0].copy()
     nrm[:, 0] = cs * n0 - sn * nrm[:, 1]
     nrm[:, 1] = sn * n0 + cs * nrm[:, 1]
+
+
+def _squarely(nrm: NDArray[np.float64], gx: NDArray[np.float64], gy: NDArray[np.float64], nh: NDArray[np.float64],
+              glen: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """How squarely each row's drone blocks the way to the reference, from the horizontal parts:
+    1 when the normal (horizontal length ``nh``) points straight back along the way (gx, gy; length
+    ``glen``), negative behind; 0 where not ``ok``. Keep right and climb over judge it alike."""
+    return np.where(ok, -(nrm[:, 0] * gx + nrm[:, 1] * gy) / (np.where(ok, nh, 1.0) * np.where(ok, glen, 1.0)), 0.0)
 
 
 def _climb_over(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], rows: NDArray[np.bool_],
@@ -1131,7 +1138,7 @@ def _climb_over(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], rows: NDA
     if not ok.any():
         return
     nh_s = np.where(ok, nh, 1.0)
-    squarely = np.where(ok, -(nrm[:, 0] * to_ref[:, 0] + nrm[:, 1] * to_ref[:, 1]) / (nh_s * np.where(ok, glen, 1.0)), 0.0)
+    squarely = _squarely(nrm, to_ref[:, 0], to_ref[:, 1], nh, glen, ok)
     reach = glen / np.maximum(np.hypot(from_drone[:, 0], from_drone[:, 1]), 1e-9)
     rise = max_rad * np.clip(squarely, 0.0, 1.0) * np.minimum(reach, 1.0)
     ok &= rise > 0.0  # a row not in the way keeps its bits

@@ -11,8 +11,8 @@ same tick, on the event-loop thread: the previous plan shifted to now, else the 
 law, through the safety filter (a fresh, filtered command, so the reciprocal avoidance
 never stops). While the worker stays busy every tick falls back the same way. A result
 done inside the period but seen after the share is sent (it answers this tick's input); one
-that finishes after the period is thrown away, never sent. Only when even the fallback cannot run (no own state,
-or it raises) does the tick send hold (zero velocity).
+that finishes after the period is thrown away, never sent. Only when even the fallback
+cannot run (no own state, or it raises) does the tick send hold (zero velocity).
 """
 
 from __future__ import annotations
