@@ -877,8 +877,8 @@ class DistributedMpc:
             to_ref = (ref_rel[self._av_steps] + p0 - pbar).take(ti, axis=0)  # (s, 3)
             if climbing:  # before keep right: how squarely the drone blocks the way, unturned
                 _climb_over(nrm, to_ref, climb_rows, c.avoid_climb_rad, d)
-            if c.avoid_keep_right_rad > 0.0:
-                _keep_right(nrm, to_ref, c.avoid_keep_right_rad)
+            if c.avoid_keep_right_rad > 0.0:  # by the same reach as climb over (see `_reach`)
+                _keep_right(nrm, to_ref, c.avoid_keep_right_rad * _reach(to_ref, d))
         return nrm
 
     def _neighbours(
@@ -1079,14 +1079,15 @@ class _RawSolver:
         return self._ext.solution if self._ext is not None else self._res
 
 
-def _keep_right(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], max_rad: float) -> None:
+def _keep_right(nrm: NDArray[np.float64], to_ref: NDArray[np.float64],
+                max_rad: float | NDArray[np.float64]) -> None:
     """Turn each row normal (s, 3; unit, from the drone to the plan point) left about the down
     axis, in place, by max_rad x how squarely the drone blocks the way to the reference: 1 when
     the normal points straight back along `to_ref` (horizontal parts), 0 when it is beside it or
     behind. Turning the normal left tilts the tangent plane so the reference's pull slides the
     plan to its own right, past the drone; the normal stays unit, so the row stays sufficient.
-    ``to_ref``: (3,) for every row, or (s, 3) one per row; a row whose way to the reference has
-    no horizontal length is left as it is."""
+    ``to_ref``: (3,) for every row, or (s, 3) one per row; ``max_rad``: one angle, or (s,) one
+    per row. A row whose way to the reference has no horizontal length is left as it is."""
     ref = to_ref.reshape(-1, 3)  # one row broadcasts over all the normals
     # math.hypot, not np.hypot: the two differ in the last bit, and the rows were made with this
     glen = np.array([math.hypot(gx, gy) for gx, gy in ref[:, :2].tolist()])
@@ -1095,12 +1096,13 @@ def _keep_right(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], max_rad: 
         _turn_left(nrm, ref[:, 0], ref[:, 1], glen, max_rad)
     elif turn.any():  # only with one way per row
         part = nrm[turn]
-        _turn_left(part, ref[turn, 0], ref[turn, 1], glen[turn], max_rad)
+        rad = max_rad[turn] if isinstance(max_rad, np.ndarray) else max_rad
+        _turn_left(part, ref[turn, 0], ref[turn, 1], glen[turn], rad)
         nrm[turn] = part
 
 
 def _turn_left(nrm: NDArray[np.float64], gx: NDArray[np.float64], gy: NDArray[np.float64],
-               glen: NDArray[np.float64], max_rad: float) -> None:
+               glen: NDArray[np.float64], max_rad: float | NDArray[np.float64]) -> None:
     """`_keep_right`'s rotation of the rows, in place, for ways to the reference (gx, gy) of
     horizontal length glen > 0."""
     nh = np.hypot(nrm[:, 0], nrm[:, 1])
@@ -1139,14 +1141,23 @@ def _climb_over(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], rows: NDA
         return
     nh_s = np.where(ok, nh, 1.0)
     squarely = _squarely(nrm, to_ref[:, 0], to_ref[:, 1], nh, glen, ok)
-    reach = glen / np.maximum(np.hypot(from_drone[:, 0], from_drone[:, 1]), 1e-9)
-    rise = max_rad * np.clip(squarely, 0.0, 1.0) * np.minimum(reach, 1.0)
+    rise = max_rad * np.clip(squarely, 0.0, 1.0) * _reach(to_ref, from_drone)
     ok &= rise > 0.0  # a row not in the way keeps its bits
     elev = np.minimum(np.arctan2(-nrm[:, 2], nh) + rise, 0.5 * math.pi)  # up is -z (NED)
     scale = np.where(ok, np.cos(elev) / nh_s, 1.0)
     nrm[:, 0] *= scale
     nrm[:, 1] *= scale
     nrm[:, 2] = np.where(ok, -np.sin(elev), nrm[:, 2])
+
+
+def _reach(to_ref: NDArray[np.float64], from_drone: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(s,) how far each row's way to the reference reaches towards its drone: the way's
+    horizontal length over the drone's horizontal distance, at most 1. Keep right and climb over
+    act by it, so near the goal, where the way is short and points anywhere, a drone beside it
+    keeps a plain (level, unturned) row: a tilted one asks for more room than the radius (the
+    radius over cos of the angle)."""
+    glen = np.hypot(to_ref[:, 0], to_ref[:, 1])
+    return np.minimum(glen / np.maximum(np.hypot(from_drone[:, 0], from_drone[:, 1]), 1e-9), 1.0)
 
 
 def _check_finite_reference(ref: NDArray[np.float64]) -> None:

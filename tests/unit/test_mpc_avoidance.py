@@ -171,8 +171,9 @@ def test_keep_right_turns_a_normal_left_by_at_most_the_angle_and_keeps_it_unit(n
 _INF = 1.0e30  # OSQP_INFTY
 
 
-def _keep_right_before(nrm: np.ndarray, to_ref: np.ndarray, max_rad: float) -> None:
-    """Reference: `_keep_right` before the batch, one way to the reference for all rows."""
+def _keep_right_before(nrm: np.ndarray, to_ref: np.ndarray, max_rad: float | np.ndarray) -> None:
+    """Reference: `_keep_right` before the batch, one way to the reference for all rows (and one
+    angle for all, or one per row)."""
     gx, gy = float(to_ref[0]), float(to_ref[1])
     glen = math.hypot(gx, gy)
     if glen < 1e-9:
@@ -222,8 +223,10 @@ def _avoid_bounds_before(mpc: DistributedMpc, p0: np.ndarray, v0: np.ndarray, ob
             d[flat] = p0 - pj[ks[flat], ti]
             length[flat, 0] = np.maximum(np.linalg.norm(d[flat], axis=1), 1e-9)
         nrm = d / length
-        if c.avoid_keep_right_rad > 0.0:
-            _keep_right_before(nrm, ref_rel[steps[ti]] + p0 - pbar[ti], c.avoid_keep_right_rad)
+        if c.avoid_keep_right_rad > 0.0:  # turned by the way's reach towards each drone, at most 1
+            to_ref = ref_rel[steps[ti]] + p0 - pbar[ti]
+            reach = np.minimum(np.hypot(to_ref[0], to_ref[1]) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9), 1.0)
+            _keep_right_before(nrm, to_ref, c.avoid_keep_right_rad * reach)
         t = steps[ti]
         seg = nrm[:, :, None] * mpc._gp[None, :, t, :t + 1]
         vals[offsets[ti]:offsets[ti] + seg.size] = seg.reshape(-1)
@@ -353,19 +356,20 @@ def test_the_batched_avoidance_rows_are_the_per_step_loop_bit_for_bit(case: tupl
 
 @settings(max_examples=200, deadline=None)
 @given(rows=st.integers(1, 12), seed=st.integers(0, 2**32 - 1), deg=st.floats(0.0, 60.0),
-       scale=st.sampled_from([0.0, 1e-10, 1.0, 10.0]))
+       scale=st.sampled_from([0.0, 1e-10, 1.0, 10.0]), per_row=st.booleans())
 def test_keep_right_with_one_way_per_row_is_the_rows_one_at_a_time(rows: int, seed: int, deg: float,
-                                                                    scale: float) -> None:
+                                                                    scale: float, per_row: bool) -> None:
     rng = np.random.default_rng(seed)
     nrm = rng.normal(size=(rows, 3))
     nrm /= np.linalg.norm(nrm, axis=1)[:, None]
     nrm[rng.random(rows) < 0.2, :2] = 0.0  # straight up or down: no horizontal part
     to_ref = rng.normal(size=(rows, 3)) * scale
+    rad = math.radians(deg) * (rng.random(rows) if per_row else np.ones(rows))  # one angle per row, or one for all
     got = nrm.copy()
-    _keep_right(got, to_ref, math.radians(deg))
+    _keep_right(got, to_ref, rad if per_row else float(rad[0]))
     for r in range(rows):
         want = nrm[r:r + 1].copy()
-        _keep_right_before(want, to_ref[r], math.radians(deg))
+        _keep_right_before(want, to_ref[r], float(rad[r]))
         assert got[r].tobytes() == want[0].tobytes()
 
 
@@ -475,10 +479,24 @@ def test_a_drone_parked_next_to_a_higher_id_stays_level_on_its_goal() -> None:
                       obstacle_climb=np.array([True]))
         pos, vel = mpc.predict(p, v, np.repeat(r.command_vel_ned_m_s[None], H, axis=0))
         p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
-    # Arrived (the battery's 0.3 m) and level. Without the reach it ended 0.55 m off, 0.29 m up;
-    # the 0.16 m left is keep right's tilted row, which asks for the same extra room sideways.
-    assert np.linalg.norm(p - g) < 0.3, p
+    # On its goal and level: 0.014 m off. Without the reach it ended 0.55 m off and 0.29 m up,
+    # with the reach in climb over only 0.16 m off (keep right's tilted row, sideways).
+    assert np.linalg.norm(p - g) < 0.05, p
     assert abs(p[2] - g[2]) < 0.05, p
+
+
+def test_a_drone_parked_next_to_another_stays_on_its_goal_with_keep_right() -> None:
+    """Keep right's row tilted by the full 30 deg needs 2.66 m sideways too: without the reach
+    the drone parked 0.16 m off its goal (0.3 m is the battery's arrival), now 0.014 m."""
+    g, ob = np.array([0.0, 0.0, -5.0]), np.array([2.45, 0.0, -5.0])
+    mpc = _keep_right_mpc(30.0)
+    p, v = np.array([-1.5, 0.0, -5.0]), np.zeros(3)
+    plans = np.repeat(ob[None, None, :], H, axis=1)
+    for _ in range(400):
+        r = mpc.solve(p, v, g, obstacle_plans_ned_m=plans, obstacle_radii_m=np.array([RADIUS_M]))
+        pos, vel = mpc.predict(p, v, np.repeat(r.command_vel_ned_m_s[None], H, axis=0))
+        p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
+    assert np.linalg.norm(p - g) < 0.05, p
 
 
 def test_climb_over_marks_are_validated() -> None:
