@@ -470,15 +470,8 @@ def test_climb_over_passes_over_a_drone_marked_and_keeps_level_past_one_not_mark
 def test_a_drone_parked_next_to_a_higher_id_stays_level_on_its_goal() -> None:
     """The goal is 2.45 m from a still drone it must climb over: the level row is met there, a
     row raised by the full 30 deg would need 2.3 / cos 30 = 2.66 m and hold the drone 0.3 m up."""
-    g, ob = np.array([0.0, 0.0, -5.0]), np.array([2.45, 0.0, -5.0])
-    mpc = _climb_mpc(30.0)
-    p, v = np.array([-1.5, 0.0, -5.0]), np.zeros(3)
-    plans = np.repeat(ob[None, None, :], H, axis=1)
-    for _ in range(400):
-        r = mpc.solve(p, v, g, obstacle_plans_ned_m=plans, obstacle_radii_m=np.array([RADIUS_M]),
-                      obstacle_climb=np.array([True]))
-        pos, vel = mpc.predict(p, v, np.repeat(r.command_vel_ned_m_s[None], H, axis=0))
-        p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
+    g = np.array([0.0, 0.0, -5.0])
+    p = _park_beside_a_still_drone(_climb_mpc(30.0), g, climb=True)
     # On its goal and level: 0.014 m off. Without the reach it ended 0.55 m off and 0.29 m up,
     # with the reach in climb over only 0.16 m off (keep right's tilted row, sideways).
     assert np.linalg.norm(p - g) < 0.05, p
@@ -488,15 +481,23 @@ def test_a_drone_parked_next_to_a_higher_id_stays_level_on_its_goal() -> None:
 def test_a_drone_parked_next_to_another_stays_on_its_goal_with_keep_right() -> None:
     """Keep right's row tilted by the full 30 deg needs 2.66 m sideways too: without the reach
     the drone parked 0.16 m off its goal (0.3 m is the battery's arrival), now 0.014 m."""
-    g, ob = np.array([0.0, 0.0, -5.0]), np.array([2.45, 0.0, -5.0])
-    mpc = _keep_right_mpc(30.0)
-    p, v = np.array([-1.5, 0.0, -5.0]), np.zeros(3)
+    g = np.array([0.0, 0.0, -5.0])
+    p = _park_beside_a_still_drone(_keep_right_mpc(30.0), g, climb=False)
+    assert np.linalg.norm(p - g) < 0.05, p
+
+
+def _park_beside_a_still_drone(mpc: DistributedMpc, goal: np.ndarray, climb: bool) -> np.ndarray:
+    """Fly from 1.5 m short of the goal to it, with a still drone 2.45 m beyond it (marked for
+    climb over or not); the position after 400 ticks."""
+    ob = goal + np.array([2.45, 0.0, 0.0])
+    p, v = goal - np.array([1.5, 0.0, 0.0]), np.zeros(3)
     plans = np.repeat(ob[None, None, :], H, axis=1)
     for _ in range(400):
-        r = mpc.solve(p, v, g, obstacle_plans_ned_m=plans, obstacle_radii_m=np.array([RADIUS_M]))
+        r = mpc.solve(p, v, goal, obstacle_plans_ned_m=plans, obstacle_radii_m=np.array([RADIUS_M]),
+                      obstacle_climb=np.array([climb]))
         pos, vel = mpc.predict(p, v, np.repeat(r.command_vel_ned_m_s[None], H, axis=0))
         p, v = p + (pos[0] - p) * 0.2, v + (vel[0] - v) * 0.2
-    assert np.linalg.norm(p - g) < 0.05, p
+    return p
 
 
 def test_climb_over_marks_are_validated() -> None:
