@@ -875,10 +875,11 @@ class DistributedMpc:
         climbing = c.avoid_climb_rad > 0.0 and climb_rows is not None and bool(climb_rows.any())
         if c.avoid_keep_right_rad > 0.0 or climbing:
             to_ref = (ref_rel[self._av_steps] + p0 - pbar).take(ti, axis=0)  # (s, 3)
+            reach = _reach(to_ref, d)
             if climbing:  # before keep right: how squarely the drone blocks the way, unturned
-                _climb_over(nrm, to_ref, climb_rows, c.avoid_climb_rad, d)
-            if c.avoid_keep_right_rad > 0.0:  # by the same reach as climb over (see `_reach`)
-                _keep_right(nrm, to_ref, c.avoid_keep_right_rad * _reach(to_ref, d))
+                _climb_over(nrm, to_ref, climb_rows, c.avoid_climb_rad, reach)
+            if c.avoid_keep_right_rad > 0.0:
+                _keep_right(nrm, to_ref, c.avoid_keep_right_rad * reach)
         return nrm
 
     def _neighbours(
@@ -1123,17 +1124,14 @@ def _squarely(nrm: NDArray[np.float64], gx: NDArray[np.float64], gy: NDArray[np.
 
 
 def _climb_over(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], rows: NDArray[np.bool_],
-                max_rad: float, from_drone: NDArray[np.float64]) -> None:
+                max_rad: float, reach: NDArray[np.float64]) -> None:
     """Raise the elevation of the marked row normals (s, 3; unit, from the drone to the plan
-    point, which lies ``from_drone`` (s, 3) from it) in place, capped at straight up, by max_rad x
-    how squarely the drone blocks the way to the reference (as `_keep_right` judges it,
-    horizontally) x how far that way reaches towards it (its horizontal length over the drone's
-    horizontal distance, at most 1). The normal stays unit, so the row stays sufficient; raised,
-    it lets the reference's pull lift the plan over the drone. The reach matters at the goal: a
-    drone parked next to a higher id's goal has a short way that points anywhere, and a raised
-    normal there asks for more room than the level one (the radius over cos of the angle), so
-    without it the parked drone hovers above its goal instead of on it. A row with no
-    horizontal part (already above or below) or no horizontal way is left as it is."""
+    point) in place, capped at straight up, by max_rad x how squarely the drone blocks the way
+    to the reference (as `_keep_right` judges it, horizontally) x ``reach`` (s,), how far that
+    way reaches towards the drone (`_reach`). The normal stays unit, so the row stays
+    sufficient; raised, it lets the reference's pull lift the plan over the drone. Without the
+    reach a drone parked next to a higher id's goal hovers above its goal instead of on it. A
+    row with no horizontal part (already above or below) or no horizontal way is left as it is."""
     nh = np.hypot(nrm[:, 0], nrm[:, 1])
     glen = np.hypot(to_ref[:, 0], to_ref[:, 1])
     ok = rows & (nh > 1e-9) & (glen > 1e-9)
@@ -1141,7 +1139,7 @@ def _climb_over(nrm: NDArray[np.float64], to_ref: NDArray[np.float64], rows: NDA
         return
     nh_s = np.where(ok, nh, 1.0)
     squarely = _squarely(nrm, to_ref[:, 0], to_ref[:, 1], nh, glen, ok)
-    rise = max_rad * np.clip(squarely, 0.0, 1.0) * _reach(to_ref, from_drone)
+    rise = max_rad * np.clip(squarely, 0.0, 1.0) * reach
     ok &= rise > 0.0  # a row not in the way keeps its bits
     elev = np.minimum(np.arctan2(-nrm[:, 2], nh) + rise, 0.5 * math.pi)  # up is -z (NED)
     scale = np.where(ok, np.cos(elev) / nh_s, 1.0)

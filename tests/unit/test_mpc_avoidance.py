@@ -9,7 +9,7 @@ import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
-from agent.control.mpc import DistributedMpc, MpcConfig, _climb_over, _keep_right
+from agent.control.mpc import DistributedMpc, MpcConfig, _climb_over, _keep_right, _reach
 
 H = 20
 RADIUS_M = 2.3
@@ -423,7 +423,7 @@ def test_climb_over_raises_a_marked_normal_by_at_most_the_angle_and_keeps_it_uni
     v = v / np.linalg.norm(v)
     to_ref = np.array(g)[None, :]
     nrm = v[None, :].copy()
-    _climb_over(nrm, to_ref, np.array([marked]), math.radians(deg), v[None, :] * dist_m)
+    _climb_over(nrm, to_ref, np.array([marked]), math.radians(deg), _reach(to_ref, v[None, :] * dist_m))
     out = nrm[0]
     assert abs(np.linalg.norm(out) - 1.0) < 1e-12  # still a unit normal: the row stays sufficient
     assert out[2] <= v[2] + 1e-12  # never lowered (up is -z)
