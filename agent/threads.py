@@ -42,8 +42,8 @@ def run_background_thread() -> str:
     priority is unbounded inversion when real-time work saturates the cores: a thread at the
     lowest real-time priority holding the GIL got no CPU at all while 20 agents at priority 10
     shared 2 cores, and its own loop stood still for 50 s. The kernel's real-time throttling
-    leaves its 5 % only to normal threads. At normal priority it is niced, as measured in
-    session 2 (its bursts had cost five time-shared agents 16.8 % of their deadlines).
+    leaves its 5 % only to normal threads. At normal priority it is niced, as measured on
+    2026-12-13 (ed00d29: its bursts had cost five time-shared agents 16.8 % of their deadlines).
     """
     try:
         policy = os.sched_getscheduler(0)  # 0: this thread (Linux)
