@@ -224,50 +224,15 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
     return out
 
 
-class _AgentModels:
-    """What the Agent's model builders read (``cfg``, ``graph_neighbours``), so the bench builds
-    the MPC and the safety filters with agent.runtime.app's own code, not a copy of it (imported
-    when used, like the filter in ``_load_filter``)."""
-
-    def __init__(self, cfg, k: int) -> None:  # noqa: ANN001 - a SwarmConfig (its sections are a drone's)
-        self.cfg = cfg
-        self.graph_neighbours = tuple(range(k))
-
-    def _build_models(self, response):  # noqa: ANN001, ANN202 - VelocityResponse -> (DistributedMpc, SafetyFilter)
-        from agent.runtime.app import Agent
-
-        return Agent._build_models(self, response)
-
-    def _build_mpc(self, response):  # noqa: ANN001, ANN202
-        from agent.runtime.app import Agent
-
-        return Agent._build_mpc(self, response)
-
-    def _build_filter(self, response):  # noqa: ANN001, ANN202
-        from agent.runtime.app import Agent
-
-        return Agent._build_filter(self, response)
-
-
 def _agent_control_step(cfg, k: int):  # noqa: ANN001, ANN202 - SwarmConfig -> (ControlStep, VelocityResponse)
-    """A drone's ControlStep as agent.runtime.app.Agent.__init__ builds it (the PX4 prior, the
-    shipped config: avoidance of the nearest traffic.avoid_max_drones, keep right, slew limit)."""
-    from agent.runtime.app import avoid_radius_m, response_prior
+    """A drone's ControlStep as the agent builds it (agent.runtime.models.build_control_step: the
+    PX4 prior, the shipped config: avoidance of the nearest traffic.avoid_max_drones, keep right,
+    slew limit), coupled to `k` formation neighbours."""
     from agent.runtime.clock import MonotonicClock
-    from agent.runtime.control_step import ControlStep
+    from agent.runtime.models import build_control_step, response_prior
 
-    c = cfg.control
     prior, _ = response_prior(cfg, "px4")
-    models = _AgentModels(cfg, k)
-    mpc, safety = models._build_models(prior)
-    step = ControlStep(
-        mpc, safety, MonotonicClock(), horizon_steps=c.horizon_steps, dt_s=c.mpc_dt_s,
-        max_neighbours=max(1, k), consensus_gain=c.consensus_gain, max_speed_m_s=c.max_speed_xy_m_s,
-        mpc_budget_s=c.stage_budget_s.mpc, fallback_safety=models._build_filter(prior), response=prior,
-        models=models._build_models, command_period_s=1.0 / c.rate_hz, max_obstacles=cfg.traffic.avoid_max_drones,
-        avoid_radius_m=avoid_radius_m(cfg), avoid_age_speed_m_s=cfg.safety.neighbour_max_speed_m_s,
-    )
-    return step, prior
+    return build_control_step(cfg, k, MonotonicClock(), prior), prior
 
 
 @dataclass
@@ -360,7 +325,7 @@ def simulate_control_step(k: int, ticks: int, seed: int, extra: int) -> StepCase
 
 def _step_case(horizon: int, k: int, extra: int, r: StepCaseResult) -> dict:
     """The JSON of one ControlStep case; ``glue`` = the whole run minus the MPC's and the filter's stages."""
-    cfg_note = "shipped config (default_config), PX4 prior, ControlStep built as agent.runtime.app builds it"
+    cfg_note = "shipped config (default_config), PX4 prior, ControlStep built as agent.runtime.models builds it"
     glue = [t - m - f for t, m, f in zip(r.tick_us, r.mpc_us, r.filter_us)]
     return {
         "horizon": horizon, "neighbours": k, "avoidance_only_neighbours": extra, "what": cfg_note,

@@ -65,7 +65,7 @@ class FloorHandler:
         self.states_seen = 0
         self.neighbours_seen = 0
 
-    def plan(self, now_s: float) -> TickPlan:
+    def plan(self, now_s: float, lateness_s: float = 0.0) -> TickPlan:
         pos, vel = np.zeros(3), np.zeros(3)
         if self.fc is not None:
             own = self.fc.state()

@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
                         "neighbour (formation_neighbour=False); the config cannot express it (an edgeless graph "
                         "is refused by the loader)",
             "goals": "a coordinator ReferenceMsg, shape points (one NED offset per drone), through the wire and "
-                     "Agent._update_mission at 10 Hz; held: once at t=0; line: republished every 0.1 s with each "
+                     "Coordination.update at 10 Hz; held: once at t=0; line: republished every 0.1 s with each "
                      "slot moved toward its goal at the line speed (a held point stepping forward; the reference "
                      "has one centre velocity, so per-slot motion cannot be expressed)",
             "solver": "OSQP's wall-clock time limit lifted (virtual time: deterministic); control.mpc_max_iter "

@@ -41,7 +41,8 @@ class TickPlan:
 
 
 class TickHandler(Protocol):
-    def plan(self, now_s: float) -> TickPlan: ...
+    def plan(self, now_s: float, lateness_s: float) -> TickPlan:
+        """This tick's input; `lateness_s`: how late the tick started against its slot."""
 
     def compute(self, inp: StepInput) -> StepOutput: ...
 
@@ -99,8 +100,6 @@ class ControlLoop:
         self.late_computes = 0
         #: Computes that finished past their share of the period and were still sent.
         self.late_results = 0
-        #: How late the tick being run started (s): the handler's plan reads it.
-        self.lateness_s = 0.0
 
     def worker_stuck_s(self, now_s: float) -> float:
         """How long the compute worker has been running past a deadline (0 if it is not)."""
@@ -121,8 +120,7 @@ class ControlLoop:
     async def run_tick(self, slot: TickSlot) -> None:
         clock, handler = self._clock, self._handler
         start = clock.now()
-        self.lateness_s = start - slot.start_s
-        plan = handler.plan(start)
+        plan = handler.plan(start, start - slot.start_s)
         t_snap = clock.now()
         out: StepOutput | None = None
         source = plan.mode

@@ -6,7 +6,7 @@ multirotor model, 50 Hz telemetry, the wire format over a 5 ms bus) with formati
 no drone is any drone's formation neighbour, every drone it hears is an avoidance neighbour.
 
 How the goals are given, through the product's own path (a coordinator's `ReferenceMsg`, shape
-`points`: one NED offset per drone, decoded by the wire and taken by `Agent._update_mission` at
+`points`: one NED offset per drone, decoded by the wire and taken by `Coordination.update` at
 the mission task's 10 Hz):
 
 * ``held``: the slots jump to the goals at t = 0 (what a `form` step gives);

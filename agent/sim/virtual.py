@@ -56,7 +56,7 @@ __all__ = [
 TELEMETRY_PERIOD_S = 0.02
 LINK_DELAY_S = 0.005
 PHYSICS_DT_S = 0.005
-#: The agent's health task (1 Hz) and mission task (10 Hz), as `Agent._health` / `Agent._mission` run them.
+#: The agent's health task (1 Hz) and mission task (10 Hz), as `HealthTask` / `MissionTask` run them.
 HEALTH_PERIOD_S = 1.0
 MISSION_PERIOD_S = 0.1
 TAKEOFF_S = 8.0
@@ -250,10 +250,11 @@ def swarm_tick(agents: dict[int, Agent], fcs: dict[int, VirtualFc], net: Network
     for i, agent in agents.items():
         if not runs(i, t):
             continue
-        plan = agent.plan(t)
-        outs[i] = out = agent.compute(plan.inp) if plan.mode == "control" else agent.hold_output()
-        agent.send(out, t)
-        agent.publish(out, t, tick)
+        pipeline = agent.tick
+        plan = pipeline.plan(t)
+        outs[i] = out = pipeline.compute(plan.inp) if plan.mode == "control" else pipeline.hold_output()
+        pipeline.send(out, t)
+        pipeline.publish(out, t, tick)
     for k in range(int(round(period / PHYSICS_DT_S))):
         for fc in fcs.values():
             fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
@@ -263,7 +264,7 @@ def swarm_tick(agents: dict[int, Agent], fcs: dict[int, VirtualFc], net: Network
 def health_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, float], bool] = lambda i, t: True,
                 *, prime: bool = False) -> None:
     """What each running agent's 1 Hz health task does for the swarm: re-subscribe to the drones
-    near it (`Agent._subscribe_for`, from the health positions received so far) and publish its
+    near it (`Neighbourhood.update`, from the health positions received so far) and publish its
     coarse position (wire HealthMsg).
 
     `prime`: only publish, delivered at once, own state sampled now: the health a swarm that has
@@ -276,7 +277,7 @@ def health_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, 
             agent.fc.take_sample(now_s)
         own = agent.fc.state()
         if not prime:
-            agent._subscribe_for(agent.view.reference, own)
+            agent.neighbourhood.update(agent.view.reference, own)
         pos = tuple(float(x) for x in own.pos_ned_m) if own is not None else (0.0, 0.0, 0.0)
         vel = tuple(float(x) for x in own.vel_ned_m_s) if own is not None else (0.0, 0.0, 0.0)
         agent.bus.publish_health(wire.HealthMsg(sender_id=i, seq=0, stamp_s=now_s, tick_rate_hz=1.0 / agent.period_s,
@@ -287,10 +288,10 @@ def health_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, 
 def mission_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, float], bool] = lambda i, t: True
                  ) -> None:
     """What each running agent's mission task does in flight at 10 Hz: follow the coordinator
-    (`Agent._update_mission`: a new reference version becomes the agent's reference)."""
+    (`Coordination.update`: a new reference version becomes the agent's reference)."""
     for i, agent in agents.items():
         if runs(i, now_s):
-            agent._update_mission(now_s)
+            agent.coordination.update(now_s)
 
 
 def true_min_separation(fcs: Mapping[int, VirtualFc]) -> float:
@@ -312,7 +313,7 @@ def decouple_formation(agent: Agent) -> None:
     pulls it toward anyone (no MPC coupling term, no consensus term in the fallback), and every
     drone it hears is an avoidance-only neighbour (NeighbourInput.formation_neighbour=False).
     The config cannot say this (an edgeless graph is refused); this is the harness's override."""
-    agent.graph_neighbours = []
+    agent.graph.neighbours = []
 
 
 StartFn = Callable[[np.ndarray], Sequence[float]]
@@ -351,7 +352,7 @@ def flying_swarm(cfg, clock: VirtualClock, start: StartFn | Mapping[int, Sequenc
         agents[i] = agent = Agent(dcfg, fcs[i], bus, clock, runner=None)
         agent.view.phase = Phase.FLY
         if not probe:
-            agent.probe = None
+            agent.identification.probe = None
         if not coupled:
             decouple_formation(agent)
         if deterministic:

@@ -96,7 +96,7 @@ def test_slot_assignment_reaches_the_agents_through_the_wire() -> None:
     line change crossed paths)."""
     from agent import wire
     from agent.control.formation import formation_slots
-    from agent.runtime.app import reference_from_msg
+    from agent.runtime.coordination import reference_from_msg
     from agent.runtime.reference import FormationGeometry
     from agent.sim.mission_driver import reference_msg
 

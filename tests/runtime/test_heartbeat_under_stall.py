@@ -24,7 +24,7 @@ class StalledSolver:
         self.stall_s = stall_s
         self.sources: list[str] = []
 
-    def plan(self, now_s: float) -> TickPlan:
+    def plan(self, now_s: float, lateness_s: float = 0.0) -> TickPlan:
         z = np.zeros(3)
         return TickPlan("control", StepInput(now_s, z, z, np.zeros((20, 3)), np.empty((0, 3)), ()))
 

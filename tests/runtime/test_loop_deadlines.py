@@ -32,7 +32,7 @@ class ScriptedHandler:
         self.tick_starts: list[float] = []
         self.fallback_fails = False
 
-    def plan(self, now_s: float) -> TickPlan:
+    def plan(self, now_s: float, lateness_s: float = 0.0) -> TickPlan:
         self.tick_starts.append(now_s)
         return TickPlan("control", _input(now_s))
 

@@ -103,7 +103,7 @@ def test_a_drone_that_stops_making_progress_is_one_jam_episode() -> None:
 
 def test_when_the_goals_are_given_every_drone_near_another_still_hears_it() -> None:
     """The goals move the slots far apart; subscriptions follow the slots and the health positions
-    (Agent._subscribe_for): a drone must not drop a neighbour that is near it now. (Without the
+    (Neighbourhood.update): a drone must not drop a neighbour that is near it now. (Without the
     health a hovering swarm has exchanged, the first re-subscription dropped them, and two drones
     4.3 m apart flew at each other unseen for a second, to 1.15 m.)"""
     sc = traffic.shuffle(16, 2)

@@ -79,7 +79,7 @@ def test_a_lost_neighbour_stays_an_obstacle_but_leaves_the_formation() -> None:
     fresh = NeighbourView(5, NeighbourStatus.FRESH, wire.StateMsg(5, 9, 99.99, (0.0, -4.0, -5.0), (0.0, 0.0, 0.0),
                                                                   0.05, np.zeros((20, 3))), 99.99, 0.01, True)
     bus.snapshot = lambda now_s: NeighbourSnapshot(now_s, {2: lost, 5: fresh}, {}, 0, frozenset({5}))
-    plan = agent.plan(100.0)
+    plan = agent.tick.plan(100.0)
     assert plan.mode == "control"
     by_id = {nb.drone_id: nb for nb in plan.inp.neighbours}
     assert not by_id[2].formation_neighbour and by_id[5].formation_neighbour
@@ -90,7 +90,7 @@ def test_a_lost_neighbour_stays_an_obstacle_but_leaves_the_formation() -> None:
     assert 0 < agent.view.lambda_2 < 1.382
     # both of drone 1's graph neighbours lost: this drone can no longer certify the formation
     bus.snapshot = lambda now_s: NeighbourSnapshot(now_s, {2: lost}, {}, 0, frozenset())
-    agent.plan(100.01)
+    agent.tick.plan(100.01)
     assert agent.view.graph_split and agent.view.lambda_2 < 1e-9
 
 
@@ -98,7 +98,7 @@ def test_an_overloaded_agent_slows_down_then_holds_and_counts_it(caplog) -> None
     """Own state 0.2 s old: the request is capped to keep within the blind travel; 0.35 s old, or
     ticks 0.35 s late lately, or a 0.35 s gap between ticks: hold. Deterministic (virtual time,
     injected lateness)."""
-    caplog.set_level("INFO", logger="agent.runtime.app")
+    caplog.set_level("INFO", logger="agent.runtime.overload_watch")
     cfg = load_config(REPO / "config" / "swarm.yaml")
     ids = tuple(sorted(cfg.swarm.ids))
     clock = VirtualClock(start_s=100.0)
@@ -112,27 +112,25 @@ def test_an_overloaded_agent_slows_down_then_holds_and_counts_it(caplog) -> None
         for t in np.arange(t0, t1 + 1e-9, period):
             if samples:
                 fc.take_sample(float(t))
-            plans.append(agent.plan(float(t)))
+            plans.append(agent.tick.plan(float(t)))
         return plans
 
     fc.take_sample(100.0)
-    fresh = agent.plan(100.01)
+    fresh = agent.tick.plan(100.01)
     assert fresh.mode == "control" and fresh.inp.speed_cap_m_s == math.inf
     assert fresh.inp.extra_age_s == pytest.approx(0.01)
     stale = ticks(100.02, 100.2, samples=False)[-1]  # on time, but no telemetry for 0.2 s
     assert stale.mode == "control" and stale.inp.extra_age_s == pytest.approx(0.2)
     assert stale.inp.speed_cap_m_s == pytest.approx(cfg.safety.blind_travel_m / (0.2 + period), rel=1e-6)
-    assert agent.compute(stale.inp).source in ("mpc", "shifted", "consensus")
+    assert agent.tick.compute(stale.inp).source in ("mpc", "shifted", "consensus")
     assert ticks(100.21, 100.35, samples=False)[-1].mode == "hold"  # own state 0.35 s old
     assert all(p.mode == "control" for p in ticks(100.36, 101.5, samples=True)[1:])  # fresh again
-    agent.loop.lateness_s = 0.35  # this tick started 350 ms late
     fc.take_sample(101.51)
-    assert agent.plan(101.51).mode == "hold"
-    agent.loop.lateness_s = 0.0
+    assert agent.tick.plan(101.51, lateness_s=0.35).mode == "hold"  # this tick started 350 ms late
     assert ticks(101.52, 101.6, samples=True)[-1].mode == "hold"  # it remembers a stall for a while
     assert ticks(101.61, 103.0, samples=True)[-1].mode == "control"  # and forgets it (1 s)
     fc.take_sample(103.4)  # the loop stalled 0.4 s: the next tick starts on time, the gap shows it
-    assert agent.plan(103.4).mode == "hold"
+    assert agent.tick.plan(103.4).mode == "hold"
     s = agent.loop.stats.summary()
     assert s["overload_ticks"] > 0 and s["overload_holds"] > 0
     said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("overload")]
@@ -203,7 +201,7 @@ def test_stacked_drones_move_off_each_others_landing_spot_before_landing() -> No
         net.buses[i] = bus = VirtualBus(i, ids, net)
         agents[i] = Agent(config_for_drone(cfg, i), fcs[i], bus, clock, runner=None)
         agents[i].view.phase = Phase.FLY
-        agents[i].probe = None
+        agents[i].identification.probe = None
     for _ in range(int(10.0 / PHYSICS_DT_S)):
         for fc in fcs.values():
             fc.vehicle.step(PHYSICS_DT_S)
@@ -217,8 +215,8 @@ def test_stacked_drones_move_off_each_others_landing_spot_before_landing() -> No
             at_switch_m = float(np.hypot(*(fcs[1].vehicle.pos_ned_m - fcs[2].vehicle.pos_ned_m)[:2]))
         if t >= 0.05:  # once each has heard the other: what _land()'s mission task does first
             for i, agent in agents.items():
-                agent._spot_override = agent.landing_spot_velocity(t)
-                clear[i] = agent._spot_override is None
+                agent.view.spot_override_ned_m_s = agent.mission.landing_spot_velocity(t)
+                clear[i] = agent.view.spot_override_ned_m_s is None
         if all(clear.values()):
             break
         for out in swarm_tick(agents, fcs, net, clock, tick).values():
@@ -254,7 +252,7 @@ def test_the_probe_identifies_a_vehicle_with_dead_time_and_the_agent_flies_with_
     agent = Agent(dcfg, fc, VirtualBus(1, (1,), Network()), clock, runner=None)
     agent.view.phase = Phase.FLY
     prior = agent.response_model.current
-    agent._probe_started_s = 0.0
+    agent.identification.start_probe(0.0)
     period = agent.period_s
     steps_per_tick = int(round(period / PHYSICS_DT_S))
     sources: dict[str, int] = {}
@@ -263,13 +261,13 @@ def test_the_probe_identifies_a_vehicle_with_dead_time_and_the_agent_flies_with_
         clock._now_s = t
         if tick % int(round(TELEMETRY_PERIOD_S / period)) == 0:
             fc.take_sample(t)
-        out = agent.compute(agent.plan(t).inp)
+        out = agent.tick.compute(agent.tick.plan(t).inp)
         sources[out.source] = sources.get(out.source, 0) + 1
-        agent.send(out, t)
+        agent.tick.send(out, t)
         for k in range(steps_per_tick):
             fc.step(t + k * PHYSICS_DT_S, PHYSICS_DT_S)
     model = agent.response_model
-    assert sources.get("probe", 0) * period >= agent.probe.duration_s - 0.05, sources
+    assert sources.get("probe", 0) * period >= agent.identification.probe.duration_s - 0.05, sources
     assert model.source == "identified" and model.current != prior, model.summary()
     expected_tau = 0.45 if adopt_faster else prior.tau_xy_s
     assert model.current.tau_xy_s == pytest.approx(expected_tau, rel=0.25), model.summary()

@@ -37,19 +37,19 @@ def test_failsafe_modes_are_taken_back_after_our_link_loss_a_pilots_choice_is_no
     clock = VirtualClock(start_s=100.0)
     # PX4's offboard-loss failsafe (Position mode) right after our FC link dropped: ours to undo
     fc = Fc("POSCTL", last_loss_s=95.0)
-    asyncio.run(_agent(fc, clock)._watch_offboard())
+    asyncio.run(_agent(fc, clock).mission.watch_offboard())
     assert fc.offboard_starts == 1
     # the same mode with no link loss, or a long time after one: a pilot chose it
     for last_loss in (None, 10.0):
         fc = Fc("POSCTL", last_loss_s=last_loss)
         agent = _agent(fc, clock)
         with caplog.at_level("ERROR"):
-            asyncio.run(agent._watch_offboard())
-            asyncio.run(agent._watch_offboard())
+            asyncio.run(agent.mission.watch_offboard())
+            asyncio.run(agent.mission.watch_offboard())
         assert fc.offboard_starts == 0
         assert sum("a pilot or ground station has the vehicle" in r.getMessage() for r in caplog.records) >= 1
         caplog.clear()
     # the stack's hold mode is always the failsafe's
     fc = Fc("AUTO.LOITER", last_loss_s=None)
-    asyncio.run(_agent(fc, clock)._watch_offboard())
+    asyncio.run(_agent(fc, clock).mission.watch_offboard())
     assert fc.offboard_starts == 1

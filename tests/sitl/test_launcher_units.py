@@ -932,7 +932,7 @@ from pathlib import Path
 import numpy as np
 from agent import wire
 from agent.config import load_config
-from agent.runtime.app import reference_from_msg
+from agent.runtime.coordination import reference_from_msg
 from agent.runtime.mission import initial_reference
 from agent.runtime.reference import FormationGeometry
 from agent.sim.launcher import start_positions_ne_m

@@ -102,7 +102,7 @@ def test_with_no_room_above_a_drone_gives_way_below_and_with_none_beside() -> No
 def test_the_band_a_drone_may_climb_or_sink_to_lies_inside_the_altitude_limits_and_the_geofence() -> None:
     from types import SimpleNamespace
 
-    from agent.runtime.app import give_way_band_d_m
+    from agent.runtime.models import give_way_band_d_m
 
     limits = SimpleNamespace(min_altitude_m=1.0, max_altitude_m=60.0, geofence_ned_m=None)
     assert give_way_band_d_m(limits) == (-59.5, -1.5)  # 0.5 m inside, in down coordinates

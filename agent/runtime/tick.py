@@ -1,0 +1,177 @@
+"""The tick pipeline: what one control tick does, stage by stage, for `ControlLoop`.
+
+plan (event-loop thread): own state, overload caution, the neighbours from the bus snapshot,
+the reference over the horizon (and this drone's part in traffic) -> a `StepInput`;
+compute / fallback: the ControlStep (MPC -> ladder -> filter); send: the velocity setpoint;
+publish: own state and plan on the bus (every `publish_divisor` ticks).
+Nothing here waits: the slow tasks (mission, health, identification) run beside it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from agent.control.overload import OverloadPolicy
+from agent.runtime.clock import Clock
+from agent.runtime.control_step import ControlStep, StepInput, StepOutput, hold_output
+from agent.runtime.identification import Identification
+from agent.runtime.loop import TickPlan
+from agent.runtime.mission import Phase
+from agent.runtime.neighbours import alive_graph_neighbours, neighbour_inputs
+from agent.runtime.overload_watch import OverloadWatch
+from agent.runtime.reference import FormationGeometry
+from agent.runtime.stats import LoopStats
+from agent.runtime.swarm_graph import SwarmGraph
+from agent.runtime.traffic_role import TrafficRole
+from agent.runtime.vehicle_response import ResponseModel
+from agent.runtime.view import EventSink, SharedView
+from agent.wire import ControlMode, StateFlag, StateMsg, WirePhase
+
+_CONTROL_MODES = {
+    "mpc": ControlMode.MPC,
+    "shifted": ControlMode.SHIFTED,
+    "consensus": ControlMode.CONSENSUS,
+    "hold": ControlMode.HOLD,
+    "probe": ControlMode.PROBE,
+}
+
+
+class TickPipeline:
+    """The `TickHandler` of one drone's control loop (agent.runtime.loop)."""
+
+    def __init__(self, cfg: Any, fc: Any, bus: Any, clock: Clock, *, view: SharedView, graph: SwarmGraph,
+                 geometry: FormationGeometry, step: ControlStep, response_model: ResponseModel,
+                 identification: Identification, stats: LoopStats, events: EventSink) -> None:
+        c = cfg.control
+        self.id = cfg.drone_id
+        self.fc = fc
+        self.bus = bus
+        self.clock = clock
+        self.view = view
+        self.graph = graph
+        self.geometry = geometry
+        self.step = step
+        self.response_model = response_model
+        self.identification = identification
+        self.stats = stats
+        self.period_s = 1.0 / c.rate_hz
+        self.mpc_dt_s = c.mpc_dt_s
+        self.horizon = c.horizon_steps
+        self.publish_divisor = c.publish_divisor
+        self.overload = OverloadWatch(OverloadPolicy(cfg.safety.blind_travel_m, cfg.safety.overload_hold_s),
+                                      self.period_s, max(c.max_speed_xy_m_s, c.max_speed_z_m_s), stats, events)
+        self.traffic = TrafficRole(cfg, events)
+        #: The last plan's neighbour views (agent.swarm_bus.NeighbourView by id), for the flight log.
+        self.last_neighbours: Any = {}
+        self._publish_count = 0
+
+    # --- plan ------------------------------------------------------------------------------
+    def plan(self, now_s: float, lateness_s: float = 0.0) -> TickPlan:
+        """This tick's input, or 'off' (not flying) / 'hold' (no fresh own state, or overload).
+        `lateness_s`: how late the tick started (the overload caution reads it)."""
+        self.overload.note_tick(now_s)
+        view = self.view
+        if view.phase not in (Phase.FLY,):
+            self.traffic.off()
+            return TickPlan("off")
+        own = self.fc.state() if self.fc.link_up else None
+        if own is None:
+            return TickPlan("hold")
+        caution = self.overload.caution(now_s, now_s - own.stamp_s, lateness_s)
+        if caution.hold:
+            return TickPlan("hold")
+        response = self.response_model.current
+        lead = response.dead_time_s
+        override = self.identification.probe_command(now_s)
+        ref = view.reference
+        assert ref is not None
+        snapshot = self.bus.snapshot(now_s)
+        views = snapshot.neighbours.values()
+        nbs = neighbour_inputs(views, self.graph.neighbours)
+        override_source = "probe"
+        if view.spot_override_ned_m_s is not None:
+            override, override_source = view.spot_override_ned_m_s, "clear_spot"
+        self.stats.record_neighbour_ages(nbs.ages_s)
+        self.last_neighbours = snapshot.neighbours
+        self.graph.check(alive_graph_neighbours(views, self.graph.neighbours), view)
+        # Everything the MPC plans against is taken at now + dead time, where it starts planning.
+        reference = self.geometry.slot_trajectory(ref, self.id, now_s + lead, self.mpc_dt_s, self.horizon)
+        reference = self.traffic.reference(now_s, own.pos_ned_m, reference, views)
+        offsets = self.geometry.offsets_ned_m(ref, self.id, nbs.coupled_ids)
+        cmd_t, cmds = self.fc.setpoint_log.since(own.stamp_s - lead)
+        inp = StepInput(
+            now_s=now_s,
+            own_pos_ned_m=np.asarray(own.pos_ned_m, dtype=float),
+            own_vel_ned_m_s=np.asarray(own.vel_ned_m_s, dtype=float),
+            reference_ned_m=reference,
+            offsets_ned_m=offsets,
+            neighbours=nbs.neighbours,
+            own_stamp_s=own.stamp_s,
+            command_times_s=cmd_t,
+            commands_ned_m_s=cmds,
+            response=response,
+            request_override_ned_m_s=override,
+            override_source=override_source,
+            speed_cap_m_s=caution.speed_cap_m_s,
+            extra_age_s=caution.extra_age_s,
+        )
+        return TickPlan("control", inp)
+
+    # --- compute ---------------------------------------------------------------------------
+    def compute(self, inp: StepInput) -> StepOutput:
+        return self.step.run(inp)
+
+    def fallback(self, inp: StepInput) -> StepOutput:
+        return self.step.fallback(inp)
+
+    def hold_output(self) -> StepOutput:
+        return hold_output()
+
+    # --- send, publish ---------------------------------------------------------------------
+    def send(self, out: StepOutput, now_s: float) -> None:
+        self.fc.send_velocity_ned(out.command_vel_ned_m_s)
+        self.view.last_output = out
+
+    def publish(self, out: StepOutput | None, now_s: float, tick: int) -> None:
+        self._publish_count += 1
+        if self._publish_count % self.publish_divisor:
+            return
+        own = self.fc.state()  # its flags; a prediction copies them
+        if own is None:
+            return
+        if out is not None and out.state_now is not None:
+            pos, vel = out.state_now  # predicted with the setpoints already sent, not at constant velocity
+        else:
+            predicted = self.fc.predicted_state(now_s)
+            pos, vel = predicted.pos_ned_m, predicted.vel_ned_m_s
+        plan = out.plan_pos_ned_m if out is not None and out.plan_pos_ned_m.size else np.empty((0, 3))
+        flags = 0
+        if own.armed:
+            flags |= StateFlag.ARMED
+        if own.in_air:
+            flags |= StateFlag.IN_AIR
+        if own.landed:
+            flags |= StateFlag.LANDED
+        if self.fc.link_up:
+            flags |= StateFlag.FC_LINK_UP
+        if plan.size:
+            flags |= StateFlag.PLAN_VALID
+        if self.traffic.jammed:
+            flags |= StateFlag.JAMMED
+        self.bus.publish_state(
+            StateMsg(
+                sender_id=self.id,
+                seq=0,
+                stamp_s=now_s,
+                pos_ned_m=tuple(float(x) for x in pos),
+                vel_ned_m_s=tuple(float(x) for x in vel),
+                plan_dt_s=self.mpc_dt_s,
+                plan_pos_ned_m=plan,
+                phase=int(WirePhase[self.view.phase.name]),
+                mode=int(_CONTROL_MODES.get(out.source if out is not None else "none", ControlMode.NONE)),
+                flags=int(flags),
+                goal_ned_m=self.traffic.goal,
+            )
+        )
