@@ -15,7 +15,7 @@ such input is refused with a ``ValueError`` rather than certified wrongly. Pure:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -24,11 +24,13 @@ __all__ = [
     "GraphCertificate",
     "algebraic_connectivity",
     "certify",
+    "certify_heard",
     "certify_subset",
     "complete",
     "components",
     "convergence_rate",
     "from_edges",
+    "heard_adjacency",
     "is_connected",
     "k_nearest",
     "laplacian",
@@ -273,6 +275,40 @@ def certify_subset(adjacency: ArrayLike, ids_alive: Iterable[int], gain: float =
     cert = certify(subgraph(adjacency, ids), gain)
     comps = tuple(tuple(sorted(ids[k] for k in comp)) for comp in cert.components)
     comps = tuple(sorted(comps, key=lambda c: c[0]))
+    return GraphCertificate(cert.lambda_2, cert.connected, comps, cert.rate_1_s)
+
+
+def heard_adjacency(adjacency: ArrayLike, ids: Sequence[int], reports: Mapping[int, Iterable[int]]) -> NDArray[np.float64]:
+    """The configured graph over `ids` without the links somebody reports dead.
+
+    `reports[i]`: the ids drone i hears now (this drone's own view, and what the others last
+    said in their health). A link i-j is dead when i reports it does not hear j, or j reports
+    it does not hear i; a link nobody reports on (both ends out of reach) is kept: this drone
+    cannot know, and the cut that matters shows in the reports of the drones it does hear.
+    """
+    a = validate_adjacency(adjacency).copy()
+    index = {int(d): k for k, d in enumerate(ids)}
+    for i, heard in reports.items():
+        if int(i) not in index:
+            continue
+        k = index[int(i)]
+        heard_k = {index[int(j)] for j in heard if int(j) in index}
+        for m in np.flatnonzero(a[k] > 0.0):
+            if int(m) not in heard_k:
+                a[k, m] = a[m, k] = 0.0
+    return a
+
+
+def certify_heard(adjacency: ArrayLike, ids: Sequence[int], reports: Mapping[int, Iterable[int]],
+                  gain: float = 1.0) -> GraphCertificate:
+    """Certificate of the whole swarm's graph as the reports show it (`heard_adjacency`).
+
+    A network split shows as lambda_2 = 0 on both sides: each side hears its own drones say
+    they no longer hear the other side. ``components`` are in the original ids.
+    """
+    ids = [int(i) for i in ids]
+    cert = certify(heard_adjacency(adjacency, ids, reports), gain)
+    comps = tuple(sorted((tuple(sorted(ids[k] for k in comp)) for comp in cert.components), key=lambda c: c[0]))
     return GraphCertificate(cert.lambda_2, cert.connected, comps, cert.rate_1_s)
 
 

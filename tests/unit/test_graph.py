@@ -121,3 +121,41 @@ def test_lambda_2_positive_exactly_when_connected(n: int, data: st.DataObject) -
     assert cert.connected == (len(cert.components) == 1)
     assert (cert.lambda_2 > 1e-9) == cert.connected
     assert sorted(i for comp in cert.components for i in comp) == list(range(n))
+
+
+# --- the whole swarm's graph as the drones' reports show it (a network split) -------------------
+
+RING5_IDS = [1, 2, 3, 4, 5]
+
+
+def test_a_partition_shows_as_lambda_2_zero_from_the_reports_of_one_side():
+    a = g.ring(5)  # 1-2-3-4-5-1
+    # drone 1's view: it hears 2, not 5; drone 2 says it hears 1, not 3; 3, 4, 5 say nothing
+    cert = g.certify_heard(a, RING5_IDS, {1: {2}, 2: {1}})
+    assert not cert.connected and cert.lambda_2 == 0.0
+    assert cert.components == ((1, 2), (3, 4, 5))
+    # the other side sees the same split
+    other = g.certify_heard(a, RING5_IDS, {3: {4}, 4: {3, 5}, 5: {4}})
+    assert other.components == ((1, 2), (3, 4, 5))
+
+
+def test_a_healthy_swarm_is_certified_and_unreported_links_are_kept():
+    a = g.ring(5)
+    full = g.certify(a)
+    cert = g.certify_heard(a, RING5_IDS, {1: {2, 5}, 2: {1, 3}})
+    assert cert.connected and cert.lambda_2 == pytest.approx(full.lambda_2)
+    assert g.certify_heard(a, RING5_IDS, {}).lambda_2 == pytest.approx(full.lambda_2)
+
+
+def test_a_drone_its_neighbours_no_longer_hear_is_cut_off():
+    a = g.ring(5)
+    cert = g.certify_heard(a, RING5_IDS, {2: {1}, 4: {5}})
+    assert cert.components == ((1, 2, 4, 5), (3,))
+    # one side's word is enough: 2 no longer hears 3, though 3 (stale) still said it hears 2
+    assert not g.certify_heard(g.path(2), [1, 2], {1: set(), 2: {1}}).connected
+
+
+def test_reports_about_drones_outside_the_swarm_are_ignored():
+    a = g.ring(5)
+    cert = g.certify_heard(a, RING5_IDS, {9: {1}, 1: {2, 5, 9}})
+    assert cert.connected
