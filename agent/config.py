@@ -260,6 +260,11 @@ class NeighboursSection:
     lost_after_s: float = _f(1.0, gt=0.0, hi=600.0)
     #: Also subscribe to the states of drones within this distance (m).
     proximity_radius_m: float = _f(15.0, lo=0.0, hi=100000.0)
+    #: Neighbours that fell silent this close together are a partition, not a death (s).
+    silence_group_window_s: float = _f(1.0, lo=0.0, hi=60.0)
+    #: A neighbour that fell silent alone stops within this (s): its autopilot's offboard-loss
+    #: failsafe (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT) or its own agent, alone, holds.
+    silent_run_on_s: float = _f(1.0, lo=0.0, hi=60.0)
 
 
 @dataclass(frozen=True, slots=True)

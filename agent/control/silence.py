@@ -42,9 +42,11 @@ class SilenceConfig:
     top_speed_m_s: float = 5.0
     #: Silences that began this close together are one event: a partition, not a death.
     group_window_s: float = 1.0
-    #: A lone silent drone stops within this of its last message (autopilot failsafe: PX4
-    #: COM_OF_LOSS_T 1 s, ArduPilot GUID_TIMEOUT 3 s; its own agent: `neighbours.lost_after_s`).
-    run_on_s: float = 3.0
+    #: A lone silent drone stops within this of its last message: its own agent, alone, holds
+    #: after `neighbours.lost_after_s` (1 s); a dead agent's autopilot after its offboard-loss
+    #: timeout (PX4 COM_OF_LOSS_T, 1 s by default; ArduPilot GUID_TIMEOUT, 3 s by default: set
+    #: it to 1 s, docs/fc.md).
+    run_on_s: float = 1.0
     #: The braking it does then (m/s^2).
     brake_accel_m_s2: float = 3.0
     #: A lone silent drone's disc is never grown by less than this age.

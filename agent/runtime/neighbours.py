@@ -2,7 +2,7 @@
 
 `neighbour_inputs` turns one bus snapshot into the control step's `NeighbourInput`s: the one
 place where a neighbour's status (fresh, stale, lost) and age decide how it is planned and
-filtered against. `Neighbourhood` keeps the subscriptions: graph neighbours, slots near ours,
+filtered against; a silent (lost) one goes through agent.control.silence. `Neighbourhood` keeps the subscriptions: graph neighbours, slots near ours,
 drones near us now.
 """
 
@@ -14,14 +14,28 @@ from typing import Any, Collection, Iterable, Mapping
 
 import numpy as np
 
+from agent.control.silence import Heard, SilenceConfig, SilenceVerdict, judge
 from agent.runtime.control_step import NeighbourInput
+from agent.wire import StateFlag
 from agent.runtime.reference import FormationGeometry, FormationReference
 
-#: How long a lost neighbour's last position is still avoided, and the data age its safety
-#: radius is grown with (its autopilot's failsafe keeps it near there; a longer memory would
-#: only block airspace a landed drone has left).
+#: How long a neighbour that fell silent alone is still avoided at its last position (it has
+#: stopped there, agent.control.silence; a longer memory would only block airspace a landed
+#: drone has left). A silence shared with others (a partition) is avoided as long as it lasts.
 LOST_OBSTACLE_MEMORY_S = 60.0
+#: A lone silent drone's disc is never grown by less than this age (s).
 LOST_OBSTACLE_AGE_S = 0.3
+
+
+def silence_config(cfg: Any) -> SilenceConfig:
+    """The silence rules' parameters from a drone's config."""
+    return SilenceConfig(
+        top_speed_m_s=cfg.safety.neighbour_max_speed_m_s,
+        group_window_s=cfg.neighbours.silence_group_window_s,
+        run_on_s=cfg.neighbours.silent_run_on_s,
+        brake_accel_m_s2=cfg.control.max_accel_m_s2,
+        lost_floor_age_s=LOST_OBSTACLE_AGE_S,
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -31,30 +45,43 @@ class NeighbourInputs:
 
     neighbours: tuple[NeighbourInput, ...]
     coupled_ids: list[int]
-    #: The receipt ages (s) of the neighbours that are not lost, for the loop's figures.
+    #: The ages (s) of the neighbours that are not lost, for the loop's figures.
     ages_s: list[float]
+    #: What the silence rules made of the silent ones (and whether this drone is alone).
+    silence: SilenceVerdict
 
 
-def neighbour_inputs(views: Iterable[Any], graph_neighbours: Collection[int]) -> NeighbourInputs:
+def _heard(nb: Any) -> Heard:
+    st = nb.state
+    return Heard(nb.drone_id, float(nb.age_s), nb.status == "lost",
+                 float(np.linalg.norm(np.asarray(st.vel_ned_m_s, dtype=float))),
+                 bool(st.flags & StateFlag.LANDED))
+
+
+def neighbour_inputs(views: Iterable[Any], graph_neighbours: Collection[int],
+                     silence_cfg: SilenceConfig) -> NeighbourInputs:
     """The control step's neighbours from a bus snapshot's views (agent.swarm_bus.NeighbourView).
 
     A live neighbour (fresh or stale) is planned against with its plan and its age; a graph
-    neighbour is also coupled in the formation. A lost one is kept as a still obstacle at its
-    last position for LOST_OBSTACLE_MEMORY_S, with the data age capped at LOST_OBSTACLE_AGE_S,
-    and never coupled: its autopilot holds (or lands) where it was.
+    neighbour is also coupled in the formation. A silent (lost) one is a still obstacle at its
+    last position, never coupled, its disc grown by the age the silence rules give it
+    (agent.control.silence): until it must have stopped when it fell silent alone (kept for
+    LOST_OBSTACLE_MEMORY_S), without bound while the silence is shared (a partition).
     """
+    views = [nb for nb in views if nb.state is not None]
+    silence = judge((_heard(nb) for nb in views), silence_cfg)
     neighbours: list[NeighbourInput] = []
     coupled_ids: list[int] = []
     ages: list[float] = []
     for nb in views:
-        if nb.state is None:
-            continue
         st = nb.state
         if nb.status == "lost":
-            if nb.age_s <= LOST_OBSTACLE_MEMORY_S:
+            age = silence.obstacle_age_s.get(nb.drone_id)
+            shared = nb.drone_id in silence.shared
+            if age is not None and (shared or nb.age_s <= LOST_OBSTACLE_MEMORY_S):
                 neighbours.append(
                     NeighbourInput(nb.drone_id, np.asarray(st.pos_ned_m, dtype=float), np.zeros(3),
-                                   np.empty((0, 3)), 0.0, min(float(nb.age_s), LOST_OBSTACLE_AGE_S), False)
+                                   np.empty((0, 3)), 0.0, age, False)
                 )
             continue
         is_formation = nb.drone_id in graph_neighbours
@@ -75,7 +102,7 @@ def neighbour_inputs(views: Iterable[Any], graph_neighbours: Collection[int]) ->
             coupled_ids.append(nb.drone_id)
     neighbours.sort(key=lambda n: (not n.formation_neighbour,
                                    coupled_ids.index(n.drone_id) if n.formation_neighbour else 0))
-    return NeighbourInputs(tuple(neighbours), coupled_ids, ages)
+    return NeighbourInputs(tuple(neighbours), coupled_ids, ages, silence)
 
 
 def alive_graph_neighbours(views: Iterable[Any], graph_neighbours: Collection[int]) -> frozenset[int]:

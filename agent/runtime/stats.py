@@ -101,6 +101,8 @@ class LoopStats:
         #: Ticks flown with an overload caution (speed capped), and ticks it made the drone hold.
         self.overload_ticks = 0
         self.overload_holds = 0
+        #: Times this drone went alone (and held), times a shared silence began (agent.control.silence).
+        self.silence_events: Counter[str] = Counter()
         #: Process counters (CPU time, bus messages and bytes received) over the recorded ticks.
         self.counters = CounterWindow()
         self.stage_s = {name: RingBuffer(window) for name in STAGES}
@@ -168,6 +170,7 @@ class LoopStats:
             "own_state_age_max_ms": self.own_state_age_s.max() * ms if self.own_state_age_s.values().size else None,
             "overload_ticks": self.overload_ticks,
             "overload_holds": self.overload_holds,
+            "silence_events": dict(self.silence_events),
             **self.counters.summary(),
             "stage_p99_ms": {name: buf.percentile(99) * ms for name, buf in self.stage_s.items()},
             **({"in_flight": self.in_flight.summary()} if self.in_flight is not None else {}),

@@ -19,9 +19,10 @@ from agent.runtime.control_step import ControlStep, StepInput, StepOutput, hold_
 from agent.runtime.identification import Identification
 from agent.runtime.loop import TickPlan
 from agent.runtime.mission import Phase
-from agent.runtime.neighbours import alive_graph_neighbours, neighbour_inputs
+from agent.runtime.neighbours import alive_graph_neighbours, neighbour_inputs, silence_config
 from agent.runtime.overload_watch import OverloadWatch
 from agent.runtime.reference import FormationGeometry
+from agent.runtime.silence_watch import SilenceWatch
 from agent.runtime.stats import LoopStats
 from agent.runtime.swarm_graph import SwarmGraph
 from agent.runtime.traffic_role import TrafficRole
@@ -63,6 +64,8 @@ class TickPipeline:
         self.overload = OverloadWatch(OverloadPolicy(cfg.safety.blind_travel_m, cfg.safety.overload_hold_s),
                                       self.period_s, max(c.max_speed_xy_m_s, c.max_speed_z_m_s), stats, events)
         self.traffic = TrafficRole(cfg, events)
+        self.silence_cfg = silence_config(cfg)
+        self.silence = SilenceWatch(stats, events)
         #: The last plan's neighbour views (agent.swarm_bus.NeighbourView by id), for the flight log.
         self.last_neighbours: Any = {}
         self._publish_count = 0
@@ -89,13 +92,16 @@ class TickPipeline:
         assert ref is not None
         snapshot = self.bus.snapshot(now_s)
         views = snapshot.neighbours.values()
-        nbs = neighbour_inputs(views, self.graph.neighbours)
+        nbs = neighbour_inputs(views, self.graph.neighbours, self.silence_cfg)
+        self.silence.note(nbs.silence)
         override_source = "probe"
         if view.spot_override_ned_m_s is not None:
             override, override_source = view.spot_override_ned_m_s, "clear_spot"
         self.stats.record_neighbour_ages(nbs.ages_s)
         self.last_neighbours = snapshot.neighbours
         self.graph.check(alive_graph_neighbours(views, self.graph.neighbours), view)
+        if nbs.silence.alone:  # its own radio is the likely cause: stop, as a dead agent's autopilot does
+            return TickPlan("hold")
         # Everything the MPC plans against is taken at now + dead time, where it starts planning.
         reference = self.geometry.slot_trajectory(ref, self.id, now_s + lead, self.mpc_dt_s, self.horizon)
         reference = self.traffic.reference(now_s, own.pos_ned_m, reference, views)

@@ -190,7 +190,8 @@ class VirtualBus:
 class Network:
     """Every bus of the swarm: payloads delivered `delay_s` after they are sent, decoded once
     (`wire.decode`, fully validated) and handed to every other bus. Liveliness tokens per drone:
-    `alive[id] = (present, when it last changed)`."""
+    `alive[id] = (present, when it last changed)`. `cut(sender, receiver, now_s)`, when set, says
+    which deliveries the network loses (a partition, a drone gone dark)."""
 
     def __init__(self, delay_s: float = LINK_DELAY_S) -> None:
         self.delay_s = delay_s
@@ -199,6 +200,7 @@ class Network:
         self.alive: dict[int, tuple[bool, float]] = {}
         self.now_s = 0.0
         self.coordinator_seq = 0
+        self.cut: Callable[[int, int, float], bool] | None = None
 
     def send(self, sender: int, payload: bytes, at_once: bool = False) -> None:
         if at_once:
@@ -229,7 +231,7 @@ class Network:
         allowed = (wire.COORDINATOR_ID,) if sender == wire.COORDINATOR_ID else ids
         msg = wire.decode(None if sender == wire.COORDINATOR_ID else sender, payload, allowed)
         for bus in self.buses.values():
-            if bus.own_id != sender:
+            if bus.own_id != sender and (self.cut is None or not self.cut(sender, bus.own_id, now_s)):
                 bus.deliver(sender, msg, now_s, len(payload))
 
 
