@@ -29,7 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agent.fc import profiles as pf
 from agent.geo import GeoPoint, local_frame
-from sitl_mock import params as tbl
+from sitl_mock import intervals, params as tbl
 from sitl_mock.telemetry import (
     BUILDERS,
     POSITION_STREAMS as _POSITION_STREAMS,
@@ -38,6 +38,7 @@ from sitl_mock.telemetry import (
     build_autopilot_version,
     build_heartbeat,
     build_home_position,
+    build_statustext,
 )
 
 log = logging.getLogger("sitl_mock.autopilot")
@@ -120,6 +121,11 @@ class AutopilotCounters:
     setpoints_inactive: int = 0
     setpoints_rejected: int = 0
     failsafes: int = 0
+    #: Stream intervals clamped into 1 us .. 60 s (SET_MESSAGE_INTERVAL, boot rates), so GET fits int32.
+    intervals_clamped: int = 0
+    #: Requests that crash the real stack this profile mimics (ArduCopter: a param2 outside int32);
+    #: the mock answers them and goes on. An agent must never cause one.
+    crash_hazards: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,10 +173,6 @@ def _valid_msg_id(value: float) -> bool:
     return math.isfinite(value) and value == int(value) and 0 <= value < (1 << 24)
 
 
-def _text(s: str) -> bytes:
-    return s.encode("ascii", errors="replace")[:50]
-
-
 def _yaw_rotate(vec: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Body-yaw frame (forward, right, down) -> NED."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
@@ -206,6 +208,7 @@ class Autopilot:
         self.uid = config.uid or (0x534D4F434B000000 | (self.profile.mav_autopilot & 0xFF) << 16 | config.system_id)
         #: Outgoing text queue, drained into the next returned batch.
         self._out: list[Msg] = []
+        self._text_id = 0  # STATUSTEXT.id of the last text sent in chunks
         #: (sim time, severity, text) of every STATUSTEXT, newest last: what happened when.
         self.events: collections.deque[tuple[float, int, str]] = collections.deque(maxlen=500)
         self._now_s = now_s
@@ -242,10 +245,9 @@ class Autopilot:
         self.ekf_origin_ned_m = np.array(self.vehicle.pos_ned_m, dtype=float)
         self.home_ned_m = self.ekf_origin_ned_m.copy()  # world NED; reset on arming
         self._next_due_s = -math.inf  # earliest stream due time (recomputed by tick)
-        self._streams: dict[str, _Stream] = {}
+        self._streams = {name: _Stream(None, now_s) for name in STREAM_IDS}
         for name in STREAM_IDS:
-            rate = self._stream_defaults.get(name, 0.0)
-            self._streams[name] = _Stream(1.0 / rate if rate > 0 else None, now_s)
+            self._set_interval(name, self._default_interval_s(name), now_s)
         self._apply_speed_params()
 
     @property
@@ -370,7 +372,9 @@ class Autopilot:
     def _say(self, severity: int, text: str) -> None:
         log.info("sys %d: %s", self.system_id, text)
         self.events.append((self._now_s, severity, text))
-        self._out.append(mavlink2.MAVLink_statustext_message(severity, _text(text)))
+        if len(text) > 50:  # sent in chunks, as both stacks do, under an id of its own (never 0)
+            self._text_id = self._text_id % 0xFFFF + 1
+        self._out.extend(build_statustext(severity, text, self._text_id))
 
     def _drain(self, now_s: float) -> list[Msg]:
         out = self._out
@@ -840,42 +844,66 @@ class Autopilot:
         self._boot(now_s)
 
     def _cmd_set_message_interval(self, cmd: _Command, now_s: float) -> _CmdResult:
-        msg_id, interval_us = cmd.params[0], cmd.params[1]
-        if not _valid_msg_id(msg_id) or not _finite(interval_us):
-            self.counters.invalid_fields += 1
-            return tbl.MAV_RESULT_DENIED, None, []
-        name = _STREAM_BY_ID.get(int(msg_id))
-        if name is None or msg_id != int(msg_id):
-            return tbl.MAV_RESULT_DENIED, None, []
-        stream = self._streams[name]
-        if interval_us == -1:
-            stream.interval_s = None
-        elif interval_us == 0:
-            rate = self._stream_defaults.get(name, 0.0)
-            stream.interval_s = 1.0 / rate if rate > 0 else None
-        elif interval_us > 0:
-            stream.interval_s = max(interval_us * 1e-6, 0.001)  # at most 1 kHz
-            stream.next_due_s = min(stream.next_due_s, now_s + stream.interval_s)
-        else:
-            self.counters.invalid_fields += 1
-            return tbl.MAV_RESULT_DENIED, None, []
-        self._next_due_s = -math.inf  # recompute the schedule at the next tick
-        return tbl.MAV_RESULT_ACCEPTED, None, []
-
-    def _cmd_get_message_interval(self, cmd: _Command, now_s: float) -> _CmdResult:
-        msg_id = cmd.params[0]
-        if not _valid_msg_id(msg_id):
+        msg_id, param2 = cmd.params[0], cmd.params[1]
+        rules = self.tables.message_intervals
+        decision = intervals.decide_set(rules, param2)
+        if decision.hazard:  # the real stack casts param2 before it even looks at the message id
+            self._crash_hazard(cmd, decision.hazard)
+        if not _valid_msg_id(msg_id) or not _finite(param2):
             self.counters.invalid_fields += 1
             return tbl.MAV_RESULT_DENIED, None, []
         name = _STREAM_BY_ID.get(int(msg_id))
         if name is None:
-            interval_us = 0  # not available
+            return rules.result_set_unknown, None, []
+        if decision.too_fast:
+            self._say(SEV_WARNING, rules.too_fast_text.format(msg_id=int(msg_id)))
+        elif decision.action == intervals.ACTION_NONE:
+            self.counters.invalid_fields += 1  # a negative interval the stack refuses
+        elif decision.action == intervals.ACTION_OFF:
+            self._set_interval(name, None, now_s)
+        elif decision.action == intervals.ACTION_DEFAULT:
+            self._set_interval(name, self._default_interval_s(name), now_s)
         else:
-            s = self._streams[name].interval_s
-            interval_us = -1 if s is None else int(round(s * 1e6))
-        if msg_id > 0xFFFF:
-            return tbl.MAV_RESULT_DENIED, None, []  # MESSAGE_INTERVAL cannot even name it
+            if decision.clamped:
+                self.counters.intervals_clamped += 1
+                log.warning("sys %d: SET_MESSAGE_INTERVAL %s %.6g us clamped to %d us", self.system_id, name,
+                            param2, decision.interval_us)
+            self._set_interval(name, decision.interval_us * 1e-6, now_s)
+        return decision.result, None, []
+
+    def _cmd_get_message_interval(self, cmd: _Command, now_s: float) -> _CmdResult:
+        msg_id = cmd.params[0]
+        rules = self.tables.message_intervals
+        if not _valid_msg_id(msg_id):
+            self.counters.invalid_fields += 1
+            return tbl.MAV_RESULT_DENIED, None, []
+        name = _STREAM_BY_ID.get(int(msg_id))
+        if name is None:  # both stacks still answer, the id cut to MESSAGE_INTERVAL's uint16
+            return rules.result_get_unknown, None, [mavlink2.MAVLink_message_interval_message(int(msg_id) & 0xFFFF, 0)]
+        interval_us = intervals.report_us(self._streams[name].interval_s, rules)
         return tbl.MAV_RESULT_ACCEPTED, None, [mavlink2.MAVLink_message_interval_message(int(msg_id), interval_us)]
+
+    def _default_interval_s(self, name: str) -> float | None:
+        rate = self._stream_defaults.get(name, 0.0)
+        return 1.0 / rate if rate > 0 else None
+
+    def _set_interval(self, name: str, interval_s: float | None, now_s: float) -> None:
+        """Store a stream's interval (None: off), within 1 us .. 60 s so GET always fits int32.
+        A clamp here (a boot rate from the config) is counted and logged; SET clamps before."""
+        stream = self._streams[name]
+        if interval_s is not None:
+            interval_s, clamped = intervals.clamp_interval_s(interval_s)
+            if clamped:
+                self.counters.intervals_clamped += 1
+                log.warning("sys %d: %s interval clamped to %.6g s", self.system_id, name, interval_s)
+            stream.next_due_s = min(stream.next_due_s, now_s + interval_s)
+        stream.interval_s = interval_s
+        self._next_due_s = -math.inf  # recompute the schedule at the next tick
+
+    def _crash_hazard(self, cmd: _Command, what: str) -> None:
+        self.counters.crash_hazards += 1
+        log.warning("sys %d: command %d %s: %s; the mock answers and goes on", self.system_id, cmd.command,
+                    cmd.params, what)
 
     def _cmd_request_message(self, cmd: _Command, now_s: float) -> _CmdResult:
         msg_id = cmd.params[0]
@@ -934,14 +962,9 @@ class Autopilot:
             names = tbl.DATA_STREAM_GROUPS.get(msg.req_stream_id, ())
         if not names:
             self.counters.invalid_fields += 1
+        on = msg.start_stop and msg.req_message_rate > 0
         for name in names:
-            stream = self._streams[name]
-            if not msg.start_stop or msg.req_message_rate <= 0:
-                stream.interval_s = None
-            else:
-                stream.interval_s = 1.0 / msg.req_message_rate
-                stream.next_due_s = min(stream.next_due_s, now_s + stream.interval_s)
-        self._next_due_s = -math.inf
+            self._set_interval(name, 1.0 / msg.req_message_rate if on else None, now_s)
         return []
 
     # ------------------------------------------------------------------ misc messages

@@ -17,6 +17,7 @@ from types import MappingProxyType
 from typing import Mapping
 
 from agent.fc import profiles as pf
+from sitl_mock.intervals import IntervalRules
 
 # MAV_RESULT
 MAV_RESULT_ACCEPTED = 0
@@ -212,6 +213,8 @@ class ProfileTables:
     default_stream_rates_hz: Mapping[str, float]
     #: A mode change is announced by an immediate HEARTBEAT (ArduPilot), or only by the next 1 Hz one (PX4).
     heartbeat_on_mode_change: bool
+    #: How SET/GET_MESSAGE_INTERVAL are read and answered (sitl_mock.intervals).
+    message_intervals: IntervalRules
     #: The vehicle model's velocity-setpoint path for this stack (VehicleParams overrides), fitted
     #: to step responses of the real SITL binary (see VELOCITY_RESPONSE_NOTE).
     velocity_response: Mapping[str, float] = field(default_factory=dict)
@@ -252,6 +255,19 @@ DEFAULT_STREAM_RATES_HZ: Mapping[str, float] = MappingProxyType(
         "VFR_HUD": 4.0,
     }
 )
+#: Measured on the kit's SITL binaries with SET then GET of GLOBAL_POSITION_INT (docs/sitl_mock.md).
+PX4_INTERVALS = IntervalRules(
+    int32_cast=False, default_within_us=1e-5, negative_disables=True, resolution_us=1, min_interval_us=0,
+    too_fast_text="", disabled_report_us=0, result_set_unknown=MAV_RESULT_FAILED,
+    result_get_unknown=MAV_RESULT_ACCEPTED,
+)
+ARDUPILOT_INTERVALS = IntervalRules(
+    int32_cast=True, default_within_us=0.0, negative_disables=False, resolution_us=1000,
+    min_interval_us=3000,  # 2999 us (2 ms after truncation) refused, 3000 taken: SCHED_LOOP_RATE 400
+    too_fast_text="Requested rate for message ID {msg_id} too fast. Increase SCHED_LOOP_RATE",
+    disabled_report_us=-1, result_set_unknown=MAV_RESULT_DENIED, result_get_unknown=MAV_RESULT_FAILED,
+)
+
 PX4_TABLES = ProfileTables(
     profile=pf.PX4,
     params=(
@@ -323,6 +339,7 @@ PX4_TABLES = ProfileTables(
     velocity_response=PX4_VELOCITY_RESPONSE,
     restores_offboard_after_loss=True,
     first_ack_loss_probability=0.25,
+    message_intervals=PX4_INTERVALS,
 )
 
 ARDUPILOT_TABLES = ProfileTables(
@@ -393,6 +410,7 @@ ARDUPILOT_TABLES = ProfileTables(
     default_stream_rates_hz=MappingProxyType({"HEARTBEAT": 1.0}),
     heartbeat_on_mode_change=True,
     velocity_response=ARDUPILOT_VELOCITY_RESPONSE,
+    message_intervals=ARDUPILOT_INTERVALS,
 )
 
 TABLES: Mapping[str, ProfileTables] = MappingProxyType({"px4": PX4_TABLES, "ardupilot": ARDUPILOT_TABLES})

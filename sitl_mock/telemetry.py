@@ -234,6 +234,23 @@ def build_ekf_status_report(ap, now_s: float, est: Any) -> Msg:
     return mavlink2.MAVLink_ekf_status_report_message(ap.ekf_flags(now_s), 0.05, 0.05, 0.05, 0.02, 0.0)
 
 
+#: STATUSTEXT.text is char[50]; a longer text goes in chunks (MAVLink 2 id + chunk_seq).
+STATUSTEXT_CHUNK = 50
+_MAX_CHUNKS = 256  # chunk_seq is a uint8
+
+
+def build_statustext(severity: int, text: str, text_id: int) -> list[Msg]:
+    """STATUSTEXT for `text`: one message if it fits (id 0), else chunks under `text_id` (1..65535),
+    the last one shorter than 50 bytes (an empty one if need be) so a receiver knows it is the end."""
+    raw = text.encode("ascii", errors="replace")
+    if len(raw) <= STATUSTEXT_CHUNK:
+        return [mavlink2.MAVLink_statustext_message(severity, raw)]
+    chunks = [raw[i:i + STATUSTEXT_CHUNK] for i in range(0, len(raw), STATUSTEXT_CHUNK)][:_MAX_CHUNKS]
+    if len(chunks[-1]) == STATUSTEXT_CHUNK and len(chunks) < _MAX_CHUNKS:
+        chunks.append(b"")
+    return [mavlink2.MAVLink_statustext_message(severity, c, text_id, seq) for seq, c in enumerate(chunks)]
+
+
 def build_autopilot_version(ap) -> Msg:
     return mavlink2.MAVLink_autopilot_version_message(
         ap.tables.capabilities, ap.tables.flight_sw_version, 0, 0, 0,

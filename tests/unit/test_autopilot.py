@@ -307,7 +307,7 @@ def test_set_message_interval_changes_rate_and_get_reports_it():
     assert _rate(h, "LOCAL_POSITION_NED", 1.0) == 0
     assert h.ack(511, lp, 0) == ACCEPTED  # default again
     assert _rate(h, "LOCAL_POSITION_NED", 2.0) == pytest.approx(30, rel=0.1)
-    assert h.ack(511, 12345, 1000) == DENIED  # not a stream we have
+    assert h.ack(511, 12345, 1000) == FAILED  # not a stream it has: PX4 answers FAILED (ArduPilot DENIED)
     assert h.ack(511, lp, NAN) == DENIED
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agent.fc import profiles as pf
@@ -47,7 +47,11 @@ def test_corrupted_valid_frames_never_raise(noise, position):
 _H = Harness(startup_delay_s=1000.0)  # never ready: nothing may arm it or fly it
 
 
+# Issue 24, pinned so every run tries it first: SET_MESSAGE_INTERVAL of message 0 at float32's
+# maximum, then GET with all params 0 (examples run in this order, on the shared _H).
 @SETTINGS
+@example(511, [0.0, float(np.finfo(np.float32).max), 0.0, 0.0, 0.0, 0.0, 0.0], 0)
+@example(510, [0.0] * 7, 0)
 @given(st.sampled_from([400, 22, 21, 20, 176, 178, 192, 246, 410, 510, 511, 512, 520, 31000]),
        st.lists(FLOATS, min_size=7, max_size=7), st.integers(min_value=0, max_value=255))
 def test_random_commands_get_exactly_one_ack_and_never_arm_an_unready_vehicle(command, params, confirmation):
