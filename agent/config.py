@@ -271,7 +271,9 @@ class FcSection:
     heartbeat_timeout_s: float = _f(3.0, gt=0.0, hi=60.0)
     command_timeout_s: float = _f(1.0, gt=0.0, hi=60.0)
     command_retries: int = _f(5, lo=0, hi=100)
-    telemetry_rate_hz: float = _f(50.0, gt=0.0, hi=1000.0)
+    #: Position telemetry rate (Hz). At least 1: the control loop flies on it (and the stream keeper
+    #: refuses anything below 1/60 Hz, whose SET_MESSAGE_INTERVAL could crash ArduCopter).
+    telemetry_rate_hz: float = _f(50.0, lo=1.0, hi=1000.0)
     #: Ready only once every readiness check has held this long without a break (s).
     ready_hold_s: float = _f(2.0, lo=0.0, hi=600.0)
     #: Refused arm / mode / takeoff commands are retried this long after the link came up (s);

@@ -36,7 +36,7 @@ import numpy as np
 
 from agent.fc import profiles as pf
 from agent.fc.link import MavlinkLink, mavlink
-from agent.fc.streams import METHOD_DATA_STREAM, StreamKeeper
+from agent.fc.streams import METHOD_DATA_STREAM, StreamKeeper, check_rate_hz
 from agent.fc.telemetry import OwnState, Readiness, ReadinessGate, TelemetryTracker, TimedVectors, predict
 from agent.fc.transport import Transport
 from agent.geo import GeoPoint
@@ -144,8 +144,9 @@ class FlightController:
         transport: Transport | None = None,
         signing_link_id: int = 0,
     ) -> None:
-        if command_retries < 0 or command_timeout_s <= 0 or telemetry_rate_hz <= 0:
-            raise ValueError("command_retries >= 0, command_timeout_s > 0 and telemetry_rate_hz > 0 required")
+        if command_retries < 0 or command_timeout_s <= 0:
+            raise ValueError("command_retries >= 0 and command_timeout_s > 0 required")
+        check_rate_hz("telemetry_rate_hz", telemetry_rate_hz)  # here, not in the stream task's retry loop
         if mode_confirm_heartbeats < 1:
             raise ValueError("mode_confirm_heartbeats must be at least 1")
         self.url = url
@@ -716,8 +717,7 @@ class FlightController:
         for name, hz in rates_hz.items():
             if getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None) is None:
                 raise ValueError(f"unknown MAVLink message {name!r}")
-            if not hz > 0:
-                raise ValueError(f"stream rate for {name} must be > 0 Hz, got {hz!r}")
+            check_rate_hz(name, hz)
         self._rate_overrides.update(rates_hz)
         self._update_decode_ids()
         if self.streams is not None:
@@ -760,7 +760,7 @@ class FlightController:
                 continue
             msg_id = _msg_id(req.name)
             try:
-                result = await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / req.rate_hz),
+                result = await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, req.interval_us),
                                                  retries=0)
             except CommandTimeout:
                 result = None  # judged by what arrives

@@ -29,9 +29,23 @@ SLOW_FRACTION = 0.5
 #: only asked for again, less and less often.
 UNANSWERED_TRIES_BEFORE_DATA_STREAM = 2
 MAX_RETRY_S = 30.0
+#: The rates the agent may ask for. Slowest: one message a minute, the longest interval ArduPilot
+#: honours; SET_MESSAGE_INTERVAL's param2 (1e6 / rate, us) then stays far inside int32: a param2 of
+#: 2^31 or more (any rate below 4.7e-4 Hz) makes ArduCopter's float->int32 cast trap, which aborts
+#: its SITL (docs/sitl_mock.md). Fastest: 1 kHz, no stack streams faster, and REQUEST_DATA_STREAM's
+#: rate field is a uint16.
+MIN_RATE_HZ = 1.0 / 60.0
+MAX_RATE_HZ = 1000.0
 
 METHOD_INTERVAL = "interval"
 METHOD_DATA_STREAM = "data_stream"
+
+
+def check_rate_hz(name: str, rate_hz: float) -> float:
+    """`rate_hz` as a float if the agent may ask for it (MIN_RATE_HZ..MAX_RATE_HZ), else ValueError."""
+    if not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:  # NaN fails too
+        raise ValueError(f"stream rate for {name} must be {MIN_RATE_HZ:.4g}..{MAX_RATE_HZ:g} Hz, got {rate_hz!r}")
+    return float(rate_hz)
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,6 +56,11 @@ class StreamRequest:
     rate_hz: float
     method: str
     group: int | None = None
+
+    @property
+    def interval_us(self) -> float:
+        """SET_MESSAGE_INTERVAL param2: 1000 .. 60 000 000 us for any rate the keeper accepts."""
+        return 1e6 / self.rate_hz
 
 
 @dataclass(slots=True)
@@ -63,9 +82,7 @@ class StreamKeeper:
     """
 
     def __init__(self, wanted: Mapping[str, float], groups: Mapping[str, int] | None = None) -> None:
-        if any(not (hz > 0) for hz in wanted.values()):
-            raise ValueError(f"stream rates must be > 0 Hz, got {dict(wanted)}")
-        self._streams = {name: _Stream(float(hz)) for name, hz in wanted.items()}
+        self._streams = {name: _Stream(check_rate_hz(name, hz)) for name, hz in wanted.items()}
         self._groups = dict(groups or {})
         self.requests_sent = 0
 

@@ -130,6 +130,8 @@ def test_unknown_key_error_names_the_path(text: str, key_path: str) -> None:
         ("control: {rate_hz: 10}", "control.rate_hz", ">= 50"),
         ("control: {rate_hz: fast}", "control.rate_hz", "number"),
         ("control: {rate_hz: .nan}", "control.rate_hz", "finite"),
+        # 1e-4 Hz would ask ArduCopter for a 1e10 us interval, past int32: its SITL aborts.
+        ("fc: {telemetry_rate_hz: 0.0001}", "fc.telemetry_rate_hz", ">= 1"),
         ("control: {horizon_steps: 2.5}", "control.horizon_steps", "integer"),
         ("control: {horizon_steps: true}", "control.horizon_steps", "integer"),
         ("zenoh: {multicast_scouting: 1}", "zenoh.multicast_scouting", "true or false"),

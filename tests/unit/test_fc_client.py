@@ -211,7 +211,14 @@ async def test_stream_set_to_a_new_rate_is_requested_again() -> None:
                 what="new rate requested")
     with pytest.raises(ValueError, match="unknown MAVLink message"):
         fc.set_stream_rates({"NO_SUCH_MESSAGE": 1.0})
+    with pytest.raises(ValueError, match="stream rate for ATTITUDE"):
+        fc.set_stream_rates({"ATTITUDE": 1e-4})  # param2 1e10 us: would crash ArduCopter
     await _done(fc, ap)
+
+
+def test_a_telemetry_rate_that_could_crash_arducopter_is_refused_at_construction() -> None:
+    with pytest.raises(ValueError, match="telemetry_rate_hz"):
+        FlightController("udpin:127.0.0.1:0", telemetry_rate_hz=1e-4)
 
 
 @async_test

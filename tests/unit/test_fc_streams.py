@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.fc.streams import MAX_RETRY_S, METHOD_DATA_STREAM, METHOD_INTERVAL, SETTLE_S, StreamKeeper
+from agent.fc.streams import (MAX_RATE_HZ, MAX_RETRY_S, METHOD_DATA_STREAM, METHOD_INTERVAL, MIN_RATE_HZ, SETTLE_S,
+                              StreamKeeper)
+from sitl_mock.intervals import MAX_INTERVAL_US
 
 GROUPS = {"GLOBAL_POSITION_INT": 6, "LOCAL_POSITION_NED": 6, "SYS_STATUS": 2}
 
@@ -101,3 +104,18 @@ def test_never_more_than_one_request_per_stream_within_the_settle_time(steps) ->
             key = (r.name, r.method)
             assert t - last_req.get(key, -1e9) >= SETTLE_S - 1e-9
             last_req[key] = t
+
+
+@pytest.mark.parametrize("rate_hz", [1e-4, 0.0, -1.0, float("nan"), float("inf"), 1e5])
+def test_a_rate_whose_request_could_crash_or_overflow_is_refused(rate_hz) -> None:
+    # 1e-4 Hz: SET_MESSAGE_INTERVAL param2 1e10 us, past int32: ArduCopter's cast traps and its SITL
+    # aborts. 1e5 Hz: REQUEST_DATA_STREAM's uint16 rate cannot carry it. inf: param2 0 = "default".
+    with pytest.raises(ValueError, match="stream rate for ATTITUDE"):
+        StreamKeeper({"ATTITUDE": rate_hz})
+
+
+def test_every_interval_the_keeper_can_ask_for_is_one_the_stacks_honour() -> None:
+    k = StreamKeeper({"ATTITUDE": MIN_RATE_HZ, "GLOBAL_POSITION_INT": MAX_RATE_HZ}, GROUPS)
+    asked = {r.name: r.interval_us for r in k.due(0.0, {}, {})}
+    assert asked["ATTITUDE"] == pytest.approx(MAX_INTERVAL_US) and asked["GLOBAL_POSITION_INT"] == 1000.0
+    assert all(1000.0 <= us <= MAX_INTERVAL_US for us in asked.values())
