@@ -450,6 +450,11 @@ def default_start_positions(ids: Iterable[int], spacing_m: float = 3.0) -> dict[
 # ---------------------------------------------------------- world config
 #: Closest two vehicles may start in a world config (m); the default grid uses 3 m.
 MIN_START_SPACING_M = 1.0
+#: Why positions are bounded: GLOBAL_POSITION_INT.alt/relative_alt, GPS_RAW_INT.alt and
+#: HOME_POSITION.altitude are int32 millimetres (+-2147 km); an origin 3000 km up made every one of
+#: them unencodable (dropped, an exception logged per message). Within these bounds they fit 10x over.
+ORIGIN_ALT_RANGE_M = (-500.0, 10000.0)  # as the agent's own config (agent.config.Origin)
+MAX_ABS_OFFSET_M = 100_000.0  # vehicle starts and GPS glitch offsets, per axis
 
 
 class WorldConfigError(ValueError):
@@ -504,6 +509,19 @@ class WorldConfig:
     physics_dt_s: float = 0.005
     collision_radius_m: float = 0.5
     truth_rate_hz: float = 20.0
+
+    def __post_init__(self) -> None:
+        lo, hi = ORIGIN_ALT_RANGE_M
+        if not lo <= self.origin.alt_m <= hi:
+            raise WorldConfigError(f"origin.alt_m: must be in [{lo:g}, {hi:g}] m, got {self.origin.alt_m}")
+        for k, v in enumerate(self.vehicles):
+            for axis, value in (("north_m", v.north_m), ("east_m", v.east_m), ("down_m", v.down_m)):
+                if not abs(value) <= MAX_ABS_OFFSET_M:
+                    raise WorldConfigError(f"vehicles[{k}].{axis}: must be within +-{MAX_ABS_OFFSET_M:g} m, got {value}")
+            for j, f in enumerate(v.faults):
+                if not all(abs(x) <= MAX_ABS_OFFSET_M for x in f.offset_ned_m):
+                    raise WorldConfigError(f"vehicles[{k}].faults[{j}].offset_ned_m: must be within "
+                                           f"+-{MAX_ABS_OFFSET_M:g} m per axis, got {f.offset_ned_m}")
 
     def start_positions(self) -> dict[int, np.ndarray]:
         return {v.id: v.pos_ned_m for v in self.vehicles}
@@ -657,7 +675,10 @@ def parse_world_config(data: Any, source: str = "<world config>") -> WorldConfig
         kwargs["collision_radius_m"] = _num(f"{source}: collision_radius_m", top["collision_radius_m"], minimum=0.0)
     if "truth_rate_hz" in top:
         kwargs["truth_rate_hz"] = _num(f"{source}: truth_rate_hz", top["truth_rate_hz"], positive=True)
-    return WorldConfig(origin=origin, vehicles=tuple(starts), **kwargs)  # type: ignore[arg-type]
+    try:
+        return WorldConfig(origin=origin, vehicles=tuple(starts), **kwargs)  # type: ignore[arg-type]
+    except WorldConfigError as e:
+        raise WorldConfigError(f"{source}: {e}") from None
 
 
 def load_world_config(path: str | os.PathLike[str]) -> WorldConfig:

@@ -45,6 +45,8 @@ def test_help_documents_every_option():
     (["--id", "0"], "--id must be 1..255"),
     ([], "give --id N"),
     (["--id", "1", "--home", "47,8"], "--home"),
+    (["--id", "1", "--home", "47,8,3e6"], "origin.alt_m"),  # int32 mm altitudes could not carry it
+    (["--id", "1", "--fault-gps-glitch", "1:5:0,0,-3e6"], "offset_ned_m"),
     (["--id", "1", "--param", "NOPE=1"], "no such parameter"),
     (["--id", "1", "--param", "COM_OF_LOSS_T=-5"], "outside"),
     (["--id", "1", "--fault-loss-up", "1.5"], "loss_up"),

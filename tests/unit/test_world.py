@@ -263,6 +263,12 @@ def test_world_config_loads_and_make_world_applies_it(tmp_path: Path) -> None:
         (GOOD.replace("kind: gps_glitch", "kind: meteor"), r"faults\[0\]\.kind: must be one of"),
         (GOOD.replace("offset_ned_m: [3.0, 0.0, 0.0]", "offset_ned_m: [3.0]"), r"faults\[0\]\.offset_ned_m"),
         (GOOD.replace("lat_deg: 47.397742", "lat_deg: 147.0"), r"origin\.lat_deg: must be in"),
+        # 3000 km up: GLOBAL_POSITION_INT.alt (int32 mm) could not carry it, nothing would be sent.
+        (GOOD.replace("alt_m: 488.0", "alt_m: 3.0e+6"), r"origin\.alt_m: must be in"),
+        (GOOD.replace("north_m: 0.0, east_m: 0.0}", "north_m: 0.0, east_m: 0.0, down_m: -3.0e+6}"),
+         r"vehicles\[0\]\.down_m: must be within"),
+        (GOOD.replace("offset_ned_m: [3.0, 0.0, 0.0]", "offset_ned_m: [3.0, 0.0, -3.0e+6]"),
+         r"vehicles\[1\]\.faults\[0\]\.offset_ned_m: must be within"),
         ("origin: [1, 2]\nvehicles: []\n", r"origin: must be a mapping"),
     ],
 )
