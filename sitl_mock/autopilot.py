@@ -853,7 +853,7 @@ class Autopilot:
             self.counters.invalid_fields += 1
             return tbl.MAV_RESULT_DENIED, None, []
         name = _STREAM_BY_ID.get(int(msg_id))
-        if name is None:
+        if name is None or int(msg_id) in rules.unsettable_ids:
             return rules.result_set_unknown, None, []
         if decision.too_fast:
             self._say(SEV_WARNING, rules.too_fast_text.format(msg_id=int(msg_id)))

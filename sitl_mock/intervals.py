@@ -57,11 +57,14 @@ class IntervalRules:
     too_fast_text: str
     #: GET answer for a disabled stream (ArduPilot -1 as MAVLink says; PX4 0, as for "no such stream").
     disabled_report_us: int
-    #: SET of a message the stack cannot stream: ArduPilot DENIED, PX4 FAILED.
+    #: SET of a message the stack cannot stream, or of one in `unsettable_ids`: ArduPilot DENIED, PX4 FAILED.
     result_set_unknown: int
     #: GET of a message it cannot stream: ArduPilot FAILED, PX4 ACCEPTED (both still send
     #: MESSAGE_INTERVAL with the id truncated to 16 bits and interval 0).
     result_get_unknown: int
+    #: Messages whose interval SET refuses: PX4 keeps its HEARTBEAT (id 0) at 1 Hz (FAILED), while
+    #: ArduCopter accepts -1 for it and stops beating.
+    unsettable_ids: frozenset[int] = frozenset()
 
 
 @dataclass(frozen=True, slots=True)

@@ -259,7 +259,7 @@ DEFAULT_STREAM_RATES_HZ: Mapping[str, float] = MappingProxyType(
 PX4_INTERVALS = IntervalRules(
     int32_cast=False, default_within_us=1e-5, negative_disables=True, resolution_us=1, min_interval_us=0,
     too_fast_text="", disabled_report_us=0, result_set_unknown=MAV_RESULT_FAILED,
-    result_get_unknown=MAV_RESULT_ACCEPTED,
+    result_get_unknown=MAV_RESULT_ACCEPTED, unsettable_ids=frozenset({0}),
 )
 ARDUPILOT_INTERVALS = IntervalRules(
     int32_cast=True, default_within_us=0.0, negative_disables=False, resolution_us=1000,

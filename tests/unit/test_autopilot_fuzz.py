@@ -47,11 +47,14 @@ def test_corrupted_valid_frames_never_raise(noise, position):
 _H = Harness(startup_delay_s=1000.0)  # never ready: nothing may arm it or fly it
 
 
-# Issue 24, pinned so every run tries it first: SET_MESSAGE_INTERVAL of message 0 at float32's
-# maximum, then GET with all params 0 (examples run in this order, on the shared _H).
+# Issue 24, pinned so every run tries it first: SET_MESSAGE_INTERVAL at float32's maximum, then
+# GET (examples run in this order, on the shared _H). Message 0 is the falsifying run's (PX4 now
+# refuses to change its HEARTBEAT); 33, GLOBAL_POSITION_INT, takes the interval, clamped to 60 s.
 @SETTINGS
 @example(511, [0.0, float(np.finfo(np.float32).max), 0.0, 0.0, 0.0, 0.0, 0.0], 0)
 @example(510, [0.0] * 7, 0)
+@example(511, [33.0, float(np.finfo(np.float32).max), 0.0, 0.0, 0.0, 0.0, 0.0], 0)
+@example(510, [33.0] + [0.0] * 6, 0)
 @given(st.sampled_from([400, 22, 21, 20, 176, 178, 192, 246, 410, 510, 511, 512, 520, 31000]),
        st.lists(FLOATS, min_size=7, max_size=7), st.integers(min_value=0, max_value=255))
 def test_random_commands_get_exactly_one_ack_and_never_arm_an_unready_vehicle(command, params, confirmation):

@@ -45,11 +45,21 @@ def test_set_float32_max_then_get_reports_60_s_for_both_profiles(profile):
 
 
 def test_the_falsifying_sequence_of_issue_24():
-    """The property test's run: a huge SET for message 0 (HEARTBEAT), then GET with all params 0."""
-    h = Harness(startup_delay_s=1000.0)
+    """The property test's run: a huge SET for message 0 (HEARTBEAT), then GET with all params 0.
+    ArduCopter takes a HEARTBEAT interval (and -1 stops it); PX4 refuses it, measured."""
+    h = Harness(pf.ARDUPILOT, startup_delay_s=1000.0)
     assert _one_ack(h.command(511, 0.0, F32_MAX), 511) == ACCEPTED
     result, intervals = _get(h, 0.0)
     assert result == ACCEPTED and [m.interval_us for m in intervals] == [MAX_INTERVAL_US]
+
+
+def test_px4_keeps_its_heartbeat_whatever_set_message_interval_asks():
+    h = Harness(startup_delay_s=0.0)
+    for param2 in (-1, F32_MAX, 5e6):
+        assert _one_ack(h.command(511, 0.0, param2), 511) == FAILED
+    h.clear()
+    h.run(2.5)
+    assert len(h.take("HEARTBEAT")) == 3  # still 1 Hz (at 0, 1 and 2 s)
 
 
 # (param2 us, SET result, GET interval_us after it): the kit's SITL binaries, GLOBAL_POSITION_INT.
