@@ -144,7 +144,7 @@ def build_gps_raw_int(ap, now_s: float, est: Any) -> Msg:
     cog = int(math.degrees(math.atan2(vel[1], vel[0])) % 360.0 * 100) if speed > 0.2 else 65535
     return mavlink2.MAVLink_gps_raw_int_message(
         ap.boot_us(now_s), fix, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-        70, 110, int(speed * 100), cog, sats,
+        70, 110, min(int(speed * 100), 65534), cog, sats,  # uint16; 65535 would mean "unknown"
     )
 
 

@@ -28,6 +28,9 @@ from typing import Literal, Sequence
 import numpy as np
 
 GRAVITY_M_S2 = 9.80665
+#: Strongest wind (mean per axis, and gust standard deviation) the model takes: a hurricane. A
+#: 1000 m/s wind blew the vehicle past GPS_RAW_INT.vel's uint16 cm/s (655 m/s): unencodable.
+MAX_WIND_M_S = 50.0
 #: A position target must be this far above the ground to make a landed vehicle take off.
 LIFTOFF_TARGET_HEIGHT_M = 0.5
 _TWO_PI = 2.0 * math.pi
@@ -161,8 +164,9 @@ class VehicleParams:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name == "wind_mean_ned_m_s":
-                if len(value) != 3 or not all(math.isfinite(float(v)) for v in value):
-                    raise ValueError(f"VehicleParams.{f.name} must be 3 finite numbers, got {value!r}")
+                if len(value) != 3 or not all(abs(float(v)) <= MAX_WIND_M_S for v in value):  # NaN fails
+                    raise ValueError(f"VehicleParams.{f.name} must be 3 numbers within +-{MAX_WIND_M_S:g} m/s, "
+                                     f"got {value!r}")
                 continue
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"VehicleParams.{f.name} must be a finite number, got {value!r}")
@@ -176,6 +180,8 @@ class VehicleParams:
         ):  # fmt: skip
             if getattr(self, name) <= 0:
                 raise ValueError(f"VehicleParams.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.wind_gust_std_m_s > MAX_WIND_M_S:
+            raise ValueError(f"VehicleParams.wind_gust_std_m_s must be <= {MAX_WIND_M_S:g}, got {self.wind_gust_std_m_s!r}")
         if self.max_accel_z_m_s2 >= GRAVITY_M_S2:
             raise ValueError("VehicleParams.max_accel_z_m_s2 must be < g (a multirotor cannot push down)")
         if self.slow_share >= 1.0:

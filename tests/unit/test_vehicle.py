@@ -534,5 +534,10 @@ def test_params_are_validated_with_the_field_name() -> None:
         VehicleParams(max_speed_xy_m_s=float("nan"))
     with pytest.raises(ValueError, match="wind_mean_ned_m_s"):
         VehicleParams(wind_mean_ned_m_s=(1.0, 2.0))  # type: ignore[arg-type]
+    # 1000 m/s blew the vehicle past GPS_RAW_INT.vel's uint16 cm/s (655 m/s): nothing encodable.
+    with pytest.raises(ValueError, match="wind_mean_ned_m_s"):
+        VehicleParams(wind_mean_ned_m_s=(1000.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="wind_gust_std_m_s"):
+        VehicleParams(wind_gust_std_m_s=1000.0)
     with pytest.raises(ValueError, match="start_pos_ned_m"):
         Vehicle(P, (0.0, float("nan"), 0.0))
