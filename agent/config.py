@@ -15,6 +15,7 @@ Pure apart from reading the file: no clock, no network.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import os
 import string
@@ -39,6 +40,7 @@ __all__ = [
     "NeighboursSection",
     "FcSection",
     "ZenohSection",
+    "StateMulticastSection",
     "TakeoffStep",
     "FormStep",
     "MoveStep",
@@ -289,6 +291,24 @@ class FcSection:
 
 
 @dataclass(frozen=True, slots=True)
+class StateMulticastSection:
+    """The state stream (and health) on a UDP multicast group of our own (agent.mcast_channel).
+
+    Why: on a shared radio Zenoh's TCP peer mesh sends one copy per neighbour (docs/swarm_bus.md,
+    "The state stream on a shared radio"); this group puts one copy on the air. Zenoh keeps
+    liveliness, the `seen` queryable and the coordinator's commands.
+    """
+
+    #: The one interface the group is joined and sent on, e.g. "wlan0" (never loopback).
+    interface: str
+    #: 224.0.0.x is link-local: routers never forward it, whatever the TTL.
+    group: str = "224.0.0.225"
+    port: int = _f(7449, lo=1, hi=65535)
+    #: 1: never routed off the link.
+    ttl: int = _f(1, lo=1, hi=255)
+
+
+@dataclass(frozen=True, slots=True)
 class ZenohSection:
     mode: str = _f("peer", choices=("peer", "client"))
     #: Endpoints like "tcp/127.0.0.1:7451"; may use {id} and {port} (= port_base + id).
@@ -307,6 +327,8 @@ class ZenohSection:
     keep_alive_per_lease: int = _f(4, lo=1, hi=100)
     #: A full zenoh json5 config file used INSTEAD of the keys above (relative to this file).
     config_file: str | None = None
+    #: The state stream on a multicast group of our own (field radio only); None: all on Zenoh.
+    state_multicast: StateMulticastSection | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -815,6 +837,20 @@ def _validate_drone(d: DroneConfig) -> None:
         raise _KeyError("zenoh.multicast_interface", "must be an interface name or null")
     if z.mode == "client" and z.config_file is None and not z.connect and not z.multicast_scouting:
         raise _KeyError("zenoh.connect", "mode client needs a router to connect to (or multicast scouting)")
+    sm = z.state_multicast
+    if sm is not None:
+        try:
+            is_multicast = ipaddress.IPv4Address(sm.group).is_multicast
+        except ValueError:
+            is_multicast = False
+        if not is_multicast:
+            raise _KeyError("zenoh.state_multicast.group", f"must be an IPv4 multicast address, 224.0.0.0/4 "
+                            f"(got {_got(sm.group)})")
+        if not sm.interface or sm.interface == "lo":
+            raise _KeyError("zenoh.state_multicast.interface", "must name the radio's interface (loopback runs, "
+                            "SITL and tests keep everything on Zenoh)")
+        if z.mode == "client":
+            raise _KeyError("zenoh.state_multicast", "mode client keeps everything on Zenoh (through the router)")
 
 
 def _resolve_drone(cfg: SwarmConfig, sections: Mapping[str, Any], drone_id: int, base_dir: Path) -> DroneConfig:
@@ -861,6 +897,20 @@ def _resolve_drone(cfg: SwarmConfig, sections: Mapping[str, Any], drone_id: int,
         logging=sections["logging"],
         source=cfg.source,
     )
+
+
+def _check_same_state_group(d: DroneConfig, resolved: Mapping[int, DroneConfig]) -> None:
+    """Every drone on the same state group, or none: a drone elsewhere would hear no one's state."""
+    first = next(iter(resolved.values()), None)
+    if first is None:
+        return
+    def where(sm: StateMulticastSection | None) -> str:
+        return "off" if sm is None else f"{sm.group}:{sm.port}"
+
+    mine, theirs = where(d.zenoh.state_multicast), where(first.zenoh.state_multicast)
+    if mine != theirs:
+        raise _KeyError("zenoh.state_multicast", f"every drone must use the same group and port, or none "
+                        f"(drone {d.drone_id}: {mine}, drone {first.drone_id}: {theirs})")
 
 
 def _is_fixed_loopback(ep: str) -> bool:
@@ -933,6 +983,7 @@ def _from_raw(raw: Any, source: str, base_dir: Path) -> SwarmConfig:
                 other = next((o for o, od in resolved.items() if ep in od.zenoh.listen), None)
                 if other is not None and _is_fixed_loopback(ep):
                     raise _KeyError(f"zenoh.listen[{i}]", f"{ep} is also drone {other}'s listen endpoint")
+            _check_same_state_group(d, resolved)
             resolved[drone_id] = d
             prefix = ""
     except _KeyError as err:

@@ -46,6 +46,20 @@ def test_documented_paths_cover_every_dataclass_field() -> None:
             assert f"mission.steps[].{kind}.{f.name}" in paths
 
 
+def _default_at(defaults: C.SwarmConfig, path: str) -> object:
+    """The default at a key path. Inside a section that is null by default (zenoh.state_multicast)
+    it is that section's own dataclass default: what a file gets when it turns the section on."""
+    obj: object = defaults
+    cls: type = type(defaults)
+    for part in path.split("."):
+        if obj is None:
+            obj = next(f.default for f in dataclasses.fields(cls) if f.name == part)
+        else:
+            obj = getattr(obj, part)
+        cls = C._strip_optional(C._hints(cls)[part])
+    return obj
+
+
 def test_documented_defaults_match_the_dataclasses() -> None:
     """Scalar defaults in the docs tables are the real defaults (docs cannot drift silently)."""
     doc = (ROOT / "docs" / "config.md").read_text(encoding="utf-8")
@@ -58,9 +72,7 @@ def test_documented_defaults_match_the_dataclasses() -> None:
         if path.startswith("swarm.origin."):
             obj = getattr(C.Origin(lat_deg=0.0, lon_deg=0.0), path.rsplit(".", 1)[1])
         else:
-            obj = defaults
-            for part in path.split("."):
-                obj = getattr(obj, part)
+            obj = _default_at(defaults, path)
         if isinstance(obj, (bool, int, float, str)) or obj is None:
             expected = {"true": True, "false": False, "null": None}.get(text, text)
             if isinstance(obj, (int, float)) and not isinstance(obj, bool):
