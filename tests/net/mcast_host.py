@@ -1,14 +1,16 @@
 """One lab host for the multicast channel tests: a MulticastChannel driven by JSON lines on stdin.
 
-Run inside a test-made network namespace only (`ip netns exec hN python tests/net/mcast_host.py
-...`): it refuses to start in the namespace named by --root-netns-ino, so nothing is ever sent
-on the root namespace's interfaces. Each payload is (host id u16, seq u32) padded to `size` bytes.
+Run inside a test-made network namespace only (`nsenter --net=/run/netns/hN python
+tests/net/mcast_host.py ...`): it refuses to start in the namespace named by --root-netns-ino, so
+nothing is ever sent on the root namespace's interfaces. Each payload is (host id u16, seq u32)
+padded to `size` bytes.
 
 Requests -> replies (one JSON object a line):
-    {"op": "send", "n": N, "size": S, "rate_hz": R}  -> {"ok": k, "failed": N - k, "elapsed_s": t}
+    {"op": "send", "n": N, "size": S, "rate_hz": R}
+        -> {"ok": k, "failed": N - k, "seqs": [first, last], "elapsed_s": t} (rate 0: at once)
     {"op": "received"}  -> {"received": [[host, seq], ...]} (and forgets them)
     {"op": "counters"}  -> the channel's counters, send_errors and recv_errors as dicts
-    {"op": "tx"}        -> {"tx_bytes": b, "tx_packets": p} of eth0 in this namespace
+    {"op": "tx"}        -> {"tx_bytes": b, "tx_packets": p} of eth0 in this namespace (/proc/net/dev)
     {"op": "quit"}      -> {"closed": true}; the process exits
 """
 
@@ -28,6 +30,18 @@ from agent.mcast_channel import MulticastChannel
 _ID = struct.Struct("<HI")
 
 
+def _eth0_tx() -> dict[str, int]:
+    """eth0's tx_bytes/tx_packets (Ethernet frames) from /proc/net/dev, which follows this process's
+    network namespace (/sys/class/net does so only where sysfs was mounted for it)."""
+    with open("/proc/net/dev") as f:
+        for line in f:
+            name, _, rest = line.partition(":")
+            if name.strip() == "eth0":
+                v = [int(x) for x in rest.split()]
+                return {"tx_bytes": v[8], "tx_packets": v[9]}
+    return {"error": "no eth0"}  # type: ignore[dict-item]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--host-id", type=int, required=True)
@@ -45,8 +59,6 @@ def main() -> int:
     lock = threading.Lock()
 
     def on_datagram(payload: bytes, receipt_s: float) -> None:
-        if payload.startswith(b"raise"):
-            raise RuntimeError("the callback guard is tested with this")
         host, seq = _ID.unpack_from(payload)
         with lock:
             got.append([host, seq])
@@ -60,20 +72,16 @@ def main() -> int:
         op = req["op"]
         if op == "send":
             n, size, rate = int(req["n"]), int(req["size"]), float(req.get("rate_hz", 0.0))
-            raw = req.get("raw")
-            ok, t0 = 0, time.monotonic()
+            ok, t0, first = 0, time.monotonic(), seq + 1
             for k in range(n):
                 if rate > 0:
                     delay = t0 + k / rate - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-                if raw is not None:
-                    payload = raw.encode()
-                else:
-                    seq += 1
-                    payload = _ID.pack(args.host_id, seq).ljust(size, b"\0")
+                seq += 1
+                payload = _ID.pack(args.host_id, seq).ljust(size, b"\0")
                 ok += ch.send(payload)
-            reply = {"ok": ok, "failed": n - ok, "elapsed_s": time.monotonic() - t0}
+            reply = {"ok": ok, "failed": n - ok, "seqs": [first, seq], "elapsed_s": time.monotonic() - t0}
         elif op == "received":
             with lock:
                 reply = {"received": list(got)}
@@ -81,9 +89,7 @@ def main() -> int:
         elif op == "counters":
             reply = dataclasses.asdict(ch.counters())
         elif op == "tx":
-            stats = "/sys/class/net/eth0/statistics/"
-            with open(stats + "tx_bytes") as fb, open(stats + "tx_packets") as fp:
-                reply = {"tx_bytes": int(fb.read()), "tx_packets": int(fp.read())}
+            reply = _eth0_tx()
         elif op == "quit":
             ch.close()
             print(json.dumps({"closed": True, "thread_alive": ch._thread.is_alive()}), flush=True)
