@@ -305,3 +305,18 @@ def test_config_state_multicast_defaults_off_and_fills_its_defaults() -> None:
 ])
 def test_config_state_multicast_errors_name_the_key(text: str, message: str) -> None:
     assert message in _cfg_error(text)
+
+
+def test_the_shipped_radio_zenoh_config_parses_with_the_measured_lease() -> None:
+    """config/zenoh/field-radio-wlan0.json5: its comments quote the idle floor measured at lease
+    3000 ms / keep_alive 3; the file must say exactly that, and zenoh must take it."""
+    import json
+
+    import zenoh
+
+    path = Path(__file__).resolve().parents[2] / "config" / "zenoh" / "field-radio-wlan0.json5"
+    cfg = zenoh.Config.from_file(str(path))
+    assert json.loads(cfg.get_json("transport/link/tx/lease")) == 3000
+    assert json.loads(cfg.get_json("transport/link/tx/keep_alive")) == 3
+    cfg_with_it = load_config_text("zenoh: {config_file: " + str(path) + ", state_multicast: {interface: wlan0}}")
+    assert all(d.zenoh.state_multicast is not None for d in cfg_with_it.resolved.values())
