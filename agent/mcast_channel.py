@@ -304,9 +304,3 @@ class MulticastChannel:
             if self._thread.is_alive():
                 log.warning("multicast %s: receiver thread did not stop within %.1f s", self.label, timeout_s)
         self._sock.close()
-
-    def __enter__(self) -> "MulticastChannel":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
