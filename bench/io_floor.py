@@ -17,6 +17,8 @@ Zenoh's Rust and Python callback threads) over the measured window, as a share o
 and per thread, from /proc as bench/loop.py reads it (agent.sim.procstat). The mock and the neighbour publishers run in other
 processes and are not counted. bench/loop.py's figure for a whole agent in the same 5x100
 formation (event loop, worker, flight log, Zenoh) is the comparison.
+`stages_us_per_tick`: the loop's own stage times over the window (agent.runtime.stage_costs: plan,
+send, publish) and the MAVLink reception callbacks (`link_rx`), wall time per tick.
 
     .venv/bin/python bench/io_floor.py [--seconds 15] [--rate-hz 100] [--cases loop,loop+fc,loop+fc+bus]
 """
@@ -122,6 +124,13 @@ def _neighbours_main(listen_ports: list[int], connect_port: int, seconds: float)
         b.close()
 
 
+def _stage_totals(loop: ControlLoop, fc: Any) -> dict[str, float]:
+    """The loop's cumulative stage times (agent.runtime.stage_costs) and the link's reception time (s)."""
+    totals = dict(loop.stats.costs.s)
+    totals["link_rx"] = fc.link.rx_cost_s if fc is not None else 0.0
+    return totals
+
+
 async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
     from agent.sim.ports import free_tcp_port
 
@@ -156,8 +165,10 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
         await asyncio.sleep(warmup_s)
         first, n0 = read_process(os.getpid(), threads=True), handler.ticks
         s0, nb0 = handler.states_seen, handler.neighbours_seen
+        costs0 = _stage_totals(loop, fc)
         await asyncio.sleep(seconds)
         last, n1 = read_process(os.getpid(), threads=True), handler.ticks
+        costs1 = _stage_totals(loop, fc)
         stop.set()
         await task
         shutdown()
@@ -173,6 +184,8 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
             "cpu_us_per_tick": round(cpu["cpu_share_of_core"] * cpu["window_s"] / ticks * 1e6, 1),
             "own_states_per_tick": round((handler.states_seen - s0) / ticks, 3),
             "neighbours_seen_per_tick": round((handler.neighbours_seen - nb0) / ticks, 3),
+            "stages_us_per_tick": {k: round((costs1[k] - costs0[k]) / ticks * 1e6, 1) for k in costs1
+                                   if costs1[k] > costs0[k]},
             "threads_top": [r for r in cpu.get("threads_top", []) if r["cpu_share_of_core"] > 0.0],
             "deadline_miss_ratio": loop.stats.deadline_miss_ratio,
         }

@@ -66,6 +66,14 @@ below zero: the kernel rounds the process and each thread separately). Per case:
 `agents_mean_share_of_core`, `agents_worst_share_of_core` (and its id), the mock's, the
 launcher's, the hogs', the window and what the sampler itself cost.
 
+The stage table (`stage_rows` per agent, `stage_table_mean_share_of_core` per case; issue 22):
+the agent's own stage times (loop_stats.json in_flight.stage_costs, agent.runtime.stage_costs:
+wall time per stage, over its whole flight) combined with the /proc thread shares (over the hold
+step): loop (the event loop's CPU outside the agent's stages: asyncio, timers, waking for the
+worker), hand_off (the worker thread's CPU outside the compute), link, bus_main and
+bus_zenoh_threads, plan, mpc, filter, step_glue, fallback_between, flight_log_row and
+flight_log_writer, slow_tasks, total. Shares of one core.
+
 Floors (issue 4): 200 Hz single agent <= 0.1 % misses over 60 s; five agents at 100 Hz <= 0.5 %
 misses (worst agent); judged on the in-flight figures of the cases without hogs, and reported
 as they are, met or not. Measured on a shared machine the numbers are pessimistic: see "env".
@@ -252,13 +260,90 @@ def bus_rx_max(per_agent: Sequence[Any]) -> dict[str, Any] | None:
     return out
 
 
+# ----------------------------------------------------------------------------- stage table
+#: Threads of an agent process by kernel name (agent.threads names the worker and the writer;
+#: Zenoh's Rust threads keep their own names); the main thread is the event loop.
+WORKER_COMM = "control"
+WRITER_PREFIX = "flightlog"
+#: The agent's own stages on the event loop (agent.runtime.stage_costs); `compute` is the worker's.
+MAIN_STAGES = ("plan", "fallback", "between", "send", "publish", "record", "link_rx", "health", "mission")
+
+
+def _thread_shares(cpu: Mapping[str, Any] | None) -> dict[str, float] | None:
+    """An agent's /proc thread shares grouped: main (event loop), worker, writer, zenoh (the rest)."""
+    rows = (cpu or {}).get("threads_top")
+    if not rows:
+        return None
+    out = {"main": 0.0, "worker": 0.0, "writer": 0.0, "zenoh": 0.0}
+    for r in rows:
+        share = r.get("cpu_share_of_core") or 0.0
+        if r.get("main"):
+            out["main"] += share
+        elif r.get("comm") == WORKER_COMM:
+            out["worker"] += share
+        elif str(r.get("comm", "")).startswith(WRITER_PREFIX):
+            out["writer"] += share
+        else:
+            out["zenoh"] += share
+    out["zenoh"] += (cpu or {}).get("threads_other_share_of_core") or 0.0
+    return out
+
+
+def stage_rows(costs: Mapping[str, Any] | None, cpu: Mapping[str, Any] | None) -> dict[str, float] | None:
+    """One agent's cost per stage as a share of one core: the agent's own stage times over its
+    in-flight window (loop_stats.json in_flight.stage_costs) and the /proc thread shares over the
+    bench's window, combined into these rows:
+
+    loop (the event loop's own work: asyncio, timers, waking for the worker; the main thread's
+    CPU minus its stages), hand_off (the worker thread's CPU minus the compute it ran), link
+    (MAVLink reception + the setpoint send), bus_main (snapshot + publish) and bus_zenoh_threads,
+    plan (without its bus snapshot), mpc, filter, step_glue (the rest of the compute),
+    fallback_between (commands computed on the event loop), flight_log_row (the tick's record)
+    and flight_log_writer (its thread), slow_tasks (health, mission), total (/proc).
+    """
+    stages = (costs or {}).get("stages")
+    if not stages:
+        return None
+    st = {k: v["share_of_core"] for k, v in stages.items()}
+    threads = _thread_shares(cpu)
+    rows: dict[str, float] = {
+        "plan": st.get("plan", 0.0) - st.get("bus_snapshot", 0.0),
+        "mpc": st.get("mpc", 0.0),
+        "filter": st.get("filter", 0.0),
+        "step_glue": st.get("compute", 0.0) - st.get("mpc", 0.0) - st.get("filter", 0.0),
+        "fallback_between": st.get("fallback", 0.0) + st.get("between", 0.0),
+        "link": st.get("link_rx", 0.0) + st.get("send", 0.0),
+        "bus_main": st.get("bus_snapshot", 0.0) + st.get("publish", 0.0),
+        "flight_log_row": st.get("record", 0.0),
+        "slow_tasks": st.get("health", 0.0) + st.get("mission", 0.0),
+    }
+    if threads is not None:
+        rows["loop"] = threads["main"] - sum(st.get(k, 0.0) for k in MAIN_STAGES)
+        rows["hand_off"] = threads["worker"] - st.get("compute", 0.0)
+        rows["bus_zenoh_threads"] = threads["zenoh"]
+        rows["flight_log_writer"] = threads["writer"]
+    total = (cpu or {}).get("cpu_share_of_core")
+    if total is not None:
+        rows["total"] = total
+    return {k: round(v, 4) for k, v in rows.items()}
+
+
+def mean_rows(per_agent: Sequence[Mapping[str, float] | None]) -> dict[str, float] | None:
+    """Each row's mean over the agents that have it."""
+    have = [r for r in per_agent if r]
+    if not have:
+        return None
+    keys = list(dict.fromkeys(k for r in have for k in r))
+    return {k: round(sum(r.get(k, 0.0) for r in have) / len(have), 4) for k in keys}
+
+
 # ----------------------------------------------------------------------------- CPU
 def cpu_figures(samples: Mapping[str, Sequence[ProcSample]], ids: Sequence[int], clk_tck: int,
                 hog_names: Sequence[str] = ()) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]:
     """Per-agent CPU over the window and the case's summary (mean and worst agent, the mock,
     the launcher, the hogs), from the sampler's samples by process name (`agent-<id>`,
     `sitl-mock`, `launcher`, `hog-<n>`)."""
-    per_agent = {i: window_cpu(samples.get(f"agent-{i}", ()), clk_tck) for i in ids}
+    per_agent = {i: window_cpu(samples.get(f"agent-{i}", ()), clk_tck, top_threads=32) for i in ids}
     shares = {i: a["cpu_share_of_core"] for i, a in per_agent.items() if a.get("cpu_share_of_core") is not None}
     mock = window_cpu(samples["sitl-mock"], clk_tck, top_threads=5) if samples.get("sitl-mock") else None
     launcher = window_cpu(samples["launcher"], clk_tck, top_threads=5) if samples.get("launcher") else None
@@ -377,8 +462,10 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None, real
             fl = in_flight_figures(stats)
             if drones == 1:  # no neighbours: LoopStats reports 0.0 for an empty buffer; say "none"
                 fl["neighbour_age_p50_ms"] = fl["neighbour_age_p99_ms"] = None
+            costs = (stats.get("in_flight") or {}).get("stage_costs")
             agents[str(i)] = {"in_flight": fl, "whole_run": whole_run_figures(stats),
                               "late_computes": stats.get("late_computes"), "bus_rx": stats.get("bus_rx"),
+                              "stage_costs": costs, "stage_rows": stage_rows(costs, cpu_agents.get(i)),
                               "cpu": cpu_agents.get(i)}
         flights = [a["in_flight"] for a in agents.values() if a.get("in_flight", {}).get("ticks")]
         ratios = [f["deadline_miss_ratio"] for f in flights if f.get("deadline_miss_ratio") is not None]
@@ -405,6 +492,7 @@ def run_case(drones: int, rate_hz: float, hold_s: float, keep: Path | None, real
                 "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "compute_p50_ms", "compute_p99_ms",
                 "compute_max_ms", "neighbour_age_p99_ms", *OWN_STATE_KEYS)},
             "bus_rx_max": bus_rx_max([(int(i), a.get("bus_rx")) for i, a in agents.items()]),
+            "stage_table_mean_share_of_core": mean_rows([a.get("stage_rows") for a in agents.values()]),
             "cpu": cpu_case,
             "agents": agents,
             "env_start": env0,

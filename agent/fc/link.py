@@ -134,6 +134,8 @@ class MavlinkLink:
         #: Called (msg_id, arrival stamp) for an autopilot frame skipped as superseded.
         self.on_superseded: Callable[[int, float], None] | None = None
         self._stream_buf = bytearray()
+        #: Wall time spent in the reception callbacks (s): the agent's stage cost table reads it.
+        self.rx_cost_s = 0.0
         self._last_seq: int | None = None
         self._subscribers: list[MessageCallback] = []
         self._link_callbacks: list[Callable[[bool], None]] = []
@@ -274,6 +276,13 @@ class MavlinkLink:
         if boundary:
             self._on_batch([(data, 0.0, None)])
             return
+        t0 = time.perf_counter_ns()
+        try:
+            self._on_stream_data(data)
+        finally:
+            self.rx_cost_s += (time.perf_counter_ns() - t0) * 1e-9
+
+    def _on_stream_data(self, data: bytes) -> None:
         now_s = self._clock()
         buf = self._stream_buf
         buf += data
@@ -294,6 +303,13 @@ class MavlinkLink:
     def _on_batch(self, datagrams: list[tuple[bytes, float, tuple | None]]) -> None:
         """Datagrams read together (each with its age since arrival): the frames in them are
         decoded in order, but of a state message only the newest sample (`latest_only_ids`)."""
+        t0 = time.perf_counter_ns()
+        try:
+            self._batch(datagrams)
+        finally:
+            self.rx_cost_s += (time.perf_counter_ns() - t0) * 1e-9
+
+    def _batch(self, datagrams: list[tuple[bytes, float, tuple | None]]) -> None:
         now_s = self._clock()
         items: list[_Item] = []
         for data, age_s, addr in datagrams:

@@ -17,6 +17,7 @@ import json
 import logging
 import math
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -89,7 +90,8 @@ class Agent:
                                      flightlog=flightlog, watchdog=watchdog, origin=origin)
         self.mission = MissionTask(cfg, fc, bus, clock, view=self.view, graph=self.graph,
                                    coordination=self.coordination, response_model=self.response_model,
-                                   identification=self.identification, events=events, notifier=notifier)
+                                   identification=self.identification, events=events, costs=self.stats.costs,
+                                   notifier=notifier)
         self.health = HealthTask(cfg, fc, bus, clock, view=self.view, stats=self.stats,
                                  neighbourhood=self.neighbourhood, identification=self.identification,
                                  notifier=notifier)
@@ -99,7 +101,9 @@ class Agent:
         self._loop_stop = asyncio.Event()
 
     def _on_tick(self, timing: Any, source: str) -> None:
+        t0 = time.perf_counter_ns()
         self.recorder(timing, source)
+        self.stats.costs.add_since("record", t0)
 
     # --- lifecycle -------------------------------------------------------------------------
     def request_stop(self) -> None:

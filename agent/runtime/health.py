@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import time
 from typing import Any
 
 from agent.runtime.clock import Clock
@@ -36,7 +37,9 @@ class HealthTask:
     async def run(self) -> None:
         while True:
             await asyncio.sleep(HEALTH_PERIOD_S)
+            t0 = time.perf_counter_ns()
             self.once()
+            self.stats.costs.add_since("health", t0)
 
     def once(self) -> None:
         """One health period's work; a failure in one part does not stop the others."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,7 @@ from agent.runtime.identification import Identification
 from agent.runtime.mission import Phase
 from agent.runtime.models import response_prior
 from agent.runtime.neighbours import LOST_OBSTACLE_MEMORY_S
+from agent.runtime.stage_costs import StageCosts
 from agent.runtime.swarm_graph import SwarmGraph
 from agent.runtime.vehicle_response import ResponseModel
 from agent.runtime.view import EventSink, SharedView
@@ -42,8 +44,9 @@ LANDING_CLEAR_TIMEOUT_S = 15.0
 class MissionTask:
     def __init__(self, cfg: Any, fc: Any, bus: Any, clock: Clock, *, view: SharedView, graph: SwarmGraph,
                  coordination: Coordination, response_model: ResponseModel, identification: Identification,
-                 events: EventSink, notifier: Any = None) -> None:
+                 events: EventSink, costs: StageCosts, notifier: Any = None) -> None:
         self.cfg = cfg
+        self._costs = costs
         self.id = cfg.drone_id
         self.fc = fc
         self.bus = bus
@@ -90,10 +93,12 @@ class MissionTask:
             self.identification.start_probe(self.clock.now())  # the tick flies it, then fits it
             self.set_phase(Phase.FLY)
             while True:
+                t0 = time.perf_counter_ns()
                 coordination.update(self.clock.now())
                 if view.command == "land":
                     break
                 await self.watch_offboard()
+                self._costs.add_since("mission", t0)
                 await asyncio.sleep(MISSION_PERIOD_S)
         except asyncio.CancelledError:
             raise

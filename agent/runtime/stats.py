@@ -8,6 +8,8 @@ from typing import Sequence
 
 import numpy as np
 
+from agent.runtime.stage_costs import StageCosts, cost_table
+
 STAGES = ("snapshot", "mpc", "filter", "send", "publish")
 
 
@@ -71,12 +73,14 @@ class CounterWindow:
         return {k: (v - self._first[1].get(k, 0.0)) / dt for k, v in self._last[1].items()}
 
     def summary(self) -> dict[str, object]:
-        """cpu_share_of_core (CPU seconds per second) and bus_rx (messages/s, bytes/s in)."""
+        """cpu_share_of_core (CPU seconds per second), bus_rx (messages/s, bytes/s in) and the
+        stage cost table (agent.runtime.stage_costs), when the ticks noted their stage totals."""
         r = self.rates() or {}
         return {
             "cpu_share_of_core": r.get("cpu_s"),
             "bus_rx": {"messages_per_s": r.get("bus_rx_messages"), "bytes_per_s": r.get("bus_rx_bytes")}
             if "bus_rx_messages" in r else None,
+            "stage_costs": cost_table(r, r.get("cpu_s")),
         }
 
 
@@ -107,6 +111,8 @@ class LoopStats:
         self.counters = CounterWindow()
         self.stage_s = {name: RingBuffer(window) for name in STAGES}
         self.last_timing: TickTiming | None = None
+        #: Cumulative time per stage (the in-flight figures take their rates over their window).
+        self.costs = StageCosts() if split_flight else None
 
     def record(self, timing: TickTiming, source: str) -> None:
         self.ticks += 1
@@ -115,6 +121,15 @@ class LoopStats:
         self.compute_s.append(timing.compute_s)
         for name, seconds in zip(STAGES, timing.stages_s):
             self.stage_s[name].append(seconds)
+        costs = self.costs
+        if costs is not None:
+            c = costs.s
+            plan_s, mpc_s, filter_s, send_s, publish_s = timing.stages_s
+            c["plan"] += plan_s
+            c["mpc"] += mpc_s
+            c["filter"] += filter_s
+            c["send"] += send_s
+            c["publish"] += publish_s
         self.fallbacks[source] += 1
         if source == "hold":
             self.holds += 1
@@ -133,7 +148,12 @@ class LoopStats:
                 target.overload_holds += int(held)
 
     def record_counters(self, wall_s: float, in_flight: bool, **totals: float) -> None:
-        """Running totals at a tick (CPU seconds, messages, bytes): rates over the ticks recorded."""
+        """Running totals at a tick (CPU seconds, messages, bytes; the stage totals and the tick
+        count are added here): rates over the ticks recorded."""
+        if self.costs is not None:
+            totals["ticks"] = self.ticks
+            for name, seconds in self.costs.s.items():
+                totals[f"stage_{name}_s"] = seconds
         self.counters.note(wall_s, totals)
         if in_flight and self.in_flight is not None:
             self.in_flight.counters.note(wall_s, totals)

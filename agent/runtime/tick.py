@@ -9,6 +9,7 @@ Nothing here waits: the slow tasks (mission, health, identification) run beside 
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -57,6 +58,7 @@ class TickPipeline:
         self.response_model = response_model
         self.identification = identification
         self.stats = stats
+        self.costs = stats.costs
         self.period_s = 1.0 / c.rate_hz
         self.mpc_dt_s = c.mpc_dt_s
         self.horizon = c.horizon_steps
@@ -90,7 +92,9 @@ class TickPipeline:
         override = self.identification.probe_command(now_s)
         ref = view.reference
         assert ref is not None
+        t0 = time.perf_counter_ns()
         snapshot = self.bus.snapshot(now_s)
+        self.costs.add_since("bus_snapshot", t0)
         views = snapshot.neighbours.values()
         nbs = neighbour_inputs(views, self.graph.neighbours, self.silence_cfg)
         self.silence.note(nbs.silence)
@@ -127,10 +131,16 @@ class TickPipeline:
 
     # --- compute ---------------------------------------------------------------------------
     def compute(self, inp: StepInput) -> StepOutput:
-        return self.step.run(inp)
+        t0 = time.perf_counter_ns()
+        out = self.step.run(inp)
+        self.costs.add_since("compute", t0)
+        return out
 
     def fallback(self, inp: StepInput) -> StepOutput:
-        return self.step.fallback(inp)
+        t0 = time.perf_counter_ns()
+        out = self.step.fallback(inp)
+        self.costs.add_since("fallback", t0)
+        return out
 
     def hold_output(self) -> StepOutput:
         return hold_output()

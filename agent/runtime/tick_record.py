@@ -42,6 +42,9 @@ class TickRecorder:
 
     def __call__(self, timing: TickTiming, source: str) -> None:
         now = self._now()
+        link = getattr(self.fc, "link", None)
+        if link is not None:
+            self.stats.costs.s["link_rx"] = link.rx_cost_s
         msgs, nbytes = self.bus.received()
         self.stats.record_counters(time.monotonic(), source != "off", cpu_s=time.process_time(),
                                    bus_rx_messages=msgs, bus_rx_bytes=nbytes)
