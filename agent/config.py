@@ -173,10 +173,19 @@ class ControlSection:
     stage_budget_s: StageBudget = _f(factory=StageBudget)
     #: Publish own state+plan every N ticks.
     publish_divisor: int = _f(1, lo=1, hi=1000)
+    #: Solve the MPC every N ticks (None: every mpc_dt_s); the ticks between fly the latest plan.
+    mpc_every_ticks: int | None = _f(None, lo=1, hi=1000)
 
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def solve_every_ticks(self) -> int:
+        """How many ticks one MPC solve serves: `mpc_every_ticks`, else one MPC step's worth."""
+        if self.mpc_every_ticks is not None:
+            return self.mpc_every_ticks
+        return max(1, int(self.mpc_dt_s * self.rate_hz + 1e-9))
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,6 +17,14 @@ plans and the safety filter's picture of the neighbours are all taken at ``now +
 too. The plan it publishes starts at now again (the already-committed path, then the MPC's),
 so neighbours read it on the usual time base. The vehicle model (time constants, dead time)
 comes in with each input; a changed one rebuilds the MPC and filters in the worker.
+
+Multi-rate (`solve_every_ticks` k > 1): the MPC solves on one tick in k (`run`); the ticks
+between (`between`, on the event-loop thread, only while the worker is idle) send the latest
+plan's command for now (the MPC holds each command for one of its steps), slew-limited per tick,
+through the same safety filter on that tick's own and neighbours' states, and publish that plan
+shifted to now. The MPC's first command may then move by one solve period's worth of command
+acceleration; every tick, the solving one included, moves the sent command by at most one
+tick's worth towards it, so the vehicle sees the same command rate as with a solve every tick.
 """
 
 from __future__ import annotations
@@ -275,6 +283,7 @@ class ControlStep:
         avoid_radius_m: float = 0.0,
         avoid_age_speed_m_s: float = 0.0,
         drone_id: int = 0,
+        solve_every_ticks: int = 1,
     ) -> None:
         self._mpc = mpc
         self._safety = safety
@@ -310,6 +319,14 @@ class ControlStep:
         #: thread sees a consistent (commands, positions, stamp).
         self._prev_plan: tuple[np.ndarray, np.ndarray, float] | None = None
         self._last_command = ZERO3.copy()
+        #: Ticks one MPC solve serves (module docstring, "Multi-rate"); 1: a solve every tick.
+        self.solve_every_ticks = solve_every_ticks
+        self._plan_steps = np.arange(1, horizon_steps + 1, dtype=float)
+
+    @property
+    def has_plan(self) -> bool:
+        """A solved plan exists (the ticks between solves fly it; a rebuild or a hold drops it)."""
+        return self._prev_plan is not None
 
     def hold(self) -> StepOutput:
         """Hold, and forget the previous plan: after a gap it is no longer a valid fallback."""
@@ -444,6 +461,8 @@ class ControlStep:
             requested, plan, source = result.command_vel_ned_m_s, result.plan_pos_ned_m, result.source
             if result.source == "mpc":
                 self._prev_plan = (result.plan_cmd_ned_m_s, result.plan_pos_ned_m, inp.now_s)
+                if self.solve_every_ticks > 1:
+                    requested = self._slew(np.asarray(requested, dtype=float))
 
         filtered = self._filter(self._safety, inp, pred, seen, requested)
         t2 = self._clock.now()
@@ -462,6 +481,52 @@ class ControlStep:
             filter_s=t2 - t1,
             state_now=(pred.pos_now, pred.vel_now),
         )
+
+    def between(self, inp: StepInput) -> StepOutput:
+        """A tick between MPC solves: the latest plan's command for now, slew-limited, through the
+        safety filter on this tick's states; past the plan's end, the consensus rung. Event-loop
+        thread, while the worker is idle (it uses the worker's filter and command memory)."""
+        if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
+            return hold_output()
+        t0 = self._clock.now()
+        pred = self._predict(inp, self.response)
+        seen = neighbour_picture(inp.neighbours, self._dt_s, 0, pred.lead_s)  # the filter's states only
+        requested, plan, source = self._planned(inp, pred, seen)
+        filtered = self._filter(self._safety, inp, pred, seen, requested)
+        t1 = self._clock.now()
+        command = np.asarray(filtered.vel_ned_m_s, dtype=float)
+        self._last_command = command
+        return StepOutput(
+            command_vel_ned_m_s=command,
+            requested_vel_ned_m_s=np.asarray(requested, dtype=float),
+            plan_pos_ned_m=self._publishable_plan(pred, np.asarray(plan, dtype=float)),
+            source=source,
+            mpc_status="between",
+            mpc_iterations=0,
+            mpc_over_budget=False,
+            certificate=filtered.certificate,
+            mpc_s=0.0,
+            filter_s=t1 - t0,
+            state_now=(pred.pos_now, pred.vel_now),
+        )
+
+    def _planned(self, inp: StepInput, pred: _Predicted, seen: NeighbourPicture
+                 ) -> tuple[np.ndarray, np.ndarray, str]:
+        """The latest plan at now: its command for the MPC step now falls in (each is held for one
+        step), slewed, and its positions from now + lead on (interpolated; past the end the last
+        one). None left (the plan is older than its horizon): the consensus rung, as `_fallback`."""
+        prev = self._prev_plan
+        if prev is not None:
+            commands, positions, stamp_s = prev
+            steps = (inp.now_s - stamp_s) / self._dt_s
+            k = math.floor(steps + 1e-9)
+            if 0 <= k < len(commands):
+                query = self._plan_steps + steps
+                plan = np.stack([np.interp(query, self._plan_steps, positions[:, a]) for a in range(3)], axis=1)
+                return self._slew(np.asarray(commands[k], dtype=float)), plan, "mpc"
+        coupled, offsets = self._coupled(inp, pred.pos_eff)
+        self._prev_plan = None
+        return self._fallback(inp, pred, seen, coupled, offsets)
 
     def _aligned(self, seen: NeighbourPicture, coupled: list[int], obstacles: list[int], extra_age_s: float
                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:

@@ -34,10 +34,13 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, slots=True)
 class TickPlan:
-    """What the handler wants this tick: 'off' (send nothing), 'hold' or 'control' (with input)."""
+    """What the handler wants this tick: 'off' (send nothing), 'hold' or 'control' (with input).
+    A control tick either solves (`solve`: the compute in the worker) or is one between solves
+    (the handler's `between`, inline)."""
 
     mode: str
     inp: StepInput | None = None
+    solve: bool = True
 
 
 class TickHandler(Protocol):
@@ -47,6 +50,9 @@ class TickHandler(Protocol):
     def compute(self, inp: StepInput) -> StepOutput: ...
 
     def fallback(self, inp: StepInput) -> StepOutput: ...
+
+    def between(self, inp: StepInput) -> StepOutput:
+        """A tick between solves (TickPlan.solve False): inline, bounded, filtered."""
 
     def hold_output(self) -> StepOutput: ...
 
@@ -125,7 +131,7 @@ class ControlLoop:
         out: StepOutput | None = None
         source = plan.mode
         if plan.mode == "control" and plan.inp is not None:
-            out = self._compute(plan.inp, slot)
+            out = self._compute(plan.inp, slot) if plan.solve else self._between(plan.inp, slot)
             source = out.source
         elif plan.mode in ("control", "hold"):
             out = handler.hold_output()
@@ -185,6 +191,17 @@ class ControlLoop:
             # busy machine into an overloaded one.
             self.late_results += 1
         return out
+
+    def _between(self, inp: StepInput, slot: TickSlot) -> StepOutput:
+        """A tick between solves, on this thread: no hand-off. While a late solve still runs in
+        the worker (it shares the step's filter and command memory), the fallback instead."""
+        if self._busy is not None and not self._busy.done():
+            return self._fallback(inp, slot, "worker still busy")
+        try:
+            return self._handler.between(inp)
+        except Exception:
+            log.exception("tick %d: the command between solves failed", slot.index)
+            return self._fallback(inp, slot, "between failed")
 
     def _fallback(self, inp: StepInput, slot: TickSlot, why: str) -> StepOutput:
         self.late_computes += 1

@@ -63,7 +63,9 @@ def build_mpc(cfg: Any, max_neighbours: int, response: VelocityResponse) -> Dist
             max_iter=c.mpc_max_iter,
             time_limit_s=c.mpc_time_limit_s,
             max_command_accel_m_s2=response.command_accel_m_s2,
-            command_period_s=1.0 / c.rate_hz,
+            # how long the first command stands before the next solve may change it (ControlStep,
+            # "Multi-rate": the ticks between move the sent command towards it, a tick's worth each)
+            command_period_s=c.solve_every_ticks / c.rate_hz,
             max_obstacles=cfg.traffic.avoid_max_drones,
             avoid_keep_right_rad=math.radians(cfg.traffic.keep_right_deg),
             avoid_climb_rad=math.radians(cfg.traffic.climb_over_deg),
@@ -128,4 +130,5 @@ def build_control_step(cfg: Any, graph_neighbour_count: int, clock: Clock, prior
         avoid_radius_m=avoid_radius_m(cfg),
         avoid_age_speed_m_s=cfg.safety.neighbour_max_speed_m_s,
         drone_id=drone_id,
+        solve_every_ticks=c.solve_every_ticks,
     )

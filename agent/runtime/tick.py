@@ -71,6 +71,8 @@ class TickPipeline:
         #: The last plan's neighbour views (agent.swarm_bus.NeighbourView by id), for the flight log.
         self.last_neighbours: Any = {}
         self._publish_count = 0
+        #: Control ticks since the last one that solved the MPC (None: the last tick did not control).
+        self._since_solve: int | None = None
 
     # --- plan ------------------------------------------------------------------------------
     def plan(self, now_s: float, lateness_s: float = 0.0) -> TickPlan:
@@ -78,6 +80,7 @@ class TickPipeline:
         `lateness_s`: how late the tick started (the overload caution reads it)."""
         self.overload.note_tick(now_s)
         view = self.view
+        since_solve, self._since_solve = self._since_solve, None
         if view.phase not in (Phase.FLY,):
             self.traffic.off()
             return TickPlan("off")
@@ -127,7 +130,17 @@ class TickPipeline:
             speed_cap_m_s=caution.speed_cap_m_s,
             extra_age_s=caution.extra_age_s,
         )
-        return TickPlan("control", inp)
+        solve = self._solve_due(since_solve, override is not None, response)
+        self._since_solve = 0 if solve else since_solve + 1
+        return TickPlan("control", inp, solve)
+
+    def _solve_due(self, since_solve: int | None, override: bool, response: Any) -> bool:
+        """Whether this control tick solves the MPC: one in `solve_every_ticks`, and always after
+        a tick that did not control (off, hold), without a plan to fly, with a new vehicle model
+        (the worker rebuilds for it) or with a requested override (the probe, the landing spot)."""
+        step = self.step
+        return (since_solve is None or since_solve + 1 >= step.solve_every_ticks or override
+                or not step.has_plan or response != step.response)
 
     # --- compute ---------------------------------------------------------------------------
     def compute(self, inp: StepInput) -> StepOutput:
@@ -140,6 +153,12 @@ class TickPipeline:
         t0 = time.perf_counter_ns()
         out = self.step.fallback(inp)
         self.costs.add_since("fallback", t0)
+        return out
+
+    def between(self, inp: StepInput) -> StepOutput:
+        t0 = time.perf_counter_ns()
+        out = self.step.between(inp)
+        self.costs.add_since("between", t0)
         return out
 
     def hold_output(self) -> StepOutput:

@@ -254,7 +254,11 @@ def swarm_tick(agents: dict[int, Agent], fcs: dict[int, VirtualFc], net: Network
             continue
         pipeline = agent.tick
         plan = pipeline.plan(t)
-        outs[i] = out = pipeline.compute(plan.inp) if plan.mode == "control" else pipeline.hold_output()
+        if plan.mode != "control":
+            out = pipeline.hold_output()
+        else:  # what ControlLoop runs: the solve in the worker, or the tick between solves inline
+            out = pipeline.compute(plan.inp) if plan.solve else pipeline.between(plan.inp)
+        outs[i] = out
         pipeline.send(out, t)
         pipeline.publish(out, t, tick)
     for k in range(int(round(period / PHYSICS_DT_S))):
