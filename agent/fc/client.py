@@ -98,8 +98,9 @@ class FlightController:
     #: Messages the agent needs and the rate asked for each (None: telemetry_rate_hz), plus the
     #: profile's `extra_streams_hz`. Only GLOBAL_POSITION_INT (position in the shared frame,
     #: velocity in cm/s) is needed at the control rate; LOCAL_POSITION_NED adds float velocity
-    #: and ATTITUDE the yaw for the log, so they come slower: each message costs the pure-Python
-    #: parser ~50 us.
+    #: and ATTITUDE the yaw for the log, so they come slower. A decoded message costs pymavlink's
+    #: decoder about 10-15 us (fastcrc installed; 2026-12-25), far less than the event-loop wake-up
+    #: and the syscalls around it: the reason for the rates is the wake-ups, not the codec.
     TELEMETRY_RATES_HZ: dict[str, float | None] = {
         "GLOBAL_POSITION_INT": None,
         "LOCAL_POSITION_NED": 10.0,

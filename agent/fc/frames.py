@@ -1,7 +1,8 @@
 """MAVLink frame boundaries and identities from the header alone. Pure.
 
-Why: pymavlink decodes every frame in Python (about 50 us each on a companion computer), and
-an autopilot sends many messages the agent never reads (PX4's onboard link streams dozens).
+Why: pymavlink decodes every frame in Python (its byte-by-byte parser and decoder: about 24 us
+a GLOBAL_POSITION_INT on this machine, 15 us through the decoder alone), and an autopilot sends
+many messages the agent never reads (PX4's onboard link streams dozens).
 The header says a frame's length and message id in a few bytes, so the link can skip what it
 does not use and, when a backlog of samples arrives at once, decode only the newest of each.
 CRC and signature checks stay with pymavlink, for every frame that is decoded.

@@ -6,9 +6,10 @@ three things and nothing more:
 * reception, in the transport callback: frames are found by their headers (`agent.fc.frames`);
   those the agent does not read (`decode_ids`) are counted and skipped, and of a batch of
   datagrams read together only the newest sample of each state message is decoded
-  (`latest_only_ids`), so a backlog is never worked through in order. The rest go through
-  pymavlink's parser, which checks CRC and signature; malformed, corrupt or wrongly signed
-  frames are dropped, counted and logged (rate-limited), never raised;
+  (`latest_only_ids`), so a backlog is never worked through in order. The rest, whole frames
+  already, go straight to pymavlink's frame decoder (`MAVLink.decode`: CRC, signature,
+  unpack; its byte-by-byte parser only for bytes that are not whole frames); malformed, corrupt
+  or wrongly signed frames are dropped, counted and logged (rate-limited), never raised;
 * our own 1 Hz HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, component 191)
   from its own task, so a slow planner or a command waiting for its ACK cannot stop it;
 * link health: the autopilot's system id is latched from its first HEARTBEAT (component 1);
@@ -343,17 +344,27 @@ class MavlinkLink:
                     if self.on_superseded is not None:
                         self.on_superseded(h.msg_id, stamp_s)
                 continue
-            try:
-                msgs = self.mav.parse_buffer(buf[h.start:h.start + h.size])
-            except Exception as exc:  # robust_parsing should prevent this; never let it escape
-                self._bad("parser", "MAVLink parser error: %s", exc)
-                msgs = None
-            if self.mav.buf_len() > 0:  # cannot happen for a whole frame; never carry a fragment on
-                self._reset_parser()
-            for msg in msgs or ():
+            msg = self._decode_frame(buf, h)
+            if msg is not None:
                 self._handle(msg, stamp_s, addr)
             if h.system_id == self.target_system and h.component_id == self.target_component:
                 self._count_sequence(h.seq)  # after _handle: the first heartbeat latches the target
+
+    def _decode_frame(self, buf: bytes, h: FrameHeader) -> object | None:
+        """One whole frame through pymavlink's decoder (CRC, signature, unpack), without its
+        byte-by-byte parser (which only finds the frame boundaries `scan` already found); a bad
+        frame is dropped and counted as that parser would have reported it."""
+        frame = bytearray(buf[h.start:h.start + h.size])
+        try:
+            if frame[0] == MAGIC_V2 and frame[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
+                raise mavlink.MAVError(f"invalid incompat_flags 0x{frame[2]:x}")
+            return self.mav.decode(frame)
+        except mavlink.MAVError as exc:
+            reason = str(exc.message)
+            self._bad(reason.split(" ")[0] if reason else "bad", "dropped malformed MAVLink data: %s", reason)
+        except Exception as exc:  # never let a codec failure escape the transport callback
+            self._bad("parser", "MAVLink parser error: %s", exc)
+        return None
 
     def _reset_parser(self) -> None:
         self.mav.buf = bytearray()

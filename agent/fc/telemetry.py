@@ -256,13 +256,17 @@ class TelemetryTracker:
         return self.configured_origin if self.configured_origin is not None else self.home
 
     def update(self, msg: object, stamp_s: float) -> None:
+        """One decoded message. The OwnState is built anew (lazily, at the next `state()`) once
+        per position sample, or when a field it carries from another message changes (armed,
+        mode, landed state, battery, fix, home); a new LOCAL_POSITION_NED velocity or ATTITUDE
+        yaw is taken with the next position sample (at most one GLOBAL_POSITION_INT period later)."""
         mtype = msg.get_type()
         self.counts[mtype] = self.counts.get(mtype, 0) + 1
         self.last_stamp_s[mtype] = stamp_s
         handler = getattr(self, "_on_" + mtype, None)
         if handler is not None:
-            handler(msg, stamp_s)
-            self._dirty = True
+            if handler(msg, stamp_s) is not False:
+                self._dirty = True
 
     def note_superseded(self, mtype: str) -> None:
         """A sample read in a backlog behind a newer one of its kind: it counts for the stream's
@@ -270,11 +274,14 @@ class TelemetryTracker:
         self.counts[mtype] = self.counts.get(mtype, 0) + 1
 
     # --- per-message handlers ------------------------------------------------------------
-    def _on_HEARTBEAT(self, msg, stamp_s: float) -> None:
+    # A handler returns False when the message changed nothing the OwnState carries (see update).
+    def _on_HEARTBEAT(self, msg, stamp_s: float) -> bool:
         self.heartbeat_count += 1
+        before = (self.armed, self.mode)
         self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         self.custom_mode = msg.custom_mode
         self.mode = self.profile.decode_custom_mode(msg.custom_mode) if self.profile is not None else None
+        return (self.armed, self.mode) != before
 
     def _on_GLOBAL_POSITION_INT(self, msg, stamp_s: float) -> None:
         self.global_position = msg
@@ -283,38 +290,47 @@ class TelemetryTracker:
         self.boot_ms = int(msg.time_boot_ms)
         self.boot_ms_stamp_s = stamp_s
 
-    def _on_EKF_STATUS_REPORT(self, msg, stamp_s: float) -> None:
+    def _on_EKF_STATUS_REPORT(self, msg, stamp_s: float) -> bool:
         self.ekf_flags = int(msg.flags)
+        return False
 
-    def _on_LOCAL_POSITION_NED(self, msg, stamp_s: float) -> None:
+    def _on_LOCAL_POSITION_NED(self, msg, stamp_s: float) -> bool:
         v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
         if np.all(np.isfinite(v)):
             self.local_vel_ned_m_s = v
             self.local_vel_stamp_s = stamp_s
+        return False
 
-    def _on_ATTITUDE(self, msg, stamp_s: float) -> None:
+    def _on_ATTITUDE(self, msg, stamp_s: float) -> bool:
         if math.isfinite(msg.yaw):
             self.yaw_rad = float(msg.yaw)
+        return False
 
-    def _on_EXTENDED_SYS_STATE(self, msg, stamp_s: float) -> None:
+    def _on_EXTENDED_SYS_STATE(self, msg, stamp_s: float) -> bool:
+        before = self.landed_state
         self.landed_state = int(msg.landed_state)
+        return self.landed_state != before
 
-    def _on_SYS_STATUS(self, msg, stamp_s: float) -> None:
+    def _on_SYS_STATUS(self, msg, stamp_s: float) -> bool:
+        before = self.battery_remaining
         self.sys_status_seen = True
         self.sensors_present = int(msg.onboard_control_sensors_present)
         self.sensors_enabled = int(msg.onboard_control_sensors_enabled)
         self.sensors_health = int(msg.onboard_control_sensors_health)
         self.battery_remaining = None if msg.battery_remaining < 0 else int(msg.battery_remaining)
+        return self.battery_remaining != before
 
-    def _on_GPS_RAW_INT(self, msg, stamp_s: float) -> None:
+    def _on_GPS_RAW_INT(self, msg, stamp_s: float) -> bool:
+        before = self.gps_fix_type
         self.gps_fix_type = int(msg.fix_type)
         self.gps_satellites = int(msg.satellites_visible)
+        return self.gps_fix_type != before
 
-    def _on_HOME_POSITION(self, msg, stamp_s: float) -> None:
+    def _on_HOME_POSITION(self, msg, stamp_s: float) -> bool | None:
         try:
             home = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         except ValueError:
-            return  # nonsense home: ignore it rather than poison the frame
+            return False  # nonsense home: ignore it rather than poison the frame
         # The first home fixes the frame when no origin is configured; a later home (re-armed
         # elsewhere) is remembered but must not make the shared frame jump mid-flight.
         if self.home is None:

@@ -195,3 +195,30 @@ def test_prediction_is_bounded_by_the_horizon(pos, vel, age_s, horizon_s) -> Non
     assert step <= np.linalg.norm(vel) * min(age_s, horizon_s) + 1e-9
     assert p.horizon_s == pytest.approx(age_s)
     assert np.array_equal(p.vel_ned_m_s, s.vel_ned_m_s)
+
+
+def test_own_state_is_built_once_per_position_sample() -> None:
+    """Messages that change nothing the OwnState carries do not rebuild it; a newer float
+    velocity or yaw is taken with the next position sample; a new arming state at once."""
+    t = TelemetryTracker(origin=ORIGIN, profile=pf.PX4)
+    hb = MAV.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+    t.update(hb, 0.5)
+    t.update(gpi(ORIGIN, 10.0, vel=(1.0, 0.0, 0.0)), 1.0)
+    first = t.state()
+    assert first is not None and first.vel_ned_m_s[0] == pytest.approx(1.0)
+    t.update(MAV.local_position_ned_encode(0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0), 1.01)
+    t.update(MAV.attitude_encode(0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0), 1.01)
+    t.update(hb, 1.01)  # the same arming state and mode
+    t.update(MAV.extended_sys_state_encode(0, mavlink.MAV_LANDED_STATE_IN_AIR), 1.01)
+    assert t.state() is not first or first.in_air  # landed state changed only if it differs
+    same = t.state()
+    t.update(MAV.extended_sys_state_encode(0, mavlink.MAV_LANDED_STATE_IN_AIR), 1.015)
+    assert t.state() is same  # nothing changed: the same object, not rebuilt
+    t.update(gpi(ORIGIN, 10.0, vel=(1.0, 0.0, 0.0)), 1.02)
+    nxt = t.state()
+    assert nxt is not same and nxt.stamp_s == 1.02
+    assert nxt.vel_ned_m_s[0] == pytest.approx(2.0) and nxt.yaw_rad == pytest.approx(0.5)
+    t.update(MAV.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                  mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 0, 0), 1.03)
+    armed = t.state()
+    assert armed is not nxt and armed.armed and armed.stamp_s == 1.02
