@@ -4,7 +4,9 @@ What does an agent cost at 100 Hz before any MPC, filter, mission or flight log?
 runs the agent's own pieces, real, with a handler that computes nothing:
 
 * ``loop``: `agent.runtime.loop.ControlLoop` with its compute worker thread (`thread_runner`):
-  absolute deadlines, a hand-off to the worker and back every tick, a zero command;
+  absolute deadlines, a hand-off to the worker and back one tick in `--mpc-every` (as the
+  agent solves its MPC; default the shipped config's, 5 at 100 Hz), the ticks between inline
+  (`--runner inline`: no worker at all), a zero command;
 * ``loop+fc``: the same plus a real `FlightController` against a real `sitl-mock` vehicle over
   loopback UDP (its telemetry streams at `fc.telemetry_rate_hz` 50, its heartbeat): every tick
   reads the own state and sends the velocity setpoint (SET_POSITION_TARGET_LOCAL_NED);
@@ -46,7 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/fc_link.py's m
 
 from agent.runtime.clock import MonotonicClock  # noqa: E402
 from agent.runtime.control_step import StepInput, StepOutput, hold_output  # noqa: E402
-from agent.runtime.loop import ControlLoop, TickPlan, thread_runner  # noqa: E402
+from agent.runtime.loop import ControlLoop, TickPlan, inline_runner, thread_runner  # noqa: E402
 from agent.sim.procstat import read_process, window_cpu  # noqa: E402
 from fc_link import start_mock_vehicle  # noqa: E402
 
@@ -58,8 +60,9 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 class FloorHandler:
     """A tick handler doing the agent's I/O and nothing else: reads, a zero command, publishes."""
 
-    def __init__(self, fc: Any | None, bus: Any | None) -> None:
+    def __init__(self, fc: Any | None, bus: Any | None, solve_every: int = 1) -> None:
         self.fc, self.bus = fc, bus
+        self.solve_every = solve_every
         self._ref = np.zeros((HORIZON, 3))
         self._offsets = np.zeros((0, 3))
         self._zero_plan = np.zeros((HORIZON, 3))
@@ -77,7 +80,11 @@ class FloorHandler:
         if self.bus is not None:
             snap = self.bus.snapshot(now_s)
             self.neighbours_seen += sum(1 for nb in snap.neighbours.values() if nb.state is not None)
-        return TickPlan("control", StepInput(now_s, pos, vel, self._ref, self._offsets, ()))
+        solve = self.ticks % self.solve_every == 0
+        return TickPlan("control", StepInput(now_s, pos, vel, self._ref, self._offsets, ()), solve)
+
+    def between(self, inp: StepInput) -> StepOutput:
+        return hold_output()
 
     def compute(self, inp: StepInput) -> StepOutput:
         return hold_output()
@@ -131,7 +138,8 @@ def _stage_totals(loop: ControlLoop, fc: Any) -> dict[str, float]:
     return totals
 
 
-async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
+async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float, solve_every: int = 1,
+                runner_kind: str = "thread") -> dict[str, Any]:
     from agent.sim.ports import free_tcp_port
 
     fc = bus = None
@@ -156,8 +164,8 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
             procs.append(subprocess.Popen(
                 [sys.executable, __file__, "--neighbours-only", ",".join(map(str, ports)), str(own_port),
                  str(seconds + warmup_s + 10.0)], start_new_session=True))
-        handler = FloorHandler(fc, bus)
-        runner, shutdown = thread_runner()
+        handler = FloorHandler(fc, bus, solve_every)
+        runner, shutdown = thread_runner() if runner_kind == "thread" else (inline_runner, lambda: None)
         clock = MonotonicClock()
         loop = ControlLoop(handler, clock, 1.0 / rate_hz, runner)
         stop = asyncio.Event()
@@ -178,6 +186,8 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
         return {
             "case": name,
             "rate_hz": rate_hz,
+            "solve_every_ticks": solve_every,
+            "runner": runner_kind,
             "window_s": cpu["window_s"],
             "ticks": n1 - n0,
             "cpu_share_of_core": cpu["cpu_share_of_core"],
@@ -202,6 +212,18 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float) -> d
             p.wait(10.0)
 
 
+def _shipped_solve_every(rate_hz: float) -> int:
+    """control.solve_every_ticks of the shipped config at this rate (the agent's hand-offs per tick)."""
+    import yaml
+
+    from agent.config import config_for_drone, load_config_text
+
+    raw = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "swarm.yaml").read_text())
+    raw["control"]["rate_hz"] = rate_hz
+    cfg = load_config_text(yaml.safe_dump(raw), "config/swarm.yaml")
+    return config_for_drone(cfg, cfg.swarm.ids[0]).control.solve_every_ticks
+
+
 def main() -> int:
     if len(sys.argv) == 5 and sys.argv[1] == "--neighbours-only":
         _neighbours_main([int(p) for p in sys.argv[2].split(",")], int(sys.argv[3]), float(sys.argv[4]))
@@ -211,8 +233,16 @@ def main() -> int:
     ap.add_argument("--rate-hz", type=float, default=100.0)
     ap.add_argument("--warmup-s", type=float, default=3.0)
     ap.add_argument("--cases", default="loop,loop+fc,loop+fc+bus")
+    ap.add_argument("--mpc-every", type=int, default=None,
+                    help="hand the compute to the worker one tick in N; the ticks between run inline (the agent's "
+                         "control.mpc_every_ticks; default: the shipped config's at --rate-hz, 5 at 100 Hz)")
+    ap.add_argument("--runner", choices=("thread", "inline"), default="thread",
+                    help="thread: the agent's worker thread; inline: the compute on the event loop (no hand-off)")
     a = ap.parse_args()
-    results = [asyncio.run(_case(c, a.seconds, a.rate_hz, a.warmup_s)) for c in a.cases.split(",")]
+    if a.mpc_every is None:
+        a.mpc_every = _shipped_solve_every(a.rate_hz)
+    results = [asyncio.run(_case(c, a.seconds, a.rate_hz, a.warmup_s, a.mpc_every, a.runner))
+               for c in a.cases.split(",")]
     load = os.getloadavg()
     print(json.dumps({"bench": "io_floor", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
                       "loadavg_at_end": [round(x, 2) for x in load], "cases": results}, indent=1))
