@@ -227,10 +227,14 @@ def simulate(horizon: int, k: int, ticks: int, seed: int, record_every: int = 0,
 def _agent_control_step(cfg, k: int):  # noqa: ANN001, ANN202 - SwarmConfig -> (ControlStep, VelocityResponse)
     """A drone's ControlStep as the agent builds it (agent.runtime.models.build_control_step: the
     PX4 prior, the shipped config: avoidance of the nearest traffic.avoid_max_drones, keep right,
-    slew limit), coupled to `k` formation neighbours."""
+    slew limit), coupled to `k` formation neighbours, solving every tick (`mpc_every_ticks` 1:
+    the case times a solving tick, as it did before the agent solved one tick in k)."""
+    from dataclasses import replace
+
     from agent.runtime.clock import MonotonicClock
     from agent.runtime.models import build_control_step, response_prior
 
+    cfg = replace(cfg, control=replace(cfg.control, mpc_every_ticks=1))
     prior, _ = response_prior(cfg, "px4")
     return build_control_step(cfg, k, MonotonicClock(), prior), prior
 

@@ -912,6 +912,15 @@ class DistributedMpc:
             raise ValueError("neighbour plans/offsets contain non-finite values")
         return pl, of, w
 
+    def set_command_period(self, command_period_s: float) -> None:
+        """How long the first command stands before the next solve may change it (s): the first
+        setpoint's slew window is max_command_accel_m_s2 times this (the runtime solves every
+        tick in traffic, one tick in k otherwise). No-op without a slew limit."""
+        if not (math.isfinite(command_period_s) and command_period_s > 0.0):
+            raise ValueError(f"command_period_s must be finite and > 0, got {command_period_s!r}")
+        if self._slew:
+            self._slew_first_s = self.config.max_command_accel_m_s2 * command_period_s
+
     def _first_slew_bounds(self, v0: NDArray, u_last: NDArray, lo: NDArray, up: NDArray) -> bool:
         """The first setpoint's slew window, u_last +- one tick's slew, reaching at least to the
         setpoints the acceleration rows allow from the measured velocity (v0 +- dv / bv, in the

@@ -25,6 +25,9 @@ through the same safety filter on that tick's own and neighbours' states, and pu
 shifted to now. The MPC's first command may then move by one solve period's worth of command
 acceleration; every tick, the solving one included, moves the sent command by at most one
 tick's worth towards it, so the vehicle sees the same command rate as with a solve every tick.
+In traffic (the last solve planned round another drone: avoidance rows in use) the MPC solves
+every tick again, with a one-tick command period, exactly as with k = 1: in the dense traffic
+battery a plan five ticks old tripled the jams (docs/bench-lean.md).
 """
 
 from __future__ import annotations
@@ -322,6 +325,15 @@ class ControlStep:
         #: Ticks one MPC solve serves (module docstring, "Multi-rate"); 1: a solve every tick.
         self.solve_every_ticks = solve_every_ticks
         self._plan_steps = np.arange(1, horizon_steps + 1, dtype=float)
+        #: The last solve planned round another drone: solve every tick until one does not.
+        self._in_traffic = False
+        #: The command period (in ticks) the MPC's first slew window is set for.
+        self._mpc_period_ticks = solve_every_ticks
+
+    @property
+    def solve_interval_ticks(self) -> int:
+        """Ticks until the next solve is due: 1 in traffic, else `solve_every_ticks`."""
+        return 1 if self._in_traffic else self.solve_every_ticks
 
     @property
     def has_plan(self) -> bool:
@@ -357,6 +369,7 @@ class ControlStep:
         self._prev_plan = None  # planned for another model
         self.response = response
         self.rebuilds += 1
+        self._mpc_period_ticks = self.solve_every_ticks  # as built
 
     def _use_fallback_model(self, response: VelocityResponse | None) -> None:
         """Event-loop side: the fallback's own filter, never shared with the worker."""
@@ -447,6 +460,10 @@ class ControlStep:
         plans, obstacles, radii = self._aligned(seen, coupled, near, inp.extra_age_s)
         climb = [inp.neighbours[j].drone_id > self._drone_id for j in near] if near else None
 
+        period_ticks = self.solve_interval_ticks
+        if period_ticks != self._mpc_period_ticks and self._command_period_s is not None:
+            self._mpc.set_command_period(period_ticks * self._command_period_s)
+            self._mpc_period_ticks = period_ticks
         t0 = self._clock.now()
         result: MpcResult = self._mpc.solve(
             pos, vel, inp.reference_ned_m, plans, offsets, None, last_command_ned_m_s=self._last_command,
@@ -461,8 +478,9 @@ class ControlStep:
             requested, plan, source = result.command_vel_ned_m_s, result.plan_pos_ned_m, result.source
             if result.source == "mpc":
                 self._prev_plan = (result.plan_cmd_ned_m_s, result.plan_pos_ned_m, inp.now_s)
-                if self.solve_every_ticks > 1:
+                if period_ticks > 1:
                     requested = self._slew(np.asarray(requested, dtype=float))
+        self._in_traffic = result.avoid_rows > 0
 
         filtered = self._filter(self._safety, inp, pred, seen, requested)
         t2 = self._clock.now()

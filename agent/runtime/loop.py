@@ -1,10 +1,13 @@
 """The fixed-rate control loop: absolute deadlines, a compute worker, hold on any gap.
 
-Per tick: snapshot (event-loop thread, cheap), compute (MPC + filter, in one worker
-thread so a stalled solver can never stop the heartbeat, MAVLink reception or health
-publication, which are other tasks on the event loop), send, publish, record. The event
-loop waits for the worker with a plain thread wait bounded by the compute share of the
-period; the other tasks run in the rest of it.
+Per tick: snapshot (event-loop thread, cheap), compute, send, publish, record. A tick that
+solves the MPC (one in `control.mpc_every_ticks`, TickPlan.solve) hands its compute (MPC +
+filter) to one worker thread, so a stalled solver can never stop the heartbeat, MAVLink
+reception or health publication, which are other tasks on the event loop; the event loop
+waits for it with a plain thread wait bounded by the compute share of the period, and the
+other tasks run in the rest of it. The ticks between solves compute on the event-loop thread
+(the handler's `between`: the latest plan's command through the safety filter, bounded by
+the filter's own bounded solve): no hand-off, which was half the loop's own cost (docs/bench-lean.md).
 
 If the compute does not come back by its share of the tick, the tick falls back in that
 same tick, on the event-loop thread: the previous plan shifted to now, else the consensus

@@ -135,11 +135,12 @@ class TickPipeline:
         return TickPlan("control", inp, solve)
 
     def _solve_due(self, since_solve: int | None, override: bool, response: Any) -> bool:
-        """Whether this control tick solves the MPC: one in `solve_every_ticks`, and always after
-        a tick that did not control (off, hold), without a plan to fly, with a new vehicle model
-        (the worker rebuilds for it) or with a requested override (the probe, the landing spot)."""
+        """Whether this control tick solves the MPC: one in `solve_every_ticks` (every tick in
+        traffic: ControlStep.solve_interval_ticks), and always after a tick that did not control
+        (off, hold), without a plan to fly, with a new vehicle model (the worker rebuilds for it)
+        or with a requested override (the probe, the landing spot)."""
         step = self.step
-        return (since_solve is None or since_solve + 1 >= step.solve_every_ticks or override
+        return (since_solve is None or since_solve + 1 >= step.solve_interval_ticks or override
                 or not step.has_plan or response != step.response)
 
     # --- compute ---------------------------------------------------------------------------

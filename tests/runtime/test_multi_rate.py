@@ -188,3 +188,24 @@ def test_the_drone_reaches_its_slot_with_multi_rate(every: int) -> None:
     ref = agent.view.reference
     slot = agent.geometry.slots_ned_m(ref)[agent.geometry.index_of(1)]
     assert float(np.linalg.norm(np.asarray(fc.vehicle.pos_ned_m) - slot)) < 0.1
+
+
+def test_in_traffic_every_tick_solves_and_out_of_it_one_in_k_again() -> None:
+    """A drone parked 2.5 m away: the MPC plans round it (avoidance rows), so every tick solves
+    as with mpc_every_ticks 1; once it is gone, one tick in k again."""
+    agent, fc, bus, clock = _agent(5)
+    here = np.asarray(fc.vehicle.pos_ned_m, dtype=float)
+    msg = wire.StateMsg(2, 1, START_S, tuple(here + [0.0, 2.5, 0.0]), (0.0, 0.0, 0.0), 0.05, np.zeros((0, 3)))
+
+    def parked(now_s: float) -> NeighbourSnapshot:
+        view = NeighbourView(2, NeighbourStatus.FRESH, msg, now_s, 0.0, True)
+        return NeighbourSnapshot(now_s, {2: view}, {}, 0, frozenset({2}))
+
+    bus.snapshot = parked
+    outs = _run(agent, fc, clock, range(0, 8))
+    assert all(o.mpc_status != "between" for o in outs.values()), {i: o.mpc_status for i, o in outs.items()}
+    assert agent.step.solve_interval_ticks == 1
+    bus.snapshot = lambda now_s: NeighbourSnapshot(now_s, {}, {}, 0, frozenset())
+    outs = _run(agent, fc, clock, range(8, 19))
+    solved = [i for i, o in outs.items() if o.mpc_status != "between"]
+    assert solved == [8, 13, 18], solved
