@@ -71,7 +71,7 @@ the agent's own stage times (loop_stats.json in_flight.stage_costs, agent.runtim
 wall time per stage, over its whole flight) combined with the /proc thread shares (over the hold
 step): loop (the event loop's CPU outside the agent's stages: asyncio, timers, waking for the
 worker), hand_off (the worker thread's CPU outside the compute), link, bus_main and
-bus_zenoh_threads, plan, mpc, filter, step_glue, fallback_between, flight_log_row and
+bus_zenoh_threads, plan, mpc, filter, step_glue, between_filter, between_glue, fallback, flight_log_row and
 flight_log_writer, slow_tasks, total. Shares of one core.
 
 Floors (issue 4): 200 Hz single agent <= 0.1 % misses over 60 s; five agents at 100 Hz <= 0.5 %
@@ -298,7 +298,7 @@ def stage_rows(costs: Mapping[str, Any] | None, cpu: Mapping[str, Any] | None) -
     CPU minus its stages), hand_off (the worker thread's CPU minus the compute it ran), link
     (MAVLink reception + the setpoint send), bus_main (snapshot + publish) and bus_zenoh_threads,
     plan (without its bus snapshot), mpc, filter, step_glue (the rest of the compute),
-    fallback_between (commands computed on the event loop), flight_log_row (the tick's record)
+    between_filter and between_glue (the ticks between solves), fallback, flight_log_row (the tick's record)
     and flight_log_writer (its thread), slow_tasks (health, mission), total (/proc).
     """
     stages = (costs or {}).get("stages")
@@ -311,7 +311,9 @@ def stage_rows(costs: Mapping[str, Any] | None, cpu: Mapping[str, Any] | None) -
         "mpc": st.get("mpc", 0.0),
         "filter": st.get("filter", 0.0),
         "step_glue": st.get("compute", 0.0) - st.get("mpc", 0.0) - st.get("filter", 0.0),
-        "fallback_between": st.get("fallback", 0.0) + st.get("between", 0.0),
+        "between_filter": st.get("filter_between", 0.0),
+        "between_glue": st.get("between", 0.0) - st.get("filter_between", 0.0),
+        "fallback": st.get("fallback", 0.0),
         "link": st.get("link_rx", 0.0) + st.get("send", 0.0),
         "bus_main": st.get("bus_snapshot", 0.0) + st.get("publish", 0.0),
         "flight_log_row": st.get("record", 0.0),

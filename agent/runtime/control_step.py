@@ -506,10 +506,10 @@ class ControlStep:
         thread, while the worker is idle (it uses the worker's filter and command memory)."""
         if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
             return hold_output()
-        t0 = self._clock.now()
         pred = self._predict(inp, self.response)
         seen = neighbour_picture(inp.neighbours, self._dt_s, 0, pred.lead_s)  # the filter's states only
         requested, plan, source = self._planned(inp, pred, seen)
+        t0 = self._clock.now()
         filtered = self._filter(self._safety, inp, pred, seen, requested)
         t1 = self._clock.now()
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)

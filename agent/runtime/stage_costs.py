@@ -9,7 +9,8 @@ Stages (what they time, and on which thread):
   plan          the tick's plan (event loop), of which `bus_snapshot` reads the bus's slots
   compute       the control step in the worker (MPC + filter + glue), of which `mpc` and `filter`
   fallback      a fallback computed on the event loop (worker late or busy)
-  between       a tick between MPC solves (the latest plan shifted, filtered; event loop)
+  between       a tick between MPC solves (the latest plan shifted, filtered; event loop), of
+                which `filter_between` is the safety filter
   send          the velocity setpoint: pack + sendto (the MAVLink link's transmit side)
   publish       own state and plan: encode + Zenoh put (the bus's transmit side)
   record        after the tick: loop counters, watchdog, the flight log's row
@@ -29,7 +30,7 @@ from typing import Mapping
 LEAF_STAGES = ("plan", "compute", "fallback", "between", "send", "publish", "record", "link_rx", "health",
                "mission")
 #: Parts of a leaf stage, shown under it.
-SUB_STAGES = {"bus_snapshot": "plan", "mpc": "compute", "filter": "compute"}
+SUB_STAGES = {"bus_snapshot": "plan", "mpc": "compute", "filter": "compute", "filter_between": "between"}
 STAGES = LEAF_STAGES + tuple(SUB_STAGES)
 
 

@@ -124,10 +124,8 @@ class LoopStats:
         costs = self.costs
         if costs is not None:
             c = costs.s
-            plan_s, mpc_s, filter_s, send_s, publish_s = timing.stages_s
+            plan_s, _, _, send_s, publish_s = timing.stages_s  # mpc, filter: by the path that ran them
             c["plan"] += plan_s
-            c["mpc"] += mpc_s
-            c["filter"] += filter_s
             c["send"] += send_s
             c["publish"] += publish_s
         self.fallbacks[source] += 1

@@ -147,7 +147,10 @@ class TickPipeline:
     def compute(self, inp: StepInput) -> StepOutput:
         t0 = time.perf_counter_ns()
         out = self.step.run(inp)
-        self.costs.add_since("compute", t0)
+        costs = self.costs
+        costs.add_since("compute", t0)
+        costs.add("mpc", out.mpc_s)
+        costs.add("filter", out.filter_s)
         return out
 
     def fallback(self, inp: StepInput) -> StepOutput:
@@ -160,6 +163,7 @@ class TickPipeline:
         t0 = time.perf_counter_ns()
         out = self.step.between(inp)
         self.costs.add_since("between", t0)
+        self.costs.add("filter_between", out.filter_s)
         return out
 
     def hold_output(self) -> StepOutput:

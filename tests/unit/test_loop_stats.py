@@ -49,3 +49,22 @@ def test_a_window_needs_two_ticks() -> None:
     assert w.rates() is None
     w.note(1.0, {"cpu_s": 0.5})
     assert w.rates() is None and w.summary()["cpu_share_of_core"] is None
+
+
+def test_stage_cost_table_over_the_in_flight_window() -> None:
+    """Stage totals noted with the process CPU at every tick give each stage's share of a core
+    and its microseconds per tick over the in-flight window; `other` is the CPU the stages miss."""
+    s = LoopStats(window=100)
+    for k in range(101):  # 100 in-flight ticks over 1 s of wall time
+        s.record(TickTiming(k, 0.0, 0.001, (100e-6, 0.0, 0.0, 20e-6, 30e-6), False), "mpc")
+        s.costs.add("compute", 400e-6)
+        s.costs.add("mpc", 250e-6)
+        s.record_counters(k * 0.01, True, cpu_s=k * 0.01 * 0.1)  # 10 % of a core
+    table = s.summary()["in_flight"]["stage_costs"]
+    st = table["stages"]
+    assert table["ticks_per_s"] == pytest.approx(100.0)
+    assert st["plan"]["us_per_tick"] == pytest.approx(100.0) and st["plan"]["share_of_core"] == pytest.approx(0.01)
+    assert st["compute"]["us_per_tick"] == pytest.approx(400.0) and st["mpc"]["us_per_tick"] == pytest.approx(250.0)
+    # leaf stages only: plan 100 + compute 400 + send 20 + publish 30 us a tick = 5.5 % of a core
+    assert table["accounted_share_of_core"] == pytest.approx(0.055)
+    assert table["other"]["share_of_core"] == pytest.approx(0.045)
