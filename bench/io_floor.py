@@ -5,7 +5,8 @@ runs the agent's own pieces, real, with a handler that computes nothing:
 
 * ``loop``: `agent.runtime.loop.ControlLoop` with its compute worker thread (`thread_runner`):
   absolute deadlines, a hand-off to the worker and back one tick in `--mpc-every` (as the
-  agent solves its MPC; default the shipped config's, 5 at 100 Hz), the ticks between inline
+  agent solves its MPC; default the shipped config's: 1, every tick; 5 at 100 Hz with
+  `control.mpc_every_ticks: null`), the ticks between inline
   (`--runner inline`: no worker at all), a zero command;
 * ``loop+fc``: the same plus a real `FlightController` against a real `sitl-mock` vehicle over
   loopback UDP (its telemetry streams at `fc.telemetry_rate_hz` 50, its heartbeat): every tick
@@ -235,7 +236,7 @@ def main() -> int:
     ap.add_argument("--cases", default="loop,loop+fc,loop+fc+bus")
     ap.add_argument("--mpc-every", type=int, default=None,
                     help="hand the compute to the worker one tick in N; the ticks between run inline (the agent's "
-                         "control.mpc_every_ticks; default: the shipped config's at --rate-hz, 5 at 100 Hz)")
+                         "control.mpc_every_ticks; default: the shipped config's at --rate-hz)")
     ap.add_argument("--runner", choices=("thread", "inline"), default="thread",
                     help="thread: the agent's worker thread; inline: the compute on the event loop (no hand-off)")
     a = ap.parse_args()

@@ -101,7 +101,7 @@ def _run(agent, fc, clock, ticks: range, sample_every: int = 2, on_tick=None):
     return outs
 
 
-def test_one_solve_every_mpc_step_by_default_the_ticks_between_fly_its_plan() -> None:
+def test_one_solve_every_mpc_step_with_null_the_ticks_between_fly_its_plan() -> None:
     agent, fc, _, clock = _agent(None)
     assert agent.step.solve_every_ticks == 5  # mpc_dt_s 0.05 at 100 Hz
     outs = _run(agent, fc, clock, range(0, 21))
