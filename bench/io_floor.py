@@ -164,7 +164,14 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float, solv
             bus.subscribe_neighbours(range(2, NEIGHBOURS + 2))
             procs.append(subprocess.Popen(
                 [sys.executable, __file__, "--neighbours-only", ",".join(map(str, ports)), str(own_port),
-                 str(seconds + warmup_s + 10.0)], start_new_session=True))
+                 str(seconds + warmup_s + 30.0)], start_new_session=True))
+            # the window starts with every neighbour heard (their process takes a while to start)
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline:
+                snap = bus.snapshot(time.monotonic())
+                if sum(1 for nb in snap.neighbours.values() if nb.state is not None) >= NEIGHBOURS:
+                    break
+                await asyncio.sleep(0.1)
         handler = FloorHandler(fc, bus, solve_every)
         runner, shutdown = thread_runner() if runner_kind == "thread" else (inline_runner, lambda: None)
         clock = MonotonicClock()
