@@ -1,10 +1,13 @@
 """The fixed-rate control loop: absolute deadlines, a compute worker, hold on any gap.
 
-Per tick: snapshot (event-loop thread, cheap), compute (MPC + filter, in one worker
-thread so a stalled solver can never stop the heartbeat, MAVLink reception or health
-publication, which are other tasks on the event loop), send, publish, record. The event
-loop waits for the worker with a plain thread wait bounded by the compute share of the
-period; the other tasks run in the rest of it.
+Per tick: snapshot (event-loop thread, cheap), compute, send, publish, record. A tick that
+solves the MPC (one in `control.mpc_every_ticks`, TickPlan.solve) hands its compute (MPC +
+filter) to one worker thread, so a stalled solver can never stop the heartbeat, MAVLink
+reception or health publication, which are other tasks on the event loop; the event loop
+waits for it with a plain thread wait bounded by the compute share of the period, and the
+other tasks run in the rest of it. The ticks between solves compute on the event-loop thread
+(the handler's `between`: the latest plan's command through the safety filter, bounded by
+the filter's own bounded solve): no hand-off, which was half the loop's own cost (docs/bench-lean.md).
 
 If the compute does not come back by its share of the tick, the tick falls back in that
 same tick, on the event-loop thread: the previous plan shifted to now, else the consensus
@@ -34,10 +37,13 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, slots=True)
 class TickPlan:
-    """What the handler wants this tick: 'off' (send nothing), 'hold' or 'control' (with input)."""
+    """What the handler wants this tick: 'off' (send nothing), 'hold' or 'control' (with input).
+    A control tick either solves (`solve`: the compute in the worker) or is one between solves
+    (the handler's `between`, inline)."""
 
     mode: str
     inp: StepInput | None = None
+    solve: bool = True
 
 
 class TickHandler(Protocol):
@@ -47,6 +53,9 @@ class TickHandler(Protocol):
     def compute(self, inp: StepInput) -> StepOutput: ...
 
     def fallback(self, inp: StepInput) -> StepOutput: ...
+
+    def between(self, inp: StepInput) -> StepOutput:
+        """A tick between solves (TickPlan.solve False): inline, bounded, filtered."""
 
     def hold_output(self) -> StepOutput: ...
 
@@ -125,7 +134,7 @@ class ControlLoop:
         out: StepOutput | None = None
         source = plan.mode
         if plan.mode == "control" and plan.inp is not None:
-            out = self._compute(plan.inp, slot)
+            out = self._compute(plan.inp, slot) if plan.solve else self._between(plan.inp, slot)
             source = out.source
         elif plan.mode in ("control", "hold"):
             out = handler.hold_output()
@@ -185,6 +194,17 @@ class ControlLoop:
             # busy machine into an overloaded one.
             self.late_results += 1
         return out
+
+    def _between(self, inp: StepInput, slot: TickSlot) -> StepOutput:
+        """A tick between solves, on this thread: no hand-off. While a late solve still runs in
+        the worker (it shares the step's filter and command memory), the fallback instead."""
+        if self._busy is not None and not self._busy.done():
+            return self._fallback(inp, slot, "worker still busy")
+        try:
+            return self._handler.between(inp)
+        except Exception:
+            log.exception("tick %d: the command between solves failed", slot.index)
+            return self._fallback(inp, slot, "between failed")
 
     def _fallback(self, inp: StepInput, slot: TickSlot, why: str) -> StepOutput:
         self.late_computes += 1

@@ -9,6 +9,7 @@ Nothing here waits: the slow tasks (mission, health, identification) run beside 
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -57,6 +58,7 @@ class TickPipeline:
         self.response_model = response_model
         self.identification = identification
         self.stats = stats
+        self.costs = stats.costs
         self.period_s = 1.0 / c.rate_hz
         self.mpc_dt_s = c.mpc_dt_s
         self.horizon = c.horizon_steps
@@ -69,6 +71,8 @@ class TickPipeline:
         #: The last plan's neighbour views (agent.swarm_bus.NeighbourView by id), for the flight log.
         self.last_neighbours: Any = {}
         self._publish_count = 0
+        #: Control ticks since the last one that solved the MPC (None: the last tick did not control).
+        self._since_solve: int | None = None
 
     # --- plan ------------------------------------------------------------------------------
     def plan(self, now_s: float, lateness_s: float = 0.0) -> TickPlan:
@@ -76,6 +80,7 @@ class TickPipeline:
         `lateness_s`: how late the tick started (the overload caution reads it)."""
         self.overload.note_tick(now_s)
         view = self.view
+        since_solve, self._since_solve = self._since_solve, None
         if view.phase not in (Phase.FLY,):
             self.traffic.off()
             return TickPlan("off")
@@ -90,7 +95,9 @@ class TickPipeline:
         override = self.identification.probe_command(now_s)
         ref = view.reference
         assert ref is not None
+        t0 = time.perf_counter_ns()
         snapshot = self.bus.snapshot(now_s)
+        self.costs.add_since("bus_snapshot", t0)
         views = snapshot.neighbours.values()
         nbs = neighbour_inputs(views, self.graph.neighbours, self.silence_cfg)
         self.silence.note(nbs.silence)
@@ -123,14 +130,41 @@ class TickPipeline:
             speed_cap_m_s=caution.speed_cap_m_s,
             extra_age_s=caution.extra_age_s,
         )
-        return TickPlan("control", inp)
+        solve = self._solve_due(since_solve, override is not None, response)
+        self._since_solve = 0 if solve else since_solve + 1
+        return TickPlan("control", inp, solve)
+
+    def _solve_due(self, since_solve: int | None, override: bool, response: Any) -> bool:
+        """Whether this control tick solves the MPC: one in `solve_every_ticks` (every tick in
+        traffic: ControlStep.solve_interval_ticks), and always after a tick that did not control
+        (off, hold), without a plan to fly, with a new vehicle model (the worker rebuilds for it)
+        or with a requested override (the probe, the landing spot)."""
+        step = self.step
+        return (since_solve is None or since_solve + 1 >= step.solve_interval_ticks or override
+                or not step.has_plan or response != step.response)
 
     # --- compute ---------------------------------------------------------------------------
     def compute(self, inp: StepInput) -> StepOutput:
-        return self.step.run(inp)
+        t0 = time.perf_counter_ns()
+        out = self.step.run(inp)
+        costs = self.costs
+        costs.add_since("compute", t0)
+        costs.add("mpc", out.mpc_s)
+        costs.add("filter", out.filter_s)
+        return out
 
     def fallback(self, inp: StepInput) -> StepOutput:
-        return self.step.fallback(inp)
+        t0 = time.perf_counter_ns()
+        out = self.step.fallback(inp)
+        self.costs.add_since("fallback", t0)
+        return out
+
+    def between(self, inp: StepInput) -> StepOutput:
+        t0 = time.perf_counter_ns()
+        out = self.step.between(inp)
+        self.costs.add_since("between", t0)
+        self.costs.add("filter_between", out.filter_s)
+        return out
 
     def hold_output(self) -> StepOutput:
         return hold_output()
