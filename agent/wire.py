@@ -1,9 +1,10 @@
 """The swarm bus wire format: the ONLY code that encodes or decodes Zenoh payloads.
 
 Why a hand-rolled binary format: a drone publishes its state and predicted plan at up to 200 Hz
-to every neighbour; a fixed little-endian `struct` layout is compact (~300 bytes for a 20-step
-plan), costs microseconds to pack and unpack, has no schema compiler, and is easy to validate
-completely. Every message starts with the same 22-byte header:
+to every neighbour, over radios of a few hundred kbit/s; a fixed little-endian `struct` layout is
+compact (119 bytes for a state with a 1 s plan in 10 knots), costs microseconds to pack and
+unpack, has no schema compiler, and is easy to validate completely. Every message starts with
+the same 22-byte header:
 
     offset size type  field
     0      2    bytes magic  b"SW"
@@ -12,20 +13,23 @@ completely. Every message starts with the same 22-byte header:
     4      2    u16   sender id (drone id; 0 = coordinator)
     6      4    u32   boot id (random per process: distinguishes a restart from a replay)
     10     4    u32   sequence number (per sender and message type, starts at 1)
-    14     8    f64   sender stamp (s, the SENDER's clock: informational only)
+    14     8    f64   sender stamp (s, the SENDER's monotonic clock)
 
-Freshness is judged on the receiver's clock at receipt, never on the sender's stamp, so a skewed
-clock cannot make stale data look fresh. The body layouts are in docs/swarm_bus.md.
+Receivers judge a state's age on its stamp, corrected by the sender's clock offset they estimate
+(agent.clock_offset), so the age includes transit and queueing, and a skewed clock cannot make
+stale data look fresh. The body layouts are in docs/swarm_bus.md.
 
 `decode()` validates everything (magic, version, type, exact length, finiteness, ranges, codes,
 the sender id against the key expression and the swarm) and raises only `WireError(reason)`
 with a reason from `REASONS`. Replays are caught by `SequenceGuard` (pure, per stream).
-Plans travel as float32 (0.1 mm resolution at 1 km); everything else is float64 and exact.
-Pure: no I/O, no clock.
+A state is compact: position and goal float32, velocity int16 cm/s, and the plan decimated to
+knots every `knot_spacing_s` as int16 cm offsets from the position (`quantise_state` is exactly
+what a receiver decodes). Everything else is float64 and exact. Pure: no I/O, no clock.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import secrets
@@ -58,13 +62,19 @@ __all__ = [
     "SHAPE_CODES",
     "encode",
     "decode",
+    "check_frame",
+    "quantise_state",
+    "quantise_plan",
+    "PLAN_KNOT_SPACING_S",
     "SequenceGuard",
     "Receiver",
     "new_boot_id",
 ]
 
 MAGIC = b"SW"
-WIRE_VERSION = 4  # 2: ReferenceMsg carries slot_of; 3: ControlMode.PROBE; 4: StateMsg goal + JAMMED
+#: 2: ReferenceMsg carries slot_of; 3: ControlMode.PROBE; 4: StateMsg goal + JAMMED;
+#: 5: compact StateMsg (float32 position and goal, int16 velocity and decimated plan knots).
+WIRE_VERSION = 5
 #: Sender id of a coordinator (`swarmctl`); drone ids are 1..255.
 COORDINATOR_ID = 0
 
@@ -89,6 +99,17 @@ MAX_ABS_POS_M = 1.0e5  # 100 km from the shared origin
 MAX_SPEED_M_S = 100.0
 MAX_PLAN_DT_S = 10.0
 MAX_POINTS = 255
+#: Plan knot spacing a sender decimates its plan to (s): 10 knots for the MPC's 1 s horizon.
+#: Linear interpolation between knots errs by at most max_accel * spacing^2 / 8 (4 mm at 3 m/s^2).
+PLAN_KNOT_SPACING_S = 0.1
+#: Velocity (cm/s) and plan offsets (cm) travel as int16 in these units per metre.
+_CM = 100.0
+_I16 = 32767
+#: A plan offset beyond this (m) cannot travel: the plan is cut before that knot.
+MAX_PLAN_OFFSET_M = _I16 / _CM
+MAX_KNOTS = 255
+#: Knots of a state whose position is within this of the origin are within range by construction.
+_SAFE_POS = MAX_ABS_POS_M - MAX_PLAN_OFFSET_M - 1.0
 MAX_CMD_BODY_BYTES = 4096
 _U32 = 0xFFFFFFFF
 
@@ -182,7 +203,9 @@ def _vec3(v: Sequence[float]) -> tuple[float, float, float]:
 class StateMsg:
     """A drone's state and predicted plan, shared NED frame.
 
-    plan_pos_ned_m: (H, 3) positions at t = stamp + (k+1) * plan_dt_s, k = 0..H-1; float32 on the wire.
+    plan_pos_ned_m: (H, 3) positions at t = stamp + (k+1) * plan_dt_s, k = 0..H-1. The sender
+    hands its MPC plan (e.g. 20 steps of 0.05 s); on the wire it is decimated to knots every
+    `knot_spacing_s` (a receiver decodes K knots and their spacing as plan_pos_ned_m, plan_dt_s).
     goal_ned_m: where the drone is going (its slot now); None encodes its position.
     """
 
@@ -299,13 +322,21 @@ Msg = Union[StateMsg, HealthMsg, ReferenceMsg, MissionCmdMsg]
 # ----------------------------------------------------------------------------- layouts
 
 _HEADER = struct.Struct("<2sBBHIId")
-_STATE = struct.Struct("<3d3ddBBHH3d")
+#: Header + the state's fixed body, unpacked in one call: pos 3f, vel 3h (cm/s), goal 3f,
+#: knot spacing H (ms), phase B, mode B, flags H, K B; then K x 3 x h knots (cm from pos).
+_STATE = struct.Struct("<2sBBHIId3f3h3fHBBHB")
 _HEALTH = struct.Struct("<dddHdBBBBHHIId3d3d")
 _REFERENCE = struct.Struct("<Q2dddddBH")
 _POINT = struct.Struct("<3d")
 _CMD_LEN = struct.Struct("<H")
 HEADER_SIZE = _HEADER.size
-STATE_FIXED_SIZE = HEADER_SIZE + _STATE.size
+STATE_FIXED_SIZE = _STATE.size
+_KNOT_BYTES = 6
+_MSG_TYPES = {int(t): t for t in MsgType}
+#: The plan of a state without one (shared: decoded plans are read-only).
+_NO_PLAN = np.zeros((0, 3))
+_NO_PLAN.flags.writeable = False
+_NO_KNOTS = np.zeros((0, 3), dtype="<i2")
 
 
 def _header(mtype: MsgType, sender_id: int, boot_id: int, seq: int, stamp_s: float) -> bytes:
@@ -337,8 +368,9 @@ def _within(name: str, value: float, lo: float, hi: float) -> None:
         raise WireError("out_of_range", f"{name}={value!r} not in [{lo}, {hi}]")
 
 
-def _check_state(pos: Sequence[float], vel: Sequence[float], plan_dt_s: float, plan: NDArray[Any],
-                 phase: int, mode: int, flags: int, max_plan_len: int, goal: Sequence[float]) -> None:
+def _check_state(pos: Sequence[float], vel: Sequence[float], plan_dt_s: float, plan_len: int,
+                 phase: int, mode: int, flags: int, goal: Sequence[float]) -> None:
+    """A state's scalars (its plan knots are checked as they are made: `_plan_offsets`)."""
     _finite("pos_ned_m", *pos)
     _finite("goal_ned_m", *goal)
     for v in goal:
@@ -352,17 +384,14 @@ def _check_state(pos: Sequence[float], vel: Sequence[float], plan_dt_s: float, p
     for v in vel:
         if abs(v) > MAX_SPEED_M_S:
             raise WireError("out_of_range", f"vel_ned_m_s component {v!r}")
-    if plan.shape[0] and not 0.0 < plan_dt_s <= MAX_PLAN_DT_S:
+    if plan_len and not 0.0 < plan_dt_s <= MAX_PLAN_DT_S:
         raise WireError("out_of_range", f"plan_dt_s {plan_dt_s!r}")
     if not 0.0 <= plan_dt_s <= MAX_PLAN_DT_S:
         raise WireError("out_of_range", f"plan_dt_s {plan_dt_s!r}")
-    if plan.shape[0] > max_plan_len:
-        raise WireError("out_of_range", f"plan length {plan.shape[0]} > {max_plan_len}")
-    if plan.size:
-        if not np.isfinite(plan).all():
-            raise WireError("non_finite", "plan_pos_ned_m")
-        if float(np.abs(plan).max()) > MAX_ABS_POS_M:
-            raise WireError("out_of_range", "plan_pos_ned_m")
+    _check_codes(phase, mode, flags)
+
+
+def _check_codes(phase: int, mode: int, flags: int) -> None:
     if phase not in _PHASES:
         raise WireError("out_of_range", f"phase code {phase}")
     if mode not in _MODES:
@@ -446,14 +475,107 @@ def _check_cmd(m: MissionCmdMsg) -> None:
         raise WireError("out_of_range", "targets are drone ids 1..255")
 
 
+# ----------------------------------------------------------------------------- state quantisation
+
+
+_F32X3 = struct.Struct("<3f")
+
+
+def _f32x3(v: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The float32s nearest to v, as Python floats (what `struct` 'f' packs and unpacks)."""
+    return _F32X3.unpack(_F32X3.pack(*v))  # type: ignore[return-value]
+
+
+@functools.lru_cache(maxsize=64)
+def _knot_grid(plan_dt_s: float, knot_spacing_s: float) -> tuple[int, int]:
+    """(stride, spacing_ms): knots are every stride-th plan point when that is a whole number
+    of milliseconds apart (the MPC's 0.05 s steps, 0.1 s knots: every 2nd); stride 0: resample."""
+    target_s = max(knot_spacing_s, plan_dt_s)
+    stride = max(1, int(round(target_s / plan_dt_s)))
+    step_ms = stride * plan_dt_s * 1000.0
+    if abs(step_ms - round(step_ms)) <= 1e-6 and round(step_ms) >= 1:
+        return stride, int(round(step_ms))
+    return 0, max(1, int(round(target_s * 1000.0)))
+
+
+def _plan_offsets(pos32: tuple[float, float, float], plan: NDArray[np.float64], plan_dt_s: float,
+                  knot_spacing_s: float) -> tuple[int, NDArray[np.int16]]:
+    """(spacing_ms, (K, 3) int16 cm offsets from pos32): the plan decimated to knots every
+    spacing, K <= MAX_KNOTS; cut before the first knot further than MAX_PLAN_OFFSET_M. Only the
+    knots are validated (they are all that travels): non-finite raises WireError."""
+    h = plan.shape[0]
+    if h == 0:
+        return 0, _NO_KNOTS
+    stride, spacing_ms = _knot_grid(plan_dt_s, knot_spacing_s)
+    if stride:
+        knots = plan[stride - 1::stride]
+    else:  # linear resampling of the polyline from the position (t = 0) through the plan points
+        spacing_s = spacing_ms / 1000.0
+        n = int(math.floor(h * plan_dt_s / spacing_s + 1e-9))
+        t = spacing_s * np.arange(1, n + 1)
+        tp = plan_dt_s * np.arange(0, h + 1)
+        full = np.vstack((np.asarray(pos32), plan))
+        knots = np.stack([np.interp(t, tp, full[:, a]) for a in range(3)], axis=1)
+    if knots.shape[0] == 0:
+        return 0, _NO_KNOTS
+    off = np.rint((knots[:MAX_KNOTS] - np.array(pos32)) * _CM)
+    near = np.abs(off) <= _I16  # False for NaN too
+    if not near.all():
+        if not np.isfinite(off).all():
+            raise WireError("non_finite", "plan_pos_ned_m")
+        k = int(np.argmin(near.all(axis=1)))  # the first knot too far to travel: the plan ends before it
+        if k == 0:
+            return 0, _NO_KNOTS
+        off = off[:k]
+    if not (-_SAFE_POS <= pos32[0] <= _SAFE_POS and -_SAFE_POS <= pos32[1] <= _SAFE_POS
+            and -_SAFE_POS <= pos32[2] <= _SAFE_POS) and float(np.abs(_knots_from_offsets(
+                off.astype("<i2"), pos32)).max()) > MAX_ABS_POS_M:
+        raise WireError("out_of_range", "plan_pos_ned_m")
+    return spacing_ms, off.astype("<i2")
+
+
+def _knots_from_offsets(offsets: NDArray[np.int16], pos32: tuple[float, float, float]) -> NDArray[np.float64]:
+    """Absolute knots from int16 cm offsets: THE arithmetic of both quantise_state and decode."""
+    knots = offsets / _CM
+    knots += pos32
+    knots.flags.writeable = False
+    return knots
+
+
+def quantise_plan(pos_ned_m: Sequence[float], plan_pos_ned_m: ArrayLike, plan_dt_s: float,
+                  knot_spacing_s: float = PLAN_KNOT_SPACING_S) -> tuple[float, NDArray[np.float64]]:
+    """(plan_dt_s, (K, 3) knots) exactly as a receiver decodes this plan (read-only float64)."""
+    pos32 = _f32x3(_vec3(pos_ned_m))
+    plan = np.asarray(plan_pos_ned_m, dtype=np.float64).reshape(-1, 3)
+    if plan.shape[0] and not plan_dt_s > 0.0:
+        raise ValueError(f"plan_dt_s must be > 0 for a plan, got {plan_dt_s!r}")
+    spacing_ms, off = _plan_offsets(pos32, plan, float(plan_dt_s), knot_spacing_s)  # type: ignore[arg-type]
+    if not spacing_ms:
+        return 0.0, _NO_PLAN
+    return spacing_ms / 1000.0, _knots_from_offsets(off, pos32)  # type: ignore[arg-type]
+
+
+def quantise_state(msg: StateMsg, knot_spacing_s: float = PLAN_KNOT_SPACING_S) -> StateMsg:
+    """The StateMsg a receiver decodes from `encode(msg, knot_spacing_s=...)`: position and goal
+    through float32, velocity to the cm/s, the plan decimated and to the cm (exact, bit for bit)."""
+    pos32 = _f32x3(_vec3(msg.pos_ned_m))
+    plan_dt_s, knots = quantise_plan(pos32, msg.plan_pos_ned_m, msg.plan_dt_s, knot_spacing_s)
+    return StateMsg(msg.sender_id, msg.seq, float(msg.stamp_s), pos32,  # type: ignore[arg-type]
+                    tuple(round(float(v) * _CM) / _CM for v in msg.vel_ned_m_s),  # type: ignore[arg-type]
+                    plan_dt_s, knots, int(msg.phase), int(msg.mode), int(msg.flags), msg.boot_id,
+                    _f32x3(msg.goal()))
+
+
 # ----------------------------------------------------------------------------- encode
 
 
 def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None, seq: int | None = None,
-           max_plan_len: int = 1000) -> bytes:
+           max_plan_len: int = 1000, knot_spacing_s: float = PLAN_KNOT_SPACING_S) -> bytes:
     """Encode a message; sender_id/boot_id/seq, if given, replace the message's own (the bus owns them).
 
-    Validates like decode() (raising WireError), so a bug can never put garbage on the bus.
+    Validates like decode() (raising WireError), so a bug can never put garbage on the bus. A
+    state's plan is decimated to knots every `knot_spacing_s` (never finer than its own steps);
+    max_plan_len bounds the knots sent. One `struct` pack: no intermediate buffers to join.
     """
     sid = msg.sender_id if sender_id is None else sender_id
     bid = msg.boot_id if boot_id is None else boot_id
@@ -465,14 +587,22 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
         if plan.ndim != 2 or plan.shape[1] != 3:
             raise WireError("out_of_range", f"plan_pos_ned_m must be (H, 3), got {plan.shape}")
         pos, vel, goal = _vec3(msg.pos_ned_m), _vec3(msg.vel_ned_m_s), msg.goal()
-        _check_state(pos, vel, float(msg.plan_dt_s), plan, int(msg.phase), int(msg.mode), int(msg.flags),
-                     max_plan_len, goal)
-        return b"".join((
-            _header(MsgType.STATE, sid, bid, sq, float(msg.stamp_s)),
-            _STATE.pack(*pos, *vel, float(msg.plan_dt_s), int(msg.phase), int(msg.mode), int(msg.flags),
-                        plan.shape[0], *goal),
-            plan.astype("<f4").tobytes(),
-        ))
+        plan_dt_s = float(msg.plan_dt_s)
+        _check_state(pos, vel, plan_dt_s, plan.shape[0], int(msg.phase), int(msg.mode), int(msg.flags), goal)
+        _check_header(sid, bid, sq, float(msg.stamp_s))
+        if not 0.0 < knot_spacing_s <= MAX_PLAN_DT_S:
+            raise WireError("out_of_range", f"knot_spacing_s {knot_spacing_s!r}")
+        pos32 = _f32x3(pos)
+        spacing_ms, off = _plan_offsets(pos32, plan, plan_dt_s, knot_spacing_s)
+        k = off.shape[0]
+        if k > max_plan_len:
+            raise WireError("out_of_range", f"plan of {k} knots > {max_plan_len}")
+        if spacing_ms > MAX_PLAN_DT_S * 1000.0:
+            raise WireError("out_of_range", f"knot spacing {spacing_ms} ms")
+        return _state_struct(k).pack(
+            MAGIC, WIRE_VERSION, MsgType.STATE, sid, bid, sq, float(msg.stamp_s), *pos32,
+            round(vel[0] * _CM), round(vel[1] * _CM), round(vel[2] * _CM), *goal, spacing_ms,
+            int(msg.phase), int(msg.mode), int(msg.flags), k, *off.ravel().tolist())
     if isinstance(msg, HealthMsg):
         _check_health(msg)
         return _header(MsgType.HEALTH, sid, bid, sq, float(msg.stamp_s)) + _HEALTH.pack(
@@ -574,6 +704,54 @@ def _decode_cmd(payload: bytes, offset: int, header: tuple[Any, ...]) -> Mission
     return msg
 
 
+_STATE_STRUCTS: dict[int, struct.Struct] = {}
+
+
+def _state_struct(k: int) -> struct.Struct:
+    """The whole state message with k knots, as one Struct (cached: at most MAX_KNOTS + 1)."""
+    st = _STATE_STRUCTS.get(k)
+    if st is None:
+        st = _STATE_STRUCTS[k] = struct.Struct(f"{_STATE.format}{3 * k}h")
+    return st
+
+
+def check_frame(key_id: int | None, payload: bytes, allowed_ids: Collection[int],
+                expect: MsgType | None = None, max_plan_len: int = 200) -> MsgType:
+    """The cheap part of decode(): magic, version, type, sender id, and (states) the knot count
+    and the exact length; raises WireError like decode(). Byte reads only, no allocation: run on
+    every sample that arrives, so garbage is counted even when a newer sample supersedes it."""
+    n = len(payload)
+    if n < 2:
+        raise WireError("truncated", f"{n} bytes")
+    if payload[0] != 0x53 or payload[1] != 0x57:  # b"SW"
+        raise WireError("bad_magic")
+    if n < 3:
+        raise WireError("truncated", f"{n} bytes")
+    if payload[2] != WIRE_VERSION:
+        raise WireError("bad_version", f"version {payload[2]}, expected {WIRE_VERSION}")
+    if n < 4:
+        raise WireError("truncated", f"{n} bytes")
+    mtype = _MSG_TYPES.get(payload[3])
+    if mtype is None:
+        raise WireError("bad_type", f"type {payload[3]}")
+    if expect is not None and mtype != expect:
+        raise WireError("wrong_type", f"{mtype.name} where {expect.name} expected")
+    if n < HEADER_SIZE:
+        raise WireError("truncated", f"{n} < {HEADER_SIZE} bytes")
+    sender_id = payload[4] | payload[5] << 8
+    if key_id is not None and sender_id != key_id:
+        raise WireError("id_mismatch", f"key says {key_id}, payload says {sender_id}")
+    if sender_id not in allowed_ids:
+        raise WireError("unknown_id", f"sender {sender_id}")
+    if mtype == MsgType.STATE:
+        _need(payload, STATE_FIXED_SIZE)
+        k = payload[STATE_FIXED_SIZE - 1]
+        if k > max_plan_len:
+            raise WireError("out_of_range", f"plan length {k} > {max_plan_len}")
+        _exact(payload, STATE_FIXED_SIZE + _KNOT_BYTES * k)
+    return mtype
+
+
 def decode(key_id: int | None, payload: bytes | bytearray | memoryview, allowed_ids: Collection[int],
            max_plan_len: int = 200, expect: MsgType | None = None) -> Msg:
     """Decode and fully validate one payload. Raises only WireError (reason in REASONS).
@@ -583,51 +761,70 @@ def decode(key_id: int | None, payload: bytes | bytearray | memoryview, allowed_
     send this (the swarm's drone ids, or {COORDINATOR_ID}). expect: the type the key carries.
     """
     try:
-        return _decode(key_id, bytes(payload), allowed_ids, max_plan_len, expect)
+        return _decode(key_id, payload if type(payload) is bytes else bytes(payload), allowed_ids, max_plan_len,
+                       expect)
     except WireError:
         raise
     except Exception as exc:  # noqa: BLE001 - the contract is "only WireError"; a bug here must not kill a callback
         raise WireError("bad_body", f"unexpected {type(exc).__name__}: {exc}") from None
 
 
+_LIM_POS = MAX_ABS_POS_M
+_LIM_VEL_CM = MAX_SPEED_M_S * _CM
+_isfinite = math.isfinite
+_new_state = StateMsg.__new__
+_STATE_SLOTS = tuple(getattr(StateMsg, f).__set__ for f in (
+    "sender_id", "seq", "stamp_s", "pos_ned_m", "vel_ned_m_s", "plan_dt_s", "plan_pos_ned_m", "phase", "mode",
+    "flags", "boot_id", "goal_ned_m"))
+
+
+def _decode_state(payload: bytes) -> StateMsg:
+    """The state body, after check_frame: values, ranges, codes; one unpack, few allocations."""
+    (_, _, _, sender_id, boot_id, seq, stamp_s, n, e, d, vn, ve, vd, gn, ge, gd, spacing_ms, phase, mode, flags,
+     k) = _STATE.unpack_from(payload, 0)
+    if not (_isfinite(stamp_s) and _isfinite(n) and _isfinite(e) and _isfinite(d)):
+        raise WireError("non_finite", "stamp_s or pos_ned_m")
+    if not (_isfinite(gn) and _isfinite(ge) and _isfinite(gd)):
+        raise WireError("non_finite", "goal_ned_m")
+    if not (-_LIM_POS <= n <= _LIM_POS and -_LIM_POS <= e <= _LIM_POS and -_LIM_POS <= d <= _LIM_POS):
+        raise WireError("out_of_range", f"pos_ned_m {(n, e, d)!r}")
+    if not (-_LIM_POS <= gn <= _LIM_POS and -_LIM_POS <= ge <= _LIM_POS and -_LIM_POS <= gd <= _LIM_POS):
+        raise WireError("out_of_range", f"goal_ned_m {(gn, ge, gd)!r}")
+    if not (-_LIM_VEL_CM <= vn <= _LIM_VEL_CM and -_LIM_VEL_CM <= ve <= _LIM_VEL_CM
+            and -_LIM_VEL_CM <= vd <= _LIM_VEL_CM):
+        raise WireError("out_of_range", f"vel_ned_m_s {(vn, ve, vd)!r} cm/s")
+    if (spacing_ms == 0) != (k == 0) or spacing_ms > MAX_PLAN_DT_S * 1000.0:
+        raise WireError("out_of_range", f"knot spacing {spacing_ms} ms with {k} knots")
+    if phase not in _PHASES or mode not in _MODES or flags & ~_ALL_FLAGS:
+        _check_codes(phase, mode, flags)
+    pos = (n, e, d)
+    if k:
+        plan = _knots_from_offsets(np.frombuffer(payload, dtype="<i2", count=3 * k, offset=STATE_FIXED_SIZE)
+                                   .reshape(k, 3), pos)
+        if not (-_SAFE_POS <= n <= _SAFE_POS and -_SAFE_POS <= e <= _SAFE_POS and -_SAFE_POS <= d <= _SAFE_POS) \
+                and float(np.abs(plan).max()) > MAX_ABS_POS_M:
+            raise WireError("out_of_range", "plan_pos_ned_m")
+    else:
+        plan = _NO_PLAN
+    # A frozen dataclass's __init__ sets each field through object.__setattr__ (~2 us for twelve);
+    # the slots' own setters do the same in a tenth of the time. The message is immutable after.
+    msg = _new_state(StateMsg)
+    s = _STATE_SLOTS
+    s[0](msg, sender_id); s[1](msg, seq); s[2](msg, stamp_s); s[3](msg, pos)  # noqa: E702
+    s[4](msg, (vn / _CM, ve / _CM, vd / _CM)); s[5](msg, spacing_ms / 1000.0); s[6](msg, plan)  # noqa: E702
+    s[7](msg, phase); s[8](msg, mode); s[9](msg, flags); s[10](msg, boot_id); s[11](msg, (gn, ge, gd))  # noqa: E702
+    return msg
+
+
 def _decode(key_id: int | None, payload: bytes, allowed_ids: Collection[int], max_plan_len: int,
             expect: MsgType | None) -> Msg:
-    if len(payload) < len(MAGIC):
-        raise WireError("truncated", f"{len(payload)} bytes")
-    if payload[:2] != MAGIC:
-        raise WireError("bad_magic")
-    _need(payload, 3)
-    if payload[2] != WIRE_VERSION:
-        raise WireError("bad_version", f"version {payload[2]}, expected {WIRE_VERSION}")
-    _need(payload, 4)
-    try:
-        mtype = MsgType(payload[3])
-    except ValueError:
-        raise WireError("bad_type", f"type {payload[3]}") from None
-    if expect is not None and mtype != expect:
-        raise WireError("wrong_type", f"{mtype.name} where {expect.name} expected")
-    _need(payload, HEADER_SIZE)
+    mtype = check_frame(key_id, payload, allowed_ids, expect, max_plan_len)
+    if mtype == MsgType.STATE:
+        return _decode_state(payload)
     _, _, _, sender_id, boot_id, seq, stamp_s = _HEADER.unpack_from(payload, 0)
-    if key_id is not None and sender_id != key_id:
-        raise WireError("id_mismatch", f"key says {key_id}, payload says {sender_id}")
-    if sender_id not in allowed_ids:
-        raise WireError("unknown_id", f"sender {sender_id}")
     if not math.isfinite(stamp_s):
         raise WireError("non_finite", "stamp_s")
     off = HEADER_SIZE
-    if mtype == MsgType.STATE:
-        _need(payload, off + _STATE.size)
-        n, e, d, vn, ve, vd, plan_dt_s, phase, mode, flags, h, gn, ge, gd = _STATE.unpack_from(payload, off)
-        if h > max_plan_len:
-            raise WireError("out_of_range", f"plan length {h} > {max_plan_len}")
-        off += _STATE.size
-        _exact(payload, off + 12 * h)
-        with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf are refused just below
-            plan = np.frombuffer(payload, dtype="<f4", count=3 * h, offset=off).astype(np.float64).reshape(h, 3)
-        plan.flags.writeable = False
-        _check_state((n, e, d), (vn, ve, vd), plan_dt_s, plan, phase, mode, flags, max_plan_len, (gn, ge, gd))
-        return StateMsg(sender_id, seq, stamp_s, (n, e, d), (vn, ve, vd), plan_dt_s, plan, phase, mode, flags,
-                        boot_id, (gn, ge, gd))
     if mtype == MsgType.HEALTH:
         _exact(payload, off + _HEALTH.size)
         (rate, miss, p99, fresh, lam, link, armed, phase, mode, stale, lost, skipped, fallbacks,
@@ -727,7 +924,3 @@ class Receiver:
             raise WireError(reason, f"sender {msg.sender_id} boot {msg.boot_id:#x} seq {msg.seq}")
         return msg
 
-
-def plan_from_array(plan: ArrayLike) -> NDArray[np.float64]:
-    """(H, 3) float64 copy rounded through float32, exactly what a receiver will decode."""
-    return np.asarray(plan, dtype=np.float64).reshape(-1, 3).astype(np.float32).astype(np.float64)

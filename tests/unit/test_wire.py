@@ -1,4 +1,5 @@
-"""Wire format: exact round trips, every refusal has its reason, arbitrary bytes never crash decode."""
+"""Wire format: exact round trips (states: exactly their quantisation), every refusal has its
+reason, arbitrary bytes never crash decode."""
 
 from __future__ import annotations
 
@@ -18,10 +19,15 @@ from agent.wire import (
 IDS = frozenset({1, 2, 3, 4, 5})
 
 
+def _plan(h: int = 20, dt_s: float = 0.05, start: tuple[float, float, float] = (1.0, -2.0, -5.0)) -> np.ndarray:
+    """An MPC-like plan: h steps of dt_s from `start` at (2, -1, 0.5) m/s."""
+    return np.asarray(start) + dt_s * np.arange(1, h + 1)[:, None] * np.array([2.0, -1.0, 0.5])
+
+
 def _state(**kw: object) -> StateMsg:
     base: dict[str, object] = dict(
         sender_id=2, seq=7, stamp_s=123.456, pos_ned_m=(1.0, -2.0, -5.0), vel_ned_m_s=(0.5, 0.25, -0.125),
-        plan_dt_s=0.05, plan_pos_ned_m=W.plan_from_array(np.arange(60.0).reshape(20, 3) * 0.1),
+        plan_dt_s=0.05, plan_pos_ned_m=_plan(),
         phase=WirePhase.FLY, mode=ControlMode.MPC, flags=StateFlag.ARMED | StateFlag.IN_AIR, boot_id=0xDEADBEEF,
     )
     base.update(kw)
@@ -38,36 +44,91 @@ def _reason(key_id: int | None, payload: bytes, **kw: object) -> str:
 
 finite = st.floats(min_value=-1e4, max_value=1e4, allow_nan=False)
 vec3 = st.tuples(finite, finite, finite)
+near = st.floats(min_value=-400.0, max_value=400.0, allow_nan=False)  # offsets around the int16 cm limit
 
 
-@settings(deadline=None)
+@settings(deadline=None, max_examples=300)
 @given(
     sender=st.sampled_from(sorted(IDS)), seq=st.integers(0, 2**32 - 1), boot=st.integers(0, 2**32 - 1),
     stamp=st.floats(allow_nan=False, allow_infinity=False), pos=vec3,
     vel=st.tuples(*[st.floats(-100, 100)] * 3), dt=st.floats(0.001, 10.0),
-    plan=st.lists(vec3, min_size=0, max_size=40), phase=st.sampled_from(list(WirePhase)),
+    offsets=st.lists(st.tuples(near, near, near), min_size=0, max_size=40), phase=st.sampled_from(list(WirePhase)),
     mode=st.sampled_from(list(ControlMode)), flags=st.integers(0, 63), goal=st.none() | vec3,
+    spacing=st.floats(0.001, 10.0),
 )
-def test_state_round_trip_is_exact(sender, seq, boot, stamp, pos, vel, dt, plan, phase, mode, flags, goal) -> None:
-    msg = StateMsg(sender, seq, stamp, pos, vel, dt, W.plan_from_array(np.array(plan).reshape(-1, 3)),
-                   phase, mode, flags, boot, goal)
-    out = decode(sender, encode(msg), IDS, max_plan_len=40, expect=MsgType.STATE)
-    assert out == msg
-    assert out.goal_ned_m == (goal if goal is not None else tuple(pos))  # no goal travels as the position
-    assert out.plan_pos_ned_m.shape == (len(plan), 3) and out.plan_pos_ned_m.dtype == np.float64
+def test_state_decodes_exactly_to_its_quantisation(sender, seq, boot, stamp, pos, vel, dt, offsets, phase, mode,
+                                                   flags, goal, spacing) -> None:
+    plan = np.asarray(pos) + np.array(offsets).reshape(-1, 3)
+    msg = StateMsg(sender, seq, stamp, pos, vel, dt, plan, phase, mode, flags, boot, goal)
+    payload = encode(msg, knot_spacing_s=spacing)
+    out = decode(sender, payload, IDS, max_plan_len=255, expect=MsgType.STATE)
+    want = W.quantise_state(msg, spacing)
+    assert out == want  # bit for bit, plan included
+    assert len(payload) == W.STATE_FIXED_SIZE + 6 * out.plan_pos_ned_m.shape[0]
+    assert out.plan_pos_ned_m.dtype == np.float64 and out.plan_pos_ned_m.shape[1:] == (3,)
+    assert out.goal_ned_m == tuple(float(np.float32(v)) for v in (goal if goal is not None else pos))
+    # What quantisation costs: float32 position and goal, 5 mm/s velocity, 5 mm per knot offset.
+    assert all(abs(a - b) <= 1e-3 for a, b in zip(out.pos_ned_m, pos))
+    assert all(abs(a - b) <= 0.005 + 1e-9 for a, b in zip(out.vel_ned_m_s, vel))
+    k = out.plan_pos_ned_m.shape[0]
+    assert (k == 0) == (out.plan_dt_s == 0.0)
+    assert k <= len(offsets)  # never more knots than plan points
+    # No knot travels that is further than the int16 offsets reach: the plan ends before it.
+    assert np.all(np.abs(out.plan_pos_ned_m - np.asarray(out.pos_ned_m)) <= W.MAX_PLAN_OFFSET_M + 1e-9)
 
 
-def test_plan_travels_as_float32() -> None:
-    plan = np.array([[0.1, 1000.0001, -3.3]] * 3)
+def test_the_mpc_plan_travels_as_ten_knots_of_a_tenth_of_a_second_to_the_cm() -> None:
+    plan = _plan() + np.array([0.0012, -0.0049, 0.0031])  # off the cm grid
     out = decode(2, encode(_state(plan_pos_ned_m=plan)), IDS)
-    assert np.array_equal(out.plan_pos_ned_m, plan.astype(np.float32).astype(np.float64))
-    assert np.abs(out.plan_pos_ned_m - plan).max() < 1e-4
+    assert out.plan_dt_s == 0.1 and out.plan_pos_ned_m.shape == (10, 3)
+    # knot k is the plan point at (k+1) * 0.1 s: every second of the MPC's 0.05 s steps, to 5 mm
+    assert np.abs(out.plan_pos_ned_m - plan[1::2]).max() <= 0.005 + 1e-6
     with pytest.raises(ValueError):
         out.plan_pos_ned_m[0, 0] = 1.0  # decoded plans are read-only: slots are shared across threads
 
 
+@pytest.mark.parametrize(
+    "plan_dt_s, h, spacing_s, want_dt_s, want_k",
+    [
+        (0.05, 20, 0.1, 0.1, 10),
+        (0.05, 20, 0.2, 0.2, 5),
+        (0.05, 20, 0.25, 0.25, 4),
+        (0.05, 20, 0.05, 0.05, 20),
+        (0.05, 20, 0.01, 0.05, 20),  # never finer than the plan's own steps
+        (0.05, 20, 1.0, 1.0, 1),
+        (0.05, 20, 2.0, 0.0, 0),  # a spacing beyond the horizon: no knot
+        (0.033, 30, 0.1, 0.099, 10),  # 3 steps of 33 ms: a whole number of ms, every 3rd point
+        (0.0333, 30, 0.1, 0.1, 9),  # not a whole number of ms: resampled at 0.1 s
+    ],
+)
+def test_knot_spacing(plan_dt_s: float, h: int, spacing_s: float, want_dt_s: float, want_k: int) -> None:
+    plan = _plan(h, plan_dt_s)
+    out = decode(2, encode(_state(plan_pos_ned_m=plan, plan_dt_s=plan_dt_s), knot_spacing_s=spacing_s), IDS)
+    assert out.plan_dt_s == pytest.approx(want_dt_s, abs=1e-12) and out.plan_pos_ned_m.shape == (want_k, 3)
+    # every knot is on the plan's path at its own time (the plan is a straight line here)
+    t = out.plan_dt_s * np.arange(1, want_k + 1)
+    on_path = np.array([1.0, -2.0, -5.0]) + t[:, None] * np.array([2.0, -1.0, 0.5])
+    assert np.all(np.abs(out.plan_pos_ned_m - on_path) <= 0.005 + 1e-3)
+
+
+def test_a_plan_beyond_the_offsets_reach_ends_before_it() -> None:
+    plan = np.array([[1.0, -2.0, -5.0]] * 20) + np.arange(1, 21)[:, None] * np.array([40.0, 0.0, 0.0])
+    out = decode(2, encode(_state(plan_pos_ned_m=plan)), IDS)  # knots every 80 m: 320 m fits, 400 m does not
+    assert out.plan_pos_ned_m.shape == (4, 3) and out.plan_pos_ned_m[-1, 0] == pytest.approx(321.0, abs=0.01)
+    far = decode(2, encode(_state(plan_pos_ned_m=plan + 400.0)), IDS)  # the first knot already out of reach
+    assert far.plan_pos_ned_m.shape == (0, 3) and far.plan_dt_s == 0.0
+
+
+def test_quantise_plan_is_what_the_receiver_decodes() -> None:
+    msg = _state(plan_pos_ned_m=_plan() + 0.00373)
+    dt, knots = W.quantise_plan(msg.pos_ned_m, msg.plan_pos_ned_m, msg.plan_dt_s)
+    out = decode(2, encode(msg), IDS)
+    assert dt == out.plan_dt_s and np.array_equal(knots, out.plan_pos_ned_m)
+
+
 def test_state_size_is_compact() -> None:
-    assert len(encode(_state())) == W.HEADER_SIZE + 86 + 20 * 12 == 348
+    assert len(encode(_state())) == W.HEADER_SIZE + 37 + 10 * 6 == 119
+    assert len(encode(_state(plan_pos_ned_m=np.zeros((0, 3))))) == 59
 
 
 @settings(deadline=None)
@@ -145,6 +206,7 @@ def test_header_refusals_have_their_reasons() -> None:
     assert _reason(2, b"") == "truncated"
     assert _reason(2, b"XX" + good[2:]) == "bad_magic"
     assert _reason(2, good[:2] + bytes([1]) + good[3:]) == "bad_version"  # version 1: before slot_of
+    assert _reason(2, good[:2] + bytes([4]) + good[3:]) == "bad_version"  # version 4: float64 states
     assert _reason(2, good[:3] + bytes([99]) + good[4:]) == "bad_type"
     assert _reason(2, good, expect=MsgType.HEALTH) == "wrong_type"
     assert _reason(2, good[:10]) == "truncated"
@@ -167,31 +229,65 @@ def _patch_state(offset: int, fmt: str, value: object) -> bytes:
 
 
 H = W.HEADER_SIZE
+K = W.STATE_FIXED_SIZE  # the first knot
 
 
 @pytest.mark.parametrize(
     "offset, fmt, value, reason",
     [
         (14, "<d", math.nan, "non_finite"),  # stamp
-        (H + 0, "<d", math.inf, "non_finite"),  # pos n
-        (H + 32, "<d", math.nan, "non_finite"),  # vel e
-        (H + 16, "<d", 2e5, "out_of_range"),  # pos d beyond 100 km
-        (H + 24, "<d", 150.0, "out_of_range"),  # vel n 150 m/s
-        (H + 48, "<d", -0.05, "out_of_range"),  # plan_dt_s
-        (H + 48, "<d", 0.0, "out_of_range"),  # zero dt with a plan
-        (H + 56, "<B", 200, "out_of_range"),  # phase code
-        (H + 57, "<B", 9, "out_of_range"),  # mode code
-        (H + 58, "<H", 0x8000, "out_of_range"),  # unknown flag bit
-        (H + 60, "<H", 21, "truncated"),  # plan length says 21, payload has 20
-        (H + 60, "<H", 60000, "out_of_range"),  # plan length above max_plan_len: refused before allocation
-        (H + 62, "<d", math.nan, "non_finite"),  # goal n
-        (H + 78, "<d", -2e5, "out_of_range"),  # goal d beyond 100 km
-        (H + 86 + 4, "<f", math.nan, "non_finite"),  # inside the plan
-        (H + 86 + 8, "<f", 3e5, "out_of_range"),
+        (H + 0, "<f", math.inf, "non_finite"),  # pos n
+        (H + 4, "<f", math.nan, "non_finite"),  # pos e
+        (H + 8, "<f", 2e5, "out_of_range"),  # pos d beyond 100 km
+        (H + 12, "<h", 15000, "out_of_range"),  # vel n 150 m/s
+        (H + 16, "<h", -10001, "out_of_range"),  # vel d just beyond 100 m/s
+        (H + 18, "<f", math.nan, "non_finite"),  # goal n
+        (H + 26, "<f", -2e5, "out_of_range"),  # goal d beyond 100 km
+        (H + 30, "<H", 0, "out_of_range"),  # zero knot spacing with knots
+        (H + 30, "<H", 10001, "out_of_range"),  # knot spacing above 10 s
+        (H + 32, "<B", 200, "out_of_range"),  # phase code
+        (H + 33, "<B", 9, "out_of_range"),  # mode code
+        (H + 34, "<H", 0x8000, "out_of_range"),  # unknown flag bit
+        (H + 36, "<B", 11, "truncated"),  # says 11 knots, payload has 10
+        (H + 36, "<B", 9, "trailing_bytes"),
+        (H + 36, "<B", 250, "out_of_range"),  # more knots than max_plan_len: refused before allocation
     ],
 )
 def test_state_value_refusals(offset: int, fmt: str, value: object, reason: str) -> None:
     assert _reason(2, _patch_state(offset, fmt, value)) == reason
+
+
+def test_knots_of_a_state_at_the_edge_are_range_checked() -> None:
+    edge = _state(pos_ned_m=(99_990.0, 0.0, -5.0), plan_pos_ned_m=np.array([[99_995.0, 0.0, -5.0]] * 4))
+    assert decode(2, encode(edge), IDS).plan_pos_ned_m[0, 0] == 99_995.0
+    raw = bytearray(encode(edge))
+    struct.pack_into("<h", raw, K, 2000)  # the first knot 20 m further: beyond 100 km
+    assert _reason(2, bytes(raw)) == "out_of_range"
+    with pytest.raises(WireError, match="out_of_range"):
+        encode(_state(pos_ned_m=(99_990.0, 0.0, -5.0), plan_pos_ned_m=np.array([[100_010.0, 0.0, -5.0]] * 4)))
+
+
+def test_a_state_without_knots_has_no_spacing() -> None:
+    raw = bytearray(encode(_state(plan_pos_ned_m=np.zeros((0, 3)))))
+    assert decode(2, bytes(raw), IDS).plan_dt_s == 0.0
+    struct.pack_into("<H", raw, H + 30, 100)
+    assert _reason(2, bytes(raw)) == "out_of_range"
+
+
+def test_check_frame_refuses_what_it_can_see_without_decoding() -> None:
+    good = encode(_state())
+    assert W.check_frame(2, good, IDS, MsgType.STATE) == MsgType.STATE
+    for bad, reason in [(b"", "truncated"), (b"XX" + good[2:], "bad_magic"), (good[:2] + b"\x04" + good[3:], "bad_version"),
+                        (good[:3] + b"\x63" + good[4:], "bad_type"), (good[:-1], "truncated"),
+                        (good + b"\0", "trailing_bytes"), (encode(_state(sender_id=3)), "id_mismatch")]:
+        with pytest.raises(WireError) as err:
+            W.check_frame(2, bad, IDS, MsgType.STATE)
+        assert err.value.reason == reason == _reason(2, bad)
+    with pytest.raises(WireError, match="wrong_type"):
+        W.check_frame(2, good, IDS, MsgType.HEALTH)
+    nan_pos = _patch_state(H, "<f", math.nan)
+    assert W.check_frame(2, nan_pos, IDS, MsgType.STATE) == MsgType.STATE  # values are decode()'s job
+    assert _reason(2, nan_pos) == "non_finite"
 
 
 def test_encode_refuses_what_decode_would_refuse() -> None:
@@ -201,6 +297,12 @@ def test_encode_refuses_what_decode_would_refuse() -> None:
         encode(_state(seq=2**32))
     with pytest.raises(WireError, match="out_of_range"):
         encode(_state(plan_pos_ned_m=np.zeros((4, 2))))
+    with pytest.raises(WireError, match="non_finite"):
+        encode(_state(plan_pos_ned_m=np.full((20, 3), math.nan)))
+    with pytest.raises(WireError, match="out_of_range"):
+        encode(_state(vel_ned_m_s=(100.5, 0.0, 0.0)))
+    with pytest.raises(WireError, match="out_of_range"):
+        encode(_state(), max_plan_len=9)  # ten knots
     with pytest.raises(WireError):
         encode(HealthMsg(1, 1, 0.0, deadline_miss_ratio=1.5))
     with pytest.raises(WireError):
@@ -266,7 +368,7 @@ def test_decode_of_arbitrary_bytes_raises_only_wire_error(data: bytes) -> None:
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.integers(0, 323), st.integers(0, 255), st.integers(0, 4))
+@given(st.integers(0, 118), st.integers(0, 255), st.integers(0, 4))
 def test_decode_of_mutated_valid_payloads_raises_only_wire_error(pos: int, byte: int, kind: int) -> None:
     raw = bytearray(encode(_state()))
     if kind == 0:
