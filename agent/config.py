@@ -267,6 +267,9 @@ class NeighboursSection:
     #: A neighbour that fell silent alone stops within this (s): its autopilot's offboard-loss
     #: failsafe (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT) or its own agent, alone, holds.
     silent_run_on_s: float = _f(1.0, lo=0.0, hi=60.0)
+    #: The plan a drone sends is decimated to knots this far apart (s; never finer than the
+    #: MPC's steps); receivers interpolate linearly (agent.wire, docs/swarm_bus.md).
+    plan_knot_spacing_s: float = _f(0.1, gt=0.0, hi=10.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -826,6 +829,10 @@ def _validate_drone(d: DroneConfig) -> None:
     nb = d.neighbours
     if nb.stale_after_s >= nb.lost_after_s:
         raise _KeyError("neighbours.stale_after_s", f"must be below neighbours.lost_after_s ({nb.lost_after_s:g})")
+    if nb.plan_knot_spacing_s > c.horizon_steps * c.mpc_dt_s + 1e-9:
+        raise _KeyError("neighbours.plan_knot_spacing_s", "must not exceed the plan's horizon "
+                        f"(control.horizon_steps x control.mpc_dt_s = {c.horizon_steps * c.mpc_dt_s:g} s): "
+                        "no plan would travel")
     if nb.stale_after_s < 1.0 / c.rate_hz * c.publish_divisor:
         raise _KeyError("neighbours.stale_after_s", "must be at least one publish period "
                         f"(publish_divisor / rate_hz = {c.publish_divisor / c.rate_hz:g} s)")

@@ -10,17 +10,24 @@ Key expressions (all under `swarm/<swarm>/`):
     cmd/mission         MissionCmdMsg from the coordinator
 
 Why it is built like this:
-- Zenoh callbacks run on Zenoh's threads, so they ONLY decode, validate and swap a reference
-  into a latest-value slot under a lock held for microseconds. The control loop takes a
-  `snapshot(now_s)` once per tick and never waits on the network.
+- A neighbour's states arrive into a small ring that Zenoh keeps (`RingChannel`): no Python
+  runs per message. `snapshot(now_s)`, once per tick, takes each ring's samples and decodes only
+  the newest that fully validates; the guard against replays advances only on that one, and a
+  garbage sample never hides the last good one (the older samples still in the ring, then the
+  last accepted state). Older samples of that tick are only checked cheaply (so garbage is still
+  counted). The loop never waits on the network.
 - A drone subscribes per neighbour id (`subscribe_neighbours`), so its message load grows
   with its neighbours, not with the swarm. Health (1 Hz, with a coarse position) can be
   watched swarm-wide to find drones that come near.
-- Freshness is judged on the receiver's (injected) clock at receipt, never on the sender's
-  stamp. A neighbour is lost at once when its liveliness token goes away (clean exit, crash:
-  the TCP link drops; hung: the 1 s link lease expires), or when nothing came for lost_after_s.
+- A state's age is `now - (stamp + offset)`, the sender's stamp on our clock (agent.clock_offset
+  estimates each sender's offset as the lower envelope of receipt - stamp), never less than its
+  receipt age: it includes transit and queueing, and a skewed clock cannot make it look fresh.
+- Liveliness: a neighbour whose token goes is stale at once and lost `LIVELINESS_GRACE_S` later
+  (clean exit, crash: the link drops; hung: the 1 s link lease expires), unless a state it sent
+  after the token went arrives meanwhile: then its token flapped, and its data decides.
 - Every refused payload is dropped, counted per reason and logged (rate-limited); nothing
-  raised in a callback can reach Zenoh.
+  raised in a callback can reach Zenoh. Payload bytes and messages are counted per kind and
+  direction (`traffic()`).
 - A drone whose agent died stops publishing, but its autopilot holds it in the air: a drone
   that subscribes to it later would never hear of it. So every drone answers queries for the
   last state it holds of others (`agent/<id>/seen/<j>`, the message as received and its age),
@@ -41,9 +48,11 @@ from enum import Enum
 from types import MappingProxyType
 from typing import Any, Callable, Collection, Iterable, Mapping
 
+import numpy as np
 import zenoh
 
 from agent import wire
+from agent.clock_offset import ClockOffsets
 from agent.config import DroneConfig, NeighboursSection, ZenohSection
 from agent.wire import (
     COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, StateMsg, WireError,
@@ -103,23 +112,36 @@ def mission_key(swarm: str) -> str:
     return f"swarm/{swarm}/cmd/mission"
 
 
-#: A state message can be overtaken by its sender's liveliness loss (data and liveliness travel
-#: separately): one that arrives this soon after the token went was in flight and does not
-#: make the sender alive again; later messages do (the token may come back).
-LIVELINESS_IN_FLIGHT_S = 0.2
+#: How long a neighbour whose liveliness token went stays stale before it is lost, unless a
+#: state it sent after the token went arrives: long enough for a few of its states to come
+#: through (5 at 50 Hz), short against the lease (1 s) that tells a hung peer.
+LIVELINESS_GRACE_S = 0.1
+#: How many of a neighbour's newest states Zenoh holds between two ticks (a tick decodes the
+#: newest that validates): a garbage sample cannot hide a good one unless this many arrive
+#: between two ticks (a flood; Zenoh access control keeps unknown publishers off the keys).
+STATE_RING = 8
+#: Payload kinds counted by `traffic()`.
+KINDS = ("state", "health", "seen", "cmd")
+#: Arrival ages kept for `traffic()` (the newest, per kind of age).
+_AGE_RING = 4096
 
 
-def neighbour_status(age_s: float, received_s: float, live: tuple[bool, float] | None,
-                     stale_after_s: float, lost_after_s: float) -> NeighbourStatus:
-    """Fresh, stale or lost, on receipt age; lost at once when the liveliness token went after
-    the last message (``live``: (alive, when it last changed), None when never seen)."""
-    if live is not None and not live[0] and live[1] >= received_s - LIVELINESS_IN_FLIGHT_S:
+def neighbour_status(age_s: float, sent_s: float, live: tuple[bool, float] | None,
+                     stale_after_s: float, lost_after_s: float, now_s: float) -> NeighbourStatus:
+    """Fresh, stale or lost from the judged age, and the liveliness token.
+
+    ``sent_s``: when the state was sent, on our clock (stamp + offset, at most its receipt);
+    ``live``: (token present, when that last changed), None when never seen. A token that went
+    after the state was sent makes the neighbour stale at once and lost LIVELINESS_GRACE_S
+    later: it exited, crashed or hung (the lease), or its token flapped. A state sent after the
+    token went proves it alive: its age alone decides, so a flapping token costs nothing while
+    data flows.
+    """
+    if age_s > lost_after_s:
         return NeighbourStatus.LOST
-    if age_s <= stale_after_s:
-        return NeighbourStatus.FRESH
-    if age_s <= lost_after_s:
-        return NeighbourStatus.STALE
-    return NeighbourStatus.LOST
+    if live is not None and not live[0] and live[1] >= sent_s:
+        return NeighbourStatus.LOST if now_s - live[1] >= LIVELINESS_GRACE_S else NeighbourStatus.STALE
+    return NeighbourStatus.FRESH if age_s <= stale_after_s else NeighbourStatus.STALE
 
 
 class BusError(RuntimeError):
@@ -148,11 +170,33 @@ class NeighbourView:
     status: NeighbourStatus
     #: Latest accepted state (None: never heard). Still given when stale or lost, for logging.
     state: StateMsg | None
+    #: When a tick took it from the bus (receiver's clock; at most one tick after its arrival).
     received_s: float | None
-    #: now - received_s (inf if never heard). Clamped at 0 if the clock went backwards.
+    #: The judged age, what control uses: now - (stamp + the sender's clock offset), never less
+    #: than receipt_age_s; it includes transit and queueing (inf if never heard, >= 0).
     age_s: float
     #: Liveliness: True (token present), False (token gone), None (never seen).
     alive: bool | None
+    #: now - received_s (inf if never heard, >= 0).
+    receipt_age_s: float = math.inf
+    #: now - stamp: the true age only where sender and receiver share a clock (one host, or the
+    #: network lab's namespaces, which share CLOCK_MONOTONIC); meaningless across computers.
+    raw_age_s: float = math.inf
+
+
+_NEW_VIEW = NeighbourView.__new__
+_VIEW_SLOTS = tuple(getattr(NeighbourView, f).__set__ for f in NeighbourView.__slots__)  # type: ignore[attr-defined]
+
+
+def _view(drone_id: int, status: NeighbourStatus, state: StateMsg | None, received_s: float | None, age_s: float,
+          alive: bool | None, receipt_age_s: float, raw_age_s: float) -> NeighbourView:
+    """NeighbourView(...) for every neighbour of every tick: the slots' own setters, a frozen
+    dataclass's __init__ costs twice as much (object.__setattr__ per field)."""
+    v = _NEW_VIEW(NeighbourView)
+    s = _VIEW_SLOTS
+    s[0](v, drone_id); s[1](v, status); s[2](v, state); s[3](v, received_s)  # noqa: E702
+    s[4](v, age_s); s[5](v, alive); s[6](v, receipt_age_s); s[7](v, raw_age_s)  # noqa: E702
+    return v
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,7 +255,15 @@ class _BusBase:
         self._drop_log: dict[str, tuple[float, int]] = {}
         self._received = 0
         self._received_bytes = 0
+        #: [messages, payload bytes] per kind: what this process puts on the bus (each put once,
+        #: however many subscribers Zenoh copies it to) and what reaches it (dropped ones too).
+        self._tx = {k: [0, 0] for k in KINDS}
+        self._rx = {k: [0, 0] for k in KINDS}
+        self._started_s = clock()
         self._alive: dict[int, tuple[bool, float]] = {}
+        #: What a snapshot hands out of _dropped and _alive, made anew only after they change.
+        self._dropped_view: Mapping[str, int] | None = None
+        self._alive_view: tuple[dict[int, tuple[bool, float]], frozenset[int]] | None = None
         self._closed = False
         self._declared: list[Any] = []
         if session is None:
@@ -239,6 +291,7 @@ class _BusBase:
     def _drop(self, reason: str, key: str, detail: str = "") -> None:
         with self._lock:
             self._dropped[reason] = self._dropped.get(reason, 0) + 1
+            self._dropped_view = None
             now = time.monotonic()
             last, suppressed = self._drop_log.get(reason, (-1e18, 0))
             if now - last < DROP_LOG_PERIOD_S:
@@ -261,16 +314,22 @@ class _BusBase:
         with self._lock:
             was = self._alive.get(drone_id)
             self._alive[drone_id] = (alive, now)
+            self._alive_view = None
         if not alive:
             log.warning("drone %d liveliness token gone: marked lost", drone_id)
         elif was is not None and not was[0]:
             log.info("drone %d is back (liveliness token present)", drone_id)
 
     def _admit(self, key: str, key_id: int | None, payload: bytes, allowed: Collection[int], expect: MsgType,
-               max_plan_len: int = 200, replay_check: bool = True) -> tuple[Any, float] | None:
+               max_plan_len: int = 200, replay_check: bool = True, kind: str = "") -> tuple[Any, float] | None:
         """Decode + validate + replay check (off for a message retold from memory, which may be
-        one this bus took before); None if dropped (counted)."""
+        one this bus took before); None if dropped (counted). `kind`: count it as received."""
         now = self._clock()
+        if kind:
+            with self._lock:
+                rx = self._rx[kind]
+                rx[0] += 1
+                rx[1] += len(payload)
         try:
             if replay_check:
                 msg = self._receiver.accept(key_id, payload, allowed, expect=expect, max_plan_len=max_plan_len)
@@ -287,9 +346,19 @@ class _BusBase:
     # -- queries ---------------------------------------------------------------------------
 
     def received(self) -> tuple[int, int]:
-        """Messages and payload bytes accepted so far (what this drone decodes)."""
+        """Messages and payload bytes accepted so far (states: taken by a tick, or superseded in
+        its ring by a newer one that was)."""
         with self._lock:
             return self._received, self._received_bytes
+
+    def traffic(self) -> dict[str, Any]:
+        """Payload messages and bytes per kind, sent (`tx`: once per put, before Zenoh copies it
+        to each subscriber and adds its framing) and received (`rx`: dropped ones included),
+        over `window_s` since the bus started. For loop_stats.json and the lab's summary."""
+        with self._lock:
+            tx = {k: {"messages": v[0], "bytes": v[1]} for k, v in self._tx.items()}
+            rx = {k: {"messages": v[0], "bytes": v[1]} for k, v in self._rx.items()}
+        return {"window_s": self._clock() - self._started_s, "tx": tx, "rx": rx}
 
     def dropped(self) -> dict[str, int]:
         with self._lock:
@@ -338,7 +407,9 @@ def _parse_ids(parameters: str) -> list[int]:
 
 
 class SwarmBus(_BusBase):
-    """One drone's view of the swarm bus. Thread-safe; callbacks never block the loop."""
+    """One drone's view of the swarm bus. Thread-safe; callbacks never block the loop.
+
+    States are decoded by `snapshot()` (the loop's thread), newest first, once each."""
 
     def __init__(self, config: ZenohSection, swarm_name: str, own_id: int, allowed_ids: Collection[int],
                  clock: Callable[[], float], *, neighbours: NeighboursSection | None = None,
@@ -351,7 +422,15 @@ class SwarmBus(_BusBase):
         nb = neighbours or NeighboursSection()
         self.stale_after_s = nb.stale_after_s
         self.lost_after_s = nb.lost_after_s
+        self.plan_knot_spacing_s = nb.plan_knot_spacing_s
         self.max_plan_len = max_plan_len
+        self._offsets = ClockOffsets()
+        #: Serialises taking samples from the rings (the loop's snapshots, a seen query's answer).
+        self._take_lock = threading.Lock()
+        #: Arrival ages of the states taken (judged, and raw now - stamp), the newest _AGE_RING.
+        self._judged_ages = [0.0] * _AGE_RING
+        self._raw_ages = [0.0] * _AGE_RING
+        self._arrivals = 0
         self.coordinator_ids = frozenset(coordinator_ids)
         self._slots: dict[int, Received] = {}
         self._health: dict[int, Received] = {}
@@ -359,6 +438,8 @@ class SwarmBus(_BusBase):
         self._mission: Received | None = None
         self._mission_queue: deque[MissionCmdMsg] = deque(maxlen=cmd_queue_len)
         self._subs: dict[int, Any] = {}
+        #: _subs as (id, subscriber) sorted by id: what every snapshot walks.
+        self._sub_list: tuple[tuple[int, Any], ...] = ()
         self._subs_lock = threading.Lock()
         self._seq = {MsgType.STATE: 0, MsgType.HEALTH: 0}
         try:
@@ -408,7 +489,8 @@ class SwarmBus(_BusBase):
             added = sorted(wanted - set(self._subs))
             for drone_id in added:
                 self._subs[drone_id] = self.session.declare_subscriber(
-                    state_key(self.swarm, drone_id), self._guarded(self._state_callback(drone_id)))
+                    state_key(self.swarm, drone_id), zenoh.handlers.RingChannel(STATE_RING))
+            self._sub_list = tuple(sorted(self._subs.items()))
         if added:
             self._ask_seen(added)
 
@@ -416,18 +498,82 @@ class SwarmBus(_BusBase):
         with self._subs_lock:
             return frozenset(self._subs)
 
-    def _state_callback(self, drone_id: int) -> Callable[[zenoh.Sample], None]:
-        def on_state(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
-            got = self._admit(key, drone_id, payload, self.allowed_ids, MsgType.STATE, self.max_plan_len)
-            if got is None:
+    def _take(self, subs: Iterable[tuple[int, Any]]) -> None:
+        """Take every sample waiting in these rings; per drone, the newest that fully validates
+        (and is newer than its replay guard) becomes its slot. Older samples of the same take
+        only get `wire.check_frame`, so garbage is counted without decoding what is superseded."""
+        with self._take_lock:
+            waiting = []
+            for drone_id, sub in subs:
+                try:
+                    sample = sub.try_recv()
+                    if sample is None:
+                        continue
+                    samples = [sample]
+                    while (sample := sub.try_recv()) is not None:
+                        samples.append(sample)
+                except zenoh.ZError:  # undeclared meanwhile (unsubscribed): nothing to take
+                    continue
+                waiting.append((drone_id, samples))
+            if not waiting:
                 return
-            msg, now = got
+            now = self._clock()  # after the rings were emptied: no sample taken arrived later
+            allowed, max_len, expect, accept = self.allowed_ids, self.max_plan_len, MsgType.STATE, self._receiver.accept
+            arrived = nbytes = accepted = accepted_bytes = 0
+            taken = []
+            for drone_id, samples in waiting:
+                msg = None
+                for sample in reversed(samples):
+                    payload = sample.payload.to_bytes()
+                    size = len(payload)
+                    nbytes += size
+                    try:
+                        if msg is None:
+                            msg = accept(drone_id, payload, allowed, expect=expect, max_plan_len=max_len)
+                            taken.append((drone_id, msg, payload))
+                        else:
+                            wire.check_frame(drone_id, payload, allowed, expect, max_len)
+                    except WireError as exc:
+                        self._drop(exc.reason, state_key(self.swarm, drone_id), exc.detail)
+                        continue
+                    accepted += 1
+                    accepted_bytes += size
+                arrived += len(samples)
+            for drone_id, msg, _ in taken:
+                age = now - msg.stamp_s
+                offset = self._offsets.observe(drone_id, msg.boot_id, msg.stamp_s, now)
+                k = self._arrivals % _AGE_RING
+                self._judged_ages[k] = age - offset if age > offset else 0.0
+                self._raw_ages[k] = age
+                self._arrivals += 1
             with self._lock:
-                if drone_id in self._subs:  # a late callback after unsubscribe must not refill the slot
-                    self._slots[drone_id] = Received(msg, now, payload)
-        return on_state
+                rx = self._rx["state"]
+                rx[0] += arrived
+                rx[1] += nbytes
+                self._received += accepted
+                self._received_bytes += accepted_bytes
+                slots, subscribed = self._slots, self._subs
+                for drone_id, msg, payload in taken:
+                    mine = slots.get(drone_id)
+                    # a late take after unsubscribe must not refill the slot; an answer from memory
+                    # that is newer stays
+                    if drone_id in subscribed and (mine is None or mine.received_s <= now):
+                        slots[drone_id] = Received(msg, now, payload)
+
+    def traffic(self) -> dict[str, Any]:
+        """`_BusBase.traffic()`, plus the ages of the states taken, on arrival (ms): judged
+        (now - stamp - offset) and raw (now - stamp: the true age where sender and receiver share
+        a clock, as in the network lab)."""
+        out = super().traffic()
+        with self._take_lock:
+            n = min(self._arrivals, _AGE_RING)
+            ages = np.array((self._judged_ages[:n], self._raw_ages[:n])) * 1e3
+        out["arrival_age_ms"] = {
+            name: ({"n": n, "p50": float(np.percentile(row, 50)), "p99": float(np.percentile(row, 99)),
+                    "max": float(row.max())} if n else {"n": 0})
+            for name, row in zip(("judged", "raw"), ages)
+        }
+        return out
 
     def _ask_seen(self, ids: Iterable[int]) -> None:
         """Ask every drone for the last state it holds of these (answers: `_on_seen_reply`)."""
@@ -439,14 +585,24 @@ class SwarmBus(_BusBase):
             self._drop("query_error", "seen", repr(exc))
 
     def _on_seen_query(self, query: zenoh.Query) -> None:
-        """Answer with the last state held of each drone asked for (none of our own)."""
+        """Answer with the last state held of each drone asked for (none of our own), taking
+        what waits in their rings first: the answer is the newest this drone has."""
         wanted = _parse_ids(str(query.parameters))
+        with self._subs_lock:
+            subs = [(i, self._subs[i]) for i in wanted if i in self._subs]
+        self._take(subs)
         now = self._clock()
         with self._lock:
             held = [(i, self._slots[i]) for i in wanted if i in self._slots and self._slots[i].payload is not None]
         for drone_id, rec in held:
-            query.reply(seen_key(self.swarm, self.own_id, drone_id), rec.payload,
-                        attachment=_SEEN_AGE.pack(max(0.0, now - rec.received_s)))
+            offset = self._offsets.offset_s(drone_id, rec.msg.boot_id)  # its judged age, as the loop sees it
+            sent = rec.received_s if offset is None else min(rec.received_s, rec.msg.stamp_s + offset)
+            attachment = _SEEN_AGE.pack(max(0.0, now - sent))
+            query.reply(seen_key(self.swarm, self.own_id, drone_id), rec.payload, attachment=attachment)
+            with self._lock:
+                tx = self._tx["seen"]
+                tx[0] += 1
+                tx[1] += len(rec.payload) + len(attachment)
 
     def _on_seen_reply(self, reply: zenoh.Reply) -> None:
         """Take another drone's memory of a drone only where it is newer than ours."""
@@ -472,7 +628,7 @@ class SwarmBus(_BusBase):
                 return  # not wanted any more, or we know something as new
         payload = sample.payload.to_bytes()
         got = self._admit(key, drone_id, payload, self.allowed_ids, MsgType.STATE, self.max_plan_len,
-                          replay_check=False)
+                          replay_check=False, kind="seen")
         if got is None:
             return
         with self._lock:
@@ -489,7 +645,7 @@ class SwarmBus(_BusBase):
         if drone_id is None:
             self._drop("bad_key", key)
             return
-        got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, MsgType.HEALTH)
+        got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, MsgType.HEALTH, kind="health")
         if got is not None:
             with self._lock:
                 self._health[drone_id] = Received(*got)
@@ -501,7 +657,7 @@ class SwarmBus(_BusBase):
         if expect is None or key.count("/") != 3:
             self._drop("bad_key", key, "not cmd/reference or cmd/mission")
             return
-        got = self._admit(key, None, sample.payload.to_bytes(), self.coordinator_ids, expect)
+        got = self._admit(key, None, sample.payload.to_bytes(), self.coordinator_ids, expect, kind="cmd")
         if got is None:
             return
         msg, now = got
@@ -525,28 +681,43 @@ class SwarmBus(_BusBase):
     # -- the loop's view -------------------------------------------------------------------
 
     def snapshot(self, now_s: float | None = None) -> NeighbourSnapshot:
-        """Classify every subscribed neighbour at now_s (default: the bus clock)."""
+        """Take what arrived, then classify every subscribed neighbour at now_s (default: the
+        bus clock) on its judged age and liveliness (`neighbour_status`)."""
+        subs = self._sub_list
+        self._take(subs)
         now = self._clock() if now_s is None else now_s
-        with self._subs_lock:
-            ids = tuple(sorted(self._subs))
         with self._lock:
-            slots = {i: self._slots.get(i) for i in ids}
-            alive = dict(self._alive)
-            dropped = MappingProxyType(dict(self._dropped))
+            slots = [(i, self._slots.get(i)) for i, _ in subs]
+            if self._alive_view is None:
+                alive = dict(self._alive)
+                self._alive_view = (alive, frozenset(i for i, (a, _) in alive.items() if a))
+            alive, alive_ids = self._alive_view
+            if self._dropped_view is None:
+                self._dropped_view = MappingProxyType(dict(self._dropped))
+            dropped = self._dropped_view
             received = self._received
+        offset_of = self._offsets.offset_s
+        stale_after_s, lost_after_s = self.stale_after_s, self.lost_after_s
         views: dict[int, NeighbourView] = {}
-        for i in ids:
-            slot = slots[i]
+        for i, slot in slots:
             live = alive.get(i)
             alive_flag = None if live is None else live[0]
             if slot is None:
-                views[i] = NeighbourView(i, NeighbourStatus.LOST, None, None, float("inf"), alive_flag)
+                views[i] = _view(i, NeighbourStatus.LOST, None, None, math.inf, alive_flag, math.inf, math.inf)
                 continue
-            age = max(0.0, now - slot.received_s)
-            status = neighbour_status(age, slot.received_s, live, self.stale_after_s, self.lost_after_s)
-            views[i] = NeighbourView(i, status, slot.msg, slot.received_s, age, alive_flag)
-        return NeighbourSnapshot(now, MappingProxyType(views), dropped, received,
-                                 frozenset(i for i, (a, _) in alive.items() if a))
+            msg, received_s = slot.msg, slot.received_s
+            offset = offset_of(i, msg.boot_id)
+            # when it was sent, on our clock: never after its receipt (an answer from another
+            # drone's memory, of a boot we never heard, has only its receipt)
+            sent = received_s if offset is None or msg.stamp_s + offset > received_s else msg.stamp_s + offset
+            age = now - sent
+            if age < 0.0:
+                age = 0.0  # the clock went backwards (an injected one): never negative
+            receipt_age = now - received_s
+            status = neighbour_status(age, sent, live, stale_after_s, lost_after_s, now)
+            views[i] = _view(i, status, msg, received_s, age, alive_flag,
+                             receipt_age if receipt_age > 0.0 else 0.0, now - msg.stamp_s)
+        return NeighbourSnapshot(now, MappingProxyType(views), dropped, received, alive_ids)
 
     def latest_reference(self) -> ReferenceMsg | None:
         with self._lock:
@@ -570,29 +741,32 @@ class SwarmBus(_BusBase):
 
     # -- publishing (the loop's thread) ----------------------------------------------------
 
-    def _publish(self, pub: Any, mtype: MsgType, msg: Any) -> bool:
+    def _publish(self, pub: Any, mtype: MsgType, msg: Any, kind: str) -> bool:
         if self._closed:
             return False
         self._seq[mtype] += 1
         try:
             payload = wire.encode(msg, sender_id=self.own_id, boot_id=self.boot_id, seq=self._seq[mtype],
-                                  max_plan_len=self.max_plan_len)
+                                  max_plan_len=self.max_plan_len, knot_spacing_s=self.plan_knot_spacing_s)
         except WireError as exc:
             self._drop(f"encode_{exc.reason}", f"own {mtype.name.lower()}", exc.detail)
             return False
         try:
-            pub.put(payload)
+            pub.put(payload)  # the encoder's one bytes object; Zenoh copies it once into its own buffer
         except Exception as exc:  # noqa: BLE001 - a closed session must not kill the loop
             self._drop("publish_error", f"own {mtype.name.lower()}", repr(exc))
             return False
+        tx = self._tx[kind]  # the loop's thread only
+        tx[0] += 1
+        tx[1] += len(payload)
         return True
 
     def publish_state(self, msg: StateMsg) -> bool:
         """Publish own state+plan. sender_id, boot_id and seq are set by the bus. False if refused."""
-        return self._publish(self._state_pub, MsgType.STATE, msg)
+        return self._publish(self._state_pub, MsgType.STATE, msg, "state")
 
     def publish_health(self, msg: HealthMsg) -> bool:
-        return self._publish(self._health_pub, MsgType.HEALTH, msg)
+        return self._publish(self._health_pub, MsgType.HEALTH, msg, "health")
 
 
 class Coordinator(_BusBase):
@@ -642,7 +816,8 @@ class Coordinator(_BusBase):
             if drone_id is None:
                 self._drop("bad_key", key)
                 return
-            got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, mtype, 1000)
+            got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, mtype, 1000,
+                              kind="state" if mtype == MsgType.STATE else "health")
             if got is not None:
                 with self._lock:
                     into[drone_id] = Received(*got)
@@ -652,6 +827,10 @@ class Coordinator(_BusBase):
         self._seq[mtype] += 1
         payload = wire.encode(msg, sender_id=self.sender_id, boot_id=self.boot_id, seq=self._seq[mtype])
         pub.put(payload)
+        with self._lock:
+            tx = self._tx["cmd"]
+            tx[0] += 1
+            tx[1] += len(payload)
 
     def publish_reference(self, centre_ned_m: tuple[float, float], altitude_m: float, heading_deg: float,
                           shape: str, spacing_m: float, speed_m_s: float = 0.0,

@@ -155,6 +155,7 @@ class Agent:
                 "vehicle_response": self.response_model.summary(),
                 "model_rebuilds": self.step.rebuilds,
                 "bus_counters": dict(self.bus.dropped()) if hasattr(self.bus, "dropped") else {},
+                "bus_traffic": self.bus.traffic() if hasattr(self.bus, "traffic") else None,
             }
         )
         self.stats_path.parent.mkdir(parents=True, exist_ok=True)

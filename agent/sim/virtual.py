@@ -110,9 +110,11 @@ class VirtualFc:
 class VirtualBus:
     """One drone's swarm bus: latest-value slots fed through the real wire format, after a delay.
 
-    Classified as `SwarmBus.snapshot` does: fresh up to `stale_after_s` after receipt, stale up to
-    `lost_after_s`, then lost; lost at once when the sender's liveliness token went after its
-    last message. Unsubscribing drops the slot (as `SwarmBus.subscribe_neighbours` does).
+    Classified as `SwarmBus.snapshot` does (`neighbour_status`): fresh up to `stale_after_s`,
+    stale up to `lost_after_s`, then lost; stale at once and lost shortly after when the
+    sender's liveliness token went after its last message. One clock and a fixed delay: the
+    receipt age is the judged age (the real bus's `now - (stamp + offset)`). Unsubscribing
+    drops the slot (as `SwarmBus.subscribe_neighbours` does).
     """
 
     def __init__(self, own_id: int, ids: tuple[int, ...], network: "Network", *, stale_after_s: float = 0.15,
@@ -170,8 +172,8 @@ class VirtualBus:
                 continue
             msg, received = self.slots[i]
             age = max(0.0, now_s - received)
-            status = neighbour_status(age, received, token, self.stale_after_s, self.lost_after_s)
-            views[i] = NeighbourView(i, status, msg, received, age, alive_flag)
+            status = neighbour_status(age, received, token, self.stale_after_s, self.lost_after_s, now_s)
+            views[i] = NeighbourView(i, status, msg, received, age, alive_flag, age, now_s - msg.stamp_s)
         return NeighbourSnapshot(now_s, views, {}, 0, frozenset(i for i, (a, _) in alive.items() if a))
 
     def latest_reference(self):

@@ -1,13 +1,17 @@
-"""Fault: a neighbour whose clock is 1 s off (real Zenoh sessions on loopback, multicast off).
+"""Fault: a neighbour whose clock is off, by 1 s or 1000 s (real Zenoh sessions on loopback,
+multicast off).
 
-Freshness must be judged on the RECEIVER's clock at receipt and on sequence numbers, never on
-the sender's stamp: a sender 1 s ahead must not make its data look fresh for longer, a sender
-1 s behind must not make fresh data look stale, a message with an old stamp but a new seq is
-accepted, and a replayed seq is dropped (and counted) whatever its stamp says.
+A state's age is judged on its sender's stamp corrected by the sender's clock offset, which the
+receiver estimates (the lower envelope of receipt - stamp, agent.clock_offset): a sender ahead
+must not make its data look fresh for longer, a sender behind must not make fresh data look
+stale, whatever the skew. The sequence number decides what is accepted: a message with an old
+stamp but a new seq is accepted (and judged as old as its stamp says), and a replayed seq is
+dropped (and counted) whatever its stamp says.
 
 The sender is a raw Zenoh session writing wire-encoded StateMsg payloads itself, so the test
-controls stamp, boot id and seq exactly; the receiver is the product's `SwarmBus` with an
-injected clock (receipt stamps and classification are then deterministic).
+controls stamp, boot id and seq exactly; its clock is the receiver's injected clock plus the
+skew (both advance together, as two real clocks do); the receiver is the product's `SwarmBus`
+with that injected clock (receipt times and classification are then deterministic).
 """
 
 from __future__ import annotations
@@ -57,7 +61,7 @@ def wait_for(pred: Callable[[], object], timeout_s: float = 10.0) -> object:
 def _state(x: float, stamp_s: float) -> StateMsg:
     return StateMsg(
         sender_id=SENDER, seq=0, stamp_s=stamp_s, pos_ned_m=(x, 0.0, -5.0), vel_ned_m_s=(0.0, 0.0, 0.0),
-        plan_dt_s=0.05, plan_pos_ned_m=W.plan_from_array(np.full((5, 3), x)), phase=WirePhase.FLY,
+        plan_dt_s=0.05, plan_pos_ned_m=np.full((5, 3), x), phase=WirePhase.FLY,
         mode=ControlMode.MPC,
     )
 
@@ -93,45 +97,57 @@ def _put_until_seen(raw: zenoh.Session, bus: SwarmBus, payload: bytes, x: float)
     raise AssertionError(f"state x={x} never arrived")
 
 
-@pytest.mark.parametrize("offset_s", [+1.0, -1.0], ids=["sender-clock-1s-ahead", "sender-clock-1s-behind"])
-def test_freshness_is_judged_on_receipt_time_not_on_a_skewed_sender_stamp(link, offset_s: float) -> None:
+@pytest.mark.parametrize("offset_s", [+1.0, -1.0, +1000.0, -1000.0],
+                         ids=["sender-clock-1s-ahead", "sender-clock-1s-behind", "1000s-ahead", "1000s-behind"])
+def test_freshness_is_judged_right_whatever_the_sender_clock_skew(link, offset_s: float) -> None:
     raw, bus, clock = link
-    sender_now = time.monotonic()  # the sender's own clock; its stamps are this + the skew
-    got = _put_until_seen(raw, bus, W.encode(_state(1.0, sender_now + offset_s), sender_id=SENDER,
-                                             boot_id=BOOT, seq=1), 1.0)
-    assert got.stamp_s == pytest.approx(sender_now + offset_s)  # the skewed stamp really went over the wire
+    sender = lambda: clock.t + offset_s  # noqa: E731 - the sender's own clock: ours plus the skew
+    got = _put_until_seen(raw, bus, W.encode(_state(1.0, sender()), sender_id=SENDER, boot_id=BOOT, seq=1), 1.0)
+    assert got.stamp_s == pytest.approx(clock.t + offset_s)  # the skewed stamp really went over the wire
     snap = bus.snapshot(clock.t)
     view = snap.neighbours[SENDER]
-    assert view.received_s == clock.t  # stamped on arrival with the receiver's clock
+    assert view.received_s == clock.t  # taken with the receiver's clock
     assert view.status == NeighbourStatus.FRESH and view.age_s == 0.0
-    # Ageing follows the receiver's clock only: the same thresholds whichever way the sender is off.
+    # Ageing: the same thresholds whichever way the sender is off.
     assert bus.snapshot(clock.t + STALE_AFTER_S * 0.9).neighbours[SENDER].status == NeighbourStatus.FRESH
     assert bus.snapshot(clock.t + 0.5).neighbours[SENDER].status == NeighbourStatus.STALE
     assert bus.snapshot(clock.t + LOST_AFTER_S + 0.01).neighbours[SENDER].status == NeighbourStatus.LOST
-    # A fresh message (new seq) with the skewed clock is fresh again at once, on the receiver's clock.
+    # 5 s later on both clocks, a new state: fresh again at once.
     clock.t += 5.0
-    _put_until_seen(raw, bus, W.encode(_state(2.0, time.monotonic() + offset_s), sender_id=SENDER,
-                                       boot_id=BOOT, seq=2), 2.0)
+    _put_until_seen(raw, bus, W.encode(_state(2.0, sender()), sender_id=SENDER, boot_id=BOOT, seq=2), 2.0)
     v = bus.snapshot(clock.t).neighbours[SENDER]
-    assert v.status == NeighbourStatus.FRESH and v.received_s == clock.t
+    assert v.status == NeighbourStatus.FRESH and v.received_s == clock.t and v.age_s == 0.0
+    # A state stamped now that arrives 2 s later (it waited in a queue) is lost on arrival,
+    # though it has just been received; 0.5 s late, stale.
+    for late_s, want in ((0.5, NeighbourStatus.STALE), (2.0, NeighbourStatus.LOST)):
+        stamp = sender()
+        clock.t += late_s
+        x = 3.0 + late_s
+        _put_until_seen(raw, bus, W.encode(_state(x, stamp), sender_id=SENDER, boot_id=BOOT,
+                                           seq=3 if late_s < 1 else 4), x)
+        v = bus.snapshot(clock.t).neighbours[SENDER]
+        assert v.receipt_age_s == 0.0 and v.age_s == pytest.approx(late_s) and v.status == want
 
 
 def test_old_stamp_new_seq_is_accepted_and_a_replayed_seq_is_dropped(link) -> None:
     raw, bus, clock = link
-    t = time.monotonic()
+    t = clock.t + 7.0  # the sender's clock is 7 s ahead
     _put_until_seen(raw, bus, W.encode(_state(1.0, t), sender_id=SENDER, boot_id=BOOT, seq=10), 1.0)
     replays_before = bus.dropped().get("replayed", 0)
-    # Stamp 1 s in the past (a sender whose clock is behind) but the next seq: accepted, fresh.
+    # 0.05 s later, the next seq with a stamp 1 s in the past (the sender's clock went back,
+    # or the state was a second old when sent): accepted, and judged as old as its stamp says.
     clock.t += 0.05
     got = _put_until_seen(raw, bus, W.encode(_state(2.0, t - 1.0), sender_id=SENDER, boot_id=BOOT, seq=11), 2.0)
     assert got.seq == 11 and got.stamp_s == pytest.approx(t - 1.0)
     v = bus.snapshot(clock.t).neighbours[SENDER]
-    assert v.status == NeighbourStatus.FRESH and v.received_s == clock.t
+    assert v.received_s == clock.t and v.age_s == pytest.approx(1.05) and v.status == NeighbourStatus.LOST
     # A replayed seq with a NEWER stamp (+1 s, and different content): dropped, counted, slot unchanged.
     raw.put(state_key(SWARM, SENDER), W.encode(_state(9.0, t + 1.0), sender_id=SENDER, boot_id=BOOT, seq=11))
     raw.put(state_key(SWARM, SENDER), W.encode(_state(9.0, t + 1.0), sender_id=SENDER, boot_id=BOOT, seq=10))
-    wait_for(lambda: bus.dropped().get("replayed", 0) >= replays_before + 2)
+    wait_for(lambda: bus.snapshot(clock.t) and bus.dropped().get("replayed", 0) >= replays_before + 2)
     v = bus.snapshot(clock.t).neighbours[SENDER]
     assert v.state is not None and v.state.seq == 11 and v.state.pos_ned_m[0] == 2.0
     # And the stream still flows afterwards.
-    _put_until_seen(raw, bus, W.encode(_state(3.0, t - 1.0), sender_id=SENDER, boot_id=BOOT, seq=12), 3.0)
+    clock.t += 0.02
+    _put_until_seen(raw, bus, W.encode(_state(3.0, t + 0.07), sender_id=SENDER, boot_id=BOOT, seq=12), 3.0)
+    assert bus.snapshot(clock.t).neighbours[SENDER].status == NeighbourStatus.FRESH

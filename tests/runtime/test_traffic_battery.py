@@ -17,7 +17,7 @@ from agent import wire
 from agent.runtime.clock import VirtualClock
 from agent.sim import traffic
 from agent.sim.virtual import Network, VirtualBus, health_tick, mission_tick
-from agent.swarm_bus import NeighbourStatus
+from agent.swarm_bus import LIVELINESS_GRACE_S, NeighbourStatus
 
 QUICK = {
     "headon_pair_held": lambda: traffic.head_on(1),
@@ -123,8 +123,9 @@ def test_when_the_goals_are_given_every_drone_near_another_still_hears_it() -> N
 
 @pytest.mark.parametrize("liveliness", ["silent", "token gone"])
 def test_the_virtual_bus_loses_a_silent_drone_like_the_swarm_bus(liveliness: str) -> None:
-    """Stale after stale_after_s, lost after lost_after_s; lost at once when its liveliness token
-    goes after its last message (agent.swarm_bus.SwarmBus.snapshot)."""
+    """Stale after stale_after_s, lost after lost_after_s; stale at once and lost
+    LIVELINESS_GRACE_S later when its liveliness token goes after its last message
+    (agent.swarm_bus.SwarmBus.snapshot)."""
     clock = VirtualClock(start_s=0.0)
     net = Network()
     ids = (1, 2)
@@ -139,7 +140,8 @@ def test_the_virtual_bus_loses_a_silent_drone_like_the_swarm_bus(liveliness: str
     assert status(0.1) == NeighbourStatus.FRESH
     if liveliness == "token gone":
         net.drop_liveliness(2, 0.3)
-        assert status(0.3) == NeighbourStatus.LOST
+        assert status(0.3) == NeighbourStatus.STALE
+        assert status(0.3 + LIVELINESS_GRACE_S) == NeighbourStatus.LOST
         return
     assert status(0.5) == NeighbourStatus.STALE
     assert status(1.02) == NeighbourStatus.LOST

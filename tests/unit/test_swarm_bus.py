@@ -50,7 +50,7 @@ def wait_for(pred: Callable[[], object], timeout_s: float = 5.0) -> object:
 def _state(x: float = 1.0, **kw: object) -> StateMsg:
     base: dict[str, object] = dict(
         sender_id=0, seq=0, stamp_s=time.monotonic(), pos_ned_m=(x, 2.0, -5.0), vel_ned_m_s=(0.1, 0.0, 0.0),
-        plan_dt_s=0.05, plan_pos_ned_m=W.plan_from_array(np.full((20, 3), x)), phase=WirePhase.FLY,
+        plan_dt_s=0.05, plan_pos_ned_m=np.full((20, 3), x), phase=WirePhase.FLY,
         mode=ControlMode.MPC,
     )
     base.update(kw)
@@ -90,6 +90,12 @@ def net() -> Iterator[Net]:
     n = Net()
     yield n
     n.close()
+
+
+def _dropped(bus: SwarmBus) -> dict[str, int]:
+    """Drops so far, after a tick's snapshot: states are validated when a tick takes them."""
+    bus.snapshot()
+    return bus.dropped()
 
 
 def _connected(a: SwarmBus, b: SwarmBus) -> None:
@@ -138,7 +144,9 @@ def test_state_round_trip_between_two_sessions(net: Net) -> None:
     sent = _state(3.5)
     got = _publish_until(a, b, sent)
     assert got.sender_id == 1 and got.boot_id == a.boot_id and got.seq >= 1
-    assert got.pos_ned_m == sent.pos_ned_m and np.array_equal(got.plan_pos_ned_m, sent.plan_pos_ned_m)
+    want = W.quantise_state(sent)  # what travels: float32 position, the plan in 10 knots of 0.1 s, to the cm
+    assert got.pos_ned_m == want.pos_ned_m and np.array_equal(got.plan_pos_ned_m, want.plan_pos_ned_m)
+    assert got.plan_dt_s == 0.1 and got.plan_pos_ned_m.shape == (10, 3)
     snap = b.snapshot()
     assert snap.neighbours[1].status == NeighbourStatus.FRESH and snap.neighbours[1].alive is True
     assert snap.fresh_ids == (1,) and snap.usable_ids == (1,) and snap.lost_ids == ()
@@ -181,7 +189,7 @@ def test_garbage_is_dropped_and_counted_and_valid_traffic_continues(net: Net) ->
     for g in garbage:
         raw.put(key, g)
     raw.put(f"swarm/{SWARM}/cmd/nonsense", b"x")
-    wait_for(lambda: sum(b.dropped().values()) >= len(garbage) + 1)
+    wait_for(lambda: sum(_dropped(b).values()) >= len(garbage) + 1)
     d = b.dropped()
     assert d.get("bad_magic", 0) >= 2 and d.get("bad_version") == 1 and d.get("truncated", 0) >= 2
     assert d.get("trailing_bytes") == 1 and d.get("bad_type") == 1 and d.get("bad_key") == 1
@@ -195,7 +203,7 @@ def test_spoofed_sender_is_dropped_and_counted(net: Net) -> None:
     b.subscribe_neighbours([3])
     spoof = W.encode(_state(9.0), sender_id=3, boot_id=1, seq=1)  # valid payload from "3" ...
     deadline = time.monotonic() + 5
-    while b.dropped().get("id_mismatch", 0) == 0 and time.monotonic() < deadline:
+    while _dropped(b).get("id_mismatch", 0) == 0 and time.monotonic() < deadline:
         raw.put(state_key(SWARM, 2), spoof)  # ... on drone 2's key: b does not subscribe to itself
         raw.put(state_key(SWARM, 3), W.encode(_state(9.0), sender_id=2, boot_id=1, seq=1))  # "2" on 3's key
         time.sleep(0.02)
@@ -218,7 +226,7 @@ def test_replayed_and_old_sequence_numbers_are_dropped(net: Net) -> None:
         old = captured[0]
         raw.put(state_key(SWARM, 1), old)  # replay an old message
         raw.put(state_key(SWARM, 1), W.encode(_state(5.0), sender_id=1, boot_id=a.boot_id, seq=latest.seq))
-        wait_for(lambda: b.dropped().get("replayed", 0) >= 2)
+        wait_for(lambda: _dropped(b).get("replayed", 0) >= 2)
         assert b.snapshot().neighbours[1].state.seq == latest.seq
         assert b.snapshot().neighbours[1].state.pos_ned_m[0] == 2.0
     finally:
@@ -501,3 +509,186 @@ def test_a_broken_json5_file_is_a_clear_error(tmp_path) -> None:  # type: ignore
     bad.write_text("{ mode: 'peer', lease: }")
     with pytest.raises(ValueError, match="zenoh refused the config"):
         build_zenoh_config(ZenohSection(config_file=str(bad)))
+
+
+# ----------------------------------------------------------------------------- taking samples
+
+
+class _Payload:
+    def __init__(self, raw: bytes) -> None:
+        self.raw = raw
+
+    def to_bytes(self) -> bytes:
+        return self.raw
+
+
+class _Sample:
+    def __init__(self, raw: bytes) -> None:
+        self.payload = _Payload(raw)
+
+
+class _Ring:
+    """Stands in for Zenoh's RingChannel handler: samples in arrival order, taken oldest first."""
+
+    def __init__(self, *payloads: bytes) -> None:
+        self.samples = [_Sample(p) for p in payloads]
+
+    def try_recv(self) -> _Sample | None:
+        return self.samples.pop(0) if self.samples else None
+
+
+def _nan_state(seq: int, boot: int) -> bytes:
+    """A state that passes every byte-level check (its frame) but carries NaN: found only by decoding."""
+    raw = bytearray(W.encode(_state(9.0), sender_id=1, boot_id=boot, seq=seq))
+    struct.pack_into("<f", raw, W.HEADER_SIZE, math.nan)
+    return bytes(raw)
+
+
+def test_a_tick_takes_the_newest_good_state_and_garbage_behind_it_moves_nothing(net: Net) -> None:
+    """The newest samples in a neighbour's ring are garbage: a frame-valid NaN with the highest
+    sequence number possible, then bytes that are not ours. The good state before them is taken,
+    both are counted, and the guard did not move: the real sender's next state is accepted."""
+    b = net.bus(2)
+    b.subscribe_neighbours([1])
+    boot = 0xB007
+    good = W.encode(_state(1.0), sender_id=1, boot_id=boot, seq=5)
+    ring = _Ring(W.encode(_state(0.5), sender_id=1, boot_id=boot, seq=4), good, _nan_state(2**32 - 1, boot),
+                 b"hello")
+    b._take([(1, ring)])
+    view = b.snapshot().neighbours[1]
+    assert view.state is not None and view.state.seq == 5 and view.state.pos_ned_m[0] == 1.0
+    assert b.dropped() == {"bad_magic": 1, "non_finite": 1}  # the superseded seq 4 is not a drop
+    assert b.received()[0] == 2  # seq 5 taken, seq 4 superseded by it
+    b._take([(1, _Ring(W.encode(_state(2.0), sender_id=1, boot_id=boot, seq=6)))])
+    assert b.snapshot().neighbours[1].state.seq == 6  # the NaN's 2**32 - 1 never reached the guard
+    # A ring of garbage only: the last good state stays, and every piece is counted.
+    b._take([(1, _Ring(_nan_state(7, boot), b"SW\x05", b"SW\x04" + good[3:]))])
+    assert b.snapshot().neighbours[1].state.seq == 6
+    assert b.dropped() == {"bad_magic": 1, "non_finite": 2, "truncated": 1, "bad_version": 1}
+    rx = b.traffic()["rx"]["state"]
+    assert rx["messages"] == 8 and rx["bytes"] == 3 * 119 + len(_nan_state(7, boot)) * 2 + 5 + 3 + 119
+
+
+def test_garbage_on_the_key_never_hides_the_last_good_state_over_zenoh(net: Net) -> None:
+    a, b = net.bus(1), net.bus(2)
+    raw = net.raw()
+    _connected(a, b)
+    b.subscribe_neighbours([1])
+    first = _publish_until(a, b, _state(1.0))
+    for _ in range(5):
+        raw.put(state_key(SWARM, 1), _nan_state(2**32 - 1, a.boot_id))  # newer, hostile, same boot
+    wait_for(lambda: _dropped(b).get("non_finite", 0) >= 5)
+    assert b.snapshot().neighbours[1].state.seq == first.seq  # still the good one
+    got = _publish_until(a, b, _state(3.0)) and _arrived(b, 1, lambda m: m.pos_ned_m[0] == 3.0)
+    assert got.seq > first.seq and b.dropped().get("replayed", 0) == 0  # the real drone is not locked out
+
+
+def test_bytes_and_messages_are_counted_per_kind(net: Net) -> None:
+    a, b = net.bus(1), net.bus(2, watch_health=True)
+    _connected(a, b)
+    b.subscribe_neighbours([1])
+    _publish_until(a, b, _state(1.0))
+    sent_states = a.traffic()["tx"]["state"]["messages"]
+    assert a.publish_health(HealthMsg(0, 0, 0.0, tick_rate_hz=50.0))
+    wait_for(lambda: 1 in b.latest_health())
+    t_a, t_b = a.traffic(), b.traffic()
+    assert t_a["tx"]["state"] == {"messages": sent_states, "bytes": 119 * sent_states}
+    assert t_a["tx"]["health"] == {"messages": 1, "bytes": 128}
+    assert t_b["rx"]["health"] == {"messages": 1, "bytes": 128}
+    assert 1 <= t_b["rx"]["state"]["messages"] <= sent_states and t_b["rx"]["state"]["bytes"] % 119 == 0
+    assert t_b["tx"]["state"]["messages"] == 0 and t_a["window_s"] > 0.0
+    assert t_b["arrival_age_ms"]["raw"]["n"] >= 1 and 0.0 <= t_b["arrival_age_ms"]["judged"]["max"] < 1e3
+
+
+# ----------------------------------------------------------------------------- honest age
+
+
+class _Sender:
+    """A raw Zenoh session publishing drone 1's states with stamps from its own clock: the
+    receiver's injected clock plus a skew, so the test says exactly when each state was sent."""
+
+    def __init__(self, net: Net, clock: FakeClock, skew_s: float, boot: int = 0xA1) -> None:
+        self.session, self.clock, self.skew_s, self.boot, self.seq = net.raw(), clock, skew_s, boot, 0
+        self.token = self.session.liveliness().declare_token(f"swarm/{SWARM}/agent/1/alive")
+
+    def put(self, x: float, sent_at: float | None = None) -> bytes:
+        self.seq += 1
+        stamp = (self.clock.t if sent_at is None else sent_at) + self.skew_s
+        raw = W.encode(_state(x, stamp_s=stamp), sender_id=1, boot_id=self.boot, seq=self.seq)
+        self.session.put(state_key(SWARM, 1), raw)
+        return raw
+
+
+def _until_taken(bus: SwarmBus, x: float, put: Callable[[], object] | None = None) -> None:
+    """Wait (re-putting if asked) until the receiver's slot holds the state at x."""
+    def check() -> bool:
+        if put is not None:
+            put()
+        time.sleep(0.01)
+        v = bus.snapshot(bus._clock()).neighbours[1]
+        return v.state is not None and v.state.pos_ned_m[0] == x
+    wait_for(check, timeout_s=10.0)
+
+
+@pytest.mark.parametrize("skew_s", [0.0, 1000.0, -1000.0])
+def test_a_state_held_back_in_a_queue_is_judged_by_its_stamp(net: Net, skew_s: float) -> None:
+    """Sender clock 1000 s off either way: judged right. A state held 2 s (0.5 s) before it
+    arrives is lost (stale) on arrival, though its receipt age is 0."""
+    clock = FakeClock(100.0)
+    b = net.bus(2, clock=clock, neighbours=NeighboursSection(stale_after_s=0.15, lost_after_s=1.0))
+    b.subscribe_neighbours([1])
+    tx = _Sender(net, clock, skew_s)
+    wait_for(lambda: 1 in b.alive_ids())
+    _until_taken(b, 1.0, lambda: tx.put(1.0))  # on time: fixes the offset (skew + ~0 transit)
+    v = b.snapshot(clock.t).neighbours[1]
+    assert v.status == NeighbourStatus.FRESH and v.age_s == 0.0 and v.raw_age_s == pytest.approx(-skew_s)
+    for held_s, want in ((0.5, NeighbourStatus.STALE), (2.0, NeighbourStatus.LOST)):
+        sent = clock.t
+        tx.put(2.0 + held_s, sent_at=sent)
+        clock.t = sent + held_s  # it comes out of the queue held_s later
+        _until_taken(b, 2.0 + held_s)
+        v = b.snapshot(clock.t).neighbours[1]
+        assert v.receipt_age_s == 0.0 and v.received_s == clock.t
+        assert v.age_s == pytest.approx(held_s, abs=1e-6) and v.status == want
+        assert v.raw_age_s == pytest.approx(held_s - skew_s, abs=1e-6)
+    # On time again: fresh at once (the offset did not move).
+    _until_taken(b, 5.0, lambda: tx.put(5.0))
+    assert b.snapshot(clock.t).neighbours[1].status == NeighbourStatus.FRESH
+
+
+def test_a_restarted_sender_gets_a_fresh_offset(net: Net) -> None:
+    clock = FakeClock(100.0)
+    b = net.bus(2, clock=clock)
+    b.subscribe_neighbours([1])
+    old = _Sender(net, clock, 1000.0, boot=0xA1)
+    wait_for(lambda: 1 in b.alive_ids())
+    _until_taken(b, 1.0, lambda: old.put(1.0))
+    # The agent restarts: a new boot id, and a clock far behind the old one (another computer).
+    new = _Sender(net, clock, -5000.0, boot=0xB2)
+    clock.t += 0.5
+    _until_taken(b, 2.0, lambda: new.put(2.0))
+    v = b.snapshot(clock.t).neighbours[1]
+    assert v.state.boot_id == 0xB2 and v.status == NeighbourStatus.FRESH and v.age_s == 0.0
+
+
+def test_a_token_that_flaps_while_states_arrive_is_not_a_loss_and_a_silent_one_is(net: Net) -> None:
+    clock = FakeClock(100.0)
+    b = net.bus(2, clock=clock, neighbours=NeighboursSection(stale_after_s=5.0, lost_after_s=10.0))
+    b.subscribe_neighbours([1])
+    tx = _Sender(net, clock, 3.0)
+    wait_for(lambda: 1 in b.alive_ids())
+    _until_taken(b, 1.0, lambda: tx.put(1.0))
+    tx.token.undeclare()
+    wait_for(lambda: 1 not in b.alive_ids())
+    # Its token went after its last state: stale at once, lost LIVELINESS_GRACE_S later...
+    assert b.snapshot(clock.t).neighbours[1].status == NeighbourStatus.STALE
+    clock.t += 0.05
+    assert b.snapshot(clock.t).neighbours[1].status == NeighbourStatus.STALE
+    clock.t += 0.06
+    assert b.snapshot(clock.t).neighbours[1].status == NeighbourStatus.LOST
+    # ... unless a state it sent after its token went arrives: it lives, the token flapped.
+    _until_taken(b, 2.0, lambda: tx.put(2.0))
+    v = b.snapshot(clock.t).neighbours[1]
+    assert v.status == NeighbourStatus.FRESH and v.alive is False
+    clock.t += 1.0
+    assert b.snapshot(clock.t).neighbours[1].status == NeighbourStatus.FRESH  # its data decides now
