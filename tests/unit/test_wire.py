@@ -461,3 +461,32 @@ def test_receiver_decodes_once_and_refuses_the_replay() -> None:
     with pytest.raises(WireError) as err:
         rx.accept(2, payload, {1, 2, 3}, expect=MsgType.STATE)
     assert err.value.reason == "id_mismatch"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 12).flatmap(lambda k: st.tuples(st.just(k), st.binary(min_size=36 + 6 * k, max_size=36 + 6 * k))))
+def test_any_state_body_behind_a_valid_header_decodes_in_range_or_is_refused(body: tuple[int, bytes]) -> None:
+    k, raw = body
+    payload = W._HEADER.pack(W.MAGIC, W.WIRE_VERSION, MsgType.STATE, 2, 1, 1, 0.5) + raw[:36] + bytes([k]) + raw[36:]
+    assert W.check_frame(2, payload, IDS, MsgType.STATE) == MsgType.STATE  # the frame itself is right
+    try:
+        out = W._decode(2, payload, IDS, 50, MsgType.STATE)
+    except WireError as exc:
+        assert exc.reason in ("non_finite", "out_of_range")
+        return
+    assert isinstance(out, StateMsg) and out.plan_pos_ned_m.shape == (k, 3)
+    for v in (*out.pos_ned_m, *out.goal_ned_m):
+        assert math.isfinite(v) and abs(v) <= W.MAX_ABS_POS_M
+    assert all(abs(v) <= W.MAX_SPEED_M_S for v in out.vel_ned_m_s)
+    assert np.all(np.abs(out.plan_pos_ned_m) <= W.MAX_ABS_POS_M) and (k == 0) == (out.plan_dt_s == 0.0)
+    assert out.phase in set(WirePhase) and out.mode in set(ControlMode) and not out.flags & ~63
+    assert W.quantise_state(out, out.plan_dt_s or W.PLAN_KNOT_SPACING_S) == out  # a decoded state is its own quantisation
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=200), st.sampled_from([None, MsgType.STATE, MsgType.HEALTH]))
+def test_check_frame_of_arbitrary_bytes_raises_only_wire_error(data: bytes, expect: MsgType | None) -> None:
+    try:
+        W.check_frame(2, data, IDS, expect)
+    except WireError as exc:
+        assert exc.reason in W.REASONS
