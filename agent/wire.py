@@ -518,12 +518,13 @@ def _plan_offsets(pos32: tuple[float, float, float], plan: NDArray[np.float64], 
         knots = np.stack([np.interp(t, tp, full[:, a]) for a in range(3)], axis=1)
     if knots.shape[0] == 0:
         return 0, _NO_KNOTS
-    off = np.rint((knots[:MAX_KNOTS] - np.array(pos32)) * _CM)
-    near = np.abs(off) <= _I16  # False for NaN too
-    if not near.all():
+    off = knots[:MAX_KNOTS] - pos32
+    off *= _CM
+    np.rint(off, out=off)
+    if not (off.max() <= _I16 and off.min() >= -_I16):  # False for NaN too
         if not np.isfinite(off).all():
             raise WireError("non_finite", "plan_pos_ned_m")
-        k = int(np.argmin(near.all(axis=1)))  # the first knot too far to travel: the plan ends before it
+        k = int(np.argmin((np.abs(off) <= _I16).all(axis=1)))  # the first knot too far: the plan ends before it
         if k == 0:
             return 0, _NO_KNOTS
         off = off[:k]
