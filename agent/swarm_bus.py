@@ -28,6 +28,11 @@ Why it is built like this:
 - Every refused payload is dropped, counted per reason and logged (rate-limited); nothing
   raised in a callback can reach Zenoh. Payload bytes and messages are counted per kind and
   direction (`traffic()`).
+- On a shared radio (`zenoh.state_multicast`), states and health go on a UDP multicast group of
+  our own instead (agent.mcast_channel: one copy on the air, whatever the number of receivers);
+  its receiver thread only reads a datagram's type and sender and puts a subscribed sender's
+  state in the same kind of ring, with its receipt time; everything else is unchanged. Zenoh
+  keeps liveliness, the `seen` queryable and the coordinator's commands.
 - A drone whose agent died stops publishing, but its autopilot holds it in the air: a drone
   that subscribes to it later would never hear of it. So every drone answers queries for the
   last state it holds of others (`agent/<id>/seen/<j>`, the message as received and its age),
@@ -37,6 +42,7 @@ Why it is built like this:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import struct
@@ -53,7 +59,8 @@ import zenoh
 
 from agent import wire
 from agent.clock_offset import ClockOffsets
-from agent.config import DroneConfig, NeighboursSection, ZenohSection
+from agent.config import DroneConfig, NeighboursSection, StateMulticastSection, ZenohSection
+from agent.mcast_channel import MulticastChannel
 from agent.wire import (
     COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, StateMsg, WireError,
 )
@@ -120,10 +127,23 @@ LIVELINESS_GRACE_S = 0.1
 #: newest that validates): a garbage sample cannot hide a good one unless this many arrive
 #: between two ticks (a flood; Zenoh access control keeps unknown publishers off the keys).
 STATE_RING = 8
-#: Payload kinds counted by `traffic()`.
-KINDS = ("state", "health", "seen", "cmd")
+#: Payload kinds counted by `traffic()`; "other": datagrams on the state group that are none of ours.
+KINDS = ("state", "health", "seen", "cmd", "other")
+#: Opens the state channel for a bus: (on_datagram, clock) -> a MulticastChannel (tests give one
+#: over a loopback socket, `MulticastChannel.over_socket`).
+ChannelFactory = Callable[[Callable[[bytes, float], None], Callable[[], float]], MulticastChannel]
+
+
+def multicast_channel_factory(section: StateMulticastSection) -> ChannelFactory:
+    """The channel a `zenoh.state_multicast` section asks for (loop off: an agent never hears itself)."""
+    def open_channel(on_datagram: Callable[[bytes, float], None], clock: Callable[[], float]) -> MulticastChannel:
+        return MulticastChannel(section.group, section.port, section.interface, ttl=section.ttl, loop=False,
+                                on_datagram=on_datagram, clock=clock)
+    return open_channel
 #: Arrival ages kept for `traffic()` (the newest, per kind of age).
 _AGE_RING = 4096
+#: Knots a datagram may carry (a Zenoh sample: the receiver's max_plan_len).
+MAX_DATAGRAM_KNOTS = 200
 
 
 def neighbour_status(age_s: float, sent_s: float, live: tuple[bool, float] | None,
@@ -260,6 +280,8 @@ class _BusBase:
         self._tx = {k: [0, 0] for k in KINDS}
         self._rx = {k: [0, 0] for k in KINDS}
         self._started_s = clock()
+        #: The state channel (zenoh.state_multicast), opened by the subclass once it can take datagrams.
+        self._channel: MulticastChannel | None = None
         self._alive: dict[int, tuple[bool, float]] = {}
         #: What a snapshot hands out of _dropped and _alive, made anew only after they change.
         self._dropped_view: Mapping[str, int] | None = None
@@ -358,7 +380,10 @@ class _BusBase:
         with self._lock:
             tx = {k: {"messages": v[0], "bytes": v[1]} for k, v in self._tx.items()}
             rx = {k: {"messages": v[0], "bytes": v[1]} for k, v in self._rx.items()}
-        return {"window_s": self._clock() - self._started_s, "tx": tx, "rx": rx}
+        out: dict[str, Any] = {"window_s": self._clock() - self._started_s, "tx": tx, "rx": rx}
+        if self._channel is not None:  # the channel's own view: datagrams, send errors by errno
+            out["multicast"] = dataclasses.asdict(self._channel.counters())
+        return out
 
     def dropped(self) -> dict[str, int]:
         with self._lock:
@@ -381,10 +406,53 @@ class _BusBase:
             except Exception:  # noqa: BLE001 - best effort on shutdown
                 pass
         self._declared.clear()
+        if self._channel is not None:
+            self._channel.close()
         try:
             self.session.close()
         except Exception:  # noqa: BLE001
             pass
+
+    def _open_channel(self, config: ZenohSection, factory: ChannelFactory | None) -> None:
+        """Open the state channel if the config (or a test's factory) asks for one; BusError if it cannot."""
+        if factory is None and config.state_multicast is None:
+            return
+        try:
+            self._channel = (factory or multicast_channel_factory(config.state_multicast))(  # type: ignore[arg-type]
+                self._guarded_datagram, self._clock)
+        except (OSError, ValueError) as exc:
+            self.close()
+            raise BusError(f"cannot open the state multicast channel: {exc}") from None
+
+    def _guarded_datagram(self, payload: bytes, receipt_s: float) -> None:
+        try:
+            self._on_datagram(payload, receipt_s)
+        except Exception as exc:  # noqa: BLE001 - counted here, never up into the channel's thread
+            self._drop("internal", "multicast", repr(exc))
+
+    def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
+        raise NotImplementedError
+
+    def _datagram_frame(self, payload: bytes, expect: MsgType | None = None) -> tuple[MsgType, int] | None:
+        """(type, sender) of a datagram that passes `wire.check_frame` with its own sender id as the
+        key id (there is no key expression); None if dropped (counted). Only states and health
+        travel on the group: a command there is refused as `wrong_type`."""
+        sender = payload[4] | payload[5] << 8 if len(payload) >= 6 else None
+        try:
+            mtype = wire.check_frame(sender, payload, self.allowed_ids, expect, MAX_DATAGRAM_KNOTS)
+            if mtype not in (MsgType.STATE, MsgType.HEALTH):
+                raise WireError("wrong_type", f"{mtype.name} on the state multicast group")
+        except WireError as exc:
+            self._count_rx("other", len(payload))
+            self._drop(exc.reason, "multicast", exc.detail)
+            return None
+        return mtype, sender  # type: ignore[return-value]
+
+    def _count_rx(self, kind: str, size: int) -> None:
+        with self._lock:
+            rx = self._rx[kind]
+            rx[0] += 1
+            rx[1] += size
 
     def __enter__(self) -> "_BusBase":
         return self
@@ -406,6 +474,28 @@ def _parse_ids(parameters: str) -> list[int]:
     return []
 
 
+class _DatagramRing:
+    """A subscribed neighbour's newest states from the multicast group, (payload, receipt_s), the
+    way Zenoh's RingChannel holds a subscription's samples: the oldest go when it is full."""
+
+    __slots__ = ("_items",)
+
+    def __init__(self) -> None:
+        self._items: deque[tuple[bytes, float]] = deque(maxlen=STATE_RING)
+
+    def append(self, item: tuple[bytes, float]) -> None:
+        self._items.append(item)
+
+    def try_recv(self) -> tuple[bytes, float] | None:
+        try:
+            return self._items.popleft()
+        except IndexError:
+            return None
+
+    def undeclare(self) -> None:
+        self._items.clear()
+
+
 class SwarmBus(_BusBase):
     """One drone's view of the swarm bus. Thread-safe; callbacks never block the loop.
 
@@ -415,7 +505,7 @@ class SwarmBus(_BusBase):
                  clock: Callable[[], float], *, neighbours: NeighboursSection | None = None,
                  max_plan_len: int = 200, coordinator_ids: Collection[int] = (COORDINATOR_ID,),
                  watch_health: bool = False, session: zenoh.Session | None = None,
-                 cmd_queue_len: int = 32) -> None:
+                 cmd_queue_len: int = 32, channel_factory: ChannelFactory | None = None) -> None:
         if own_id not in allowed_ids:
             raise ValueError(f"own id {own_id} is not in the swarm {sorted(allowed_ids)}")
         super().__init__(config, swarm_name, allowed_ids, clock, own_id, session)
@@ -431,6 +521,9 @@ class SwarmBus(_BusBase):
         self._judged_ages = [0.0] * _AGE_RING
         self._raw_ages = [0.0] * _AGE_RING
         self._arrivals = 0
+        self._watch_health = watch_health
+        #: States and health on the multicast group (zenoh.state_multicast) instead of Zenoh.
+        self.multicast = channel_factory is not None or config.state_multicast is not None
         self.coordinator_ids = frozenset(coordinator_ids)
         self._slots: dict[int, Received] = {}
         self._health: dict[int, Received] = {}
@@ -445,23 +538,26 @@ class SwarmBus(_BusBase):
         try:
             self._token = self.session.liveliness().declare_token(alive_key(swarm_name, own_id))
             self._declared.append(self._token)
-            self._state_pub = self.session.declare_publisher(
-                state_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP,
-                priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
-            self._declared.append(self._state_pub)
-            self._health_pub = self.session.declare_publisher(
-                health_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP)
-            self._declared.append(self._health_pub)
+            self._state_pub = self._health_pub = None
+            if not self.multicast:
+                self._state_pub = self.session.declare_publisher(
+                    state_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+                self._declared.append(self._state_pub)
+                self._health_pub = self.session.declare_publisher(
+                    health_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP)
+                self._declared.append(self._health_pub)
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/cmd/**", self._guarded(self._on_cmd)))
             self._declared.append(self.session.declare_queryable(
                 seen_key(swarm_name, own_id, "*"), self._guarded(self._on_seen_query)))
-            if watch_health:
+            if watch_health and not self.multicast:
                 self._declared.append(self.session.declare_subscriber(
                     f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_health)))
         except Exception:
             self.close()
             raise
+        self._open_channel(config, channel_factory)
 
     @classmethod
     def for_drone(cls, cfg: DroneConfig, clock: Callable[[], float], **kw: Any) -> "SwarmBus":
@@ -488,7 +584,7 @@ class SwarmBus(_BusBase):
                     self._slots.pop(drone_id, None)
             added = sorted(wanted - set(self._subs))
             for drone_id in added:
-                self._subs[drone_id] = self.session.declare_subscriber(
+                self._subs[drone_id] = _DatagramRing() if self.multicast else self.session.declare_subscriber(
                     state_key(self.swarm, drone_id), zenoh.handlers.RingChannel(STATE_RING))
             self._sub_list = tuple(sorted(self._subs.items()))
         if added:
@@ -517,20 +613,25 @@ class SwarmBus(_BusBase):
                 waiting.append((drone_id, samples))
             if not waiting:
                 return
-            now = self._clock()  # after the rings were emptied: no sample taken arrived later
+            # Zenoh's samples arrived at most one tick ago: they are received now, after the rings
+            # were emptied (so no sample taken arrived later); a datagram brings its receipt time.
+            now = self._clock()
             allowed, max_len, expect, accept = self.allowed_ids, self.max_plan_len, MsgType.STATE, self._receiver.accept
             arrived = nbytes = accepted = accepted_bytes = 0
             taken = []
             for drone_id, samples in waiting:
                 msg = None
                 for sample in reversed(samples):
-                    payload = sample.payload.to_bytes()
+                    if type(sample) is tuple:
+                        payload, receipt = sample
+                    else:
+                        payload, receipt = sample.payload.to_bytes(), now
                     size = len(payload)
                     nbytes += size
                     try:
                         if msg is None:
                             msg = accept(drone_id, payload, allowed, expect=expect, max_plan_len=max_len)
-                            taken.append((drone_id, msg, payload))
+                            taken.append((drone_id, msg, payload, receipt))
                         else:
                             wire.check_frame(drone_id, payload, allowed, expect, max_len)
                     except WireError as exc:
@@ -539,9 +640,9 @@ class SwarmBus(_BusBase):
                     accepted += 1
                     accepted_bytes += size
                 arrived += len(samples)
-            for drone_id, msg, _ in taken:
-                age = now - msg.stamp_s
-                offset = self._offsets.observe(drone_id, msg.boot_id, msg.stamp_s, now)
+            for drone_id, msg, _, receipt in taken:
+                age = receipt - msg.stamp_s
+                offset = self._offsets.observe(drone_id, msg.boot_id, msg.stamp_s, receipt)
                 k = self._arrivals % _AGE_RING
                 self._judged_ages[k] = age - offset if age > offset else 0.0
                 self._raw_ages[k] = age
@@ -553,12 +654,12 @@ class SwarmBus(_BusBase):
                 self._received += accepted
                 self._received_bytes += accepted_bytes
                 slots, subscribed = self._slots, self._subs
-                for drone_id, msg, payload in taken:
+                for drone_id, msg, payload, receipt in taken:
                     mine = slots.get(drone_id)
                     # a late take after unsubscribe must not refill the slot; an answer from memory
                     # that is newer stays
-                    if drone_id in subscribed and (mine is None or mine.received_s <= now):
-                        slots[drone_id] = Received(msg, now, payload)
+                    if drone_id in subscribed and (mine is None or mine.received_s <= receipt):
+                        slots[drone_id] = Received(msg, receipt, payload)
 
     def traffic(self) -> dict[str, Any]:
         """`_BusBase.traffic()`, plus the ages of the states taken, on arrival (ms): judged
@@ -574,6 +675,31 @@ class SwarmBus(_BusBase):
             for name, row in zip(("judged", "raw"), ages)
         }
         return out
+
+    def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
+        """The multicast receiver thread: a subscribed sender's state goes into its ring as it
+        is (a tick validates it); health is decoded (with watch_health); the rest is refused."""
+        n = len(payload)
+        if n >= wire.HEADER_SIZE and payload[3] == MsgType.STATE and payload[0] == 0x53 and payload[1] == 0x57:
+            sender = payload[4] | payload[5] << 8
+            ring = self._subs.get(sender)
+            if ring is not None:
+                ring.append((payload, receipt_s))  # counted when a tick takes it
+                return
+            self._count_rx("state", n)  # not subscribed to: on the air, not ours to decode
+            if sender not in self.allowed_ids:
+                self._drop("unknown_id", "multicast", f"sender {sender}")
+            return
+        got = self._datagram_frame(payload, None)
+        if got is None or got[1] == self.own_id:
+            return
+        if not self._watch_health or got[0] != MsgType.HEALTH:
+            self._count_rx("health" if got[0] == MsgType.HEALTH else "state", n)
+            return
+        health = self._admit("multicast", got[1], payload, self.allowed_ids, MsgType.HEALTH, kind="health")
+        if health is not None:
+            with self._lock:
+                self._health[got[1]] = Received(health[0], receipt_s)
 
     def _ask_seen(self, ids: Iterable[int]) -> None:
         """Ask every drone for the last state it holds of these (answers: `_on_seen_reply`)."""
@@ -751,11 +877,16 @@ class SwarmBus(_BusBase):
         except WireError as exc:
             self._drop(f"encode_{exc.reason}", f"own {mtype.name.lower()}", exc.detail)
             return False
-        try:
-            pub.put(payload)  # the encoder's one bytes object; Zenoh copies it once into its own buffer
-        except Exception as exc:  # noqa: BLE001 - a closed session must not kill the loop
-            self._drop("publish_error", f"own {mtype.name.lower()}", repr(exc))
-            return False
+        if self._channel is not None:  # never raises; a failure is counted by errno in the channel
+            if not self._channel.send(payload):
+                self._drop("publish_error", f"own {mtype.name.lower()}", "multicast send failed")
+                return False
+        else:
+            try:
+                pub.put(payload)  # the encoder's one bytes object; Zenoh copies it once into its own buffer
+            except Exception as exc:  # noqa: BLE001 - a closed session must not kill the loop
+                self._drop("publish_error", f"own {mtype.name.lower()}", repr(exc))
+                return False
         tx = self._tx[kind]  # the loop's thread only
         tx[0] += 1
         tx[1] += len(payload)
@@ -775,7 +906,8 @@ class Coordinator(_BusBase):
     def __init__(self, config: ZenohSection, swarm_name: str, allowed_ids: Collection[int],
                  clock: Callable[[], float] = time.monotonic, *, sender_id: int = COORDINATOR_ID,
                  watch: bool = True, session: zenoh.Session | None = None,
-                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000) -> None:
+                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000,
+                 channel_factory: ChannelFactory | None = None) -> None:
         super().__init__(config, swarm_name, allowed_ids, clock, None, session)
         self.sender_id = sender_id
         self._seq = {MsgType.REFERENCE: 0, MsgType.MISSION_CMD: 0}
@@ -786,11 +918,26 @@ class Coordinator(_BusBase):
         self._ref_pub = self.session.declare_publisher(reference_key(swarm_name))
         self._mission_pub = self.session.declare_publisher(mission_key(swarm_name))
         self._declared += [self._ref_pub, self._mission_pub]
-        if watch:
+        self._watch = watch
+        multicast = channel_factory is not None or config.state_multicast is not None
+        if watch and not multicast:
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/agent/*/state", self._guarded(self._on_agent(MsgType.STATE, self._states))))
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_agent(MsgType.HEALTH, self._health))))
+        if watch:  # states and health on the multicast group, where the deployment puts them
+            self._open_channel(config, channel_factory)
+
+    def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
+        got = self._datagram_frame(payload)
+        if got is None:
+            return
+        mtype, sender = got
+        msg = self._admit("multicast", sender, payload, self.allowed_ids, mtype, 1000,
+                          kind="state" if mtype == MsgType.STATE else "health")
+        if msg is not None:
+            with self._lock:
+                (self._states if mtype == MsgType.STATE else self._health)[sender] = Received(msg[0], receipt_s)
 
     def wait_for_agents(self, ids: Iterable[int] | None = None, timeout_s: float = 5.0,
                         poll_s: float = 0.01) -> frozenset[int]:

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from dataclasses import replace
 from typing import Callable, Iterator
 
 import numpy as np
@@ -331,8 +332,12 @@ def test_a_drone_that_went_silent_is_learnt_from_another_drones_memory_with_its_
     assert view.state.pos_ned_m == sent.pos_ned_m and view.state.sender_id == 3
     assert view.received_s == pytest.approx(470.0) and view.age_s == pytest.approx(30.0)
     assert view.status == NeighbourStatus.LOST
-    # Drone 2's own slot is untouched by answering, and asking again changes nothing.
-    assert keeper.snapshot().neighbours[3].received_s == 100.0
+    # Drone 2's own view is as true after answering (which first takes what waited in its ring:
+    # states of drone 3 still in flight when it closed, taken now, at 130 on its clock, but judged
+    # on their stamps), and asking again changes nothing.
+    mine = keeper.snapshot().neighbours[3]
+    assert mine.state.pos_ned_m == sent.pos_ned_m and mine.age_s == pytest.approx(30.0, abs=0.5)
+    assert mine.status == NeighbourStatus.LOST
     late.subscribe_neighbours([])
     late.subscribe_neighbours([3])
     assert _arrived(late, 3).pos_ned_m == sent.pos_ned_m
@@ -578,7 +583,8 @@ def test_garbage_on_the_key_never_hides_the_last_good_state_over_zenoh(net: Net)
     for _ in range(5):
         raw.put(state_key(SWARM, 1), _nan_state(2**32 - 1, a.boot_id))  # newer, hostile, same boot
     wait_for(lambda: _dropped(b).get("non_finite", 0) >= 5)
-    assert b.snapshot().neighbours[1].state.seq == first.seq  # still the good one
+    held = b.snapshot().neighbours[1].state
+    assert held.pos_ned_m[0] == 1.0 and first.seq <= held.seq <= a._seq[W.MsgType.STATE]  # a real one of a's
     got = _publish_until(a, b, _state(3.0)) and _arrived(b, 1, lambda m: m.pos_ned_m[0] == 3.0)
     assert got.seq > first.seq and b.dropped().get("replayed", 0) == 0  # the real drone is not locked out
 
@@ -692,3 +698,106 @@ def test_a_token_that_flaps_while_states_arrive_is_not_a_loss_and_a_silent_one_i
     assert v.status == NeighbourStatus.FRESH and v.alive is False
     clock.t += 1.0
     assert b.snapshot(clock.t).neighbours[1].status == NeighbourStatus.FRESH  # its data decides now
+
+
+# ----------------------------------------------------------------------------- the multicast state channel
+
+
+def _udp() -> tuple["socket.socket", tuple[str, int]]:
+    import socket
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    return sock, sock.getsockname()
+
+
+class _Group:
+    """Stands in for the multicast group between two buses (no multicast in the root namespace):
+    each bus's channel runs over a loopback socket that sends to the other's."""
+
+    def __init__(self) -> None:
+        self.a, self.a_addr = _udp()
+        self.b, self.b_addr = _udp()
+
+    def factory(self, which: str):  # type: ignore[no-untyped-def]
+        from agent.mcast_channel import MulticastChannel
+        sock, dest = (self.a, self.b_addr) if which == "a" else (self.b, self.a_addr)
+        return lambda on_datagram, clock: MulticastChannel.over_socket(sock, dest, on_datagram=on_datagram, clock=clock)
+
+
+def test_states_and_health_go_on_the_multicast_channel_and_liveliness_stays_on_zenoh(net: Net) -> None:
+    group = _Group()
+    clock = FakeClock(100.0)
+    a = net.bus(1, channel_factory=group.factory("a"))
+    b = net.bus(2, clock=clock, watch_health=True, channel_factory=group.factory("b"))
+    _connected(a, b)  # the tokens, over Zenoh
+    assert a.multicast and a._state_pub is None and a._health_pub is None  # nothing of it on Zenoh
+    b.subscribe_neighbours([1])
+    assert b.subscribed_ids() == {1} and not hasattr(b._subs[1], "key_expr")  # a ring of datagrams
+    sent = _state(3.5)
+    assert a.publish_state(sent)
+    wait_for(lambda: len(b._subs[1]._items) >= 1)
+    clock.t = 100.25  # the tick that takes it comes a quarter second after it arrived
+    view = b.snapshot(clock.t).neighbours[1]
+    assert view.state == W.quantise_state(replace(sent, sender_id=1, seq=1, boot_id=a.boot_id))
+    assert view.received_s == 100.0 and view.receipt_age_s == pytest.approx(0.25)  # its own receipt time
+    assert view.age_s == pytest.approx(0.25) and view.status == NeighbourStatus.STALE
+    assert a.publish_health(HealthMsg(0, 0, 0.0, tick_rate_hz=50.0, pos_ned_m=(1.0, 2.0, -5.0)))
+    wait_for(lambda: 1 in b.latest_health())
+    assert b.latest_health()[1].msg.pos_ned_m == (1.0, 2.0, -5.0)
+    t_a, t_b = a.traffic(), b.traffic()
+    assert t_a["tx"]["state"] == {"messages": 1, "bytes": 119} and t_a["tx"]["health"] == {"messages": 1, "bytes": 128}
+    assert t_a["multicast"]["sent"] == 2 and t_a["multicast"]["sent_bytes"] == 247
+    assert t_b["rx"]["state"] == {"messages": 1, "bytes": 119} and t_b["rx"]["health"]["messages"] == 1
+    assert b.dropped() == {}
+    a.close()  # its token goes over Zenoh: stale at once, lost LIVELINESS_GRACE_S later
+    wait_for(lambda: 1 not in b.alive_ids())
+    clock.t += 0.2
+    assert b.snapshot(clock.t).neighbours[1].status == NeighbourStatus.LOST
+
+
+def test_what_is_not_ours_on_the_group_is_refused_or_left_and_a_good_state_still_comes_through(net: Net) -> None:
+    group = _Group()
+    b = net.bus(2, channel_factory=group.factory("b"))
+    b.subscribe_neighbours([1])
+    import socket
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        v4 = bytearray(W.encode(_state(1.0), sender_id=1, boot_id=7, seq=1))
+        v4[2] = 4
+        garbage = [
+            (b"hello", "bad_magic"),
+            (bytes(v4), "bad_version"),  # a state of drone 1 in the old version: taken by the tick, refused
+            # commands never travel on the group: a drone's reference is refused for its type ...
+            (W.encode(W.ReferenceMsg(1, 1, 0.0, 5, (0.0, 0.0), 5.0, 0.0, "line", 3.0), boot_id=7), "wrong_type"),
+            (W.encode(_state(1.0), sender_id=9, boot_id=7, seq=1), "unknown_id"),
+        ]
+        for payload, _ in garbage:
+            raw.sendto(payload, group.b_addr)
+        raw.sendto(W.encode(_state(3.0), sender_id=3, boot_id=7, seq=1), group.b_addr)  # not subscribed to: left
+        # ... and the coordinator's (sender 0) is not a drone's
+        raw.sendto(W.encode(W.MissionCmdMsg(0, 1, 0.0, "land"), boot_id=7), group.b_addr)
+        wait_for(lambda: sum(_dropped(b).values()) >= len(garbage) + 1)
+        assert b.dropped() == {"bad_magic": 1, "bad_version": 1, "wrong_type": 1, "unknown_id": 2}
+        assert 3 not in b.snapshot().neighbours and b.received()[0] == 0
+        good = W.encode(_state(2.0), sender_id=1, boot_id=7, seq=2)
+        raw.sendto(good, group.b_addr)
+        got = _arrived(b, 1)
+        assert got.seq == 2 and got.pos_ned_m[0] == 2.0
+        rx = b.traffic()["rx"]
+        assert rx["other"]["messages"] == 3 and rx["state"]["messages"] == 4  # v4, 9's, 3's, the good one
+    finally:
+        raw.close()
+
+
+def test_a_coordinator_watches_states_and_health_on_the_group_and_commands_on_zenoh(net: Net) -> None:
+    group = _Group()
+    a = net.bus(1, channel_factory=group.factory("a"))
+    coord = Coordinator(net.section(), SWARM, IDS, channel_factory=group.factory("b"))
+    net.opened.append(coord)
+    assert coord.wait_for_agents([1], timeout_s=5.0) >= {1}
+    assert a.publish_state(_state(4.0)) and a.publish_health(HealthMsg(0, 0, 0.0, tick_rate_hz=50.0))
+    wait_for(lambda: 1 in coord.states() and 1 in coord.health())
+    assert coord.states()[1].msg.pos_ned_m[0] == 4.0 and coord.traffic()["rx"]["state"]["messages"] == 1
+    coord.publish_mission_cmd("hold")  # over Zenoh
+    wait_for(lambda: a.latest_mission_cmd() is not None)
+    assert coord.traffic()["tx"]["cmd"]["messages"] == 1 and coord.traffic()["multicast"]["sent"] == 0
