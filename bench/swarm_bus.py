@@ -228,15 +228,21 @@ def _publishers_main(ports: list[int], connect: int, seconds: float) -> None:
     except OSError:
         pass
     ids = tuple(range(1, len(ports) + 2))
-    buses = [SwarmBus(loopback_section(p, [connect]), SWARM, i, ids, time.monotonic) for p, i in zip(ports, ids[1:])]
-    t_next, end = time.monotonic(), time.monotonic() + seconds
-    while t_next < end:
+    buses: list[SwarmBus] = []
+    try:
+        for p, i in zip(ports, ids[1:]):
+            buses.append(SwarmBus(loopback_section(p, [connect]), SWARM, i, ids, time.monotonic))
+        t_next, end = time.monotonic(), time.monotonic() + seconds
+        while t_next < end:
+            for b in buses:
+                b.publish_state(_state(time.monotonic(), float(b.own_id)))
+            t_next += 1.0 / PUBLISH_HZ
+            time.sleep(max(0.0, t_next - time.monotonic()))
+    finally:
         for b in buses:
-            b.publish_state(_state(time.monotonic(), float(b.own_id)))
-        t_next += 1.0 / PUBLISH_HZ
-        time.sleep(max(0.0, t_next - time.monotonic()))
-    for b in buses:
-        b.close()
+            b.close()
+        sys.stdout.flush()
+        os._exit(0)  # never held up at exit by a thread of a session that failed to open
 
 
 def _process_cpu_s() -> float:
@@ -247,8 +253,12 @@ def _process_cpu_s() -> float:
 def _cpu_case(variant: str, k: int, seconds: float, warmup_s: float = 3.0) -> dict[str, Any]:
     import zenoh
 
-    own = free_tcp_port()
-    ports = [free_tcp_port() for _ in range(k)]
+    ports: list[int] = []
+    while len(ports) < k + 1:  # distinct: a port free a moment ago may be handed out twice
+        port = free_tcp_port()
+        if port not in ports:
+            ports.append(port)
+    own, ports = ports[0], ports[1:]
     ids = tuple(range(1, k + 2))
     proc = subprocess.Popen([sys.executable, __file__, "--publishers-only", ",".join(map(str, ports)), str(own),
                              str(seconds + warmup_s + 5.0)], start_new_session=True)

@@ -277,7 +277,8 @@ def test_a_state_without_knots_has_no_spacing() -> None:
 def test_check_frame_refuses_what_it_can_see_without_decoding() -> None:
     good = encode(_state())
     assert W.check_frame(2, good, IDS, MsgType.STATE) == MsgType.STATE
-    for bad, reason in [(b"", "truncated"), (b"XX" + good[2:], "bad_magic"), (good[:2] + b"\x04" + good[3:], "bad_version"),
+    for bad, reason in [(b"", "truncated"), (b"XX" + good[2:], "bad_magic"),
+                        (good[:2] + b"\x04" + good[3:], "bad_version"),
                         (good[:3] + b"\x63" + good[4:], "bad_type"), (good[:-1], "truncated"),
                         (good + b"\0", "trailing_bytes"), (encode(_state(sender_id=3)), "id_mismatch")]:
         with pytest.raises(WireError) as err:
@@ -480,7 +481,8 @@ def test_any_state_body_behind_a_valid_header_decodes_in_range_or_is_refused(bod
     assert all(abs(v) <= W.MAX_SPEED_M_S for v in out.vel_ned_m_s)
     assert np.all(np.abs(out.plan_pos_ned_m) <= W.MAX_ABS_POS_M) and (k == 0) == (out.plan_dt_s == 0.0)
     assert out.phase in set(WirePhase) and out.mode in set(ControlMode) and not out.flags & ~63
-    assert W.quantise_state(out, out.plan_dt_s or W.PLAN_KNOT_SPACING_S) == out  # a decoded state is its own quantisation
+    # a decoded state is its own quantisation
+    assert W.quantise_state(out, out.plan_dt_s or W.PLAN_KNOT_SPACING_S) == out
 
 
 @settings(max_examples=200, deadline=None)
