@@ -580,6 +580,8 @@ def test_garbage_on_the_key_never_hides_the_last_good_state_over_zenoh(net: Net)
     _connected(a, b)
     b.subscribe_neighbours([1])
     first = _publish_until(a, b, _state(1.0))
+    time.sleep(0.3)  # a's states still in flight: taken now, so none is newer than the garbage below
+    b.snapshot()  # (a newer good state would supersede them: superseded samples are only frame-checked)
     for _ in range(5):
         raw.put(state_key(SWARM, 1), _nan_state(2**32 - 1, a.boot_id))  # newer, hostile, same boot
     wait_for(lambda: _dropped(b).get("non_finite", 0) >= 5)
@@ -735,7 +737,8 @@ def test_states_and_health_go_on_the_multicast_channel_and_liveliness_stays_on_z
     assert b.subscribed_ids() == {1} and not hasattr(b._subs[1], "key_expr")  # a ring of datagrams
     sent = _state(3.5)
     assert a.publish_state(sent)
-    wait_for(lambda: len(b._subs[1]._items) >= 1)
+    # in its ring, or already taken (answering its own `seen` query, b takes its rings first)
+    wait_for(lambda: len(b._subs[1]._items) >= 1 or 1 in b._slots)
     clock.t = 100.25  # the tick that takes it comes a quarter second after it arrived
     view = b.snapshot(clock.t).neighbours[1]
     assert view.state == W.quantise_state(replace(sent, sender_id=1, seq=1, boot_id=a.boot_id))
