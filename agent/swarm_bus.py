@@ -10,17 +10,29 @@ Key expressions (all under `swarm/<swarm>/`):
     cmd/mission         MissionCmdMsg from the coordinator
 
 Why it is built like this:
-- Zenoh callbacks run on Zenoh's threads, so they ONLY decode, validate and swap a reference
-  into a latest-value slot under a lock held for microseconds. The control loop takes a
-  `snapshot(now_s)` once per tick and never waits on the network.
+- A neighbour's states arrive into a small ring that Zenoh keeps (`RingChannel`): no Python
+  runs per message. `snapshot(now_s)`, once per tick, takes each ring's samples and decodes only
+  the newest that fully validates; the guard against replays advances only on that one, and a
+  garbage sample never hides the last good one (the older samples still in the ring, then the
+  last accepted state). Older samples of that tick are only checked cheaply (so garbage is still
+  counted). The loop never waits on the network.
 - A drone subscribes per neighbour id (`subscribe_neighbours`), so its message load grows
   with its neighbours, not with the swarm. Health (1 Hz, with a coarse position) can be
   watched swarm-wide to find drones that come near.
-- Freshness is judged on the receiver's (injected) clock at receipt, never on the sender's
-  stamp. A neighbour is lost at once when its liveliness token goes away (clean exit, crash:
-  the TCP link drops; hung: the 1 s link lease expires), or when nothing came for lost_after_s.
+- A state's age is `now - (stamp + offset)`, the sender's stamp on our clock (agent.clock_offset
+  estimates each sender's offset as the lower envelope of receipt - stamp), never less than its
+  receipt age: it includes transit and queueing, and a skewed clock cannot make it look fresh.
+- Liveliness: a neighbour whose token goes is stale at once and lost `LIVELINESS_GRACE_S` later
+  (clean exit, crash: the link drops; hung: the 1 s link lease expires), unless a state it sent
+  after the token went arrives meanwhile: then its token flapped, and its data decides.
 - Every refused payload is dropped, counted per reason and logged (rate-limited); nothing
-  raised in a callback can reach Zenoh.
+  raised in a callback can reach Zenoh. Payload bytes and messages are counted per kind and
+  direction (`traffic()`).
+- On a shared radio (`zenoh.state_multicast`), states and health go on a UDP multicast group of
+  our own instead (agent.mcast_channel: one copy on the air, whatever the number of receivers);
+  its receiver thread only reads a datagram's type and sender and puts a subscribed sender's
+  state in the same kind of ring, with its receipt time; everything else is unchanged. Zenoh
+  keeps liveliness, the `seen` queryable and the coordinator's commands.
 - A drone whose agent died stops publishing, but its autopilot holds it in the air: a drone
   that subscribes to it later would never hear of it. So every drone answers queries for the
   last state it holds of others (`agent/<id>/seen/<j>`, the message as received and its age),
@@ -30,6 +42,7 @@ Why it is built like this:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import struct
@@ -41,10 +54,13 @@ from enum import Enum
 from types import MappingProxyType
 from typing import Any, Callable, Collection, Iterable, Mapping
 
+import numpy as np
 import zenoh
 
 from agent import wire
-from agent.config import DroneConfig, NeighboursSection, ZenohSection
+from agent.clock_offset import ClockOffsets
+from agent.config import DroneConfig, NeighboursSection, StateMulticastSection, ZenohSection
+from agent.mcast_channel import MulticastChannel
 from agent.wire import (
     COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, StateMsg, WireError,
 )
@@ -103,23 +119,49 @@ def mission_key(swarm: str) -> str:
     return f"swarm/{swarm}/cmd/mission"
 
 
-#: A state message can be overtaken by its sender's liveliness loss (data and liveliness travel
-#: separately): one that arrives this soon after the token went was in flight and does not
-#: make the sender alive again; later messages do (the token may come back).
-LIVELINESS_IN_FLIGHT_S = 0.2
+#: How long a neighbour whose liveliness token went stays stale before it is lost, unless a
+#: state it sent after the token went arrives: long enough for a few of its states to come
+#: through (5 at 50 Hz), short against the lease (1 s) that tells a hung peer.
+LIVELINESS_GRACE_S = 0.1
+#: How many of a neighbour's newest states Zenoh holds between two ticks (a tick decodes the
+#: newest that validates): a garbage sample cannot hide a good one unless this many arrive
+#: between two ticks (a flood; Zenoh access control keeps unknown publishers off the keys).
+STATE_RING = 8
+#: Payload kinds counted by `traffic()`; "other": datagrams on the state group that are none of ours.
+KINDS = ("state", "health", "seen", "cmd", "other")
+#: Opens the state channel for a bus: (on_datagram, clock) -> a MulticastChannel (tests give one
+#: over a loopback socket, `MulticastChannel.over_socket`).
+ChannelFactory = Callable[[Callable[[bytes, float], None], Callable[[], float]], MulticastChannel]
 
 
-def neighbour_status(age_s: float, received_s: float, live: tuple[bool, float] | None,
-                     stale_after_s: float, lost_after_s: float) -> NeighbourStatus:
-    """Fresh, stale or lost, on receipt age; lost at once when the liveliness token went after
-    the last message (``live``: (alive, when it last changed), None when never seen)."""
-    if live is not None and not live[0] and live[1] >= received_s - LIVELINESS_IN_FLIGHT_S:
+def multicast_channel_factory(section: StateMulticastSection) -> ChannelFactory:
+    """The channel a `zenoh.state_multicast` section asks for (loop off: an agent never hears itself)."""
+    def open_channel(on_datagram: Callable[[bytes, float], None], clock: Callable[[], float]) -> MulticastChannel:
+        return MulticastChannel(section.group, section.port, section.interface, ttl=section.ttl, loop=False,
+                                on_datagram=on_datagram, clock=clock)
+    return open_channel
+#: Arrival ages kept for `traffic()` (the newest, per kind of age).
+_AGE_RING = 4096
+#: Knots a datagram may carry (a Zenoh sample: the receiver's max_plan_len).
+MAX_DATAGRAM_KNOTS = 200
+
+
+def neighbour_status(age_s: float, sent_s: float, live: tuple[bool, float] | None,
+                     stale_after_s: float, lost_after_s: float, now_s: float) -> NeighbourStatus:
+    """Fresh, stale or lost from the judged age, and the liveliness token.
+
+    ``sent_s``: when the state was sent, on our clock (stamp + offset, at most its receipt);
+    ``live``: (token present, when that last changed), None when never seen. A token that went
+    after the state was sent makes the neighbour stale at once and lost LIVELINESS_GRACE_S
+    later: it exited, crashed or hung (the lease), or its token flapped. A state sent after the
+    token went proves it alive: its age alone decides, so a flapping token costs nothing while
+    data flows.
+    """
+    if age_s > lost_after_s:
         return NeighbourStatus.LOST
-    if age_s <= stale_after_s:
-        return NeighbourStatus.FRESH
-    if age_s <= lost_after_s:
-        return NeighbourStatus.STALE
-    return NeighbourStatus.LOST
+    if live is not None and not live[0] and live[1] >= sent_s:
+        return NeighbourStatus.LOST if now_s - live[1] >= LIVELINESS_GRACE_S else NeighbourStatus.STALE
+    return NeighbourStatus.FRESH if age_s <= stale_after_s else NeighbourStatus.STALE
 
 
 class BusError(RuntimeError):
@@ -148,11 +190,33 @@ class NeighbourView:
     status: NeighbourStatus
     #: Latest accepted state (None: never heard). Still given when stale or lost, for logging.
     state: StateMsg | None
+    #: When a tick took it from the bus (receiver's clock; at most one tick after its arrival).
     received_s: float | None
-    #: now - received_s (inf if never heard). Clamped at 0 if the clock went backwards.
+    #: The judged age, what control uses: now - (stamp + the sender's clock offset), never less
+    #: than receipt_age_s; it includes transit and queueing (inf if never heard, >= 0).
     age_s: float
     #: Liveliness: True (token present), False (token gone), None (never seen).
     alive: bool | None
+    #: now - received_s (inf if never heard, >= 0).
+    receipt_age_s: float = math.inf
+    #: now - stamp: the true age only where sender and receiver share a clock (one host, or the
+    #: network lab's namespaces, which share CLOCK_MONOTONIC); meaningless across computers.
+    raw_age_s: float = math.inf
+
+
+_NEW_VIEW = NeighbourView.__new__
+_VIEW_SLOTS = tuple(getattr(NeighbourView, f).__set__ for f in NeighbourView.__slots__)  # type: ignore[attr-defined]
+
+
+def _view(drone_id: int, status: NeighbourStatus, state: StateMsg | None, received_s: float | None, age_s: float,
+          alive: bool | None, receipt_age_s: float, raw_age_s: float) -> NeighbourView:
+    """NeighbourView(...) for every neighbour of every tick: the slots' own setters, a frozen
+    dataclass's __init__ costs twice as much (object.__setattr__ per field)."""
+    v = _NEW_VIEW(NeighbourView)
+    s = _VIEW_SLOTS
+    s[0](v, drone_id); s[1](v, status); s[2](v, state); s[3](v, received_s)  # noqa: E702
+    s[4](v, age_s); s[5](v, alive); s[6](v, receipt_age_s); s[7](v, raw_age_s)  # noqa: E702
+    return v
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,7 +275,17 @@ class _BusBase:
         self._drop_log: dict[str, tuple[float, int]] = {}
         self._received = 0
         self._received_bytes = 0
+        #: [messages, payload bytes] per kind: what this process puts on the bus (each put once,
+        #: however many subscribers Zenoh copies it to) and what reaches it (dropped ones too).
+        self._tx = {k: [0, 0] for k in KINDS}
+        self._rx = {k: [0, 0] for k in KINDS}
+        self._started_s = clock()
+        #: The state channel (zenoh.state_multicast), opened by the subclass once it can take datagrams.
+        self._channel: MulticastChannel | None = None
         self._alive: dict[int, tuple[bool, float]] = {}
+        #: What a snapshot hands out of _dropped and _alive, made anew only after they change.
+        self._dropped_view: Mapping[str, int] | None = None
+        self._alive_view: tuple[dict[int, tuple[bool, float]], frozenset[int]] | None = None
         self._closed = False
         self._declared: list[Any] = []
         if session is None:
@@ -239,6 +313,7 @@ class _BusBase:
     def _drop(self, reason: str, key: str, detail: str = "") -> None:
         with self._lock:
             self._dropped[reason] = self._dropped.get(reason, 0) + 1
+            self._dropped_view = None
             now = time.monotonic()
             last, suppressed = self._drop_log.get(reason, (-1e18, 0))
             if now - last < DROP_LOG_PERIOD_S:
@@ -261,16 +336,22 @@ class _BusBase:
         with self._lock:
             was = self._alive.get(drone_id)
             self._alive[drone_id] = (alive, now)
+            self._alive_view = None
         if not alive:
             log.warning("drone %d liveliness token gone: marked lost", drone_id)
         elif was is not None and not was[0]:
             log.info("drone %d is back (liveliness token present)", drone_id)
 
     def _admit(self, key: str, key_id: int | None, payload: bytes, allowed: Collection[int], expect: MsgType,
-               max_plan_len: int = 200, replay_check: bool = True) -> tuple[Any, float] | None:
+               max_plan_len: int = 200, replay_check: bool = True, kind: str = "") -> tuple[Any, float] | None:
         """Decode + validate + replay check (off for a message retold from memory, which may be
-        one this bus took before); None if dropped (counted)."""
+        one this bus took before); None if dropped (counted). `kind`: count it as received."""
         now = self._clock()
+        if kind:
+            with self._lock:
+                rx = self._rx[kind]
+                rx[0] += 1
+                rx[1] += len(payload)
         try:
             if replay_check:
                 msg = self._receiver.accept(key_id, payload, allowed, expect=expect, max_plan_len=max_plan_len)
@@ -287,9 +368,22 @@ class _BusBase:
     # -- queries ---------------------------------------------------------------------------
 
     def received(self) -> tuple[int, int]:
-        """Messages and payload bytes accepted so far (what this drone decodes)."""
+        """Messages and payload bytes accepted so far (states: taken by a tick, or superseded in
+        its ring by a newer one that was)."""
         with self._lock:
             return self._received, self._received_bytes
+
+    def traffic(self) -> dict[str, Any]:
+        """Payload messages and bytes per kind, sent (`tx`: once per put, before Zenoh copies it
+        to each subscriber and adds its framing) and received (`rx`: dropped ones included),
+        over `window_s` since the bus started. For loop_stats.json and the lab's summary."""
+        with self._lock:
+            tx = {k: {"messages": v[0], "bytes": v[1]} for k, v in self._tx.items()}
+            rx = {k: {"messages": v[0], "bytes": v[1]} for k, v in self._rx.items()}
+        out: dict[str, Any] = {"window_s": self._clock() - self._started_s, "tx": tx, "rx": rx}
+        if self._channel is not None:  # the channel's own view: datagrams, send errors by errno
+            out["multicast"] = dataclasses.asdict(self._channel.counters())
+        return out
 
     def dropped(self) -> dict[str, int]:
         with self._lock:
@@ -312,10 +406,53 @@ class _BusBase:
             except Exception:  # noqa: BLE001 - best effort on shutdown
                 pass
         self._declared.clear()
+        if self._channel is not None:
+            self._channel.close()
         try:
             self.session.close()
         except Exception:  # noqa: BLE001
             pass
+
+    def _open_channel(self, config: ZenohSection, factory: ChannelFactory | None) -> None:
+        """Open the state channel if the config (or a test's factory) asks for one; BusError if it cannot."""
+        if factory is None and config.state_multicast is None:
+            return
+        try:
+            self._channel = (factory or multicast_channel_factory(config.state_multicast))(  # type: ignore[arg-type]
+                self._guarded_datagram, self._clock)
+        except (OSError, ValueError) as exc:
+            self.close()
+            raise BusError(f"cannot open the state multicast channel: {exc}") from None
+
+    def _guarded_datagram(self, payload: bytes, receipt_s: float) -> None:
+        try:
+            self._on_datagram(payload, receipt_s)
+        except Exception as exc:  # noqa: BLE001 - counted here, never up into the channel's thread
+            self._drop("internal", "multicast", repr(exc))
+
+    def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
+        raise NotImplementedError
+
+    def _datagram_frame(self, payload: bytes, expect: MsgType | None = None) -> tuple[MsgType, int] | None:
+        """(type, sender) of a datagram that passes `wire.check_frame` with its own sender id as the
+        key id (there is no key expression); None if dropped (counted). Only states and health
+        travel on the group: a command there is refused as `wrong_type`."""
+        sender = payload[4] | payload[5] << 8 if len(payload) >= 6 else None
+        try:
+            mtype = wire.check_frame(sender, payload, self.allowed_ids, expect, MAX_DATAGRAM_KNOTS)
+            if mtype not in (MsgType.STATE, MsgType.HEALTH):
+                raise WireError("wrong_type", f"{mtype.name} on the state multicast group")
+        except WireError as exc:
+            self._count_rx("other", len(payload))
+            self._drop(exc.reason, "multicast", exc.detail)
+            return None
+        return mtype, sender  # type: ignore[return-value]
+
+    def _count_rx(self, kind: str, size: int) -> None:
+        with self._lock:
+            rx = self._rx[kind]
+            rx[0] += 1
+            rx[1] += size
 
     def __enter__(self) -> "_BusBase":
         return self
@@ -337,21 +474,56 @@ def _parse_ids(parameters: str) -> list[int]:
     return []
 
 
+class _DatagramRing:
+    """A subscribed neighbour's newest states from the multicast group, (payload, receipt_s), the
+    way Zenoh's RingChannel holds a subscription's samples: the oldest go when it is full."""
+
+    __slots__ = ("_items",)
+
+    def __init__(self) -> None:
+        self._items: deque[tuple[bytes, float]] = deque(maxlen=STATE_RING)
+
+    def append(self, item: tuple[bytes, float]) -> None:
+        self._items.append(item)
+
+    def try_recv(self) -> tuple[bytes, float] | None:
+        try:
+            return self._items.popleft()
+        except IndexError:
+            return None
+
+    def undeclare(self) -> None:
+        self._items.clear()
+
+
 class SwarmBus(_BusBase):
-    """One drone's view of the swarm bus. Thread-safe; callbacks never block the loop."""
+    """One drone's view of the swarm bus. Thread-safe; callbacks never block the loop.
+
+    States are decoded by `snapshot()` (the loop's thread), newest first, once each."""
 
     def __init__(self, config: ZenohSection, swarm_name: str, own_id: int, allowed_ids: Collection[int],
                  clock: Callable[[], float], *, neighbours: NeighboursSection | None = None,
                  max_plan_len: int = 200, coordinator_ids: Collection[int] = (COORDINATOR_ID,),
                  watch_health: bool = False, session: zenoh.Session | None = None,
-                 cmd_queue_len: int = 32) -> None:
+                 cmd_queue_len: int = 32, channel_factory: ChannelFactory | None = None) -> None:
         if own_id not in allowed_ids:
             raise ValueError(f"own id {own_id} is not in the swarm {sorted(allowed_ids)}")
         super().__init__(config, swarm_name, allowed_ids, clock, own_id, session)
         nb = neighbours or NeighboursSection()
         self.stale_after_s = nb.stale_after_s
         self.lost_after_s = nb.lost_after_s
+        self.plan_knot_spacing_s = nb.plan_knot_spacing_s
         self.max_plan_len = max_plan_len
+        self._offsets = ClockOffsets()
+        #: Serialises taking samples from the rings (the loop's snapshots, a seen query's answer).
+        self._take_lock = threading.Lock()
+        #: Arrival ages of the states taken (judged, and raw now - stamp), the newest _AGE_RING.
+        self._judged_ages = [0.0] * _AGE_RING
+        self._raw_ages = [0.0] * _AGE_RING
+        self._arrivals = 0
+        self._watch_health = watch_health
+        #: States and health on the multicast group (zenoh.state_multicast) instead of Zenoh.
+        self.multicast = channel_factory is not None or config.state_multicast is not None
         self.coordinator_ids = frozenset(coordinator_ids)
         self._slots: dict[int, Received] = {}
         self._health: dict[int, Received] = {}
@@ -359,28 +531,33 @@ class SwarmBus(_BusBase):
         self._mission: Received | None = None
         self._mission_queue: deque[MissionCmdMsg] = deque(maxlen=cmd_queue_len)
         self._subs: dict[int, Any] = {}
+        #: _subs as (id, subscriber) sorted by id: what every snapshot walks.
+        self._sub_list: tuple[tuple[int, Any], ...] = ()
         self._subs_lock = threading.Lock()
         self._seq = {MsgType.STATE: 0, MsgType.HEALTH: 0}
         try:
             self._token = self.session.liveliness().declare_token(alive_key(swarm_name, own_id))
             self._declared.append(self._token)
-            self._state_pub = self.session.declare_publisher(
-                state_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP,
-                priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
-            self._declared.append(self._state_pub)
-            self._health_pub = self.session.declare_publisher(
-                health_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP)
-            self._declared.append(self._health_pub)
+            self._state_pub = self._health_pub = None
+            if not self.multicast:
+                self._state_pub = self.session.declare_publisher(
+                    state_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+                self._declared.append(self._state_pub)
+                self._health_pub = self.session.declare_publisher(
+                    health_key(swarm_name, own_id), congestion_control=zenoh.CongestionControl.DROP)
+                self._declared.append(self._health_pub)
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/cmd/**", self._guarded(self._on_cmd)))
             self._declared.append(self.session.declare_queryable(
                 seen_key(swarm_name, own_id, "*"), self._guarded(self._on_seen_query)))
-            if watch_health:
+            if watch_health and not self.multicast:
                 self._declared.append(self.session.declare_subscriber(
                     f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_health)))
         except Exception:
             self.close()
             raise
+        self._open_channel(config, channel_factory)
 
     @classmethod
     def for_drone(cls, cfg: DroneConfig, clock: Callable[[], float], **kw: Any) -> "SwarmBus":
@@ -407,8 +584,9 @@ class SwarmBus(_BusBase):
                     self._slots.pop(drone_id, None)
             added = sorted(wanted - set(self._subs))
             for drone_id in added:
-                self._subs[drone_id] = self.session.declare_subscriber(
-                    state_key(self.swarm, drone_id), self._guarded(self._state_callback(drone_id)))
+                self._subs[drone_id] = _DatagramRing() if self.multicast else self.session.declare_subscriber(
+                    state_key(self.swarm, drone_id), zenoh.handlers.RingChannel(STATE_RING))
+            self._sub_list = tuple(sorted(self._subs.items()))
         if added:
             self._ask_seen(added)
 
@@ -416,18 +594,112 @@ class SwarmBus(_BusBase):
         with self._subs_lock:
             return frozenset(self._subs)
 
-    def _state_callback(self, drone_id: int) -> Callable[[zenoh.Sample], None]:
-        def on_state(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
-            got = self._admit(key, drone_id, payload, self.allowed_ids, MsgType.STATE, self.max_plan_len)
-            if got is None:
+    def _take(self, subs: Iterable[tuple[int, Any]]) -> None:
+        """Take every sample waiting in these rings; per drone, the newest that fully validates
+        (and is newer than its replay guard) becomes its slot. Older samples of the same take
+        only get `wire.check_frame`, so garbage is counted without decoding what is superseded."""
+        with self._take_lock:
+            waiting = []
+            for drone_id, sub in subs:
+                try:
+                    sample = sub.try_recv()
+                    if sample is None:
+                        continue
+                    samples = [sample]
+                    while (sample := sub.try_recv()) is not None:
+                        samples.append(sample)
+                except zenoh.ZError:  # undeclared meanwhile (unsubscribed): nothing to take
+                    continue
+                waiting.append((drone_id, samples))
+            if not waiting:
                 return
-            msg, now = got
+            # Zenoh's samples arrived at most one tick ago: they are received now, after the rings
+            # were emptied (so no sample taken arrived later); a datagram brings its receipt time.
+            now = self._clock()
+            allowed, max_len, expect, accept = self.allowed_ids, self.max_plan_len, MsgType.STATE, self._receiver.accept
+            arrived = nbytes = accepted = accepted_bytes = 0
+            taken = []
+            for drone_id, samples in waiting:
+                msg = None
+                for sample in reversed(samples):
+                    if type(sample) is tuple:
+                        payload, receipt = sample
+                    else:
+                        payload, receipt = sample.payload.to_bytes(), now
+                    size = len(payload)
+                    nbytes += size
+                    try:
+                        if msg is None:
+                            msg = accept(drone_id, payload, allowed, expect=expect, max_plan_len=max_len)
+                            taken.append((drone_id, msg, payload, receipt))
+                        else:
+                            wire.check_frame(drone_id, payload, allowed, expect, max_len)
+                    except WireError as exc:
+                        self._drop(exc.reason, state_key(self.swarm, drone_id), exc.detail)
+                        continue
+                    accepted += 1
+                    accepted_bytes += size
+                arrived += len(samples)
+            for drone_id, msg, _, receipt in taken:
+                age = receipt - msg.stamp_s
+                offset = self._offsets.observe(drone_id, msg.boot_id, msg.stamp_s, receipt)
+                k = self._arrivals % _AGE_RING
+                self._judged_ages[k] = age - offset if age > offset else 0.0
+                self._raw_ages[k] = age
+                self._arrivals += 1
             with self._lock:
-                if drone_id in self._subs:  # a late callback after unsubscribe must not refill the slot
-                    self._slots[drone_id] = Received(msg, now, payload)
-        return on_state
+                rx = self._rx["state"]
+                rx[0] += arrived
+                rx[1] += nbytes
+                self._received += accepted
+                self._received_bytes += accepted_bytes
+                slots, subscribed = self._slots, self._subs
+                for drone_id, msg, payload, receipt in taken:
+                    mine = slots.get(drone_id)
+                    # a late take after unsubscribe must not refill the slot; an answer from memory
+                    # that is newer stays
+                    if drone_id in subscribed and (mine is None or mine.received_s <= receipt):
+                        slots[drone_id] = Received(msg, receipt, payload)
+
+    def traffic(self) -> dict[str, Any]:
+        """`_BusBase.traffic()`, plus the ages of the states taken, on arrival (ms): judged
+        (now - stamp - offset) and raw (now - stamp: the true age where sender and receiver share
+        a clock, as in the network lab)."""
+        out = super().traffic()
+        with self._take_lock:
+            n = min(self._arrivals, _AGE_RING)
+            ages = np.array((self._judged_ages[:n], self._raw_ages[:n])) * 1e3
+        out["arrival_age_ms"] = {
+            name: ({"n": n, "p50": float(np.percentile(row, 50)), "p99": float(np.percentile(row, 99)),
+                    "max": float(row.max())} if n else {"n": 0})
+            for name, row in zip(("judged", "raw"), ages)
+        }
+        return out
+
+    def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
+        """The multicast receiver thread: a subscribed sender's state goes into its ring as it
+        is (a tick validates it); health is decoded (with watch_health); the rest is refused."""
+        n = len(payload)
+        if n >= wire.HEADER_SIZE and payload[3] == MsgType.STATE and payload[0] == 0x53 and payload[1] == 0x57:
+            sender = payload[4] | payload[5] << 8
+            ring = self._subs.get(sender)
+            if ring is not None:
+                ring.append((payload, receipt_s))  # counted when a tick takes it
+                return
+            self._count_rx("state", n)  # not subscribed to: on the air, not ours to decode
+            if sender not in self.allowed_ids:
+                self._drop("unknown_id", "multicast", f"sender {sender}")
+            return
+        got = self._datagram_frame(payload, None)
+        if got is None or got[1] == self.own_id:
+            return
+        if not self._watch_health or got[0] != MsgType.HEALTH:
+            self._count_rx("health" if got[0] == MsgType.HEALTH else "state", n)
+            return
+        health = self._admit("multicast", got[1], payload, self.allowed_ids, MsgType.HEALTH, kind="health")
+        if health is not None:
+            with self._lock:
+                self._health[got[1]] = Received(health[0], receipt_s)
 
     def _ask_seen(self, ids: Iterable[int]) -> None:
         """Ask every drone for the last state it holds of these (answers: `_on_seen_reply`)."""
@@ -439,14 +711,24 @@ class SwarmBus(_BusBase):
             self._drop("query_error", "seen", repr(exc))
 
     def _on_seen_query(self, query: zenoh.Query) -> None:
-        """Answer with the last state held of each drone asked for (none of our own)."""
+        """Answer with the last state held of each drone asked for (none of our own), taking
+        what waits in their rings first: the answer is the newest this drone has."""
         wanted = _parse_ids(str(query.parameters))
+        with self._subs_lock:
+            subs = [(i, self._subs[i]) for i in wanted if i in self._subs]
+        self._take(subs)
         now = self._clock()
         with self._lock:
             held = [(i, self._slots[i]) for i in wanted if i in self._slots and self._slots[i].payload is not None]
         for drone_id, rec in held:
-            query.reply(seen_key(self.swarm, self.own_id, drone_id), rec.payload,
-                        attachment=_SEEN_AGE.pack(max(0.0, now - rec.received_s)))
+            offset = self._offsets.offset_s(drone_id, rec.msg.boot_id)  # its judged age, as the loop sees it
+            sent = rec.received_s if offset is None else min(rec.received_s, rec.msg.stamp_s + offset)
+            attachment = _SEEN_AGE.pack(max(0.0, now - sent))
+            query.reply(seen_key(self.swarm, self.own_id, drone_id), rec.payload, attachment=attachment)
+            with self._lock:
+                tx = self._tx["seen"]
+                tx[0] += 1
+                tx[1] += len(rec.payload) + len(attachment)
 
     def _on_seen_reply(self, reply: zenoh.Reply) -> None:
         """Take another drone's memory of a drone only where it is newer than ours."""
@@ -472,7 +754,7 @@ class SwarmBus(_BusBase):
                 return  # not wanted any more, or we know something as new
         payload = sample.payload.to_bytes()
         got = self._admit(key, drone_id, payload, self.allowed_ids, MsgType.STATE, self.max_plan_len,
-                          replay_check=False)
+                          replay_check=False, kind="seen")
         if got is None:
             return
         with self._lock:
@@ -489,7 +771,7 @@ class SwarmBus(_BusBase):
         if drone_id is None:
             self._drop("bad_key", key)
             return
-        got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, MsgType.HEALTH)
+        got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, MsgType.HEALTH, kind="health")
         if got is not None:
             with self._lock:
                 self._health[drone_id] = Received(*got)
@@ -501,7 +783,7 @@ class SwarmBus(_BusBase):
         if expect is None or key.count("/") != 3:
             self._drop("bad_key", key, "not cmd/reference or cmd/mission")
             return
-        got = self._admit(key, None, sample.payload.to_bytes(), self.coordinator_ids, expect)
+        got = self._admit(key, None, sample.payload.to_bytes(), self.coordinator_ids, expect, kind="cmd")
         if got is None:
             return
         msg, now = got
@@ -525,28 +807,43 @@ class SwarmBus(_BusBase):
     # -- the loop's view -------------------------------------------------------------------
 
     def snapshot(self, now_s: float | None = None) -> NeighbourSnapshot:
-        """Classify every subscribed neighbour at now_s (default: the bus clock)."""
+        """Take what arrived, then classify every subscribed neighbour at now_s (default: the
+        bus clock) on its judged age and liveliness (`neighbour_status`)."""
+        subs = self._sub_list
+        self._take(subs)
         now = self._clock() if now_s is None else now_s
-        with self._subs_lock:
-            ids = tuple(sorted(self._subs))
         with self._lock:
-            slots = {i: self._slots.get(i) for i in ids}
-            alive = dict(self._alive)
-            dropped = MappingProxyType(dict(self._dropped))
+            slots = [(i, self._slots.get(i)) for i, _ in subs]
+            if self._alive_view is None:
+                alive = dict(self._alive)
+                self._alive_view = (alive, frozenset(i for i, (a, _) in alive.items() if a))
+            alive, alive_ids = self._alive_view
+            if self._dropped_view is None:
+                self._dropped_view = MappingProxyType(dict(self._dropped))
+            dropped = self._dropped_view
             received = self._received
+        offset_of = self._offsets.offset_s
+        stale_after_s, lost_after_s = self.stale_after_s, self.lost_after_s
         views: dict[int, NeighbourView] = {}
-        for i in ids:
-            slot = slots[i]
+        for i, slot in slots:
             live = alive.get(i)
             alive_flag = None if live is None else live[0]
             if slot is None:
-                views[i] = NeighbourView(i, NeighbourStatus.LOST, None, None, float("inf"), alive_flag)
+                views[i] = _view(i, NeighbourStatus.LOST, None, None, math.inf, alive_flag, math.inf, math.inf)
                 continue
-            age = max(0.0, now - slot.received_s)
-            status = neighbour_status(age, slot.received_s, live, self.stale_after_s, self.lost_after_s)
-            views[i] = NeighbourView(i, status, slot.msg, slot.received_s, age, alive_flag)
-        return NeighbourSnapshot(now, MappingProxyType(views), dropped, received,
-                                 frozenset(i for i, (a, _) in alive.items() if a))
+            msg, received_s = slot.msg, slot.received_s
+            offset = offset_of(i, msg.boot_id)
+            # when it was sent, on our clock: never after its receipt (an answer from another
+            # drone's memory, of a boot we never heard, has only its receipt)
+            sent = received_s if offset is None or msg.stamp_s + offset > received_s else msg.stamp_s + offset
+            age = now - sent
+            if age < 0.0:
+                age = 0.0  # the clock went backwards (an injected one): never negative
+            receipt_age = now - received_s
+            status = neighbour_status(age, sent, live, stale_after_s, lost_after_s, now)
+            views[i] = _view(i, status, msg, received_s, age, alive_flag,
+                             receipt_age if receipt_age > 0.0 else 0.0, now - msg.stamp_s)
+        return NeighbourSnapshot(now, MappingProxyType(views), dropped, received, alive_ids)
 
     def latest_reference(self) -> ReferenceMsg | None:
         with self._lock:
@@ -570,29 +867,37 @@ class SwarmBus(_BusBase):
 
     # -- publishing (the loop's thread) ----------------------------------------------------
 
-    def _publish(self, pub: Any, mtype: MsgType, msg: Any) -> bool:
+    def _publish(self, pub: Any, mtype: MsgType, msg: Any, kind: str) -> bool:
         if self._closed:
             return False
         self._seq[mtype] += 1
         try:
             payload = wire.encode(msg, sender_id=self.own_id, boot_id=self.boot_id, seq=self._seq[mtype],
-                                  max_plan_len=self.max_plan_len)
+                                  max_plan_len=self.max_plan_len, knot_spacing_s=self.plan_knot_spacing_s)
         except WireError as exc:
             self._drop(f"encode_{exc.reason}", f"own {mtype.name.lower()}", exc.detail)
             return False
-        try:
-            pub.put(payload)
-        except Exception as exc:  # noqa: BLE001 - a closed session must not kill the loop
-            self._drop("publish_error", f"own {mtype.name.lower()}", repr(exc))
-            return False
+        if self._channel is not None:  # never raises; a failure is counted by errno in the channel
+            if not self._channel.send(payload):
+                self._drop("publish_error", f"own {mtype.name.lower()}", "multicast send failed")
+                return False
+        else:
+            try:
+                pub.put(payload)  # the encoder's one bytes object; Zenoh copies it once into its own buffer
+            except Exception as exc:  # noqa: BLE001 - a closed session must not kill the loop
+                self._drop("publish_error", f"own {mtype.name.lower()}", repr(exc))
+                return False
+        tx = self._tx[kind]  # the loop's thread only
+        tx[0] += 1
+        tx[1] += len(payload)
         return True
 
     def publish_state(self, msg: StateMsg) -> bool:
         """Publish own state+plan. sender_id, boot_id and seq are set by the bus. False if refused."""
-        return self._publish(self._state_pub, MsgType.STATE, msg)
+        return self._publish(self._state_pub, MsgType.STATE, msg, "state")
 
     def publish_health(self, msg: HealthMsg) -> bool:
-        return self._publish(self._health_pub, MsgType.HEALTH, msg)
+        return self._publish(self._health_pub, MsgType.HEALTH, msg, "health")
 
 
 class Coordinator(_BusBase):
@@ -601,7 +906,8 @@ class Coordinator(_BusBase):
     def __init__(self, config: ZenohSection, swarm_name: str, allowed_ids: Collection[int],
                  clock: Callable[[], float] = time.monotonic, *, sender_id: int = COORDINATOR_ID,
                  watch: bool = True, session: zenoh.Session | None = None,
-                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000) -> None:
+                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000,
+                 channel_factory: ChannelFactory | None = None) -> None:
         super().__init__(config, swarm_name, allowed_ids, clock, None, session)
         self.sender_id = sender_id
         self._seq = {MsgType.REFERENCE: 0, MsgType.MISSION_CMD: 0}
@@ -612,11 +918,26 @@ class Coordinator(_BusBase):
         self._ref_pub = self.session.declare_publisher(reference_key(swarm_name))
         self._mission_pub = self.session.declare_publisher(mission_key(swarm_name))
         self._declared += [self._ref_pub, self._mission_pub]
-        if watch:
+        self._watch = watch
+        multicast = channel_factory is not None or config.state_multicast is not None
+        if watch and not multicast:
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/agent/*/state", self._guarded(self._on_agent(MsgType.STATE, self._states))))
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_agent(MsgType.HEALTH, self._health))))
+        if watch:  # states and health on the multicast group, where the deployment puts them
+            self._open_channel(config, channel_factory)
+
+    def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
+        got = self._datagram_frame(payload)
+        if got is None:
+            return
+        mtype, sender = got
+        msg = self._admit("multicast", sender, payload, self.allowed_ids, mtype, 1000,
+                          kind="state" if mtype == MsgType.STATE else "health")
+        if msg is not None:
+            with self._lock:
+                (self._states if mtype == MsgType.STATE else self._health)[sender] = Received(msg[0], receipt_s)
 
     def wait_for_agents(self, ids: Iterable[int] | None = None, timeout_s: float = 5.0,
                         poll_s: float = 0.01) -> frozenset[int]:
@@ -642,7 +963,8 @@ class Coordinator(_BusBase):
             if drone_id is None:
                 self._drop("bad_key", key)
                 return
-            got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, mtype, 1000)
+            got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, mtype, 1000,
+                              kind="state" if mtype == MsgType.STATE else "health")
             if got is not None:
                 with self._lock:
                     into[drone_id] = Received(*got)
@@ -652,6 +974,10 @@ class Coordinator(_BusBase):
         self._seq[mtype] += 1
         payload = wire.encode(msg, sender_id=self.sender_id, boot_id=self.boot_id, seq=self._seq[mtype])
         pub.put(payload)
+        with self._lock:
+            tx = self._tx["cmd"]
+            tx[0] += 1
+            tx[1] += len(payload)
 
     def publish_reference(self, centre_ned_m: tuple[float, float], altitude_m: float, heading_deg: float,
                           shape: str, spacing_m: float, speed_m_s: float = 0.0,
