@@ -132,10 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "(overrides --home; with --id/--count only those vehicles are run)")
     p.add_argument("--spacing-m", type=float, default=3.0, help="default start grid spacing")
     ports = p.add_argument_group("ports")
-    ports.add_argument("--remote-host", default="127.0.0.1", help="where the stream goes by default")
+    ports.add_argument("--remote-host", default="127.0.0.1",
+                       help="where the stream goes by default; {id} becomes the vehicle id (one address per vehicle)")
     ports.add_argument("--remote-port-base", type=int, default=14540,
                        help="vehicle N streams to REMOTE_HOST:(B+N); 0 = only to clients that send to it")
-    ports.add_argument("--local-host", default="127.0.0.1", help="address to bind")
+    ports.add_argument("--local-host", default="127.0.0.1", help="address to bind; {id} becomes the vehicle id")
     ports.add_argument("--local-port-base", type=int, default=14580,
                        help="vehicle N binds LOCAL_HOST:(L+N); 0 = ephemeral ports (see --ready-file)")
     ports.add_argument("--ready-file", metavar="PATH",
@@ -307,6 +308,10 @@ def build_server(args: argparse.Namespace) -> SimServer:
         top = base + max(world.ids)
         if base < 0 or (base and top > 65535):
             raise UsageError(f"--{port_arg.replace('_', '-')} {base}: ports out of range")
+    for host_arg in ("remote_host", "local_host"):
+        template = getattr(args, host_arg)
+        if template.replace("{id}", "").count("{") or template.replace("{id}", "").count("}"):
+            raise UsageError(f"--{host_arg.replace('_', '-')} {template!r}: only {{id}} may be substituted")
     server_cfg = ServerConfig(
         remote_host=args.remote_host,
         remote_port_base=args.remote_port_base,

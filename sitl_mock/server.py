@@ -8,7 +8,8 @@ serves all K vehicles of a process:
   wall clock times `speedup` (absolute schedule: no drift; when behind, it catches up at most
   `max_catchup_steps` per wakeup and counts the lateness), then ticks every autopilot and
   sends what is due;
-* each vehicle has its own UDP socket bound to `local_host:(local_port_base + id)` (or an
+* each vehicle has its own UDP socket bound to `local_host:(local_port_base + id)` (a host may
+  name the vehicle, `10.201.{id}.1`: one link per vehicle, as in the network lab) (or an
   ephemeral port). It answers every address that sends to it, as PX4 SITL does, and streams
   to the default remote `remote_host:(remote_port_base + id)` plus every client heard within
   `client_timeout_s`;
@@ -325,9 +326,11 @@ class SimServer:
         try:
             for vid, ap in sorted(self.autopilots.items()):
                 port = 0 if cfg.local_port_base == 0 else cfg.local_port_base + vid
-                remote = None if cfg.remote_port_base <= 0 else (cfg.remote_host, cfg.remote_port_base + vid)
+                remote_host = host_for(cfg.remote_host, vid)
+                remote = None if cfg.remote_port_base <= 0 else (remote_host, cfg.remote_port_base + vid)
                 link = VehicleLink(self, ap, vid, remote)
-                await self.loop.create_datagram_endpoint(lambda link=link: link, local_addr=(cfg.local_host, port))
+                await self.loop.create_datagram_endpoint(lambda link=link: link,
+                                                         local_addr=(host_for(cfg.local_host, vid), port))
                 self.links[vid] = link
         except OSError:
             self.close()
@@ -443,6 +446,12 @@ class SimServer:
                 }
             )
         return {"pid": os.getpid(), "speedup": cfg.speedup, "vehicles": vehicles}
+
+
+def host_for(template: str, vehicle_id: int) -> str:
+    """A host option for one vehicle: `{id}` becomes its id, so each vehicle can have its own
+    address (e.g. one link per vehicle, as a serial cable per flight controller)."""
+    return template.replace("{id}", str(vehicle_id))
 
 
 def write_json_atomic(path: str, data: Any) -> None:

@@ -114,7 +114,10 @@ class SwarmObserver:
         lease_s: float = 1.0,
         record_period_s: float = 0.05,
         clock: Any = time.monotonic,
+        zenoh_section: Any = None,
     ) -> None:
+        """zenoh_section: an agent.config.ZenohSection to open instead of the loopback peer
+        (the network lab's ground station: multicast on the air, or a router's client)."""
         import zenoh
 
         self.ids = tuple(ids)
@@ -135,7 +138,12 @@ class SwarmObserver:
         self._keys = keys(swarm)
         self._boot = wire.new_boot_id()
         self._seq: Counter[str] = Counter()
-        self.session = zenoh.open(zenoh_config([listen], connect, lease_s))
+        if zenoh_section is not None:
+            from agent.zenoh_config import build_zenoh_config
+
+            self.session = zenoh.open(build_zenoh_config(zenoh_section))
+        else:
+            self.session = zenoh.open(zenoh_config([listen], connect, lease_s))
         self._subs = [
             self.session.declare_subscriber(self._keys["state"], self._on_state),
             self.session.declare_subscriber(self._keys["health"], self._on_health),

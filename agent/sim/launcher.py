@@ -100,7 +100,26 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
                         "PX4 60 s)")
     p.add_argument("--mock-args", default="", help="extra sitl-mock arguments, e.g. \"--fault-loss-down 0.2\"")
     p.add_argument("--agent-args", default="", help="extra arguments for every agent, e.g. \"--log-level debug\"")
+    lab = p.add_argument_group("network lab (docs/sim.md, \"The network lab\"; needs root)")
+    lab.add_argument("--net", choices=("loopback", "lab"), default="loopback",
+                     help="loopback: every process here, loopback Zenoh (default); lab: every drone its own host "
+                          "(network namespace) on a shared air, its FC on a clean link of its own")
+    lab.add_argument("--net-zenoh", choices=("peer", "client", "client2"), default="peer",
+                     help="the lab's Zenoh: peer (multicast scouting on the air, default), client (one router on "
+                          "the ground host, mTLS as shipped), client2 (two routers)")
+    lab.add_argument("--net-scenario", type=Path, help="impairments over time (YAML, docs/sim.md)")
+    lab.add_argument("--net-listen", default="",
+                     help="comma-separated listen endpoints of the lab's peers, {addr} = the host's air address "
+                          "(default tcp/{addr}:7447)")
+    lab.add_argument("--net-cleanup", action="store_true",
+                     help="remove the namespaces of lab runs whose process is gone, and exit")
     a = p.parse_args(argv)
+    if a.net_cleanup:
+        return SimOptions(net="cleanup")
+    if a.net != "lab" and (a.net_scenario or a.net_listen or a.net_zenoh != "peer"):
+        p.error("--net-zenoh, --net-scenario and --net-listen need --net lab")
+    if a.net == "lab" and a.fc_urls:
+        p.error("--net lab flies the mock: no --fc-urls")
     fc_urls = tuple(u.strip() for u in a.fc_urls.split(",") if u.strip()) if a.fc_urls else ()
     if a.fc_urls is not None and not fc_urls:
         p.error("--fc-urls: no URL given")
@@ -153,6 +172,10 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
         ready_timeout_s=a.ready_timeout_s,
         mock_args=tuple(shlex.split(a.mock_args)),
         agent_args=tuple(shlex.split(a.agent_args)),
+        net=a.net,
+        net_zenoh=a.net_zenoh,
+        net_scenario=a.net_scenario,
+        net_listen=tuple(x.strip() for x in a.net_listen.split(",") if x.strip()),
     )
 
 
@@ -276,12 +299,15 @@ class _Run:
         self.reasons: list[str] = []
         self.mission_completed = False
         self.t0 = time.monotonic()
+        self.wall_t0 = time.time()
         self.mock_ready_mono: float | None = None
         self.stop_requested = threading.Event()
         self.abort_requested = threading.Event()
         self.exited_agents: dict[int, int] = {}
         self.exited_early: tuple[int, ...] = ()
         self.scheduling: dict[str, str] = {}
+        #: Caveats a subclass adds to the summary's notes (the network lab's).
+        self.extra_notes: list[str] = []
         self._timeouts_noted = 0
         self._snapshot_requested: tuple[float, int] | None = None
         self._snapshot_wanted = False
@@ -305,15 +331,8 @@ class _Run:
                 old_handlers[s] = signal.signal(s, self._on_signal)
         try:
             self.sup = Supervisor()
-            self.plan.launcher_reservation.release()
-            try:  # the agents dial us (runplan: one connector per pair)
-                self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids,
-                                                 listen=self.plan.launcher_endpoint, connect=[])
-            except Exception as e:  # our port was taken in the instant after release: any port will
-                # do if we dial every agent ourselves (theirs to us then never connects)
-                self.display.note(f"cannot listen on {self.plan.launcher_endpoint} ({e}); using a kernel-chosen port")
-                self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids, listen="tcp/127.0.0.1:0",
-                                                 connect=list(self.plan.agent_endpoints.values()))
+            self._before_bus()
+            self._open_bus(bus_mod)
             self.plan.reservation.release()
             if self.o.truth_urls:
                 from agent.geo import GeoPoint
@@ -338,19 +357,47 @@ class _Run:
                 signal.signal(s, h)
         return self._report()
 
+    # --- hooks (agent.sim.netlab_run.LabRun runs the same flight with every drone its own host) -----
+    def _before_bus(self) -> None:
+        """Called once the supervisor exists, before the launcher's Zenoh session opens."""
+
+    def _open_bus(self, bus_mod: Any) -> None:
+        self.plan.launcher_reservation.release()
+        try:  # the agents dial us (runplan: one connector per pair)
+            self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids,
+                                             listen=self.plan.launcher_endpoint, connect=[])
+        except Exception as e:  # our port was taken in the instant after release: any port will
+            # do if we dial every agent ourselves (theirs to us then never connects)
+            self.display.note(f"cannot listen on {self.plan.launcher_endpoint} ({e}); using a kernel-chosen port")
+            self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids, listen="tcp/127.0.0.1:0",
+                                             connect=list(self.plan.agent_endpoints.values()))
+
+    def _agent_argv(self, drone_id: int) -> list[str]:
+        return agent_argv(self.o, self.plan, drone_id)
+
+    def _mock_argv(self) -> list[str]:
+        return mock_argv(self.o, self.plan)
+
+    def _on_launcher_tick(self, now: float, status: Any, views: Mapping[int, Any]) -> None:
+        """Called on every launcher tick after the phase is recorded."""
+
+    def _network_section(self, truth: rr.Truth | None) -> dict[str, Any]:
+        """The summary's `network` section (empty on loopback)."""
+        return {}
+
     def _start_children(self) -> None:
         assert self.sup is not None
         logs = self.plan.run_dir / "logs"
         env = _child_env()
         rt = self.o.realtime
         for i in self.plan.ids:
-            self.agents[i] = self.sup.start(f"agent-{i}", agent_argv(self.o, self.plan, i),
+            self.agents[i] = self.sup.start(f"agent-{i}", self._agent_argv(i),
                                             log_path=logs / f"agent-{i}.log", env=env,
                                             rt_priority=AGENT_RT_PRIORITY if rt else None)
         if self.agents:
             self.scheduling["agents"] = _report_priority(next(iter(self.agents.values())).pid)
         if not self.o.external:
-            self.mock = self.sup.start("sitl-mock", mock_argv(self.o, self.plan),
+            self.mock = self.sup.start("sitl-mock", self._mock_argv(),
                                        log_path=logs / "sitl-mock.log", env=env,
                                        rt_priority=MOCK_RT_PRIORITY if rt else None, nice=MOCK_NICE)
             self.scheduling["sitl-mock"] = _report_priority(self.mock.pid)
@@ -406,6 +453,7 @@ class _Run:
                     f"waiting for drones ({len(ready_ids(views))}/{len(self.plan.ids)} ready)", -1,
                     len(driver.steps), None, False, None)
             self._record_phase(now, status)
+            self._on_launcher_tick(now, status, views)
             self._poll_snapshot()
             if self.o.on_tick is not None:
                 self.o.on_tick(TickContext(now - self.t0, status.phase, status.step_index, views,
@@ -632,6 +680,7 @@ class _Run:
         for p in problems:
             log.warning("loop stats: %s", p)
         lam_cfg = _config_lambda_2(self.plan.config_path)
+        network = self._network_section(truth)
         summary = rr.compute_summary(
             truth, spans, stats,
             drone_ids=self.plan.ids,
@@ -646,7 +695,8 @@ class _Run:
             estimate_errors_by_id=est,
             mock_realtime_factor=rtf,
             scheduling=self.scheduling,
-            notes=notes,
+            notes=notes + self.extra_notes,
+            network=network,
         )
         out = self.plan.run_dir / "summary.json"
         text = json.dumps(summary.to_json_dict(), indent=2, allow_nan=False)
@@ -719,6 +769,12 @@ def _indent(text: str) -> str:
 def run_sim(options: SimOptions) -> rr.Summary:
     """Fly one run and return its summary (also written to the run folder). Raises SimError
     for problems found before anything starts (bad config, bad mission, no ports)."""
+    if options.net == "lab":
+        from agent.sim.netlab_run import run_lab
+
+        return run_lab(options)
+    if options.net != "loopback":
+        raise SimError(f"--net {options.net!r}: loopback or lab")
     plan = prepare_run(options)
     return _Run(options, plan).execute()
 
@@ -726,6 +782,13 @@ def run_sim(options: SimOptions) -> rr.Summary:
 def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     options = parse_args(argv)
+    if options.net == "cleanup":
+        from agent.sim import netlab
+
+        removed = netlab.cleanup_stale()
+        print(f"swarm-sim: removed {len(removed)} namespaces of finished lab runs"
+              + (": " + " ".join(removed) if removed else ""))
+        return 0
     try:
         summary = run_sim(options)
     except SimError as e:

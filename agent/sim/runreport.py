@@ -120,6 +120,8 @@ class Summary:
     notes: tuple[str, ...] = ()
     #: How close the agents ran to their limits in flight (`overload_figures`).
     overload: Mapping[str, Any] = field(default_factory=dict)
+    #: The network lab's figures (`swarm-sim --net lab`: agent.sim.netlab_run); empty on loopback.
+    network: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -135,6 +137,7 @@ class Summary:
         d["estimate_errors"] = {str(k): dict(v) for k, v in self.estimate_errors.items()}
         d["scheduling"] = dict(self.scheduling)
         d["overload"] = dict(self.overload)
+        d["network"] = dict(self.network)
         d["ok"] = self.ok
         return json_clean(d)
 
@@ -326,6 +329,7 @@ def compute_summary(
     mock_realtime_factor: float | None = None,
     scheduling: Mapping[str, str] | None = None,
     notes: Sequence[str] = (),
+    network: Mapping[str, Any] | None = None,
 ) -> Summary:
     """Everything summary.json says, from ground truth and the agents' loop figures."""
     reasons = list(failure_reasons)
@@ -410,6 +414,7 @@ def compute_summary(
         scheduling=dict(scheduling or {}),
         notes=tuple(notes),
         overload=overload_figures(loop_stats),
+        network=dict(network or {}),
     )
 
 

@@ -1,0 +1,167 @@
+"""The summary's `network` section: what each host put on the air, what the lab did to the
+network, and what the agents saw of it (pure: text and numbers in, figures out).
+
+* Bytes on air per host: the interface counters of the host's air interface (`/proc/<pid>/net/dev`
+  of a process in the host's namespace), sampled about once a second; the mean over the
+  mission and the busiest 1 s window. `tx` is what left the host (after the sender-side drops
+  and the rate cap); `offered` (the host's nft `tx` counter) is what its stack tried to send.
+* Per message kind: what each drone's bus says it published (`bus_tx` in its loop_stats.json,
+  when the agent reports it), and the payload the ground station received per drone and kind.
+* Neighbour events from the agents' logs: a neighbour lost (a graph neighbour leaving the live
+  set), a graph split (lambda_2 = 0), and the times they happened.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class IfaceCounters:
+    rx_bytes: int
+    rx_packets: int
+    tx_bytes: int
+    tx_packets: int
+
+
+def parse_net_dev(text: str) -> dict[str, IfaceCounters]:
+    """`/proc/net/dev` -> interface -> counters."""
+    out: dict[str, IfaceCounters] = {}
+    for line in text.splitlines()[2:]:
+        if ":" not in line:
+            continue
+        name, _, rest = line.partition(":")
+        f = rest.split()
+        if len(f) < 16:
+            continue
+        out[name.strip()] = IfaceCounters(int(f[0]), int(f[1]), int(f[8]), int(f[9]))
+    return out
+
+
+def rate_figures(samples: Sequence[tuple[float, int]], t_from: float | None = None,
+                 t_to: float | None = None, window_s: float = 1.0) -> dict[str, float | None]:
+    """From (time s, cumulative bytes) samples: the mean rate over [t_from, t_to] and the
+    highest rate over any window of about `window_s` between consecutive-ish samples (bytes/s
+    and kbit/s)."""
+    pts = sorted((t, b) for t, b in samples if (t_from is None or t >= t_from) and (t_to is None or t <= t_to))
+    if len(pts) < 2 or pts[-1][0] <= pts[0][0]:
+        return {"mean_bytes_per_s": None, "max_1s_bytes_per_s": None, "mean_kbit_s": None, "max_1s_kbit_s": None,
+                "bytes": None, "seconds": None}
+    t = np.array([p[0] for p in pts])
+    b = np.array([p[1] for p in pts], dtype=float)
+    mean = float((b[-1] - b[0]) / (t[-1] - t[0]))
+    best = 0.0
+    j = 0
+    for i in range(len(t)):
+        while j < len(t) and t[j] - t[i] < window_s * 0.9:
+            j += 1
+        if j >= len(t):
+            break
+        best = max(best, float((b[j] - b[i]) / (t[j] - t[i])))
+    best = max(best, mean)
+    return {"mean_bytes_per_s": mean, "max_1s_bytes_per_s": best, "mean_kbit_s": mean * 8 / 1000,
+            "max_1s_kbit_s": best * 8 / 1000, "bytes": float(b[-1] - b[0]), "seconds": float(t[-1] - t[0])}
+
+
+# ----------------------------------------------------------------------------- agents' logs
+_LOG_TIME = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
+_SET = re.compile(r"neighbour set \[([\d, ]*)\] \(lost \[([\d, ]*)\]\): lambda_2 = ([-\d.naninf]+)")
+_SPLIT = re.compile(r"GRAPH SPLIT: lost neighbours \[([\d, ]*)\], components (.*); lambda_2 = ([-\d.naninf]+)")
+
+
+def _ids(text: str) -> set[int]:
+    return {int(x) for x in text.replace(",", " ").split()}
+
+
+def _wall(line: str) -> float | None:
+    m = _LOG_TIME.match(line)
+    if not m:
+        return None
+    try:
+        return datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    except ValueError:
+        return None
+
+
+def neighbour_events(lines: Iterable[str], wall_t0: float | None = None) -> dict[str, Any]:
+    """One agent's neighbour changes from its log: every graph neighbour that went from live to
+    lost (`lost`), every time the live graph split (`splits`: lambda_2 = 0) and healed
+    (`rejoined`), with their times (s since `wall_t0`, the run's start on the wall clock)."""
+    lost_now: set[int] = set()
+    split = False
+    lost_events: list[dict[str, Any]] = []
+    splits: list[dict[str, Any]] = []
+    rejoined: list[float | None] = []
+    for line in lines:
+        m = _SET.search(line)
+        s = None if m else _SPLIT.search(line)
+        if not m and not s:
+            continue
+        w = _wall(line)
+        t = None if w is None or wall_t0 is None else round(w - wall_t0, 3)
+        lost = _ids(m.group(2) if m else s.group(1))  # type: ignore[union-attr]
+        for j in sorted(lost - lost_now):
+            lost_events.append({"t_s": t, "neighbour": j})
+        lost_now = lost
+        if s and not split:
+            splits.append({"t_s": t, "lost": sorted(lost), "components": s.group(2).strip()})
+        if m and split:
+            rejoined.append(t)
+        split = s is not None
+    return {"lost": lost_events, "splits": splits, "rejoined_s": rejoined, "split_at_end": split}
+
+
+# ----------------------------------------------------------------------------- ages and kinds
+def age_figures(raw: Mapping[str, Any]) -> dict[str, float | None]:
+    """Neighbour ages from one agent's loop_stats (in flight where it has them): as the agent
+    judged them, and as they truly were (receiver now - sender stamp, all hosts on one
+    machine-wide monotonic clock) where the agent reports that."""
+    src = raw.get("in_flight") if isinstance(raw.get("in_flight"), Mapping) else raw
+    out: dict[str, float | None] = {}
+    for name, keys in (
+        ("judged_p50_ms", ("neighbour_age_p50_ms",)),
+        ("judged_p99_ms", ("neighbour_age_p99_ms",)),
+        ("true_p50_ms", ("neighbour_age_true_p50_ms", "true_neighbour_age_p50_ms")),
+        ("true_p99_ms", ("neighbour_age_true_p99_ms", "true_neighbour_age_p99_ms")),
+    ):
+        v = None
+        for k in keys:
+            x = src.get(k) if isinstance(src, Mapping) else None
+            if x is None:
+                x = raw.get(k)
+            if isinstance(x, (int, float)) and math.isfinite(float(x)):
+                v = float(x)
+                break
+        out[name] = v
+    return out
+
+
+def bus_tx_figures(raw: Mapping[str, Any]) -> dict[str, float] | None:
+    """What the agent's bus says it published per message kind, in bytes/s over the flight:
+    `bus_tx` as {kind: bytes_per_s} or {kind: {bytes_per_s: ...}} (either in `in_flight` or at
+    the top); None when the agent does not report it."""
+    for src in (raw.get("in_flight"), raw):
+        if not isinstance(src, Mapping):
+            continue
+        tx = src.get("bus_tx")
+        if isinstance(tx, Mapping) and tx:
+            out = {}
+            for k, v in tx.items():
+                if isinstance(v, Mapping):
+                    v = v.get("bytes_per_s")
+                if isinstance(v, (int, float)) and math.isfinite(float(v)):
+                    out[str(k)] = float(v)
+            if out:
+                return out
+    return None
+
+
+def percentile(values: Sequence[float], q: float) -> float | None:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    return float(np.percentile(v, q)) if v else None
