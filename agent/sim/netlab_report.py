@@ -89,14 +89,23 @@ def _wall(line: str) -> float | None:
         return None
 
 
+def _lam(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
 def neighbour_events(lines: Iterable[str], wall_t0: float | None = None) -> dict[str, Any]:
-    """One agent's neighbour changes from its log: every graph neighbour that went from live to
-    lost (`lost`), every time the live graph split (`splits`: lambda_2 = 0) and healed
-    (`rejoined`), with their times (s since `wall_t0`, the run's start on the wall clock)."""
+    """One agent's neighbour changes from its log (its graph certificate's lines): every graph
+    neighbour that went from live to lost (`lost`), every episode with lambda_2 = 0 (`lambda_2_zero`:
+    the live graph split, or nobody left to be connected to) and when lambda_2 came back
+    (`rejoined_s`), and how many of those episodes were a graph split the agent logged as one.
+    Times are seconds since `wall_t0`, the run's start on the wall clock (the log's clock)."""
     lost_now: set[int] = set()
-    split = False
+    zero = False
     lost_events: list[dict[str, Any]] = []
-    splits: list[dict[str, Any]] = []
+    zeros: list[dict[str, Any]] = []
     rejoined: list[float | None] = []
     for line in lines:
         m = _SET.search(line)
@@ -106,15 +115,18 @@ def neighbour_events(lines: Iterable[str], wall_t0: float | None = None) -> dict
         w = _wall(line)
         t = None if w is None or wall_t0 is None else round(w - wall_t0, 3)
         lost = _ids(m.group(2) if m else s.group(1))  # type: ignore[union-attr]
+        lam = _lam(m.group(3) if m else s.group(3))  # type: ignore[union-attr]
         for j in sorted(lost - lost_now):
             lost_events.append({"t_s": t, "neighbour": j})
         lost_now = lost
-        if s and not split:
-            splits.append({"t_s": t, "lost": sorted(lost), "components": s.group(2).strip()})
-        if m and split:
+        is_zero = s is not None or (lam is not None and lam <= 1e-9)
+        if is_zero and not zero:
+            zeros.append({"t_s": t, "lost": sorted(lost), "split": s is not None,
+                          **({"components": s.group(2).strip()} if s else {})})
+        if zero and not is_zero:
             rejoined.append(t)
-        split = s is not None
-    return {"lost": lost_events, "splits": splits, "rejoined_s": rejoined, "split_at_end": split}
+        zero = is_zero
+    return {"lost": lost_events, "lambda_2_zero": zeros, "rejoined_s": rejoined, "lambda_2_zero_at_end": zero}
 
 
 # ----------------------------------------------------------------------------- ages and kinds
