@@ -172,16 +172,17 @@ def ns_argv(ns: str, argv: Sequence[str]) -> list[str]:
 
 # ----------------------------------------------------------------------------- checks
 _unavailable: str | None | bool = False  # False: not checked yet
+_check_lock = threading.Lock()
 
 
 def unavailable_reason() -> str | None:
     """Why the lab cannot run on this machine (None: it can). Checked once per process:
     root, `ip`, `nft` and `tc` on PATH, and a namespace with a veth and an nft table can be made."""
     global _unavailable
-    if _unavailable is not False:
+    with _check_lock:
+        if _unavailable is False:
+            _unavailable = _check()
         return _unavailable  # type: ignore[return-value]
-    _unavailable = _check()
-    return _unavailable
 
 
 def _check() -> str | None:
@@ -192,7 +193,7 @@ def _check() -> str | None:
     for tool, pkg in (("ip", "iproute2"), ("nft", "nftables"), ("tc", "iproute2")):
         if shutil.which(tool) is None:
             return f"the network lab needs `{tool}` (Debian package {pkg}: apt-get install {pkg})"
-    probe = f"{PREFIX}{os.getpid()}probe-x"
+    probe = f"{PREFIX}{os.getpid()}n0-probe"  # a lab name: --net-cleanup finds it if we die here
     try:
         _run(["ip", "netns", "add", probe])
         try:
