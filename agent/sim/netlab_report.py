@@ -96,12 +96,13 @@ def _lam(text: str) -> float | None:
         return None
 
 
-def neighbour_events(lines: Iterable[str], wall_t0: float | None = None) -> dict[str, Any]:
+def neighbour_events(lines: Iterable[str], wall_t0: float | None = None, until_s: float | None = None) -> dict[str, Any]:
     """One agent's neighbour changes from its log (its graph certificate's lines): every graph
     neighbour that went from live to lost (`lost`), every episode with lambda_2 = 0 (`lambda_2_zero`:
     the live graph split, or nobody left to be connected to) and when lambda_2 came back
     (`rejoined_s`), and how many of those episodes were a graph split the agent logged as one.
-    Times are seconds since `wall_t0`, the run's start on the wall clock (the log's clock)."""
+    Times are seconds since `wall_t0`, the run's start on the wall clock (the log's clock); lines
+    after `until_s` (the flight's end: the shutdown, where every neighbour goes) are not read."""
     lost_now: set[int] = set()
     zero = False
     lost_events: list[dict[str, Any]] = []
@@ -114,6 +115,8 @@ def neighbour_events(lines: Iterable[str], wall_t0: float | None = None) -> dict
             continue
         w = _wall(line)
         t = None if w is None or wall_t0 is None else round(w - wall_t0, 3)
+        if until_s is not None and t is not None and t > until_s:
+            break
         lost = _ids(m.group(2) if m else s.group(1))  # type: ignore[union-attr]
         lam = _lam(m.group(3) if m else s.group(3))  # type: ignore[union-attr]
         for j in sorted(lost - lost_now):
@@ -131,47 +134,53 @@ def neighbour_events(lines: Iterable[str], wall_t0: float | None = None) -> dict
 
 # ----------------------------------------------------------------------------- ages and kinds
 def age_figures(raw: Mapping[str, Any]) -> dict[str, float | None]:
-    """Neighbour ages from one agent's loop_stats (in flight where it has them): as the agent
-    judged them, and as they truly were (receiver now - sender stamp, all hosts on one
-    machine-wide monotonic clock) where the agent reports that."""
+    """Neighbour ages from one agent's loop_stats: as the agent judged them (its ticks' neighbour
+    ages, in flight where it has them) and as they truly were on arrival (receiver now - sender
+    stamp: every lab host shares the machine's CLOCK_MONOTONIC), from the bus's
+    `bus_traffic.arrival_age_ms` (`judged`, `raw`) where the agent reports it."""
     src = raw.get("in_flight") if isinstance(raw.get("in_flight"), Mapping) else raw
-    out: dict[str, float | None] = {}
-    for name, keys in (
-        ("judged_p50_ms", ("neighbour_age_p50_ms",)),
-        ("judged_p99_ms", ("neighbour_age_p99_ms",)),
-        ("true_p50_ms", ("neighbour_age_true_p50_ms", "true_neighbour_age_p50_ms")),
-        ("true_p99_ms", ("neighbour_age_true_p99_ms", "true_neighbour_age_p99_ms")),
-    ):
-        v = None
-        for k in keys:
-            x = src.get(k) if isinstance(src, Mapping) else None
-            if x is None:
-                x = raw.get(k)
-            if isinstance(x, (int, float)) and math.isfinite(float(x)):
-                v = float(x)
-                break
-        out[name] = v
-    return out
+    arrival = (raw.get("bus_traffic") or {}).get("arrival_age_ms") if isinstance(raw.get("bus_traffic"), Mapping) \
+        else None
+    arrival = arrival if isinstance(arrival, Mapping) else {}
+
+    def num(x: Any) -> float | None:
+        return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x)) \
+            else None
+
+    def tick(key: str) -> float | None:
+        v = num(src.get(key)) if isinstance(src, Mapping) else None
+        return v if v is not None else num(raw.get(key))
+
+    def arr(kind: str, q: str) -> float | None:
+        row = arrival.get(kind)
+        return num(row.get(q)) if isinstance(row, Mapping) else None
+
+    return {
+        "judged_p50_ms": tick("neighbour_age_p50_ms"),
+        "judged_p99_ms": tick("neighbour_age_p99_ms"),
+        "arrival_judged_p50_ms": arr("judged", "p50"),
+        "arrival_judged_p99_ms": arr("judged", "p99"),
+        "true_p50_ms": arr("raw", "p50"),
+        "true_p99_ms": arr("raw", "p99"),
+    }
 
 
 def bus_tx_figures(raw: Mapping[str, Any]) -> dict[str, float] | None:
-    """What the agent's bus says it published per message kind, in bytes/s over the flight:
-    `bus_tx` as {kind: bytes_per_s} or {kind: {bytes_per_s: ...}} (either in `in_flight` or at
-    the top); None when the agent does not report it."""
-    for src in (raw.get("in_flight"), raw):
-        if not isinstance(src, Mapping):
-            continue
-        tx = src.get("bus_tx")
-        if isinstance(tx, Mapping) and tx:
-            out = {}
-            for k, v in tx.items():
-                if isinstance(v, Mapping):
-                    v = v.get("bytes_per_s")
-                if isinstance(v, (int, float)) and math.isfinite(float(v)):
-                    out[str(k)] = float(v)
-            if out:
-                return out
-    return None
+    """What the agent's bus says it published per message kind, in payload bytes/s (each put
+    counted once, before Zenoh copies it to each subscriber and frames it): `bus_traffic.tx`
+    ({kind: {messages, bytes}} over `window_s`); None when the agent does not report it."""
+    bt = raw.get("bus_traffic")
+    if not isinstance(bt, Mapping) or not isinstance(bt.get("tx"), Mapping):
+        return None
+    window = bt.get("window_s")
+    if not isinstance(window, (int, float)) or not window > 0:
+        return None
+    out = {}
+    for k, v in bt["tx"].items():
+        b = v.get("bytes") if isinstance(v, Mapping) else None
+        if isinstance(b, (int, float)) and math.isfinite(float(b)):
+            out[str(k)] = float(b) / float(window)
+    return out or None
 
 
 def percentile(values: Sequence[float], q: float) -> float | None:

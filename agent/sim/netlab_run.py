@@ -524,7 +524,7 @@ class LabRun(_Run):
             path = self.plan.run_dir / "logs" / f"agent-{i}.log"
             try:
                 with open(path, encoding="utf-8", errors="replace") as f:
-                    events[i] = nr.neighbour_events(f, self.wall_t0)
+                    events[i] = nr.neighbour_events(f, self.wall_t0, me)
             except OSError:
                 continue
         kinds: dict[str, dict[str, float]] = {}

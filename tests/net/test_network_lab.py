@@ -4,18 +4,18 @@ First the lab itself (no flight): hosts see only their own interfaces, the FC li
 nothing but the FC link, multicast scouting finds peers across the air, and the impairments do
 what they say (loss, partition, dark, a rate cap), while the root namespace is never touched.
 
-Then the CI subset of the issue's fault scenarios, each one flight of the short mission
-(config/netlab/short-move.yaml) judged on the mock's ground truth: no sample below the safety
-distance, no collision, the mission completes and every drone lands: 20 % loss each way on
-every host; drones {1, 2} cut from {3, 4, 5} for 15 s during the move; every host capped at
-128 kbit/s; client mode through two routers with mTLS, router 1 killed in flight. The rest of
-the scenarios are in bench/network.py.
+Then the CI subset of the issue's fault scenarios, each one 5-drone flight of the short mission
+(config/netlab/short-move.yaml) at control.rate_hz 50, two labs at once, judged on the mock's
+ground truth: no sample below the safety distance, no collision, the mission completes and every
+drone lands: 20 % loss each way on every host; every host capped at 128 kbit/s; drones {1, 2}
+cut from {3, 4, 5} for 15 s during the move (each side sees lambda_2 = 0, the swarm rejoins);
+client mode through two routers with mTLS, router 1 killed in flight. The rest of the
+scenarios are in bench/network.py.
 """
 
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -193,11 +193,64 @@ def test_a_bad_scenario_is_named_before_anything_starts(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- flights
-def _fly(tmp_path: Path, name: str, events: list[dict], *, zenoh: str = "peer", drones: int = 5):
-    scen = tmp_path / f"{name}.yaml"
-    scen.write_text(yaml.safe_dump({"name": name, "events": events}))
-    return run_sim(SimOptions(drones=drones, mission=MISSION, headless=True, run_dir=tmp_path / name,
-                              timeout_s=300.0, net="lab", net_zenoh=zenoh, net_scenario=scen))
+#: The CI flights run two labs at once (each a 5-drone swarm, its mock, its ground host) to keep
+#: `make test` under 15 minutes on 2 cores, at control.rate_hz 50: the issue's operating point
+#: for a radio (its floors are set at 50 Hz) and half the CPU of the shipped 100 Hz.
+RATE_HZ = 50.0
+FLIGHTS = {
+    "loss20": ([{"at": "launch", "loss": {"hosts": "all", "pct": 20}}], "peer"),
+    "rate128": ([{"at": "launch", "rate": {"hosts": "all", "kbit_s": 128}}], "peer"),
+    "partition": ([{"step": "move", "after_s": 2, "for_s": 15, "partition": [[1, 2], [3, 4, 5]]}], "peer"),
+    "routers": ([{"at_s": 12, "kill_router": 1}], "client2"),
+}
+
+
+def _fly_together(tmp: Path, names: tuple[str, ...]) -> dict[str, object]:
+    """Fly these scenarios at once, one lab each; name -> Summary (or the exception it raised)."""
+    cfg = yaml.safe_load((REPO / "config" / "swarm.yaml").read_text())
+    cfg["control"]["rate_hz"] = RATE_HZ
+    config = tmp / "swarm.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    out: dict[str, object] = {}
+
+    def fly(name: str) -> None:
+        events, zenoh = FLIGHTS[name]
+        scen = tmp / f"{name}.yaml"
+        scen.write_text(yaml.safe_dump({"name": name, "events": events}))
+        try:
+            out[name] = run_sim(SimOptions(drones=5, mission=MISSION, config=config, headless=True,
+                                           run_dir=tmp / name, timeout_s=300.0, net="lab", net_zenoh=zenoh,
+                                           net_scenario=scen))
+        except Exception as e:  # reported by the test that asks for this flight
+            out[name] = e
+
+    threads = [threading.Thread(target=fly, args=(n,), name=f"lab-{n}") for n in names]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
+
+
+@pytest.fixture(scope="module")
+def loss_and_cap(tmp_path_factory):
+    return _fly_together(tmp_path_factory.mktemp("lab-a"), ("loss20", "rate128"))
+
+
+@pytest.fixture(scope="module")
+def partition_and_routers(tmp_path_factory):
+    return _fly_together(tmp_path_factory.mktemp("lab-b"), ("partition", "routers"))
+
+
+def _flight(flights: dict[str, object], name: str):
+    s = flights[name]
+    if isinstance(s, Exception):
+        raise s
+    n = s.network
+    print(json.dumps({k: n.get(k) for k in ("mission_duration_s", "tx_kbit_s_per_drone", "neighbour_lost_events",
+                                            "lambda_2_zero_events", "neighbour_age_p99_ms", "applied")}))
+    print("min separation", s.min_separation_m, s.min_separation_pair, "run", s.run_dir)
+    return s
 
 
 def _assert_safe_and_done(summary) -> None:
@@ -210,62 +263,50 @@ def _assert_safe_and_done(summary) -> None:
     assert not any(r.startswith("network lab:") for r in summary.failure_reasons), summary.failure_reasons
 
 
-def _print_network(summary) -> None:
-    n = summary.network
-    print(json.dumps({k: n.get(k) for k in ("mission_duration_s", "tx_kbit_s_per_drone", "neighbour_lost_events",
-                                            "lambda_2_zero_events", "neighbour_age_p99_ms", "applied")}))
-    print("min separation", summary.min_separation_m, summary.min_separation_pair)
-
-
-@pytest.mark.timeout(420)
-def test_twenty_percent_loss_each_way_on_every_host_is_safe_and_completes(tmp_path: Path) -> None:
-    s = _fly(tmp_path, "loss20", [{"at": "launch", "loss": {"hosts": "all", "pct": 20}}])
-    _print_network(s)
-    _assert_safe_and_done(s)
-    # the lab did lose about a fifth of what each host sent and received
+@pytest.mark.timeout(600)
+def test_twenty_percent_loss_each_way_on_every_host_is_safe_and_completes(loss_and_cap) -> None:
+    s = _flight(loss_and_cap, "loss20")
+    # the lab did lose what it was told on every host, both ways
     for h, a in s.network["air"].items():
         drops = a["dropped_packets"]
         assert drops.get("loss_out", 0) > 0 and drops.get("loss_in", 0) > 0, (h, drops)
-
-
-@pytest.mark.timeout(420)
-def test_a_partition_during_the_move_is_safe_each_side_knows_and_the_swarm_rejoins(tmp_path: Path) -> None:
-    s = _fly(tmp_path, "partition", [{"step": "move", "after_s": 2, "for_s": 15,
-                                      "partition": [[1, 2], [3, 4, 5]]}])
-    _print_network(s)
     _assert_safe_and_done(s)
+
+
+@pytest.mark.timeout(600)
+def test_every_host_capped_at_128_kbit_s_is_safe_and_completes(loss_and_cap) -> None:
+    s = _flight(loss_and_cap, "rate128")
+    for h, a in s.network["air"].items():  # the cap held: no second carried more than 128 kbit/s + a bucket
+        assert a["tx"]["max_1s_kbit_s"] <= 128 * 1.05 + 3028 * 8 / 1000, (h, a["tx"])
+    _assert_safe_and_done(s)
+
+
+@pytest.mark.timeout(600)
+def test_a_partition_during_the_move_is_safe_each_side_knows_and_the_swarm_rejoins(partition_and_routers) -> None:
+    s = _flight(partition_and_routers, "partition")
     applied = [a for a in s.network["applied"] if not a.get("error")]
     assert [a["revert"] for a in applied] == [False, True]
     assert all(a["applied_s"] - a["planned_s"] < 1.0 for a in applied), applied
     cut, heal = applied[0]["applied_s"], applied[1]["applied_s"]
     assert s.network["air"]["1"]["dropped_packets"].get("cut_in", 0) > 0
-    # every drone on each side saw its graph neighbour(s) across the cut go, and saw lambda_2 = 0
+    _assert_safe_and_done(s)
+    # each side saw lambda_2 = 0 during the cut and logged it ...
     ev = s.network["neighbour_events"]
     for side in ((1, 2), (3, 4, 5)):
         zeros = [z for i in side for z in ev[str(i)]["lambda_2_zero"] if z["t_s"] is not None
                  and cut - 0.5 <= z["t_s"] <= heal + 1.0]
         assert zeros, (side, {i: ev[str(i)] for i in side})
-    # and after the heal every drone has all its neighbours back (lambda_2 > 0 to the end)
+    # ... and after the heal every drone had its neighbours back (lambda_2 > 0 to the end)
     assert not any(e["lambda_2_zero_at_end"] for e in ev.values())
 
 
-@pytest.mark.timeout(420)
-def test_every_host_capped_at_128_kbit_s_is_safe_and_completes(tmp_path: Path) -> None:
-    s = _fly(tmp_path, "rate128", [{"at": "launch", "rate": {"hosts": "all", "kbit_s": 128}}])
-    _print_network(s)
-    _assert_safe_and_done(s)
-    for h, a in s.network["air"].items():  # the cap held: no second carried more than 128 kbit/s + a bucket
-        assert a["tx"]["max_1s_kbit_s"] <= 128 * 1.05 + 3028 * 8 / 1000, (h, a["tx"])
-
-
-@pytest.mark.timeout(420)
-def test_client_mode_through_two_routers_keeps_flying_when_one_dies(tmp_path: Path) -> None:
-    s = _fly(tmp_path, "routers", [{"at_s": 12, "kill_router": 1}], zenoh="client2")
-    _print_network(s)
-    _assert_safe_and_done(s)
+@pytest.mark.timeout(600)
+def test_client_mode_through_two_routers_keeps_flying_when_one_dies(partition_and_routers) -> None:
+    s = _flight(partition_and_routers, "routers")
     killed = [a for a in s.network["applied"] if a["action"] == "kill router 1"]
     assert killed and not killed[0].get("error")
     assert s.network["lab"]["routers"] == [1, 2]
-    # the router really carried the swarm: the ground host relayed every drone's messages
+    # the routers really carried the swarm: the ground host relayed every drone's messages
     assert s.network["air"]["ground"]["tx"]["mean_kbit_s"] > max(
         s.network["air"][str(i)]["tx"]["mean_kbit_s"] for i in range(1, 6))
+    _assert_safe_and_done(s)

@@ -101,13 +101,21 @@ def test_neighbour_events_from_an_agents_log():
     assert [(z["t_s"], z["split"]) for z in zeros] == [(7.0, True), (11.0, False)]
     assert zeros[0]["components"] == "((1,), (3, 4))"
     assert ev["rejoined_s"] == [10.5] and ev["lambda_2_zero_at_end"] is True
+    # what happens after the flight (the shutdown: every neighbour goes) is not a flight event
+    upto = nr.neighbour_events(LOG.splitlines(), t0, until_s=10.9)
+    assert len(upto["lost"]) == 2 and upto["lambda_2_zero_at_end"] is False
 
 
 def test_age_and_bus_figures_from_loop_stats_take_what_is_there():
-    raw = {"neighbour_age_p99_ms": 50.0, "in_flight": {"neighbour_age_p50_ms": 10.0, "neighbour_age_p99_ms": 40.0,
-                                                        "neighbour_age_true_p99_ms": 45.0,
-                                                        "bus_tx": {"state": {"bytes_per_s": 9000.0}, "health": 130}}}
-    a = nr.age_figures(raw)
-    assert a == {"judged_p50_ms": 10.0, "judged_p99_ms": 40.0, "true_p50_ms": None, "true_p99_ms": 45.0}
-    assert nr.bus_tx_figures(raw) == {"state": 9000.0, "health": 130.0}
+    raw = {"neighbour_age_p99_ms": 50.0,
+           "in_flight": {"neighbour_age_p50_ms": 10.0, "neighbour_age_p99_ms": 40.0},
+           "bus_traffic": {"window_s": 10.0, "tx": {"state": {"messages": 500, "bytes": 60000},
+                                                    "health": {"messages": 10, "bytes": 1280}},
+                           "arrival_age_ms": {"judged": {"n": 9, "p50": 8.0, "p99": 30.0},
+                                              "raw": {"n": 9, "p50": 7.5, "p99": 29.0}}}}
+    assert nr.age_figures(raw) == {"judged_p50_ms": 10.0, "judged_p99_ms": 40.0, "arrival_judged_p50_ms": 8.0,
+                                   "arrival_judged_p99_ms": 30.0, "true_p50_ms": 7.5, "true_p99_ms": 29.0}
+    assert nr.bus_tx_figures(raw) == {"state": 6000.0, "health": 128.0}
     assert nr.bus_tx_figures({"ticks": 3}) is None
+    assert nr.age_figures({"neighbour_age_p99_ms": 50.0})["judged_p99_ms"] == 50.0
+    assert nr.age_figures({})["true_p99_ms"] is None
