@@ -59,6 +59,18 @@ log = logging.getLogger("swarm-sim.lab")
 
 SAMPLE_PERIOD_S = 1.0
 ROUTER_READY_TIMEOUT_S = 30.0
+#: The impairments are the world, like the mock (SCHED_RR 20): their nft/tc commands run real
+#: time above the agents (SCHED_RR 10), or ten real-time agents on two cores delay a partition
+#: by seconds (measured: 3.4 s to apply, 5.1 s to heal at normal priority).
+APPLY_RT_PRIORITY = 15
+
+
+def _realtime_thread() -> None:
+    """This thread (and what it forks) real time where the kernel allows it; else unchanged."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(APPLY_RT_PRIORITY))
+    except (OSError, AttributeError):
+        pass
 
 
 def load_scenario(path: Path | None, drone_ids: tuple[int, ...]) -> Scenario:
@@ -205,7 +217,8 @@ class NetApplier:
         self.counter_snapshots: dict[str, dict[str, Any]] = {}
         self._q: queue.Queue[Any] = queue.Queue()
         self._thread: threading.Thread | None = None
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="netlab-apply")
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="netlab-apply",
+                                                           initializer=_realtime_thread)
         self._addrs = {h: layout.host_addrs(h) for h in layout.hosts}
 
     def setup(self) -> None:
@@ -232,6 +245,7 @@ class NetApplier:
             self._thread = None
 
     def _loop(self) -> None:
+        _realtime_thread()
         while True:
             item = self._q.get()
             if item is None:
