@@ -166,8 +166,16 @@ def setup_batches(layout: LabLayout) -> list[tuple[str | None, list[str]]]:
 
 def ns_argv(ns: str, argv: Sequence[str]) -> list[str]:
     """Run `argv` inside namespace `ns`. `ip netns exec` execs in place, so the pid the caller
-    sees is the program's own (signals, /proc and scheduling reach it)."""
+    sees is the program's own (signals, /proc and scheduling reach it); it also mounts the
+    namespace's own /sys for the program."""
     return ["ip", "netns", "exec", ns, *argv]
+
+
+def net_argv(ns: str, argv: Sequence[str]) -> list[str]:
+    """Run a network tool (nft, tc) in namespace `ns`: only the network namespace is entered, no
+    mount namespace (`ip netns exec` remounts /sys, which took up to a second beside real-time
+    agents; `nsenter --net` took milliseconds)."""
+    return ["nsenter", f"--net=/run/netns/{ns}", *argv]
 
 
 # ----------------------------------------------------------------------------- checks
@@ -190,7 +198,7 @@ def _check() -> str | None:
         return "the network lab needs Linux network namespaces"
     if os.geteuid() != 0:
         return "the network lab needs root (it creates network namespaces, veths, nftables rules and tc qdiscs)"
-    for tool, pkg in (("ip", "iproute2"), ("nft", "nftables"), ("tc", "iproute2")):
+    for tool, pkg in (("ip", "iproute2"), ("nft", "nftables"), ("tc", "iproute2"), ("nsenter", "util-linux")):
         if shutil.which(tool) is None:
             return f"the network lab needs `{tool}` (Debian package {pkg}: apt-get install {pkg})"
     probe = f"{PREFIX}{os.getpid()}n0-probe"  # a lab name: --net-cleanup finds it if we die here
@@ -199,8 +207,8 @@ def _check() -> str | None:
         try:
             _run(["ip", "-n", probe, "link", "add", "name", "probe0", "type", "veth", "peer", "name", "probe1"])
             _run(ns_argv(probe, ["nft", "add", "table", "inet", "probe"]))
-            _run(["tc", "-n", probe, "qdisc", "replace", "dev", "probe0", "root", "tbf", "rate", "128kbit",
-                  "burst", "4kb", "latency", "100ms"])
+            _run(net_argv(probe, ["tc", "qdisc", "replace", "dev", "probe0", "root", "tbf", "rate", "128kbit",
+                                  "burst", "4kb", "latency", "100ms"]))
         finally:
             subprocess.run(["ip", "netns", "del", probe], capture_output=True)
     except LabError as e:
@@ -219,8 +227,8 @@ def _run(argv: Sequence[str], input_text: str | None = None, timeout_s: float = 
 
 
 def run_in(ns: str, argv: Sequence[str], input_text: str | None = None, timeout_s: float = 30.0) -> str:
-    """Run a command inside namespace `ns` and return its stdout; LabError on failure."""
-    return _run(ns_argv(ns, argv), input_text, timeout_s)
+    """Run a network tool inside namespace `ns` (`net_argv`) and return its stdout; LabError on failure."""
+    return _run(net_argv(ns, argv), input_text, timeout_s)
 
 
 # ----------------------------------------------------------------------------- build and remove

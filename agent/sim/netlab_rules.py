@@ -6,10 +6,14 @@ The shared medium is an nft `limit` on the air bridge's prerouting hook: every f
 puts on the air passes it once (a multicast too, before it is flooded), over the rate it is
 lost, as on a saturated channel.
 
-Each host gets one table `inet swarmlab` with named counters, created once (`host_table`);
-every change replaces the rules of its two chains in one nft transaction (`host_rules`), so
-a host never runs half a change and the counters (what it offered, what each kind of drop
-took) survive every change.
+Each host gets one table `inet swarmlab`, created once (`host_table`): named counters, and
+fixed rules that consult sets and maps: `dark` (the air interface, when the host is dark),
+`cut` (addresses it is cut from), `loss_out`/`loss_in` (verdict maps over `numgen random mod
+1000`: the interval 0..t-1 drops). A change only adds and deletes elements (`host_update`), in
+one nft transaction per host. Why: replacing rules makes the kernel wait for the rules in use to
+be released, and with a machine full of real-time agents that took about a second per commit;
+adding an element takes milliseconds (measured: 6 ms against 0.7-1.0 s), so a partition starts
+when it is due. The counters (what the host offered, what each kind of drop took) are never reset.
 """
 
 from __future__ import annotations
@@ -25,41 +29,62 @@ LOSS_SCALE = 1000
 
 
 def host_table(iface: str) -> str:
-    """The table a host starts with: counters, two empty chains (policy accept)."""
+    """The table a host starts with: counters, empty sets and maps, the fixed rules. Order in
+    each chain: count what is offered, then drop (dark, then partition, then random loss), so
+    each counter says what its rule took."""
     counters = "\n".join(f"  counter {c} {{}}" for c in COUNTERS)
     return (
         f"table inet {TABLE} {{\n{counters}\n"
-        "  chain out { type filter hook output priority 0; policy accept; }\n"
-        "  chain in { type filter hook input priority 0; policy accept; }\n"
-        "}\n"
-        + host_rules(iface, HostNet(), {})
+        "  set dark { type ifname; }\n"
+        "  set cut { type ipv4_addr; }\n"
+        f"  map loss_out {{ typeof numgen random mod {LOSS_SCALE} : verdict; flags interval; }}\n"
+        f"  map loss_in {{ typeof numgen random mod {LOSS_SCALE} : verdict; flags interval; }}\n"
+        "  chain lost_out { counter name loss_out drop; }\n"
+        "  chain lost_in { counter name loss_in drop; }\n"
+        "  chain out {\n    type filter hook output priority 0; policy accept;\n"
+        f'    oifname "{iface}" counter name tx\n'
+        "    oifname @dark counter name dark_out drop\n"
+        f'    oifname "{iface}" ip daddr @cut counter name cut_out drop\n'
+        f'    oifname "{iface}" numgen random mod {LOSS_SCALE} vmap @loss_out\n'
+        "  }\n"
+        "  chain in {\n    type filter hook input priority 0; policy accept;\n"
+        f'    iifname "{iface}" counter name rx\n'
+        "    iifname @dark counter name dark_in drop\n"
+        f'    iifname "{iface}" ip saddr @cut counter name cut_in drop\n'
+        f'    iifname "{iface}" numgen random mod {LOSS_SCALE} vmap @loss_in\n'
+        "  }\n}\n"
     )
 
 
-def host_rules(iface: str, net: HostNet, addrs: dict[Host, Sequence[str]]) -> str:
-    """One nft transaction that makes the host's chains say `net`. `addrs`: every host's
-    air addresses (to cut a partition by address). Order: count what is offered, then drop
-    (dark, then partition, then random loss), so each counter says what its rule took."""
-    out = [f'oifname "{iface}" counter name tx']
-    inn = [f'iifname "{iface}" counter name rx']
-    if net.dark:
-        out.append(f'oifname "{iface}" counter name dark_out drop')
-        inn.append(f'iifname "{iface}" counter name dark_in drop')
-    cut = sorted({a for h in net.cut_from for a in addrs.get(h, ())})
-    if cut:
-        s = "{ " + ", ".join(cut) + " }"
-        out.append(f'oifname "{iface}" ip daddr {s} counter name cut_out drop')
-        inn.append(f'iifname "{iface}" ip saddr {s} counter name cut_in drop')
-    if net.loss_out_pct > 0:
-        out.append(f'oifname "{iface}" numgen random mod {LOSS_SCALE} < {_threshold(net.loss_out_pct)} '
-                   "counter name loss_out drop")
-    if net.loss_in_pct > 0:
-        inn.append(f'iifname "{iface}" numgen random mod {LOSS_SCALE} < {_threshold(net.loss_in_pct)} '
-                   "counter name loss_in drop")
-    lines = [f"flush chain inet {TABLE} out", f"flush chain inet {TABLE} in"]
-    lines += [f"add rule inet {TABLE} out {r}" for r in out]
-    lines += [f"add rule inet {TABLE} in {r}" for r in inn]
-    return "\n".join(lines) + "\n"
+def host_update(iface: str, have: HostNet, want: HostNet, addrs: dict[Host, Sequence[str]]) -> str:
+    """The nft transaction that takes a host's sets and maps from `have` to `want` ("" if
+    nothing changes). `addrs`: every host's air addresses (a partition cuts by address)."""
+    lines = []
+    if have.dark != want.dark:
+        lines.append(f'{"add" if want.dark else "delete"} element inet {TABLE} dark {{ "{iface}" }}')
+
+    def cut(net: HostNet) -> set[str]:
+        return {a for h in net.cut_from for a in addrs.get(h, ())}
+
+    gone, new = sorted(cut(have) - cut(want)), sorted(cut(want) - cut(have))
+    if gone:
+        lines.append(f"delete element inet {TABLE} cut {{ {', '.join(gone)} }}")
+    if new:
+        lines.append(f"add element inet {TABLE} cut {{ {', '.join(new)} }}")
+    for way, old_pct, new_pct in (("out", have.loss_out_pct, want.loss_out_pct),
+                                  ("in", have.loss_in_pct, want.loss_in_pct)):
+        t_old, t_new = _threshold(old_pct), _threshold(new_pct)
+        if t_old == t_new:
+            continue
+        if t_old > 0:
+            lines.append(f"delete element inet {TABLE} loss_{way} {{ {_interval(t_old)} }}")
+        if t_new > 0:
+            lines.append(f"add element inet {TABLE} loss_{way} {{ {_interval(t_new)} : jump lost_{way} }}")
+    return "".join(line + "\n" for line in lines)
+
+
+def _interval(threshold: int) -> str:
+    return "0" if threshold == 1 else f"0-{threshold - 1}"
 
 
 def _threshold(pct: float) -> int:
@@ -72,10 +97,12 @@ def tbf_burst_bytes(kbit_s: float) -> int:
 
 
 def tc_argv(ns: str, iface: str, net: HostNet) -> list[str]:
-    """The tc command that sets the host's egress cap (or removes it: the default qdisc)."""
+    """The tc command that sets the host's egress cap (or removes it: the default qdisc), run in
+    namespace `ns` with `nsenter --net` (tc -n also remounts /sys: slow on a busy machine)."""
+    enter = ["nsenter", f"--net=/run/netns/{ns}"]
     if net.rate_kbit_s is None:
-        return ["tc", "-n", ns, "qdisc", "del", "dev", iface, "root"]
-    return ["tc", "-n", ns, "qdisc", "replace", "dev", iface, "root", "tbf",
+        return [*enter, "tc", "qdisc", "del", "dev", iface, "root"]
+    return [*enter, "tc", "qdisc", "replace", "dev", iface, "root", "tbf",
             "rate", f"{net.rate_kbit_s:g}kbit", "burst", str(tbf_burst_bytes(net.rate_kbit_s)),
             "latency", f"{net.queue_ms:g}ms"]
 

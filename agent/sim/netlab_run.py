@@ -39,7 +39,7 @@ from agent.sim import netlab
 from agent.sim import netlab_report as nr
 from agent.sim import runreport as rr
 from agent.sim.launcher import _child_env, _Run, mock_argv
-from agent.sim.netlab_rules import host_rules, host_table, medium_rules, medium_table, tc_argv
+from agent.sim.netlab_rules import host_table, host_update, medium_rules, medium_table, tc_argv
 from agent.sim.netlab_scenario import (
     GROUND,
     Due,
@@ -217,7 +217,9 @@ class NetApplier:
         self.counter_snapshots: dict[str, dict[str, Any]] = {}
         self._q: queue.Queue[Any] = queue.Queue()
         self._thread: threading.Thread | None = None
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="netlab-apply",
+        # one worker per host: every host changes at once
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=len(layout.hosts) + 1,
+                                                           thread_name_prefix="netlab-apply",
                                                            initializer=_realtime_thread)
         self._addrs = {h: layout.host_addrs(h) for h in layout.hosts}
 
@@ -310,7 +312,9 @@ class NetApplier:
 
     def _set_host(self, host: Any, want: HostNet, have: HostNet) -> None:
         ns = self.layout.host_ns(host)
-        netlab.run_in(ns, ["nft", "-f", "-"], host_rules(netlab.AIR_IF, want, self._addrs))
+        text = host_update(netlab.AIR_IF, have, want, self._addrs)
+        if text:
+            netlab.run_in(ns, ["nft", "-f", "-"], text)
         if (want.rate_kbit_s, want.queue_ms) != (have.rate_kbit_s, have.queue_ms):
             argv = tc_argv(ns, netlab.AIR_IF, want)
             cp = subprocess.run(argv, capture_output=True, text=True, timeout=30)

@@ -27,7 +27,7 @@ import yaml
 
 from agent.sim import netlab
 from agent.sim.launcher import SimOptions, run_sim
-from agent.sim.netlab_rules import host_rules, host_table, tc_argv
+from agent.sim.netlab_rules import host_table, host_update, tc_argv
 from agent.sim.netlab_scenario import GROUND, HostNet
 
 REPO = Path(__file__).resolve().parents[2]
@@ -81,10 +81,16 @@ def _blast(lab: netlab.Lab, src: int | str, dst: int | str, n: int = 1000) -> in
     return int(out.strip() or 0)
 
 
+_NOW: dict[tuple[str, object], HostNet] = {}
+
+
 def _nft(lab: netlab.Lab, host: int | str, net: HostNet) -> None:
     lay = lab.layout
-    netlab.run_in(lay.host_ns(host), ["nft", "-f", "-"],
-                  host_rules(netlab.AIR_IF, net, {h: lay.host_addrs(h) for h in lay.hosts}))
+    have = _NOW.get((lay.tag, host), HostNet())
+    text = host_update(netlab.AIR_IF, have, net, {h: lay.host_addrs(h) for h in lay.hosts})
+    if text:
+        netlab.run_in(lay.host_ns(host), ["nft", "-f", "-"], text)
+    _NOW[(lay.tag, host)] = net
 
 
 def test_the_lab_isolates_hosts_and_impairs_the_air_as_told() -> None:

@@ -6,7 +6,7 @@ import pytest
 
 from agent.sim import netlab
 from agent.sim import netlab_report as nr
-from agent.sim.netlab_rules import host_rules, host_table, medium_rules, tc_argv, tbf_burst_bytes
+from agent.sim.netlab_rules import host_table, host_update, medium_rules, tc_argv, tbf_burst_bytes
 from agent.sim.netlab_scenario import GROUND, HostNet, Medium
 
 
@@ -37,25 +37,40 @@ def test_setup_only_ever_names_the_labs_own_namespaces():
                                                                    "--id", "1"]
 
 
-def test_host_rules_count_first_then_drop_dark_partition_loss():
-    addrs = {GROUND: ("10.0.0.1",), 1: ("10.0.1.1",), 2: ("10.0.1.2",)}
-    text = host_rules("eth0", HostNet(20.0, 12.5, True, None, 100.0, frozenset({GROUND, 2})), addrs)
-    lines = text.splitlines()
-    assert lines[:2] == ["flush chain inet swarmlab out", "flush chain inet swarmlab in"]
-    out = [line for line in lines if line.startswith("add rule inet swarmlab out")]
-    assert [o.split("counter name ")[1].split()[0] for o in out] == ["tx", "dark_out", "cut_out", "loss_out"]
-    assert "ip daddr { 10.0.0.1, 10.0.1.2 }" in out[2]
-    assert "numgen random mod 1000 < 200" in out[3]
-    assert any("numgen random mod 1000 < 125 counter name loss_in drop" in line for line in lines)
-    clean = host_rules("eth0", HostNet(), addrs)
-    assert "drop" not in clean and "counter name tx" in clean and "counter name rx" in clean
-    assert "counter tx {}" in host_table("eth0")
+def test_the_host_table_counts_first_then_drops_dark_partition_loss():
+    text = host_table("eth0")
+    out = text[text.index("chain out"):text.index("chain in")]
+    assert [line.split("counter name ")[1].split()[0] for line in out.splitlines() if "counter name" in line] == [
+        "tx", "dark_out", "cut_out"]
+    assert out.index("@cut") < out.index("vmap @loss_out") and "counter tx {}" in text
+    assert "chain lost_out { counter name loss_out drop; }" in text
+
+
+def test_host_updates_only_add_and_delete_elements():
+    addrs = {GROUND: ("10.0.0.1", "10.0.0.2"), 1: ("10.0.1.1",), 2: ("10.0.1.2",)}
+    clean = HostNet()
+    bad = HostNet(20.0, 12.5, True, None, 100.0, frozenset({GROUND, 2}))
+    on = host_update("eth0", clean, bad, addrs).splitlines()
+    assert on == ['add element inet swarmlab dark { "eth0" }',
+                  "add element inet swarmlab cut { 10.0.0.1, 10.0.0.2, 10.0.1.2 }",
+                  "add element inet swarmlab loss_out { 0-199 : jump lost_out }",
+                  "add element inet swarmlab loss_in { 0-124 : jump lost_in }"]
+    assert host_update("eth0", bad, bad, addrs) == ""
+    heal = HostNet(20.0, 12.5, False, None, 100.0, frozenset({2}))
+    assert host_update("eth0", bad, heal, addrs).splitlines() == [
+        'delete element inet swarmlab dark { "eth0" }', "delete element inet swarmlab cut { 10.0.0.1, 10.0.0.2 }"]
+    more = host_update("eth0", heal, HostNet(40.0, 0.1, False, None, 100.0, frozenset({2})), addrs).splitlines()
+    assert more == ["delete element inet swarmlab loss_out { 0-199 }",
+                    "add element inet swarmlab loss_out { 0-399 : jump lost_out }",
+                    "delete element inet swarmlab loss_in { 0-124 }",
+                    "add element inet swarmlab loss_in { 0 : jump lost_in }"]
+    assert all(not line.startswith(("flush", "add rule")) for line in on + more)
 
 
 def test_tc_and_medium_commands():
     assert tc_argv("ns", "eth0", HostNet(rate_kbit_s=128.0, queue_ms=100.0)) == [
-        "tc", "-n", "ns", "qdisc", "replace", "dev", "eth0", "root", "tbf", "rate", "128kbit", "burst", "3028",
-        "latency", "100ms"]
+        "nsenter", "--net=/run/netns/ns", "tc", "qdisc", "replace", "dev", "eth0", "root", "tbf", "rate", "128kbit",
+        "burst", "3028", "latency", "100ms"]
     assert tc_argv("ns", "eth0", HostNet())[-4:] == ["del", "dev", "eth0", "root"]
     assert tbf_burst_bytes(10_000) == 25_000
     assert "limit rate over 125000 bytes/second burst 3000 bytes" in medium_rules(Medium(1000.0))
