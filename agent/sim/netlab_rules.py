@@ -9,11 +9,14 @@ lost, as on a saturated channel.
 Each host gets one table `inet swarmlab`, created once (`host_table`): named counters, and
 fixed rules that consult sets and maps: `dark` (the air interface, when the host is dark),
 `cut` (addresses it is cut from), `loss_out`/`loss_in` (verdict maps over `numgen random mod
-1000`: the interval 0..t-1 drops). A change only adds and deletes elements (`host_update`), in
-one nft transaction per host. Why: replacing rules makes the kernel wait for the rules in use to
-be released, and with a machine full of real-time agents that took about a second per commit;
-adding an element takes milliseconds (measured: 6 ms against 0.7-1.0 s), so a partition starts
-when it is due. The counters (what the host offered, what each kind of drop took) are never reset.
+1000`: the interval 0..t-1 drops). A change only adds and deletes elements (`host_update`).
+Why: replacing rules makes the kernel wait for the rules in use to be released, and beside a
+machine full of real-time agents a commit took 0.7-1.0 s; deleting an element too (up to 1 s),
+while adding one took 6 ms. So every change that must be on time is an addition: a cut adds its
+addresses to `cut`, a heal adds them to `healed` (the drop rule skips those), going dark adds the
+interface to `dark`, lighting up adds it to `lit`; the deletions that tidy up follow in a second
+transaction, when nothing waits for them. The counters (what the host offered, what each kind
+of drop took) are never reset.
 """
 
 from __future__ import annotations
@@ -35,52 +38,60 @@ def host_table(iface: str) -> str:
     counters = "\n".join(f"  counter {c} {{}}" for c in COUNTERS)
     return (
         f"table inet {TABLE} {{\n{counters}\n"
-        "  set dark { type ifname; }\n"
-        "  set cut { type ipv4_addr; }\n"
+        "  set dark { type ifname; }\n  set lit { type ifname; }\n"
+        "  set cut { type ipv4_addr; }\n  set healed { type ipv4_addr; }\n"
         f"  map loss_out {{ typeof numgen random mod {LOSS_SCALE} : verdict; flags interval; }}\n"
         f"  map loss_in {{ typeof numgen random mod {LOSS_SCALE} : verdict; flags interval; }}\n"
         "  chain lost_out { counter name loss_out drop; }\n"
         "  chain lost_in { counter name loss_in drop; }\n"
         "  chain out {\n    type filter hook output priority 0; policy accept;\n"
         f'    oifname "{iface}" counter name tx\n'
-        "    oifname @dark counter name dark_out drop\n"
-        f'    oifname "{iface}" ip daddr @cut counter name cut_out drop\n'
+        "    oifname @dark oifname != @lit counter name dark_out drop\n"
+        f'    oifname "{iface}" ip daddr @cut ip daddr != @healed counter name cut_out drop\n'
         f'    oifname "{iface}" numgen random mod {LOSS_SCALE} vmap @loss_out\n'
         "  }\n"
         "  chain in {\n    type filter hook input priority 0; policy accept;\n"
         f'    iifname "{iface}" counter name rx\n'
-        "    iifname @dark counter name dark_in drop\n"
-        f'    iifname "{iface}" ip saddr @cut counter name cut_in drop\n'
+        "    iifname @dark iifname != @lit counter name dark_in drop\n"
+        f'    iifname "{iface}" ip saddr @cut ip saddr != @healed counter name cut_in drop\n'
         f'    iifname "{iface}" numgen random mod {LOSS_SCALE} vmap @loss_in\n'
         "  }\n}\n"
     )
 
 
-def host_update(iface: str, have: HostNet, want: HostNet, addrs: dict[Host, Sequence[str]]) -> str:
-    """The nft transaction that takes a host's sets and maps from `have` to `want` ("" if
-    nothing changes). `addrs`: every host's air addresses (a partition cuts by address)."""
-    lines = []
-    if have.dark != want.dark:
-        lines.append(f'{"add" if want.dark else "delete"} element inet {TABLE} dark {{ "{iface}" }}')
+def host_update(iface: str, have: HostNet, want: HostNet, addrs: dict[Host, Sequence[str]]) -> tuple[str, str]:
+    """Two nft transactions that take a host's sets and maps from `have` to `want`: what must
+    be on time (only additions, except a change of loss rate), then the tidying deletions
+    ("" where there is nothing to do). `addrs`: every host's air addresses (a cut is by address).
+    `healed` and `lit` are empty before and after the pair."""
+    urgent: list[str] = []
+    tidy: list[str] = []
+    if want.dark and not have.dark:
+        urgent.append(f'add element inet {TABLE} dark {{ "{iface}" }}')
+    elif have.dark and not want.dark:
+        urgent.append(f'add element inet {TABLE} lit {{ "{iface}" }}')
+        tidy += [f'delete element inet {TABLE} dark {{ "{iface}" }}', f'delete element inet {TABLE} lit {{ "{iface}" }}']
 
     def cut(net: HostNet) -> set[str]:
         return {a for h in net.cut_from for a in addrs.get(h, ())}
 
     gone, new = sorted(cut(have) - cut(want)), sorted(cut(want) - cut(have))
-    if gone:
-        lines.append(f"delete element inet {TABLE} cut {{ {', '.join(gone)} }}")
     if new:
-        lines.append(f"add element inet {TABLE} cut {{ {', '.join(new)} }}")
+        urgent.append(f"add element inet {TABLE} cut {{ {', '.join(new)} }}")
+    if gone:
+        g = ", ".join(gone)
+        urgent.append(f"add element inet {TABLE} healed {{ {g} }}")
+        tidy += [f"delete element inet {TABLE} cut {{ {g} }}", f"delete element inet {TABLE} healed {{ {g} }}"]
     for way, old_pct, new_pct in (("out", have.loss_out_pct, want.loss_out_pct),
                                   ("in", have.loss_in_pct, want.loss_in_pct)):
         t_old, t_new = _threshold(old_pct), _threshold(new_pct)
         if t_old == t_new:
             continue
         if t_old > 0:
-            lines.append(f"delete element inet {TABLE} loss_{way} {{ {_interval(t_old)} }}")
+            urgent.append(f"delete element inet {TABLE} loss_{way} {{ {_interval(t_old)} }}")
         if t_new > 0:
-            lines.append(f"add element inet {TABLE} loss_{way} {{ {_interval(t_new)} : jump lost_{way} }}")
-    return "".join(line + "\n" for line in lines)
+            urgent.append(f"add element inet {TABLE} loss_{way} {{ {_interval(t_new)} : jump lost_{way} }}")
+    return "".join(x + "\n" for x in urgent), "".join(x + "\n" for x in tidy)
 
 
 def _interval(threshold: int) -> str:

@@ -262,6 +262,7 @@ class NetApplier:
 
     def apply(self, due: Due) -> None:
         start = time.monotonic()
+        end: float | None = None  # when the change took effect (before the tidying deletions)
         err = None
         a = due.event.action
         if isinstance(a, KillRouter):
@@ -282,7 +283,17 @@ class NetApplier:
                 futures.append(self._pool.submit(netlab.run_in, self.layout.air_ns, ["nft", "-f", "-"],
                                                  medium_rules(med)))
             errs = []
+            tidy = []
             for f in futures:
+                try:
+                    r = f.result()
+                    if r:
+                        tidy.append(r)
+                except netlab.LabError as e:
+                    errs.append(str(e))
+            end = time.monotonic()
+            # the deletions nobody waits for: before the next change (this thread is sequential)
+            for f in [self._pool.submit(netlab.run_in, ns, ["nft", "-f", "-"], text) for ns, text in tidy]:
                 try:
                     f.result()
                 except netlab.LabError as e:
@@ -291,7 +302,7 @@ class NetApplier:
             self._host_now = {h: new.host(h) for h in self.layout.hosts}
             self._medium_now = med
             err = "; ".join(errs) or None
-        end = time.monotonic()
+        end = end or time.monotonic()
         entry = {
             "event": due.event.index,
             "action": due.event.describe(),
@@ -312,14 +323,15 @@ class NetApplier:
 
     def _set_host(self, host: Any, want: HostNet, have: HostNet) -> None:
         ns = self.layout.host_ns(host)
-        text = host_update(netlab.AIR_IF, have, want, self._addrs)
-        if text:
-            netlab.run_in(ns, ["nft", "-f", "-"], text)
+        urgent, tidy = host_update(netlab.AIR_IF, have, want, self._addrs)
+        if urgent:
+            netlab.run_in(ns, ["nft", "-f", "-"], urgent)
         if (want.rate_kbit_s, want.queue_ms) != (have.rate_kbit_s, have.queue_ms):
             argv = tc_argv(ns, netlab.AIR_IF, want)
             cp = subprocess.run(argv, capture_output=True, text=True, timeout=30)
             if cp.returncode != 0 and want.rate_kbit_s is not None:
                 raise netlab.LabError(f"{' '.join(argv)}: {cp.stderr.strip()}")
+        return (ns, tidy) if tidy else None
 
     def read_counters(self) -> dict[str, Any]:
         """Every host's nft counters (packets, bytes) and the medium's."""

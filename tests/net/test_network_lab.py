@@ -87,9 +87,9 @@ _NOW: dict[tuple[str, object], HostNet] = {}
 def _nft(lab: netlab.Lab, host: int | str, net: HostNet) -> None:
     lay = lab.layout
     have = _NOW.get((lay.tag, host), HostNet())
-    text = host_update(netlab.AIR_IF, have, net, {h: lay.host_addrs(h) for h in lay.hosts})
-    if text:
-        netlab.run_in(lay.host_ns(host), ["nft", "-f", "-"], text)
+    for text in host_update(netlab.AIR_IF, have, net, {h: lay.host_addrs(h) for h in lay.hosts}):
+        if text:
+            netlab.run_in(lay.host_ns(host), ["nft", "-f", "-"], text)
     _NOW[(lay.tag, host)] = net
 
 
@@ -121,9 +121,11 @@ def test_the_lab_isolates_hosts_and_impairs_the_air_as_told() -> None:
         assert _blast(lab, 1, 2, 300) == 0 and _blast(lab, 1, 3, 300) == 300  # cut from 2, not from 3
         _nft(lab, 1, HostNet())
         _nft(lab, 2, HostNet())
+        assert _blast(lab, 1, 2, 300) == 300  # healed
         _nft(lab, 3, HostNet(dark=True))
         assert _blast(lab, 1, 3, 300) == 0 and _blast(lab, 3, GROUND, 300) == 0
         _nft(lab, 3, HostNet())
+        assert _blast(lab, 3, 1, 300) == 300  # back
         # a 64 kbit/s cap: 2000 x 128 B (plus headers) cannot leave in the 1 s the sender takes
         subprocess.run(tc_argv(lay.drone_ns(1), netlab.AIR_IF, HostNet(rate_kbit_s=64.0, queue_ms=100.0)), check=True)
         assert _blast(lab, 1, 2, 2000) < 400
@@ -292,7 +294,7 @@ def test_a_partition_during_the_move_is_safe_each_side_knows_and_the_swarm_rejoi
     s = _flight(partition_and_routers, "partition")
     applied = [a for a in s.network["applied"] if not a.get("error")]
     assert [a["revert"] for a in applied] == [False, True]
-    assert all(a["applied_s"] - a["planned_s"] < 1.0 for a in applied), applied
+    assert all(a["applied_s"] - a["planned_s"] < 0.5 for a in applied), applied  # cut and heal on time
     cut, heal = applied[0]["applied_s"], applied[1]["applied_s"]
     assert s.network["air"]["1"]["dropped_packets"].get("cut_in", 0) > 0
     _assert_safe_and_done(s)

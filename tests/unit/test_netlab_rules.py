@@ -42,29 +42,35 @@ def test_the_host_table_counts_first_then_drops_dark_partition_loss():
     out = text[text.index("chain out"):text.index("chain in")]
     assert [line.split("counter name ")[1].split()[0] for line in out.splitlines() if "counter name" in line] == [
         "tx", "dark_out", "cut_out"]
+    assert "ip daddr @cut ip daddr != @healed" in out and "oifname @dark oifname != @lit" in out
     assert out.index("@cut") < out.index("vmap @loss_out") and "counter tx {}" in text
     assert "chain lost_out { counter name loss_out drop; }" in text
 
 
-def test_host_updates_only_add_and_delete_elements():
+def test_what_must_be_on_time_only_adds_elements_and_the_tidying_follows():
     addrs = {GROUND: ("10.0.0.1", "10.0.0.2"), 1: ("10.0.1.1",), 2: ("10.0.1.2",)}
     clean = HostNet()
     bad = HostNet(20.0, 12.5, True, None, 100.0, frozenset({GROUND, 2}))
-    on = host_update("eth0", clean, bad, addrs).splitlines()
-    assert on == ['add element inet swarmlab dark { "eth0" }',
-                  "add element inet swarmlab cut { 10.0.0.1, 10.0.0.2, 10.0.1.2 }",
-                  "add element inet swarmlab loss_out { 0-199 : jump lost_out }",
-                  "add element inet swarmlab loss_in { 0-124 : jump lost_in }"]
-    assert host_update("eth0", bad, bad, addrs) == ""
+    on, tidy = host_update("eth0", clean, bad, addrs)
+    assert on.splitlines() == ['add element inet swarmlab dark { "eth0" }',
+                               "add element inet swarmlab cut { 10.0.0.1, 10.0.0.2, 10.0.1.2 }",
+                               "add element inet swarmlab loss_out { 0-199 : jump lost_out }",
+                               "add element inet swarmlab loss_in { 0-124 : jump lost_in }"]
+    assert tidy == "" and host_update("eth0", bad, bad, addrs) == ("", "")
     heal = HostNet(20.0, 12.5, False, None, 100.0, frozenset({2}))
-    assert host_update("eth0", bad, heal, addrs).splitlines() == [
-        'delete element inet swarmlab dark { "eth0" }', "delete element inet swarmlab cut { 10.0.0.1, 10.0.0.2 }"]
-    more = host_update("eth0", heal, HostNet(40.0, 0.1, False, None, 100.0, frozenset({2})), addrs).splitlines()
-    assert more == ["delete element inet swarmlab loss_out { 0-199 }",
-                    "add element inet swarmlab loss_out { 0-399 : jump lost_out }",
-                    "delete element inet swarmlab loss_in { 0-124 }",
-                    "add element inet swarmlab loss_in { 0 : jump lost_in }"]
-    assert all(not line.startswith(("flush", "add rule")) for line in on + more)
+    urgent, tidy = host_update("eth0", bad, heal, addrs)
+    assert urgent.splitlines() == ['add element inet swarmlab lit { "eth0" }',
+                                   "add element inet swarmlab healed { 10.0.0.1, 10.0.0.2 }"]
+    assert tidy.splitlines() == ['delete element inet swarmlab dark { "eth0" }',
+                                 'delete element inet swarmlab lit { "eth0" }',
+                                 "delete element inet swarmlab cut { 10.0.0.1, 10.0.0.2 }",
+                                 "delete element inet swarmlab healed { 10.0.0.1, 10.0.0.2 }"]
+    more, _ = host_update("eth0", heal, HostNet(40.0, 0.1, False, None, 100.0, frozenset({2})), addrs)
+    assert more.splitlines() == ["delete element inet swarmlab loss_out { 0-199 }",
+                                 "add element inet swarmlab loss_out { 0-399 : jump lost_out }",
+                                 "delete element inet swarmlab loss_in { 0-124 }",
+                                 "add element inet swarmlab loss_in { 0 : jump lost_in }"]
+    assert not any(line.startswith(("flush", "add rule")) for line in (on + urgent + more).splitlines())
 
 
 def test_tc_and_medium_commands():
