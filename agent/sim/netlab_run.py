@@ -201,12 +201,19 @@ def child_main(job_path: str) -> int:
 
 
 class NetApplier:
-    """Applies the scenario's actions inside the namespaces (nft, tc) on a thread of its own,
-    so a slow `nft` never holds up the coordinator, and records when each really applied."""
+    """Applies the scenario's actions inside the namespaces (nft, tc) on a real-time thread of
+    its own, which keeps the scenario's clock: the launcher tells it when the mission and each
+    step started (its 5 Hz ticks), the thread fires every action when it is due (polled every
+    `POLL_S`), so neither the launcher's pace nor a slow `nft` delays it; it records when each
+    really applied."""
 
-    def __init__(self, layout: netlab.LabLayout, t0: float) -> None:
+    POLL_S = 0.01
+
+    def __init__(self, layout: netlab.LabLayout, t0: float, clock: ScenarioClock | None = None) -> None:
         self.layout = layout
         self.t0 = t0
+        self.clock = clock or ScenarioClock(Scenario())
+        self._clock_lock = threading.Lock()
         self.state = NetState()
         self._host_now: dict[Any, HostNet] = {}
         self._medium_now: Any = None
@@ -234,8 +241,18 @@ class NetApplier:
         self._thread = threading.Thread(target=self._loop, name="netlab-applier", daemon=True)
         self._thread.start()
 
-    def submit(self, due: Due) -> None:
-        self._q.put(due)
+    def mission_started(self, now_s: float) -> None:
+        with self._clock_lock:
+            self.mission_start = now_s
+            self.clock.mission_started(now_s)
+
+    def step_started(self, index: int, kind: str, phase: str, now_s: float) -> None:
+        with self._clock_lock:
+            self.clock.step_started(index, kind, phase, now_s)
+
+    def pending(self) -> list[Any]:
+        with self._clock_lock:
+            return self.clock.pending()
 
     def snapshot_counters(self, label: str) -> None:
         self._q.put(label)
@@ -249,14 +266,19 @@ class NetApplier:
     def _loop(self) -> None:
         _realtime_thread()
         while True:
-            item = self._q.get()
+            try:
+                item = self._q.get(timeout=self.POLL_S)
+            except queue.Empty:
+                item = ()
             if item is None:
                 return
             try:
+                with self._clock_lock:
+                    dues = self.clock.due(time.monotonic())
+                for due in dues:
+                    self.apply(due)
                 if isinstance(item, str):
                     self.counter_snapshots[item] = {"t_s": time.monotonic() - self.t0, **self.read_counters()}
-                else:
-                    self.apply(item)
             except Exception as e:  # never kill the thread: record and carry on
                 self.errors.append(f"{type(e).__name__}: {e}")
 
@@ -413,8 +435,7 @@ class LabRun(_Run):
         self.layout: netlab.LabLayout = plan.lab_layout
         self.lz = plan.lab_zenoh
         self.scenario = scenario
-        self.clock = ScenarioClock(scenario)
-        self.applier = NetApplier(self.layout, self.t0)
+        self.applier = NetApplier(self.layout, self.t0, ScenarioClock(scenario))
         self.sampler = AirSampler(self.t0)
         self.routers: dict[int, Child] = {}
         self.mission_start: float | None = None
@@ -430,7 +451,7 @@ class LabRun(_Run):
     def _before_bus(self) -> None:
         assert self.sup is not None
         self.applier.setup()
-        for due in self.clock.launch(time.monotonic()):
+        for due in self.applier.clock.launch(time.monotonic()):  # before the applier's thread runs
             self.applier.apply(due)
         self.applier.start()
         logs = self.plan.run_dir / "logs"
@@ -499,16 +520,13 @@ class LabRun(_Run):
             self._phases_seen += 1
             if self.mission_start is None:
                 self.mission_start = ph.start_mono_s
-                self.applier.mission_start = ph.start_mono_s
-                self.clock.mission_started(ph.start_mono_s)
+                self.applier.mission_started(ph.start_mono_s)
                 self.applier.snapshot_counters("mission_start")
                 self._mark_kinds("mission_start")
                 self.display.note("network lab: mission clock started" +
                                   (f"; scenario {self.scenario.name or self.scenario.source}"
                                    if self.scenario.events else ""))
-            self.clock.step_started(ph.step_index, ph.name.split()[0], ph.name, ph.start_mono_s)
-        for due in self.clock.due(now):
-            self.applier.submit(due)
+            self.applier.step_started(ph.step_index, ph.name.split()[0], ph.name, ph.start_mono_s)
 
     def _shutdown(self) -> None:
         self.fly_end = time.monotonic()
@@ -564,7 +582,7 @@ class LabRun(_Run):
             for (d, k), b in (m1[1] - m0[1]).items():
                 kinds.setdefault(str(d), {})[k] = b / dt
         medium = (snaps.get("end") or {}).get("air") or {}
-        for e in self.clock.pending():
+        for e in self.applier.pending():
             self.extra_notes.append(f"network event {e.index} ({e.describe()}) never fired: its step never came")
         for err in self.applier.errors:
             self.reasons.append(f"network lab: {err}")
