@@ -294,8 +294,8 @@ def test_a_partition_during_the_move_is_safe_each_side_knows_and_the_swarm_rejoi
     s = _flight(partition_and_routers, "partition")
     applied = [a for a in s.network["applied"] if not a.get("error")]
     assert [a["revert"] for a in applied] == [False, True]
-    # on time (the applier is a real-time thread and only adds set elements: measured 0.02 s late
-    # for both on a quiet machine; under a load average of 96 from other work the heal took 2.1 s)
+    # on time (the applier is a real-time thread and only adds set elements); measured with a load
+    # average of 96 from other work on the machine: the cut 0.02 s late, the heal 2.1 s
     assert applied[0]["applied_s"] - applied[0]["planned_s"] < 1.0, applied
     assert applied[1]["applied_s"] - applied[1]["planned_s"] < 2.5, applied
     cut, heal = applied[0]["applied_s"], applied[1]["applied_s"]
