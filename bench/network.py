@@ -10,7 +10,7 @@ load. `--out FILE` writes them all with the commit and date.
 
     python bench/network.py --list
     python bench/network.py --only clean,loss20,rate128 --drones 5
-    python bench/network.py --baseline --out bench/results/issue21-network-baseline-DATE-COMMIT.json
+    python bench/network.py --baseline --out bench/results/network-baseline-DATE-COMMIT.json
 
 The machine is shared and slow: 5 agents at 100 Hz use most of both cores. Scenarios run one at
 a time; the load average before and after each is in its line.
