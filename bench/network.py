@@ -161,6 +161,7 @@ def run_case(case: Case, args: argparse.Namespace, work: Path) -> dict[str, Any]
         "neighbour_lost_events": n.get("neighbour_lost_events"),
         "lambda_2_zero_events": n.get("lambda_2_zero_events"),
         "graph_split_events": n.get("graph_split_events"),
+        "silence_events": n.get("silence_events"),
         "applied": n.get("applied"),
         "max_deadline_miss_ratio": summary.max_deadline_miss_ratio,
         "mock_realtime_factor": summary.mock_realtime_factor,

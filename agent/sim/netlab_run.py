@@ -567,6 +567,8 @@ class LabRun(_Run):
         stats, _ = rr.load_loop_stats(self.plan.agent_log_dir, self.plan.ids)
         ages = {i: nr.age_figures(s.raw) for i, s in stats.items()}
         bus_tx = {i: v for i, s in stats.items() if (v := nr.bus_tx_figures(s.raw)) is not None}
+        silence = {i: dict(s.raw.get("silence_events") or {}) for i, s in stats.items()
+                   if isinstance(s.raw.get("silence_events"), Mapping)}
         events = {}
         for i in self.plan.ids:
             path = self.plan.run_dir / "logs" / f"agent-{i}.log"
@@ -613,6 +615,7 @@ class LabRun(_Run):
             "lambda_2_zero_events": sum(len(e["lambda_2_zero"]) for e in events.values()),
             "graph_split_events": sum(sum(1 for z in e["lambda_2_zero"] if z["split"]) for e in events.values()),
             "neighbour_events": {str(i): e for i, e in events.items()},
+            "silence_events": {str(i): v for i, v in silence.items()},
             "neighbour_age_ms": {str(i): a for i, a in ages.items()},
             "neighbour_age_p99_ms": {"judged": worst("judged_p99_ms"), "true": worst("true_p99_ms")},
             "neighbour_age_p50_ms": {"judged": worst("judged_p50_ms"), "true": worst("true_p50_ms")},
