@@ -9,20 +9,19 @@ is a fresh process because a Zenoh runtime, once started, keeps its threads in t
 it started in. When the child is done (or dies), the parent removes every namespace.
 
 The child (`LabRun`, a `launcher._Run`) adds to the flight: the scenario's impairments applied
-by a thread of their own (nft, tc) at the moments the mission reaches (`NetApplier`, which
-records when each really applied), the air interfaces' byte counters sampled every second
-(`AirSampler`), the payload the ground hears per drone and message kind, and at the end the
-summary's `network` section (agent.sim.netlab_report).
+by a real-time process of their own (agent.sim.netlab_apply, told when the mission and each step
+began; it records when each action really applied), the air interfaces' byte counters sampled
+every second (`AirSampler`), the payload the ground hears per drone and message kind, and at the
+end the summary's `network` section (agent.sim.netlab_report).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
 import logging
 import os
 import pickle
-import queue
+import select
 import signal
 import subprocess
 import sys
@@ -39,18 +38,8 @@ from agent.sim import netlab
 from agent.sim import netlab_report as nr
 from agent.sim import runreport as rr
 from agent.sim.launcher import _child_env, _Run, mock_argv
-from agent.sim.netlab_rules import host_table, host_update, medium_rules, medium_table, tc_argv
-from agent.sim.netlab_scenario import (
-    GROUND,
-    Due,
-    HostNet,
-    KillRouter,
-    NetState,
-    Scenario,
-    ScenarioClock,
-    ScenarioError,
-    parse_scenario,
-)
+from agent.sim.netlab_apply import APPLY_RT_PRIORITY, ApplyJob
+from agent.sim.netlab_scenario import GROUND, Scenario, ScenarioError, parse_scenario
 from agent.sim.netlab_zenoh import MODES
 from agent.sim.processes import Child, _make_preexec
 from agent.sim.runplan import RunPlan, SimError, SimOptions, prepare_run
@@ -59,20 +48,6 @@ log = logging.getLogger("swarm-sim.lab")
 
 SAMPLE_PERIOD_S = 1.0
 ROUTER_READY_TIMEOUT_S = 30.0
-#: The impairments are the world, like the mock (SCHED_RR 20): their nft/tc commands run real
-#: time above the agents (SCHED_RR 10), or ten real-time agents on two cores delay a partition
-#: by seconds (measured: 3.4 s to apply, 5.1 s to heal at normal priority).
-APPLY_RT_PRIORITY = 15
-
-
-def _realtime_thread() -> None:
-    """This thread (and what it forks) real time where the kernel allows it; else unchanged."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(APPLY_RT_PRIORITY))
-    except (OSError, AttributeError):
-        pass
-
-
 def load_scenario(path: Path | None, drone_ids: tuple[int, ...]) -> Scenario:
     """Read and validate a scenario file; SimError naming the file and field."""
     if path is None:
@@ -200,185 +175,82 @@ def child_main(job_path: str) -> int:
     return 0
 
 
-class NetApplier:
-    """Applies the scenario's actions inside the namespaces (nft, tc) on a real-time thread of
-    its own, which keeps the scenario's clock: the launcher tells it when the mission and each
-    step started (its 5 Hz ticks), the thread fires every action when it is due (polled every
-    `POLL_S`), so neither the launcher's pace nor a slow `nft` delays it; it records when each
-    really applied."""
+class ApplierProcess:
+    """The ground station's handle on agent.sim.netlab_apply (see there): start it (it builds
+    the rules and applies the launch events before it says ready), tell it what the mission does,
+    stop it and take its report."""
 
-    POLL_S = 0.01
+    def __init__(self, job: ApplyJob, run_dir: Path, python: str) -> None:
+        self.job = job
+        self.run_dir = run_dir
+        self.python = python
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.report: dict[str, Any] = {"applied": [], "errors": [], "counter_snapshots": {}, "pending": []}
+        self._lock = threading.Lock()
+        self._buf = b""
 
-    def __init__(self, layout: netlab.LabLayout, t0: float, clock: ScenarioClock | None = None) -> None:
-        self.layout = layout
-        self.t0 = t0
-        self.clock = clock or ScenarioClock(Scenario())
-        self._clock_lock = threading.Lock()
-        self.state = NetState()
-        self._host_now: dict[Any, HostNet] = {}
-        self._medium_now: Any = None
-        self.applied: list[dict[str, Any]] = []
-        self.errors: list[str] = []
-        self.routers: dict[int, Child] = {}
-        self.mission_start: float | None = None
-        self.counter_snapshots: dict[str, dict[str, Any]] = {}
-        self._q: queue.Queue[Any] = queue.Queue()
-        self._thread: threading.Thread | None = None
-        # one worker per host: every host changes at once
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=len(layout.hosts) + 1,
-                                                           thread_name_prefix="netlab-apply",
-                                                           initializer=_realtime_thread)
-        self._addrs = {h: layout.host_addrs(h) for h in layout.hosts}
+    def start(self, timeout_s: float = 60.0) -> None:
+        path = self.run_dir / "lab-apply.pickle"
+        path.write_bytes(pickle.dumps(self.job))
+        log_path = self.run_dir / "logs" / "netlab-apply.log"
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(log_path, "ab") as log_file:
+            self.proc = subprocess.Popen(
+                [self.python, "-m", "agent.sim.netlab_apply", str(path)], stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, stderr=log_file, env={**os.environ, **_child_env()}, start_new_session=True,
+                preexec_fn=_make_preexec(os.getpid(), int(signal.SIGTERM), APPLY_RT_PRIORITY))
+        msg = self._read(timeout_s)
+        if not msg or not msg.get("ready"):
+            self.stop()
+            raise SimError(f"the lab's impairment process did not start: {msg or 'no answer'} (see {log_path})")
 
-    def setup(self) -> None:
-        """Every host's table (counters, empty chains) and the air's medium table."""
-        jobs = [(self.layout.host_ns(h), host_table(netlab.AIR_IF)) for h in self.layout.hosts]
-        jobs.append((self.layout.air_ns, medium_table()))
-        for f in [self._pool.submit(netlab.run_in, ns, ["nft", "-f", "-"], text) for ns, text in jobs]:
-            f.result()
+    def _read(self, timeout_s: float) -> dict[str, Any] | None:
+        assert self.proc is not None and self.proc.stdout is not None
+        fd = self.proc.stdout.fileno()
+        deadline = time.monotonic() + timeout_s
+        while b"\n" not in self._buf:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                return None
+            chunk = os.read(fd, 1 << 20)
+            if not chunk:
+                return None
+            self._buf += chunk
+        line, self._buf = self._buf.split(b"\n", 1)
+        try:
+            return json.loads(line)
+        except ValueError:
+            return {"error": line[:200].decode("utf-8", "replace")}
 
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name="netlab-applier", daemon=True)
-        self._thread.start()
-
-    def mission_started(self, now_s: float) -> None:
-        with self._clock_lock:
-            self.mission_start = now_s
-            self.clock.mission_started(now_s)
-
-    def step_started(self, index: int, kind: str, phase: str, now_s: float) -> None:
-        with self._clock_lock:
-            self.clock.step_started(index, kind, phase, now_s)
-
-    def pending(self) -> list[Any]:
-        with self._clock_lock:
-            return self.clock.pending()
-
-    def snapshot_counters(self, label: str) -> None:
-        self._q.put(label)
-
-    def stop(self) -> None:
-        if self._thread is not None:
-            self._q.put(None)
-            self._thread.join(timeout=30)
-            self._thread = None
-
-    def _loop(self) -> None:
-        _realtime_thread()
-        while True:
-            try:
-                item = self._q.get(timeout=self.POLL_S)
-            except queue.Empty:
-                item = ()
-            if item is None:
+    def send(self, **msg: Any) -> None:
+        with self._lock:
+            if self.proc is None or self.proc.stdin is None or self.proc.poll() is not None:
+                self.report["errors"].append(f"the impairment process is gone; not sent: {msg}")
                 return
             try:
-                with self._clock_lock:
-                    dues = self.clock.due(time.monotonic())
-                for due in dues:
-                    self.apply(due)
-                if isinstance(item, str):
-                    self.counter_snapshots[item] = {"t_s": time.monotonic() - self.t0, **self.read_counters()}
-            except Exception as e:  # never kill the thread: record and carry on
-                self.errors.append(f"{type(e).__name__}: {e}")
+                self.proc.stdin.write((json.dumps(msg) + "\n").encode())
+                self.proc.stdin.flush()
+            except OSError as e:
+                self.report["errors"].append(f"the impairment process is gone ({e}); not sent: {msg}")
 
-    def apply(self, due: Due) -> None:
-        start = time.monotonic()
-        end: float | None = None  # when the change took effect (before the tidying deletions)
-        err = None
-        a = due.event.action
-        if isinstance(a, KillRouter):
-            child = self.routers.get(a.router)
-            if child is None or not child.running:
-                err = f"router {a.router} is not running"
-            else:
-                child.send_signal(signal.SIGKILL)
-        else:
-            new = self.state.apply(due)
-            futures = []
-            for h in self.layout.hosts:
-                want, have = new.host(h), self._host_now.get(h, HostNet())
-                if want != have:
-                    futures.append(self._pool.submit(self._set_host, h, want, have))
-            med = new.medium()
-            if med != self._medium_now:
-                futures.append(self._pool.submit(netlab.run_in, self.layout.air_ns, ["nft", "-f", "-"],
-                                                 medium_rules(med)))
-            errs = []
-            tidy = []
-            for f in futures:
-                try:
-                    r = f.result()
-                    if r:
-                        tidy.append(r)
-                except netlab.LabError as e:
-                    errs.append(str(e))
-            end = time.monotonic()
-            # the deletions nobody waits for: before the next change (this thread is sequential)
-            for f in [self._pool.submit(netlab.run_in, ns, ["nft", "-f", "-"], text) for ns, text in tidy]:
-                try:
-                    f.result()
-                except netlab.LabError as e:
-                    errs.append(str(e))
-            self.state = new
-            self._host_now = {h: new.host(h) for h in self.layout.hosts}
-            self._medium_now = med
-            err = "; ".join(errs) or None
-        end = end or time.monotonic()
-        entry = {
-            "event": due.event.index,
-            "action": due.event.describe(),
-            "revert": due.revert,
-            "planned_s": round(due.planned_s - self.t0, 3),
-            "applied_s": round(end - self.t0, 3),
-            "took_ms": round((end - start) * 1000.0, 1),
-        }
-        if self.mission_start is not None:
-            entry["mission_planned_s"] = round(due.planned_s - self.mission_start, 3)
-            entry["mission_applied_s"] = round(end - self.mission_start, 3)
-        if err:
-            entry["error"] = err
-            self.errors.append(f"event {due.event.index} ({due.event.describe()}): {err}")
-        self.applied.append(entry)
-        log.info("net: %s%s at %.2f s (due %.2f s)%s", "undo " if due.revert else "", due.event.describe(),
-                 end - self.t0, due.planned_s - self.t0, f": {err}" if err else "")
-
-    def _set_host(self, host: Any, want: HostNet, have: HostNet) -> None:
-        ns = self.layout.host_ns(host)
-        urgent, tidy = host_update(netlab.AIR_IF, have, want, self._addrs)
-        if urgent:
-            netlab.run_in(ns, ["nft", "-f", "-"], urgent)
-        if (want.rate_kbit_s, want.queue_ms) != (have.rate_kbit_s, have.queue_ms):
-            argv = tc_argv(ns, netlab.AIR_IF, want)
-            cp = subprocess.run(argv, capture_output=True, text=True, timeout=30)
-            if cp.returncode != 0 and want.rate_kbit_s is not None:
-                raise netlab.LabError(f"{' '.join(argv)}: {cp.stderr.strip()}")
-        return (ns, tidy) if tidy else None
-
-    def read_counters(self) -> dict[str, Any]:
-        """Every host's nft counters (packets, bytes) and the medium's."""
-        def one(ns: str, family: str) -> dict[str, dict[str, int]]:
-            out = netlab.run_in(ns, ["nft", "-j", "list", "counters", "table", family, "swarmlab"])
-            got = {}
-            for item in json.loads(out).get("nftables", []):
-                c = item.get("counter")
-                if c:
-                    got[c["name"]] = {"packets": int(c["packets"]), "bytes": int(c["bytes"])}
-            return got
-
-        jobs = {str(h): self._pool.submit(one, self.layout.host_ns(h), "inet") for h in self.layout.hosts}
-        jobs["air"] = self._pool.submit(one, self.layout.air_ns, "bridge")
-        res = {}
-        for k, f in jobs.items():
-            try:
-                res[k] = f.result()
-            except (netlab.LabError, ValueError) as e:
-                res[k] = {"error": str(e)}
-        return res
-
-    def close(self) -> None:
-        self.stop()
-        self._pool.shutdown(wait=True)
+    def stop(self, timeout_s: float = 60.0) -> dict[str, Any]:
+        if self.proc is None:
+            return self.report
+        self.send(op="stop")
+        got = self._read(timeout_s) if self.proc.poll() is None or self._buf else None
+        if isinstance(got, dict) and "applied" in got:
+            self.report = got
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        if self.proc.stdin is not None:
+            self.proc.stdin.close()
+        if self.proc.returncode not in (0, None) and not got:
+            self.report["errors"].append(f"the impairment process exited with rc {self.proc.returncode}")
+        self.proc = None
+        return self.report
 
 
 class AirSampler:
@@ -435,7 +307,7 @@ class LabRun(_Run):
         self.layout: netlab.LabLayout = plan.lab_layout
         self.lz = plan.lab_zenoh
         self.scenario = scenario
-        self.applier = NetApplier(self.layout, self.t0, ScenarioClock(scenario))
+        self.applier = ApplierProcess(ApplyJob(self.layout, scenario, self.t0), plan.run_dir, options.python)
         self.sampler = AirSampler(self.t0)
         self.routers: dict[int, Child] = {}
         self.mission_start: float | None = None
@@ -450,10 +322,7 @@ class LabRun(_Run):
     # --- hooks -------------------------------------------------------------------------------
     def _before_bus(self) -> None:
         assert self.sup is not None
-        self.applier.setup()
-        for due in self.applier.clock.launch(time.monotonic()):  # before the applier's thread runs
-            self.applier.apply(due)
-        self.applier.start()
+        self.applier.start()  # every host's rules, and the launch events applied
         logs = self.plan.run_dir / "logs"
         for r, path in sorted(self.lz.routers.items()):
             ready = self.plan.run_dir / f"router{r}.ready.json"
@@ -465,7 +334,7 @@ class LabRun(_Run):
                 if self.routers[r].poll() is not None or time.monotonic() > deadline:
                     raise SimError(f"zenoh router {r} did not start:\n{self.routers[r].log_tail()}")
                 time.sleep(0.05)
-        self.applier.routers = self.routers
+        self.applier.send(op="routers", pids={str(r): c.pid for r, c in self.routers.items()})
         if self.routers:
             self.display.note(f"{len(self.routers)} zenoh router(s) up on the ground host "
                               f"({', '.join(self.layout.ground_addrs[: len(self.routers)])}, mTLS)")
@@ -520,23 +389,23 @@ class LabRun(_Run):
             self._phases_seen += 1
             if self.mission_start is None:
                 self.mission_start = ph.start_mono_s
-                self.applier.mission_started(ph.start_mono_s)
-                self.applier.snapshot_counters("mission_start")
+                self.applier.send(op="mission", t=ph.start_mono_s)
+                self.applier.send(op="snapshot", label="mission_start")
                 self._mark_kinds("mission_start")
                 self.display.note("network lab: mission clock started" +
                                   (f"; scenario {self.scenario.name or self.scenario.source}"
                                    if self.scenario.events else ""))
-            self.applier.step_started(ph.step_index, ph.name.split()[0], ph.name, ph.start_mono_s)
+            self.applier.send(op="step", index=ph.step_index, kind=ph.name.split()[0], phase=ph.name,
+                              t=ph.start_mono_s)
 
     def _shutdown(self) -> None:
         self.fly_end = time.monotonic()
         self._mark_kinds("end")
         self.sampler.sample()
         self.sampler.stop()
-        self.applier.snapshot_counters("end")
+        self.applier.send(op="snapshot", label="end")
         self.applier.stop()
         super()._shutdown()
-        self.applier.close()
 
     # --- the network section -------------------------------------------------------------------
     def _network_section(self, truth: rr.Truth | None) -> dict[str, Any]:
@@ -544,7 +413,8 @@ class LabRun(_Run):
         ms = None if self.mission_start is None else self.mission_start - t0
         me = None if self.fly_end is None else self.fly_end - t0
         air: dict[str, Any] = {}
-        snaps = self.applier.counter_snapshots
+        rep = self.applier.report
+        snaps = rep.get("counter_snapshots") or {}
         for h in self.layout.hosts:
             s = self.sampler.series.get(h, [])
             entry: dict[str, Any] = {
@@ -584,9 +454,10 @@ class LabRun(_Run):
             for (d, k), b in (m1[1] - m0[1]).items():
                 kinds.setdefault(str(d), {})[k] = b / dt
         medium = (snaps.get("end") or {}).get("air") or {}
-        for e in self.applier.pending():
+        for i in rep.get("pending") or []:
+            e = self.scenario.events[i]
             self.extra_notes.append(f"network event {e.index} ({e.describe()}) never fired: its step never came")
-        for err in self.applier.errors:
+        for err in rep.get("errors") or []:
             self.reasons.append(f"network lab: {err}")
 
         def worst(key: str) -> float | None:
@@ -600,7 +471,7 @@ class LabRun(_Run):
             "scenario": {"name": self.scenario.name, "source": self.scenario.source,
                          "events": [e.describe() + (f" for {e.for_s:g} s" if e.for_s else "")
                                     for e in self.scenario.events]},
-            "applied": self.applier.applied,
+            "applied": rep.get("applied") or [],
             "mission_start_s": ms,
             "mission_end_s": me,
             "mission_duration_s": None if ms is None or me is None else me - ms,
@@ -622,7 +493,7 @@ class LabRun(_Run):
         })
 
 
-__all__ = ["AirSampler", "LabRun", "NetApplier", "child_main", "load_scenario", "run_lab"]
+__all__ = ["AirSampler", "ApplierProcess", "LabRun", "child_main", "load_scenario", "run_lab"]
 
 
 if __name__ == "__main__":  # pragma: no cover
