@@ -375,6 +375,12 @@ def _prepare_lab_run(options: SimOptions, raw: dict[str, Any], overrides: dict[i
         raise SimError(str(e)) from None
     raw["zenoh"] = {"mode": "peer", "multicast_scouting": False, "gossip_scouting": True,
                     **{k: zen_base[k] for k in ("lease_s", "keep_alive_per_lease") if k in zen_base}}
+    sm = zen_base.get("state_multicast")
+    if sm is not None:  # the state stream on a multicast group of its own: a transport choice, kept
+        if options.net_zenoh != "peer":
+            raise SimError(f"{config_path}: zenoh.state_multicast: refused with --net-zenoh {options.net_zenoh} "
+                           "(client mode keeps everything on Zenoh, through the router)")
+        raw["zenoh"]["state_multicast"] = {**dict(sm), "interface": netlab.AIR_IF}
     fc = dict(raw.get("fc") or {})
     fc["profile"] = options.profile
     fc.pop("url", None)
