@@ -111,6 +111,7 @@ MAX_KNOTS = 255
 #: Knots of a state whose position is within this of the origin are within range by construction.
 _SAFE_POS = MAX_ABS_POS_M - MAX_PLAN_OFFSET_M - 1.0
 MAX_CMD_BODY_BYTES = 4096
+MAX_HEARD = 255  # heard ids a health message carries (u8 count)
 _U32 = 0xFFFFFFFF
 
 
@@ -269,6 +270,10 @@ class HealthMsg:
     pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     boot_id: int = 0
+    #: The graph neighbours this drone hears now (sorted): with everyone's, each drone certifies
+    #: the whole swarm's graph as heard (agent.control.graph.certify_heard), so both sides of a
+    #: network split see lambda_2 = 0.
+    heard_ids: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -417,6 +422,8 @@ def _check_health(m: HealthMsg) -> None:
     for name in ("neighbours_fresh", "neighbours_stale", "neighbours_lost"):
         if not 0 <= getattr(m, name) <= 0xFFFF:
             raise WireError("out_of_range", name)
+    if len(m.heard_ids) > MAX_HEARD or not all(type(i) is int and 0 < i <= 0xFFFF for i in m.heard_ids):
+        raise WireError("out_of_range", "heard_ids")
     for name in ("skipped_ticks", "mpc_fallbacks"):
         if not 0 <= getattr(m, name) <= _U32:
             raise WireError("out_of_range", name)
@@ -610,7 +617,8 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
             msg.tick_rate_hz, msg.deadline_miss_ratio, msg.tick_p99_ms, msg.neighbours_fresh, msg.lambda_2,
             bool(msg.fc_link_up), bool(msg.armed), int(msg.mission_phase), int(msg.control_mode),
             msg.neighbours_stale, msg.neighbours_lost, msg.skipped_ticks, msg.mpc_fallbacks, msg.uptime_s,
-            *_vec3(msg.pos_ned_m), *_vec3(msg.vel_ned_m_s))
+            *_vec3(msg.pos_ned_m), *_vec3(msg.vel_ned_m_s)) + _heard_struct(len(msg.heard_ids)).pack(
+            len(msg.heard_ids), *msg.heard_ids)
     if isinstance(msg, ReferenceMsg):
         _check_reference(msg)
         n, e = msg.centre_ned_m
@@ -714,6 +722,17 @@ def _state_struct(k: int) -> struct.Struct:
     if st is None:
         st = _STATE_STRUCTS[k] = struct.Struct(f"{_STATE.format}{3 * k}h")
     return st
+
+
+def _heard_struct(count: int) -> struct.Struct:
+    """A health message's tail: the count (u8) and that many heard ids (u16)."""
+    st = _HEARD_STRUCTS.get(count)
+    if st is None:
+        st = _HEARD_STRUCTS[count] = struct.Struct(f"<B{count}H")
+    return st
+
+
+_HEARD_STRUCTS: dict[int, struct.Struct] = {}
 
 
 def check_frame(key_id: int | None, payload: bytes, allowed_ids: Collection[int],
@@ -827,13 +846,17 @@ def _decode(key_id: int | None, payload: bytes, allowed_ids: Collection[int], ma
         raise WireError("non_finite", "stamp_s")
     off = HEADER_SIZE
     if mtype == MsgType.HEALTH:
-        _exact(payload, off + _HEALTH.size)
+        _need(payload, off + _HEALTH.size + 1)
         (rate, miss, p99, fresh, lam, link, armed, phase, mode, stale, lost, skipped, fallbacks,
          uptime, n, e, d, vn, ve, vd) = _HEALTH.unpack_from(payload, off)
+        off += _HEALTH.size
+        heard = _heard_struct(payload[off])
+        _exact(payload, off + heard.size)
         if link > 1 or armed > 1:
             raise WireError("out_of_range", "booleans are 0 or 1")
         m = HealthMsg(sender_id, seq, stamp_s, rate, miss, p99, fresh, lam, bool(link), bool(armed), phase, mode,
-                      stale, lost, skipped, fallbacks, uptime, (n, e, d), (vn, ve, vd), boot_id)
+                      stale, lost, skipped, fallbacks, uptime, (n, e, d), (vn, ve, vd), boot_id,
+                      heard.unpack_from(payload, off)[1:])
         _check_health(m)
         return m
     if mtype == MsgType.REFERENCE:

@@ -10,6 +10,7 @@ load. `--out FILE` writes them all with the commit and date.
 
     python bench/network.py --list
     python bench/network.py --only clean,loss20,rate128 --drones 5
+    python bench/network.py --zenoh radio --rate-hz 50 --only clean,loss20,ten_50hz
     python bench/network.py --baseline --out bench/results/network-baseline-DATE-COMMIT.json
 
 The machine is shared and slow: 5 agents at 100 Hz use most of both cores. Scenarios run one at
@@ -115,9 +116,11 @@ def run_case(case: Case, args: argparse.Namespace, work: Path) -> dict[str, Any]
     scen = run_dir.parent / f"{case.name}.scenario.yaml"
     scen.write_text(yaml.safe_dump({"name": case.name, "events": list(case.events)}, sort_keys=False))
     config = args.config
-    if case.rate_hz is not None:
+    rate_hz = case.rate_hz or args.rate_hz
+    zenoh = args.zenoh if (args.zenoh and case.zenoh == "peer") else case.zenoh
+    if rate_hz is not None:
         cfg = yaml.safe_load(Path(config).read_text())
-        cfg.setdefault("control", {})["rate_hz"] = case.rate_hz
+        cfg.setdefault("control", {})["rate_hz"] = rate_hz
         config = run_dir.parent / f"{case.name}.swarm.yaml"
         config.write_text(yaml.safe_dump(cfg, sort_keys=False))
     load_before = _loadavg()
@@ -125,7 +128,7 @@ def run_case(case: Case, args: argparse.Namespace, work: Path) -> dict[str, Any]
     summary = run_sim(SimOptions(
         drones=case.drones or args.drones, mission=case.mission or args.mission, config=Path(config).resolve(),
         headless=True, run_dir=run_dir / "run", timeout_s=args.timeout_s, coordinator=not args.no_coordinator,
-        net="lab", net_zenoh=case.zenoh, net_scenario=scen,
+        net="lab", net_zenoh=zenoh, net_scenario=scen,
     ))
     wall = time.monotonic() - t
     n = summary.network or {}
@@ -135,8 +138,8 @@ def run_case(case: Case, args: argparse.Namespace, work: Path) -> dict[str, Any]
         "scenario": case.name,
         "note": case.note,
         "drones": summary.drones,
-        "zenoh": case.zenoh,
-        "rate_hz": case.rate_hz,
+        "zenoh": zenoh,
+        "rate_hz": rate_hz,
         "coordinator": not args.no_coordinator,
         "events": (n.get("scenario") or {}).get("events"),
         "ok": summary.ok,
@@ -183,6 +186,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mission", type=Path, default=DEMO, help="mission file (default: the config's own mission)")
     p.add_argument("--short", action="store_true", help=f"fly {SHORT.relative_to(REPO)} instead")
     p.add_argument("--config", type=Path, default=REPO / "config" / "swarm.yaml")
+    p.add_argument("--zenoh", choices=("peer", "radio"), default=None,
+                   help="the peer-mode scenarios' Zenoh (swarm-sim --net-zenoh; default peer); the client "
+                        "scenarios keep theirs")
+    p.add_argument("--rate-hz", type=float, default=None,
+                   help="control.rate_hz of the scenarios that do not set their own (default: the config's)")
     p.add_argument("--no-coordinator", action="store_true", help="the agents fly the config mission alone")
     p.add_argument("--timeout-s", type=float, default=420.0)
     p.add_argument("--work", type=Path, help="keep the run folders here (default: a temporary folder)")

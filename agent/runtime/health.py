@@ -12,6 +12,7 @@ from agent.runtime.clock import Clock
 from agent.runtime.identification import Identification
 from agent.runtime.neighbours import Neighbourhood
 from agent.runtime.stats import LoopStats
+from agent.runtime.swarm_graph import SwarmGraph, heard_reports
 from agent.runtime.view import SharedView
 from agent.wire import HealthMsg, WirePhase
 
@@ -22,7 +23,8 @@ HEALTH_PERIOD_S = 1.0
 
 class HealthTask:
     def __init__(self, cfg: Any, fc: Any, bus: Any, clock: Clock, *, view: SharedView, stats: LoopStats,
-                 neighbourhood: Neighbourhood, identification: Identification, notifier: Any = None) -> None:
+                 neighbourhood: Neighbourhood, identification: Identification, notifier: Any = None,
+                 graph: SwarmGraph | None = None) -> None:
         self.id = cfg.drone_id
         self.period_s = 1.0 / cfg.control.rate_hz
         self.fc = fc
@@ -33,6 +35,7 @@ class HealthTask:
         self.neighbourhood = neighbourhood
         self.identification = identification
         self.notifier = notifier
+        self.graph = graph
 
     async def run(self) -> None:
         while True:
@@ -50,6 +53,8 @@ class HealthTask:
         stats = self.stats
         own = self.fc.state()
         self.neighbourhood.update(self.view.reference, own)
+        if self.graph is not None:  # whom the others hear: the next tick certifies the graph with it
+            self.graph.note_reports(heard_reports(self.bus.latest_health(), self.clock.now()))
         try:
             self.bus.publish_health(self._message(own))
         except Exception:
@@ -78,4 +83,5 @@ class HealthTask:
             mpc_fallbacks=stats.fallbacks.get("shifted", 0) + stats.fallbacks.get("consensus", 0),
             pos_ned_m=tuple(float(x) for x in own.pos_ned_m) if own is not None else (0.0, 0.0, 0.0),
             vel_ned_m_s=tuple(float(x) for x in own.vel_ned_m_s) if own is not None else (0.0, 0.0, 0.0),
+            heard_ids=tuple(sorted(view.alive or ())),
         )

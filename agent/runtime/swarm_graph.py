@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -13,6 +13,9 @@ from agent.control import graph as graphs
 from agent.control.formation import formation_slots
 
 log = logging.getLogger(__name__)
+
+#: Another drone's report of whom it hears counts for three of its 1 Hz health periods.
+REPORT_MAX_AGE_S = 3.0
 
 
 def build_adjacency(cfg: Any) -> np.ndarray:
@@ -49,6 +52,8 @@ class SwarmGraph:
     adjacency: np.ndarray
     neighbours: list[int]
     consensus_gain: float
+    _reports: dict[int, frozenset[int]] = field(default_factory=dict)
+    _dirty: bool = False
 
     @classmethod
     def from_config(cls, cfg: Any) -> "SwarmGraph":
@@ -66,18 +71,36 @@ class SwarmGraph:
         if not cert.connected:
             log.error("GRAPH SPLIT in the configured graph: components %s; lambda_2 = 0", cert.components)
 
+    def note_reports(self, reports: Mapping[int, Iterable[int]]) -> None:
+        """What the other drones last said they hear (their health's `heard_ids`, only reports at
+        most REPORT_MAX_AGE_S old); the next `check` certifies the graph with them."""
+        reports = {int(i): frozenset(heard) for i, heard in reports.items() if int(i) != self.own_id}
+        if reports != self._reports:
+            self._reports = reports
+            self._dirty = True
+
     def check(self, alive_neighbours: frozenset[int], view: Any) -> None:
-        """A changed set of live graph neighbours: the certificate over what this drone can see
-        (itself and its live graph neighbours, plus every other drone assumed alive: it cannot
-        see them, they are not its concern) into `view`, logged."""
-        if alive_neighbours == view.alive:
+        """A changed set of live graph neighbours (or of reports): the certificate of the swarm's
+        graph as heard (agent.control.graph.certify_heard) into `view`, logged.
+
+        A link is dead when either end says it does not hear the other (this drone's own view,
+        the others' reports). A drone nobody hears, with no report of its own, is gone: left out
+        (a drone cut off alone cannot be told from a failed one; its silence disc keeps the others
+        clear of it either way). So a partition shows as lambda_2 = 0 on both sides, and a lost
+        drone as a smaller lambda_2 of the drones that are left."""
+        if alive_neighbours == view.alive and not self._dirty:
             return
+        self._dirty = False
         view.alive = alive_neighbours
         present = [self.own_id, *alive_neighbours]
         lost = set(self.neighbours) - alive_neighbours
-        alive_ids = [i for i in self.ids if i not in lost]
-        index = {d: k for k, d in enumerate(self.ids)}
-        cert = graphs.certify_subset(self.adjacency, [index[i] for i in alive_ids], self.consensus_gain)
+        # a report from a graph neighbour this drone no longer hears is out of date
+        reports = {i: heard for i, heard in self._reports.items() if i not in lost}
+        reports[self.own_id] = alive_neighbours
+        heard = graphs.heard_adjacency(self.adjacency, self.ids, reports)
+        kept = [k for k, d in enumerate(self.ids) if d in reports or heard[k].any()]
+        cert = graphs.certify_subset(heard, kept, self.consensus_gain)
+        components = [[self.ids[k] for k in comp] for comp in cert.components]
         view.lambda_2 = cert.lambda_2
         was_split = view.graph_split
         view.graph_split = not cert.connected
@@ -87,5 +110,12 @@ class SwarmGraph:
         else:
             log.error(
                 "GRAPH SPLIT: lost neighbours %s, components %s; lambda_2 = %.3f: formation is not certified",
-                sorted(lost), cert.components, cert.lambda_2,
+                sorted(lost), components, cert.lambda_2,
             )
+
+
+def heard_reports(health: Mapping[int, Any], now_s: float,
+                  max_age_s: float = REPORT_MAX_AGE_S) -> dict[int, tuple[int, ...]]:
+    """The `heard_ids` of every health message received at most `max_age_s` ago (the bus's
+    `latest_health()`: drone id -> Received(msg, received_s))."""
+    return {i: tuple(r.msg.heard_ids) for i, r in health.items() if now_s - r.received_s <= max_age_s}

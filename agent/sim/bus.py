@@ -144,11 +144,18 @@ class SwarmObserver:
             self.session = zenoh.open(build_zenoh_config(zenoh_section))
         else:
             self.session = zenoh.open(zenoh_config([listen], connect, lease_s))
-        self._subs = [
-            self.session.declare_subscriber(self._keys["state"], self._on_state),
-            self.session.declare_subscriber(self._keys["health"], self._on_health),
-            self.session.liveliness().declare_subscriber(self._keys["alive"], self._on_alive, history=True),
-        ]
+        self._subs = [self.session.liveliness().declare_subscriber(self._keys["alive"], self._on_alive, history=True)]
+        #: The state group (zenoh.state_multicast): states and health arrive there, not on Zenoh;
+        #: listening costs the drones nothing (one copy on the air whoever hears it).
+        self._channel: Any = None
+        state_multicast = getattr(zenoh_section, "state_multicast", None)
+        if state_multicast is None:
+            self._subs += [self.session.declare_subscriber(self._keys["state"], self._on_state),
+                           self.session.declare_subscriber(self._keys["health"], self._on_health)]
+        else:
+            from agent.swarm_bus import multicast_channel_factory
+
+            self._channel = multicast_channel_factory(state_multicast)(self._on_datagram, self._clock)
         self._pubs = {
             name: self.session.declare_publisher(self._keys[name]) for name in ("reference", "mission")
         }
@@ -167,12 +174,29 @@ class SwarmObserver:
         assert key_id is not None
         return key_id, msg
 
+    def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
+        """A datagram on the state group: a state or health of the drone its header names."""
+        sender = payload[4] | payload[5] << 8 if len(payload) >= 6 else None
+        try:
+            msg = self._receiver.accept(sender, payload, self.ids)
+        except wire.WireError as e:
+            with self._lock:
+                self.drops[e.reason] += 1
+            return
+        if isinstance(msg, wire.StateMsg):
+            self._take_state(msg.sender_id, msg, receipt_s)
+        elif isinstance(msg, wire.HealthMsg):
+            self._take_health(msg.sender_id, msg, receipt_s)
+        else:  # a command has no business on the state group
+            with self._lock:
+                self.drops["wrong_type"] += 1
+
     def _on_state(self, sample: Any) -> None:
         got = self._decode(sample, wire.MsgType.STATE)
-        if got is None:
-            return
-        drone_id, msg = got
-        now = self._clock()
+        if got is not None:
+            self._take_state(got[0], got[1], self._clock())
+
+    def _take_state(self, drone_id: int, msg: wire.StateMsg, now: float) -> None:
         t = report_time(msg.stamp_s, now)
         with self._lock:
             self._state[drone_id] = (msg, now)
@@ -187,13 +211,13 @@ class SwarmObserver:
 
     def _on_health(self, sample: Any) -> None:
         got = self._decode(sample, wire.MsgType.HEALTH)
-        if got is None:
-            return
-        h = got[1]
-        now = self._clock()
+        if got is not None:
+            self._take_health(got[0], got[1], self._clock())
+
+    def _take_health(self, drone_id: int, h: wire.HealthMsg, now: float) -> None:
         with self._lock:
-            self._health[got[0]] = h
-            self.health_samples.append((now, got[0], float(h.deadline_miss_ratio), float(h.tick_p99_ms),
+            self._health[drone_id] = h
+            self.health_samples.append((now, drone_id, float(h.deadline_miss_ratio), float(h.tick_p99_ms),
                                         float(h.neighbours_fresh), float(h.lambda_2)))
 
     def _on_alive(self, sample: Any) -> None:
@@ -279,6 +303,8 @@ class SwarmObserver:
         if self._closed:
             return
         self._closed = True
+        if self._channel is not None:
+            self._channel.close()
         try:
             for s in self._subs:
                 s.undeclare()

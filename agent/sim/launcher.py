@@ -104,9 +104,11 @@ def parse_args(argv: Sequence[str] | None = None) -> SimOptions:
     lab.add_argument("--net", choices=("loopback", "lab"), default="loopback",
                      help="loopback: every process here, loopback Zenoh (default); lab: every drone its own host "
                           "(network namespace) on a shared air, its FC on a clean link of its own")
-    lab.add_argument("--net-zenoh", choices=("peer", "client", "client2"), default="peer",
-                     help="the lab's Zenoh: peer (multicast scouting on the air, default), client (one router on "
-                          "the ground host, mTLS as shipped), client2 (two routers)")
+    lab.add_argument("--net-zenoh", choices=("peer", "radio", "client", "client2"), default="peer",
+                     help="the lab's Zenoh: peer (multicast scouting on the air, default), radio (peer mode as "
+                          "config/zenoh/field-radio-wlan0.json5 ships it, states and health on the multicast "
+                          "state group), client (one router on the ground host, mTLS as shipped), client2 "
+                          "(two routers)")
     lab.add_argument("--net-scenario", type=Path, help="impairments over time (YAML, docs/sim.md)")
     lab.add_argument("--net-listen", default="",
                      help="comma-separated listen endpoints of the lab's peers, {addr} = the host's air address "

@@ -96,7 +96,7 @@ def run_lab(options: SimOptions) -> rr.Summary:
     reason = netlab.unavailable_reason()
     if reason is not None:
         raise SimError(f"--net lab: {reason}")
-    routers = {"peer": 0, "client": 1, "client2": 2}[options.net_zenoh]
+    routers = {"peer": 0, "radio": 0, "client": 1, "client2": 2}[options.net_zenoh]
     try:
         layout = netlab.LabLayout.new(range(1, _drone_count(options) + 1), ground_addr_count=max(1, routers))
     except netlab.LabError as e:
@@ -340,11 +340,13 @@ class LabRun(_Run):
                               f"({', '.join(self.layout.ground_addrs[: len(self.routers)])}, mTLS)")
 
     def _open_bus(self, bus_mod: Any) -> None:
-        from agent.config import ZenohSection
+        from agent.config import StateMulticastSection, ZenohSection
 
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in self.lz.coordinator.items()}
         if "config_file" in kw:
             kw["config_file"] = str(kw["config_file"])
+        if "state_multicast" in kw:  # the ground station listens to the drones' state group
+            kw["state_multicast"] = StateMulticastSection(**kw["state_multicast"])
         section = ZenohSection(**kw)
         self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids, listen="", connect=[],
                                          zenoh_section=section)

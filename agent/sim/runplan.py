@@ -366,21 +366,26 @@ def _prepare_lab_run(options: SimOptions, raw: dict[str, Any], overrides: dict[i
     from agent.sim import netlab, netlab_zenoh
 
     zen_base = dict(raw.get("zenoh") or {})
+    sm = zen_base.get("state_multicast")
+    if sm is None and options.net_zenoh == "radio":
+        sm = {}  # the radio deployment's state group, at its defaults
+    if sm is not None:  # the state stream on a multicast group of its own: a transport choice, kept
+        if options.net_zenoh not in ("peer", "radio"):
+            raise SimError(f"{config_path}: zenoh.state_multicast: refused with --net-zenoh {options.net_zenoh} "
+                           "(client mode keeps everything on Zenoh, through the router)")
+        sm = {**dict(sm), "interface": netlab.AIR_IF}
     try:
         lz = netlab_zenoh.lab_zenoh(layout, options.net_zenoh, run_dir, name,
                                     listen=options.net_listen or netlab_zenoh.DEFAULT_LISTEN,
                                     lease_s=float(zen_base.get("lease_s", 1.0)),
-                                    keep_alive=int(zen_base.get("keep_alive_per_lease", 4)))
+                                    keep_alive=int(zen_base.get("keep_alive_per_lease", 4)),
+                                    state_multicast=sm)
     except netlab_zenoh.LabConfigError as e:
         raise SimError(str(e)) from None
     raw["zenoh"] = {"mode": "peer", "multicast_scouting": False, "gossip_scouting": True,
                     **{k: zen_base[k] for k in ("lease_s", "keep_alive_per_lease") if k in zen_base}}
-    sm = zen_base.get("state_multicast")
-    if sm is not None:  # the state stream on a multicast group of its own: a transport choice, kept
-        if options.net_zenoh != "peer":
-            raise SimError(f"{config_path}: zenoh.state_multicast: refused with --net-zenoh {options.net_zenoh} "
-                           "(client mode keeps everything on Zenoh, through the router)")
-        raw["zenoh"]["state_multicast"] = {**dict(sm), "interface": netlab.AIR_IF}
+    if sm is not None:
+        raw["zenoh"]["state_multicast"] = sm
     fc = dict(raw.get("fc") or {})
     fc["profile"] = options.profile
     fc.pop("url", None)

@@ -32,6 +32,7 @@ from agent import wire
 from agent.config import config_for_drone
 from agent.fc.telemetry import OwnState, TimedVectors, predict
 from agent.runtime.app import Agent
+from agent.runtime.swarm_graph import heard_reports
 from agent.runtime.clock import VirtualClock
 from agent.runtime.mission import Phase
 from agent.swarm_bus import NeighbourSnapshot, NeighbourStatus, NeighbourView, Received, neighbour_status
@@ -273,7 +274,8 @@ def health_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, 
                 *, prime: bool = False) -> None:
     """What each running agent's 1 Hz health task does for the swarm: re-subscribe to the drones
     near it (`Neighbourhood.update`, from the health positions received so far) and publish its
-    coarse position (wire HealthMsg).
+    coarse position and whom it hears (wire HealthMsg), and take the others' reports for its
+    graph certificate (`SwarmGraph.note_reports`).
 
     `prime`: only publish, delivered at once, own state sampled now: the health a swarm that has
     been flying for a while has already exchanged. Without it, the first re-subscription of a run
@@ -286,10 +288,12 @@ def health_tick(agents: Mapping[int, Agent], now_s: float, runs: Callable[[int, 
         own = agent.fc.state()
         if not prime:
             agent.neighbourhood.update(agent.view.reference, own)
+            agent.graph.note_reports(heard_reports(agent.bus.latest_health(), now_s))
         pos = tuple(float(x) for x in own.pos_ned_m) if own is not None else (0.0, 0.0, 0.0)
         vel = tuple(float(x) for x in own.vel_ned_m_s) if own is not None else (0.0, 0.0, 0.0)
         agent.bus.publish_health(wire.HealthMsg(sender_id=i, seq=0, stamp_s=now_s, tick_rate_hz=1.0 / agent.period_s,
-                                                fc_link_up=True, armed=True, pos_ned_m=pos, vel_ned_m_s=vel),
+                                                fc_link_up=True, armed=True, pos_ned_m=pos, vel_ned_m_s=vel,
+                                                heard_ids=tuple(sorted(agent.view.alive or ()))),
                                  at_once=prime)
 
 

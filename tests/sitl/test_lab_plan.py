@@ -82,3 +82,20 @@ def test_a_link_lease_of_the_base_config_reaches_every_drone(tmp_path: Path) -> 
 
     d = config_for_drone(load_config(_plan(tmp_path, cfg_edit=edit).config_path), 1)
     assert (d.zenoh.lease_s, d.zenoh.keep_alive_per_lease) == (3.0, 3)
+
+
+def test_radio_mode_flies_the_shipped_radio_config_with_states_on_the_group_the_ground_joins(tmp_path: Path) -> None:
+    plan = _plan(tmp_path, "radio")
+    cfg = load_config(plan.config_path)
+    shipped = zenoh.Config.from_file(str(REPO / "config" / "zenoh" / "field-radio-wlan0.json5"))
+    for i in (1, 2, 3):
+        d = config_for_drone(cfg, i)
+        assert (d.zenoh.state_multicast.interface, d.zenoh.state_multicast.group) == ("eth0", "224.0.0.225")
+        z = zenoh.Config.from_file(d.zenoh.config_file)
+        assert json.loads(z.get_json("scouting/multicast/interface")) == "eth0"
+        assert json.loads(z.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447#iface=eth0"]
+        for key in ("transport/link/tx", "scouting/multicast/enabled", "mode"):  # the rest as shipped
+            assert json.loads(z.get_json(key)) == json.loads(shipped.get_json(key))
+    coordinator = plan.lab_zenoh.coordinator
+    assert coordinator["state_multicast"] == {"interface": "eth0"}  # the ground station listens there
+    assert zenoh.Config.from_file(coordinator["config_file"])

@@ -135,12 +135,27 @@ def test_state_size_is_compact() -> None:
 @given(
     rate=st.floats(0, 1e4), miss=st.floats(0, 1), p99=st.floats(0, 1e6), fresh=st.integers(0, 65535),
     lam=st.floats(0, 1e6), link=st.booleans(), armed=st.booleans(), counts=st.integers(0, 2**32 - 1),
+    heard=st.lists(st.integers(1, 65535), max_size=255, unique=True).map(lambda x: tuple(sorted(x))),
 )
-def test_health_round_trip_is_exact(rate, miss, p99, fresh, lam, link, armed, counts) -> None:
+def test_health_round_trip_is_exact(rate, miss, p99, fresh, lam, link, armed, counts, heard) -> None:
     msg = HealthMsg(3, 9, 1.5, rate, miss, p99, fresh, lam, link, armed, WirePhase.HOLD, ControlMode.CONSENSUS,
                     neighbours_stale=2, neighbours_lost=1, skipped_ticks=counts, mpc_fallbacks=counts,
-                    uptime_s=12.5, pos_ned_m=(1.0, 2.0, -5.0), vel_ned_m_s=(0.1, 0.0, -0.5), boot_id=5)
-    assert decode(3, encode(msg), IDS) == msg
+                    uptime_s=12.5, pos_ned_m=(1.0, 2.0, -5.0), vel_ned_m_s=(0.1, 0.0, -0.5), boot_id=5,
+                    heard_ids=heard)
+    payload = encode(msg)
+    assert len(payload) == W.HEADER_SIZE + 107 + 2 * len(heard)
+    assert decode(3, payload, IDS) == msg
+
+
+def test_health_heard_ids_refusals() -> None:
+    with pytest.raises(WireError):
+        encode(HealthMsg(1, 1, 0.0, heard_ids=(0,)))
+    with pytest.raises(WireError):
+        encode(HealthMsg(1, 1, 0.0, heard_ids=tuple(range(1, 257))))
+    good = encode(HealthMsg(1, 1, 0.0, heard_ids=(2, 5)))
+    assert _reason(1, good[:-1]) == "truncated"  # the count says two ids, one and a half follow
+    assert _reason(1, good + b"\x00") == "trailing_bytes"
+    assert _reason(1, good[:-5]) == "truncated"  # no count at all
 
 
 @settings(deadline=None)
