@@ -54,6 +54,7 @@ class SwarmGraph:
     consensus_gain: float
     _reports: dict[int, frozenset[int]] = field(default_factory=dict)
     _dirty: bool = False
+    _joined: set[int] = field(default_factory=set)
 
     @classmethod
     def from_config(cls, cfg: Any) -> "SwarmGraph":
@@ -73,8 +74,12 @@ class SwarmGraph:
 
     def note_reports(self, reports: Mapping[int, Iterable[int]]) -> None:
         """What the other drones last said they hear (their health's `heard_ids`, only reports at
-        most REPORT_MAX_AGE_S old); the next `check` certifies the graph with them."""
+        most REPORT_MAX_AGE_S old); the next `check` certifies the graph with them. A drone's
+        report counts once it has said it hears somebody."""
         reports = {int(i): frozenset(heard) for i, heard in reports.items() if int(i) != self.own_id}
+        # A drone that has never heard anyone is starting up, not cut off: no report yet.
+        self._joined.update(i for i, heard in reports.items() if heard)
+        reports = {i: heard for i, heard in reports.items() if i in self._joined}
         if reports != self._reports:
             self._reports = reports
             self._dirty = True

@@ -83,6 +83,19 @@ def test_new_reports_recertify_and_the_heal_is_logged(caplog) -> None:
     assert any(r.levelno == logging.WARNING and "lambda_2 = 1.382" in r.getMessage() for r in caplog.records)
 
 
+def test_a_drone_that_never_heard_anyone_is_starting_up_not_cut_off() -> None:
+    g, view = _graph(1), _view()
+    g.note_reports({2: {1, 3}, 3: set(), 4: set(), 5: {1, 4}})  # 3 and 4 still starting
+    g.check(frozenset({2, 5}), view)
+    assert not view.graph_split and view.lambda_2 == pytest.approx(1.382, abs=1e-3)
+    g.note_reports({2: {1}, 3: {4}, 4: {3}, 5: {1}})  # they joined: now 2-3 and 4-5 are down
+    g.check(frozenset({2, 5}), view)
+    assert view.graph_split
+    g.note_reports({2: {1}, 3: set(), 4: {3}, 5: {1}})  # 3 joined once: hearing nobody now counts
+    g.check(frozenset({2, 5}), view)
+    assert view.graph_split
+
+
 def test_only_recent_health_counts_as_a_report() -> None:
     health = {2: Received(HealthMsg(2, 1, 0.0, heard_ids=(1, 3)), 10.0),
               3: Received(HealthMsg(3, 1, 0.0, heard_ids=(2,)), 6.0)}
