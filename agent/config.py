@@ -301,6 +301,10 @@ class FcSection:
     startup_window_s: float | None = _f(None, gt=0.0, hi=3600.0)
     #: MAVLink 2 signing key file (must not be world-readable); None: signing off.
     signing_key_file: str | None = None
+    #: At start-up, set the autopilot's setpoint-loss timeout (PX4 COM_OF_LOSS_T, ArduPilot
+    #: GUID_TIMEOUT) to at most neighbours.silent_run_on_s, and do not fly if it refuses; false:
+    #: only read it and warn (the neighbours' silence rule then under-estimates a dead agent's drone).
+    limit_setpoint_loss_timeout: bool = True
 
 
 @dataclass(frozen=True, slots=True)

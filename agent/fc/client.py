@@ -113,7 +113,7 @@ class FlightController:
 
     #: What the agent reads besides the streams it asks for; the link skips every other message
     #: by its header, undecoded.
-    EVENT_MESSAGES = ("HEARTBEAT", "COMMAND_ACK", "STATUSTEXT", "HOME_POSITION")
+    EVENT_MESSAGES = ("HEARTBEAT", "COMMAND_ACK", "STATUSTEXT", "HOME_POSITION", "PARAM_VALUE")
     #: Samples of a state: of a backlog read at once only the newest one is decoded.
     STATE_MESSAGES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE",
                       "SYS_STATUS", "GPS_RAW_INT", "EKF_STATUS_REPORT")
@@ -193,6 +193,8 @@ class FlightController:
         self._ack_queues: dict[int, asyncio.Queue] = {}
         self._cmd_locks: dict[int, asyncio.Lock] = {}
         self._heartbeat_queues: set[asyncio.Queue] = set()
+        #: PARAM_VALUE waiters by parameter name.
+        self._param_waiters: dict[str, list[asyncio.Future]] = {}
         self._profile_error: str | None = None
         self._t0_s = clock()
         self._last_setpoint_s: float | None = None
@@ -578,6 +580,70 @@ class FlightController:
         in_air = state is not None and state.in_air
         return self.telemetry.armed and (in_air or (self.mode == profile.takeoff_mode and not profile.takeoff_in_offboard_mode))
 
+    # --- parameters ----------------------------------------------------------------------
+    async def _param_exchange(self, name: str, send: Callable[[], None], timeout_s: float | None,
+                              retries: int | None) -> tuple[float | int, int]:
+        """Send (PARAM_REQUEST_READ or PARAM_SET) until a PARAM_VALUE for `name` answers; (value, type)."""
+        profile = self._require_profile()
+        timeout_s = self.command_timeout_s if timeout_s is None else timeout_s
+        retries = self.command_retries if retries is None else retries
+        loop = asyncio.get_running_loop()
+        for attempt in range(retries + 1):
+            fut: asyncio.Future = loop.create_future()
+            self._param_waiters.setdefault(name, []).append(fut)
+            try:
+                send()
+                async with asyncio.timeout(timeout_s):  # not wait_for (module docstring)
+                    msg = await fut
+                return profile.decode_param_value(msg.param_value, msg.param_type), int(msg.param_type)
+            except TimeoutError:
+                log.debug("parameter %s: no PARAM_VALUE, try %d", name, attempt + 1)
+            finally:
+                waiters = self._param_waiters.get(name, [])
+                if fut in waiters:
+                    waiters.remove(fut)
+        raise FlightControllerError(f"parameter {name} at {self.url}: no PARAM_VALUE after {retries + 1} tries")
+
+    async def read_param(self, name: str, *, timeout_s: float | None = None,
+                         retries: int | None = None) -> tuple[float | int, int]:
+        """A parameter's value and MAVLink type (PARAM_REQUEST_READ by name)."""
+        target = self._require_target()
+        pid = name.encode()
+        return await self._param_exchange(name, lambda: self.link.send(self.link.mav.param_request_read_encode(
+            target, self.link.target_component, pid, -1)), timeout_s, retries)
+
+    async def set_param(self, name: str, value: float, param_type: int, *, timeout_s: float | None = None,
+                        retries: int | None = None) -> float | int:
+        """PARAM_SET; returns the value the autopilot answers with (its own, unchanged, if it
+        refused: both stacks answer a refused set with the current value)."""
+        target, profile = self._require_target(), self._require_profile()
+        wire_value = profile.encode_param_value(value, param_type)
+        pid = name.encode()
+        got, _ = await self._param_exchange(name, lambda: self.link.send(self.link.mav.param_set_encode(
+            target, self.link.target_component, pid, wire_value, param_type)), timeout_s, retries)
+        return got
+
+    async def limit_setpoint_loss_timeout(self, max_s: float, *, enforce: bool = True) -> tuple[str, float, float] | None:
+        """How long the autopilot flies on at the last setpoint once the companion goes silent
+        (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT), made at most `max_s`: the neighbours' silence
+        rule assumes a drone whose agent died stops within that (docs/control.md, "Silent
+        neighbours"). Read; if longer and `enforce`, set and read back. Returns (name, before,
+        after), None where the profile has no such parameter; FlightControllerError if the
+        autopilot does not answer or keeps a longer timeout."""
+        names = self._require_profile().params
+        name = names.offboard_loss_timeout_s or names.guided_timeout_s
+        if name is None:
+            return None
+        before, param_type = await self.read_param(name)
+        if before <= max_s + 1e-6 or not enforce:
+            return name, float(before), float(before)
+        after = await self.set_param(name, max_s, param_type)
+        if after > max_s + 1e-6:
+            raise FlightControllerError(
+                f"{self.url}: {name} is {after:g} s and the autopilot refused {max_s:g} s: a drone whose agent died "
+                f"would fly on longer than its neighbours assume (neighbours.silent_run_on_s)")
+        return name, float(before), float(after)
+
     async def start_offboard(self) -> None:
         """Enter the mode in which velocity setpoints act (PX4 OFFBOARD after priming; ArduPilot GUIDED)."""
         profile = self._require_profile()
@@ -799,6 +865,10 @@ class FlightController:
             text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
             level = logging.ERROR if msg.severity <= 3 else logging.WARNING if msg.severity == 4 else logging.INFO
             log.log(level, "%s says: %s", self.url, text.rstrip("\x00"))
+        elif mtype == "PARAM_VALUE":
+            for fut in self._param_waiters.pop(str(msg.param_id), []):
+                if not fut.done():
+                    fut.set_result(msg)
         elif mtype == "COMMAND_ACK":
             own = self.link.mav.srcSystem
             if msg.target_system not in (0, own):

@@ -71,6 +71,7 @@ class MissionTask:
         r = self.response_model.current
         self._events("response", f"starting model ({self.response_model.source}): tau_xy {r.tau_xy_s:.2f} s, "
                                  f"dead time {r.dead_time_xy_s:.2f} s, tau_z {r.tau_z_s:.2f} s")
+        await self._limit_setpoint_loss_timeout()
         if self.notifier is not None:
             self.notifier.ready(f"drone {self.id}: flight controller and swarm bus up")
         self.set_phase(Phase.WAIT_READY)
@@ -110,6 +111,28 @@ class MissionTask:
                 await self.land()
             raise
         await self.land()
+
+    async def _limit_setpoint_loss_timeout(self) -> None:
+        """The autopilot stops a drone whose agent died within neighbours.silent_run_on_s: the
+        contract the neighbours' silence rule rests on (docs/control.md, "Silent neighbours").
+        Not met and not settable: the mission fails here, before anything arms."""
+        limit_s = self.cfg.neighbours.silent_run_on_s
+        enforce = self.cfg.fc.limit_setpoint_loss_timeout
+        got = await self.fc.limit_setpoint_loss_timeout(limit_s, enforce=enforce)
+        if got is None:
+            log.warning("the %s profile has no setpoint-loss timeout to check", getattr(self.fc.profile, "name", "?"))
+            return
+        name, before, after = got
+        if after != before:
+            self._events("fc", f"{name} {before:g} -> {after:g} s (neighbours.silent_run_on_s {limit_s:g} s)")
+            log.warning("set %s from %g s to %g s: a drone whose agent dies must stop within "
+                        "neighbours.silent_run_on_s", name, before, after)
+        elif after > limit_s:
+            log.error("%s is %g s, longer than neighbours.silent_run_on_s (%g s), and fc.limit_setpoint_loss_timeout "
+                      "is off: if this agent dies, its neighbours under-estimate where this drone can be",
+                      name, after, limit_s)
+        else:
+            log.info("%s %g s: within neighbours.silent_run_on_s (%g s)", name, after, limit_s)
 
     async def _coordinated_start(self) -> None:
         """Wait (bounded) until every formation neighbour is alive, so the swarm leaves together."""

@@ -490,8 +490,12 @@ class LabRun(_Run):
             "neighbour_events": {str(i): e for i, e in events.items()},
             "silence_events": {str(i): v for i, v in silence.items()},
             "neighbour_age_ms": {str(i): a for i, a in ages.items()},
-            "neighbour_age_p99_ms": {"judged": worst("judged_p99_ms"), "true": worst("true_p99_ms")},
-            "neighbour_age_p50_ms": {"judged": worst("judged_p50_ms"), "true": worst("true_p50_ms")},
+            # on arrival, as the receiver judged it (its clock-offset estimate) and as it truly was
+            # (the lab's hosts share one clock); at use: the newest state's age when a tick took it
+            "neighbour_age_p99_ms": {"judged": worst("arrival_judged_p99_ms"), "true": worst("true_p99_ms"),
+                                     "at_use": worst("judged_p99_ms")},
+            "neighbour_age_p50_ms": {"judged": worst("arrival_judged_p50_ms"), "true": worst("true_p50_ms"),
+                                     "at_use": worst("judged_p50_ms")},
         })
 
 

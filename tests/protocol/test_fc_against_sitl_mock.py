@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.fc.client import FlightController
+from agent.fc.client import FlightController, FlightControllerError
 
 pytestmark = pytest.mark.protocol
 
@@ -337,3 +337,35 @@ async def _udpout(tmp_path: Path) -> None:
 
 def test_udpout_link_speaks_first_and_is_answered(tmp_path: Path) -> None:
     run(_udpout(tmp_path))
+
+
+async def _setpoint_loss_timeout(profile: str, boot_s: float, tmp_path: Path) -> None:
+    fc = _fc()
+    await fc.start()
+    name = "COM_OF_LOSS_T" if profile == "px4" else "GUID_TIMEOUT"
+    mock = SitlMock(fc, profile, tmp_path, "--param", f"{name}={boot_s}")
+    failed = True
+    try:
+        await fc.wait_connected(timeout_s=20.0)
+        assert await fc.read_param(name) == (pytest.approx(boot_s), 9)  # REAL32
+        # only read and warned about when not enforced
+        assert await fc.limit_setpoint_loss_timeout(1.0, enforce=False) == (name, pytest.approx(boot_s),
+                                                                             pytest.approx(boot_s))
+        got = await fc.limit_setpoint_loss_timeout(1.0)
+        assert got == (name, pytest.approx(boot_s), pytest.approx(1.0))
+        assert (await fc.read_param(name))[0] == pytest.approx(1.0)  # the autopilot keeps it
+        assert await fc.limit_setpoint_loss_timeout(1.0) == (name, pytest.approx(1.0), pytest.approx(1.0))
+        if profile == "ardupilot":  # GUID_TIMEOUT is 0.1..5 s: a shorter limit is refused, and said
+            with pytest.raises(FlightControllerError, match="GUID_TIMEOUT is 1 s and the autopilot refused 0.05 s"):
+                await fc.limit_setpoint_loss_timeout(0.05)
+        failed = False
+    finally:
+        await fc.close()
+        mock.stop(failed)
+
+
+@pytest.mark.parametrize("profile", ["px4", "ardupilot"])
+def test_the_setpoint_loss_timeout_is_read_set_and_a_refusal_stops_the_flight(profile: str, tmp_path: Path) -> None:
+    """A drone whose agent died must stop within neighbours.silent_run_on_s: the agent sets the
+    autopilot's own timeout (PARAM_SET answered by PARAM_VALUE) before it flies."""
+    run(_setpoint_loss_timeout(profile, 3.0, tmp_path))
