@@ -43,9 +43,9 @@ class SilenceConfig:
     #: Silences that began this close together are one event: a partition, not a death.
     group_window_s: float = 1.0
     #: A lone silent drone stops within this of its last message: its own agent, alone, holds
-    #: after `neighbours.lost_after_s` (1 s); a dead agent's autopilot after its offboard-loss
-    #: timeout (PX4 COM_OF_LOSS_T, 1 s by default; ArduPilot GUID_TIMEOUT, 3 s by default: set
-    #: it to 1 s, docs/fc.md).
+    #: after `neighbours.lost_after_s` (1 s); a dead agent's autopilot after its setpoint-loss
+    #: timeout (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT), which every agent sets to at most
+    #: this before it flies (FlightController.limit_setpoint_loss_timeout).
     run_on_s: float = 1.0
     #: The braking it does then (m/s^2).
     brake_accel_m_s2: float = 3.0
