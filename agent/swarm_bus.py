@@ -48,7 +48,7 @@ import math
 import struct
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 from enum import Enum
 from types import MappingProxyType
@@ -518,6 +518,7 @@ class SwarmBus(_BusBase):
         #: Serialises taking samples from the rings (the loop's snapshots, a seen query's answer).
         self._take_lock = threading.Lock()
         #: Arrival ages of the states taken (judged, and raw now - stamp), the newest _AGE_RING.
+        self._arrived_from: Counter[int] = Counter()
         self._judged_ages = [0.0] * _AGE_RING
         self._raw_ages = [0.0] * _AGE_RING
         self._arrivals = 0
@@ -590,6 +591,12 @@ class SwarmBus(_BusBase):
         if added:
             self._ask_seen(added)
 
+    def arrivals_by_sender(self) -> dict[int, int]:
+        """States arrived so far per subscribed sender (garbage included): what the radio carried."""
+        subscribed = self.subscribed_ids()
+        with self._take_lock:
+            return {i: self._arrived_from[i] for i in subscribed}
+
     def subscribed_ids(self) -> frozenset[int]:
         with self._subs_lock:
             return frozenset(self._subs)
@@ -611,6 +618,7 @@ class SwarmBus(_BusBase):
                 except zenoh.ZError:  # undeclared meanwhile (unsubscribed): nothing to take
                     continue
                 waiting.append((drone_id, samples))
+                self._arrived_from[drone_id] += len(samples)
             if not waiting:
                 return
             # Zenoh's samples arrived at most one tick ago: they are received now, after the rings

@@ -94,7 +94,7 @@ class Agent:
                                    notifier=notifier)
         self.health = HealthTask(cfg, fc, bus, clock, view=self.view, stats=self.stats,
                                  neighbourhood=self.neighbourhood, identification=self.identification,
-                                 notifier=notifier, graph=self.graph)
+                                 notifier=notifier, graph=self.graph, events=events)
         self.neighbourhood.update(self.view.reference)
         self.graph.certify_configured(self.view)
         self._stop = asyncio.Event()

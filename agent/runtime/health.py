@@ -11,9 +11,10 @@ from typing import Any
 from agent.runtime.clock import Clock
 from agent.runtime.identification import Identification
 from agent.runtime.neighbours import Neighbourhood
+from agent.runtime.radio_watch import RadioWatch, bus_radio_counters
 from agent.runtime.stats import LoopStats
 from agent.runtime.swarm_graph import SwarmGraph, heard_reports
-from agent.runtime.view import SharedView
+from agent.runtime.view import EventSink, SharedView
 from agent.wire import HealthMsg, WirePhase
 
 log = logging.getLogger(__name__)
@@ -24,7 +25,7 @@ HEALTH_PERIOD_S = 1.0
 class HealthTask:
     def __init__(self, cfg: Any, fc: Any, bus: Any, clock: Clock, *, view: SharedView, stats: LoopStats,
                  neighbourhood: Neighbourhood, identification: Identification, notifier: Any = None,
-                 graph: SwarmGraph | None = None) -> None:
+                 graph: SwarmGraph | None = None, events: EventSink = lambda kind, text: None) -> None:
         self.id = cfg.drone_id
         self.period_s = 1.0 / cfg.control.rate_hz
         self.fc = fc
@@ -36,6 +37,7 @@ class HealthTask:
         self.identification = identification
         self.notifier = notifier
         self.graph = graph
+        self.radio = RadioWatch(cfg.control.rate_hz / cfg.control.publish_divisor, stats, events)
 
     async def run(self) -> None:
         while True:
@@ -55,6 +57,10 @@ class HealthTask:
         self.neighbourhood.update(self.view.reference, own)
         if self.graph is not None:  # whom the others hear: the next tick certifies the graph with it
             self.graph.note_reports(heard_reports(self.bus.latest_health(), self.clock.now()))
+        try:
+            self.radio.note(bus_radio_counters(self.bus, self.clock.now()))
+        except Exception:
+            log.exception("radio watch failed")
         try:
             self.bus.publish_health(self._message(own))
         except Exception:

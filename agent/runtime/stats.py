@@ -107,6 +107,7 @@ class LoopStats:
         self.overload_holds = 0
         #: Times this drone went alone (and held), times a shared silence began (agent.control.silence).
         self.silence_events: Counter[str] = Counter()
+        self.radio_events: Counter[str] = Counter()
         #: Process counters (CPU time, bus messages and bytes received) over the recorded ticks.
         self.counters = CounterWindow()
         self.stage_s = {name: RingBuffer(window) for name in STAGES}
@@ -189,6 +190,7 @@ class LoopStats:
             "overload_ticks": self.overload_ticks,
             "overload_holds": self.overload_holds,
             "silence_events": dict(self.silence_events),
+            "radio_events": dict(self.radio_events),
             **self.counters.summary(),
             "stage_p99_ms": {name: buf.percentile(99) * ms for name, buf in self.stage_s.items()},
             **({"in_flight": self.in_flight.summary()} if self.in_flight is not None else {}),

@@ -441,6 +441,8 @@ class LabRun(_Run):
         bus_tx = {i: v for i, s in stats.items() if (v := nr.bus_tx_figures(s.raw)) is not None}
         silence = {i: dict(s.raw.get("silence_events") or {}) for i, s in stats.items()
                    if isinstance(s.raw.get("silence_events"), Mapping)}
+        radio = {i: dict(s.raw.get("radio_events") or {}) for i, s in stats.items()
+                 if isinstance(s.raw.get("radio_events"), Mapping)}
         events = {}
         for i in self.plan.ids:
             path = self.plan.run_dir / "logs" / f"agent-{i}.log"
@@ -489,6 +491,7 @@ class LabRun(_Run):
             "graph_split_events": sum(sum(1 for z in e["lambda_2_zero"] if z["split"]) for e in events.values()),
             "neighbour_events": {str(i): e for i, e in events.items()},
             "silence_events": {str(i): v for i, v in silence.items()},
+            "radio_degraded_events": {str(i): v.get("degraded", 0) for i, v in radio.items()},
             "neighbour_age_ms": {str(i): a for i, a in ages.items()},
             # on arrival, as the receiver judged it (its clock-offset estimate) and as it truly was
             # (the lab's hosts share one clock); at use: the newest state's age when a tick took it

@@ -20,6 +20,7 @@ import zenoh
 
 from agent import wire as W
 from agent.config import NeighboursSection, ZenohSection
+from agent.runtime.radio_watch import bus_radio_counters
 from agent.swarm_bus import Coordinator, NeighbourStatus, SwarmBus, state_key
 from agent.wire import ControlMode, HealthMsg, StateMsg, WirePhase
 from agent.zenoh_config import build_zenoh_config, free_tcp_port, loopback_section
@@ -601,11 +602,15 @@ def test_bytes_and_messages_are_counted_per_kind(net: Net) -> None:
     wait_for(lambda: 1 in b.latest_health())
     t_a, t_b = a.traffic(), b.traffic()
     assert t_a["tx"]["state"] == {"messages": sent_states, "bytes": 119 * sent_states}
-    assert t_a["tx"]["health"] == {"messages": 1, "bytes": 128}
-    assert t_b["rx"]["health"] == {"messages": 1, "bytes": 128}
+    assert t_a["tx"]["health"] == {"messages": 1, "bytes": 129}
+    assert t_b["rx"]["health"] == {"messages": 1, "bytes": 129}
     assert 1 <= t_b["rx"]["state"]["messages"] <= sent_states and t_b["rx"]["state"]["bytes"] % 119 == 0
     assert t_b["tx"]["state"]["messages"] == 0 and t_a["window_s"] > 0.0
     assert t_b["arrival_age_ms"]["raw"]["n"] >= 1 and 0.0 <= t_b["arrival_age_ms"]["judged"]["max"] < 1e3
+    # what the radio carried per sender (the radio watch's input), as many as the taken rx count
+    assert b.arrivals_by_sender() == {1: t_b["rx"]["state"]["messages"]}
+    counters = bus_radio_counters(a, 5.0)
+    assert (counters.sent, counters.refused) == (sent_states, 0)  # Zenoh: every put taken
 
 
 # ----------------------------------------------------------------------------- honest age
@@ -748,8 +753,8 @@ def test_states_and_health_go_on_the_multicast_channel_and_liveliness_stays_on_z
     wait_for(lambda: 1 in b.latest_health())
     assert b.latest_health()[1].msg.pos_ned_m == (1.0, 2.0, -5.0)
     t_a, t_b = a.traffic(), b.traffic()
-    assert t_a["tx"]["state"] == {"messages": 1, "bytes": 119} and t_a["tx"]["health"] == {"messages": 1, "bytes": 128}
-    assert t_a["multicast"]["sent"] == 2 and t_a["multicast"]["sent_bytes"] == 247
+    assert t_a["tx"]["state"] == {"messages": 1, "bytes": 119} and t_a["tx"]["health"] == {"messages": 1, "bytes": 129}
+    assert t_a["multicast"]["sent"] == 2 and t_a["multicast"]["sent_bytes"] == 248
     assert t_b["rx"]["state"] == {"messages": 1, "bytes": 119} and t_b["rx"]["health"]["messages"] == 1
     assert b.dropped() == {}
     a.close()  # its token goes over Zenoh: stale at once, lost LIVELINESS_GRACE_S later

@@ -1,0 +1,114 @@
+"""Is the radio carrying what the swarm needs? Judged once a second, said once per change.
+
+Below its need a radio still carries something: the interface refuses some of this drone's
+sends (a full queue: ENOBUFS), and the neighbours' states arrive at a fraction of their rate.
+The swarm stays safe (neighbour ages are judged honestly and a silent neighbour is a growing
+disc), but it flies worse, and an operator must hear why. `judge_radio` is pure; `RadioWatch`
+takes the bus's counters in the 1 Hz health task and logs `RADIO DEGRADED` / `radio ok again`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from agent.runtime.stats import LoopStats
+from agent.runtime.view import EventSink
+
+log = logging.getLogger(__name__)
+
+#: A share of own sends refused above this is degraded.
+MAX_REFUSED_SHARE = 0.05
+#: A neighbour heard at less than this share of its publish rate is degraded.
+MIN_HEARD_SHARE = 0.5
+#: The shares are judged over this many seconds (a few health periods: not one unlucky second).
+WINDOW_S = 3.0
+
+
+@dataclass(frozen=True, slots=True)
+class RadioCounters:
+    """Cumulative counts at one time: sends tried and refused, states arrived per neighbour."""
+
+    t_s: float
+    sent: int
+    refused: int
+    arrived: Mapping[int, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class RadioVerdict:
+    refused_share: float
+    #: Per neighbour heard from in both samples: the share of its publish rate that arrived.
+    heard_share: Mapping[int, float]
+    degraded: bool
+
+    def describe(self) -> str:
+        parts = []
+        if self.refused_share > MAX_REFUSED_SHARE:
+            parts.append(f"{self.refused_share:.0%} of own sends refused by the interface")
+        low = {i: s for i, s in sorted(self.heard_share.items()) if s < MIN_HEARD_SHARE}
+        if low:
+            parts.append("hearing " + ", ".join(f"drone {i} at {s:.0%}" for i, s in low.items()) + " of its rate")
+        return "; ".join(parts) or "every send taken, every neighbour heard at its rate"
+
+
+def judge_radio(before: RadioCounters, after: RadioCounters, publish_rate_hz: float) -> RadioVerdict | None:
+    """The verdict between two samples; None if they are not far enough apart to judge."""
+    dt = after.t_s - before.t_s
+    expected = publish_rate_hz * dt
+    if not (dt > 0.0 and expected > 0.0):
+        return None
+    tried = after.sent + after.refused - before.sent - before.refused
+    refused = after.refused - before.refused
+    refused_share = refused / tried if tried > 0 else 0.0
+    heard = {i: min(1.0, max(0, n - before.arrived[i]) / expected)
+             for i, n in after.arrived.items() if i in before.arrived}
+    degraded = refused_share > MAX_REFUSED_SHARE or any(s < MIN_HEARD_SHARE for s in heard.values())
+    return RadioVerdict(refused_share, heard, degraded)
+
+
+class RadioWatch:
+    """Takes the bus's counters each health period; logs and records a change of verdict."""
+
+    def __init__(self, publish_rate_hz: float, stats: LoopStats, events: EventSink) -> None:
+        self._rate_hz = publish_rate_hz
+        self._stats = stats
+        self._events = events
+        self._history: list[RadioCounters] = []
+        self.degraded = False
+        self.last: RadioVerdict | None = None
+
+    def note(self, counters: RadioCounters | None) -> None:
+        if counters is None:
+            return
+        self._history.append(counters)
+        while len(self._history) > 2 and counters.t_s - self._history[1].t_s >= WINDOW_S:
+            self._history.pop(0)
+        verdict = judge_radio(self._history[0], counters, self._rate_hz)
+        if verdict is None or counters.t_s - self._history[0].t_s < WINDOW_S:
+            return
+        self.last = verdict
+        if verdict.degraded == self.degraded:
+            return
+        self.degraded = verdict.degraded
+        text = verdict.describe()
+        if verdict.degraded:
+            log.error("RADIO DEGRADED: %s (over %.0f s): flying on stale neighbours, slower and wider", text, WINDOW_S)
+            self._stats.radio_events["degraded"] += 1
+        else:
+            log.warning("radio ok again: %s", text)
+        self._events("radio", ("degraded: " if verdict.degraded else "ok: ") + text)
+
+
+def bus_radio_counters(bus: Any, now_s: float) -> RadioCounters | None:
+    """The counters a SwarmBus keeps (its multicast channel's sends, its per-sender arrivals);
+    None for a bus that keeps none (the virtual swarm's)."""
+    arrived = getattr(bus, "arrivals_by_sender", None)
+    if arrived is None:
+        return None
+    traffic = bus.traffic()
+    channel = traffic.get("multicast") or {}
+    refused = sum((channel.get("send_errors") or {}).values()) if channel else 0
+    sent = int(channel.get("sent", 0)) if channel else int((traffic.get("tx") or {}).get("state", {}).get("messages", 0))
+    return RadioCounters(now_s, sent, int(refused), arrived())

@@ -1,0 +1,64 @@
+"""The radio watch (agent.runtime.radio_watch): below its need the radio refuses sends and
+neighbours arrive at a fraction of their rate; the agent says so once per change."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+from hypothesis import given, strategies as st
+
+from agent.runtime.radio_watch import WINDOW_S, RadioCounters, RadioWatch, judge_radio
+from agent.runtime.stats import LoopStats
+
+
+def test_a_refused_share_and_a_thin_neighbour_are_degraded_and_named() -> None:
+    before = RadioCounters(0.0, 100, 0, {2: 50, 3: 50})
+    after = RadioCounters(4.0, 170, 30, {2: 150, 3: 90})  # 100 tries, 30 refused; 2 at 100 %, 3 at 40 %
+    v = judge_radio(before, after, publish_rate_hz=25.0)
+    assert v is not None and v.degraded
+    assert v.refused_share == pytest.approx(0.3) and v.heard_share == {2: 1.0, 3: pytest.approx(0.4)}
+    assert v.describe() == "30% of own sends refused by the interface; hearing drone 3 at 40% of its rate"
+
+
+def test_a_radio_that_carries_everything_is_not_degraded() -> None:
+    v = judge_radio(RadioCounters(0.0, 0, 0, {2: 0}), RadioCounters(3.0, 75, 1, {2: 70}), 25.0)
+    assert v is not None and not v.degraded  # 1 in 76 refused, 93 % heard
+
+
+def test_a_neighbour_first_heard_in_the_window_is_not_judged() -> None:
+    v = judge_radio(RadioCounters(0.0, 0, 0, {}), RadioCounters(3.0, 75, 0, {4: 3}), 25.0)
+    assert v is not None and v.heard_share == {} and not v.degraded
+
+
+@given(sent=st.integers(0, 10_000), refused=st.integers(0, 10_000), heard=st.integers(0, 10_000),
+       dt=st.floats(0.0, 100.0), rate=st.floats(0.0, 1000.0))
+def test_the_shares_stay_between_0_and_1(sent: int, refused: int, heard: int, dt: float, rate: float) -> None:
+    v = judge_radio(RadioCounters(0.0, 0, 0, {2: 0}), RadioCounters(dt, sent, refused, {2: heard}), rate)
+    if v is None:
+        assert dt * rate <= 0.0
+        return
+    assert 0.0 <= v.refused_share <= 1.0 and all(0.0 <= s <= 1.0 for s in v.heard_share.values())
+
+
+def test_the_watch_says_it_once_per_change_over_its_window(caplog) -> None:
+    caplog.set_level(logging.INFO, logger="agent.runtime.radio_watch")
+    stats, events = LoopStats(), []
+    watch = RadioWatch(25.0, stats, lambda kind, text: events.append((kind, text)))
+    sent = heard = 0
+    for t in range(0, 30):  # 1 Hz: 10 s good, 10 s with half the sends refused, 10 s good
+        bad = 10 <= t < 20
+        sent += 13 if bad else 25
+        heard += 25
+        watch.note(RadioCounters(float(t), sent, (t - 9) * 12 if bad else (120 if t >= 20 else 0), {2: heard}))
+    degraded = [r for r in caplog.records if "RADIO DEGRADED" in r.getMessage()]
+    assert len(degraded) == 1 and stats.radio_events["degraded"] == 1
+    assert len([r for r in caplog.records if "radio ok again" in r.getMessage()]) == 1
+    assert [k for k, _ in events] == ["radio", "radio"] and not watch.degraded
+    assert WINDOW_S == 3.0
+
+
+def test_nothing_to_watch_is_no_verdict() -> None:
+    watch = RadioWatch(25.0, LoopStats(), lambda kind, text: None)
+    watch.note(None)
+    assert watch.last is None and not watch.degraded
