@@ -118,6 +118,9 @@ class SwarmSection:
     ids: tuple[int, ...] = (1, 2, 3, 4, 5)
     #: None: the first drone's home position is the shared origin.
     origin: Origin | None = None
+    #: The swarm's command key (32 bytes: the format of fc.signing_key_file): coordinator commands
+    #: count only with its tag, and then also from the state multicast group (agent.command_auth).
+    command_key_file: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -961,6 +964,9 @@ def _from_raw(raw: Any, source: str, base_dir: Path) -> SwarmConfig:
             if key not in SECTION_TYPES:
                 raise _KeyError(str(key), f"unknown section (known: {', '.join(SECTION_TYPES)}, drones)")
         sections = {name: _build(cls, top.get(name), name) for name, cls in SECTION_TYPES.items()}
+        key_file = sections["swarm"].command_key_file
+        if key_file is not None:
+            sections["swarm"] = replace(sections["swarm"], command_key_file=str(_resolve_path(base_dir, key_file)))
         overrides_raw = raw.get("drones") or {}
         if not isinstance(overrides_raw, dict):
             raise _KeyError("drones", "must be a mapping of drone id -> overrides")

@@ -176,6 +176,11 @@ class MulticastChannel:
 
     # ------------------------------------------------------------------ send
 
+    @property
+    def max_datagram(self) -> int:
+        """The largest payload `send` puts on the air (bytes)."""
+        return self._max
+
     def send(self, payload: bytes) -> bool:
         """Put one datagram on the air. True if the kernel took it; never raises.
 

@@ -60,6 +60,8 @@ import zenoh
 from agent import wire
 from agent.clock_offset import ClockOffsets
 from agent.config import DroneConfig, NeighboursSection, StateMulticastSection, ZenohSection
+from agent.command_auth import sign_command, verify_command
+from agent.fc.signing import SigningError, load_signing_key
 from agent.mcast_channel import MulticastChannel
 from agent.wire import (
     COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, StateMsg, WireError,
@@ -127,11 +129,36 @@ LIVELINESS_GRACE_S = 0.1
 #: newest that validates): a garbage sample cannot hide a good one unless this many arrive
 #: between two ticks (a flood; Zenoh access control keeps unknown publishers off the keys).
 STATE_RING = 8
+#: The coordinator's messages: on the state group too where there is one (`Coordinator`).
+_COMMAND_TYPES = frozenset((int(MsgType.REFERENCE), int(MsgType.MISSION_CMD)))
 #: Payload kinds counted by `traffic()`; "other": datagrams on the state group that are none of ours.
 KINDS = ("state", "health", "seen", "cmd", "other")
 #: Opens the state channel for a bus: (on_datagram, clock) -> a MulticastChannel (tests give one
 #: over a loopback socket, `MulticastChannel.over_socket`).
 ChannelFactory = Callable[[Callable[[bytes, float], None], Callable[[], float]], MulticastChannel]
+
+
+def load_command_key(path: str) -> bytes:
+    """swarm.command_key_file's 32-byte key (the format and checks of fc.signing_key_file);
+    ValueError naming the field for a key that cannot be used."""
+    try:
+        return bytes(load_signing_key(path))
+    except SigningError as exc:
+        raise ValueError(f"swarm.command_key_file: {exc}") from None
+
+
+def command_payload(message: bytes, command_key: bytes | None, swarm: str, wall_ms: int) -> bytes:
+    """What a coordinator publishes: the encoded command, with its tag where the swarm has a key."""
+    return message if command_key is None else sign_command(message, command_key, swarm, wall_ms)
+
+
+def send_command_on_group(channel: MulticastChannel | None, payload: bytes, command_key: bytes | None) -> bool:
+    """Put an authenticated command on the state group (the drones take it from there only
+    then); False where it must go on Zenoh: no group or no key, one datagram too small, or the
+    interface refused it."""
+    if channel is None or command_key is None or len(payload) > channel.max_datagram:
+        return False
+    return channel.send(payload)
 
 
 def multicast_channel_factory(section: StateMulticastSection) -> ChannelFactory:
@@ -435,8 +462,8 @@ class _BusBase:
 
     def _datagram_frame(self, payload: bytes, expect: MsgType | None = None) -> tuple[MsgType, int] | None:
         """(type, sender) of a datagram that passes `wire.check_frame` with its own sender id as the
-        key id (there is no key expression); None if dropped (counted). Only states and health
-        travel on the group: a command there is refused as `wrong_type`."""
+        key id (there is no key expression); None if dropped (counted). States and health: a
+        command here is refused as `wrong_type` (an agent's bus takes the coordinator's before)."""
         sender = payload[4] | payload[5] << 8 if len(payload) >= 6 else None
         try:
             mtype = wire.check_frame(sender, payload, self.allowed_ids, expect, MAX_DATAGRAM_KNOTS)
@@ -505,7 +532,9 @@ class SwarmBus(_BusBase):
                  clock: Callable[[], float], *, neighbours: NeighboursSection | None = None,
                  max_plan_len: int = 200, coordinator_ids: Collection[int] = (COORDINATOR_ID,),
                  watch_health: bool = False, session: zenoh.Session | None = None,
-                 cmd_queue_len: int = 32, channel_factory: ChannelFactory | None = None) -> None:
+                 cmd_queue_len: int = 32, channel_factory: ChannelFactory | None = None,
+                 command_key: bytes | None = None,
+                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000) -> None:
         if own_id not in allowed_ids:
             raise ValueError(f"own id {own_id} is not in the swarm {sorted(allowed_ids)}")
         super().__init__(config, swarm_name, allowed_ids, clock, own_id, session)
@@ -526,6 +555,10 @@ class SwarmBus(_BusBase):
         #: States and health on the multicast group (zenoh.state_multicast) instead of Zenoh.
         self.multicast = channel_factory is not None or config.state_multicast is not None
         self.coordinator_ids = frozenset(coordinator_ids)
+        #: swarm.command_key_file's key: commands count only with its tag (agent.command_auth), and
+        #: then also from the multicast group.
+        self._command_key = command_key
+        self._wall_ms = wall_clock_ms
         self._slots: dict[int, Received] = {}
         self._health: dict[int, Received] = {}
         self._reference: Received | None = None
@@ -565,6 +598,8 @@ class SwarmBus(_BusBase):
         """A bus configured from a drone's resolved config."""
         # max_plan_len stays at its default (200, the largest horizon_steps a config allows):
         # another drone may override control.horizon_steps and its plans must still pass.
+        if "command_key" not in kw and cfg.swarm.command_key_file is not None:
+            kw["command_key"] = load_command_key(cfg.swarm.command_key_file)
         return cls(cfg.zenoh, cfg.swarm.name, cfg.drone_id, cfg.swarm.ids, clock, neighbours=cfg.neighbours, **kw)
 
     # -- subscriptions ---------------------------------------------------------------------
@@ -686,7 +721,8 @@ class SwarmBus(_BusBase):
 
     def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
         """The multicast receiver thread: a subscribed sender's state goes into its ring as it
-        is (a tick validates it); health is decoded (with watch_health); the rest is refused."""
+        is (a tick validates it); health is decoded (with watch_health); the coordinator's
+        commands are taken as from their Zenoh keys; the rest is refused."""
         n = len(payload)
         if n >= wire.HEADER_SIZE and payload[3] == MsgType.STATE and payload[0] == 0x53 and payload[1] == 0x57:
             sender = payload[4] | payload[5] << 8
@@ -697,6 +733,9 @@ class SwarmBus(_BusBase):
             self._count_rx("state", n)  # not subscribed to: on the air, not ours to decode
             if sender not in self.allowed_ids:
                 self._drop("unknown_id", "multicast", f"sender {sender}")
+            return
+        if self._command_key is not None and n >= wire.HEADER_SIZE and payload[3] in _COMMAND_TYPES:
+            self._take_cmd("multicast", payload, MsgType(payload[3]))  # authenticated: taken from the group too
             return
         got = self._datagram_frame(payload, None)
         if got is None or got[1] == self.own_id:
@@ -791,7 +830,19 @@ class SwarmBus(_BusBase):
         if expect is None or key.count("/") != 3:
             self._drop("bad_key", key, "not cmd/reference or cmd/mission")
             return
-        got = self._admit(key, None, sample.payload.to_bytes(), self.coordinator_ids, expect, kind="cmd")
+        self._take_cmd(key, sample.payload.to_bytes(), expect)
+
+    def _take_cmd(self, key: str, payload: bytes, expect: MsgType) -> None:
+        """A coordinator's reference or mission command, from its Zenoh key or the state group;
+        with a command key, only one with a valid tag (agent.command_auth)."""
+        if self._command_key is not None:
+            try:
+                payload = verify_command(payload, self._command_key, self.swarm, self._wall_ms())
+            except WireError as exc:
+                self._count_rx("cmd", len(payload))
+                self._drop(exc.reason, key, exc.detail)
+                return
+        got = self._admit(key, None, payload, self.coordinator_ids, expect, kind="cmd")
         if got is None:
             return
         msg, now = got
@@ -915,12 +966,13 @@ class Coordinator(_BusBase):
                  clock: Callable[[], float] = time.monotonic, *, sender_id: int = COORDINATOR_ID,
                  watch: bool = True, session: zenoh.Session | None = None,
                  wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000,
-                 channel_factory: ChannelFactory | None = None) -> None:
+                 channel_factory: ChannelFactory | None = None, command_key: bytes | None = None) -> None:
         super().__init__(config, swarm_name, allowed_ids, clock, None, session)
         self.sender_id = sender_id
         self._seq = {MsgType.REFERENCE: 0, MsgType.MISSION_CMD: 0}
         self._ref_version = 0
         self._wall_ms = wall_clock_ms
+        self._command_key = command_key
         self._states: dict[int, Received] = {}
         self._health: dict[int, Received] = {}
         self._ref_pub = self.session.declare_publisher(reference_key(swarm_name))
@@ -933,10 +985,14 @@ class Coordinator(_BusBase):
                 f"swarm/{swarm_name}/agent/*/state", self._guarded(self._on_agent(MsgType.STATE, self._states))))
             self._declared.append(self.session.declare_subscriber(
                 f"swarm/{swarm_name}/agent/*/health", self._guarded(self._on_agent(MsgType.HEALTH, self._health))))
-        if watch:  # states and health on the multicast group, where the deployment puts them
-            self._open_channel(config, channel_factory)
+        # States and health on the multicast group, where the deployment puts them; authenticated
+        # commands go there too: one datagram each, never queued behind a stalled TCP stream (at
+        # 40 % loss each way Zenoh's TCP held them back for tens of seconds; docs/swarm_bus.md).
+        self._open_channel(config, channel_factory)
 
     def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
+        if not self._watch:
+            return
         got = self._datagram_frame(payload)
         if got is None:
             return
@@ -980,8 +1036,10 @@ class Coordinator(_BusBase):
 
     def _put(self, pub: Any, mtype: MsgType, msg: Any) -> None:
         self._seq[mtype] += 1
-        payload = wire.encode(msg, sender_id=self.sender_id, boot_id=self.boot_id, seq=self._seq[mtype])
-        pub.put(payload)
+        payload = command_payload(wire.encode(msg, sender_id=self.sender_id, boot_id=self.boot_id,
+                                              seq=self._seq[mtype]), self._command_key, self.swarm, self._wall_ms())
+        if not send_command_on_group(self._channel, payload, self._command_key):
+            pub.put(payload)
         with self._lock:
             tx = self._tx["cmd"]
             tx[0] += 1

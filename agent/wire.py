@@ -93,6 +93,8 @@ REASONS = (
     "unknown_id",  # sender id not in the swarm
     "replayed",  # sequence number not newer than the last one accepted from this boot
     "old_boot",  # a message from a previous boot of this sender
+    "unauthenticated",  # a command without a valid tag of the swarm's command key (agent.command_auth)
+    "stale_command",  # an authenticated command stamped too far from the receiver's clock (a replay)
 )
 
 MAX_ABS_POS_M = 1.0e5  # 100 km from the shared origin

@@ -18,10 +18,14 @@ from agent.runtime.view import EventSink
 
 log = logging.getLogger(__name__)
 
-#: A share of own sends refused above this is degraded.
+#: A share of own sends refused above this is degraded ...
 MAX_REFUSED_SHARE = 0.05
-#: A neighbour heard at less than this share of its publish rate is degraded.
-MIN_HEARD_SHARE = 0.5
+#: ... and a neighbour heard at less than this share of its publish rate (20 % loss each way
+#: leaves 64 %, 40 % each way 36 %: both fly safely; a quarter is a radio below its need).
+MIN_HEARD_SHARE = 0.25
+#: Degraded until every share is back past these (no flapping at the threshold).
+CLEAR_REFUSED_SHARE = 0.02
+CLEAR_HEARD_SHARE = 0.4
 #: The shares are judged over this many seconds (a few health periods: not one unlucky second).
 WINDOW_S = 3.0
 
@@ -41,7 +45,10 @@ class RadioVerdict:
     refused_share: float
     #: Per neighbour heard from in both samples: the share of its publish rate that arrived.
     heard_share: Mapping[int, float]
+    #: Past the thresholds that make a radio degraded.
     degraded: bool
+    #: Back within the thresholds that end a degradation.
+    clear: bool
 
     def describe(self) -> str:
         parts = []
@@ -65,7 +72,8 @@ def judge_radio(before: RadioCounters, after: RadioCounters, publish_rate_hz: fl
     heard = {i: min(1.0, max(0, n - before.arrived[i]) / expected)
              for i, n in after.arrived.items() if i in before.arrived}
     degraded = refused_share > MAX_REFUSED_SHARE or any(s < MIN_HEARD_SHARE for s in heard.values())
-    return RadioVerdict(refused_share, heard, degraded)
+    clear = refused_share <= CLEAR_REFUSED_SHARE and all(s >= CLEAR_HEARD_SHARE for s in heard.values())
+    return RadioVerdict(refused_share, heard, degraded, clear)
 
 
 class RadioWatch:
@@ -89,9 +97,9 @@ class RadioWatch:
         if verdict is None or counters.t_s - self._history[0].t_s < WINDOW_S:
             return
         self.last = verdict
-        if verdict.degraded == self.degraded:
+        if not (verdict.degraded and not self.degraded) and not (verdict.clear and self.degraded):
             return
-        self.degraded = verdict.degraded
+        self.degraded = not self.degraded
         text = verdict.describe()
         if verdict.degraded:
             log.error("RADIO DEGRADED: %s (over %.0f s): flying on stale neighbours, slower and wider", text, WINDOW_S)

@@ -115,12 +115,16 @@ class SwarmObserver:
         record_period_s: float = 0.05,
         clock: Any = time.monotonic,
         zenoh_section: Any = None,
+        command_key: bytes | None = None,
     ) -> None:
         """zenoh_section: an agent.config.ZenohSection to open instead of the loopback peer
         (the network lab's ground station: multicast on the air, or a router's client)."""
         import zenoh
 
         self.ids = tuple(ids)
+        self._swarm = swarm
+        #: The swarm's command key (swarm.command_key_file): commands carry its tag.
+        self._command_key = command_key
         self._clock = clock
         self._lock = threading.Lock()
         self._state: dict[int, tuple[wire.StateMsg, float]] = {}
@@ -296,8 +300,13 @@ class SwarmObserver:
     def publish(self, msg: wire.ReferenceMsg | wire.MissionCmdMsg) -> None:
         name = "reference" if isinstance(msg, wire.ReferenceMsg) else "mission"
         self._seq[name] += 1
-        payload = wire.encode(msg, sender_id=wire.COORDINATOR_ID, boot_id=self._boot, seq=self._seq[name])
-        self._pubs[name].put(payload)
+        from agent.swarm_bus import command_payload, send_command_on_group
+
+        payload = command_payload(wire.encode(msg, sender_id=wire.COORDINATOR_ID, boot_id=self._boot,
+                                              seq=self._seq[name]), self._command_key, self._swarm,
+                                  time.time_ns() // 1_000_000)
+        if not send_command_on_group(self._channel, payload, self._command_key):  # as swarm_bus.Coordinator
+            self._pubs[name].put(payload)
 
     def close(self) -> None:
         if self._closed:

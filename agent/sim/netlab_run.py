@@ -349,7 +349,7 @@ class LabRun(_Run):
             kw["state_multicast"] = StateMulticastSection(**kw["state_multicast"])
         section = ZenohSection(**kw)
         self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids, listen="", connect=[],
-                                         zenoh_section=section)
+                                         zenoh_section=section, command_key=self._command_key())
         self._kind_sub = self.bus.session.declare_subscriber(f"swarm/{self.plan.swarm_name}/agent/*/*",
                                                              self._count_kind)
 

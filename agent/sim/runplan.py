@@ -10,6 +10,8 @@ network beyond binding ports.
 from __future__ import annotations
 
 import math
+import os
+import secrets
 import sys
 import time
 from dataclasses import dataclass, field
@@ -126,6 +128,17 @@ class RunPlan:
     #: The network lab's layout and Zenoh (agent.sim.netlab, netlab_zenoh); None on loopback.
     lab_layout: Any = None
     lab_zenoh: Any = None
+    #: The swarm's command key file (swarm.command_key_file): the launcher signs its commands.
+    command_key_file: str | None = None
+
+
+def _new_command_key(path: Path) -> Path:
+    """A fresh random swarm command key (64 hex digits), readable by its owner only."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(secrets.token_hex(32) + "\n")
+    return path
 
 
 def _load_yaml_mapping(path: Path, what: str) -> dict[str, Any]:
@@ -346,6 +359,7 @@ def prepare_run(options: SimOptions, lab_layout: Any = None) -> RunPlan:
         fc_urls=fc_urls,
         swarm_name=final_cfg.swarm.name,
         safety_distance_m=final_cfg.safety.safety_distance_m,
+        command_key_file=final_cfg.swarm.command_key_file,
         rate_hz=final_cfg.control.rate_hz,
         origin=origin,
         start_ne_m=starts,
@@ -386,6 +400,11 @@ def _prepare_lab_run(options: SimOptions, raw: dict[str, Any], overrides: dict[i
                     **{k: zen_base[k] for k in ("lease_s", "keep_alive_per_lease") if k in zen_base}}
     if sm is not None:
         raw["zenoh"]["state_multicast"] = sm
+    swarm_section = dict(raw.get("swarm") or {})
+    if options.net_zenoh == "radio" and swarm_section.get("command_key_file") is None:
+        # as deployed on a shared radio: the swarm's command key, so commands also go on the group
+        swarm_section["command_key_file"] = str(_new_command_key(run_dir / "keys" / "command.key"))
+        raw["swarm"] = swarm_section
     fc = dict(raw.get("fc") or {})
     fc["profile"] = options.profile
     fc.pop("url", None)
@@ -418,6 +437,7 @@ def _prepare_lab_run(options: SimOptions, raw: dict[str, Any], overrides: dict[i
         fc_urls=fc_urls,
         swarm_name=final_cfg.swarm.name,
         safety_distance_m=final_cfg.safety.safety_distance_m,
+        command_key_file=final_cfg.swarm.command_key_file,
         rate_hz=final_cfg.control.rate_hz,
         origin=origin,
         start_ne_m=starts,

@@ -8,7 +8,8 @@ Then the CI subset of the issue's fault scenarios, each one 5-drone flight of th
 (config/netlab/short-move.yaml) at control.rate_hz 50, two labs at once, judged on the mock's
 ground truth: no sample below the safety distance, no collision, the mission completes and every
 drone lands: 20 % loss each way on every host; every host capped at 128 kbit/s; drones {1, 2}
-cut from {3, 4, 5} for 15 s during the move (each side sees lambda_2 = 0, the swarm rejoins);
+cut from {3, 4, 5} for 15 s during the move (each drone sees lambda_2 = 0, the swarm rejoins),
+these three as deployed on one shared radio (`--net-zenoh radio`);
 client mode through two routers with mTLS, router 1 killed in flight. The rest of the
 scenarios are in bench/network.py.
 """
@@ -205,10 +206,12 @@ def test_a_bad_scenario_is_named_before_anything_starts(tmp_path: Path) -> None:
 #: `make test` under 15 minutes on 2 cores, at control.rate_hz 50: the issue's operating point
 #: for a radio (its floors are set at 50 Hz) and half the CPU of the shipped 100 Hz.
 RATE_HZ = 50.0
+#: The peer-mode flights use the radio deployment (`--net-zenoh radio`: the shipped
+#: config/zenoh/field-radio-wlan0.json5, states and health on the multicast state group).
 FLIGHTS = {
-    "loss20": ([{"at": "launch", "loss": {"hosts": "all", "pct": 20}}], "peer"),
-    "rate128": ([{"at": "launch", "rate": {"hosts": "all", "kbit_s": 128}}], "peer"),
-    "partition": ([{"step": "move", "after_s": 2, "for_s": 15, "partition": [[1, 2], [3, 4, 5]]}], "peer"),
+    "loss20": ([{"at": "launch", "loss": {"hosts": "all", "pct": 20}}], "radio"),
+    "rate128": ([{"at": "launch", "rate": {"hosts": "all", "kbit_s": 128}}], "radio"),
+    "partition": ([{"step": "move", "after_s": 2, "for_s": 15, "partition": [[1, 2], [3, 4, 5]]}], "radio"),
     "routers": ([{"at_s": 12, "kill_router": 1}], "client2"),
 }
 
@@ -274,6 +277,8 @@ def _assert_safe_and_done(summary) -> None:
 @pytest.mark.timeout(600)
 def test_twenty_percent_loss_each_way_on_every_host_is_safe_and_completes(loss_and_cap) -> None:
     s = _flight(loss_and_cap, "loss20")
+    # within the radio's budget: states on the group, Zenoh's mesh at a 3 s lease (floor: 96 at 10 drones)
+    assert s.network["tx_kbit_s_per_drone"]["mean"] < 64.0, s.network["tx_kbit_s_per_drone"]
     # the lab did lose what it was told on every host, both ways
     for h, a in s.network["air"].items():
         drops = a["dropped_packets"]
@@ -301,12 +306,12 @@ def test_a_partition_during_the_move_is_safe_each_side_knows_and_the_swarm_rejoi
     cut, heal = applied[0]["applied_s"], applied[1]["applied_s"]
     assert s.network["air"]["1"]["dropped_packets"].get("cut_in", 0) > 0
     _assert_safe_and_done(s)
-    # each side saw lambda_2 = 0 during the cut and logged it ...
+    # every drone on each side saw the split (lambda_2 = 0, from the heard reports) during the cut ...
     ev = s.network["neighbour_events"]
-    for side in ((1, 2), (3, 4, 5)):
-        zeros = [z for i in side for z in ev[str(i)]["lambda_2_zero"] if z["t_s"] is not None
-                 and cut - 0.5 <= z["t_s"] <= heal + 1.0]
-        assert zeros, (side, {i: ev[str(i)] for i in side})
+    for i in range(1, 6):
+        splits = [z for z in ev[str(i)]["lambda_2_zero"] if z["t_s"] is not None and z["split"]
+                  and cut - 0.5 <= z["t_s"] <= heal + 1.0]
+        assert splits, (i, ev[str(i)])
     # ... and after the heal every drone had its neighbours back (lambda_2 > 0 to the end)
     assert not any(e["lambda_2_zero_at_end"] for e in ev.values())
 

@@ -50,6 +50,16 @@ def test_bad_config_names_file_and_key_path_without_traceback(tmp_path: Path, ca
     assert "safety.safety_distanse_m" in capsys.readouterr().err
 
 
+def test_a_command_key_anybody_can_read_is_refused_by_name(tmp_path: Path, capsys) -> None:
+    key = tmp_path / "command.key"
+    key.write_text("ab" * 32 + "\n")
+    key.chmod(0o644)
+    path = _write(tmp_path, lambda c: c["swarm"].update({"command_key_file": "command.key"}))  # beside the config
+    assert main(["--id", "1", "--config", str(path), "--fc", "udpin:127.0.0.1:0"]) == 2
+    err = capsys.readouterr().err
+    assert "swarm.command_key_file" in err and "chmod 600" in err and "Traceback" not in err
+
+
 def test_missing_origin_for_a_swarm_is_refused(tmp_path: Path, capsys) -> None:
     path = _write(tmp_path, lambda c: c["swarm"].update({"origin": None}))
     assert main(["--id", "1", "--config", str(path)]) == 2

@@ -98,4 +98,8 @@ def test_radio_mode_flies_the_shipped_radio_config_with_states_on_the_group_the_
             assert json.loads(z.get_json(key)) == json.loads(shipped.get_json(key))
     coordinator = plan.lab_zenoh.coordinator
     assert coordinator["state_multicast"] == {"interface": "eth0"}  # the ground station listens there
+    # a fresh command key for the run, the owner's alone: commands are tagged and also go on the group
+    key = Path(cfg.swarm.command_key_file)
+    assert key.parent == plan.run_dir / "keys" and key.stat().st_mode & 0o077 == 0
+    assert plan.command_key_file == str(key) and len(bytes.fromhex(key.read_text())) == 32
     assert zenoh.Config.from_file(coordinator["config_file"])

@@ -14,16 +14,21 @@ from agent.runtime.stats import LoopStats
 
 def test_a_refused_share_and_a_thin_neighbour_are_degraded_and_named() -> None:
     before = RadioCounters(0.0, 100, 0, {2: 50, 3: 50})
-    after = RadioCounters(4.0, 170, 30, {2: 150, 3: 90})  # 100 tries, 30 refused; 2 at 100 %, 3 at 40 %
+    after = RadioCounters(4.0, 170, 30, {2: 150, 3: 70})  # 100 tries, 30 refused; 2 at 100 %, 3 at 20 %
     v = judge_radio(before, after, publish_rate_hz=25.0)
-    assert v is not None and v.degraded
-    assert v.refused_share == pytest.approx(0.3) and v.heard_share == {2: 1.0, 3: pytest.approx(0.4)}
-    assert v.describe() == "30% of own sends refused by the interface; hearing drone 3 at 40% of its rate"
+    assert v is not None and v.degraded and not v.clear
+    assert v.refused_share == pytest.approx(0.3) and v.heard_share == {2: 1.0, 3: pytest.approx(0.2)}
+    assert v.describe() == "30% of own sends refused by the interface; hearing drone 3 at 20% of its rate"
+
+
+def test_forty_percent_loss_each_way_is_not_degraded_nor_clear() -> None:
+    v = judge_radio(RadioCounters(0.0, 0, 0, {2: 0}), RadioCounters(3.0, 75, 0, {2: 27}), 25.0)  # 36 % heard
+    assert v is not None and not v.degraded and not v.clear  # a degraded radio stays so, a good one good
 
 
 def test_a_radio_that_carries_everything_is_not_degraded() -> None:
     v = judge_radio(RadioCounters(0.0, 0, 0, {2: 0}), RadioCounters(3.0, 75, 1, {2: 70}), 25.0)
-    assert v is not None and not v.degraded  # 1 in 76 refused, 93 % heard
+    assert v is not None and not v.degraded and v.clear  # 1 in 76 refused, 93 % heard
 
 
 def test_a_neighbour_first_heard_in_the_window_is_not_judged() -> None:

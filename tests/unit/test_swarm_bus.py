@@ -809,3 +809,41 @@ def test_a_coordinator_watches_states_and_health_on_the_group_and_commands_on_ze
     coord.publish_mission_cmd("hold")  # over Zenoh
     wait_for(lambda: a.latest_mission_cmd() is not None)
     assert coord.traffic()["tx"]["cmd"]["messages"] == 1 and coord.traffic()["multicast"]["sent"] == 0
+
+
+def test_with_a_command_key_only_tagged_commands_count_and_they_also_come_on_the_group(net: Net) -> None:
+    """swarm.command_key_file: the coordinator tags its commands and puts them on the group (one
+    datagram, never behind a stalled TCP stream); a drone takes them from there or from Zenoh,
+    and refuses an untagged, wrongly tagged, replayed or stale one (agent.command_auth)."""
+    import socket
+    from agent.command_auth import sign_command
+
+    key = bytes(range(32))
+    group = _Group()
+    a = net.bus(1, channel_factory=group.factory("a"), command_key=key)
+    coord = Coordinator(net.section(), SWARM, IDS, channel_factory=group.factory("b"), command_key=key)
+    net.opened.append(coord)
+    assert coord.wait_for_agents([1], timeout_s=5.0) >= {1}
+    sent = coord.publish_mission_cmd("hold")
+    wait_for(lambda: a.latest_mission_cmd() is not None)
+    assert a.latest_mission_cmd().cmd == "hold" and coord.traffic()["multicast"]["sent"] == 1  # on the group
+    raw_zenoh = net.raw()
+    rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        land = W.encode(W.MissionCmdMsg(0, 99, 0.0, "land"), boot_id=coord.boot_id)
+        rogue.sendto(land, group.a_addr)  # untagged, on the group ...
+        raw_zenoh.put(f"swarm/{SWARM}/cmd/mission", land)  # ... and on Zenoh
+        rogue.sendto(sign_command(land, bytes(32), SWARM, time.time_ns() // 1_000_000), group.a_addr)  # another key
+        old = sign_command(land, key, SWARM, time.time_ns() // 1_000_000 - 120_000)  # recorded 2 minutes ago
+        rogue.sendto(old, group.a_addr)
+        wait_for(lambda: _dropped(a).get("unauthenticated", 0) >= 3 and _dropped(a).get("stale_command", 0) >= 1)
+        # the coordinator's own datagram, replayed at once: the sequence guard refuses it
+        replay = sign_command(W.encode(replace(sent, seq=0), sender_id=0, boot_id=coord.boot_id, seq=1), key, SWARM,
+                              time.time_ns() // 1_000_000)
+        rogue.sendto(replay, group.a_addr)
+        wait_for(lambda: _dropped(a).get("replayed", 0) >= 1)
+        assert a.latest_mission_cmd().cmd == "hold"  # no rogue land ever acted
+        coord.publish_mission_cmd("resume")
+        wait_for(lambda: a.latest_mission_cmd().cmd == "resume")  # the real coordinator still does
+    finally:
+        rogue.close()
