@@ -26,6 +26,9 @@ MIN_HEARD_SHARE = 0.25
 #: Degraded until every share is back past these (no flapping at the threshold).
 CLEAR_REFUSED_SHARE = 0.02
 CLEAR_HEARD_SHARE = 0.4
+#: Send failures that say the radio cannot carry it: a full queue (more offered than it
+#: carries), the link down or gone. Not EPERM: that is this host's own firewall.
+RADIO_ERRNOS = frozenset(("ENOBUFS", "ENETDOWN", "ENETUNREACH", "ENODEV", "ENXIO"))
 #: The shares are judged over this many seconds (a few health periods: not one unlucky second).
 WINDOW_S = 3.0
 
@@ -117,6 +120,7 @@ def bus_radio_counters(bus: Any, now_s: float) -> RadioCounters | None:
         return None
     traffic = bus.traffic()
     channel = traffic.get("multicast") or {}
-    refused = sum((channel.get("send_errors") or {}).values()) if channel else 0
+    errors = channel.get("send_errors") or {}
+    refused = sum(n for name, n in errors.items() if name in RADIO_ERRNOS)
     sent = int(channel.get("sent", 0)) if channel else int((traffic.get("tx") or {}).get("state", {}).get("messages", 0))
     return RadioCounters(now_s, sent, int(refused), arrived())

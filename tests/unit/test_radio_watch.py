@@ -67,3 +67,17 @@ def test_nothing_to_watch_is_no_verdict() -> None:
     watch = RadioWatch(25.0, LoopStats(), lambda kind, text: None)
     watch.note(None)
     assert watch.last is None and not watch.degraded
+
+
+def test_a_full_queue_is_the_radio_but_a_firewall_drop_is_not() -> None:
+    from agent.runtime.radio_watch import bus_radio_counters
+
+    class Bus:
+        def arrivals_by_sender(self) -> dict[int, int]:
+            return {2: 40}
+
+        def traffic(self) -> dict:
+            return {"multicast": {"sent": 60, "send_errors": {"ENOBUFS": 30, "EPERM": 25, "ENETUNREACH": 5}}}
+
+    c = bus_radio_counters(Bus(), 7.0)
+    assert (c.t_s, c.sent, c.refused, dict(c.arrived)) == (7.0, 60, 35, {2: 40})
