@@ -177,7 +177,8 @@ class ControlSection:
     #: Publish own state+plan every N ticks.
     publish_divisor: int = _f(1, lo=1, hi=1000)
     #: Solve the MPC every N ticks (None: every mpc_dt_s); the ticks between fly the latest plan.
-    #: 1 (a solve every tick) until the whole traffic battery passes with more (docs/bench-lean.md).
+    #: 1 (a solve every tick) until the whole traffic battery passes with more (docs/experiments.md
+    #: "Multi-rate control").
     mpc_every_ticks: int | None = _f(1, lo=1, hi=1000)
 
     @property

@@ -27,7 +27,7 @@ acceleration; every tick, the solving one included, moves the sent command by at
 tick's worth towards it, so the vehicle sees the same command rate as with a solve every tick.
 In traffic (the last solve planned round another drone: avoidance rows in use) the MPC solves
 every tick again, with a one-tick command period, exactly as with k = 1: in the dense traffic
-battery a plan five ticks old tripled the jams (docs/bench-lean.md).
+battery a plan five ticks old tripled the jams (docs/experiments.md "Multi-rate control").
 """
 
 from __future__ import annotations

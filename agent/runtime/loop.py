@@ -7,7 +7,8 @@ reception or health publication, which are other tasks on the event loop; the ev
 waits for it with a plain thread wait bounded by the compute share of the period, and the
 other tasks run in the rest of it. The ticks between solves compute on the event-loop thread
 (the handler's `between`: the latest plan's command through the safety filter, bounded by
-the filter's own bounded solve): no hand-off, which was half the loop's own cost (docs/bench-lean.md).
+the filter's own bounded solve): no hand-off, which was half the loop's own cost
+(docs/bench.md "bench/io_floor.py").
 
 If the compute does not come back by its share of the tick, the tick falls back in that
 same tick, on the event-loop thread: the previous plan shifted to now, else the consensus
