@@ -37,7 +37,7 @@ class HealthTask:
         self.identification = identification
         self.notifier = notifier
         self.graph = graph
-        self.radio = RadioWatch(cfg.control.rate_hz / cfg.control.publish_divisor, stats, events)
+        self.radio = RadioWatch(cfg.control.rate_hz / cfg.control.publish_divisor, stats, events, view)
 
     async def run(self) -> None:
         while True:

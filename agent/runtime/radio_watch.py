@@ -5,6 +5,12 @@ sends (a full queue: ENOBUFS), and the neighbours' states arrive at a fraction o
 The swarm stays safe (neighbour ages are judged honestly and a silent neighbour is a growing
 disc), but it flies worse, and an operator must hear why. `judge_radio` is pure; `RadioWatch`
 takes the bus's counters in the 1 Hz health task and logs `RADIO DEGRADED` / `radio ok again`.
+
+A full queue also hides age: every state then waits in it, none gets through fast, and the
+receivers' clock-offset estimate (a lower envelope of receipt - stamp) takes the standing
+queue for clock offset (at 24 kbit/s a state 1.1 s old was judged 0.09 s old). So while the
+interface refuses sends the drone publishes its state less often (`next_slowdown`: halve the
+rate, at most to an eighth; back up one step after two quiet windows), which drains the queue.
 """
 
 from __future__ import annotations
@@ -79,14 +85,31 @@ def judge_radio(before: RadioCounters, after: RadioCounters, publish_rate_hz: fl
     return RadioVerdict(refused_share, heard, degraded, clear)
 
 
+#: The publish rate is divided by at most this while the radio refuses sends.
+MAX_SLOWDOWN = 8
+
+
+def next_slowdown(current: int, verdict: RadioVerdict, quiet_windows: int) -> int:
+    """The publish slowdown after a window: doubled while sends are refused, halved after two
+    windows in a row without a refusal (`quiet_windows`), kept otherwise."""
+    if verdict.refused_share > MAX_REFUSED_SHARE:
+        return min(MAX_SLOWDOWN, current * 2)
+    if current > 1 and quiet_windows >= 2:
+        return current // 2
+    return current
+
+
 class RadioWatch:
     """Takes the bus's counters each health period; logs and records a change of verdict."""
 
-    def __init__(self, publish_rate_hz: float, stats: LoopStats, events: EventSink) -> None:
+    def __init__(self, publish_rate_hz: float, stats: LoopStats, events: EventSink, view: Any = None) -> None:
         self._rate_hz = publish_rate_hz
         self._stats = stats
         self._events = events
+        self._view = view  # its publish_slowdown is set here (None: judge and say only)
         self._history: list[RadioCounters] = []
+        self._quiet_windows = 0
+        self._window_start_s = -float("inf")
         self.degraded = False
         self.last: RadioVerdict | None = None
 
@@ -100,6 +123,10 @@ class RadioWatch:
         if verdict is None or counters.t_s - self._history[0].t_s < WINDOW_S:
             return
         self.last = verdict
+        if counters.t_s - self._window_start_s >= WINDOW_S:  # a whole new window since the last step
+            self._window_start_s = counters.t_s
+            self._quiet_windows = self._quiet_windows + 1 if verdict.refused_share == 0.0 else 0
+            self._adapt(verdict)
         if not (verdict.degraded and not self.degraded) and not (verdict.clear and self.degraded):
             return
         self.degraded = not self.degraded
@@ -110,6 +137,21 @@ class RadioWatch:
         else:
             log.warning("radio ok again: %s", text)
         self._events("radio", ("degraded: " if verdict.degraded else "ok: ") + text)
+
+    def _adapt(self, verdict: RadioVerdict) -> None:
+        if self._view is None:
+            return
+        before = self._view.publish_slowdown
+        after = next_slowdown(before, verdict, self._quiet_windows)
+        if after == before:
+            return
+        self._view.publish_slowdown = after
+        if after < before:
+            self._quiet_windows = 0
+        self._stats.radio_events["slowdown" if after > before else "speedup"] += 1
+        text = f"own state published at 1/{after} of its rate ({self._rate_hz / after:.1f} Hz)"
+        log.warning("radio: %s: %s", text, "the interface refuses sends" if after > before else "it takes them again")
+        self._events("radio", text)
 
 
 def bus_radio_counters(bus: Any, now_s: float) -> RadioCounters | None:

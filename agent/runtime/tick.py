@@ -3,7 +3,8 @@
 plan (event-loop thread): own state, overload caution, the neighbours from the bus snapshot,
 the reference over the horizon (and this drone's part in traffic) -> a `StepInput`;
 compute / fallback: the ControlStep (MPC -> ladder -> filter); send: the velocity setpoint;
-publish: own state and plan on the bus (every `publish_divisor` ticks).
+publish: own state and plan on the bus (every `publish_divisor` ticks, times the radio watch's
+slowdown while the radio refuses sends).
 Nothing here waits: the slow tasks (mission, health, identification) run beside it.
 """
 
@@ -176,7 +177,7 @@ class TickPipeline:
 
     def publish(self, out: StepOutput | None, now_s: float, tick: int) -> None:
         self._publish_count += 1
-        if self._publish_count % self.publish_divisor:
+        if self._publish_count % (self.publish_divisor * self.view.publish_slowdown):
             return
         own = self.fc.state()  # its flags; a prediction copies them
         if own is None:

@@ -36,6 +36,9 @@ class SharedView:
     last_output: StepOutput | None = None
     #: While moving off another drone's landing spot: the velocity the tick requests instead.
     spot_override_ned_m_s: np.ndarray | None = None
+    #: The radio watch's: own state published every publish_divisor x this ticks (1: at the
+    #: configured rate; more while the interface refuses sends, agent.runtime.radio_watch).
+    publish_slowdown: int = 1
 
 
 def flightlog_events(flightlog: Any) -> EventSink:

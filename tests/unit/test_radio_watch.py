@@ -81,3 +81,34 @@ def test_a_full_queue_is_the_radio_but_a_firewall_drop_is_not() -> None:
 
     c = bus_radio_counters(Bus(), 7.0)
     assert (c.t_s, c.sent, c.refused, dict(c.arrived)) == (7.0, 60, 35, {2: 40})
+
+
+def test_the_publish_rate_halves_while_sends_are_refused_and_comes_back_step_by_step() -> None:
+    from agent.runtime.radio_watch import MAX_SLOWDOWN, RadioVerdict, next_slowdown
+
+    refused = RadioVerdict(0.3, {}, True, False)
+    quiet = RadioVerdict(0.0, {}, False, True)
+    assert [next_slowdown(s, refused, 0) for s in (1, 2, 4, 8)] == [2, 4, 8, MAX_SLOWDOWN]
+    assert next_slowdown(4, quiet, 1) == 4  # one quiet window is not enough
+    assert next_slowdown(4, quiet, 2) == 2 and next_slowdown(1, quiet, 5) == 1
+    assert next_slowdown(4, RadioVerdict(0.01, {}, False, True), 0) == 4  # a few refusals: hold the rate
+
+
+def test_a_full_queue_slows_the_publishing_until_it_drains() -> None:
+    from types import SimpleNamespace
+
+    view = SimpleNamespace(publish_slowdown=1)
+    stats, events = LoopStats(), []
+    watch = RadioWatch(25.0, stats, lambda kind, text: events.append(text), view)
+    sent = refused = 0
+    slowdowns = []
+    for t in range(40):
+        rate = 25.0 / view.publish_slowdown
+        capacity = 8.0  # what the radio carries a second
+        sent += int(min(rate, capacity))
+        refused += int(max(0.0, rate - capacity))
+        watch.note(RadioCounters(float(t), sent, refused, {}))
+        slowdowns.append(view.publish_slowdown)
+    assert max(slowdowns) == 4  # 25 -> 12.5 -> 6.25 Hz: under the 8 a second the radio carries
+    assert slowdowns[-1] in (2, 4)  # probing back up, and down again when refused
+    assert stats.radio_events["slowdown"] >= 2 and any("1/4 of its rate" in e for e in events)
