@@ -548,6 +548,7 @@ class SwarmBus(_BusBase):
         self._take_lock = threading.Lock()
         #: Arrival ages of the states taken (judged, and raw now - stamp), the newest _AGE_RING.
         self._arrived_from: Counter[int] = Counter()
+        self._newest_seq: dict[int, tuple[int, int]] = {}
         self._judged_ages = [0.0] * _AGE_RING
         self._raw_ages = [0.0] * _AGE_RING
         self._arrivals = 0
@@ -626,11 +627,13 @@ class SwarmBus(_BusBase):
         if added:
             self._ask_seen(added)
 
-    def arrivals_by_sender(self) -> dict[int, int]:
-        """States arrived so far per subscribed sender (garbage included): what the radio carried."""
+    def arrivals_by_sender(self) -> dict[int, tuple[int, int, int]]:
+        """Per subscribed sender heard from: (states arrived so far, garbage included; the
+        newest accepted state's boot id and seq). Arrivals against the seq's advance is what
+        the radio delivered of what the sender sent, whatever its publish rate or phase."""
         subscribed = self.subscribed_ids()
         with self._take_lock:
-            return {i: self._arrived_from[i] for i in subscribed}
+            return {i: (self._arrived_from[i], *self._newest_seq[i]) for i in subscribed if i in self._newest_seq}
 
     def subscribed_ids(self) -> frozenset[int]:
         with self._subs_lock:
@@ -684,6 +687,7 @@ class SwarmBus(_BusBase):
                     accepted_bytes += size
                 arrived += len(samples)
             for drone_id, msg, _, receipt in taken:
+                self._newest_seq[drone_id] = (msg.boot_id, msg.seq)
                 age = receipt - msg.stamp_s
                 offset = self._offsets.observe(drone_id, msg.boot_id, msg.stamp_s, receipt)
                 k = self._arrivals % _AGE_RING

@@ -46,13 +46,15 @@ class RadioCounters:
     t_s: float
     sent: int
     refused: int
-    arrived: Mapping[int, int] = field(default_factory=dict)
+    #: Per neighbour: (states arrived, its newest state's boot id, its seq).
+    arrived: Mapping[int, tuple[int, int, int]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
 class RadioVerdict:
     refused_share: float
-    #: Per neighbour heard from in both samples: the share of its publish rate that arrived.
+    #: Per neighbour that sent in the window (its seq advanced, same boot): the share of what
+    #: it sent that arrived. One that sent nothing is silent: the silence rules' business.
     heard_share: Mapping[int, float]
     #: Past the thresholds that make a radio degraded.
     degraded: bool
@@ -69,17 +71,20 @@ class RadioVerdict:
         return "; ".join(parts) or "every send taken, every neighbour heard at its rate"
 
 
-def judge_radio(before: RadioCounters, after: RadioCounters, publish_rate_hz: float) -> RadioVerdict | None:
-    """The verdict between two samples; None if they are not far enough apart to judge."""
-    dt = after.t_s - before.t_s
-    expected = publish_rate_hz * dt
-    if not (dt > 0.0 and expected > 0.0):
+def judge_radio(before: RadioCounters, after: RadioCounters) -> RadioVerdict | None:
+    """The verdict between two samples; None if they are not in time order."""
+    if not after.t_s > before.t_s:
         return None
     tried = after.sent + after.refused - before.sent - before.refused
     refused = after.refused - before.refused
-    refused_share = refused / tried if tried > 0 else 0.0
-    heard = {i: min(1.0, max(0, n - before.arrived[i]) / expected)
-             for i, n in after.arrived.items() if i in before.arrived}
+    refused_share = min(1.0, max(0.0, refused / tried)) if tried > 0 else 0.0
+    heard = {}
+    for i, (n, boot, seq) in after.arrived.items():
+        if i not in before.arrived or before.arrived[i][1] != boot:
+            continue  # first heard, or restarted, within the window
+        sent = seq - before.arrived[i][2]
+        if sent > 0:
+            heard[i] = min(1.0, max(0, n - before.arrived[i][0]) / sent)
     degraded = refused_share > MAX_REFUSED_SHARE or any(s < MIN_HEARD_SHARE for s in heard.values())
     clear = refused_share <= CLEAR_REFUSED_SHARE and all(s >= CLEAR_HEARD_SHARE for s in heard.values())
     return RadioVerdict(refused_share, heard, degraded, clear)
@@ -119,7 +124,7 @@ class RadioWatch:
         self._history.append(counters)
         while len(self._history) > 2 and counters.t_s - self._history[1].t_s >= WINDOW_S:
             self._history.pop(0)
-        verdict = judge_radio(self._history[0], counters, self._rate_hz)
+        verdict = judge_radio(self._history[0], counters)
         if verdict is None or counters.t_s - self._history[0].t_s < WINDOW_S:
             return
         self.last = verdict

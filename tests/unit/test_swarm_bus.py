@@ -608,7 +608,8 @@ def test_bytes_and_messages_are_counted_per_kind(net: Net) -> None:
     assert t_b["tx"]["state"]["messages"] == 0 and t_a["window_s"] > 0.0
     assert t_b["arrival_age_ms"]["raw"]["n"] >= 1 and 0.0 <= t_b["arrival_age_ms"]["judged"]["max"] < 1e3
     # what the radio carried per sender (the radio watch's input), as many as the taken rx count
-    assert b.arrivals_by_sender() == {1: t_b["rx"]["state"]["messages"]}
+    newest = b.snapshot().neighbours[1].state  # (takes what arrived since)
+    assert b.arrivals_by_sender() == {1: (b.traffic()["rx"]["state"]["messages"], a.boot_id, newest.seq)}
     counters = bus_radio_counters(a, 5.0)
     assert (counters.sent, counters.refused) == (sent_states, 0)  # Zenoh: every put taken
 
