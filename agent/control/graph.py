@@ -300,15 +300,19 @@ def heard_adjacency(adjacency: ArrayLike, ids: Sequence[int], reports: Mapping[i
 
 
 def certify_heard(adjacency: ArrayLike, ids: Sequence[int], reports: Mapping[int, Iterable[int]],
-                  gain: float = 1.0) -> GraphCertificate:
+                  gain: float = 1.0, *, leave_out_unheard: bool = False) -> GraphCertificate:
     """Certificate of the whole swarm's graph as the reports show it (`heard_adjacency`).
 
     A network split shows as lambda_2 = 0 on both sides: each side hears its own drones say
     they no longer hear the other side. ``components`` are in the original ids.
+    `leave_out_unheard`: a drone that reports nothing and whose every link is dead is left out
+    (it may have failed: the certificate is then of the drones that are left).
     """
     ids = [int(i) for i in ids]
-    cert = certify(heard_adjacency(adjacency, ids, reports), gain)
-    comps = tuple(sorted((tuple(sorted(ids[k] for k in comp)) for comp in cert.components), key=lambda c: c[0]))
+    heard = heard_adjacency(adjacency, ids, reports)
+    kept = [k for k, d in enumerate(ids) if not leave_out_unheard or d in reports or heard[k].any()]
+    cert = certify(subgraph(heard, kept), gain)
+    comps = tuple(sorted((tuple(sorted(ids[kept[k]] for k in comp)) for comp in cert.components), key=lambda c: c[0]))
     return GraphCertificate(cert.lambda_2, cert.connected, comps, cert.rate_1_s)
 
 

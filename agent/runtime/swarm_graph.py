@@ -70,7 +70,8 @@ class SwarmGraph:
         view.lambda_2 = cert.lambda_2
         view.graph_split = not cert.connected
         if not cert.connected:
-            log.error("GRAPH SPLIT in the configured graph: components %s; lambda_2 = 0", cert.components)
+            log.error("GRAPH SPLIT in the configured graph: components %s; lambda_2 = 0",
+                      [[self.ids[k] for k in comp] for comp in cert.components])
 
     def note_reports(self, reports: Mapping[int, Iterable[int]]) -> None:
         """What the other drones last said they hear (their health's `heard_ids`, only reports at
@@ -102,10 +103,8 @@ class SwarmGraph:
         # a report from a graph neighbour this drone no longer hears is out of date
         reports = {i: heard for i, heard in self._reports.items() if i not in lost}
         reports[self.own_id] = alive_neighbours
-        heard = graphs.heard_adjacency(self.adjacency, self.ids, reports)
-        kept = [k for k, d in enumerate(self.ids) if d in reports or heard[k].any()]
-        cert = graphs.certify_subset(heard, kept, self.consensus_gain)
-        components = [[self.ids[k] for k in comp] for comp in cert.components]
+        cert = graphs.certify_heard(self.adjacency, self.ids, reports, self.consensus_gain, leave_out_unheard=True)
+        components = [list(comp) for comp in cert.components]
         view.lambda_2 = cert.lambda_2
         was_split = view.graph_split
         view.graph_split = not cert.connected

@@ -151,6 +151,12 @@ def test_a_drone_its_neighbours_no_longer_hear_is_cut_off():
     a = g.ring(5)
     cert = g.certify_heard(a, RING5_IDS, {2: {1}, 4: {5}})
     assert cert.components == ((1, 2, 4, 5), (3,))
+    # ... or, reporting nothing itself, left out as maybe failed: the rest is the path 2-1-5-4
+    left = g.certify_heard(a, RING5_IDS, {2: {1}, 4: {5}}, leave_out_unheard=True)
+    assert left.connected and left.components == ((1, 2, 4, 5),)
+    assert left.lambda_2 == pytest.approx(g.certify(g.path(4)).lambda_2)
+    # a drone that still reports is never left out, however cut off
+    assert not g.certify_heard(a, RING5_IDS, {2: {1}, 4: {5}, 3: set()}, leave_out_unheard=True).connected
     # one side's word is enough: 2 no longer hears 3, though 3 (stale) still said it hears 2
     assert not g.certify_heard(g.path(2), [1, 2], {1: set(), 2: {1}}).connected
 
