@@ -222,7 +222,8 @@ def test_replayed_and_old_sequence_numbers_are_dropped(net: Net) -> None:
     sub = raw.declare_subscriber(state_key(SWARM, 1), lambda s: captured.append(s.payload.to_bytes()))
     try:
         _publish_until(a, b, _state(1.0))
-        wait_for(lambda: captured)
+        # b's subscription may match before the raw one does: publish until the raw one has one too
+        wait_for(lambda: a.publish_state(_state(1.0)) and captured)
         a.publish_state(_state(2.0))
         latest = _arrived(b, 1, lambda m: m.pos_ned_m[0] == 2.0)
         old = captured[0]
