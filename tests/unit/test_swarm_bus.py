@@ -834,11 +834,12 @@ def test_with_a_command_key_only_tagged_commands_count_and_they_also_come_on_the
     try:
         land = W.encode(W.MissionCmdMsg(0, 99, 0.0, "land"), boot_id=coord.boot_id)
         rogue.sendto(land, group.a_addr)  # untagged, on the group ...
-        raw_zenoh.put(f"swarm/{SWARM}/cmd/mission", land)  # ... and on Zenoh
         rogue.sendto(sign_command(land, bytes(32), SWARM, time.time_ns() // 1_000_000), group.a_addr)  # another key
         old = sign_command(land, key, SWARM, time.time_ns() // 1_000_000 - 120_000)  # recorded 2 minutes ago
         rogue.sendto(old, group.a_addr)
-        wait_for(lambda: _dropped(a).get("unauthenticated", 0) >= 3 and _dropped(a).get("stale_command", 0) >= 1)
+        wait_for(lambda: _dropped(a).get("unauthenticated", 0) >= 2 and _dropped(a).get("stale_command", 0) >= 1)
+        # ... and on Zenoh (put until the raw session's route is up)
+        wait_for(lambda: raw_zenoh.put(f"swarm/{SWARM}/cmd/mission", land) or _dropped(a).get("unauthenticated", 0) >= 3)
         # the coordinator's own datagram, replayed at once: the sequence guard refuses it
         replay = sign_command(W.encode(replace(sent, seq=0), sender_id=0, boot_id=coord.boot_id, seq=1), key, SWARM,
                               time.time_ns() // 1_000_000)
