@@ -237,7 +237,9 @@ class ApplierProcess:
         if self.proc is None:
             return self.report
         self.send(op="stop")
-        got = self._read(timeout_s) if self.proc.poll() is None or self._buf else None
+        # read even if it has exited: a real-time applier prints its report and exits before this
+        # process gets to look (the pipe keeps the line; end of file returns None)
+        got = self._read(timeout_s)
         if isinstance(got, dict) and "applied" in got:
             self.report = got
         try:
