@@ -35,7 +35,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -432,19 +432,8 @@ class ControlStep:
         requested, plan, source = self._fallback(inp, pred, seen, coupled, offsets)
         filtered = self._filter(self._fallback_safety, inp, pred, seen, requested)
         t1 = self._clock.now()
-        return StepOutput(
-            command_vel_ned_m_s=np.asarray(filtered.vel_ned_m_s, dtype=float),
-            requested_vel_ned_m_s=np.asarray(requested, dtype=float),
-            plan_pos_ned_m=self._publishable_plan(pred, np.asarray(plan, dtype=float)),
-            source=source,
-            mpc_status="late",
-            mpc_iterations=0,
-            mpc_over_budget=True,
-            certificate=filtered.certificate,
-            mpc_s=0.0,
-            filter_s=t1 - t0,
-            state_now=(pred.pos_now, pred.vel_now),
-        )
+        return self._output(pred, np.asarray(filtered.vel_ned_m_s, dtype=float), requested, plan, source, filtered,
+                            "late", filter_s=t1 - t0, over_budget=True)
 
     def run(self, inp: StepInput) -> StepOutput:
         if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
@@ -486,19 +475,8 @@ class ControlStep:
         t2 = self._clock.now()
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)
         self._last_command = command
-        return StepOutput(
-            command_vel_ned_m_s=command,
-            requested_vel_ned_m_s=np.asarray(requested, dtype=float),
-            plan_pos_ned_m=self._publishable_plan(pred, np.asarray(plan, dtype=float)),
-            source=source,
-            mpc_status=result.status,
-            mpc_iterations=result.iterations,
-            mpc_over_budget=over_budget,
-            certificate=filtered.certificate,
-            mpc_s=mpc_s,
-            filter_s=t2 - t1,
-            state_now=(pred.pos_now, pred.vel_now),
-        )
+        return self._output(pred, command, requested, plan, source, filtered, result.status, filter_s=t2 - t1,
+                            iterations=result.iterations, over_budget=over_budget, mpc_s=mpc_s)
 
     def between(self, inp: StepInput) -> StepOutput:
         """A tick between MPC solves: the latest plan's command for now, slew-limited, through the
@@ -514,19 +492,7 @@ class ControlStep:
         t1 = self._clock.now()
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)
         self._last_command = command
-        return StepOutput(
-            command_vel_ned_m_s=command,
-            requested_vel_ned_m_s=np.asarray(requested, dtype=float),
-            plan_pos_ned_m=self._publishable_plan(pred, np.asarray(plan, dtype=float)),
-            source=source,
-            mpc_status="between",
-            mpc_iterations=0,
-            mpc_over_budget=False,
-            certificate=filtered.certificate,
-            mpc_s=0.0,
-            filter_s=t1 - t0,
-            state_now=(pred.pos_now, pred.vel_now),
-        )
+        return self._output(pred, command, requested, plan, source, filtered, "between", filter_s=t1 - t0)
 
     def _planned(self, inp: StepInput, pred: _Predicted, seen: NeighbourPicture
                  ) -> tuple[np.ndarray, np.ndarray, str]:
@@ -591,17 +557,23 @@ class ControlStep:
         t2 = self._clock.now()
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)
         self._last_command = command
+        return self._output(pred, command, requested, plan, inp.override_source, filtered, "none", filter_s=t2 - t1)
+
+    def _output(self, pred: _Predicted, command: np.ndarray, requested: Any, plan: Any, source: str, filtered: Any,
+                status: str, *, filter_s: float, iterations: int = 0, over_budget: bool = False,
+                mpc_s: float = 0.0) -> StepOutput:
+        """A filtered command as the step's output (every path but the hold builds it here)."""
         return StepOutput(
             command_vel_ned_m_s=command,
-            requested_vel_ned_m_s=requested,
-            plan_pos_ned_m=self._publishable_plan(pred, plan),
-            source=inp.override_source,
-            mpc_status="none",
-            mpc_iterations=0,
-            mpc_over_budget=False,
+            requested_vel_ned_m_s=np.asarray(requested, dtype=float),
+            plan_pos_ned_m=self._publishable_plan(pred, np.asarray(plan, dtype=float)),
+            source=source,
+            mpc_status=status,
+            mpc_iterations=iterations,
+            mpc_over_budget=over_budget,
             certificate=filtered.certificate,
-            mpc_s=0.0,
-            filter_s=t2 - t1,
+            mpc_s=mpc_s,
+            filter_s=filter_s,
             state_now=(pred.pos_now, pred.vel_now),
         )
 

@@ -348,27 +348,9 @@ def prepare_run(options: SimOptions, lab_layout: Any = None) -> RunPlan:
         res.release()
         launcher_res.release()
         raise
-    return RunPlan(
-        run_dir=run_dir,
-        ids=ids,
-        config_path=run_config,
-        world_path=world_path,
-        mavlink_port_base=mav_base,
-        agent_endpoints=endpoints,
-        launcher_endpoint=launcher_ep,
-        fc_urls=fc_urls,
-        swarm_name=final_cfg.swarm.name,
-        safety_distance_m=final_cfg.safety.safety_distance_m,
-        command_key_file=final_cfg.swarm.command_key_file,
-        rate_hz=final_cfg.control.rate_hz,
-        origin=origin,
-        start_ne_m=starts,
-        truth_prefix=run_dir / "truth" / "truth",
-        ready_file=run_dir / "mock.ready.json",
-        agent_log_dir=agent_log_dir,
-        reservation=res,
-        launcher_reservation=launcher_res,
-    )
+    return _run_plan(final_cfg, run_dir, ids, run_config, world_path, origin, starts, agent_log_dir,
+                     mavlink_port_base=mav_base, agent_endpoints=endpoints, launcher_endpoint=launcher_ep,
+                     fc_urls=fc_urls, reservation=res, launcher_reservation=launcher_res)
 
 
 def _prepare_lab_run(options: SimOptions, raw: dict[str, Any], overrides: dict[int, dict[str, Any]],
@@ -425,16 +407,24 @@ def _prepare_lab_run(options: SimOptions, raw: dict[str, Any], overrides: dict[i
     )
     run_config, final_cfg, starts, world_path = _write_run_files(raw, header, run_dir, config_path, ids, origin,
                                                                  False)
-    empty = ports_mod.PortReservation()
+    return _run_plan(final_cfg, run_dir, ids, run_config, world_path, origin, starts, agent_log_dir,
+                     mavlink_port_base=netlab.MAV_REMOTE_PORT_BASE,
+                     agent_endpoints={i: (lz.drones[i].get("listen") or [""])[0] for i in ids},
+                     launcher_endpoint=(lz.coordinator.get("listen") or [""])[0], fc_urls=fc_urls,
+                     reservation=ports_mod.PortReservation(), launcher_reservation=ports_mod.PortReservation(),
+                     lab_layout=layout, lab_zenoh=lz)
+
+
+def _run_plan(final_cfg: Any, run_dir: Path, ids: tuple[int, ...], run_config: Path, world_path: Path | None,
+              origin: tuple[float, float, float] | None, starts: Mapping[int, tuple[float, float]],
+              agent_log_dir: Path, **where: Any) -> RunPlan:
+    """A RunPlan: what every run takes from its written config and folder, plus `where` its
+    processes talk (ports, endpoints, FC URLs, the lab)."""
     return RunPlan(
         run_dir=run_dir,
         ids=ids,
         config_path=run_config,
         world_path=world_path,
-        mavlink_port_base=netlab.MAV_REMOTE_PORT_BASE,
-        agent_endpoints={i: ep for i, ep in ((i, (lz.drones[i].get("listen") or [""])[0]) for i in ids)},
-        launcher_endpoint=(lz.coordinator.get("listen") or [""])[0],
-        fc_urls=fc_urls,
         swarm_name=final_cfg.swarm.name,
         safety_distance_m=final_cfg.safety.safety_distance_m,
         command_key_file=final_cfg.swarm.command_key_file,
@@ -444,10 +434,7 @@ def _prepare_lab_run(options: SimOptions, raw: dict[str, Any], overrides: dict[i
         truth_prefix=run_dir / "truth" / "truth",
         ready_file=run_dir / "mock.ready.json",
         agent_log_dir=agent_log_dir,
-        reservation=empty,
-        launcher_reservation=ports_mod.PortReservation(),
-        lab_layout=layout,
-        lab_zenoh=lz,
+        **where,
     )
 
 
