@@ -14,21 +14,22 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# The real-autopilot tests (skipped without a SITL kit) mostly wait for real-time simulators:
-# they run beside the CPU-bound unit tests and then the protocol and deploy tests (single
-# processes, mostly waiting on real-time mocks and sockets); then the multi-process swarm flights
-# run alone (SITL, faults, and the network lab's, which fly two labs at once), so the whole suite
-# stays under 15 minutes on 2 cores.
+# The real-autopilot tests (skipped without a SITL kit) and the protocol and deploy tests (single
+# processes, about a third of a core: they mostly wait on real-time simulators and sockets) run
+# beside the CPU-bound unit tests; then the multi-process swarm flights run alone (SITL, faults,
+# and the network lab's, which fly two labs at once), so the whole suite stays under 15 minutes
+# on 2 cores.
 FLIGHTS := tests/sitl tests/faults tests/net
 test: $(STAMP)
-	@rm -f .real_autopilot.log; \
+	@rm -f .real_autopilot.log .light.log; \
 	$(PY) -m pytest -q -p no:cacheprovider tests/real_autopilot > .real_autopilot.log 2>&1 & real=$$!; \
-	$(PY) -m pytest -q tests/unit tests/runtime; unit=$$?; \
 	$(PY) -m pytest -q -p no:cacheprovider tests --ignore=tests/unit --ignore=tests/runtime \
-	    --ignore=tests/real_autopilot $(FLIGHTS:%=--ignore=%); light=$$?; \
+	    --ignore=tests/real_autopilot $(FLIGHTS:%=--ignore=%) > .light.log 2>&1 & light=$$!; \
+	$(PY) -m pytest -q tests/unit tests/runtime; unit=$$?; \
+	wait $$light; lightrc=$$?; echo "--- tests/protocol tests/deploy:"; cat .light.log; \
 	wait $$real; realrc=$$?; echo "--- tests/real_autopilot:"; cat .real_autopilot.log; \
 	$(PY) -m pytest -q -p no:cacheprovider $(FLIGHTS); rest=$$?; \
-	test $$unit -eq 0 -a $$light -eq 0 -a $$realrc -eq 0 -a $$rest -eq 0
+	test $$unit -eq 0 -a $$lightrc -eq 0 -a $$realrc -eq 0 -a $$rest -eq 0
 
 demo: $(STAMP)
 	$(VENV)/bin/swarm-sim --drones 5
