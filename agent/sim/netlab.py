@@ -8,6 +8,8 @@
   routers): the coordinator (the launcher's Zenoh side) and the Zenoh router(s) run here;
 * `<tag>-dN`: drone N's companion computer, `eth0` on the air at 10.0.1.N/16 and `fc0`, a
   separate clean link to its flight controller (10.201.N.2/24), as a serial cable would be;
+* `<tag>-r` (only when a scenario has `rogue:` events): a rogue host, `eth0` on the air at
+  ROGUE_ADDR/16 and nothing else, no keys and no certificates (agent.sim.rogue runs there);
 * `<tag>-fc`: the flight controllers (one `sitl-mock --count K`), one veth `fcN` per drone at
   10.201.N.1/24, forwarding off: no byte of the swarm bus can take the FC links.
 
@@ -38,6 +40,8 @@ FC_IF = "fc0"
 BRIDGE = "air0"
 AIR_PREFIX_LEN = 16
 GROUND_ADDRS = ("10.0.0.1", "10.0.0.2")
+#: The rogue host's address on the air (not in any drone's or the ground's range).
+ROGUE_ADDR = "10.0.2.66"
 #: The flight controllers' ports inside the lab (fixed: the namespaces are private).
 MAV_REMOTE_PORT_BASE = 14540
 MAV_LOCAL_PORT_BASE = 14580
@@ -62,9 +66,13 @@ class LabLayout:
     drone_ids: tuple[int, ...]
     #: Ground station addresses on the air: one, or two for two routers.
     ground_addr_count: int = 1
+    #: A rogue host on the air too (`rogue_ns`, ROGUE_ADDR); it is none of `hosts`: the
+    #: scenario's impairments leave it alone.
+    rogue: bool = False
 
     @staticmethod
-    def new(drone_ids: Sequence[int], ground_addr_count: int = 1, pid: int | None = None) -> "LabLayout":
+    def new(drone_ids: Sequence[int], ground_addr_count: int = 1, pid: int | None = None,
+            rogue: bool = False) -> "LabLayout":
         ids = tuple(sorted(int(i) for i in drone_ids))
         if not ids or ids[0] < 1 or ids[-1] > MAX_DRONE_ID:
             raise LabError(f"the lab takes drone ids 1..{MAX_DRONE_ID}, got {list(ids)}")
@@ -72,7 +80,7 @@ class LabLayout:
             n = next(_counter)
         pid = os.getpid() if pid is None else pid
         tag = f"{PREFIX}{pid}" if n == 1 else f"{PREFIX}{pid}n{n}"
-        return LabLayout(tag, ids, ground_addr_count)
+        return LabLayout(tag, ids, ground_addr_count, rogue)
 
     # --- names ---------------------------------------------------------------------------
     @property
@@ -87,6 +95,10 @@ class LabLayout:
     def fc_ns(self) -> str:
         return f"{self.tag}-fc"
 
+    @property
+    def rogue_ns(self) -> str:
+        return f"{self.tag}-r"
+
     def drone_ns(self, drone_id: int) -> str:
         return f"{self.tag}-d{drone_id}"
 
@@ -100,7 +112,8 @@ class LabLayout:
 
     @property
     def namespaces(self) -> tuple[str, ...]:
-        return (self.air_ns, self.ground_ns, *(self.drone_ns(i) for i in self.drone_ids), self.fc_ns)
+        rogue = (self.rogue_ns,) if self.rogue else ()
+        return (self.air_ns, self.ground_ns, *(self.drone_ns(i) for i in self.drone_ids), self.fc_ns, *rogue)
 
     # --- addresses -----------------------------------------------------------------------
     @property
@@ -145,6 +158,12 @@ def setup_batches(layout: LabLayout) -> list[tuple[str | None, list[str]]]:
             f"link set dev {port} master {BRIDGE}",
             f"link set dev {port} up",
         ]
+    if layout.rogue:
+        air += [
+            f"link add name rogue type veth peer name {AIR_IF} netns {layout.rogue_ns}",
+            f"link set dev rogue master {BRIDGE}",
+            "link set dev rogue up",
+        ]
     out.append((layout.air_ns, air))
     fc = ["link set dev lo up"]
     for i in layout.drone_ids:
@@ -161,6 +180,9 @@ def setup_batches(layout: LabLayout) -> list[tuple[str | None, list[str]]]:
         if h != GROUND:
             lines += [f"addr add {layout.fc_drone_addr(int(h))}/24 dev {FC_IF}", f"link set dev {FC_IF} up"]
         out.append((layout.host_ns(h), lines))
+    if layout.rogue:
+        out.append((layout.rogue_ns, ["link set dev lo up", f"addr add {ROGUE_ADDR}/{AIR_PREFIX_LEN} dev {AIR_IF}",
+                                      f"link set dev {AIR_IF} up", f"route add 224.0.0.0/4 dev {AIR_IF}"]))
     return out
 
 

@@ -38,7 +38,9 @@ from agent.sim import netlab
 from agent.sim import netlab_report as nr
 from agent.sim import runreport as rr
 from agent.sim.launcher import _child_env, _Run, mock_argv
+from agent.sim import netlab_rogue
 from agent.sim.netlab_apply import APPLY_RT_PRIORITY, ApplyJob
+from agent.sim.netlab_rogue import CpuSeries, RogueRunner
 from agent.sim.netlab_scenario import GROUND, Scenario, ScenarioError, parse_scenario
 from agent.sim.netlab_zenoh import MODES
 from agent.sim.processes import Child, _make_preexec
@@ -97,12 +99,15 @@ def run_lab(options: SimOptions) -> rr.Summary:
     if reason is not None:
         raise SimError(f"--net lab: {reason}")
     routers = {"peer": 0, "radio": 0, "client": 1, "client2": 2}[options.net_zenoh]
+    ids = tuple(range(1, _drone_count(options) + 1))
+    scenario = load_scenario(options.net_scenario, ids)
     try:
-        layout = netlab.LabLayout.new(range(1, _drone_count(options) + 1), ground_addr_count=max(1, routers))
+        layout = netlab.LabLayout.new(ids, ground_addr_count=max(1, routers), rogue=scenario.needs_rogue)
     except netlab.LabError as e:
         raise SimError(str(e)) from None
     plan = prepare_run(options, lab_layout=layout)
-    scenario = load_scenario(options.net_scenario, plan.ids)
+    if plan.ids != ids:
+        scenario = load_scenario(options.net_scenario, plan.ids)
     if scenario.needs_routers > routers:
         raise SimError(f"{scenario.source}: kill_router {scenario.needs_routers} needs --net-zenoh "
                        f"{'client' if scenario.needs_routers == 1 else 'client2'} (this run: {options.net_zenoh})")
@@ -309,7 +314,15 @@ class LabRun(_Run):
         self.layout: netlab.LabLayout = plan.lab_layout
         self.lz = plan.lab_zenoh
         self.scenario = scenario
-        self.applier = ApplierProcess(ApplyJob(self.layout, scenario, self.t0), plan.run_dir, options.python)
+        net_events, rogue_events = scenario.split_rogue()
+        self.applier = ApplierProcess(ApplyJob(self.layout, net_events, self.t0), plan.run_dir, options.python)
+        self.rogue: RogueRunner | None = None
+        if rogue_events.events:
+            sm = self.lz.coordinator.get("state_multicast")
+            group = "" if sm is None else f"{sm.get('group', '224.0.0.225')}:{sm.get('port', 7449)}"
+            self.rogue = RogueRunner(rogue_events, self.layout, plan.run_dir, options.python, plan.swarm_name,
+                                     plan.ids, group, _child_env())
+        self.cpu = CpuSeries()
         self.sampler = AirSampler(self.t0)
         self.routers: dict[int, Child] = {}
         self.mission_start: float | None = None
@@ -386,6 +399,11 @@ class LabRun(_Run):
         pids: dict[Any, int | None] = {GROUND: None}
         pids.update({i: c.pid for i, c in self.agents.items()})
         self.sampler.start(pids)
+        self.cpu.start({i: c.pid for i, c in self.agents.items()})
+        if self.rogue is not None:
+            assert self.sup is not None
+            for due in self.rogue.clock.launch(time.monotonic()):
+                self.rogue._fire(self.sup, due)
 
     def _on_launcher_tick(self, now: float, status: Any, views: Mapping[int, Any]) -> None:
         while self._phases_seen < len(self.phases):
@@ -393,6 +411,8 @@ class LabRun(_Run):
             self._phases_seen += 1
             if self.mission_start is None:
                 self.mission_start = ph.start_mono_s
+                if self.rogue is not None:
+                    self.rogue.clock.mission_started(ph.start_mono_s)
                 self.applier.send(op="mission", t=ph.start_mono_s)
                 self.applier.send(op="snapshot", label="mission_start")
                 self._mark_kinds("mission_start")
@@ -401,9 +421,17 @@ class LabRun(_Run):
                                    if self.scenario.events else ""))
             self.applier.send(op="step", index=ph.step_index, kind=ph.name.split()[0], phase=ph.name,
                               t=ph.start_mono_s)
+            if self.rogue is not None:
+                self.rogue.clock.step_started(ph.step_index, ph.name.split()[0], ph.name, ph.start_mono_s)
+        if self.rogue is not None and self.sup is not None:
+            self.rogue.poll(self.sup, now)
 
     def _shutdown(self) -> None:
         self.fly_end = time.monotonic()
+        if self.rogue is not None:
+            self.rogue.stop()  # its report first: the agents' shutdown is no part of an attack
+        self.cpu.sample()
+        self.cpu.stop()
         self._mark_kinds("end")
         self.sampler.sample()
         self.sampler.stop()
@@ -470,7 +498,7 @@ class LabRun(_Run):
             vals = [a[key] for a in ages.values() if a.get(key) is not None]
             return max(vals) if vals else None
 
-        return rr.json_clean({
+        section = rr.json_clean({
             "lab": {"tag": self.layout.tag, "zenoh": self.o.net_zenoh, "hosts": {str(h): self.layout.host_addrs(h)
                                                                                  for h in self.layout.hosts},
                     "air_interface": netlab.AIR_IF, "routers": sorted(self.routers)},
@@ -502,6 +530,34 @@ class LabRun(_Run):
             "neighbour_age_p50_ms": {"judged": worst("arrival_judged_p50_ms"), "true": worst("true_p50_ms"),
                                      "at_use": worst("judged_p50_ms")},
         })
+        section["agents"] = rr.json_clean(self._agents_section(stats))
+        if self.rogue is not None:
+            section["lab"]["rogue"] = {"namespace": self.layout.rogue_ns, "address": netlab.ROGUE_ADDR}
+        return section
+
+    def _agents_section(self, stats: Mapping[int, rr.AgentLoopStats]) -> dict[str, Any]:
+        """Per agent: drops by reason and class, deadline misses, CPU from /proc over the flight,
+        before the first attack and over each attack; the rogue's reports beside them."""
+        reports = self.rogue.reports() if self.rogue is not None else []
+        attacks = [(r["event"], r["attack_start_s"], r["attack_end_s"]) for r in reports
+                   if isinstance(r.get("attack_start_s"), float) and isinstance(r.get("attack_end_s"), float)]
+        start = self.mission_start if self.mission_start is not None else self.t0
+        end = self.fly_end if self.fly_end is not None else time.monotonic()
+        first = min((a[1] for a in attacks), default=end)
+        cpu = {}
+        for i in self.plan.ids:
+            row: dict[str, float | None] = {"flight": self.cpu.share(i, start, end),
+                                            "before_attack": self.cpu.share(i, start, first) if attacks else None}
+            for ev, a0, a1 in attacks:
+                row[f"attack_{ev}"] = self.cpu.share(i, a0, a1)
+            cpu[i] = row
+        out = netlab_rogue.rogue_section(reports, {i: s.raw for i, s in stats.items()}, self.exited_agents, cpu,
+                                         self.rogue.errors if self.rogue is not None else ())
+        if self.rogue is None:
+            out.pop("reports")
+        for err in out["errors"]:
+            self.reasons.append(f"network lab: {err}")
+        return out
 
 
 __all__ = ["AirSampler", "ApplierProcess", "LabRun", "child_main", "load_scenario", "run_lab"]

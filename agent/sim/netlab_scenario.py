@@ -8,6 +8,7 @@
       - {at_s: 25, for_s: 15, partition: [[ground, 1, 2], [3, 4, 5]]}
       - {step: move, after_s: 2, for_s: 10, dark: {hosts: [3]}}
       - {at_s: 30, kill_router: 1}
+      - {step: move, for_s: 20, rogue: {mode: fuzz, count: 10000, rate_hz: 1000, targets: [2]}}
 
 An event has one trigger: `at: launch` (before any process starts), `at_s: T` (T s after the
 mission starts: the coordinator's takeoff), or `step: S` (when mission step S begins: a kind
@@ -30,7 +31,9 @@ from typing import Any, Mapping, Sequence
 GROUND = "ground"
 Host = int | str  # a drone id or "ground"
 
-ACTIONS = ("loss", "rate", "partition", "dark", "medium", "kill_router")
+ACTIONS = ("loss", "rate", "partition", "dark", "medium", "kill_router", "rogue")
+#: The rogue host's attacks (agent.sim.rogue).
+ROGUE_MODES = ("listen", "fuzz", "flood", "spoof", "replay")
 TRIGGERS = ("at", "at_s", "step")
 #: tc tbf queue (latency) when a rate cap gives none: about what a radio modem buffers.
 DEFAULT_QUEUE_MS = 100.0
@@ -98,7 +101,23 @@ class KillRouter:
     router: int  # 1 or 2
 
 
-Action = Loss | Rate | Partition | Dark | Medium | KillRouter
+@dataclass(frozen=True, slots=True)
+class Rogue:
+    """The rogue host (one more namespace on the air, no keys, no certificates) runs
+    agent.sim.rogue: it listens `listen_s`, then attacks in `mode` until `count` shots are sent
+    or the event's `for_s` is over (either must be given for an attack)."""
+
+    mode: str
+    listen_s: float = 5.0
+    count: int | None = None
+    rate_hz: float = 1000.0
+    targets: tuple[int, ...] = ()  # () = every drone
+    ahead_of: int | None = None
+    ahead_m: float = 2.0
+    seed: int = 1
+
+
+Action = Loss | Rate | Partition | Dark | Medium | KillRouter | Rogue
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,6 +150,16 @@ class Scenario:
         """The most routers a `kill_router` event names (0: none)."""
         return max((e.action.router for e in self.events if isinstance(e.action, KillRouter)), default=0)
 
+    @property
+    def needs_rogue(self) -> bool:
+        return any(isinstance(e.action, Rogue) for e in self.events)
+
+    def split_rogue(self) -> tuple["Scenario", "Scenario"]:
+        """(the network events, the rogue's events), each keeping its events' indexes."""
+        net = tuple(e for e in self.events if not isinstance(e.action, Rogue))
+        rogue = tuple(e for e in self.events if isinstance(e.action, Rogue))
+        return Scenario(net, self.name, self.source), Scenario(rogue, self.name, self.source)
+
 
 def describe_action(a: Action) -> str:
     def hosts(hs: Sequence[Host]) -> str:
@@ -146,6 +175,10 @@ def describe_action(a: Action) -> str:
         return f"dark {hosts(a.hosts)}"
     if isinstance(a, Medium):
         return f"medium {a.kbit_s:g} kbit/s"
+    if isinstance(a, Rogue):
+        how = f" {a.count}" if a.count is not None else ""
+        on = f" on {hosts(a.targets)}" if a.targets else ""
+        return f"rogue {a.mode}{how} at {a.rate_hz:g}/s{on}" if a.mode != "listen" else "rogue listen"
     return f"kill router {a.router}"
 
 
@@ -281,6 +314,8 @@ def _parse_event(e: Any, n: int, ids: tuple[int, ...], source: str) -> Event:
         if isinstance(burst, bool) or not isinstance(burst, int) or not 1500 <= burst <= 10_000_000:
             raise ScenarioError(f"{aw}.burst_bytes: an integer in [1500, 10000000] (got {burst!r})")
         action = Medium(_num(_req(body, "kbit_s", aw), f"{aw}.kbit_s", lo=8.0, hi=10_000_000.0), burst)
+    elif a == "rogue":
+        action = _parse_rogue(body, aw, ids, for_s)
     else:
         r = body
         if isinstance(r, bool) or r not in (1, 2):
@@ -289,6 +324,38 @@ def _parse_event(e: Any, n: int, ids: tuple[int, ...], source: str) -> Event:
             raise ScenarioError(f"{where}.for_s: a killed router stays dead (no for_s)")
         action = KillRouter(int(r))
     return Event(n, trigger, action, for_s)
+
+
+def _parse_rogue(body: Any, aw: str, ids: tuple[int, ...], for_s: float | None) -> Rogue:
+    _mapping(body, aw, ("mode", "listen_s", "count", "rate_hz", "targets", "ahead_of", "ahead_m", "seed"))
+    mode = _req(body, "mode", aw)
+    if mode not in ROGUE_MODES:
+        raise ScenarioError(f"{aw}.mode: one of {', '.join(ROGUE_MODES)} (got {mode!r})")
+    count = body.get("count")
+    if count is not None and (isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 10**9):
+        raise ScenarioError(f"{aw}.count: an integer in [1, 1000000000] (got {count!r})")
+    if mode != "listen" and count is None and for_s is None:
+        raise ScenarioError(f"{aw}: an attack needs count or the event's for_s (how long it lasts)")
+    targets: tuple[int, ...] = ()
+    if "targets" in body:
+        raw = _hosts(body["targets"], ids, f"{aw}.targets")
+        if any(t == GROUND for t in raw):
+            raise ScenarioError(f"{aw}.targets: drone ids only")
+        targets = tuple(int(t) for t in raw)
+    ahead = body.get("ahead_of")
+    if ahead is not None:
+        ahead = _host(ahead, ids, f"{aw}.ahead_of")
+        if ahead == GROUND:
+            raise ScenarioError(f"{aw}.ahead_of: a drone id")
+        if targets and ahead == targets[0]:
+            raise ScenarioError(f"{aw}.ahead_of: another drone than the one spoofed (targets[0])")
+    seed = body.get("seed", 1)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ScenarioError(f"{aw}.seed: an integer (got {seed!r})")
+    return Rogue(mode, _num(body.get("listen_s", 5.0), f"{aw}.listen_s", lo=0.0, hi=3600.0), count,
+                 _num(body.get("rate_hz", 1000.0), f"{aw}.rate_hz", gt=0.0, hi=100_000.0), targets,
+                 None if ahead is None else int(ahead), _num(body.get("ahead_m", 2.0), f"{aw}.ahead_m", lo=0.0,
+                                                             hi=100.0), seed)
 
 
 def _mapping(body: Any, where: str, allowed: Sequence[str]) -> None:
@@ -405,7 +472,7 @@ class NetState:
 
     def apply(self, due: Due) -> "NetState":
         kept = tuple(e for e in self.active if e.index != due.event.index)
-        if due.revert or isinstance(due.event.action, KillRouter):
+        if due.revert or isinstance(due.event.action, (KillRouter, Rogue)):
             return NetState(kept)
         return NetState(kept + (due.event,))
 

@@ -324,11 +324,12 @@ def _key_id(dest: str) -> int | None:
 
 def fuzz_dests(target_ids: Sequence[int], group: bool) -> list[str]:
     """Every destination the issue names for these targets: their state and health keys, both
-    command keys, the seen queryable and (radio deployment) the group."""
-    out = [DEST_STATE.format(id=i) for i in target_ids] + [DEST_HEALTH.format(id=i) for i in target_ids]
-    out += [DEST_REFERENCE, DEST_MISSION, DEST_SEEN]
+    command keys, the seen queryable and (radio deployment) the group, which then carries the
+    states and health: it gets as many shots as the state and health keys together."""
+    keys = [DEST_STATE.format(id=i) for i in target_ids] + [DEST_HEALTH.format(id=i) for i in target_ids]
+    out = keys + [DEST_REFERENCE, DEST_MISSION, DEST_SEEN]
     if group:
-        out.append(DEST_GROUP)
+        out += [DEST_GROUP] * len(keys)
     return out
 
 
@@ -383,3 +384,41 @@ def due_count(elapsed_s: float, rate_hz: float, sent: int, limit: int | None = N
     if limit is not None:
         want = min(want, limit)
     return max(0, want - sent)
+
+
+def commands_tagged(corpus: Sequence[Sample]) -> bool | None:
+    """Whether the recorded commands carry the swarm's command tag (agent.command_auth: 24 bytes
+    after the message); None when no command was heard."""
+    from agent.command_auth import TRAILER_BYTES
+
+    seen = None
+    for s in corpus:
+        if msg_type(s.payload) not in _COMMAND_TYPES or len(s.payload) < wire.HEADER_SIZE:
+            continue
+        try:
+            wire.decode(None, s.payload, (wire.COORDINATOR_ID,))
+            return False
+        except wire.WireError as e:
+            if e.reason != "trailing_bytes":
+                continue
+        try:
+            wire.decode(None, s.payload[:-TRAILER_BYTES], (wire.COORDINATOR_ID,))
+            seen = True
+        except wire.WireError:
+            continue
+    return seen
+
+
+def latest_states(corpus: Sequence[Sample], swarm_ids: Sequence[int]) -> dict[int, wire.StateMsg]:
+    """The newest well-formed state heard from each drone (highest seq of its newest boot)."""
+    out: dict[int, wire.StateMsg] = {}
+    for s in corpus:
+        if msg_type(s.payload) != MsgType.STATE:
+            continue
+        try:
+            m = wire.decode(None, s.payload, swarm_ids, expect=MsgType.STATE)
+        except wire.WireError:
+            continue
+        assert isinstance(m, wire.StateMsg)
+        out[m.sender_id] = m  # in the order heard: the last one wins
+    return out

@@ -197,3 +197,47 @@ def test_partition_cut_sets_and_unnamed_hosts():
     assert p.cut_from(1) == {3, 4, 5} and p.cut_from(3) == {1, 2, 4, 5}
     assert p.cut_from(GROUND) == frozenset()  # in no group: keeps every link
     assert Dark((1,)) != Rate((1,), 128)
+
+
+# ----------------------------------------------------------------------------- the rogue host
+def test_a_rogue_event_is_parsed_and_kept_apart_from_the_network_events() -> None:
+    from agent.sim.netlab_scenario import Rogue
+
+    raw = {"events": [{"at": "launch", "loss": {"hosts": "all", "pct": 5}},
+                      {"step": "move", "for_s": 20, "rogue": {"mode": "fuzz", "count": 10000, "rate_hz": 1000,
+                                                              "targets": [2], "seed": 7}},
+                      {"at_s": 40, "rogue": {"mode": "spoof", "count": 500, "rate_hz": 50, "targets": [2],
+                                             "ahead_of": 1}}]}
+    sc = parse_scenario(raw, [1, 2, 3])
+    assert sc.needs_rogue
+    fuzz = sc.events[1].action
+    assert fuzz == Rogue("fuzz", 5.0, 10000, 1000.0, (2,), None, 2.0, 7)
+    assert sc.events[1].describe() == "rogue fuzz 10000 at 1000/s on 2"
+    net, rogue = sc.split_rogue()
+    assert [e.index for e in net.events] == [0] and [e.index for e in rogue.events] == [1, 2]
+    assert not net.needs_rogue and not parse_scenario({"events": raw["events"][:1]}, [1, 2, 3]).needs_rogue
+
+
+@pytest.mark.parametrize("body, message", [
+    ({"mode": "sing"}, "events[0].rogue.mode: one of listen, fuzz, flood, spoof, replay (got 'sing')"),
+    ({"mode": "fuzz"}, "events[0].rogue: an attack needs count or the event's for_s"),
+    ({"mode": "fuzz", "count": 0}, "events[0].rogue.count: an integer in [1, 1000000000] (got 0)"),
+    ({"mode": "fuzz", "count": 5, "targets": [9]}, "events[0].rogue.targets[0]: 9 is not a host"),
+    ({"mode": "spoof", "count": 5, "targets": [2], "ahead_of": 2}, "events[0].rogue.ahead_of: another drone"),
+    ({"mode": "fuzz", "count": 5, "rate_hz": 0}, "events[0].rogue.rate_hz: must be > 0 (got 0)"),
+    ({"mode": "fuzz", "count": 5, "colour": 1}, "events[0].rogue.colour: unknown key"),
+])
+def test_a_bad_rogue_event_is_named(body, message) -> None:
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario({"events": [{"at_s": 1, "rogue": body}]}, [1, 2, 3], "s.yaml")
+    assert message in str(e.value)
+
+
+def test_a_rogue_event_changes_no_host_rules() -> None:
+    sc = parse_scenario({"events": [{"at_s": 1, "for_s": 5, "rogue": {"mode": "flood", "rate_hz": 10000}}]}, [1, 2])
+    clock = ScenarioClock(sc)
+    clock.mission_started(0.0)
+    state = NetState()
+    for d in clock.due(10.0):
+        state = state.apply(d)
+    assert state.active == () and state.host(1) == HostNet()

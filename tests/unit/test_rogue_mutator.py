@@ -161,3 +161,21 @@ def test_an_id_change_on_a_key_is_an_id_mismatch(kind: str) -> None:
     shot = rm.Shot("agent/2/state", rm.mutate(_state(2, 5), kind, random.Random(1), IDS), kind, None, False)
     assert _decode_reason(shot) == "id_mismatch"
     assert rm.expected_reason(kind, shot.payload, shot.dest, IDS, False) == ("id_mismatch", True)
+
+
+def test_tagged_commands_are_told_from_plain_ones() -> None:
+    from agent.command_auth import sign_command
+
+    t = rm.template_payloads(IDS)
+    plain = [rm.Sample(rm.DEST_MISSION, t[MsgType.MISSION_CMD])]
+    tagged = [rm.Sample(rm.DEST_GROUP, sign_command(t[MsgType.REFERENCE], b"k" * 32, "demo", 123))]
+    assert rm.commands_tagged(plain) is False
+    assert rm.commands_tagged(tagged) is True
+    assert rm.commands_tagged(_corpus()[:3]) is None
+
+
+def test_the_latest_state_of_each_drone_is_the_last_heard() -> None:
+    c = [rm.Sample(rm.DEST_GROUP, _state(1, 5)), rm.Sample(rm.DEST_GROUP, _state(1, 6)),
+         rm.Sample(rm.DEST_GROUP, b"SW garbage"), rm.Sample("agent/2/state", _state(2, 9))]
+    got = rm.latest_states(c, IDS)
+    assert sorted(got) == [1, 2] and got[1].seq == 6 and got[2].seq == 9
