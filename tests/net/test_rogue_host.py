@@ -1,0 +1,161 @@
+"""A rogue host on the air while a swarm flies (issue 23 items 1 and 3), judged on ground truth.
+
+One flight: 3 drones fly the demo mission in the network lab as deployed on one shared radio
+(`--net-zenoh radio`, control.rate_hz 50), with one more host on the air that nobody invited
+(agent.sim.rogue: no keys, no certificates; a Zenoh peer found by multicast scouting and a plain
+socket on the state group). During the first formation it listens 3 s, then sends 10 000
+mutations of what it heard at 1000/s on every drone's state and health keys, both command keys,
+the seen queryable and the state group; during the change to a line it listens 2 s and then
+sends 300 well-formed states claiming drone 2's id (seq jumped, every other one a new boot id),
+2 m ahead of drone 1, at 50/s.
+
+`test_the_swarm_survives_and_counts_the_rogues_garbage` holds on main today: no agent crashes,
+every shot that must be refused is counted by the agents in its reason class (frame garbage on
+the group; every command, refused on its tag), every drone lands.
+
+`test_nobody_is_locked_out_the_mission_completes_and_the_swarm_stays_safe` needs the state
+authentication of issue 23 (per-drone keys, `swarm.state_keys_dir`, written by the lab's radio
+mode once it has them): it is skipped, with that reason and this flight's figures, while the
+lab's run config has no state keys. On main (2026-12-25) the fuzz's new boot ids and live ids
+took over the sequence guard: 28 697 of the real drones' states dropped as `old_boot`, 32
+neighbour-lost events, steps 2-4 timed out, min true separation 0.95 m (safety 1.5 m).
+
+The mission is the demo's with `step_timeout_s: 40` (the demo leaves the 60 s default), so a
+locked-out swarm on main costs the suite at most 3 x 40 s of timed-out steps.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from agent.sim.launcher import SimOptions, run_sim
+
+REPO = Path(__file__).resolve().parents[2]
+MISSION = REPO / "config" / "missions" / "default.yaml"
+RATE_HZ = 50.0
+DRONES = 3
+FUZZ_COUNT = 10_000
+SPOOF_COUNT = 300
+
+pytestmark = [pytest.mark.net]
+
+SCENARIO = {
+    "name": "rogue-fuzz-then-spoof",
+    "events": [
+        {"step": "form", "nth": 1, "for_s": 20,
+         "rogue": {"mode": "fuzz", "listen_s": 3, "count": FUZZ_COUNT, "rate_hz": 1000, "seed": 23}},
+        {"step": "form", "nth": 2, "for_s": 12,
+         "rogue": {"mode": "spoof", "listen_s": 2, "count": SPOOF_COUNT, "rate_hz": 50, "targets": [2],
+                   "ahead_of": 1}},
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("rogue")
+    mission = yaml.safe_load(MISSION.read_text())
+    mission["step_timeout_s"] = 40.0
+    mission_path = tmp / "mission.yaml"
+    mission_path.write_text(yaml.safe_dump(mission, sort_keys=False))
+    cfg = yaml.safe_load((REPO / "config" / "swarm.yaml").read_text())
+    cfg["control"]["rate_hz"] = RATE_HZ
+    config = tmp / "swarm.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    scen = tmp / "rogue.yaml"
+    scen.write_text(yaml.safe_dump(SCENARIO))
+    s = run_sim(SimOptions(drones=DRONES, mission=mission_path, config=config, headless=True, run_dir=tmp / "run",
+                           timeout_s=300.0, net="lab", net_zenoh="radio", net_scenario=scen))
+    ag = s.network.get("agents") or {}
+    print(json.dumps({"min_separation_m": s.min_separation_m, "pair": s.min_separation_pair,
+                      "violations": s.separation_violations, "mission_completed": s.mission_completed,
+                      "neighbour_lost_events": s.network.get("neighbour_lost_events"),
+                      "dropped_total": ag.get("dropped_total"), "by_class": ag.get("dropped_total_by_class"),
+                      "agents": {i: {k: a.get(k) for k in ("in_flight_deadline_miss_ratio", "cpu_share_of_core",
+                                                           "exit_code")} for i, a in (ag.get("agents") or {}).items()},
+                      "rogue": [{k: r.get(k) for k in ("action", "sent", "achieved_rate_hz", "commands_tagged",
+                                                        "expected_classes", "send_errors", "error")}
+                                for r in ag.get("reports") or []],
+                      "run": s.run_dir}, indent=1, default=str))
+    return s
+
+
+def _reports(s) -> dict[str, dict]:
+    reps = {r["action"].split()[1]: r for r in s.network["agents"]["reports"]}
+    for mode, r in reps.items():
+        assert "error" not in r, (mode, r.get("error"))
+    return reps
+
+
+def _shots(report: dict, dests: tuple[str, ...], cls: str) -> int:
+    return sum(int((report["expected_classes"].get(d) or {}).get(cls, 0)) for d in dests)
+
+
+@pytest.mark.timeout(480)
+def test_the_swarm_survives_and_counts_the_rogues_garbage(flight) -> None:
+    s = flight
+    reps = _reports(s)
+    fuzz, spoof = reps["fuzz"], reps["spoof"]
+    # the rogue did what it was told, at about the rate asked (it runs beside 3 real-time agents)
+    assert fuzz["sent_total"] == FUZZ_COUNT, fuzz["sent"]
+    assert fuzz["achieved_rate_hz"] > 500, fuzz["achieved_rate_hz"]
+    assert fuzz["heard"].get("group", 0) > 50 and fuzz["commands_tagged"] is True, fuzz["heard"]
+    assert spoof["sent_by_kind"].get("spoof") == SPOOF_COUNT, spoof
+    # zero crashes: every agent ran to the end and exited cleanly
+    ag = s.network["agents"]
+    assert not s.agents_exited_early, s.agents_exited_early
+    assert ag["crashed"] == [] and all(rc == 0 for rc in s.agent_exit_codes.values()), s.agent_exit_codes
+    # every bad message counted by reason class. Every agent hears every datagram on the group;
+    # one claiming a drone's own id is not looked at by that drone (so K-1 .. K receivers); every
+    # command is refused on its tag (radio mode has a command key) by all K.
+    k = DRONES
+    got = ag["dropped_total_by_class"]
+    cmd_shots = _shots(fuzz, ("cmd/reference", "cmd/mission"), "auth") + _shots(fuzz, ("group",), "auth")
+    assert cmd_shots > 1000
+    # (+ the spoof's and the value mutations' states where states are authenticated: those are refused on
+    # their tag too)
+    auth_extra = k * (_shots(fuzz, ("group",), "value") + _shots(fuzz, ("group",), "any") + 2 * SPOOF_COUNT)
+    assert 0.8 * k * cmd_shots <= got["auth"] <= 1.05 * k * cmd_shots + auth_extra, (got, cmd_shots)
+    frame_shots = _shots(fuzz, ("group",), "frame")
+    assert frame_shots > 1000
+    # bit flips on the group may also break a frame: they widen the upper bound
+    frame_max = 1.05 * k * (frame_shots + _shots(fuzz, ("group",), "any"))
+    assert 0.8 * (k - 1) * frame_shots <= got["frame"] <= frame_max, (got, frame_shots)
+    # per agent too: nobody left the rogue's garbage uncounted
+    for i, a in ag["agents"].items():
+        assert a["dropped_by_class"]["frame"] >= 0.8 * frame_shots * (k - 1) / k, (i, a["dropped"])
+        assert a["dropped_by_class"]["auth"] >= 0.8 * cmd_shots, (i, a["dropped"])
+    # every drone ended on the ground (the agents' own landing; whether the mission completed is
+    # the next test's: on main the forged boot ids lock drones out)
+    assert s.all_landed, s.landed
+
+
+@pytest.mark.timeout(480)
+def test_nobody_is_locked_out_the_mission_completes_and_the_swarm_stays_safe(flight) -> None:
+    s = flight
+    run_cfg = yaml.safe_load((Path(s.run_dir) / "swarm.yaml").read_text())
+    if not (run_cfg.get("swarm") or {}).get("state_keys_dir"):
+        ag = s.network["agents"]
+        pytest.skip("needs the state authentication of issue 23 (swarm.state_keys_dir, per-drone keys; the lab's "
+                    "radio mode sets it once it exists). This flight without it: min true separation "
+                    f"{s.min_separation_m:.2f} m (safety {s.safety_distance_m} m), {s.separation_violations} "
+                    f"violations, mission completed {s.mission_completed}, neighbour-lost events "
+                    f"{s.network.get('neighbour_lost_events')}, sequence-guard drops "
+                    f"{ {r: n for r, n in ag['dropped_total'].items() if r in ('replayed', 'old_boot')} }")
+    _reports(s)
+    ag = s.network["agents"]
+    # every forged or mutated state is refused on its tag before the sequence guard sees it: no
+    # real drone's state is dropped as an old boot (a drone does not restart in flight), nobody
+    # is lost, and the forgeries are counted
+    assert ag["dropped_total"].get("old_boot", 0) == 0, ag["dropped_total"]
+    assert s.network["neighbour_lost_events"] == 0, s.network["neighbour_events"]
+    assert ag["dropped_total"].get("unauthenticated", 0) >= (DRONES - 1) * SPOOF_COUNT * 0.8, ag["dropped_total"]
+    # judged on ground truth: never below the safety distance, nobody collided
+    assert s.collisions == 0, s.failure_reasons
+    assert s.separation_violations == 0, (s.min_separation_m, s.min_separation_pair, s.min_separation_time_s)
+    assert s.min_separation_m is not None and s.min_separation_m >= s.safety_distance_m
+    assert s.mission_completed and s.all_landed, s.failure_reasons
