@@ -2,8 +2,9 @@
 
 Each run is one `swarm-sim --net lab` flight (3 drones by default, the demo mission, control.rate_hz
 50, `--net-zenoh radio` as deployed on one shared radio, or `--zenoh peer`) with the rogue host of
-the lab (agent.sim.rogue) attacking during the first formation and the move: a baseline without
-the rogue, then fuzz (100 000 payloads at 2000/s), flood (10 000 msg/s on each of a live
+the lab (agent.sim.rogue) listening during the takeoff and attacking from about the first formation
+on (the demo mission flies about 55 s): a baseline without the rogue, then fuzz (100 000 payloads
+at 4000/s asked; the report says what it reached), flood (10 000 msg/s on each of a live
 neighbour's state key, cmd/reference, cmd/mission and the group), spoof (well-formed states
 claiming drone 2's id, 2 m ahead of drone 1, 50/s for 20 s), replay (recorded authentic bytes at
 500/s). Per run: min true separation, samples below the safety distance, mission completed, the
@@ -55,13 +56,13 @@ class Attack:
 
 ATTACKS: tuple[Attack, ...] = (
     Attack("baseline", None, note="no rogue (the reference for deadline misses and CPU)"),
-    Attack("fuzz", {"mode": "fuzz", "listen_s": 8, "count": 100_000, "rate_hz": 2000, "seed": 23}, for_s=70,
+    Attack("fuzz", {"mode": "fuzz", "listen_s": 6, "count": 100_000, "rate_hz": 4000, "seed": 23}, for_s=40,
            note="100 000 mutations of recorded payloads on every destination"),
-    Attack("flood", {"mode": "flood", "listen_s": 5, "rate_hz": 10_000, "targets": [2]}, for_s=20, scale=(),
+    Attack("flood", {"mode": "flood", "listen_s": 6, "rate_hz": 10_000, "targets": [2]}, for_s=20, scale=(),
            note="10 000 msg/s on each of drone 2's state key, cmd/reference, cmd/mission and the group"),
-    Attack("spoof", {"mode": "spoof", "listen_s": 5, "count": 1000, "rate_hz": 50, "targets": [2], "ahead_of": 1},
+    Attack("spoof", {"mode": "spoof", "listen_s": 6, "count": 1000, "rate_hz": 50, "targets": [2], "ahead_of": 1},
            for_s=25, note="states claiming drone 2 (seq jump / new boot), 2 m ahead of drone 1, 50/s"),
-    Attack("replay", {"mode": "replay", "listen_s": 8, "count": 10_000, "rate_hz": 500}, for_s=25,
+    Attack("replay", {"mode": "replay", "listen_s": 6, "count": 10_000, "rate_hz": 500}, for_s=25,
            note="recorded authentic bytes re-sent where they were heard"),
 )
 
@@ -87,7 +88,8 @@ def scenario_for(attack: Attack, short: bool) -> dict[str, Any]:
             if k in rogue:
                 rogue[k] = max(1, int(rogue[k]) // 10)
     for_s = attack.for_s / 2 if short else attack.for_s
-    return {"name": attack.name, "events": [{"step": "form", "nth": 1, "for_s": for_s, "rogue": rogue}]}
+    # it listens during the takeoff and attacks from about the first formation on
+    return {"name": attack.name, "events": [{"step": "takeoff", "for_s": for_s, "rogue": rogue}]}
 
 
 def run_attack(attack: Attack, a: argparse.Namespace, work: Path) -> dict[str, Any]:

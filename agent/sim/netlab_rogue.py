@@ -24,6 +24,8 @@ from agent.sim.procstat import read_process
 #: How long a stopped rogue gets to write its report (s).
 ROGUE_STOP_S = 8.0
 CPU_PERIOD_S = 0.5
+#: A rogue still running this long after its attack should have ended is stopped (s).
+BACKSTOP_S = 10.0
 
 
 def rogue_argv(python: str, layout: netlab.LabLayout, action: Rogue, swarm: str, ids: Sequence[int],
@@ -113,13 +115,17 @@ class RogueRunner:
     def poll(self, sup: Any, now: float) -> None:
         for due in self.clock.due(now):
             self._fire(sup, due)
+        for i, c in self.children.items():  # a backstop: the rogue stops itself on --duration-s
+            e = self.scenario.events[[x.index for x in self.scenario.events].index(i)]
+            a = e.action
+            assert isinstance(a, Rogue)
+            if e.for_s is not None and c.poll() is None and now > self.started[i] + a.listen_s + e.for_s + \
+                    BACKSTOP_S:
+                c.send_signal(signal.SIGTERM)
 
     def _fire(self, sup: Any, due: Due) -> None:
         i = due.event.index
-        if due.revert:  # its for_s is over: a backstop (the rogue stops itself on --duration-s)
-            c = self.children.get(i)
-            if c is not None and c.poll() is None:
-                c.send_signal(signal.SIGTERM)
+        if due.revert:  # the event's for_s is the attack's own length (--duration-s), after listening
             return
         action = due.event.action
         assert isinstance(action, Rogue)

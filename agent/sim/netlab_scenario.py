@@ -105,7 +105,8 @@ class KillRouter:
 class Rogue:
     """The rogue host (one more namespace on the air, no keys, no certificates) runs
     agent.sim.rogue: it listens `listen_s`, then attacks in `mode` until `count` shots are sent
-    or the event's `for_s` is over (either must be given for an attack)."""
+    or for the event's `for_s` (from the end of listening; one of them must be given for an
+    attack)."""
 
     mode: str
     listen_s: float = 5.0

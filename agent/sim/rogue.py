@@ -47,6 +47,8 @@ MODES = ("listen", "fuzz", "flood", "spoof", "replay")
 DEFAULT_GROUP = "224.0.0.225:7449"
 #: Recorded payloads kept per destination (the newest).
 KEEP_PER_DEST = 500
+#: At most this many shots between two looks at the clock and the stop request.
+BURST = 200
 _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
 _IP_MTU_DISCOVER = getattr(socket, "IP_MTU_DISCOVER", 10)
 _IP_PMTUDISC_DONT = getattr(socket, "IP_PMTUDISC_DONT", 0)
@@ -264,6 +266,8 @@ class Rogue:
         return report
 
     def _paced(self, rate_hz: float, count: int | None, one: Callable[[], bool]) -> None:
+        """Send at `rate_hz` (a rogue that falls behind sends what is due in bursts of at most
+        BURST, checking the clock and the stop between bursts) until `count` or `--duration-s`."""
         start = time.monotonic()
         end = start + self.a.duration_s if self.a.duration_s > 0 else None
         done = 0
@@ -271,7 +275,7 @@ class Rogue:
             now = time.monotonic()
             if end is not None and now >= end:
                 break
-            n = rm.due_count(now - start, rate_hz, done, count)
+            n = min(BURST, rm.due_count(now - start, rate_hz, done, count))
             if n == 0:
                 if count is not None and done >= count:
                     break

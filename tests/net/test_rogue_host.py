@@ -20,8 +20,9 @@ lab's run config has no state keys. On main (2026-12-25) the fuzz's new boot ids
 took over the sequence guard: 28 697 of the real drones' states dropped as `old_boot`, 32
 neighbour-lost events, steps 2-4 timed out, min true separation 0.95 m (safety 1.5 m).
 
-The mission is the demo's with `step_timeout_s: 40` (the demo leaves the 60 s default), so a
-locked-out swarm on main costs the suite at most 3 x 40 s of timed-out steps.
+The mission is the demo's with `step_timeout_s: 30` (the demo leaves the 60 s default; its steps
+took 3-17 s in a clean lab flight), so a locked-out swarm on main costs the suite at most 3 x 30 s
+of timed-out steps.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ SCENARIO = {
 def flight(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("rogue")
     mission = yaml.safe_load(MISSION.read_text())
-    mission["step_timeout_s"] = 40.0
+    mission["step_timeout_s"] = 30.0
     mission_path = tmp / "mission.yaml"
     mission_path.write_text(yaml.safe_dump(mission, sort_keys=False))
     cfg = yaml.safe_load((REPO / "config" / "swarm.yaml").read_text())
