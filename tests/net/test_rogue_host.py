@@ -3,11 +3,11 @@
 One flight: 3 drones fly the demo mission in the network lab as deployed on one shared radio
 (`--net-zenoh radio`, control.rate_hz 50), with one more host on the air that nobody invited
 (agent.sim.rogue: no keys, no certificates; a Zenoh peer found by multicast scouting and a plain
-socket on the state group). During the first formation it listens 3 s, then sends 10 000
+socket on the state group). From the first formation it listens 3 s, then sends 10 000
 mutations of what it heard at 1000/s on every drone's state and health keys, both command keys,
-the seen queryable and the state group; during the change to a line it listens 2 s and then
-sends 300 well-formed states claiming drone 2's id (seq jumped, every other one a new boot id),
-2 m ahead of drone 1, at 50/s.
+the seen queryable and the state group; 33 s into the mission (in a clean flight: the change to a
+line) it listens 2 s and then sends 300 well-formed states claiming drone 2's id (seq jumped,
+every other one a new boot id), 2 m ahead of drone 1, at 50/s.
 
 `test_the_swarm_survives_and_counts_the_rogues_garbage` holds on main today: no agent crashes,
 every shot that must be refused is counted by the agents in its reason class (frame garbage on
@@ -21,8 +21,9 @@ took over the sequence guard: 28 697 of the real drones' states dropped as `old_
 neighbour-lost events, steps 2-4 timed out, min true separation 0.95 m (safety 1.5 m).
 
 The mission is the demo's with `step_timeout_s: 30` (the demo leaves the 60 s default; its steps
-took 3-17 s in a clean lab flight), so a locked-out swarm on main costs the suite at most 3 x 30 s
-of timed-out steps.
+took 3-17 s in a clean lab flight) and the flight's timeout is 150 s (a clean one takes about 90 s):
+on main the fuzz locks the ground station's coordinator out too (its view of the drones goes with
+their boot ids) and a flight ran into the 300 s timeout; this caps what that costs the suite.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ SCENARIO = {
     "events": [
         {"step": "form", "nth": 1, "for_s": 20,
          "rogue": {"mode": "fuzz", "listen_s": 3, "count": FUZZ_COUNT, "rate_hz": 1000, "seed": 23}},
-        {"step": "form", "nth": 2, "for_s": 12,
+        {"at_s": 33, "for_s": 12,
          "rogue": {"mode": "spoof", "listen_s": 2, "count": SPOOF_COUNT, "rate_hz": 50, "targets": [2],
                    "ahead_of": 1}},
     ],
@@ -70,7 +71,7 @@ def flight(tmp_path_factory):
     scen = tmp / "rogue.yaml"
     scen.write_text(yaml.safe_dump(SCENARIO))
     s = run_sim(SimOptions(drones=DRONES, mission=mission_path, config=config, headless=True, run_dir=tmp / "run",
-                           timeout_s=300.0, net="lab", net_zenoh="radio", net_scenario=scen))
+                           timeout_s=150.0, net="lab", net_zenoh="radio", net_scenario=scen))
     ag = s.network.get("agents") or {}
     print(json.dumps({"min_separation_m": s.min_separation_m, "pair": s.min_separation_pair,
                       "violations": s.separation_violations, "mission_completed": s.mission_completed,
