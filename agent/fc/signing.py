@@ -25,11 +25,19 @@ timestamp) increments `signing.badsig_count`; then, for bad and for unsigned fra
 signature") — or, with `robust_parsing`, yields a BAD_DATA message with that reason.
 We install our own callback so both kinds of refusal are counted separately and a
 badly-signed frame is never let through as if it were merely unsigned.
+
+We also replace the codec's `check_signature`: pymavlink 2.4.50's records a frame's timestamp
+as its stream's latest *before* it checks the signature (its fix for pymavlink#961, PR #1087),
+so one forged frame claiming a real sender's (link id, system, component) with a far-future
+timestamp made every later genuine frame of that sender "old": a lock-out by anyone who can
+write to the link. Ours is the MAVLink C library's order (what ArduPilot and PX4 run): the
+signature first, then the timestamp rules, and only an authentic frame moves a stream on.
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
 import os
 import stat
 import string
@@ -45,8 +53,11 @@ __all__ = [
     "load_signing_key",
     "parse_signing_key",
     "enable_signing",
+    "disable_signing",
     "mavlink_timestamp_now",
     "setup_signing_message",
+    "check_signature",
+    "UNSIGNED_ACCEPTED_BY_AUTOPILOT",
     "KEY_LEN",
 ]
 
@@ -56,6 +67,16 @@ MAX_KEY_FILE_BYTES = 4096
 _MAVLINK_SIGNING_EPOCH_UNIX_S = 1420070400
 # Per the MAVLink signing spec, RADIO_STATUS (109) may be accepted unsigned: radios inject it.
 RADIO_STATUS_MSG_ID = 109
+#: What each autopilot accepts unsigned on a signed link (any other message needs a good
+#: signature): ArduPilot GCS_Signing.cpp accept_unsigned_callback: RADIO_STATUS, RADIO (166)
+#: (and everything on channel 0, SERIAL0 = USB); PX4 mavlink_sign_control.cpp: RADIO_STATUS,
+#: ADSB_VEHICLE (246), COLLISION (247). sitl-mock refuses and accepts the same per profile.
+UNSIGNED_ACCEPTED_BY_AUTOPILOT: dict[str, tuple[int, ...]] = {
+    "ardupilot": (RADIO_STATUS_MSG_ID, 166),
+    "px4": (RADIO_STATUS_MSG_ID, 246, 247),
+}
+#: A new stream's first timestamp may be at most this far behind ours (MAVLink spec: 1 minute).
+NEW_STREAM_MAX_AGE = 6000 * 1000  # 10 us units
 
 
 class SigningError(ValueError):
@@ -151,6 +172,7 @@ class SigningCounters:
     bad_signature_rejected: int   # wrong key, corrupted, or replayed (old timestamp)
     unsigned_rejected: int
     unsigned_accepted: int        # only when allow_unsigned or an allow-listed message id
+    replay_rejected: int = 0      # of bad_signature_rejected: authentic signature, old timestamp
 
     @property
     def rejected(self) -> int:
@@ -170,19 +192,39 @@ class SigningGuard:
         self.allowed_unsigned_ids = frozenset(allowed_unsigned_ids)
         self._seen_badsig = 0
         self.bad_signature_rejected = 0
+        self.replay_rejected = 0
         self.unsigned_rejected = 0
         self.unsigned_accepted = 0
+        #: Refusals by kind and message: {"unsigned": {"COMMAND_LONG": 3}, "bad_signature": ...,
+        #: "replayed": ...}; accepted unsigned frames under "unsigned_accepted". Bounded by the
+        #: dialect's message names (an unknown id never reaches the callback).
+        self.by_kind: dict[str, dict[str, int]] = {}
+
+    def _count(self, kind: str, msg_id: int) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+        cls = mavlink2.mavlink_map.get(msg_id)
+        name = cls.msgname if cls is not None else str(msg_id)
+        per = self.by_kind.setdefault(kind, {})
+        per[name] = per.get(name, 0) + 1
 
     def __call__(self, mav: Any, msg_id: int) -> bool:
         badsig = mav.signing.badsig_count
         if badsig != self._seen_badsig:
             self._seen_badsig = badsig
             self.bad_signature_rejected += 1
+            if getattr(mav.signing, "last_refusal", None) == "replayed":
+                self.replay_rejected += 1
+                self._count("replayed", msg_id)
+            else:
+                self._count("bad_signature", msg_id)
             return False
         if self.allow_unsigned or msg_id in self.allowed_unsigned_ids:
             self.unsigned_accepted += 1
+            self._count("unsigned_accepted", msg_id)
             return True
         self.unsigned_rejected += 1
+        self._count("unsigned", msg_id)
         return False
 
     def counters(self, mav: Any) -> SigningCounters:
@@ -191,7 +233,32 @@ class SigningGuard:
             bad_signature_rejected=self.bad_signature_rejected,
             unsigned_rejected=self.unsigned_rejected,
             unsigned_accepted=self.unsigned_accepted,
+            replay_rejected=self.replay_rejected,
         )
+
+
+def check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """A signed frame's verdict, in the MAVLink C library's order: signature, then timestamp.
+
+    Sets `mav.signing.last_refusal` to "bad_signature" (wrong key, corrupted) or "replayed"
+    (authentic, but not newer than its stream's last frame, or a new stream more than a minute
+    behind our clock). Only an authentic, fresh frame moves its stream and our own timestamp.
+    """
+    signing = mav.signing
+    expected = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+        signing.last_refusal = "bad_signature"
+        return False
+    timestamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+    stream = (msgbuf[-13], src_system, src_component)
+    last = signing.stream_timestamps.get(stream)
+    if (timestamp <= last) if last is not None else (timestamp + NEW_STREAM_MAX_AGE < signing.timestamp):
+        signing.last_refusal = "replayed"
+        return False
+    signing.stream_timestamps[stream] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    signing.last_refusal = None
+    return True
 
 
 def enable_signing(
@@ -221,7 +288,18 @@ def enable_signing(
     mav.signing.timestamp = max(mav.signing.timestamp, ts)
     mav.signing.sign_outgoing = True
     mav.signing.allow_unsigned_callback = guard
+    mav.signing.last_refusal = None
+    # an instance attribute: pymavlink's decode calls self.check_signature(msgbuf, sys, comp)
+    mav.check_signature = lambda msgbuf, sys_id, comp_id: check_signature(mav, msgbuf, sys_id, comp_id)
     return guard
+
+
+def disable_signing(mav: Any) -> None:
+    """Back to unsigned (an all-zero SETUP_SIGNING, as ArduPilot and PX4 treat it)."""
+    mav.signing.secret_key = None
+    mav.signing.sign_outgoing = False
+    mav.signing.allow_unsigned_callback = None
+    mav.signing.stream_timestamps = {}
 
 
 def setup_signing_message(mav: Any, target_system: int, target_component: int, key: bytes,

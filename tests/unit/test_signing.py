@@ -194,3 +194,52 @@ def test_timestamp_and_setup_signing_message():
     mav = _codec(255, 190)
     msg = setup_signing_message(mav, 3, 1, KEY_A, initial_timestamp=42)
     assert msg.get_type() == "SETUP_SIGNING" and bytes(msg.secret_key) == KEY_A and msg.initial_timestamp == 42
+
+
+# ---- the order of the checks: a forged frame can never move a stream ---------------------------
+
+def test_a_forged_future_timestamp_cannot_lock_the_real_sender_out():
+    # pymavlink 2.4.50 stored the stream's timestamp before checking the signature: one forged
+    # frame claiming the agent's (link, system, component) at the end of time made every genuine
+    # frame after it "old". The check is now signature first (the MAVLink C library's order).
+    agent, fc = _codec(3, 191), _codec(3, 1)
+    enable_signing(agent, KEY_A, link_id=0)
+    guard = enable_signing(fc, KEY_A, link_id=0)
+    forger = _codec(3, 191)
+    enable_signing(forger, KEY_B, link_id=0, initial_timestamp=2**48 - 2)
+    assert _deliver(fc, _setpoint(agent))[0].get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert _deliver(fc, _setpoint(forger))[0].get_type() == "BAD_DATA"
+    assert [_deliver(fc, _setpoint(agent))[0].get_type() for _ in range(3)] == ["SET_POSITION_TARGET_LOCAL_NED"] * 3
+    c = guard.counters(fc)
+    assert c.bad_signature_rejected == 1 and c.replay_rejected == 0 and c.good_signed == 4
+    assert fc.signing.timestamp < 2**48 - 2  # our own clock did not jump to the forger's either
+    assert len(fc.signing.stream_timestamps) == 1  # forged streams are not remembered
+
+
+def test_replays_are_told_from_wrong_keys_and_counted_by_message():
+    agent, fc = _codec(3, 191), _codec(3, 1)
+    enable_signing(agent, KEY_A, link_id=0)
+    guard = enable_signing(fc, KEY_A, link_id=0)
+    now = fc.signing.timestamp
+    assert _deliver(fc, _setpoint(agent))[0].get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    old = _codec(3, 191)  # the right key, a timestamp 20 s older than the stream's last frame
+    enable_signing(old, KEY_A, link_id=0, initial_timestamp=now - 2_000_000)
+    old.signing.timestamp = now - 2_000_000
+    assert _deliver(fc, _setpoint(old))[0].get_type() == "BAD_DATA"
+    stale = _codec(3, 190)  # a stream never seen, its first frame 90 s behind our clock
+    enable_signing(stale, KEY_A, link_id=0, initial_timestamp=now - 9_000_000)
+    stale.signing.timestamp = now - 9_000_000
+    assert _deliver(fc, _setpoint(stale))[0].get_type() == "BAD_DATA"
+    fresh = _codec(3, 190)  # the same new stream, 30 s behind: inside the minute, accepted
+    enable_signing(fresh, KEY_A, link_id=0, initial_timestamp=now - 3_000_000)
+    fresh.signing.timestamp = now - 3_000_000
+    assert _deliver(fc, _setpoint(fresh))[0].get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    wrong = _codec(3, 191)
+    enable_signing(wrong, KEY_B, link_id=0)
+    assert _deliver(fc, _setpoint(wrong))[0].get_type() == "BAD_DATA"
+    assert _deliver(fc, _setpoint(_codec(3, 191)))[0].get_type() == "BAD_DATA"
+    c = guard.counters(fc)
+    assert (c.bad_signature_rejected, c.replay_rejected, c.unsigned_rejected) == (3, 2, 1)
+    assert guard.by_kind == {"replayed": {"SET_POSITION_TARGET_LOCAL_NED": 2},
+                             "bad_signature": {"SET_POSITION_TARGET_LOCAL_NED": 1},
+                             "unsigned": {"SET_POSITION_TARGET_LOCAL_NED": 1}}
