@@ -363,6 +363,8 @@ async def _amain(args: argparse.Namespace, server: SimServer) -> int:
                                                                          "messages_in", "commands_in", "setpoints_in")}
         log.info("vehicle %d counters: in %d msgs, %d cmds, %d setpoints; refusals/drops %s", vid,
                  counters["messages_in"], counters["commands_in"], counters["setpoints_in"], refused or "none")
+    for vid, kinds in server.signing_refusals().items():
+        log.info("vehicle %d signing: %s", vid, kinds or "nothing refused")
     if summary["collision_count"]:
         log.error("COLLISIONS: %d (true separation below %.2f m) - see the truth summary",
                   summary["collision_count"], summary["collision_radius_m"])

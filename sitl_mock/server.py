@@ -153,12 +153,46 @@ class VehicleLink(asyncio.DatagramProtocol):
         self._codec.robust_parsing = True
         self.signing_guard = None
         if server.config.signing_key is not None:
-            from agent.fc.signing import enable_signing  # the shared implementation
-
-            self.signing_guard = enable_signing(self._codec, server.config.signing_key, link_id=vehicle_id & 0xFF)
+            self._set_signing_key(server.config.signing_key)
         self._rng = random.Random(server.config.seed * 1009 + vehicle_id)
         self._dest_cache: list[Address] = []
         self._dest_cache_wall = -math.inf
+
+    # -------------------------------------------------------------- signing
+    def _set_signing_key(self, key: bytes, initial_timestamp: int | None = None) -> None:
+        """Sign and check with `key`, accepting unsigned only what the profile's autopilot does.
+
+        ArduPilot (seen on ArduCopter 4.7 SITL) signs its output on a port only once a correctly
+        signed frame has arrived there; until then its frames go out unsigned. The mock does the
+        same for that profile (one port per vehicle), PX4's signs at once.
+        """
+        from agent.fc.signing import UNSIGNED_ACCEPTED_BY_AUTOPILOT, enable_signing  # the shared implementation
+
+        accepted = UNSIGNED_ACCEPTED_BY_AUTOPILOT.get(self.ap.profile.name, ())
+        self.signing_guard = enable_signing(self._codec, key, link_id=self.vehicle_id & 0xFF,
+                                            allowed_unsigned_ids=accepted, initial_timestamp=initial_timestamp)
+        if self.ap.profile.name == "ardupilot":
+            self._codec.signing.sign_outgoing = self._codec.signing.goodsig_count > 0
+
+    def _setup_signing(self, msg: Any) -> None:
+        """SETUP_SIGNING as ArduPilot handles it (GCS_Signing.cpp): refused while armed; an
+        all-zero key and timestamp turns signing off; otherwise the key is stored and used at
+        once, our timestamp 60 s past the one given (ArduPilot's guard against a replay window
+        after a reboot). No reply. Only reaches here if it passed the signing check itself: once
+        keyed, an unsigned or wrongly signed SETUP_SIGNING is refused like any other message."""
+        from agent.fc.signing import disable_signing
+
+        if self.ap.armed:
+            self.ap._say(3, "ERROR: Won't setup signing when armed")
+            return
+        key = bytes(msg.secret_key)
+        if not any(key) and msg.initial_timestamp == 0:
+            disable_signing(self._codec)
+            self.signing_guard = None
+            log.warning("vehicle %d: signing turned off by SETUP_SIGNING", self.vehicle_id)
+            return
+        self._set_signing_key(key, initial_timestamp=int(msg.initial_timestamp) + 60 * 100_000)
+        log.info("vehicle %d: signing key set by SETUP_SIGNING", self.vehicle_id)
 
     # -------------------------------------------------------------- asyncio callbacks
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -199,6 +233,9 @@ class VehicleLink(asyncio.DatagramProtocol):
         out: list[Any] = []
         for msg in decoded.messages:
             self.counters.messages_in += 1
+            if msg.get_type() == "SETUP_SIGNING":
+                self._setup_signing(msg)
+                continue
             try:
                 out.extend(self.ap.handle(msg, now_s))
             except Exception:  # a bug in a handler must not kill the vehicle; it is logged loudly
@@ -230,6 +267,8 @@ class VehicleLink(asyncio.DatagramProtocol):
         if transport is None:
             return
         codec = self._codec
+        if self.signing_guard is not None and not codec.signing.sign_outgoing and codec.signing.goodsig_count:
+            codec.signing.sign_outgoing = True  # the first signed frame has arrived (ArduPilot)
         if codec.srcSystem != self.ap.system_id:  # MAV_SYS_ID changed and the autopilot rebooted
             codec.srcSystem = self.ap.system_id
         limit = self.server.config.max_datagram_bytes
@@ -427,6 +466,12 @@ class SimServer:
                 merged.update(asdict(link.signing_guard.counters(link._codec)))
             out[vid] = merged
         return out
+
+    def signing_refusals(self) -> dict[int, dict[str, dict[str, int]]]:
+        """Per vehicle, signing's refusals by kind (unsigned, bad_signature, replayed) and message
+        name, and what was accepted unsigned (unsigned_accepted); empty without signing."""
+        return {vid: {k: dict(v) for k, v in link.signing_guard.by_kind.items()}
+                for vid, link in self.links.items() if link.signing_guard is not None}
 
     def ready_info(self) -> dict[str, Any]:
         """What launchers and tests need to find the vehicles: pid and ports, per vehicle."""

@@ -282,6 +282,7 @@ def enable_signing(
     if getattr(mav, "WIRE_PROTOCOL_VERSION", "2.0") != "2.0":
         raise SigningError("MAVLink signing needs a MAVLink 2 codec (pymavlink.dialects.v20)")
     guard = SigningGuard(allow_unsigned, allowed_unsigned_ids)
+    guard._seen_badsig = mav.signing.badsig_count  # a re-key keeps the codec's running count
     mav.signing.secret_key = bytes(key)
     mav.signing.link_id = link_id
     ts = mavlink_timestamp_now() if initial_timestamp is None else initial_timestamp
