@@ -3,6 +3,7 @@
     agent --id N [--config FILE] [--fc URL] [--profile px4|ardupilot|auto] [--log-dir DIR]
     agent check-config FILE
     agent report LOGDIR [LOGDIR ...] [--out DIR]
+    agent setup-signing --fc URL (--key-file FILE | --config FILE)   # once, on the bench
 
 Exit codes: 0 ok, 1 runtime failure, 2 bad arguments or config (the message names the
 file and the key path; no traceback).
@@ -67,6 +68,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _check_config(args[1:])
     if args and args[0] == "report":
         return _report(args[1:])
+    if args and args[0] == "setup-signing":
+        return _setup_signing(args[1:])
     try:
         ns = _run_parser().parse_args(args)
     except SystemExit as exc:
@@ -95,6 +98,48 @@ def _load(path: Path, drone_id: int | None = None):
     except FileNotFoundError:
         print(f"agent: config file not found: {path}", file=sys.stderr)
         return None
+
+
+def _setup_signing(args: list[str]) -> int:
+    p = argparse.ArgumentParser(
+        prog="agent setup-signing",
+        description="Give the autopilot the MAVLink signing key (SETUP_SIGNING) and check that it signs with it. "
+        "The message carries the key in clear: use a trusted link (USB / the FC's SERIAL0, or the companion's own "
+        "wire), never a radio. The vehicle must be disarmed.")
+    p.add_argument("--fc", required=True, metavar="URL", help="the trusted link, e.g. serial:/dev/ttyACM0:115200")
+    p.add_argument("--key-file", type=Path, help="the key (format of fc.signing_key_file); default: the config's")
+    p.add_argument("--config", type=Path, help="take the key file from this config's fc.signing_key_file")
+    p.add_argument("--timeout-s", type=float, default=15.0)
+    try:
+        ns = p.parse_args(args)
+    except SystemExit as exc:
+        return int(exc.code or 0) and EXIT_USAGE
+    _setup_logging("warning", None)
+    key_file = ns.key_file
+    if key_file is None:
+        cfg = _load(ns.config or default_config_path())
+        if cfg is None:
+            return EXIT_USAGE
+        if not cfg.fc.signing_key_file:
+            print("agent setup-signing: no --key-file and the config has no fc.signing_key_file", file=sys.stderr)
+            return EXIT_USAGE
+        key_file = Path(cfg.fc.signing_key_file)
+    from agent.fc.signing import SigningError, load_signing_key
+    from agent.fc.signing_setup import SigningSetupError, setup_signing
+    from agent.fc.transport import TransportUrlError
+
+    try:
+        key = load_signing_key(key_file)
+        result = asyncio.run(setup_signing(ns.fc, key, timeout_s=ns.timeout_s))
+    except (SigningError, TransportUrlError) as exc:
+        print(f"agent setup-signing: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except (SigningSetupError, OSError) as exc:
+        print(f"agent setup-signing: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    print(f"signing set up: system {result.system_id} signs with key {result.fingerprint} "
+          f"({result.seconds:.1f} s)")
+    return EXIT_OK
 
 
 def _check_config(args: list[str]) -> int:
