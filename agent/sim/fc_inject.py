@@ -30,7 +30,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 from agent.fc.profiles import profile_named  # noqa: E402
 from agent.fc.signing import enable_signing, mavlink_timestamp_now  # noqa: E402
 
-__all__ = ["Injected", "KINDS", "attack_frames", "frames_towards_agent", "now_timestamp", "AGENT_COMPONENT_ID"]
+__all__ = ["Injected", "KINDS", "attack_frames", "frames_towards_agent", "now_timestamp", "one_drone_config", "AGENT_COMPONENT_ID"]
 
 AGENT_COMPONENT_ID = 191
 KINDS = ("unsigned", "wrong_key", "replayed")
@@ -114,3 +114,26 @@ def frames_towards_agent(system_id: int, profile: str, kind: str, *, right_key: 
 
 def now_timestamp() -> int:
     return mavlink_timestamp_now()
+
+
+def one_drone_config(base: dict, *, fc_url: str, profile: str, signing_key_file: str, hold_s: float,
+                     log_dir: str, zenoh_port: int) -> dict:
+    """A copy of the swarm config `base` for drone 1 alone, flying take off, hold `hold_s`, land,
+    with signing on: what the injection tests run the agent with."""
+    import copy
+
+    cfg = copy.deepcopy(base)
+    cfg["swarm"]["ids"] = [1]
+    cfg["swarm"]["origin"] = None
+    cfg["graph"] = {"kind": "complete"}
+    cfg["formation"]["shape"] = "points"
+    cfg["formation"]["points"] = [[0.0, 0.0, 0.0]]
+    cfg["mission"] = {"steps": [{"takeoff": {}}, {"hold": {"duration_s": hold_s}}, {"land": {}}],
+                      "coordinator_wait_s": 0.0, "coordinated_start_timeout_s": 0.0}
+    cfg["zenoh"] = {"mode": "peer", "multicast_scouting": False, "gossip_scouting": False,
+                    "listen": [f"tcp/127.0.0.1:{zenoh_port}"]}
+    cfg["fc"]["url"] = fc_url
+    cfg["fc"]["profile"] = profile
+    cfg["fc"]["signing_key_file"] = signing_key_file
+    cfg["logging"]["dir"] = log_dir
+    return cfg
