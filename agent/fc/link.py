@@ -322,11 +322,14 @@ class MavlinkLink:
         self._dispatch(items)
 
     def _dispatch(self, items: list[_Item]) -> None:
-        newest: dict[tuple[int, int, int], int] = {}
+        """Decode and handle the frames in order; of a state message only the newest sample that
+        decodes: when the newest fails its check (a bad CRC or signature: a forged frame that
+        arrived last), the next older one is taken, so an injected frame cannot hide the real sample."""
+        older: dict[tuple[int, int, int], list[int]] = {}
         if len(items) > 1 and self.latest_only_ids:
             for k, (h, _, _, _) in enumerate(items):
                 if h.msg_id in self.latest_only_ids:
-                    newest[(h.msg_id, h.system_id, h.component_id)] = k
+                    older.setdefault((h.msg_id, h.system_id, h.component_id), []).append(k)
         counters = self._counters
         decode = self.decode_ids
         for k, (h, buf, stamp_s, addr) in enumerate(items):
@@ -337,18 +340,34 @@ class MavlinkLink:
                 if from_target:
                     self._count_sequence(h.seq)
                 continue
-            if newest and newest.get((h.msg_id, h.system_id, h.component_id), k) != k:
-                counters["rx_superseded"] += 1
+            same = older.get((h.msg_id, h.system_id, h.component_id)) if older else None
+            if same is not None and same[-1] != k:
                 if from_target:
-                    self._count_sequence(h.seq)
-                    if self.on_superseded is not None:
-                        self.on_superseded(h.msg_id, stamp_s)
+                    self._count_sequence(h.seq)  # judged with the newest, below
                 continue
             msg = self._decode_frame(buf, h)
             if msg is not None:
                 self._handle(msg, stamp_s, addr)
             if h.system_id == self.target_system and h.component_id == self.target_component:
                 self._count_sequence(h.seq)  # after _handle: the first heartbeat latches the target
+            if same is not None:
+                self._fall_back(items, same[:-1], msg is None)
+
+    def _fall_back(self, items: list[_Item], earlier: list[int], newest_failed: bool) -> None:
+        """The older samples of a state message the newest superseded: counted as such, except
+        that while the newest failed to decode they are tried, newest first, until one does."""
+        for j in reversed(earlier):
+            h, buf, stamp_s, addr = items[j]
+            if newest_failed:
+                msg = self._decode_frame(buf, h)
+                if msg is not None:
+                    self._handle(msg, stamp_s, addr)
+                    newest_failed = False
+                continue
+            self._counters["rx_superseded"] += 1
+            if self.on_superseded is not None and h.system_id == self.target_system \
+                    and h.component_id == self.target_component:
+                self.on_superseded(h.msg_id, stamp_s)
 
     def _decode_frame(self, buf: bytes, h: FrameHeader) -> object | None:
         """One whole frame through pymavlink's decoder (CRC, signature, unpack), without its

@@ -114,6 +114,29 @@ async def test_a_backlog_decodes_only_the_newest_state_sample_and_every_event() 
 
 
 @async_test
+async def test_a_bad_newest_state_sample_does_not_hide_the_good_one_before_it() -> None:
+    """A forged or corrupted frame that arrives last in a backlog is refused, and the newest
+    sample that decodes is taken instead: an injector cannot starve the agent of positions."""
+    link, ap = await _pair()
+    gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+    link.latest_only_ids = frozenset({gpi})
+    seen: list[int] = []
+    link.subscribe(lambda m, t: seen.append(m.time_boot_ms) if m.get_type() == "GLOBAL_POSITION_INT" else None)
+    for i in range(5):
+        ap.send(ap.mav.global_position_int_encode(2000 + i, 473977420, 85455940, 500000, 10000, 0, 0, 0, 0))
+    forged = bytearray(ap.mav.global_position_int_encode(9999, 0, 0, 0, 0, 0, 0, 0, 0).pack(ap.mav))
+    forged[-1] ^= 0xFF  # its CRC no longer matches
+    ap.send_raw(bytes(forged))
+    time.sleep(0.2)  # one backlog
+    await until(lambda: bool(seen), what="a position sample")
+    await asyncio.sleep(0.05)
+    assert seen == [2004]  # the newest good one, not the forged one, and not the older ones
+    assert link.counters["rx_superseded"] == 4
+    ap.close()
+    await link.close()
+
+
+@async_test
 async def test_messages_the_agent_does_not_read_are_skipped_by_header() -> None:
     link, ap = await _pair()
     link.decode_ids = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_STATUSTEXT})
