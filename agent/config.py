@@ -119,8 +119,11 @@ class SwarmSection:
     #: None: the first drone's home position is the shared origin.
     origin: Origin | None = None
     #: The swarm's command key (32 bytes: the format of fc.signing_key_file): coordinator commands
-    #: count only with its tag, and then also from the state multicast group (agent.command_auth).
+    #: count only with its tag, and then also from the state multicast group (agent.msg_auth).
     command_key_file: str | None = None
+    #: A directory of one key per drone, drone-<id>.key (the format of fc.signing_key_file): each
+    #: drone tags its states and health with its own and verifies each neighbour's (agent.msg_auth).
+    state_keys_dir: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -968,6 +971,9 @@ def _from_raw(raw: Any, source: str, base_dir: Path) -> SwarmConfig:
         key_file = sections["swarm"].command_key_file
         if key_file is not None:
             sections["swarm"] = replace(sections["swarm"], command_key_file=str(_resolve_path(base_dir, key_file)))
+        keys_dir = sections["swarm"].state_keys_dir
+        if keys_dir is not None:
+            sections["swarm"] = replace(sections["swarm"], state_keys_dir=str(_resolve_path(base_dir, keys_dir)))
         overrides_raw = raw.get("drones") or {}
         if not isinstance(overrides_raw, dict):
             raise _KeyError("drones", "must be a mapping of drone id -> overrides")

@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
+from agent.flood import SourceBudget
 from agent.threads import name_os_thread, run_background_thread
 
 __all__ = ["MulticastChannel", "ChannelCounters", "check_channel_args"]
@@ -71,6 +72,8 @@ class ChannelCounters:
     recv_errors: Mapping[str, int]
     #: Times the group was joined again on a re-created interface (ENODEV on send).
     rejoins: int
+    #: Datagrams over their source's budget (`limit_sources`), dropped before on_datagram.
+    flood: int = 0
 
 
 def check_channel_args(group: str, port: int, interface: str, ttl: int, max_datagram: int) -> int:
@@ -132,7 +135,9 @@ class MulticastChannel:
     """One multicast group on one interface: `send(payload)` and a receiver thread.
 
     on_datagram(payload, receipt_s) runs on the receiver thread for every datagram that arrives
-    (receipt_s from `clock`, read right after recv). Keep it short: decode, validate, swap a slot.
+    (receipt_s from `clock`, read right after recv), within its source's budget where
+    `limit_sources` set one; `last_source` is then its source IP. Keep it short: decode,
+    validate, swap a slot.
     """
 
     def __init__(self, group: str, port: int, interface: str, *, ttl: int = 1, loop: bool = False,
@@ -171,6 +176,9 @@ class MulticastChannel:
         self._rejoins = 0
         #: How the receiver thread is scheduled (agent.threads.run_background_thread), once started.
         self.receiver_priority = ""
+        #: The source IP of the datagram on_datagram is handling (read it only from there).
+        self.last_source = ""
+        self._budget: SourceBudget | None = None
         self._thread = threading.Thread(target=self._receive_loop, name=f"mcast-rx {label}", daemon=True)
         self._thread.start()
 
@@ -255,13 +263,35 @@ class MulticastChannel:
 
     # ------------------------------------------------------------------ receive
 
+    def limit_sources(self, rate_hz: float, burst: float) -> None:
+        """Budget every source address (agent.flood.SourceBudget): a datagram over its source's
+        budget is dropped before on_datagram sees it, counted (`flood`) and logged once per
+        episode with its rate. Call before traffic arrives (the receiver thread reads it)."""
+        self._budget = SourceBudget(rate_hz, burst)
+
+    @property
+    def flood_dropped(self) -> int:
+        """Datagrams dropped over their source's budget so far (as `counters().flood`, cheaper)."""
+        return 0 if self._budget is None else self._budget.dropped
+
+    def _log_floods(self, budget: SourceBudget) -> None:
+        events, budget.events = budget.events, []
+        for e in events:
+            if e.ended:
+                log.warning("FLOOD over: %s on multicast %s, %d dropped in %.1f s", e.source, self.label, e.dropped,
+                            e.duration_s)
+            else:
+                log.warning("FLOOD: %.0f msg/s on multicast %s from %s (budget %.0f/s per source): the excess is "
+                            "dropped before decoding, %d so far", e.rate_hz, self.label, e.source, budget.rate_hz,
+                            e.dropped)
+
     def _receive_loop(self) -> None:
         name_os_thread("mcast-rx")
         self.receiver_priority = run_background_thread()
         sock, on_datagram, clock = self._sock, self._on_datagram, self._clock
         while True:
             try:
-                payload = sock.recv(_RECV_BUFFER_BYTES)
+                payload, addr = sock.recvfrom(_RECV_BUFFER_BYTES)
             except OSError as exc:
                 if self._closed:
                     return
@@ -276,6 +306,16 @@ class MulticastChannel:
                 return
             self._received += 1
             self._received_bytes += len(payload)
+            source = addr[0] if addr else ""
+            budget = self._budget
+            if budget is not None:
+                if not budget.admit(source, receipt_s):
+                    if budget.events:
+                        self._log_floods(budget)
+                    continue
+                if budget.events:
+                    self._log_floods(budget)
+            self.last_source = source
             try:
                 on_datagram(payload, receipt_s)
             except Exception as exc:  # noqa: BLE001 - nothing a callback raises may stop the receiver
@@ -293,7 +333,8 @@ class MulticastChannel:
             send_errors = dict(self._send_errors)
             sent, sent_bytes, oversize, rejoins = self._sent, self._sent_bytes, self._oversize, self._rejoins
         return ChannelCounters(sent, sent_bytes, self._received, self._received_bytes, send_errors, oversize,
-                               self._callback_errors, dict(self._recv_errors), rejoins)
+                               self._callback_errors, dict(self._recv_errors), rejoins,
+                               0 if self._budget is None else self._budget.dropped)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Stop the receiver (joined) and close the socket. Idempotent."""

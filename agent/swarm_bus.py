@@ -60,9 +60,11 @@ import zenoh
 from agent import wire
 from agent.clock_offset import ClockOffsets
 from agent.config import DroneConfig, NeighboursSection, StateMulticastSection, ZenohSection
-from agent.command_auth import sign_command, verify_command
+from agent.msg_auth import TRAILER_BYTES, sign_command, sign_state, verify_command
 from agent.fc.signing import SigningError, load_signing_key
+from agent.flood import FloodEpisode, SourceBudget
 from agent.mcast_channel import MulticastChannel
+from agent.state_intake import GUARD_REASONS, StateIntake
 from agent.wire import (
     COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, StateMsg, WireError,
 )
@@ -147,6 +149,23 @@ def load_command_key(path: str) -> bytes:
         raise ValueError(f"swarm.command_key_file: {exc}") from None
 
 
+def load_state_keys(keys_dir: str, ids: Iterable[int]) -> dict[int, bytes]:
+    """swarm.state_keys_dir's keys, one per drone id (`drone-<id>.key`, the format and checks of
+    fc.signing_key_file); ValueError naming the field and the drone for one that cannot be used."""
+    import os
+
+    if not os.path.isdir(keys_dir):
+        raise ValueError(f"swarm.state_keys_dir: {keys_dir!r} is not a directory")
+    keys = {}
+    for drone_id in sorted(ids):
+        path = os.path.join(keys_dir, f"drone-{drone_id}.key")
+        try:
+            keys[drone_id] = bytes(load_signing_key(path))
+        except SigningError as exc:
+            raise ValueError(f"swarm.state_keys_dir: drone {drone_id}: {exc}") from None
+    return keys
+
+
 def command_payload(message: bytes, command_key: bytes | None, swarm: str, wall_ms: int) -> bytes:
     """What a coordinator publishes: the encoded command, with its tag where the swarm has a key."""
     return message if command_key is None else sign_command(message, command_key, swarm, wall_ms)
@@ -169,8 +188,33 @@ def multicast_channel_factory(section: StateMulticastSection) -> ChannelFactory:
     return open_channel
 #: Arrival ages kept for `traffic()` (the newest, per kind of age).
 _AGE_RING = 4096
-#: Knots a datagram may carry (a Zenoh sample: the receiver's max_plan_len).
+#: Knots a datagram may carry (a Zenoh sample: the receiver's max_plan_len). With state keys a
+#: datagram also carries the trailer (agent.msg_auth): 59 + 6 x 200 + 24 = 1283 B, within 1400.
 MAX_DATAGRAM_KNOTS = 200
+#: Per-source budget on the state group, as a multiple of the configured publish rate (plus room
+#: for health and commands): a drone sends one state per publish, so 4x is never its own traffic.
+GROUP_BUDGET_FACTOR = 4.0
+GROUP_BUDGET_EXTRA_HZ = 20.0
+#: Per-key budgets on Zenoh for the messages a Python callback takes one by one (rate/s, burst):
+#: health is 1 Hz per drone; the coordinator sends a command or two a second.
+HEALTH_BUDGET = (20.0, 20.0)
+CMD_BUDGET = (20.0, 40.0)
+#: The coordinator watches every drone's states through a callback: per key, above any publish rate.
+STATE_WATCH_BUDGET = (4.0 * 200.0 + 20.0, 4.0 * 200.0 + 20.0)
+#: A drone id stays bound to the group source address its datagrams came from until that
+#: address has been silent this long (s); another address meanwhile is a second source.
+SOURCE_REBIND_S = 1.0
+#: How often a second source for one drone is logged at most, with state keys (s).
+SPOOF_LOG_PERIOD_S = 5.0
+
+
+def _log_flood(e: FloodEpisode, where: str, budget_hz: float, source: str) -> None:
+    if e.ended:
+        log.warning("FLOOD over: %s on %s from %s: %d dropped in %.1f s", e.source, where, source, e.dropped,
+                    e.duration_s)
+    else:
+        log.warning("FLOOD: %.0f msg/s on %s from %s (budget %.0f/s): the excess is dropped before decoding, "
+                    "%d so far", e.rate_hz, e.source, source, budget_hz, e.dropped)
 
 
 def neighbour_status(age_s: float, sent_s: float, live: tuple[bool, float] | None,
@@ -290,8 +334,21 @@ class _BusBase:
 
     def __init__(self, config: ZenohSection, swarm_name: str, allowed_ids: Collection[int],
                  clock: Callable[[], float], own_id: int | None,
-                 session: zenoh.Session | None = None) -> None:
+                 session: zenoh.Session | None = None, *, state_keys: Mapping[int, bytes] | None = None,
+                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000,
+                 group_budget_hz: float = 4.0 * 100.0 + 20.0) -> None:
         self.swarm = swarm_name
+        self._wall_ms = wall_clock_ms
+        #: States and health of drones: tag (swarm.state_keys_dir), decode, guard (agent.state_intake).
+        self._intake = StateIntake(swarm_name, state_keys, wall_clock_ms)
+        #: Per-key budgets for Zenoh callbacks, before any decoding (agent.flood).
+        self._key_budgets = {"health": SourceBudget(*HEALTH_BUDGET), "cmd": SourceBudget(*CMD_BUDGET),
+                             "state": SourceBudget(*STATE_WATCH_BUDGET)}
+        self._group_budget_hz = group_budget_hz
+        #: Drone id -> (group source address, last datagram from it) and when a second one was logged.
+        self._sources: dict[int, tuple[str, float]] = {}
+        self._spoof_logged: dict[int, float] = {}
+        self._floods_folded = 0
         self.allowed_ids = frozenset(allowed_ids)
         self.own_id = own_id
         self.boot_id = wire.new_boot_id()
@@ -370,9 +427,12 @@ class _BusBase:
             log.info("drone %d is back (liveliness token present)", drone_id)
 
     def _admit(self, key: str, key_id: int | None, payload: bytes, allowed: Collection[int], expect: MsgType,
-               max_plan_len: int = 200, replay_check: bool = True, kind: str = "") -> tuple[Any, float] | None:
+               max_plan_len: int = 200, replay_check: bool = True, kind: str = "",
+               verified: bool = False) -> tuple[Any, float] | None:
         """Decode + validate + replay check (off for a message retold from memory, which may be
-        one this bus took before); None if dropped (counted). `kind`: count it as received."""
+        one this bus took before); None if dropped (counted). `kind`: count it as received.
+        A drone's state or health goes through the intake (its tag first, with state keys);
+        `verified`: its tag was checked on arrival (a datagram)."""
         now = self._clock()
         if kind:
             with self._lock:
@@ -380,7 +440,13 @@ class _BusBase:
                 rx[0] += 1
                 rx[1] += len(payload)
         try:
-            if replay_check:
+            if expect in (MsgType.STATE, MsgType.HEALTH):
+                if replay_check:
+                    msg = self._intake.accept(key_id, payload, allowed, expect=expect, now_s=now,
+                                              max_plan_len=max_plan_len, verified=verified)
+                else:
+                    msg = self._intake.decode(key_id, payload, allowed, expect=expect, max_plan_len=max_plan_len)
+            elif replay_check:
                 msg = self._receiver.accept(key_id, payload, allowed, expect=expect, max_plan_len=max_plan_len)
             else:
                 msg = wire.decode(key_id, payload, allowed, max_plan_len=max_plan_len, expect=expect)
@@ -391,6 +457,53 @@ class _BusBase:
             self._received += 1
             self._received_bytes += len(payload)
         return msg, now
+
+    def _within_budget(self, kind: str, key: str) -> bool:
+        """The Zenoh callbacks' flood defence: False for a sample over its key's budget (counted as
+        `flood` at the next snapshot, logged once per episode with its rate), before decoding."""
+        budget = self._key_budgets[kind]
+        ok = budget.admit(key, time.monotonic())
+        if budget.events:
+            events, budget.events = budget.events, []
+            for e in events:
+                _log_flood(e, "Zenoh", budget.rate_hz, "an unknown Zenoh peer")
+        return ok
+
+    def _fold_floods(self) -> None:
+        """Bring the budgets' drop counts into the drop counters as `flood` (they are counted
+        where the drop costs least: a plain int in the budget)."""
+        total = sum(b.dropped for b in self._key_budgets.values())
+        if self._channel is not None:
+            total += self._channel.flood_dropped
+        if total != self._floods_folded:
+            with self._lock:
+                self._floods_folded = total
+                self._dropped["flood"] = total
+                self._dropped_view = None
+
+    def _bind_source(self, sender: int, kind: str, size: int, receipt_s: float) -> bool:
+        """A state group datagram of `sender` from the channel's current source address: each
+        drone id is bound to the address its datagrams come from (its first, with state keys only
+        authentic ones get here) until that one is silent SOURCE_REBIND_S. Another address for a
+        live id is a second source: without keys the id is contested (agent.stream_guard: all its
+        data untrusted meanwhile) and the datagram dropped; with keys it is logged (authentic bytes
+        from elsewhere are a replay, which the sequence guard refuses) and let through."""
+        source = self._channel.last_source if self._channel is not None else ""
+        bound = self._sources.get(sender)
+        if bound is None or bound[0] == source or receipt_s - bound[1] >= SOURCE_REBIND_S:
+            self._sources[sender] = (source, receipt_s)
+            return True
+        detail = f"from {source} while it sends from {bound[0]}"
+        if self._intake.authenticated:
+            if receipt_s - self._spoof_logged.get(sender, -math.inf) >= SPOOF_LOG_PERIOD_S:
+                self._spoof_logged[sender] = receipt_s
+                log.warning("SPOOFING: drone %d: authentic %s %s (a replay of its own bytes?); the sequence "
+                            "guard refuses repeats", sender, kind, detail)
+            return True
+        self._intake.contest(sender, receipt_s, detail)
+        self._count_rx(kind, size)
+        self._drop("contested", "multicast", f"drone {sender} {kind} {detail}")
+        return False
 
     # -- queries ---------------------------------------------------------------------------
 
@@ -413,6 +526,7 @@ class _BusBase:
         return out
 
     def dropped(self) -> dict[str, int]:
+        self._fold_floods()
         with self._lock:
             return dict(self._dropped)
 
@@ -450,6 +564,7 @@ class _BusBase:
         except (OSError, ValueError) as exc:
             self.close()
             raise BusError(f"cannot open the state multicast channel: {exc}") from None
+        self._channel.limit_sources(self._group_budget_hz, self._group_budget_hz)
 
     def _guarded_datagram(self, payload: bytes, receipt_s: float) -> None:
         try:
@@ -466,7 +581,8 @@ class _BusBase:
         command here is refused as `wrong_type` (an agent's bus takes the coordinator's before)."""
         sender = payload[4] | payload[5] << 8 if len(payload) >= 6 else None
         try:
-            mtype = wire.check_frame(sender, payload, self.allowed_ids, expect, MAX_DATAGRAM_KNOTS)
+            mtype = wire.check_frame(sender, self._intake.message(payload) if len(payload) > TRAILER_BYTES
+                                     else payload, self.allowed_ids, expect, MAX_DATAGRAM_KNOTS)
             if mtype not in (MsgType.STATE, MsgType.HEALTH):
                 raise WireError("wrong_type", f"{mtype.name} on the state multicast group")
         except WireError as exc:
@@ -534,10 +650,17 @@ class SwarmBus(_BusBase):
                  watch_health: bool = False, session: zenoh.Session | None = None,
                  cmd_queue_len: int = 32, channel_factory: ChannelFactory | None = None,
                  command_key: bytes | None = None,
-                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000) -> None:
+                 wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000,
+                 state_keys: Mapping[int, bytes] | None = None, state_rate_hz: float = 100.0) -> None:
         if own_id not in allowed_ids:
             raise ValueError(f"own id {own_id} is not in the swarm {sorted(allowed_ids)}")
-        super().__init__(config, swarm_name, allowed_ids, clock, own_id, session)
+        if state_keys is not None and own_id not in state_keys:
+            raise ValueError(f"swarm.state_keys_dir: no key for this drone ({own_id})")
+        super().__init__(config, swarm_name, allowed_ids, clock, own_id, session, state_keys=state_keys,
+                         wall_clock_ms=wall_clock_ms,
+                         group_budget_hz=GROUP_BUDGET_FACTOR * state_rate_hz + GROUP_BUDGET_EXTRA_HZ)
+        #: swarm.state_keys_dir's key of this drone: its states and health carry a tag of it.
+        self._own_key = None if state_keys is None else state_keys[own_id]
         nb = neighbours or NeighboursSection()
         self.stale_after_s = nb.stale_after_s
         self.lost_after_s = nb.lost_after_s
@@ -556,7 +679,7 @@ class SwarmBus(_BusBase):
         #: States and health on the multicast group (zenoh.state_multicast) instead of Zenoh.
         self.multicast = channel_factory is not None or config.state_multicast is not None
         self.coordinator_ids = frozenset(coordinator_ids)
-        #: swarm.command_key_file's key: commands count only with its tag (agent.command_auth), and
+        #: swarm.command_key_file's key: commands count only with its tag (agent.msg_auth), and
         #: then also from the multicast group.
         self._command_key = command_key
         self._wall_ms = wall_clock_ms
@@ -601,6 +724,9 @@ class SwarmBus(_BusBase):
         # another drone may override control.horizon_steps and its plans must still pass.
         if "command_key" not in kw and cfg.swarm.command_key_file is not None:
             kw["command_key"] = load_command_key(cfg.swarm.command_key_file)
+        if "state_keys" not in kw and cfg.swarm.state_keys_dir is not None:
+            kw["state_keys"] = load_state_keys(cfg.swarm.state_keys_dir, cfg.swarm.ids)
+        kw.setdefault("state_rate_hz", cfg.control.rate_hz / cfg.control.publish_divisor)
         return cls(cfg.zenoh, cfg.swarm.name, cfg.drone_id, cfg.swarm.ids, clock, neighbours=cfg.neighbours, **kw)
 
     # -- subscriptions ---------------------------------------------------------------------
@@ -662,25 +788,32 @@ class SwarmBus(_BusBase):
             # Zenoh's samples arrived at most one tick ago: they are received now, after the rings
             # were emptied (so no sample taken arrived later); a datagram brings its receipt time.
             now = self._clock()
-            allowed, max_len, expect, accept = self.allowed_ids, self.max_plan_len, MsgType.STATE, self._receiver.accept
+            allowed, max_len, expect = self.allowed_ids, self.max_plan_len, MsgType.STATE
+            accept, check = self._intake.accept, self._intake.check
             arrived = nbytes = accepted = accepted_bytes = 0
             taken = []
             for drone_id, samples in waiting:
-                msg = None
+                guarded = False  # the guard saw one of this take (only the newest that validates)
                 for sample in reversed(samples):
-                    if type(sample) is tuple:
+                    if type(sample) is tuple:  # a datagram: its tag was verified on arrival
                         payload, receipt = sample
+                        verified = True
                     else:
                         payload, receipt = sample.payload.to_bytes(), now
+                        verified = False
                     size = len(payload)
                     nbytes += size
                     try:
-                        if msg is None:
-                            msg = accept(drone_id, payload, allowed, expect=expect, max_plan_len=max_len)
+                        if not guarded:
+                            msg = accept(drone_id, payload, allowed, expect=expect, now_s=receipt,
+                                         max_plan_len=max_len, verified=verified)
+                            guarded = True
                             taken.append((drone_id, msg, payload, receipt))
                         else:
-                            wire.check_frame(drone_id, payload, allowed, expect, max_len)
+                            check(drone_id, payload, allowed, expect, max_len, verified)
                     except WireError as exc:
+                        # a guard's refusal: the older samples are older still, never fed to it
+                        guarded = guarded or exc.reason in GUARD_REASONS
                         self._drop(exc.reason, state_key(self.swarm, drone_id), exc.detail)
                         continue
                     accepted += 1
@@ -732,7 +865,10 @@ class SwarmBus(_BusBase):
             sender = payload[4] | payload[5] << 8
             ring = self._subs.get(sender)
             if ring is not None:
-                ring.append((payload, receipt_s))  # counted when a tick takes it
+                if self._intake.authenticated and not self._authentic_datagram(sender, payload, MsgType.STATE):
+                    return  # a forgery never takes a ring slot from a real state
+                if self._bind_source(sender, "state", n, receipt_s):
+                    ring.append((payload, receipt_s))  # counted when a tick takes it
                 return
             self._count_rx("state", n)  # not subscribed to: on the air, not ours to decode
             if sender not in self.allowed_ids:
@@ -747,10 +883,24 @@ class SwarmBus(_BusBase):
         if not self._watch_health or got[0] != MsgType.HEALTH:
             self._count_rx("health" if got[0] == MsgType.HEALTH else "state", n)
             return
+        if not self._bind_source(got[1], "health", n, receipt_s):
+            return
         health = self._admit("multicast", got[1], payload, self.allowed_ids, MsgType.HEALTH, kind="health")
         if health is not None:
             with self._lock:
                 self._health[got[1]] = Received(health[0], receipt_s)
+
+    def _authentic_datagram(self, sender: int, payload: bytes, mtype: MsgType) -> bool:
+        """With state keys: the frame, then the tag and window of a datagram, in the receiver
+        thread; False if dropped (counted)."""
+        try:
+            wire.check_frame(sender, self._intake.message(payload), self.allowed_ids, mtype, MAX_DATAGRAM_KNOTS)
+            self._intake.open(payload)
+        except WireError as exc:
+            self._count_rx("state" if mtype == MsgType.STATE else "health", len(payload))
+            self._drop(exc.reason, "multicast", exc.detail)
+            return False
+        return True
 
     def _ask_seen(self, ids: Iterable[int]) -> None:
         """Ask every drone for the last state it holds of these (answers: `_on_seen_reply`)."""
@@ -795,6 +945,16 @@ class SwarmBus(_BusBase):
         att = sample.attachment
         raw_age = att.to_bytes() if att is not None else b""
         age = _SEEN_AGE.unpack(raw_age)[0] if len(raw_age) == _SEEN_AGE.size else math.nan
+        payload = sample.payload.to_bytes()
+        if self._intake.authenticated:  # the drone's own tag; its stamp bounds the age the holder tells
+            try:
+                self._intake.open(payload, window=False)
+            except WireError as exc:
+                self._count_rx("seen", len(payload))
+                self._drop(exc.reason, key, exc.detail)
+                return
+            if not math.isnan(age):
+                age = max(age, self._intake.signed_age_s(payload))
         if not 0.0 <= age <= SEEN_MAX_AGE_S:
             self._drop("bad_seen_age", key, f"age {age!r} s")
             return
@@ -803,7 +963,6 @@ class SwarmBus(_BusBase):
             mine = self._slots.get(drone_id)
             if drone_id not in self._subs or (mine is not None and mine.received_s >= received):
                 return  # not wanted any more, or we know something as new
-        payload = sample.payload.to_bytes()
         got = self._admit(key, drone_id, payload, self.allowed_ids, MsgType.STATE, self.max_plan_len,
                           replay_check=False, kind="seen")
         if got is None:
@@ -822,6 +981,8 @@ class SwarmBus(_BusBase):
         if drone_id is None:
             self._drop("bad_key", key)
             return
+        if not self._within_budget("health", key):
+            return
         got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, MsgType.HEALTH, kind="health")
         if got is not None:
             with self._lock:
@@ -829,6 +990,8 @@ class SwarmBus(_BusBase):
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        if not self._within_budget("cmd", key):
+            return
         leaf = key.rsplit("/", 1)[-1]
         expect = {"reference": MsgType.REFERENCE, "mission": MsgType.MISSION_CMD}.get(leaf)
         if expect is None or key.count("/") != 3:
@@ -838,7 +1001,7 @@ class SwarmBus(_BusBase):
 
     def _take_cmd(self, key: str, payload: bytes, expect: MsgType) -> None:
         """A coordinator's reference or mission command, from its Zenoh key or the state group;
-        with a command key, only one with a valid tag (agent.command_auth)."""
+        with a command key, only one with a valid tag (agent.msg_auth)."""
         if self._command_key is not None:
             try:
                 payload = verify_command(payload, self._command_key, self.swarm, self._wall_ms())
@@ -874,6 +1037,7 @@ class SwarmBus(_BusBase):
         bus clock) on its judged age and liveliness (`neighbour_status`)."""
         subs = self._sub_list
         self._take(subs)
+        self._fold_floods()
         now = self._clock() if now_s is None else now_s
         with self._lock:
             slots = [(i, self._slots.get(i)) for i, _ in subs]
@@ -940,6 +1104,8 @@ class SwarmBus(_BusBase):
         except WireError as exc:
             self._drop(f"encode_{exc.reason}", f"own {mtype.name.lower()}", exc.detail)
             return False
+        if self._own_key is not None:
+            payload = sign_state(payload, self._own_key, self.swarm, self._wall_ms())
         if self._channel is not None:  # never raises; a failure is counted by errno in the channel
             if not self._channel.send(payload):
                 self._drop("publish_error", f"own {mtype.name.lower()}", "multicast send failed")
@@ -970,8 +1136,11 @@ class Coordinator(_BusBase):
                  clock: Callable[[], float] = time.monotonic, *, sender_id: int = COORDINATOR_ID,
                  watch: bool = True, session: zenoh.Session | None = None,
                  wall_clock_ms: Callable[[], int] = lambda: time.time_ns() // 1_000_000,
-                 channel_factory: ChannelFactory | None = None, command_key: bytes | None = None) -> None:
-        super().__init__(config, swarm_name, allowed_ids, clock, None, session)
+                 channel_factory: ChannelFactory | None = None, command_key: bytes | None = None,
+                 state_keys: Mapping[int, bytes] | None = None) -> None:
+        """state_keys (swarm.state_keys_dir): states and health count only with their drone's tag."""
+        super().__init__(config, swarm_name, allowed_ids, clock, None, session, state_keys=state_keys,
+                         wall_clock_ms=wall_clock_ms, group_budget_hz=STATE_WATCH_BUDGET[0])
         self.sender_id = sender_id
         self._seq = {MsgType.REFERENCE: 0, MsgType.MISSION_CMD: 0}
         self._ref_version = 0
@@ -1030,6 +1199,8 @@ class Coordinator(_BusBase):
             drone_id = _id_from_key(key)
             if drone_id is None:
                 self._drop("bad_key", key)
+                return
+            if not self._within_budget("state" if mtype == MsgType.STATE else "health", key):
                 return
             got = self._admit(key, drone_id, sample.payload.to_bytes(), self.allowed_ids, mtype, 1000,
                               kind="state" if mtype == MsgType.STATE else "health")

@@ -93,8 +93,10 @@ REASONS = (
     "unknown_id",  # sender id not in the swarm
     "replayed",  # sequence number not newer than the last one accepted from this boot
     "old_boot",  # a message from a previous boot of this sender
-    "unauthenticated",  # a command without a valid tag of the swarm's command key (agent.command_auth)
+    "unauthenticated",  # without a valid tag: the command key, or the sender's state key (agent.msg_auth)
     "stale_command",  # an authenticated command stamped too far from the receiver's clock (a replay)
+    "stale_state",  # an authenticated state or health stamped too far from the receiver's clock (a replay)
+    "contested",  # without state keys: a second stream for one drone id (agent.stream_guard); untrusted meanwhile
 )
 
 MAX_ABS_POS_M = 1.0e5  # 100 km from the shared origin

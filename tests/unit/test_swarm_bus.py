@@ -816,9 +816,9 @@ def test_a_coordinator_watches_states_and_health_on_the_group_and_commands_on_ze
 def test_with_a_command_key_only_tagged_commands_count_and_they_also_come_on_the_group(net: Net) -> None:
     """swarm.command_key_file: the coordinator tags its commands and puts them on the group (one
     datagram, never behind a stalled TCP stream); a drone takes them from there or from Zenoh,
-    and refuses an untagged, wrongly tagged, replayed or stale one (agent.command_auth)."""
+    and refuses an untagged, wrongly tagged, replayed or stale one (agent.msg_auth)."""
     import socket
-    from agent.command_auth import sign_command
+    from agent.msg_auth import sign_command
 
     key = bytes(range(32))
     group = _Group()

@@ -1,4 +1,4 @@
-"""Authenticated coordinator commands (agent.command_auth): a tag of the swarm's key, refused
+"""Authenticated coordinator commands (agent.msg_auth): a tag of the swarm's key, refused
 without it, with another key, with any byte changed, or outside the time window."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, strategies as st
 
 from agent import wire as W
-from agent.command_auth import MAX_SKEW_S, TRAILER_BYTES, sign_command, verify_command
+from agent.msg_auth import MAX_SKEW_S, TRAILER_BYTES, sign_command, verify_command
 from agent.wire import WireError
 
 KEY = bytes(range(32))
