@@ -100,14 +100,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     zenoh_section = coordinator_zenoh(cfg)
     if ns.connect:
         zenoh_section = replace(zenoh_section, connect=tuple(ns.connect), listen=())
-    from agent.swarm_bus import load_command_key
+    from agent.swarm_bus import load_command_key, load_state_keys
 
     try:
         key = None if cfg.swarm.command_key_file is None else load_command_key(cfg.swarm.command_key_file)
+        keys_dir = cfg.swarm.state_keys_dir
+        state_keys = None if keys_dir is None else load_state_keys(keys_dir, cfg.swarm.ids)
     except ValueError as exc:
         print(f"swarmctl: config error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    with Coordinator(zenoh_section, cfg.swarm.name, cfg.swarm.ids, command_key=key) as coord:
+    with Coordinator(zenoh_section, cfg.swarm.name, cfg.swarm.ids, command_key=key, state_keys=state_keys) as coord:
         alive = coord.wait_for_agents(targets or None, timeout_s=ns.wait_s)
         if ns.command == "status":
             return _status(coord, ns.duration_s)

@@ -116,9 +116,14 @@ class SwarmObserver:
         clock: Any = time.monotonic,
         zenoh_section: Any = None,
         command_key: bytes | None = None,
+        state_keys: Mapping[int, bytes] | None = None,
     ) -> None:
         """zenoh_section: an agent.config.ZenohSection to open instead of the loopback peer
-        (the network lab's ground station: multicast on the air, or a router's client)."""
+        (the network lab's ground station: multicast on the air, or a router's client).
+        state_keys (swarm.state_keys_dir): states and health count only with their drone's tag;
+        they are verified, decoded and guarded as a drone's bus does (agent.state_intake)."""
+        from agent.state_intake import StateIntake
+
         import zenoh
 
         self.ids = tuple(ids)
@@ -130,7 +135,7 @@ class SwarmObserver:
         self._state: dict[int, tuple[wire.StateMsg, float]] = {}
         self._health: dict[int, wire.HealthMsg] = {}
         self._alive: dict[int, bool] = {}
-        self._receiver = wire.Receiver()
+        self._intake = StateIntake(swarm, state_keys, lambda: time.time_ns() // 1_000_000)
         self.drops: Counter[str] = Counter()
         self._record_period_s = record_period_s
         self._last_rec: dict[int, float] = {}
@@ -170,7 +175,8 @@ class SwarmObserver:
         key = str(sample.key_expr)
         key_id = _id_from_key(key)
         try:
-            msg = self._receiver.accept(key_id, sample.payload.to_bytes(), self.ids, expect=expect)
+            msg = self._intake.accept(key_id, sample.payload.to_bytes(), self.ids, expect=expect,
+                                      now_s=self._clock())
         except wire.WireError as e:
             with self._lock:
                 self.drops[e.reason] += 1
@@ -181,19 +187,20 @@ class SwarmObserver:
     def _on_datagram(self, payload: bytes, receipt_s: float) -> None:
         """A datagram on the state group: a state or health of the drone its header names."""
         sender = payload[4] | payload[5] << 8 if len(payload) >= 6 else None
+        mtype = payload[3] if len(payload) >= 4 else None
         try:
-            msg = self._receiver.accept(sender, payload, self.ids)
+            if mtype not in (wire.MsgType.STATE, wire.MsgType.HEALTH):  # a command has no business here
+                wire.check_frame(sender, payload, self.ids)  # the reason of what is not even that
+                raise wire.WireError("wrong_type", "not a state or health on the state group")
+            msg = self._intake.accept(sender, payload, self.ids, expect=wire.MsgType(mtype), now_s=receipt_s)
         except wire.WireError as e:
             with self._lock:
                 self.drops[e.reason] += 1
             return
         if isinstance(msg, wire.StateMsg):
             self._take_state(msg.sender_id, msg, receipt_s)
-        elif isinstance(msg, wire.HealthMsg):
+        else:
             self._take_health(msg.sender_id, msg, receipt_s)
-        else:  # a command has no business on the state group
-            with self._lock:
-                self.drops["wrong_type"] += 1
 
     def _on_state(self, sample: Any) -> None:
         got = self._decode(sample, wire.MsgType.STATE)

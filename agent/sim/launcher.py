@@ -365,15 +365,17 @@ class _Run:
 
     def _open_bus(self, bus_mod: Any) -> None:
         self.plan.launcher_reservation.release()
-        key = self._command_key()
+        key, state_keys = self._command_key(), self._state_keys()
         try:  # the agents dial us (runplan: one connector per pair)
             self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids,
-                                             listen=self.plan.launcher_endpoint, connect=[], command_key=key)
+                                             listen=self.plan.launcher_endpoint, connect=[], command_key=key,
+                                             state_keys=state_keys)
         except Exception as e:  # our port was taken in the instant after release: any port will
             # do if we dial every agent ourselves (theirs to us then never connects)
             self.display.note(f"cannot listen on {self.plan.launcher_endpoint} ({e}); using a kernel-chosen port")
             self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids, listen="tcp/127.0.0.1:0",
-                                             connect=list(self.plan.agent_endpoints.values()), command_key=key)
+                                             connect=list(self.plan.agent_endpoints.values()), command_key=key,
+                                             state_keys=state_keys)
 
     def _command_key(self) -> bytes | None:
         """The swarm's command key (swarm.command_key_file): the coordinator signs with it."""
@@ -382,6 +384,16 @@ class _Run:
         path = self.plan.command_key_file
         try:
             return None if path is None else load_command_key(path)
+        except ValueError as e:
+            raise SimError(str(e)) from None
+
+    def _state_keys(self) -> dict[int, bytes] | None:
+        """The drones' state keys (swarm.state_keys_dir): the ground station verifies with them."""
+        from agent.swarm_bus import load_state_keys
+
+        path = self.plan.state_keys_dir
+        try:
+            return None if path is None else load_state_keys(path, self.plan.ids)
         except ValueError as e:
             raise SimError(str(e)) from None
 

@@ -364,7 +364,8 @@ class LabRun(_Run):
             kw["state_multicast"] = StateMulticastSection(**kw["state_multicast"])
         section = ZenohSection(**kw)
         self.bus = bus_mod.SwarmObserver(self.plan.swarm_name, self.plan.ids, listen="", connect=[],
-                                         zenoh_section=section, command_key=self._command_key())
+                                         zenoh_section=section, command_key=self._command_key(),
+                                         state_keys=self._state_keys())
         self._kind_sub = self.bus.session.declare_subscriber(f"swarm/{self.plan.swarm_name}/agent/*/*",
                                                              self._count_kind)
 

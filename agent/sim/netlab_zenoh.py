@@ -121,6 +121,20 @@ def lab_zenoh(layout: netlab.LabLayout, mode: str, run_dir: Path, swarm_name: st
     return LabZenoh(mode, drones, {"config_file": str(coord)}, router_files)
 
 
+def write_drone_keys(keys_dir: Path, ids: Sequence[int]) -> Path:
+    """Fresh state keys for a run (swarm.state_keys_dir): `drone-<id>.key`, 64 hex digits each,
+    mode 0600, as deploy/make-drone-keys.sh provisions them."""
+    import os
+    import secrets
+
+    keys_dir.mkdir(parents=True, exist_ok=True)
+    for i in ids:
+        fd = os.open(keys_dir / f"drone-{i}.key", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32) + "\n")
+    return keys_dir
+
+
 def write_client_config(path: Path, endpoints: Sequence[str], ca: Path, cert: Path, key: Path) -> None:
     """deploy/zenoh/drone-client.json5 as shipped, with the router endpoints and certificate
     paths of this lab (zenoh itself parses and re-writes it, so every key stays as zenoh reads it)."""

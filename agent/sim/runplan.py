@@ -130,6 +130,8 @@ class RunPlan:
     lab_zenoh: Any = None
     #: The swarm's command key file (swarm.command_key_file): the launcher signs its commands.
     command_key_file: str | None = None
+    #: The drones' state keys (swarm.state_keys_dir): the launcher verifies states with them.
+    state_keys_dir: str | None = None
 
 
 def _new_command_key(path: Path) -> Path:
@@ -387,6 +389,10 @@ def _prepare_lab_run(options: SimOptions, raw: dict[str, Any], overrides: dict[i
         # as deployed on a shared radio: the swarm's command key, so commands also go on the group
         swarm_section["command_key_file"] = str(_new_command_key(run_dir / "keys" / "command.key"))
         raw["swarm"] = swarm_section
+    if options.net_zenoh == "radio" and swarm_section.get("state_keys_dir") is None:
+        # and each drone's own state key (docs/swarm_bus.md, "Authenticated states")
+        swarm_section["state_keys_dir"] = str(netlab_zenoh.write_drone_keys(run_dir / "keys", ids))
+        raw["swarm"] = swarm_section
     fc = dict(raw.get("fc") or {})
     fc["profile"] = options.profile
     fc.pop("url", None)
@@ -428,6 +434,7 @@ def _run_plan(final_cfg: Any, run_dir: Path, ids: tuple[int, ...], run_config: P
         swarm_name=final_cfg.swarm.name,
         safety_distance_m=final_cfg.safety.safety_distance_m,
         command_key_file=final_cfg.swarm.command_key_file,
+        state_keys_dir=final_cfg.swarm.state_keys_dir,
         rate_hz=final_cfg.control.rate_hz,
         origin=origin,
         start_ne_m=starts,
