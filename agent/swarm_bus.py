@@ -891,11 +891,10 @@ class SwarmBus(_BusBase):
                 self._health[got[1]] = Received(health[0], receipt_s)
 
     def _authentic_datagram(self, sender: int, payload: bytes, mtype: MsgType) -> bool:
-        """With state keys: the frame, then the tag and window of a datagram, in the receiver
-        thread; False if dropped (counted)."""
+        """With state keys: the tag and window of a datagram, then its frame, in the receiver
+        thread (within its source's budget); False if dropped (counted)."""
         try:
-            wire.check_frame(sender, self._intake.message(payload), self.allowed_ids, mtype, MAX_DATAGRAM_KNOTS)
-            self._intake.open(payload)
+            wire.check_frame(sender, self._intake.open(payload), self.allowed_ids, mtype, MAX_DATAGRAM_KNOTS)
         except WireError as exc:
             self._count_rx("state" if mtype == MsgType.STATE else "health", len(payload))
             self._drop(exc.reason, "multicast", exc.detail)
