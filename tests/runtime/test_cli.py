@@ -60,6 +60,23 @@ def test_a_command_key_anybody_can_read_is_refused_by_name(tmp_path: Path, capsy
     assert "swarm.command_key_file" in err and "chmod 600" in err and "Traceback" not in err
 
 
+def test_a_missing_or_loose_drone_state_key_is_refused_by_name_and_drone(tmp_path: Path, capsys) -> None:
+    keys = tmp_path / "state-keys"
+    keys.mkdir()
+    for i in (1, 2, 3, 4):  # the shipped swarm has five drones: drone-5.key is missing
+        (keys / f"drone-{i}.key").write_text("cd" * 32 + "\n")
+        (keys / f"drone-{i}.key").chmod(0o600)
+    path = _write(tmp_path, lambda c: c["swarm"].update({"state_keys_dir": "state-keys"}))  # beside the config
+    assert main(["--id", "1", "--config", str(path), "--fc", "udpin:127.0.0.1:0"]) == 2
+    err = capsys.readouterr().err
+    assert "swarm.state_keys_dir" in err and "drone 5" in err and "Traceback" not in err
+    (keys / "drone-5.key").write_text("cd" * 32 + "\n")
+    (keys / "drone-5.key").chmod(0o640)
+    assert main(["--id", "1", "--config", str(path), "--fc", "udpin:127.0.0.1:0"]) == 2
+    err = capsys.readouterr().err
+    assert "swarm.state_keys_dir" in err and "drone 5" in err and "chmod 600" in err
+
+
 def test_missing_origin_for_a_swarm_is_refused(tmp_path: Path, capsys) -> None:
     path = _write(tmp_path, lambda c: c["swarm"].update({"origin": None}))
     assert main(["--id", "1", "--config", str(path)]) == 2

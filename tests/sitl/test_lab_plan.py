@@ -102,4 +102,10 @@ def test_radio_mode_flies_the_shipped_radio_config_with_states_on_the_group_the_
     key = Path(cfg.swarm.command_key_file)
     assert key.parent == plan.run_dir / "keys" and key.stat().st_mode & 0o077 == 0
     assert plan.command_key_file == str(key) and len(bytes.fromhex(key.read_text())) == 32
+    # and each drone's own state key beside it: states and health are tagged (docs/swarm_bus.md)
+    keys = Path(cfg.swarm.state_keys_dir)
+    assert keys == plan.run_dir / "keys" and plan.state_keys_dir == str(keys)
+    for i in (1, 2, 3):
+        k = keys / f"drone-{i}.key"
+        assert k.stat().st_mode & 0o077 == 0 and len(bytes.fromhex(k.read_text())) == 32
     assert zenoh.Config.from_file(coordinator["config_file"])
