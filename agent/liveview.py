@@ -233,12 +233,16 @@ class ZenohSource:
     """Read-only Zenoh participant feeding a SwarmPicture; bad messages are dropped and counted."""
 
     def __init__(self, zenoh_config: Any, swarm: str, picture: SwarmPicture,
-                 clock: Any = time.monotonic) -> None:
+                 clock: Any = time.monotonic, state_keys: Mapping[int, bytes] | None = None) -> None:
+        """state_keys (swarm.state_keys_dir): drones' states and health are verified with them."""
         import zenoh
+
+        from agent.state_intake import StateIntake
 
         self.picture = picture
         self._clock = clock
         self._receiver = wire.Receiver()
+        self._intake = StateIntake(swarm, state_keys, lambda: time.time_ns() // 1_000_000)
         self._lock = threading.Lock()
         self.drops: Counter[str] = Counter()
         self.received = 0
@@ -262,7 +266,11 @@ class ZenohSource:
 
     def _decode(self, sample: Any, expect: wire.MsgType, allowed: Any, key_id: int | None) -> Any:
         try:
-            msg = self._receiver.accept(key_id, sample.payload.to_bytes(), allowed, expect=expect)
+            if expect in (wire.MsgType.STATE, wire.MsgType.HEALTH):
+                msg = self._intake.accept(key_id, sample.payload.to_bytes(), allowed, expect=expect,
+                                          now_s=self._clock())
+            else:
+                msg = self._receiver.accept(key_id, sample.payload.to_bytes(), allowed, expect=expect)
         except wire.WireError as exc:
             with self._lock:
                 self.drops[exc.reason] += 1
@@ -310,11 +318,12 @@ class LiveView:
 
     def __init__(self, swarm: str, ids: Sequence[int], zenoh_config: Any, *, host: str = "127.0.0.1",
                  port: int = 8765, origin: Any = None, formation: Mapping[str, Any] | None = None,
-                 rate_hz: float = 20.0, lost_after_s: float = 1.0) -> None:
+                 rate_hz: float = 20.0, lost_after_s: float = 1.0,
+                 state_keys: Mapping[int, bytes] | None = None) -> None:
         self.picture = SwarmPicture(ids, lost_after_s=lost_after_s, formation=formation)
         self.bridge = FoxgloveBridge(ids, host=host, port=port, origin=origin)
         try:
-            self.source = ZenohSource(zenoh_config, swarm, self.picture)
+            self.source = ZenohSource(zenoh_config, swarm, self.picture, state_keys=state_keys)
         except Exception:
             self.bridge.close()
             raise
@@ -396,8 +405,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     formation = {"shape": f.shape, "spacing_m": f.spacing_m, "heading_deg": f.heading_deg, "altitude_m": f.altitude_m,
                  "points": [list(p) for p in f.points] or None}
     try:
+        from agent.swarm_bus import load_state_keys
+
+        keys = None if cfg.swarm.state_keys_dir is None else load_state_keys(cfg.swarm.state_keys_dir, cfg.swarm.ids)
         view = LiveView(cfg.swarm.name, cfg.swarm.ids, build_zenoh_config(section), host=a.host, port=a.port,
-                        origin=origin, formation=formation, rate_hz=a.rate_hz, lost_after_s=cfg.neighbours.lost_after_s)
+                        origin=origin, formation=formation, rate_hz=a.rate_hz, lost_after_s=cfg.neighbours.lost_after_s,
+                        state_keys=keys)
     except Exception as exc:  # noqa: BLE001 - port in use, bad zenoh config: say it plainly
         print(f"swarmctl view: cannot start: {exc}", file=sys.stderr)
         return 1
