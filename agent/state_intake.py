@@ -23,13 +23,10 @@ from agent.msg_auth import STATE_MAX_SKEW_S, TRAILER_BYTES, state_stamp_ms, veri
 from agent.stream_guard import StreamGuard, Verdict
 from agent.wire import MsgType, WireError
 
-__all__ = ["StateIntake", "GUARD_REASONS"]
+__all__ = ["StateIntake"]
 
 log = logging.getLogger("agent.state_intake")
 
-#: Refusals by the sequence guard (as against a malformed or unauthentic payload): a tick that
-#: meets one stops feeding older samples to the guard (they are older still).
-GUARD_REASONS = frozenset(("replayed", "old_boot", "contested"))
 
 
 class StateIntake:

@@ -64,7 +64,7 @@ from agent.msg_auth import TRAILER_BYTES, sign_command, sign_state, verify_comma
 from agent.fc.signing import SigningError, load_signing_key
 from agent.flood import FloodEpisode, SourceBudget
 from agent.mcast_channel import MulticastChannel
-from agent.state_intake import GUARD_REASONS, StateIntake
+from agent.state_intake import StateIntake
 from agent.wire import (
     COORDINATOR_ID, HealthMsg, MissionCmdMsg, MsgType, ReferenceMsg, StateMsg, WireError,
 )
@@ -812,8 +812,10 @@ class SwarmBus(_BusBase):
                         else:
                             check(drone_id, payload, allowed, expect, max_len, verified)
                     except WireError as exc:
-                        # a guard's refusal: the older samples are older still, never fed to it
-                        guarded = guarded or exc.reason in GUARD_REASONS
+                        # a contested id: nothing of it is trusted, and its older samples fed to the
+                        # guard would look like replays (more contest); after a replay an older
+                        # sample may still be the real one's next
+                        guarded = guarded or exc.reason == "contested"
                         self._drop(exc.reason, state_key(self.swarm, drone_id), exc.detail)
                         continue
                     accepted += 1
