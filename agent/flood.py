@@ -95,6 +95,11 @@ class SourceBudget:
             self.events.append(self._episode(source, s, s[_LAST_DROP], True))
         s[_EP_START] = None
 
+    def reported(self, source: Hashable) -> bool:
+        """True while `source` is in an episode already reported (a flood, not a burst)."""
+        s = self._sources.get(source)
+        return s is not None and s[_EP_START] is not None and s[_EP_REPORTED]
+
     def flooding(self, now_s: float) -> list[Hashable]:
         """Sources whose episode is open (a drop within end_after_s)."""
         return [k for k, s in self._sources.items() if s[_EP_START] is not None and now_s - s[_LAST_DROP] < self.end_after_s]

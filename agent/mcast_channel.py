@@ -48,6 +48,13 @@ _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
 _IP_RECVERR = getattr(socket, "IP_RECVERR", 11)
 _MSG_ERRQUEUE = getattr(socket, "MSG_ERRQUEUE", 0x2000)
 _RECV_BUFFER_BYTES = 65536
+_SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
+_SO_DETACH_FILTER = getattr(socket, "SO_DETACH_FILTER", 27)
+#: A flooding source (its episode reported) is dropped by the kernel for this long (s), then
+#: budgeted again: reading 10 000 datagrams a second costs ~4 % of a core even to drop them.
+BAN_S = 4.0
+#: Sources the kernel filter drops at once at most (the rest are budgeted in user space).
+MAX_BANNED = 8
 _MCAST_NET = ipaddress.IPv4Network("224.0.0.0/4")
 
 
@@ -72,8 +79,11 @@ class ChannelCounters:
     recv_errors: Mapping[str, int]
     #: Times the group was joined again on a re-created interface (ENODEV on send).
     rejoins: int
-    #: Datagrams over their source's budget (`limit_sources`), dropped before on_datagram.
+    #: Datagrams over their source's budget (`limit_sources`), dropped before on_datagram (the
+    #: ones the kernel filter dropped meanwhile are not counted: nothing read them).
     flood: int = 0
+    #: Times a flooding source was handed to the kernel filter (BAN_S each).
+    bans: int = 0
 
 
 def check_channel_args(group: str, port: int, interface: str, ttl: int, max_datagram: int) -> int:
@@ -96,6 +106,26 @@ def check_channel_args(group: str, port: int, interface: str, ttl: int, max_data
         return socket.if_nametoindex(interface)
     except OSError:
         raise ValueError(f"interface: no such network interface {interface!r}") from None
+
+
+def source_filter(banned: list[str]) -> bytes:
+    """A classic BPF program for a UDP socket that drops datagrams from these IPv4 sources (the
+    source address at SKF_NET_OFF + 12) and accepts the rest: the struct sock_filter array."""
+    n = len(banned)
+    ins = [struct.pack("=HBBI", 0x20, 0, 0, (-0x100000 + 12) & 0xFFFFFFFF)]  # ld [net + 12]: source IP
+    for i, ip in enumerate(banned):  # jeq ip -> drop
+        ins.append(struct.pack("=HBBI", 0x15, n - i, 0, int(ipaddress.IPv4Address(ip))))
+    ins.append(struct.pack("=HBBI", 0x06, 0, 0, 0xFFFFFFFF))  # ret accept
+    ins.append(struct.pack("=HBBI", 0x06, 0, 0, 0))  # ret drop
+    return b"".join(ins)
+
+
+def _attach_filter(sock: socket.socket, program: bytes) -> None:
+    import ctypes
+
+    buf = ctypes.create_string_buffer(program)
+    fprog = struct.pack("@HP", len(program) // 8, ctypes.addressof(buf))
+    sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)  # the kernel copies the program
 
 
 def _mreqn(group: str, ifindex: int) -> bytes:
@@ -179,6 +209,9 @@ class MulticastChannel:
         #: The source IP of the datagram on_datagram is handling (read it only from there).
         self.last_source = ""
         self._budget: SourceBudget | None = None
+        #: Source IP -> until when the kernel drops it (receiver thread only).
+        self._banned: dict[str, float] = {}
+        self._bans = 0
         self._thread = threading.Thread(target=self._receive_loop, name=f"mcast-rx {label}", daemon=True)
         self._thread.start()
 
@@ -267,12 +300,38 @@ class MulticastChannel:
         """Budget every source address (agent.flood.SourceBudget): a datagram over its source's
         budget is dropped before on_datagram sees it, counted (`flood`) and logged once per
         episode with its rate. Call before traffic arrives (the receiver thread reads it)."""
-        self._budget = SourceBudget(rate_hz, burst)
+        self._budget = SourceBudget(rate_hz, burst, report_after_s=0.2, end_after_s=BAN_S + 1.0)
 
     @property
     def flood_dropped(self) -> int:
         """Datagrams dropped over their source's budget so far (as `counters().flood`, cheaper)."""
         return 0 if self._budget is None else self._budget.dropped
+
+    def _ban(self, source: str, now: float) -> None:
+        """Have the kernel drop a flooding source for BAN_S (a socket filter: no system call, no
+        Python per datagram); best effort, the budget still holds if it cannot."""
+        if len(self._banned) >= MAX_BANNED:
+            return
+        banned = {**self._banned, source: now + BAN_S}
+        try:
+            _attach_filter(self._sock, source_filter(sorted(banned)))
+        except (OSError, ValueError) as exc:
+            log.warning("multicast %s: cannot filter %s in the kernel (%s); budgeted in user space", self.label,
+                        source, exc)
+            self._banned[source] = now + BAN_S  # do not try again per datagram
+            return
+        self._banned = banned
+        self._bans += 1
+
+    def _unban(self, now: float) -> None:
+        self._banned = {k: t for k, t in self._banned.items() if t > now}
+        try:
+            if self._banned:
+                _attach_filter(self._sock, source_filter(sorted(self._banned)))
+            else:
+                self._sock.setsockopt(socket.SOL_SOCKET, _SO_DETACH_FILTER, 0)
+        except OSError:
+            pass
 
     def _log_floods(self, budget: SourceBudget) -> None:
         events, budget.events = budget.events, []
@@ -282,8 +341,8 @@ class MulticastChannel:
                             e.duration_s)
             else:
                 log.warning("FLOOD: %.0f msg/s on multicast %s from %s (budget %.0f/s per source): the excess is "
-                            "dropped before decoding, %d so far", e.rate_hz, self.label, e.source, budget.rate_hz,
-                            e.dropped)
+                            "dropped before decoding (%d so far), then by the kernel for %.0f s at a time",
+                            e.rate_hz, self.label, e.source, budget.rate_hz, e.dropped, BAN_S)
 
     def _receive_loop(self) -> None:
         name_os_thread("mcast-rx")
@@ -309,9 +368,14 @@ class MulticastChannel:
             source = addr[0] if addr else ""
             budget = self._budget
             if budget is not None:
-                if not budget.admit(source, receipt_s):
+                now = time.monotonic()  # real rates, whatever the channel's clock
+                if self._banned and now >= min(self._banned.values()):
+                    self._unban(now)
+                if not budget.admit(source, now):
                     if budget.events:
                         self._log_floods(budget)
+                    if budget.reported(source) and source not in self._banned:
+                        self._ban(source, now)
                     continue
                 if budget.events:
                     self._log_floods(budget)
@@ -334,7 +398,7 @@ class MulticastChannel:
             sent, sent_bytes, oversize, rejoins = self._sent, self._sent_bytes, self._oversize, self._rejoins
         return ChannelCounters(sent, sent_bytes, self._received, self._received_bytes, send_errors, oversize,
                                self._callback_errors, dict(self._recv_errors), rejoins,
-                               0 if self._budget is None else self._budget.dropped)
+                               0 if self._budget is None else self._budget.dropped, self._bans)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Stop the receiver (joined) and close the socket. Idempotent."""

@@ -12,6 +12,7 @@ import errno
 import logging
 import re
 import socket
+import struct
 import threading
 import time
 from pathlib import Path
@@ -320,3 +321,45 @@ def test_the_shipped_radio_zenoh_config_parses_with_the_measured_lease() -> None
     assert json.loads(cfg.get_json("transport/link/tx/keep_alive")) == 3
     cfg_with_it = load_config_text("zenoh: {config_file: " + str(path) + ", state_multicast: {interface: wlan0}}")
     assert all(d.zenoh.state_multicast is not None for d in cfg_with_it.resolved.values())
+
+
+def test_a_flooding_source_is_budgeted_then_dropped_by_the_kernel_and_the_others_still_arrive() -> None:
+    """limit_sources: per source address, the excess never reaches on_datagram; once a flood is
+    reported its source is handed to a socket filter (no read per datagram) for BAN_S."""
+    got: list[bytes] = []
+    ch = _channel(lambda p, t: got.append(p))
+    ch.limit_sources(100.0, 100.0)
+    rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rogue.bind(("127.0.0.3", 0))
+    friend = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        dest = ch._sock.getsockname()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.6:
+            for _ in range(20):
+                rogue.sendto(b"flood", dest)
+            time.sleep(0.001)
+        deadline = time.monotonic() + 5.0
+        while ch.counters().bans == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        c = ch.counters()
+        assert c.bans == 1 and c.flood > 0 and got.count(b"flood") <= 100 + 100 * 0.6 + 20
+        seen = c.received
+        for _ in range(200):  # banned: the kernel drops it, nothing is even read
+            rogue.sendto(b"flood", dest)
+        friend.sendto(b"hello", dest)  # another source (127.0.0.1) still arrives
+        deadline = time.monotonic() + 5.0
+        while b"hello" not in got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert b"hello" in got and ch.counters().received - seen <= 5
+    finally:
+        rogue.close()
+        friend.close()
+        ch.close()
+
+
+def test_the_source_filter_is_one_load_a_compare_per_source_and_two_returns() -> None:
+    prog = M.source_filter(["10.0.0.66", "10.0.0.67"])
+    assert len(prog) == 8 * (1 + 2 + 2)
+    code, jt, jf, k = struct.unpack_from("=HBBI", prog, 8)
+    assert (code, jt, jf, k) == (0x15, 2, 0, 0x0A000042)  # jeq 10.0.0.66 -> the drop at the end

@@ -137,21 +137,18 @@ def test_on_the_group_a_forgery_never_takes_a_ring_slot_and_a_flood_is_dropped_b
         wait_for(lambda: _dropped(b).get("replayed", 0) >= 1)
         assert any(r.getMessage().startswith("SPOOFING: drone 1: authentic state from 127.0.0.2")
                    for r in caplog.records)
-        before, r0 = _dropped(b).get("unauthenticated", 0), b._channel.counters().received
+        before = _dropped(b).get("unauthenticated", 0)
         t0 = time.monotonic()
-        # a flood from one source, well over its budget for over a second (as fast as this host
-        # sends: a loaded machine sends fewer, so it goes on until enough have arrived)
-        while time.monotonic() - t0 < 1.3 or b._channel.counters().received - r0 < 3000:
+        while time.monotonic() - t0 < 1.0:  # a flood from one source, as fast as this host sends
             for _ in range(50):
                 rogue.sendto(forged, group.b_addr)
             time.sleep(0.001)
-            assert time.monotonic() - t0 < 20.0
         sent_s = time.monotonic() - t0
         time.sleep(0.2)
         d, c = _dropped(b), b._channel.counters()
         passed = d.get("unauthenticated", 0) - before  # what the budget let through to the tag check
-        allowed = 420 + 420 * sent_s + 10  # the burst, then 4 x 100 Hz + 20 a second
-        assert passed <= allowed and c.flood == d["flood"] >= (c.received - r0) - allowed
+        assert passed <= 420 + 420 * sent_s + 10  # the burst, then 4 x 100 Hz + 20 a second
+        assert c.flood == d["flood"] > 0 and c.bans == 1  # then the kernel drops that source (a socket filter)
         floods = [r.getMessage() for r in caplog.records if r.getMessage().startswith("FLOOD:")]
         assert len(floods) == 1 and "from 127.0.0.2" in floods[0] and "msg/s" in floods[0]  # once, with its rate
         assert a.publish_state(_state(4.0))  # the real drone's own address has its own budget
