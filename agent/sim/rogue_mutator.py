@@ -64,7 +64,7 @@ REASON_CLASSES: Mapping[str, frozenset[str]] = {
     "frame": FRAME_REASONS,
     "value": frozenset({"non_finite", "out_of_range", "bad_body"}),
     "auth": frozenset({"unauthenticated", "stale_command", "stale_state"}),
-    "sequence": frozenset({"replayed", "old_boot"}),
+    "sequence": frozenset({"replayed", "old_boot", "contested"}),
     "flood": frozenset({"flood"}),
 }
 
@@ -133,7 +133,7 @@ def dest_type(dest: str) -> MsgType | None:
 def expected_reason(kind: str, payload: bytes, dest: str, swarm_ids: Sequence[int],
                     commands_tagged: bool) -> tuple[str | None, bool]:
     """(reason, frame) a receiver gives a mutated payload (see `Shot`). `commands_tagged`: the
-    swarm has a command key (agent.command_auth), so a command is refused on its tag first.
+    swarm has a command key (agent.msg_auth), so a command is refused on its tag first.
     `frame`: agent.wire.check_frame alone refuses it (the cheap check every sample gets)."""
     mtype = msg_type(payload)
     key_id = _key_id(dest)
@@ -387,9 +387,9 @@ def due_count(elapsed_s: float, rate_hz: float, sent: int, limit: int | None = N
 
 
 def commands_tagged(corpus: Sequence[Sample]) -> bool | None:
-    """Whether the recorded commands carry the swarm's command tag (agent.command_auth: 24 bytes
+    """Whether the recorded commands carry the swarm's command tag (agent.msg_auth: 24 bytes
     after the message); None when no command was heard."""
-    from agent.command_auth import TRAILER_BYTES
+    from agent.msg_auth import TRAILER_BYTES
 
     seen = None
     for s in corpus:

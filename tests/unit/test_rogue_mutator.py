@@ -164,7 +164,7 @@ def test_an_id_change_on_a_key_is_an_id_mismatch(kind: str) -> None:
 
 
 def test_tagged_commands_are_told_from_plain_ones() -> None:
-    from agent.command_auth import sign_command
+    from agent.msg_auth import sign_command
 
     t = rm.template_payloads(IDS)
     plain = [rm.Sample(rm.DEST_MISSION, t[MsgType.MISSION_CMD])]
