@@ -336,7 +336,7 @@ class Rogue:
             with self.rec.lock:
                 raw = self.rec.latest.get(ahead_id)
             try:
-                ahead = wire.decode(None, raw, self.ids) if raw is not None else states[ahead_id]
+                ahead = rm.decode_heard(raw, self.ids) if raw is not None else states[ahead_id]
             except wire.WireError:
                 ahead = states[ahead_id]
             payload = rm.forge_state(victim, ahead, n, ahead_m=self.a.ahead_m)  # type: ignore[arg-type]

@@ -409,14 +409,28 @@ def commands_tagged(corpus: Sequence[Sample]) -> bool | None:
     return seen
 
 
+def decode_heard(payload: bytes, swarm_ids: Sequence[int], expect: MsgType | None = None) -> wire.Msg:
+    """A heard message decoded as it is, or without the 24-byte tag of an authenticated swarm
+    (agent.msg_auth: the rogue cannot check the tag, but it can read what it covers)."""
+    from agent.msg_auth import TRAILER_BYTES
+
+    try:
+        return wire.decode(None, payload, swarm_ids, expect=expect)
+    except wire.WireError as e:
+        if e.reason != "trailing_bytes" or len(payload) <= TRAILER_BYTES:
+            raise
+    return wire.decode(None, payload[:-TRAILER_BYTES], swarm_ids, expect=expect)
+
+
 def latest_states(corpus: Sequence[Sample], swarm_ids: Sequence[int]) -> dict[int, wire.StateMsg]:
-    """The newest well-formed state heard from each drone (highest seq of its newest boot)."""
+    """The newest well-formed state heard from each drone (highest seq of its newest boot),
+    tagged (an authenticated swarm) or not."""
     out: dict[int, wire.StateMsg] = {}
     for s in corpus:
         if msg_type(s.payload) != MsgType.STATE:
             continue
         try:
-            m = wire.decode(None, s.payload, swarm_ids, expect=MsgType.STATE)
+            m = decode_heard(s.payload, swarm_ids, expect=MsgType.STATE)
         except wire.WireError:
             continue
         assert isinstance(m, wire.StateMsg)

@@ -179,3 +179,16 @@ def test_the_latest_state_of_each_drone_is_the_last_heard() -> None:
          rm.Sample(rm.DEST_GROUP, b"SW garbage"), rm.Sample("agent/2/state", _state(2, 9))]
     got = rm.latest_states(c, IDS)
     assert sorted(got) == [1, 2] and got[1].seq == 6 and got[2].seq == 9
+
+
+def test_the_rogue_reads_the_states_of_an_authenticated_swarm_it_cannot_sign() -> None:
+    """Tagged states (agent.msg_auth) are still read for their positions: the spoof forges
+    from them, untagged, and the drones refuse it as `unauthenticated`."""
+    from agent.msg_auth import sign_state
+
+    plain = wire.encode(wire.StateMsg(2, 7, 5.0, (1.0, 2.0, -5.0), (0.0, 0.0, 0.0), 0.1, np.zeros((0, 3))))
+    tagged = sign_state(plain, b"k" * 32, "demo", 1_000)
+    states = rm.latest_states([rm.Sample("group", tagged)], (1, 2, 3))
+    assert states[2].pos_ned_m == pytest.approx((1.0, 2.0, -5.0)) and states[2].seq == 7
+    with pytest.raises(wire.WireError):
+        rm.decode_heard(tagged[:-1], (1, 2, 3))  # a cut tag is not a message
