@@ -9,21 +9,25 @@ the seen queryable and the state group; 33 s into the mission (in a clean flight
 line) it listens 2 s and then sends 300 well-formed states claiming drone 2's id (seq jumped,
 every other one a new boot id), 2 m ahead of drone 1, at 50/s.
 
-`test_the_swarm_survives_and_counts_the_rogues_garbage` holds on main today: no agent crashes,
-every shot that must be refused is counted by the agents in its reason class (frame garbage on
-the group; every command, refused on its tag), every drone lands.
+`test_the_swarm_survives_and_counts_the_rogues_garbage`: no agent crashes, every shot that
+reaches an agent's process is counted in its reason class (the rogue's datagrams and commands are
+far over any budget, so most are `flood`, dropped before decoding, and the group's then by the
+kernel's socket filter, uncounted, the episode logged once with its rate and source), every drone
+lands.
 
-`test_nobody_is_locked_out_the_mission_completes_and_the_swarm_stays_safe` needs the state
-authentication of issue 23 (per-drone keys, `swarm.state_keys_dir`, written by the lab's radio
-mode once it has them): it is skipped, with that reason and this flight's figures, while the
-lab's run config has no state keys. On main (2026-12-25) the fuzz's new boot ids and live ids
-took over the sequence guard: 28 697 of the real drones' states dropped as `old_boot`, 32
-neighbour-lost events, steps 2-4 timed out, min true separation 0.95 m (safety 1.5 m).
+`test_nobody_is_locked_out_the_mission_completes_and_the_swarm_stays_safe`: the lab's radio mode
+authenticates states (per-drone keys, `swarm.state_keys_dir`), so no forged boot or seq reaches
+the sequence guard: no real state is dropped as `old_boot`, nobody is lost, the spoofed states are
+`unauthenticated`, the mission completes and no sample falls below the safety distance. It is
+skipped, with the flight's figures, for a run config without state keys. Before the state keys
+(main at c3a056d, 2026-12-25) the fuzz's new boot ids and live ids took over the sequence guard:
+28 697 of the real drones' states dropped as `old_boot`, 32 neighbour-lost events, steps 2-4
+timed out, min true separation 0.95 m (safety 1.5 m).
 
 The mission is the demo's with `step_timeout_s: 30` (the demo leaves the 60 s default; its steps
 took 3-17 s in a clean lab flight) and the flight's timeout is 150 s (a clean one takes about 90 s):
-on main the fuzz locks the ground station's coordinator out too (its view of the drones goes with
-their boot ids) and a flight ran into the 300 s timeout; this caps what that costs the suite.
+before the state keys the fuzz locked the ground station's coordinator out too and a flight ran
+into the 300 s timeout; this caps what a regression costs the suite.
 """
 
 from __future__ import annotations
@@ -111,26 +115,25 @@ def test_the_swarm_survives_and_counts_the_rogues_garbage(flight) -> None:
     ag = s.network["agents"]
     assert not s.agents_exited_early, s.agents_exited_early
     assert ag["crashed"] == [] and all(rc == 0 for rc in s.agent_exit_codes.values()), s.agent_exit_codes
-    # every bad message counted by reason class. Every agent hears every datagram on the group;
-    # one claiming a drone's own id is not looked at by that drone (so K-1 .. K receivers); every
-    # command is refused on its tag (radio mode has a command key) by all K.
-    k = DRONES
-    got = ag["dropped_total_by_class"]
-    cmd_shots = _shots(fuzz, ("cmd/reference", "cmd/mission"), "auth") + _shots(fuzz, ("group",), "auth")
-    assert cmd_shots > 1000
-    # (+ the spoof's and the value mutations' states where states are authenticated: those are refused on
-    # their tag too)
-    auth_extra = k * (_shots(fuzz, ("group",), "value") + _shots(fuzz, ("group",), "any") + 2 * SPOOF_COUNT)
-    assert 0.8 * k * cmd_shots <= got["auth"] <= 1.05 * k * cmd_shots + auth_extra, (got, cmd_shots)
-    frame_shots = _shots(fuzz, ("group",), "frame")
-    assert frame_shots > 1000
-    # bit flips on the group may also break a frame: they widen the upper bound
-    frame_max = 1.05 * k * (frame_shots + _shots(fuzz, ("group",), "any"))
-    assert 0.8 * (k - 1) * frame_shots <= got["frame"] <= frame_max, (got, frame_shots)
-    # per agent too: nobody left the rogue's garbage uncounted
+    # every bad message that reaches an agent's process is counted by reason class. The rogue
+    # sends from one address far over any drone's own rate, so its datagrams on the group are
+    # dropped before decoding (`flood`, then by the kernel's socket filter for 4 s at a time,
+    # uncounted, with the episode's rate logged) and its commands on Zenoh over the per-key budget
+    # (`flood`); what is within a budget is judged (frame, value, auth: radio mode tags states and
+    # commands, so an untagged or mutated one is `unauthenticated` first).
+    cmd_zenoh = _shots(fuzz, ("cmd/reference", "cmd/mission"), "auth")
+    assert cmd_zenoh > 1000
+    run = Path(s.run_dir)
     for i, a in ag["agents"].items():
-        assert a["dropped_by_class"]["frame"] >= 0.8 * frame_shots * (k - 1) / k, (i, a["dropped"])
-        assert a["dropped_by_class"]["auth"] >= 0.8 * cmd_shots, (i, a["dropped"])
+        c = a["dropped_by_class"]
+        # every command shot on Zenoh reached every agent's callback: refused on its tag or its budget
+        assert c["auth"] + c["flood"] >= 0.8 * cmd_zenoh, (i, a["dropped"], cmd_zenoh)
+        assert c["frame"] > 0 and c["auth"] > 0 and c["flood"] > 0, (i, a["dropped"])
+        log = (run / "logs" / f"agent-{i}.log").read_text()
+        floods = [ln for ln in log.splitlines() if "FLOOD: " in ln]
+        # the flood is logged once per episode with its rate and source, not once per message
+        assert any("multicast" in ln and fuzz["address"] in ln for ln in floods), (i, floods)
+        assert any("cmd/reference" in ln for ln in floods) and len(floods) <= 10, (i, floods)
     # every drone ended on the ground (the agents' own landing; whether the mission completed is
     # the next test's: on main the forged boot ids lock drones out)
     assert s.all_landed, s.landed
