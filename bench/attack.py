@@ -9,7 +9,9 @@ neighbour's state key, cmd/reference, cmd/mission and the group), spoof (well-fo
 claiming drone 2's id, 2 m ahead of drone 1, 50/s for 20 s), replay (recorded authentic bytes at
 500/s). Per run: min true separation, samples below the safety distance, mission completed, the
 worst agent's in-flight deadline misses (and against the baseline), per-agent CPU from /proc over
-the attack and before it, drops by reason and class, the rogue's sent counts and rate.
+the attack and before it, and against the baseline run over the same seconds of the mission
+(`cpu_points_over_baseline_same_window`: the floor of issue 23 is 3 points of a core), drops by
+reason and class, the rogue's sent counts and rate.
 
     sudo .venv/bin/python bench/attack.py --list
     sudo .venv/bin/python bench/attack.py --short --only baseline,fuzz      # a smoke: 10x smaller
@@ -126,6 +128,8 @@ def run_attack(attack: Attack, a: argparse.Namespace, work: Path) -> dict[str, A
     cpu = {i: {"attack": (x.get("cpu_share_of_core") or {}).get(attack_key) if attack_key else None,
                "before_attack": (x.get("cpu_share_of_core") or {}).get("before_attack"),
                "flight": (x.get("cpu_share_of_core") or {}).get("flight")} for i, x in agents.items()}
+    windows = ag.get("attack_windows_s") or {}
+    window = windows.get(str(rep["event"])) if "event" in rep else None
     misses = [x.get("in_flight_deadline_miss_ratio") for x in agents.values()
               if isinstance(x.get("in_flight_deadline_miss_ratio"), (int, float))]
     return json_clean({
@@ -153,6 +157,8 @@ def run_attack(attack: Attack, a: argparse.Namespace, work: Path) -> dict[str, A
         "cpu_mean_attack": _mean([c["attack"] for c in cpu.values()]),
         "cpu_mean_before_attack": _mean([c["before_attack"] for c in cpu.values()]),
         "cpu_mean_flight": _mean([c["flight"] for c in cpu.values()]),
+        "attack_window_s": window,
+        "_cpu_series": ag.get("cpu_series"),
         "dropped_total": ag.get("dropped_total"),
         "dropped_total_by_class": ag.get("dropped_total_by_class"),
         "dropped_by_agent": per_agent("dropped"),
@@ -168,6 +174,24 @@ def run_attack(attack: Attack, a: argparse.Namespace, work: Path) -> dict[str, A
         "loadavg_after": _loadavg(),
         "run_dir": s.run_dir,
     })
+
+
+def _cpu_against(base: dict[str, Any], r: dict[str, Any]) -> dict[str, Any]:
+    """Each agent's CPU over the attack against the baseline's over the same seconds of the same
+    mission (from its start): the attack starts in formation flight, where an agent works
+    harder than over the whole flight, so the whole flight's mean is no baseline for it."""
+    from agent.sim.netlab_rogue import cpu_share_between
+
+    window, series = r.get("attack_window_s"), base.get("_cpu_series") or {}
+    rows = (series.get("from_mission_start") or {}) if window else {}
+    points: dict[str, float | None] = {}
+    for i, c in (r.get("cpu_share_of_core") or {}).items():
+        b = cpu_share_between([tuple(x) for x in rows.get(str(i), [])], window[0], window[1],
+                              series.get("ticks_per_s", 100)) if window else None
+        points[str(i)] = None if b is None or c.get("attack") is None else 100.0 * (c["attack"] - b)
+    vals = [v for v in points.values() if v is not None]
+    return {"cpu_points_over_baseline_same_window": points,
+            "cpu_points_over_baseline_worst": max(vals) if vals else None}
 
 
 def _mean(xs: list[Any]) -> float | None:
@@ -206,14 +230,15 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         r = run_attack(by_name[name], a, work)
         results.append(r)
-        print(json.dumps(r), flush=True)
+        print(json.dumps({k: v for k, v in r.items() if k != "_cpu_series"}), flush=True)
     base = next((r for r in results if r["attack"] == "baseline"), None)
     if base is not None:
         for r in results:
             b, x = base.get("worst_in_flight_deadline_miss_ratio"), r.get("worst_in_flight_deadline_miss_ratio")
             r["deadline_miss_points_over_baseline"] = None if b is None or x is None else 100.0 * (x - b)
-            cb, ca = base.get("cpu_mean_flight"), r.get("cpu_mean_attack")
-            r["cpu_points_over_baseline"] = None if cb is None or ca is None else 100.0 * (ca - cb)
+            r.update(_cpu_against(base, r))
+    for r in results:
+        r.pop("_cpu_series", None)
     if not a.no_out:
         commit = _commit()
         out = a.out or REPO / "bench" / "results" / f"attack-{dt.date.today().isoformat()}-{commit}.json"

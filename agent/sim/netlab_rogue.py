@@ -80,6 +80,10 @@ class CpuSeries:
         if self._thread is not None:
             self._thread.join(timeout=5)
 
+    @property
+    def ticks_per_s(self) -> int:
+        return int(self._hz)
+
     def share(self, drone_id: int, t0: float, t1: float) -> float | None:
         return cpu_share_between(self.series.get(drone_id, []), t0, t1, self._hz)
 

@@ -554,6 +554,11 @@ class LabRun(_Run):
             cpu[i] = row
         out = netlab_rogue.rogue_section(reports, {i: s.raw for i, s in stats.items()}, self.exited_agents, cpu,
                                          self.rogue.errors if self.rogue is not None else ())
+        # the same windows from the mission's start, and the samples behind them: a run without the
+        # rogue then gives each agent's CPU over the same part of the same mission (bench/attack.py)
+        out["attack_windows_s"] = {str(ev): [a0 - start, a1 - start] for ev, a0, a1 in attacks}
+        out["cpu_series"] = {"ticks_per_s": self.cpu.ticks_per_s, "from_mission_start": {
+            str(i): [[round(t - start, 3), ticks] for t, ticks in self.cpu.series.get(i, [])] for i in self.plan.ids}}
         if self.rogue is None:
             out.pop("reports")
         for err in out["errors"]:
