@@ -175,6 +175,14 @@ class Rogue:
             g, _, p = self.a.group.rpartition(":")
             self.group = Group(g, int(p), self.a.iface, lambda d: self.rec.add(rm.DEST_GROUP, d))
 
+    def _zenoh_peers(self) -> int | None:
+        if self.session is None:
+            return None
+        try:
+            return len(list(self.session.info.peers_zid()))
+        except Exception:  # noqa: BLE001 - a closed session: not known
+            return None
+
     def _on_sample(self, sample: Any) -> None:
         key = str(sample.key_expr)
         if key.startswith(self.prefix):
@@ -370,6 +378,8 @@ class Rogue:
             "count_asked": self.a.count,
             "listen_s": self.a.listen_s,
             "heard": dict(self.rec.heard),
+            # the drones' Zenoh sessions this rogue's was admitted to (none behind mutual TLS)
+            "zenoh_peers": self._zenoh_peers(),
             "recorded": len(corpus),
             "commands_tagged": tagged,
             "sent": dict(self.sent),

@@ -4,6 +4,8 @@
 #   make-certs.sh DIR ca                          a new swarm CA: DIR/ca.pem, DIR/ca.key (keep ca.key offline)
 #   make-certs.sh DIR router NAME [SAN ...]       router cert: DIR/NAME.pem/.key; SANs like DNS:router.lan IP:10.0.0.1
 #   make-certs.sh DIR client CN                   client cert for a drone (CN=drone3), the coordinator, a viewer
+#   make-certs.sh DIR peer CN                     peer cert (server and client: a peer mesh with mutual TLS,
+#                                                 config/zenoh/field-radio-wlan0.json5) for a drone or the coordinator
 #
 # The router's access control matches a client's certificate common name (CN): drone N must
 # get CN "droneN" (see gen_router_config.py). Copy DIR/ca.pem and the drone's own pem/key to
@@ -11,7 +13,7 @@
 set -euo pipefail
 umask 077
 
-usage() { sed -n '2,10p' "$0" >&2; exit 2; }
+usage() { sed -n '2,12p' "$0" >&2; exit 2; }
 [ $# -ge 2 ] || usage
 dir=$1; kind=$2; shift 2
 mkdir -p "$dir"
@@ -57,6 +59,13 @@ client)
     cn=$1
     ext=$(mktemp)
     printf 'basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=clientAuth\nsubjectAltName=DNS:%s\n' "$cn" >"$ext"
+    sign "$cn" "$cn" "$ext"
+    ;;
+peer)
+    [ $# -eq 1 ] || usage
+    cn=$1
+    ext=$(mktemp)
+    printf 'basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=DNS:%s\n' "$cn" >"$ext"
     sign "$cn" "$cn" "$ext"
     ;;
 *) usage ;;

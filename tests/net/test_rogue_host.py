@@ -10,10 +10,10 @@ line) it listens 2 s and then sends 300 well-formed states claiming drone 2's id
 every other one a new boot id), 2 m ahead of drone 1, at 50/s.
 
 `test_the_swarm_survives_and_counts_the_rogues_garbage`: no agent crashes, every shot that
-reaches an agent's process is counted in its reason class (the rogue's datagrams and commands are
-far over any budget, so most are `flood`, dropped before decoding, and the group's then by the
-kernel's socket filter, uncounted, the episode logged once with its rate and source), every drone
-lands.
+reaches an agent's process is counted in its reason class (the rogue's datagrams on the state
+group are far over any source's budget, so most are `flood`, dropped before decoding, then by the
+kernel's socket filter, uncounted, the episode logged once with its rate and source; on the Zenoh
+mesh, mutual TLS, the rogue is admitted to no session at all), every drone lands.
 
 `test_nobody_is_locked_out_the_mission_completes_and_the_swarm_stays_safe`: the lab's radio mode
 authenticates states (per-drone keys, `swarm.state_keys_dir`), so no forged boot or seq reaches
@@ -121,19 +121,20 @@ def test_the_swarm_survives_and_counts_the_rogues_garbage(flight) -> None:
     # uncounted, with the episode's rate logged) and its commands on Zenoh over the per-key budget
     # (`flood`); what is within a budget is judged (frame, value, auth: radio mode tags states and
     # commands, so an untagged or mutated one is `unauthenticated` first).
-    cmd_zenoh = _shots(fuzz, ("cmd/reference", "cmd/mission"), "auth")
-    assert cmd_zenoh > 1000
+    # The Zenoh mesh is mutual TLS (the shipped radio config): the rogue, without a certificate of
+    # the swarm's CA, is admitted to no drone's session, so nothing it puts or queries there
+    # reaches an agent, and it hears nothing there either.
+    assert fuzz["zenoh_peers"] == 0 and spoof["zenoh_peers"] == 0, (fuzz["zenoh_peers"], spoof["zenoh_peers"])
+    assert not any(k.startswith(("agent/", "cmd/")) for k in fuzz["heard"]), fuzz["heard"]
     run = Path(s.run_dir)
     for i, a in ag["agents"].items():
         c = a["dropped_by_class"]
-        # every command shot on Zenoh reached every agent's callback: refused on its tag or its budget
-        assert c["auth"] + c["flood"] >= 0.8 * cmd_zenoh, (i, a["dropped"], cmd_zenoh)
         assert c["frame"] > 0 and c["auth"] > 0 and c["flood"] > 0, (i, a["dropped"])
         log = (run / "logs" / f"agent-{i}.log").read_text()
         floods = [ln for ln in log.splitlines() if "FLOOD: " in ln]
         # the flood is logged once per episode with its rate and source, not once per message
         assert any("multicast" in ln and fuzz["address"] in ln for ln in floods), (i, floods)
-        assert any("cmd/reference" in ln for ln in floods) and len(floods) <= 10, (i, floods)
+        assert len(floods) <= 4, (i, floods)
     # every drone ended on the ground (the agents' own landing; whether the mission completed is
     # the next test's: on main the forged boot ids lock drones out)
     assert s.all_landed, s.landed

@@ -93,9 +93,15 @@ def test_radio_mode_flies_the_shipped_radio_config_with_states_on_the_group_the_
         assert (d.zenoh.state_multicast.interface, d.zenoh.state_multicast.group) == ("eth0", "224.0.0.225")
         z = zenoh.Config.from_file(d.zenoh.config_file)
         assert json.loads(z.get_json("scouting/multicast/interface")) == "eth0"
-        assert json.loads(z.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447#iface=eth0"]
+        assert json.loads(z.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447#iface=eth0"]
         for key in ("transport/link/tx", "scouting/multicast/enabled", "mode"):  # the rest as shipped
             assert json.loads(z.get_json(key)) == json.loads(shipped.get_json(key))
+        # a mutual-TLS mesh with this lab's CA: the drone's own peer certificate, both ways
+        t = json.loads(z.get_json("transport/link/tls"))
+        assert t["enable_mtls"] is True and t["root_ca_certificate"] == str(plan.run_dir / "tls" / "ca.pem")
+        assert t["listen_certificate"] == t["connect_certificate"] == str(plan.run_dir / "tls" / f"drone{i}.pem")
+        assert t["connect_private_key"] == str(plan.run_dir / "tls" / f"drone{i}.key")
+        assert Path(t["listen_certificate"]).exists() and Path(t["listen_private_key"]).stat().st_mode & 0o077 == 0
     coordinator = plan.lab_zenoh.coordinator
     assert coordinator["state_multicast"] == {"interface": "eth0"}  # the ground station listens there
     # a fresh command key for the run, the owner's alone: commands are tagged and also go on the group
@@ -108,4 +114,5 @@ def test_radio_mode_flies_the_shipped_radio_config_with_states_on_the_group_the_
     for i in (1, 2, 3):
         k = keys / f"drone-{i}.key"
         assert k.stat().st_mode & 0o077 == 0 and len(bytes.fromhex(k.read_text())) == 32
-    assert zenoh.Config.from_file(coordinator["config_file"])
+    z = zenoh.Config.from_file(coordinator["config_file"])
+    assert json.loads(z.get_json("transport/link/tls/connect_certificate")).endswith("/tls/coordinator.pem")
