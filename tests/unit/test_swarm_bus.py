@@ -511,6 +511,21 @@ def test_field_zenoh_configs_parse_and_keep_the_short_lease(name: str) -> None:
         assert json.loads(cfg.get_json("connect/endpoints"))  # explicit peers instead
 
 
+@pytest.mark.parametrize("name", ["field-multicast-wlan0.json5", "field-peers.json5", "field-radio-wlan0.json5"])
+def test_every_shipped_peer_config_admits_only_certified_peers_over_tls(name: str) -> None:
+    """A host on the air without a certificate of the swarm's CA must be admitted to no session
+    (docs/security.md): mutual TLS, and TLS links only (else a drone still dials a rogue's tcp/
+    locator that scouting announced), on every endpoint the file names."""
+    from pathlib import Path
+    cfg = build_zenoh_config(ZenohSection(config_file=str(Path(__file__).resolve().parents[2] / "config" / "zenoh" / name)))
+    assert json.loads(cfg.get_json("transport/link/protocols")) == ["tls"]
+    tls = json.loads(cfg.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"]
+    assert tls["listen_certificate"] == tls["connect_certificate"] and tls["connect_private_key"]
+    endpoints = json.loads(cfg.get_json("listen/endpoints")) + json.loads(cfg.get_json("connect/endpoints"))
+    assert endpoints and all(e.startswith("tls/") for e in endpoints), endpoints
+
+
 def test_a_broken_json5_file_is_a_clear_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: 'peer', lease: }")
