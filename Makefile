@@ -14,22 +14,26 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# The real-autopilot tests (skipped without a SITL kit) and the protocol and deploy tests (single
-# processes, about a third of a core: they mostly wait on real-time simulators and sockets) run
-# beside the CPU-bound unit tests; then the multi-process swarm flights run alone (SITL, faults,
-# and the network lab's, which fly two labs at once), so the whole suite stays under 15 minutes
-# on 2 cores.
+# The real-autopilot tests (skipped without a SITL kit; each scenario in a private network
+# namespace with a fresh SITL run folder, so the signing flight runs in a process of its own beside
+# the others) and the protocol and deploy tests (single processes, about a third of a core: they
+# mostly wait on real-time simulators and sockets) run beside the CPU-bound unit tests; then the
+# multi-process swarm flights run alone (SITL, faults, and the network lab's, which fly two labs
+# at once), so the whole suite stays near 15 minutes on 2 cores.
 FLIGHTS := tests/sitl tests/faults tests/net
+REAL_SIGNING := tests/real_autopilot/test_real_signing.py
 test: $(STAMP)
-	@rm -f .real_autopilot.log .light.log; \
-	$(PY) -m pytest -q -p no:cacheprovider tests/real_autopilot > .real_autopilot.log 2>&1 & real=$$!; \
+	@rm -f .real_autopilot.log .real_signing.log .light.log; \
+	$(PY) -m pytest -q -p no:cacheprovider tests/real_autopilot --ignore=$(REAL_SIGNING) > .real_autopilot.log 2>&1 & real=$$!; \
+	$(PY) -m pytest -q -p no:cacheprovider $(REAL_SIGNING) > .real_signing.log 2>&1 & signing=$$!; \
 	$(PY) -m pytest -q -p no:cacheprovider tests --ignore=tests/unit --ignore=tests/runtime \
 	    --ignore=tests/real_autopilot $(FLIGHTS:%=--ignore=%) > .light.log 2>&1 & light=$$!; \
 	$(PY) -m pytest -q tests/unit tests/runtime; unit=$$?; \
 	wait $$light; lightrc=$$?; echo "--- tests/protocol tests/deploy:"; cat .light.log; \
+	wait $$signing; signingrc=$$?; echo "--- $(REAL_SIGNING):"; cat .real_signing.log; \
 	wait $$real; realrc=$$?; echo "--- tests/real_autopilot:"; cat .real_autopilot.log; \
 	$(PY) -m pytest -q -p no:cacheprovider $(FLIGHTS); rest=$$?; \
-	test $$unit -eq 0 -a $$lightrc -eq 0 -a $$realrc -eq 0 -a $$rest -eq 0
+	test $$unit -eq 0 -a $$lightrc -eq 0 -a $$signingrc -eq 0 -a $$realrc -eq 0 -a $$rest -eq 0
 
 demo: $(STAMP)
 	$(VENV)/bin/swarm-sim --drones 5

@@ -147,7 +147,14 @@ def test_old_stamp_new_seq_is_accepted_and_a_replayed_seq_is_dropped(link) -> No
     wait_for(lambda: bus.snapshot(clock.t) and bus.dropped().get("replayed", 0) >= replays_before + 2)
     v = bus.snapshot(clock.t).neighbours[SENDER]
     assert v.state is not None and v.state.seq == 11 and v.state.pos_ned_m[0] == 2.0
-    # And the stream still flows afterwards.
+    # Two replays within a second are two sources for one id without state keys (agent.stream_guard):
+    # the id is contested, so the next state is followed but not trusted (the slot keeps seq 11) ...
     clock.t += 0.02
-    _put_until_seen(raw, bus, W.encode(_state(3.0, t + 0.07), sender_id=SENDER, boot_id=BOOT, seq=12), 3.0)
+    contested_before = bus.dropped().get("contested", 0)
+    raw.put(state_key(SWARM, SENDER), W.encode(_state(3.0, t + 0.07), sender_id=SENDER, boot_id=BOOT, seq=12))
+    wait_for(lambda: bus.snapshot(clock.t) and bus.dropped().get("contested", 0) > contested_before)
+    assert bus.snapshot(clock.t).neighbours[SENDER].state.seq == 11
+    # ... until a second (clear_s) passes with no replay: then the stream flows again.
+    clock.t += 1.05
+    _put_until_seen(raw, bus, W.encode(_state(4.0, t + 1.12), sender_id=SENDER, boot_id=BOOT, seq=13), 4.0)
     assert bus.snapshot(clock.t).neighbours[SENDER].status == NeighbourStatus.FRESH
