@@ -116,6 +116,11 @@ class RogueRunner:
         self.started: dict[int, float] = {}
         self.errors: list[str] = []
 
+    def launch(self, sup: Any, now: float) -> None:
+        """Start the rogues due at launch (`at: launch`), as the agents start."""
+        for due in self.clock.launch(now):
+            self._fire(sup, due)
+
     def poll(self, sup: Any, now: float) -> None:
         for due in self.clock.due(now):
             self._fire(sup, due)

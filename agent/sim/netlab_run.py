@@ -403,8 +403,7 @@ class LabRun(_Run):
         self.cpu.start({i: c.pid for i, c in self.agents.items()})
         if self.rogue is not None:
             assert self.sup is not None
-            for due in self.rogue.clock.launch(time.monotonic()):
-                self.rogue._fire(self.sup, due)
+            self.rogue.launch(self.sup, time.monotonic())
 
     def _on_launcher_tick(self, now: float, status: Any, views: Mapping[int, Any]) -> None:
         while self._phases_seen < len(self.phases):
