@@ -621,13 +621,25 @@ class _DatagramRing:
     """A subscribed neighbour's newest states from the multicast group, (payload, receipt_s), the
     way Zenoh's RingChannel holds a subscription's samples: the oldest go when it is full."""
 
-    __slots__ = ("_items",)
+    __slots__ = ("_items", "_appended", "_counted")
 
     def __init__(self) -> None:
         self._items: deque[tuple[bytes, float]] = deque(maxlen=STATE_RING)
+        #: Datagrams put in (the receiver thread's count) and those a take has counted (the
+        #: taker's): arrivals are counted when they arrive, so the ones the ring let go while no
+        #: tick took (on the ground, the drone not flying) still count as heard.
+        self._appended = 0
+        self._counted = 0
 
     def append(self, item: tuple[bytes, float]) -> None:
         self._items.append(item)
+        self._appended += 1
+
+    def take_arrived(self) -> int:
+        """Datagrams that arrived since the last call (the ring may have dropped some unread)."""
+        appended = self._appended
+        n, self._counted = appended - self._counted, appended
+        return n
 
     def try_recv(self) -> tuple[bytes, float] | None:
         try:
@@ -782,7 +794,7 @@ class SwarmBus(_BusBase):
                 except zenoh.ZError:  # undeclared meanwhile (unsubscribed): nothing to take
                     continue
                 waiting.append((drone_id, samples))
-                self._arrived_from[drone_id] += len(samples)
+                self._arrived_from[drone_id] += sub.take_arrived() if type(sub) is _DatagramRing else len(samples)
             if not waiting:
                 return
             # Zenoh's samples arrived at most one tick ago: they are received now, after the rings

@@ -865,3 +865,23 @@ def test_with_a_command_key_only_tagged_commands_count_and_they_also_come_on_the
         wait_for(lambda: a.latest_mission_cmd().cmd == "resume")  # the real coordinator still does
     finally:
         rogue.close()
+
+
+def test_on_the_group_every_arrival_counts_as_heard_though_no_tick_took_it(net: Net) -> None:
+    """A drone on the ground takes no states (its ticks do not plan), so a neighbour's datagrams
+    overflow its ring; the radio watch must still see them as heard, not as a radio that lost
+    most of them (a clean lab flight logged RADIO DEGRADED at 6-9 % at every take-off)."""
+    from agent.swarm_bus import STATE_RING
+    group = _Group()
+    a = net.bus(1, channel_factory=group.factory("a"))
+    b = net.bus(2, channel_factory=group.factory("b"))
+    _connected(a, b)
+    b.subscribe_neighbours([1])
+    sent = 3 * STATE_RING
+    for k in range(sent):
+        assert a.publish_state(_state(float(k)))
+    ring = b._subs[1]
+    wait_for(lambda: ring._appended >= sent)  # all arrived; the ring keeps the newest STATE_RING
+    assert len(ring._items) == STATE_RING
+    newest = _arrived(b, 1, lambda m: m.pos_ned_m[0] == float(sent - 1))
+    assert b.arrivals_by_sender()[1] == (sent, a.boot_id, newest.seq)  # all heard, as its seq says
