@@ -54,18 +54,13 @@ router)
     printf 'basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=%s\n' "$sans" >"$ext"
     sign "$name" "$name" "$ext"
     ;;
-client)
+client|peer)
     [ $# -eq 1 ] || usage
     cn=$1
+    eku=clientAuth
+    [ "$kind" = peer ] && eku=serverAuth,clientAuth  # a peer both listens and connects
     ext=$(mktemp)
-    printf 'basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=clientAuth\nsubjectAltName=DNS:%s\n' "$cn" >"$ext"
-    sign "$cn" "$cn" "$ext"
-    ;;
-peer)
-    [ $# -eq 1 ] || usage
-    cn=$1
-    ext=$(mktemp)
-    printf 'basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=DNS:%s\n' "$cn" >"$ext"
+    printf 'basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=%s\nsubjectAltName=DNS:%s\n' "$eku" "$cn" >"$ext"
     sign "$cn" "$cn" "$ext"
     ;;
 *) usage ;;
