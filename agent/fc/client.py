@@ -29,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import struct
 import time
 from typing import Callable, Iterable, Sequence
 
@@ -36,6 +37,7 @@ import numpy as np
 
 from agent.fc import profiles as pf
 from agent.fc.link import MavlinkLink, mavlink
+from agent.fc.setpoint import VelocitySetpointPacker
 from agent.fc.streams import METHOD_DATA_STREAM, StreamKeeper, check_rate_hz
 from agent.fc.telemetry import OwnState, Readiness, ReadinessGate, TelemetryTracker, TimedVectors, predict
 from agent.fc.transport import Transport
@@ -200,6 +202,7 @@ class FlightController:
         self._last_setpoint_s: float | None = None
         #: Every velocity setpoint sent (the agent's and the keep-alive's zeros), with its send time.
         self.setpoint_log = TimedVectors()
+        self._setpoint_packer: VelocitySetpointPacker | None = None
         self._keepalive_task: asyncio.Task | None = None
         self._keepalive_since_s = 0.0
         self._mode_change_pending = False
@@ -664,40 +667,45 @@ class FlightController:
 
     def send_velocity_ned(self, vel_ned_m_s: Iterable[float]) -> None:
         """Send one velocity setpoint (NED, m/s, LOCAL_NED frame). Never blocks; raises on NaN/inf."""
-        v = np.asarray(vel_ned_m_s, dtype=float).reshape(-1)
-        if v.shape != (3,) or not np.isfinite(v).all():  # the method: np.all() costs 3 us more a tick
+        v = vel_ned_m_s
+        if isinstance(v, np.ndarray):
+            v = v.reshape(-1).tolist()  # plain floats from here: cheaper than numpy checks every tick
+        try:
+            vx, vy, vz = v
+            vx, vy, vz = float(vx), float(vy), float(vz)
+        except (TypeError, ValueError):
+            try:  # any other shape numpy flattens to 3 numbers, as before
+                vx, vy, vz = np.asarray(vel_ned_m_s, dtype=float).reshape(3).tolist()
+            except (TypeError, ValueError):
+                vx = vy = vz = math.nan
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
             raise ValueError(f"velocity setpoint must be 3 finite numbers (NED m/s), got {vel_ned_m_s!r}")
         self._last_setpoint_s = self._clock()
-        self._send_velocity(v)
+        self._send_velocity(vx, vy, vz)
         self._counters["setpoints_sent"] += 1
 
-    def _send_velocity(self, v: np.ndarray) -> None:
+    def _send_velocity(self, vx: float, vy: float, vz: float) -> None:
+        """Pack into the preallocated frame (`agent.fc.setpoint`) and send; logged when sent."""
         target = self.link.target_system
         profile = self.profile
         if target is None or profile is None:
             self._counters["setpoints_dropped"] += 1
             return
-        time_boot_ms = int((self._clock() - self._t0_s) * 1000.0) & 0xFFFFFFFF
-        msg = self.link.mav.set_position_target_local_ned_encode(
-            time_boot_ms,
-            target,
-            self.link.target_component,
-            mavlink.MAV_FRAME_LOCAL_NED,
-            profile.velocity_type_mask,
-            0.0,
-            0.0,
-            0.0,
-            float(v[0]),
-            float(v[1]),
-            float(v[2]),
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-        )
-        if self.link.send(msg):
-            self.setpoint_log.append(self._clock(), v)
+        packer = self._setpoint_packer
+        frame_kind, mask = mavlink.MAV_FRAME_LOCAL_NED, profile.velocity_type_mask
+        if packer is None or not packer.matches(target, self.link.target_component, frame_kind, mask):
+            packer = self._setpoint_packer = VelocitySetpointPacker(
+                self.link.mav, target, self.link.target_component, frame_kind, mask)
+        now_s = self._clock()
+        time_boot_ms = int((now_s - self._t0_s) * 1000.0) & 0xFFFFFFFF
+        try:
+            frame = packer.frame(time_boot_ms, vx, vy, vz)
+        except (struct.error, OverflowError):  # finite but beyond float32 (as pymavlink's pack refuses it)
+            log.exception("cannot pack a velocity setpoint (%g, %g, %g)", vx, vy, vz)
+            self._counters["setpoints_dropped"] += 1
+            return
+        if self.link.send_frame(frame):
+            self.setpoint_log.append(now_s, (vx, vy, vz))
         else:
             self._counters["setpoints_dropped"] += 1
 
@@ -719,7 +727,6 @@ class FlightController:
                 pass
 
     async def _keepalive_loop(self) -> None:
-        zero = np.zeros(3)
         warned = False
         while True:
             now = self._clock()
@@ -728,7 +735,7 @@ class FlightController:
             silent_s = now - quiet_since
             if silent_s >= self.keepalive_gap_s:
                 if self.keepalive_max_s is None or silent_s <= self.keepalive_max_s or self._mode_change_pending:
-                    self._send_velocity(zero)
+                    self._send_velocity(0.0, 0.0, 0.0)
                     self._counters["setpoints_keepalive"] += 1
                     warned = False
                 elif not warned:

@@ -221,6 +221,13 @@ class MavlinkLink:
             self._counters["tx_dropped"] += 1
         return ok
 
+    def send_frame(self, frame: bytes) -> bool:
+        """Send one frame already packed against this codec (`agent.fc.setpoint`); False if the
+        transport dropped it. Counted like `send`."""
+        ok = self.transport.send(frame)
+        self._counters["tx" if ok else "tx_dropped"] += 1
+        return ok
+
     def _write(self, buf: bytes) -> None:
         self.transport.send(buf)
 
