@@ -246,11 +246,15 @@ class FlightController:
         return self.telemetry.mode
 
     def state(self) -> OwnState | None:
-        """The latest measured sample (shared NED frame), or None before the first one."""
+        """The latest measured sample (shared NED frame), or None before the first one. Reads
+        what has arrived first (`MavlinkLink.poll`): a tick calling this every period is what
+        lets reception ride on the tick's wake-up."""
+        self.link.poll()
         return self.telemetry.state()
 
     def predicted_state(self, now_s: float) -> OwnState | None:
         """The latest sample moved forward to `now_s` (constant velocity, bounded horizon)."""
+        self.link.poll()
         s = self.telemetry.state()
         return None if s is None else predict(s, now_s, self.max_prediction_s)
 

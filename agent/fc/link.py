@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from typing import Callable
 
@@ -37,6 +38,9 @@ log = logging.getLogger(__name__)
 
 OWN_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
+
+#: Polls closer together than this read the socket once (one tick asks for the state twice).
+_POLL_DEDUP_S = 0.001
 
 MessageCallback = Callable[[object, float], None]
 #: A frame found in received bytes: its header, the buffer it is in, arrival stamp, sender.
@@ -135,6 +139,7 @@ class MavlinkLink:
         #: Called (msg_id, arrival stamp) for an autopilot frame skipped as superseded.
         self.on_superseded: Callable[[int, float], None] | None = None
         self._stream_buf = bytearray()
+        self._last_poll_s = -math.inf
         #: Wall time spent in the reception callbacks (s): the agent's stage cost table reads it.
         self.rx_cost_s = 0.0
         self._last_seq: int | None = None
@@ -260,9 +265,21 @@ class MavlinkLink:
 
     async def _watch_loop(self) -> None:
         period_s = min(0.1, self.heartbeat_timeout_s / 10.0)
+        transport = self.transport
         while True:
+            transport.check_polling(time.monotonic())  # real time: when to look, not a link rule
             self.check_link(self._clock())
             await asyncio.sleep(period_s)
+
+    def poll(self) -> None:
+        """Take in what has arrived, now: a control tick about to read the state calls this
+        (through `FlightController.state`), and while it does, reception rides on the tick's own
+        wake-up instead of waking the event loop for every datagram (`agent.fc.transport`)."""
+        now_s = time.monotonic()
+        if now_s - self._last_poll_s < _POLL_DEDUP_S:
+            return  # the same tick asking again (plan, prediction): the socket was just read
+        self._last_poll_s = now_s
+        self.transport.poll(now_s)
 
     def check_link(self, now_s: float) -> bool:
         """Apply the heartbeat-timeout rule at `now_s`; returns link_up."""

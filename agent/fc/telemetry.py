@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent.fc.profiles import MAV_MODE_FLAG_SAFETY_ARMED, AutopilotProfile
-from agent.geo import GeoPoint, geodetic_to_ned
+from agent.geo import GeoPoint, local_frame
 
 MAV_LANDED_STATE_UNDEFINED = 0
 MAV_LANDED_STATE_ON_GROUND = 1
@@ -51,6 +51,13 @@ _VELOCITY_MATCH_S = 0.1
 def _frozen(v: np.ndarray) -> np.ndarray:
     a = np.array(v, dtype=float).reshape(3)
     a.setflags(write=False)
+    return a
+
+
+def _frozen3(x: float, y: float, z: float) -> np.ndarray:
+    """A read-only (3,) array of three floats (one allocation, no copy)."""
+    a = np.array((x, y, z))
+    a.flags.writeable = False
     return a
 
 
@@ -295,9 +302,9 @@ class TelemetryTracker:
         return False
 
     def _on_LOCAL_POSITION_NED(self, msg, stamp_s: float) -> bool:
-        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        if np.all(np.isfinite(v)):
-            self.local_vel_ned_m_s = v
+        vx, vy, vz = msg.vx, msg.vy, msg.vz
+        if math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz):
+            self.local_vel_ned_m_s = _frozen3(vx, vy, vz)  # read-only: an OwnState shares it as is
             self.local_vel_stamp_s = stamp_s
         return False
 
@@ -387,18 +394,19 @@ class TelemetryTracker:
         if gpi is None or origin is None:
             self._state = None
             return None
-        try:
-            point = GeoPoint(gpi.lat * 1e-7, gpi.lon * 1e-7, gpi.alt * 1e-3)
-        except ValueError:
-            return self._state
-        pos = geodetic_to_ned(origin, point)
-        vel = np.array([gpi.vx, gpi.vy, gpi.vz], dtype=float) * 0.01
+        lat_deg, lon_deg = gpi.lat * 1e-7, gpi.lon * 1e-7
+        if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 360.0):
+            return self._state  # nonsense position (GeoPoint's range): keep the last good state
+        # agent.geo's shared frame directly (the cached LocalFrame, floats): no GeoPoint, no copies
+        pos = _frozen3(*local_frame(origin).to_ned(lat_deg, lon_deg, gpi.alt * 1e-3))
         if (
             self.local_vel_ned_m_s is not None
             and self.local_vel_stamp_s is not None
             and self.local_vel_stamp_s >= self.global_stamp_s - _VELOCITY_MATCH_S
         ):
             vel = self.local_vel_ned_m_s
+        else:
+            vel = _frozen3(gpi.vx * 0.01, gpi.vy * 0.01, gpi.vz * 0.01)
         if self.yaw_rad is not None:
             yaw = self.yaw_rad
         elif gpi.hdg != 65535:
@@ -410,8 +418,8 @@ class TelemetryTracker:
         landed, in_air = self.landed(rel_alt_m, float(vel[2]))
         self._state = OwnState(
             stamp_s=self.global_stamp_s,
-            pos_ned_m=_frozen(pos),
-            vel_ned_m_s=_frozen(vel),
+            pos_ned_m=pos,
+            vel_ned_m_s=vel,
             yaw_rad=yaw,
             armed=self.armed,
             mode=self.mode,

@@ -124,6 +124,14 @@ class Transport:
     async def close(self) -> None:
         raise NotImplementedError
 
+    def poll(self, now_s: float) -> None:
+        """Read what has arrived, now (a caller about to read the state). Byte streams: nothing
+        to do, their reader delivers as data comes."""
+
+    def check_polling(self, now_s: float) -> None:
+        """Called periodically (the link's watch): give reading back to the event loop if the
+        polls stopped. Byte streams: nothing to do."""
+
     def _deliver(self, data: bytes, boundary: bool) -> None:
         self.rx_bytes += len(data)
         if self.on_data is not None:
@@ -163,14 +171,25 @@ def _arrival_age_s(ancdata: list, now_ns: int) -> float:
 
 
 class _UdpTransport(Transport):
-    """A non-blocking UDP socket read by the event loop's reader.
+    """A non-blocking UDP socket read by the event loop's reader, or polled by the control tick.
 
     On every readiness it drains the socket (up to `_MAX_DRAIN` datagrams) and hands the whole
     batch over at once, each datagram with its age since the kernel received it. asyncio's own
     datagram transport reads one datagram per loop iteration, so a busy loop falls behind and
     works through old telemetry in order; here the link sees the backlog as one batch and keeps
     only the newest sample of each message.
+
+    Polling: every datagram that wakes the event loop costs an epoll return, a loop iteration and
+    a callback of its own (the autopilot streams ~80 a second, the tick runs at 50-200 Hz, and the
+    tick reads the state anyway). So while `poll()` is called at least every `poll_fallback_s`
+    (a control tick reading the state), the socket leaves the event loop's reader and is drained
+    only by the polls; when the polls stop (no tick, a stalled or slow tick), `check_polling`
+    (the link's 10 Hz watch) gives it back to the reader. The kernel's arrival stamps keep every
+    sample's age honest either way; events (ACKs, heartbeats) wait at most one tick.
     """
+
+    #: Polls at least this often keep the socket off the event loop's reader (s).
+    poll_fallback_s = 0.05
 
     def __init__(self, endpoint: Endpoint) -> None:
         super().__init__(endpoint)
@@ -179,6 +198,16 @@ class _UdpTransport(Transport):
         self._stamped = False
         self.drains = 0
         self.max_batch = 0
+        #: Drains by a poll (the rest: the event loop's reader), and times the reader came back.
+        self.polled_drains = 0
+        self.reader_restores = 0
+        self._reading = False
+        self._last_poll_s: float | None = None
+
+    @property
+    def polling(self) -> bool:
+        """True while the socket is read by polls only (off the event loop's reader)."""
+        return self._sock is not None and not self._reading
 
     @property
     def connected(self) -> bool:
@@ -207,11 +236,38 @@ class _UdpTransport(Transport):
         self._stamped = _kernel_stamping(sock)
         self._sock = sock
         asyncio.get_running_loop().add_reader(sock.fileno(), self._readable)
+        self._reading = True
 
-    def _readable(self) -> None:
+    def poll(self, now_s: float) -> None:
         sock = self._sock
         if sock is None:
             return
+        last, self._last_poll_s = self._last_poll_s, now_s
+        if self._reading and last is not None and now_s - last <= self.poll_fallback_s:
+            asyncio.get_running_loop().remove_reader(sock.fileno())
+            self._reading = False
+        if self._drain() and not self._reading:
+            self.polled_drains += 1
+
+    def check_polling(self, now_s: float) -> None:
+        sock = self._sock
+        if sock is None or self._reading:
+            return
+        if self._last_poll_s is None or now_s - self._last_poll_s > self.poll_fallback_s:
+            asyncio.get_running_loop().add_reader(sock.fileno(), self._readable)
+            self._reading = True
+            self.reader_restores += 1
+            self._drain()  # what arrived since the last poll
+
+    def _readable(self) -> None:
+        self._drain()
+
+    def _drain(self) -> bool:
+        """Read every datagram waiting (at most `_MAX_DRAIN`) and deliver them as one batch;
+        False if there was none."""
+        sock = self._sock
+        if sock is None:
+            return False
         batch: list[tuple[bytes, list, tuple]] = []
         anc_size = socket.CMSG_SPACE(16) if self._stamped else 0
         for _ in range(_MAX_DRAIN):
@@ -226,11 +282,12 @@ class _UdpTransport(Transport):
                 continue
             batch.append((data, ancdata, addr))
         if not batch:
-            return
+            return False
         now_ns = time.time_ns()
         self.drains += 1
         self.max_batch = max(self.max_batch, len(batch))
         self._deliver_batch([(data, _arrival_age_s(anc, now_ns), addr) for data, anc, addr in batch])
+        return True
 
     def send(self, data: bytes) -> bool:
         if self._sock is None or self._peer is None:
@@ -247,10 +304,12 @@ class _UdpTransport(Transport):
 
     async def close(self) -> None:
         if self._sock is not None:
-            try:
-                asyncio.get_running_loop().remove_reader(self._sock.fileno())
-            except RuntimeError:  # pragma: no cover - no running loop at interpreter exit
-                pass
+            if self._reading:
+                try:
+                    asyncio.get_running_loop().remove_reader(self._sock.fileno())
+                except RuntimeError:  # pragma: no cover - no running loop at interpreter exit
+                    pass
+            self._reading = False
             self._sock.close()
             self._sock = None
 
