@@ -7,6 +7,8 @@
   `sitl-mock` process over loopback UDP;
 * position_age_ms: age of the latest position sample when sampled at random times (what the
   control loop sees before prediction), with the mock streaming GLOBAL_POSITION_INT at 50 Hz;
+  `state()` reads what has arrived first, and sampled this often it polls the socket instead of
+  the event loop's reader (`reception`: drains, of them by polls, reader restores; docs/fc.md);
 * own_heartbeat_interval_s: our heartbeat period as the mock would see it.
 
 Run: .venv/bin/python bench/fc_link.py [--n 2000]
@@ -118,6 +120,8 @@ async def online(n_commands: int, seconds: float) -> dict[str, dict[str, float]]
         if len(hb_times) > 2:
             result["own_heartbeat_interval_s"] = stats(list(np.diff(hb_times)))
         result["counters"] = {k: v for k, v in fc.counters.items() if v}
+        t = fc.link.transport  # how reception was driven: the event loop's reader or state() polls
+        result["reception"] = {k: getattr(t, k) for k in ("drains", "polled_drains", "reader_restores", "max_batch")}
         return result
     finally:
         await fc.close()

@@ -100,9 +100,9 @@ class FlightController:
     #: Messages the agent needs and the rate asked for each (None: telemetry_rate_hz), plus the
     #: profile's `extra_streams_hz`. Only GLOBAL_POSITION_INT (position in the shared frame,
     #: velocity in cm/s) is needed at the control rate; LOCAL_POSITION_NED adds float velocity
-    #: and ATTITUDE the yaw for the log, so they come slower. A decoded message costs pymavlink's
-    #: decoder about 10-15 us (fastcrc installed; 2026-12-25), far less than the event-loop wake-up
-    #: and the syscalls around it: the reason for the rates is the wake-ups, not the codec.
+    #: and ATTITUDE the yaw for the log, so they come slower. A decoded GLOBAL_POSITION_INT costs
+    #: the reception path about 10 us (fastcrc installed; 2026-12-25), far less than the syscalls
+    #: and event-loop work around it: the reason for the rates is those, not the codec.
     TELEMETRY_RATES_HZ: dict[str, float | None] = {
         "GLOBAL_POSITION_INT": None,
         "LOCAL_POSITION_NED": 10.0,
@@ -750,7 +750,9 @@ class FlightController:
                         self.url,
                         silent_s,
                     )
-            await asyncio.sleep(self.keepalive_period_s)
+                await asyncio.sleep(self.keepalive_period_s)
+            else:  # the caller is sending: look again when its silence could first reach the gap
+                await asyncio.sleep(min(max(self.keepalive_gap_s - silent_s, 1e-3), self.keepalive_gap_s))
 
     async def land(self) -> None:
         """Switch to the profile's land mode (confirmed). Use wait_landed() to wait for touchdown."""

@@ -1,7 +1,7 @@
 """MAVLink frame boundaries and identities from the header alone. Pure.
 
-Why: pymavlink decodes every frame in Python (its byte-by-byte parser and decoder: about 24 us
-a GLOBAL_POSITION_INT on this machine, 15 us through the decoder alone), and an autopilot sends
+Why: pymavlink decodes every frame in Python (its byte-by-byte parser and decoder: about 9 us
+a GLOBAL_POSITION_INT with fastcrc on this machine, warm, 2026-12-25; more on a cold cache), and an autopilot sends
 many messages the agent never reads (PX4's onboard link streams dozens).
 The header says a frame's length and message id in a few bytes, so the link can skip what it
 does not use and, when a backlog of samples arrives at once, decode only the newest of each.

@@ -142,6 +142,9 @@ class MavlinkLink:
         self._last_poll_s = -math.inf
         #: Wall time spent in the reception callbacks (s): the agent's stage cost table reads it.
         self.rx_cost_s = 0.0
+        #: The part of rx_cost_s spent inside `poll()`, i.e. inside the caller's own stage (a tick's
+        #: plan reads the state): subtract it there to keep a stage table additive.
+        self.rx_polled_cost_s = 0.0
         self._last_seq: int | None = None
         self._subscribers: list[MessageCallback] = []
         self._link_callbacks: list[Callable[[bool], None]] = []
@@ -279,7 +282,9 @@ class MavlinkLink:
         if now_s - self._last_poll_s < _POLL_DEDUP_S:
             return  # the same tick asking again (plan, prediction): the socket was just read
         self._last_poll_s = now_s
+        before_s = self.rx_cost_s
         self.transport.poll(now_s)
+        self.rx_polled_cost_s += self.rx_cost_s - before_s
 
     def check_link(self, now_s: float) -> bool:
         """Apply the heartbeat-timeout rule at `now_s`; returns link_up."""

@@ -99,6 +99,7 @@ async def test_the_state_a_tick_reads_includes_what_just_arrived() -> None:
     assert np.allclose(s.vel_ned_m_s, [0.0, 2.0, 0.0])
     assert np.allclose(s.pos_ned_m[2], -6.0, atol=0.02)
     assert fc.link.transport.polled_drains >= 1
+    assert 0.0 < fc.link.rx_polled_cost_s <= fc.link.rx_cost_s  # the reception inside the reader's stage
     await _done(fc, ap)
 
 
