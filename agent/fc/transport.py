@@ -23,6 +23,7 @@ import os
 import socket
 import struct
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -203,6 +204,7 @@ class _UdpTransport(Transport):
         self.reader_restores = 0
         self._reading = False
         self._last_poll_s: float | None = None
+        self._loop_thread: int | None = None
 
     @property
     def polling(self) -> bool:
@@ -237,11 +239,12 @@ class _UdpTransport(Transport):
         self._sock = sock
         asyncio.get_running_loop().add_reader(sock.fileno(), self._readable)
         self._reading = True
+        self._loop_thread = threading.get_ident()
 
     def poll(self, now_s: float) -> None:
         sock = self._sock
-        if sock is None:
-            return
+        if sock is None or threading.get_ident() != self._loop_thread:
+            return  # a read from another thread (a worker) must not touch the loop's socket
         last, self._last_poll_s = self._last_poll_s, now_s
         if self._reading and last is not None and now_s - last <= self.poll_fallback_s:
             asyncio.get_running_loop().remove_reader(sock.fileno())

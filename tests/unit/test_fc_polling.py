@@ -70,6 +70,21 @@ async def test_a_polled_datagram_keeps_its_kernel_arrival_age() -> None:
     await t.close()
 
 
+@async_test
+async def test_a_poll_from_another_thread_leaves_the_socket_alone() -> None:
+    t, batches, sender = await _udpin()
+    t.poll(0.0)
+    t.poll(0.01)
+    assert t.polling
+    sender.sendto(b"x", t.local_address)
+    await asyncio.to_thread(t.poll, 0.02)  # e.g. a compute worker reading the state
+    assert batches == [] and t.polling
+    t.poll(0.03)
+    assert len(batches) == 1
+    sender.close()
+    await t.close()
+
+
 async def _connect(**kw) -> tuple[FlightController, FakeAutopilot]:
     fc = FlightController("udpin:127.0.0.1:0", command_timeout_s=0.1, command_retries=3, ready_hold_s=0.0, **kw)
     await fc.start()
