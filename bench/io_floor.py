@@ -3,11 +3,12 @@
 What does an agent cost at 100 Hz before any MPC, filter, mission or flight log? This bench
 runs the agent's own pieces, real, with a handler that computes nothing:
 
-* ``loop``: `agent.runtime.loop.ControlLoop` with its compute worker thread (`thread_runner`):
-  absolute deadlines, a hand-off to the worker and back one tick in `--mpc-every` (as the
-  agent solves its MPC; default the shipped config's: 1, every tick; 5 at 100 Hz with
-  `control.mpc_every_ticks: null`), the ticks between inline
-  (`--runner inline`: no worker at all), a zero command;
+* ``loop``: `agent.runtime.loop.ControlLoop` as the agent ships it (`--runner inline`: the
+  compute on the event loop, no worker): absolute deadlines, the solve one tick in
+  `--mpc-every` (as the agent solves its MPC; default the shipped config's: 1, every tick; 5
+  at 100 Hz with `control.mpc_every_ticks: null`), the ticks between, a zero command
+  (`--runner thread`: the solving ticks hand off to one worker thread, `thread_runner`, for
+  the comparison);
 * ``loop+fc``: the same plus a real `FlightController` against a real `sitl-mock` vehicle over
   loopback UDP (its telemetry streams at `fc.telemetry_rate_hz` 50, its heartbeat): every tick
   reads the own state and sends the velocity setpoint (SET_POSITION_TARGET_LOCAL_NED);
@@ -15,11 +16,11 @@ runs the agent's own pieces, real, with a handler that computes nothing:
   subscribes to 4 neighbours publishing state + 20-point plans at 50 Hz from another process,
   snapshots them every tick and publishes its own state every 2nd tick (publish_divisor 2).
 
-CPU: user + system time of this process (all its threads: event loop, worker, pymavlink,
+CPU: user + system time of this process (all its threads: event loop, the worker with `--runner thread`, pymavlink,
 Zenoh's Rust and Python callback threads) over the measured window, as a share of one core,
 and per thread, from /proc as bench/loop.py reads it (agent.sim.procstat). The mock and the neighbour publishers run in other
 processes and are not counted. bench/loop.py's figure for a whole agent in the same 5x100
-formation (event loop, worker, flight log, Zenoh) is the comparison.
+formation (event loop, flight log, Zenoh) is the comparison.
 `stages_us_per_tick`: the loop's own stage times over the window (agent.runtime.stage_costs: plan,
 send, publish) and the MAVLink reception callbacks (`link_rx`), wall time per tick.
 
@@ -49,7 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/fc_link.py's m
 
 from agent.runtime.clock import MonotonicClock  # noqa: E402
 from agent.runtime.control_step import StepInput, StepOutput, hold_output  # noqa: E402
-from agent.runtime.loop import ControlLoop, TickPlan, inline_runner, thread_runner  # noqa: E402
+from agent.runtime.loop import ControlLoop, TickPlan, thread_runner  # noqa: E402
 from agent.sim.procstat import read_process, window_cpu  # noqa: E402
 from fc_link import start_mock_vehicle  # noqa: E402
 
@@ -140,7 +141,7 @@ def _stage_totals(loop: ControlLoop, fc: Any) -> dict[str, float]:
 
 
 async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float, solve_every: int = 1,
-                runner_kind: str = "thread") -> dict[str, Any]:
+                runner_kind: str = "inline") -> dict[str, Any]:
     from agent.sim.ports import free_tcp_port
 
     fc = bus = None
@@ -173,7 +174,7 @@ async def _case(name: str, seconds: float, rate_hz: float, warmup_s: float, solv
                     break
                 await asyncio.sleep(0.1)
         handler = FloorHandler(fc, bus, solve_every)
-        runner, shutdown = thread_runner() if runner_kind == "thread" else (inline_runner, lambda: None)
+        runner, shutdown = thread_runner() if runner_kind == "thread" else (None, lambda: None)
         clock = MonotonicClock()
         loop = ControlLoop(handler, clock, 1.0 / rate_hz, runner)
         stop = asyncio.Event()
@@ -242,10 +243,11 @@ def main() -> int:
     ap.add_argument("--warmup-s", type=float, default=3.0)
     ap.add_argument("--cases", default="loop,loop+fc,loop+fc+bus")
     ap.add_argument("--mpc-every", type=int, default=None,
-                    help="hand the compute to the worker one tick in N; the ticks between run inline (the agent's "
+                    help="solve (the compute; the worker with --runner thread) one tick in N; the ticks between run inline (the agent's "
                          "control.mpc_every_ticks; default: the shipped config's at --rate-hz)")
-    ap.add_argument("--runner", choices=("thread", "inline"), default="thread",
-                    help="thread: the agent's worker thread; inline: the compute on the event loop (no hand-off)")
+    ap.add_argument("--runner", choices=("inline", "thread"), default="inline",
+                    help="inline: the compute on the event loop, as the agent ships; thread: one worker thread "
+                         "per solving tick (the comparison)")
     a = ap.parse_args()
     if a.mpc_every is None:
         a.mpc_every = _shipped_solve_every(a.rate_hz)

@@ -50,7 +50,7 @@ class Agent:
         fc: Any,
         bus: Any,
         clock: Clock,
-        runner: Runner,
+        runner: Runner | None = None,
         *,
         notifier: Any = None,
         flightlog: Any = None,

@@ -8,7 +8,6 @@ from typing import Any, Callable
 
 from agent.runtime.app import Agent
 from agent.runtime.clock import MonotonicClock
-from agent.runtime.loop import thread_runner
 
 log = logging.getLogger(__name__)
 
@@ -59,8 +58,6 @@ async def build_agent(
     closers.append(fc.close)
     bus = SwarmBus.for_drone(cfg, clock.now, watch_health=True)
     closers.append(bus.close)
-    runner, shutdown_runner = thread_runner()
-    closers.append(shutdown_runner)
     base_dir = Path(log_dir) if log_dir is not None else Path(cfg.logging.dir).expanduser()
     drone_dir = base_dir / f"agent-{cfg.drone_id}"
     flightlog = None
@@ -81,7 +78,6 @@ async def build_agent(
         fc,
         bus,
         clock,
-        runner,
         notifier=notifier if notifier.enabled else None,
         flightlog=flightlog,
         stats_path=drone_dir / "loop_stats.json",

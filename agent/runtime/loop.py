@@ -1,22 +1,41 @@
-"""The fixed-rate control loop: absolute deadlines, a compute worker, hold on any gap.
+"""The fixed-rate control loop: absolute deadlines, the compute inline, hold on any gap.
 
-Per tick: snapshot (event-loop thread, cheap), compute, send, publish, record. A tick that
-solves the MPC (one in `control.mpc_every_ticks`, TickPlan.solve) hands its compute (MPC +
-filter) to one worker thread, so a stalled solver can never stop the heartbeat, MAVLink
-reception or health publication, which are other tasks on the event loop; the event loop
-waits for it with a plain thread wait bounded by the compute share of the period, and the
-other tasks run in the rest of it. The ticks between solves compute on the event-loop thread
-(the handler's `between`: the latest plan's command through the safety filter, bounded by
-the filter's own bounded solve): no hand-off, which was half the loop's own cost
-(docs/bench.md "bench/io_floor.py").
+Per tick: plan (the input), compute, send, publish, record, all on the event-loop thread.
+A tick that solves the MPC (TickPlan.solve) runs the handler's `compute` (MPC + filter); the
+ticks between solves run its `between` (the latest plan's command through the safety filter).
+No thread hand-off: OSQP and the filter hold the GIL, so a worker bought no concurrency, and
+the hand-off (a future, a thread wake-up, a GIL handover at the next GIL-releasing call) cost
+1-3.7 points of a core at 100 Hz (docs/bench.md "bench/io_floor.py").
 
-If the compute does not come back by its share of the tick, the tick falls back in that
-same tick, on the event-loop thread: the previous plan shifted to now, else the consensus
-law, through the safety filter (a fresh, filtered command, so the reciprocal avoidance
-never stops). While the worker stays busy every tick falls back the same way. A result
-done inside the period but seen after the share is sent (it answers this tick's input); one
-that finishes after the period is thrown away, never sent. Only when even the fallback
-cannot run (no own state, or it raises) does the tick send hold (zero velocity).
+What bounds the compute instead of a worker that can be abandoned at its deadline:
+  * the MPC: OSQP's own wall-clock limit (`control.mpc_time_limit_s`, 3 ms shipped, checked in
+    its iterations) and `max_iter`; a solve that hits either returns its best iterate and the
+    step's ladder judges it;
+  * the safety filter: an exact incremental solve over a few half-spaces (agent.control.
+    _active_set: no iteration tolerance, no factorisation), its work bounded by its rows (the
+    speed polytope and the few neighbours), so it ends in tens of microseconds;
+  * the glue: no waits, no I/O, no loops over anything but the few neighbours.
+Only rebuilding the MPC for a new vehicle model (a handful of times a flight) is not bounded
+by the time limit; it costs one late tick.
+
+The fallback ladder, judged on the clock after the compute:
+  * a compute that returns inside its share of the period (COMPUTE_SHARE) is sent;
+  * one seen past its share but inside the period is sent too (it answers this tick's input,
+    and computing a fallback would only add work to a tick that is already late);
+  * one that returns past the period is thrown away, never sent: the tick falls back, on the
+    same thread, to the previous plan shifted to now, else the consensus law, through the
+    safety filter (a fresh, filtered command, so the reciprocal avoidance never stops);
+  * a compute that raises falls back the same way;
+  * only when even the fallback cannot run (no own state, or it raises) does the tick send
+    hold (zero velocity).
+A compute that overran takes the time of the slots it covered: the schedule skips them (no
+catch-up burst), and agent.runtime.overload_watch sees the gap and caps the speed or holds. A
+compute hung for good stops the event loop, so the systemd watchdog (fed per tick) is not fed
+and restarts the agent, and the autopilot's own setpoint timeout stops the vehicle.
+
+A thread runner (`thread_runner`) is still injectable: it runs the compute in one worker, so a
+compute that could hang is abandoned at its share and the event loop stays free
+(`worker_stuck_s` tells the watchdog). bench/io_floor.py `--runner thread` compares the two.
 """
 
 from __future__ import annotations
@@ -39,8 +58,8 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True, slots=True)
 class TickPlan:
     """What the handler wants this tick: 'off' (send nothing), 'hold' or 'control' (with input).
-    A control tick either solves (`solve`: the compute in the worker) or is one between solves
-    (the handler's `between`, inline)."""
+    A control tick either solves (`solve`: the handler's `compute`) or is one between solves
+    (the handler's `between`)."""
 
     mode: str
     inp: StepInput | None = None
@@ -65,21 +84,25 @@ class TickHandler(Protocol):
     def publish(self, out: StepOutput | None, now_s: float, tick: int) -> None: ...
 
 
-#: Share of the period the worker gets before the tick falls back (the rest: fallback, send, publish).
+#: Share of the period the compute gets (the rest: fallback, send, publish). Inline, a compute
+#: past it is still sent if the period has not ended; a thread runner's is abandoned at it.
 COMPUTE_SHARE = 0.6
 
 Runner = Callable[[Callable[[StepInput], StepOutput], StepInput], "concurrent.futures.Future[StepOutput]"]
 
 
 def thread_runner() -> tuple[Runner, Callable[[], None]]:
-    """A one-thread executor for the compute stage, and its shutdown."""
+    """A one-thread executor for the compute stage, and its shutdown (not what the agent ships:
+    see the module docstring)."""
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="control",
                                                  initializer=name_os_thread, initargs=("control",))
     return pool.submit, lambda: pool.shutdown(wait=False, cancel_futures=True)
 
 
 def inline_runner(fn: Callable[[StepInput], StepOutput], inp: StepInput) -> concurrent.futures.Future[StepOutput]:
-    """Runs the compute synchronously (deterministic tests with a virtual clock)."""
+    """Runs the compute synchronously behind a future: the inline semantics through the runner
+    interface (a test runner that wraps it). ControlLoop's own inline path (runner None) has no
+    future."""
     fut: concurrent.futures.Future[StepOutput] = concurrent.futures.Future()
     try:
         fut.set_result(fn(inp))
@@ -94,7 +117,7 @@ class ControlLoop:
         handler: TickHandler,
         clock: Clock,
         period_s: float,
-        runner: Runner,
+        runner: Runner | None = None,
         stats: LoopStats | None = None,
         on_tick: Callable[[TickTiming, str], None] | None = None,
     ) -> None:
@@ -168,7 +191,15 @@ class ControlLoop:
             self._on_tick(timing, source)
 
     def _compute(self, inp: StepInput, slot: TickSlot) -> StepOutput:
-        """Compute in the worker; fall back in this tick if it is busy, fails or is late."""
+        """The solve, inline (runner None, what the agent ships) or in the runner; fall back in
+        this tick if it fails, ends past the period, or (runner) is busy or past its share."""
+        if self._runner is None:
+            try:
+                out = self._handler.compute(inp)
+            except Exception:
+                log.exception("tick %d: control compute failed", slot.index)
+                return self._fallback(inp, slot, "compute failed")
+            return self._judge(out, inp, slot)
         if self._busy is not None and not self._busy.done():
             return self._fallback(inp, slot, "worker still busy")
         self._busy = None
@@ -184,7 +215,12 @@ class ControlLoop:
         except Exception:
             log.exception("tick %d: control compute failed", slot.index)
             return self._fallback(inp, slot, "compute failed")
+        return self._judge(out, inp, slot)
+
+    def _judge(self, out: StepOutput, inp: StepInput, slot: TickSlot) -> StepOutput:
+        """A compute's answer, seen now: sent, unless the period has ended (then the fallback)."""
         now = self._clock.now()
+        compute_deadline = slot.start_s + COMPUTE_SHARE * self._period_s
         if now > slot.deadline_s:
             return self._fallback(inp, slot, "compute finished past the tick's deadline")
         if now > compute_deadline:
@@ -197,8 +233,8 @@ class ControlLoop:
         return out
 
     def _between(self, inp: StepInput, slot: TickSlot) -> StepOutput:
-        """A tick between solves, on this thread: no hand-off. While a late solve still runs in
-        the worker (it shares the step's filter and command memory), the fallback instead."""
+        """A tick between solves. While a thread runner's late solve still runs (it shares the
+        step's filter and command memory), the fallback instead."""
         if self._busy is not None and not self._busy.done():
             return self._fallback(inp, slot, "worker still busy")
         try:

@@ -7,8 +7,9 @@ microseconds per tick. Two additions and a dict update per stage: cheap enough t
 
 Stages (what they time, and on which thread):
   plan          the tick's plan (event loop), of which `bus_snapshot` reads the bus's slots
-  compute       the control step in the worker (MPC + filter + glue), of which `mpc` and `filter`
-  fallback      a fallback computed on the event loop (worker late or busy)
+  compute       the control step that solves (MPC + filter + glue), of which `mpc` and `filter`
+  fallback      a fallback (a compute that failed or ended past its period; a thread runner's
+                busy or past its share)
   between       a tick between MPC solves (the latest plan shifted, filtered; event loop), of
                 which `filter_between` is the safety filter
   send          the velocity setpoint: pack + sendto (the MAVLink link's transmit side)
@@ -16,7 +17,7 @@ Stages (what they time, and on which thread):
   record        after the tick: loop counters, watchdog, the flight log's row
   link_rx       MAVLink reception: the transport callbacks (frame scan, parse, telemetry)
   health        the 1 Hz health task; `mission` the 10 Hz mission task's work
-The rest of the process's CPU (the event loop itself, asyncio, the thread hand-off, Zenoh's
+The rest of the process's CPU (the event loop itself, asyncio, Zenoh's
 threads, the flight-log writer, the GC, the kernel) is `other`: bench/loop.py splits it further
 with the per-thread CPU from /proc.
 """
@@ -35,8 +36,8 @@ STAGES = LEAF_STAGES + tuple(SUB_STAGES)
 
 
 class StageCosts:
-    """Cumulative seconds per stage. Written from the event loop and (compute, mpc, filter) the
-    worker thread, each stage by one thread only."""
+    """Cumulative seconds per stage, each stage written by one thread only (the event loop;
+    compute, mpc, filter by the worker under a thread runner)."""
 
     __slots__ = ("s",)
 

@@ -13,7 +13,8 @@ from agent.runtime.reference import FormationGeometry
 from agent.runtime.stats import LoopStats, TickTiming
 from agent.runtime.view import SharedView
 
-#: The compute worker running this long past a deadline counts as hung for the systemd watchdog.
+#: A thread runner's compute running this long past a deadline counts as hung for the systemd
+#: watchdog (inline, a hung compute stops the loop, and with it the watchdog's feed).
 WORKER_STUCK_S = 0.5
 
 
@@ -49,7 +50,7 @@ class TickRecorder:
         self.stats.record_counters(time.monotonic(), source != "off", cpu_s=time.process_time(),
                                    bus_rx_messages=msgs, bus_rx_bytes=nbytes)
         if self.watchdog is not None:
-            # a tick that only held because the compute worker is hung is on time, but the loop
+            # a tick that only fell back because a thread runner's compute is hung is on time, but the loop
             # is not doing its job: let systemd's watchdog see it (a restart may recover it)
             stuck = self._worker_stuck_s(now) > WORKER_STUCK_S
             self.watchdog.tick(timing, healthy=not timing.deadline_missed and not stuck)

@@ -72,7 +72,7 @@ async def _run_ticks(loop: ControlLoop, handler: ScriptedHandler, n: int) -> Non
 def test_ticks_start_on_absolute_deadlines_without_drift() -> None:
     clock = VirtualClock(start_s=50.0)
     handler = ScriptedHandler(clock, {}, default_s=0.0037)
-    loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
+    loop = ControlLoop(handler, clock, PERIOD_S)  # inline, as the agent ships
     asyncio.run(_run_ticks(loop, handler, 500))
     starts = np.array(handler.tick_starts[:500])
     assert np.allclose(starts - 50.0, np.arange(500) * PERIOD_S, atol=1e-9)
@@ -83,7 +83,7 @@ def test_ticks_start_on_absolute_deadlines_without_drift() -> None:
 def test_slow_tick_is_counted_falls_back_in_the_same_tick_and_causes_no_burst() -> None:
     clock = VirtualClock(start_s=0.0)
     handler = ScriptedHandler(clock, {3: 0.035})  # the 4th compute stalls for 3.5 periods
-    loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
+    loop = ControlLoop(handler, clock, PERIOD_S)  # inline, as the agent ships
     asyncio.run(_run_ticks(loop, handler, 10))
     # the late result is not sent: that tick sends the (filtered) fallback instead
     assert handler.sent[3][1] == "fallback"
@@ -108,7 +108,7 @@ def test_compute_that_finishes_just_past_its_share_is_sent_not_replaced_by_a_fal
     """The answer exists and is for this tick's input: a fallback would only add work to a late tick."""
     clock = VirtualClock(start_s=0.0)
     handler = ScriptedHandler(clock, {2: 0.0065})  # on time for the tick, late for the compute share
-    loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
+    loop = ControlLoop(handler, clock, PERIOD_S)  # inline, as the agent ships
     asyncio.run(_run_ticks(loop, handler, 5))
     assert [s for _, s, _ in handler.sent[:4]] == ["mpc", "mpc", "mpc", "mpc"]
     assert np.array_equal(handler.sent[2][2], [1.0, 0.0, 0.0])
@@ -117,11 +117,40 @@ def test_compute_that_finishes_just_past_its_share_is_sent_not_replaced_by_a_fal
     assert loop.stats.deadline_misses == 0
 
 
+def test_the_same_ladder_through_a_runner_that_wraps_the_inline_compute() -> None:
+    """inline_runner (a future around the inline compute, what test runners wrap) judges alike."""
+    clock = VirtualClock(start_s=0.0)
+    handler = ScriptedHandler(clock, {2: 0.0065, 3: 0.035})
+    loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
+    asyncio.run(_run_ticks(loop, handler, 6))
+    assert [s for _, s, _ in handler.sent[:5]] == ["mpc", "mpc", "mpc", "fallback", "mpc"]
+    assert loop.late_results == 2 and loop.late_computes == 1 and loop.stats.skipped_ticks == 2
+
+
+class RaisingHandler(ScriptedHandler):
+    def compute(self, inp: StepInput) -> StepOutput:
+        n = self.calls
+        out = super().compute(inp)
+        if n == 1:
+            raise RuntimeError("solver blew up")
+        return out
+
+
+def test_a_compute_that_raises_falls_back_in_the_same_tick() -> None:
+    clock = VirtualClock(start_s=0.0)
+    handler = RaisingHandler(clock, {})
+    loop = ControlLoop(handler, clock, PERIOD_S)
+    asyncio.run(_run_ticks(loop, handler, 4))
+    assert [s for _, s, _ in handler.sent[:3]] == ["mpc", "fallback", "mpc"]
+    assert loop.late_computes == 1 and loop.stats.deadline_misses == 0
+    assert loop.worker_stuck_s(clock.now()) == 0.0  # inline: no worker to be stuck
+
+
 def test_hold_when_even_the_fallback_fails() -> None:
     clock = VirtualClock(start_s=0.0)
     handler = ScriptedHandler(clock, {1: 0.02})
     handler.fallback_fails = True
-    loop = ControlLoop(handler, clock, PERIOD_S, inline_runner)
+    loop = ControlLoop(handler, clock, PERIOD_S)  # inline, as the agent ships
     asyncio.run(_run_ticks(loop, handler, 4))
     assert handler.sent[1][1] == "hold" and np.array_equal(handler.sent[1][2], np.zeros(3))
 
@@ -143,7 +172,8 @@ class BlockingHandler(ScriptedHandler):
 
 
 def test_hung_compute_holds_every_tick_while_other_tasks_keep_running() -> None:
-    """A solver that hangs in its worker thread: each tick falls back; the event loop stays free."""
+    """Under a thread runner (not what the agent ships: its compute is bounded inline), a solver
+    that hangs in its worker thread: each tick falls back; the event loop stays free."""
 
     async def scenario() -> tuple[list, int, ControlLoop]:
         release = threading.Event()
