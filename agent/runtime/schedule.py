@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 
-@dataclass(frozen=True, slots=True)
-class TickSlot:
+class TickSlot(NamedTuple):
+    """One tick's slot (a tuple: built every tick, so it is cheap to build)."""
+
     index: int
     start_s: float  # scheduled start (absolute, monotonic clock)
     deadline_s: float  # the tick must be finished by then (= next scheduled start)
@@ -43,4 +44,5 @@ class DeadlineSchedule:
             self.skipped += latest_startable - index
             index = latest_startable
         self._next_index = index + 1
-        return self.slot(index)
+        start = self.start_s + index * self.period_s
+        return TickSlot(index, start, start + self.period_s)

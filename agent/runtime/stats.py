@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
-from typing import Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
+from agent.runtime.stage_costs import STAGES as STAGE_NAMES
 from agent.runtime.stage_costs import StageCosts, cost_table
 
 STAGES = ("snapshot", "mpc", "filter", "send", "publish")
+#: Ticks whose timings wait in a list before they go into the rings in one numpy write.
+FLUSH_EVERY_TICKS = 100
+#: The counter name of each stage total (StageCosts.s keeps STAGE_NAMES' order).
+_STAGE_KEYS = tuple(f"stage_{name}_s" for name in STAGE_NAMES)
 
 
-@dataclass(frozen=True, slots=True)
-class TickTiming:
+class TickTiming(NamedTuple):
+    """One tick's times (a tuple: built every tick, so it is cheap to build)."""
+
     index: int
     lateness_s: float  # actual start - scheduled start
     compute_s: float  # start to end of the tick's work
@@ -25,24 +30,36 @@ class TickTiming:
 class RingBuffer:
     """Fixed-size float ring buffer: percentiles over the last `size` samples, O(1) append."""
 
+    __slots__ = ("_data", "_size", "_count")
+
     def __init__(self, size: int) -> None:
         self._data = np.zeros(size)
+        self._size = size
         self._count = 0
 
     def append(self, value: float) -> None:
-        self._data[self._count % self._data.size] = value
+        self._data[self._count % self._size] = value
         self._count += 1
 
-    def extend(self, values: Sequence[float]) -> None:
-        """append() each value in order (one call per tick for all the neighbours' ages)."""
-        data, size, count = self._data, self._data.size, self._count
-        for value in values:
-            data[count % size] = value
-            count += 1
-        self._count = count
+    def extend(self, values: Sequence[float] | np.ndarray) -> None:
+        """append() each value in order, in at most two numpy writes (one per side of the wrap)."""
+        n = len(values)
+        if n == 0:
+            return
+        data, size = self._data, self._size
+        if n >= size:  # only the last `size` survive, at the places appending them would put them
+            values = np.asarray(values, dtype=float)[-size:]
+            self._count += n - size
+            n = size
+        start = self._count % size
+        first = min(n, size - start)
+        data[start:start + first] = values[:first]
+        if first < n:
+            data[:n - first] = values[first:]
+        self._count += n
 
     def values(self) -> np.ndarray:
-        return self._data[: min(self._count, self._data.size)]
+        return self._data[: min(self._count, self._size)]
 
     def percentile(self, q: float) -> float:
         values = self.values()
@@ -56,14 +73,17 @@ class RingBuffer:
 class CounterWindow:
     """Running totals at the first and the latest tick: their rates over that window."""
 
-    def __init__(self) -> None:
-        self._first: tuple[float, dict[str, float]] | None = None
-        self._last: tuple[float, dict[str, float]] | None = None
+    __slots__ = ("_first", "_last")
 
-    def note(self, wall_s: float, totals: dict[str, float]) -> None:
+    def __init__(self) -> None:
+        self._first: tuple[float, Mapping[str, float]] | None = None
+        self._last: tuple[float, Mapping[str, float]] | None = None
+
+    def note(self, wall_s: float, totals: Mapping[str, float]) -> None:
+        """Keeps `totals` itself (no copy): the caller hands over a new mapping each time."""
         if self._first is None:
-            self._first = (wall_s, dict(totals))
-        self._last = (wall_s, dict(totals))
+            self._first = (wall_s, totals)
+        self._last = (wall_s, totals)
 
     def rates(self) -> dict[str, float] | None:
         """Per second of wall time, per counter; None before two distinct ticks."""
@@ -97,8 +117,8 @@ class LoopStats:
         self.skipped_ticks = 0
         self.holds = 0
         self.fallbacks: Counter[str] = Counter()
-        self.lateness_s = RingBuffer(window)
-        self.compute_s = RingBuffer(window)
+        self._lateness_s = RingBuffer(window)
+        self._compute_s = RingBuffer(window)
         self.neighbour_age_s = RingBuffer(window)
         #: Age of the own state (its telemetry sample's arrival) when a tick used it.
         self.own_state_age_s = RingBuffer(window)
@@ -110,18 +130,21 @@ class LoopStats:
         self.radio_events: Counter[str] = Counter()
         #: Process counters (CPU time, bus messages and bytes received) over the recorded ticks.
         self.counters = CounterWindow()
-        self.stage_s = {name: RingBuffer(window) for name in STAGES}
-        self.last_timing: TickTiming | None = None
+        self._stage_s = {name: RingBuffer(window) for name in STAGES}
+        #: Timings not yet in the rings (written FLUSH_EVERY_TICKS at a time: one numpy write per
+        #: ring instead of seven item writes a tick).
+        self._pending: list[TickTiming] = []
         #: Cumulative time per stage (the in-flight figures take their rates over their window).
         self.costs = StageCosts() if split_flight else None
 
     def record(self, timing: TickTiming, source: str) -> None:
         self.ticks += 1
-        self.deadline_misses += int(timing.deadline_missed)
-        self.lateness_s.append(timing.lateness_s)
-        self.compute_s.append(timing.compute_s)
-        for name, seconds in zip(STAGES, timing.stages_s):
-            self.stage_s[name].append(seconds)
+        if timing.deadline_missed:
+            self.deadline_misses += 1
+        pending = self._pending
+        pending.append(timing)
+        if len(pending) >= FLUSH_EVERY_TICKS:
+            self._flush()
         costs = self.costs
         if costs is not None:
             c = costs.s
@@ -132,12 +155,38 @@ class LoopStats:
         self.fallbacks[source] += 1
         if source == "hold":
             self.holds += 1
-        self.last_timing = timing
-        if self.in_flight is not None:
+        flight = self.in_flight
+        if flight is not None:
             if source != "off":
-                self.in_flight.skipped_ticks += self.skipped_ticks - self._skipped_seen
-                self.in_flight.record(timing, source)
+                flight.skipped_ticks += self.skipped_ticks - self._skipped_seen
+                flight.record(timing, source)
             self._skipped_seen = self.skipped_ticks
+
+    def _flush(self) -> None:
+        pending = self._pending
+        if not pending:
+            return
+        rows = np.array([(t.lateness_s, t.compute_s, *t.stages_s) for t in pending], dtype=float)
+        pending.clear()
+        self._lateness_s.extend(rows[:, 0])
+        self._compute_s.extend(rows[:, 1])
+        for k, ring in enumerate(self._stage_s.values()):
+            ring.extend(rows[:, 2 + k])
+
+    @property
+    def lateness_s(self) -> RingBuffer:
+        self._flush()
+        return self._lateness_s
+
+    @property
+    def compute_s(self) -> RingBuffer:
+        self._flush()
+        return self._compute_s
+
+    @property
+    def stage_s(self) -> dict[str, RingBuffer]:
+        self._flush()
+        return self._stage_s
 
     def record_own_state_age(self, age_s: float, overloaded: bool, held: bool) -> None:
         for target in (self, self.in_flight):
@@ -151,8 +200,7 @@ class LoopStats:
         count are added here): rates over the ticks recorded."""
         if self.costs is not None:
             totals["ticks"] = self.ticks
-            for name, seconds in self.costs.s.items():
-                totals[f"stage_{name}_s"] = seconds
+            totals.update(zip(_STAGE_KEYS, self.costs.s.values()))
         self.counters.note(wall_s, totals)
         if in_flight and self.in_flight is not None:
             self.in_flight.counters.note(wall_s, totals)

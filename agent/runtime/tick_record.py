@@ -18,6 +18,12 @@ from agent.runtime.view import SharedView
 WORKER_STUCK_S = 0.5
 
 
+#: The process counters (CPU time, bus and link totals) are noted one tick in this many, and at
+#: the first tick in and out of flight: their rates are over a window of thousands of ticks, so a
+#: note a tick only cost a CPU-clock syscall and a dict a tick.
+COUNTER_EVERY_TICKS = 10
+
+
 class TickRecorder:
     """`ControlLoop`'s on_tick hook. The flight log takes one tick in `logging.mcap_every_ticks`
     and every tick that shows something going on (a fallback or hold, a missed deadline, an
@@ -40,15 +46,19 @@ class TickRecorder:
         self.flightlog = flightlog
         self.watchdog = watchdog
         self.origin = origin
+        self._noted_in_flight: bool | None = None
 
     def __call__(self, timing: TickTiming, source: str) -> None:
         now = self._now()
-        link = getattr(self.fc, "link", None)
-        if link is not None:
-            self.stats.costs.s["link_rx"] = link.rx_cost_s
-        msgs, nbytes = self.bus.received()
-        self.stats.record_counters(time.monotonic(), source != "off", cpu_s=time.process_time(),
-                                   bus_rx_messages=msgs, bus_rx_bytes=nbytes)
+        in_flight = source != "off"
+        if timing.index % COUNTER_EVERY_TICKS == 0 or in_flight != self._noted_in_flight:
+            self._noted_in_flight = in_flight
+            link = getattr(self.fc, "link", None)
+            if link is not None:
+                self.stats.costs.s["link_rx"] = link.rx_cost_s
+            msgs, nbytes = self.bus.received()
+            self.stats.record_counters(time.monotonic(), in_flight, cpu_s=time.process_time(),
+                                       bus_rx_messages=msgs, bus_rx_bytes=nbytes)
         if self.watchdog is not None:
             # a tick that only fell back because a thread runner's compute is hung is on time, but the loop
             # is not doing its job: let systemd's watchdog see it (a restart may recover it)
