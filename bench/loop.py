@@ -70,7 +70,7 @@ The stage table (`stage_rows` per agent, `stage_table_mean_share_of_core` per ca
 the agent's own stage times (loop_stats.json in_flight.stage_costs, agent.runtime.stage_costs:
 wall time per stage, over its whole flight) combined with the /proc thread shares (over the hold
 step): loop (the event loop's CPU outside the agent's stages: asyncio, timers, waking for the
-worker), hand_off (the worker thread's CPU outside the compute), link, bus_main and
+worker), hand_off (a worker thread's CPU outside the compute; 0 inline, as the agent ships), link, bus_main and
 bus_zenoh_threads, plan, mpc, filter, step_glue, between_filter, between_glue, fallback, flight_log_row and
 flight_log_writer, slow_tasks, total. Shares of one core.
 
@@ -265,7 +265,8 @@ def bus_rx_max(per_agent: Sequence[Any]) -> dict[str, Any] | None:
 #: Zenoh's Rust threads keep their own names); the main thread is the event loop.
 WORKER_COMM = "control"
 WRITER_PREFIX = "flightlog"
-#: The agent's own stages on the event loop (agent.runtime.stage_costs); `compute` is the worker's.
+#: The agent's own stages on the event loop (agent.runtime.stage_costs); `compute` too when the
+#: agent has no worker thread (the loop computes inline, as it ships), else it is the worker's.
 MAIN_STAGES = ("plan", "fallback", "between", "send", "publish", "record", "link_rx", "health", "mission")
 
 
@@ -274,13 +275,14 @@ def _thread_shares(cpu: Mapping[str, Any] | None) -> dict[str, float] | None:
     rows = (cpu or {}).get("threads_top")
     if not rows:
         return None
-    out = {"main": 0.0, "worker": 0.0, "writer": 0.0, "zenoh": 0.0}
+    out = {"main": 0.0, "worker": 0.0, "writer": 0.0, "zenoh": 0.0, "has_worker": 0.0}
     for r in rows:
         share = r.get("cpu_share_of_core") or 0.0
         if r.get("main"):
             out["main"] += share
         elif r.get("comm") == WORKER_COMM:
             out["worker"] += share
+            out["has_worker"] = 1.0
         elif str(r.get("comm", "")).startswith(WRITER_PREFIX):
             out["writer"] += share
         else:
@@ -295,7 +297,8 @@ def stage_rows(costs: Mapping[str, Any] | None, cpu: Mapping[str, Any] | None) -
     bench's window, combined into these rows:
 
     loop (the event loop's own work: asyncio, timers, waking for the worker; the main thread's
-    CPU minus its stages), hand_off (the worker thread's CPU minus the compute it ran), link
+    CPU minus its stages, the compute among them when there is no worker thread), hand_off
+    (the worker thread's CPU minus the compute it ran; 0 without a worker thread), link
     (MAVLink reception + the setpoint send), bus_main (snapshot + publish) and bus_zenoh_threads,
     plan (without its bus snapshot), mpc, filter, step_glue (the rest of the compute),
     between_filter and between_glue (the ticks between solves), fallback, flight_log_row (the tick's record)
@@ -320,8 +323,10 @@ def stage_rows(costs: Mapping[str, Any] | None, cpu: Mapping[str, Any] | None) -
         "slow_tasks": st.get("health", 0.0) + st.get("mission", 0.0),
     }
     if threads is not None:
-        rows["loop"] = threads["main"] - sum(st.get(k, 0.0) for k in MAIN_STAGES)
-        rows["hand_off"] = threads["worker"] - st.get("compute", 0.0)
+        compute = st.get("compute", 0.0)
+        on_main = sum(st.get(k, 0.0) for k in MAIN_STAGES) + (0.0 if threads["has_worker"] else compute)
+        rows["loop"] = threads["main"] - on_main
+        rows["hand_off"] = threads["worker"] - compute if threads["has_worker"] else 0.0
         rows["bus_zenoh_threads"] = threads["zenoh"]
         rows["flight_log_writer"] = threads["writer"]
     total = (cpu or {}).get("cpu_share_of_core")

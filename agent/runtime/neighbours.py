@@ -51,10 +51,16 @@ class NeighbourInputs:
     silence: SilenceVerdict
 
 
-def _heard(nb: Any) -> Heard:
+def _heard(nb: Any, lost: bool) -> Heard:
+    """The silence rules' view of one neighbour. Its speed and landed flag matter only when it is
+    silent (agent.control.silence.judge reads them for silent ones alone), so a heard one has
+    none: the rules' verdict is the same, without a norm a neighbour a tick."""
+    if not lost:
+        return Heard(nb.drone_id, float(nb.age_s), False)
     st = nb.state
-    return Heard(nb.drone_id, float(nb.age_s), nb.status == "lost",
-                 float(np.linalg.norm(np.asarray(st.vel_ned_m_s, dtype=float))),
+    vx, vy, vz = (float(v) for v in st.vel_ned_m_s)
+    # the same float as np.linalg.norm of the 3-vector (its sum runs in this order)
+    return Heard(nb.drone_id, float(nb.age_s), True, math.sqrt(vx * vx + vy * vy + vz * vz),
                  bool(st.flags & StateFlag.LANDED))
 
 
@@ -68,14 +74,14 @@ def neighbour_inputs(views: Iterable[Any], graph_neighbours: Collection[int],
     (agent.control.silence): until it must have stopped when it fell silent alone (kept for
     LOST_OBSTACLE_MEMORY_S), without bound while the silence is shared (a partition).
     """
-    views = [nb for nb in views if nb.state is not None]
-    silence = judge((_heard(nb) for nb in views), silence_cfg)
+    views = [(nb, nb.status == "lost") for nb in views if nb.state is not None]
+    silence = judge([_heard(nb, lost) for nb, lost in views], silence_cfg)
     neighbours: list[NeighbourInput] = []
     coupled_ids: list[int] = []
     ages: list[float] = []
-    for nb in views:
+    for nb, lost in views:
         st = nb.state
-        if nb.status == "lost":
+        if lost:
             age = silence.obstacle_age_s.get(nb.drone_id)
             shared = nb.drone_id in silence.shared
             if age is not None and (shared or nb.age_s <= LOST_OBSTACLE_MEMORY_S):

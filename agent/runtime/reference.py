@@ -106,6 +106,9 @@ class FormationGeometry:
         self._index = {drone_id: k for k, drone_id in enumerate(self.ids)}
         self._cache_key: tuple | None = None
         self._slots: np.ndarray | None = None
+        #: The reference the cached slots were last asked for: the same object (a frozen
+        #: dataclass, every tick until the mission changes it) skips building the key.
+        self._cache_ref: FormationReference | None = None
         #: (dt_s, steps) -> dt_s * [1..steps]: the horizon's time offsets, the same every tick.
         self._horizon_offsets: dict[tuple[float, int], np.ndarray] = {}
 
@@ -114,6 +117,8 @@ class FormationGeometry:
 
     def slots_ned_m(self, ref: FormationReference) -> np.ndarray:
         """(n, 3) slot offsets from the centre (altitude included in z), in id order."""
+        if ref is self._cache_ref and self._slots is not None:
+            return self._slots
         key = (ref.shape, ref.spacing_m, ref.heading_rad, ref.altitude_m, ref.points_ned_m, ref.slot_of)
         if key != self._cache_key:
             slots = formation_slots(
@@ -129,6 +134,7 @@ class FormationGeometry:
             self._slots = np.asarray(slots, dtype=float)
             self._cache_key = key
         assert self._slots is not None
+        self._cache_ref = ref
         return self._slots
 
     def slot_trajectory(
