@@ -193,8 +193,12 @@ def _finite(value: Any) -> Any:
     return value
 
 
+#: One encoder for every message (json.dumps with options builds a new one per call).
+_ENCODER = json.JSONEncoder(default=_json_default, separators=(",", ":"))
+
+
 def _encode(payload: Any) -> bytes:
-    text = json.dumps(payload, default=_json_default, separators=(",", ":"))
+    text = _ENCODER.encode(payload)
     if "NaN" in text or "Infinity" in text:  # JSON has no NaN: make them null
         text = json.dumps(_finite(json.loads(text)), separators=(",", ":"))
     return text.encode()

@@ -44,9 +44,14 @@ class RingBuffer:
     def extend(self, values: Sequence[float] | np.ndarray) -> None:
         """append() each value in order, in at most two numpy writes (one per side of the wrap)."""
         n = len(values)
-        if n == 0:
-            return
         data, size = self._data, self._size
+        if n <= 16 and n < size:  # a tick's few neighbour ages: item writes beat a numpy slice
+            count = self._count
+            for value in values:
+                data[count % size] = value
+                count += 1
+            self._count = count
+            return
         if n >= size:  # only the last `size` survive, at the places appending them would put them
             values = np.asarray(values, dtype=float)[-size:]
             self._count += n - size
