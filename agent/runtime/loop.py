@@ -15,8 +15,9 @@ What bounds the compute instead of a worker that can be abandoned at its deadlin
     _active_set: no iteration tolerance, no factorisation), its work bounded by its rows (the
     speed polytope and the few neighbours), so it ends in tens of microseconds;
   * the glue: no waits, no I/O, no loops over anything but the few neighbours.
-Only rebuilding the MPC for a new vehicle model (a handful of times a flight) is not bounded
-by the time limit; it costs one late tick.
+Only rebuilding the MPC for a new vehicle model (an OSQP setup, about 7 ms of CPU on the
+2-core bench machine, a handful of times a flight) is not bounded by the time limit: that tick
+may end past its period and fall back, and the slot after it may be skipped.
 
 The fallback ladder, judged on the clock after the compute:
   * a compute that returns inside its share of the period (COMPUTE_SHARE) is sent;

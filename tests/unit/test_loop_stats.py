@@ -20,6 +20,26 @@ def test_ring_buffer_extend_is_append_in_order_across_the_wrap() -> None:
     assert extended.values().tolist() == appended.values().tolist() == [6.0, 7.0, 3.0, 4.0, 5.0]
 
 
+def test_ring_buffer_extend_in_numpy_writes_is_append_in_order() -> None:
+    """Past 16 values extend writes slices (the loop's 100-tick flushes): the same ring as appending."""
+    appended, extended = RingBuffer(25), RingBuffer(25)
+    chunks = [list(map(float, range(0, 20))), list(map(float, range(20, 23))), list(map(float, range(23, 63)))]
+    for chunk in chunks:
+        for v in chunk:
+            appended.append(v)
+        extended.extend(chunk)
+        assert extended.values().tolist() == appended.values().tolist()
+    assert extended.max() == 62.0 and sorted(extended.values().tolist()) == list(map(float, range(38, 63)))
+
+
+def test_timings_past_a_flush_and_still_pending_both_count() -> None:
+    stats = LoopStats(window=1000)
+    for i in range(150):  # one flush of 100, 50 pending
+        stats.record(TickTiming(i, 0.0, 0.001 * (i + 1), (0.0,) * 5, False), "mpc")
+    assert stats.compute_s.values().size == 150 and stats.compute_s.max() == pytest.approx(0.15)
+    assert stats.summary()["in_flight"]["tick_max_ms"] == pytest.approx(150.0)
+
+
 def test_counter_rates_over_the_window_and_in_flight_apart() -> None:
     stats = LoopStats(window=100)
     for i in range(11):  # 1 s on the ground, then 1 s in flight
