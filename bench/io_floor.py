@@ -22,7 +22,8 @@ and per thread, from /proc as bench/loop.py reads it (agent.sim.procstat). The m
 processes and are not counted. bench/loop.py's figure for a whole agent in the same 5x100
 formation (event loop, flight log, Zenoh) is the comparison.
 `stages_us_per_tick`: the loop's own stage times over the window (agent.runtime.stage_costs: plan,
-send, publish) and the MAVLink reception callbacks (`link_rx`), wall time per tick.
+send, publish) and the MAVLink reception: the reader's callbacks (`link_rx`) and, inside `plan`,
+what `fc.state()` polls (`link_rx_polled`); wall time per tick.
 
     .venv/bin/python bench/io_floor.py [--seconds 15] [--rate-hz 100] [--cases loop,loop+fc,loop+fc+bus]
 """
@@ -136,7 +137,9 @@ def _neighbours_main(listen_ports: list[int], connect_port: int, seconds: float)
 def _stage_totals(loop: ControlLoop, fc: Any) -> dict[str, float]:
     """The loop's cumulative stage times (agent.runtime.stage_costs) and the link's reception time (s)."""
     totals = dict(loop.stats.costs.s)
-    totals["link_rx"] = fc.link.rx_cost_s if fc is not None else 0.0
+    polled_s = fc.link.rx_polled_cost_s if fc is not None else 0.0
+    totals["link_rx"] = (fc.link.rx_cost_s if fc is not None else 0.0) - polled_s  # the reader's callbacks
+    totals["link_rx_polled"] = polled_s  # reception inside fc.state(), so inside `plan`
     return totals
 
 

@@ -299,8 +299,8 @@ def stage_rows(costs: Mapping[str, Any] | None, cpu: Mapping[str, Any] | None) -
     loop (the event loop's own work: asyncio, timers, waking for the worker; the main thread's
     CPU minus its stages, the compute among them when there is no worker thread), hand_off
     (the worker thread's CPU minus the compute it ran; 0 without a worker thread), link
-    (MAVLink reception + the setpoint send), bus_main (snapshot + publish) and bus_zenoh_threads,
-    plan (without its bus snapshot), mpc, filter, step_glue (the rest of the compute),
+    (MAVLink reception, in the reader or polled by the plan, + the setpoint send), bus_main (snapshot + publish) and bus_zenoh_threads,
+    plan (without its bus snapshot and the MAVLink reception it polls), mpc, filter, step_glue (the rest of the compute),
     between_filter and between_glue (the ticks between solves), fallback, flight_log_row (the tick's record)
     and flight_log_writer (its thread), slow_tasks (health, mission), total (/proc).
     """
@@ -310,14 +310,14 @@ def stage_rows(costs: Mapping[str, Any] | None, cpu: Mapping[str, Any] | None) -
     st = {k: v["share_of_core"] for k, v in stages.items()}
     threads = _thread_shares(cpu)
     rows: dict[str, float] = {
-        "plan": st.get("plan", 0.0) - st.get("bus_snapshot", 0.0),
+        "plan": st.get("plan", 0.0) - st.get("bus_snapshot", 0.0) - st.get("link_rx_polled", 0.0),
         "mpc": st.get("mpc", 0.0),
         "filter": st.get("filter", 0.0),
         "step_glue": st.get("compute", 0.0) - st.get("mpc", 0.0) - st.get("filter", 0.0),
         "between_filter": st.get("filter_between", 0.0),
         "between_glue": st.get("between", 0.0) - st.get("filter_between", 0.0),
         "fallback": st.get("fallback", 0.0),
-        "link": st.get("link_rx", 0.0) + st.get("send", 0.0),
+        "link": st.get("link_rx", 0.0) + st.get("link_rx_polled", 0.0) + st.get("send", 0.0),
         "bus_main": st.get("bus_snapshot", 0.0) + st.get("publish", 0.0),
         "flight_log_row": st.get("record", 0.0),
         "slow_tasks": st.get("health", 0.0) + st.get("mission", 0.0),

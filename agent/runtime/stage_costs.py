@@ -6,7 +6,8 @@ the in-flight window give a table in the same units as the CPU figure: share of 
 microseconds per tick. Two additions and a dict update per stage: cheap enough to leave on.
 
 Stages (what they time, and on which thread):
-  plan          the tick's plan (event loop), of which `bus_snapshot` reads the bus's slots
+  plan          the tick's plan (event loop), of which `bus_snapshot` reads the bus's slots and
+                `link_rx_polled` is MAVLink reception done inside the plan's own-state read
   compute       the control step that solves (MPC + filter + glue), of which `mpc` and `filter`
   fallback      a fallback (a compute that failed or ended past its period; a thread runner's
                 busy or past its share)
@@ -15,7 +16,8 @@ Stages (what they time, and on which thread):
   send          the velocity setpoint: pack + sendto (the MAVLink link's transmit side)
   publish       own state and plan: encode + Zenoh put (the bus's transmit side)
   record        after the tick: loop counters, watchdog, the flight log's row
-  link_rx       MAVLink reception: the transport callbacks (frame scan, parse, telemetry)
+  link_rx       MAVLink reception outside a tick (the transport's reader callbacks: frame scan,
+                parse, telemetry); inside one it is `link_rx_polled`
   health        the 1 Hz health task; `mission` the 10 Hz mission task's work
 The rest of the process's CPU (the event loop itself, asyncio, Zenoh's
 threads, the flight-log writer, the GC, the kernel) is `other`: bench/loop.py splits it further
@@ -31,7 +33,7 @@ from typing import Mapping
 LEAF_STAGES = ("plan", "compute", "fallback", "between", "send", "publish", "record", "link_rx", "health",
                "mission")
 #: Parts of a leaf stage, shown under it.
-SUB_STAGES = {"bus_snapshot": "plan", "mpc": "compute", "filter": "compute", "filter_between": "between"}
+SUB_STAGES = {"bus_snapshot": "plan", "link_rx_polled": "plan", "mpc": "compute", "filter": "compute", "filter_between": "between"}
 STAGES = LEAF_STAGES + tuple(SUB_STAGES)
 
 

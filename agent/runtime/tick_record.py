@@ -55,7 +55,10 @@ class TickRecorder:
             self._noted_in_flight = in_flight
             link = getattr(self.fc, "link", None)
             if link is not None:
-                self.stats.costs.s["link_rx"] = link.rx_cost_s
+                # reception polled by the tick's own-state read is already inside `plan`
+                polled_s = getattr(link, "rx_polled_cost_s", 0.0)
+                self.stats.costs.s["link_rx"] = link.rx_cost_s - polled_s
+                self.stats.costs.s["link_rx_polled"] = polled_s
             msgs, nbytes = self.bus.received()
             self.stats.record_counters(time.monotonic(), in_flight, cpu_s=time.process_time(),
                                        bus_rx_messages=msgs, bus_rx_bytes=nbytes)
