@@ -270,8 +270,9 @@ class SystemdWatchdog:
         """Feed one finished tick; True if WATCHDOG=1 was sent.
 
         healthy: the caller's verdict on this tick; None means "met its deadline". Pass
-        False for a tick that only held because its compute worker is stuck (such a tick
-        is on time, yet the loop is not doing its job; a restart may recover it).
+        False for a tick that only held because an injected compute worker is stuck (such a
+        tick is on time, yet the loop is not doing its job; a restart may recover it). The
+        shipped loop computes inline: a hung compute stops the ticks, so this is not fed at all.
         """
         on_time = (not bool(getattr(timing, "deadline_missed", False))) if healthy is None else bool(healthy)
         if self.gate.feed(self._clock(), on_time):
