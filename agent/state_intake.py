@@ -26,7 +26,7 @@ from agent.wire import MsgType, WireError
 __all__ = ["StateIntake"]
 
 log = logging.getLogger("agent.state_intake")
-
+_decode_state = wire.decode_state
 
 
 class StateIntake:
@@ -66,8 +66,23 @@ class StateIntake:
     def accept(self, key_id: int | None, payload: bytes, allowed: Collection[int], *, expect: MsgType,
                now_s: float, max_plan_len: int = 200, verified: bool = False) -> Any:
         """Steps 1-3: the decoded message, or WireError(reason)."""
+        if expect is MsgType.STATE:
+            return self.accept_state(key_id, payload, allowed, now_s, max_plan_len, verified)
         message = self.message(payload) if verified else self.open(payload)
-        msg = wire.decode(key_id, message, allowed, max_plan_len=max_plan_len, expect=expect)
+        return self._guard(wire.decode(key_id, message, allowed, max_plan_len=max_plan_len, expect=expect), expect,
+                           now_s)
+
+    def accept_state(self, key_id: int | None, payload: bytes, allowed: Collection[int], now_s: float,
+                     max_plan_len: int = 200, verified: bool = False) -> Any:
+        """`accept(..., expect=MsgType.STATE)`, positional: what a tick runs on every state it takes."""
+        if self.keys is None:
+            message = payload
+        else:
+            message = payload[:-TRAILER_BYTES] if verified else self.open(payload)
+        return self._guard(_decode_state(key_id, message, allowed, max_plan_len), MsgType.STATE, now_s)
+
+    def _guard(self, msg: Any, expect: MsgType, now_s: float) -> Any:
+        """Step 3 on a decoded message: itself, or WireError(replayed, old_boot, contested)."""
         stream = (msg.sender_id, expect)
         with self._lock:
             if self.keys is not None:

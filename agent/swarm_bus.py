@@ -255,6 +255,26 @@ class Received:
     payload: bytes | None = None
 
 
+class _Slot:
+    """A subscribed neighbour's newest state (`Received`'s fields) and when it was sent on our
+    clock (`_sent_s`), kept by the take that observes the sender's clock offset (the offset
+    changes there only), so a snapshot reads it instead of looking the offset up each tick."""
+
+    __slots__ = ("msg", "received_s", "payload", "sent_s")
+
+    def __init__(self, msg: StateMsg, received_s: float, payload: bytes | None, sent_s: float) -> None:
+        self.msg, self.received_s, self.payload, self.sent_s = msg, received_s, payload, sent_s
+
+
+def _sent_s(msg: StateMsg, received_s: float, offset_s: float | None) -> float:
+    """When a state was sent, on our clock: stamp + the sender's offset, never after its receipt
+    (an answer from another drone's memory, of a boot we never heard, has only its receipt)."""
+    if offset_s is None:
+        return received_s
+    sent = msg.stamp_s + offset_s
+    return sent if sent < received_s else received_s
+
+
 @dataclass(frozen=True, slots=True)
 class NeighbourView:
     drone_id: int
@@ -344,6 +364,7 @@ class _BusBase:
         #: Per-key budgets for Zenoh callbacks, before any decoding (agent.flood).
         self._key_budgets = {"health": SourceBudget(*HEALTH_BUDGET), "cmd": SourceBudget(*CMD_BUDGET),
                              "state": SourceBudget(*STATE_WATCH_BUDGET)}
+        self._budget_list = (self._key_budgets["health"], self._key_budgets["cmd"], self._key_budgets["state"])
         self._group_budget_hz = group_budget_hz
         #: Drone id -> (group source address, last datagram from it) and when a second one was logged.
         self._sources: dict[int, tuple[str, float]] = {}
@@ -472,7 +493,8 @@ class _BusBase:
     def _fold_floods(self) -> None:
         """Bring the budgets' drop counts into the drop counters as `flood` (they are counted
         where the drop costs least: a plain int in the budget)."""
-        total = sum(b.dropped for b in self._key_budgets.values())
+        health, cmd, state = self._budget_list
+        total = health.dropped + cmd.dropped + state.dropped
         if self._channel is not None:
             total += self._channel.flood_dropped
         if total != self._floods_folded:
@@ -695,7 +717,7 @@ class SwarmBus(_BusBase):
         #: then also from the multicast group.
         self._command_key = command_key
         self._wall_ms = wall_clock_ms
-        self._slots: dict[int, Received] = {}
+        self._slots: dict[int, _Slot] = {}
         self._health: dict[int, Received] = {}
         self._reference: Received | None = None
         self._mission: Received | None = None
@@ -783,6 +805,7 @@ class SwarmBus(_BusBase):
         only get `wire.check_frame`, so garbage is counted without decoding what is superseded."""
         with self._take_lock:
             waiting = []
+            arrived_from = self._arrived_from
             for drone_id, sub in subs:
                 try:
                     sample = sub.try_recv()
@@ -794,14 +817,14 @@ class SwarmBus(_BusBase):
                 except zenoh.ZError:  # undeclared meanwhile (unsubscribed): nothing to take
                     continue
                 waiting.append((drone_id, samples))
-                self._arrived_from[drone_id] += sub.take_arrived() if type(sub) is _DatagramRing else len(samples)
+                arrived_from[drone_id] += sub.take_arrived() if type(sub) is _DatagramRing else len(samples)
             if not waiting:
                 return
             # Zenoh's samples arrived at most one tick ago: they are received now, after the rings
             # were emptied (so no sample taken arrived later); a datagram brings its receipt time.
             now = self._clock()
-            allowed, max_len, expect = self.allowed_ids, self.max_plan_len, MsgType.STATE
-            accept, check = self._intake.accept, self._intake.check
+            allowed, max_len = self.allowed_ids, self.max_plan_len
+            accept, check = self._intake.accept_state, self._intake.check
             arrived = nbytes = accepted = accepted_bytes = 0
             taken = []
             for drone_id, samples in waiting:
@@ -817,12 +840,11 @@ class SwarmBus(_BusBase):
                     nbytes += size
                     try:
                         if not guarded:
-                            msg = accept(drone_id, payload, allowed, expect=expect, now_s=receipt,
-                                         max_plan_len=max_len, verified=verified)
+                            msg = accept(drone_id, payload, allowed, receipt, max_len, verified)
                             guarded = True
                             taken.append((drone_id, msg, payload, receipt))
                         else:
-                            check(drone_id, payload, allowed, expect, max_len, verified)
+                            check(drone_id, payload, allowed, MsgType.STATE, max_len, verified)
                     except WireError as exc:
                         # a contested id: nothing of it is trusted, and its older samples fed to the
                         # guard would look like replays (more contest); after a replay an older
@@ -833,14 +855,20 @@ class SwarmBus(_BusBase):
                     accepted += 1
                     accepted_bytes += size
                 arrived += len(samples)
-            for drone_id, msg, _, receipt in taken:
-                self._newest_seq[drone_id] = (msg.boot_id, msg.seq)
-                age = receipt - msg.stamp_s
-                offset = self._offsets.observe(drone_id, msg.boot_id, msg.stamp_s, receipt)
+            observe, newest_seq = self._offsets.observe, self._newest_seq
+            slots_new = []
+            for drone_id, msg, payload, receipt in taken:
+                stamp, boot = msg.stamp_s, msg.boot_id
+                newest_seq[drone_id] = (boot, msg.seq)
+                age = receipt - stamp
+                offset = observe(drone_id, boot, stamp, receipt)
                 k = self._arrivals % _AGE_RING
                 self._judged_ages[k] = age - offset if age > offset else 0.0
                 self._raw_ages[k] = age
                 self._arrivals += 1
+                # when it was sent, on our clock: never after its receipt
+                sent = stamp + offset
+                slots_new.append((drone_id, _Slot(msg, receipt, payload, sent if sent < receipt else receipt), offset))
             with self._lock:
                 rx = self._rx["state"]
                 rx[0] += arrived
@@ -848,12 +876,16 @@ class SwarmBus(_BusBase):
                 self._received += accepted
                 self._received_bytes += accepted_bytes
                 slots, subscribed = self._slots, self._subs
-                for drone_id, msg, payload, receipt in taken:
+                for drone_id, slot, offset in slots_new:
                     mine = slots.get(drone_id)
                     # a late take after unsubscribe must not refill the slot; an answer from memory
-                    # that is newer stays
-                    if drone_id in subscribed and (mine is None or mine.received_s <= receipt):
-                        slots[drone_id] = Received(msg, receipt, payload)
+                    # that is newer stays (judged with the offset estimate as it is now)
+                    if drone_id in subscribed:
+                        if mine is None or mine.received_s <= slot.received_s:
+                            slots[drone_id] = slot
+                        else:
+                            mine.sent_s = _sent_s(mine.msg, mine.received_s,
+                                                  offset if mine.msg.boot_id == slot.msg.boot_id else None)
 
     def traffic(self) -> dict[str, Any]:
         """`_BusBase.traffic()`, plus the ages of the states taken, on arrival (ms): judged
@@ -935,9 +967,7 @@ class SwarmBus(_BusBase):
         with self._lock:
             held = [(i, self._slots[i]) for i in wanted if i in self._slots and self._slots[i].payload is not None]
         for drone_id, rec in held:
-            offset = self._offsets.offset_s(drone_id, rec.msg.boot_id)  # its judged age, as the loop sees it
-            sent = rec.received_s if offset is None else min(rec.received_s, rec.msg.stamp_s + offset)
-            attachment = _SEEN_AGE.pack(max(0.0, now - sent))
+            attachment = _SEEN_AGE.pack(max(0.0, now - rec.sent_s))  # its judged age, as the loop sees it
             query.reply(seen_key(self.swarm, self.own_id, drone_id), rec.payload, attachment=attachment)
             with self._lock:
                 tx = self._tx["seen"]
@@ -984,7 +1014,8 @@ class SwarmBus(_BusBase):
             mine = self._slots.get(drone_id)
             taken = drone_id in self._subs and (mine is None or mine.received_s < received)
             if taken:
-                self._slots[drone_id] = Received(got[0], received, payload)
+                self._slots[drone_id] = _Slot(got[0], received, payload, _sent_s(
+                    got[0], received, self._offsets.offset_s(drone_id, got[0].boot_id)))
         if taken and age > self.stale_after_s:  # a live drone's own messages follow at once: not news
             log.info("drone %d: its last state, %.1f s old, from drone %s's memory", drone_id, age, parts[3])
 
@@ -1062,7 +1093,6 @@ class SwarmBus(_BusBase):
                 self._dropped_view = MappingProxyType(dict(self._dropped))
             dropped = self._dropped_view
             received = self._received
-        offset_of = self._offsets.offset_s
         stale_after_s, lost_after_s = self.stale_after_s, self.lost_after_s
         views: dict[int, NeighbourView] = {}
         for i, slot in slots:
@@ -1071,11 +1101,7 @@ class SwarmBus(_BusBase):
             if slot is None:
                 views[i] = _view(i, NeighbourStatus.LOST, None, None, math.inf, alive_flag, math.inf, math.inf)
                 continue
-            msg, received_s = slot.msg, slot.received_s
-            offset = offset_of(i, msg.boot_id)
-            # when it was sent, on our clock: never after its receipt (an answer from another
-            # drone's memory, of a boot we never heard, has only its receipt)
-            sent = received_s if offset is None or msg.stamp_s + offset > received_s else msg.stamp_s + offset
+            msg, received_s, sent = slot.msg, slot.received_s, slot.sent_s
             age = now - sent
             if age < 0.0:
                 age = 0.0  # the clock went backwards (an injected one): never negative

@@ -62,6 +62,7 @@ __all__ = [
     "SHAPE_CODES",
     "encode",
     "decode",
+    "decode_state",
     "check_frame",
     "quantise_state",
     "quantise_plan",
@@ -546,6 +547,37 @@ def _plan_offsets(pos32: tuple[float, float, float], plan: NDArray[np.float64], 
     return spacing_ms, off.astype("<i2")
 
 
+#: A plan offset (cm) that surely rounds to within int16 (np.rint(32767.5) is 32768).
+_I16_OPEN = _I16 + 0.5
+
+
+def _knot_ints(pos32: tuple[float, float, float], plan: NDArray[np.float64], plan_dt_s: float,
+               knot_spacing_s: float) -> tuple[int, list[int]]:
+    """`_plan_offsets` as (spacing_ms, the K x 3 offsets flattened, as ints): what encode packs.
+    Where the knots are whole plan points and every offset is in range (a plan as the MPC makes
+    it), plain float arithmetic: the same IEEE operations as the numpy path (a subtraction, a
+    product, round half to even), so the same bytes, in a third of the calls. Anything else
+    (resampling, a plan cut short, non-finite, near the range's edge) takes the numpy path."""
+    h = plan.shape[0]
+    if h == 0:
+        return 0, []
+    stride, spacing_ms = _knot_grid(plan_dt_s, knot_spacing_s)
+    p0, p1, p2 = pos32
+    if stride and -_SAFE_POS <= p0 <= _SAFE_POS and -_SAFE_POS <= p1 <= _SAFE_POS and -_SAFE_POS <= p2 <= _SAFE_POS:
+        rows = plan.tolist()[stride - 1::stride][:MAX_KNOTS]
+        out: list[int] = []
+        lim = _I16_OPEN
+        for x, y, z in rows:
+            a, b, c = (x - p0) * _CM, (y - p1) * _CM, (z - p2) * _CM
+            if not (-lim < a < lim and -lim < b < lim and -lim < c < lim):  # False for NaN too
+                break
+            out += (round(a), round(b), round(c))
+        else:
+            return (spacing_ms, out) if out else (0, out)
+    spacing_ms, off = _plan_offsets(pos32, plan, plan_dt_s, knot_spacing_s)
+    return spacing_ms, off.ravel().tolist()
+
+
 def _knots_from_offsets(offsets: NDArray[np.int16], pos32: tuple[float, float, float]) -> NDArray[np.float64]:
     """Absolute knots from int16 cm offsets: THE arithmetic of both quantise_state and decode."""
     knots = offsets / _CM
@@ -605,8 +637,8 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
         if not 0.0 < knot_spacing_s <= MAX_PLAN_DT_S:
             raise WireError("out_of_range", f"knot_spacing_s {knot_spacing_s!r}")
         pos32 = _f32x3(pos)
-        spacing_ms, off = _plan_offsets(pos32, plan, plan_dt_s, knot_spacing_s)
-        k = off.shape[0]
+        spacing_ms, off = _knot_ints(pos32, plan, plan_dt_s, knot_spacing_s)
+        k = len(off) // 3
         if k > max_plan_len:
             raise WireError("out_of_range", f"plan of {k} knots > {max_plan_len}")
         if spacing_ms > MAX_PLAN_DT_S * 1000.0:
@@ -614,7 +646,7 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
         return _state_struct(k).pack(
             MAGIC, WIRE_VERSION, MsgType.STATE, sid, bid, sq, float(msg.stamp_s), *pos32,
             round(vel[0] * _CM), round(vel[1] * _CM), round(vel[2] * _CM), *goal, spacing_ms,
-            int(msg.phase), int(msg.mode), int(msg.flags), k, *off.ravel().tolist())
+            int(msg.phase), int(msg.mode), int(msg.flags), k, *off)
     if isinstance(msg, HealthMsg):
         _check_health(msg)
         return _header(MsgType.HEALTH, sid, bid, sq, float(msg.stamp_s)) + _HEALTH.pack(
@@ -796,55 +828,114 @@ def decode(key_id: int | None, payload: bytes | bytearray | memoryview, allowed_
 _LIM_POS = MAX_ABS_POS_M
 _LIM_VEL_CM = MAX_SPEED_M_S * _CM
 _isfinite = math.isfinite
-_new_state = StateMsg.__new__
+
+
+class _WireState(StateMsg):
+    """A decoded StateMsg whose plan knots are made from its payload when first read (then
+    kept): a tick that takes a state the MPC never plans against (the newest of a neighbour
+    replaced before the next solve, a bench, a ground station counting states) never spends the
+    numpy calls on it. Everything was validated by `decode_state` before: making the knots
+    cannot fail. The fields and their values are StateMsg's exactly (`isinstance` holds)."""
+
+    __slots__ = ("_payload",)
+
+    @property  # type: ignore[override]
+    def plan_pos_ned_m(self) -> NDArray[np.float64]:
+        plan = _PLAN_GET(self)
+        if plan is None:
+            plan = _plan_of(_PAYLOAD_GET(self), self.pos_ned_m)
+            _PLAN_SET(self, plan)
+        return plan
+
+    @plan_pos_ned_m.setter
+    def plan_pos_ned_m(self, value: NDArray[np.float64]) -> None:  # dataclass __init__/__setstate__ only
+        _PLAN_SET(self, value)
+
+
+_PLAN_GET = StateMsg.plan_pos_ned_m.__get__  # type: ignore[attr-defined]
+_PLAN_SET = StateMsg.plan_pos_ned_m.__set__  # type: ignore[attr-defined]
+_PAYLOAD_GET = _WireState._payload.__get__  # type: ignore[attr-defined]
+_PAYLOAD_SET = _WireState._payload.__set__  # type: ignore[attr-defined]
+_new_state = _WireState.__new__
 _STATE_SLOTS = tuple(getattr(StateMsg, f).__set__ for f in (
     "sender_id", "seq", "stamp_s", "pos_ned_m", "vel_ned_m_s", "plan_dt_s", "plan_pos_ned_m", "phase", "mode",
     "flags", "boot_id", "goal_ned_m"))
+#: The first four bytes of every state of this version: magic, version, type.
+_STATE_PREFIX = MAGIC + bytes((WIRE_VERSION, MsgType.STATE))
+_STATE_MIN = STATE_FIXED_SIZE
 
 
-def _decode_state(payload: bytes) -> StateMsg:
-    """The state body, after check_frame: values, ranges, codes; one unpack, few allocations."""
-    (_, _, _, sender_id, boot_id, seq, stamp_s, n, e, d, vn, ve, vd, gn, ge, gd, spacing_ms, phase, mode, flags,
-     k) = _STATE.unpack_from(payload, 0)
-    if not (_isfinite(stamp_s) and _isfinite(n) and _isfinite(e) and _isfinite(d)):
-        raise WireError("non_finite", "stamp_s or pos_ned_m")
-    if not (_isfinite(gn) and _isfinite(ge) and _isfinite(gd)):
-        raise WireError("non_finite", "goal_ned_m")
-    if not (-_LIM_POS <= n <= _LIM_POS and -_LIM_POS <= e <= _LIM_POS and -_LIM_POS <= d <= _LIM_POS):
-        raise WireError("out_of_range", f"pos_ned_m {(n, e, d)!r}")
-    if not (-_LIM_POS <= gn <= _LIM_POS and -_LIM_POS <= ge <= _LIM_POS and -_LIM_POS <= gd <= _LIM_POS):
-        raise WireError("out_of_range", f"goal_ned_m {(gn, ge, gd)!r}")
-    if not (-_LIM_VEL_CM <= vn <= _LIM_VEL_CM and -_LIM_VEL_CM <= ve <= _LIM_VEL_CM
-            and -_LIM_VEL_CM <= vd <= _LIM_VEL_CM):
-        raise WireError("out_of_range", f"vel_ned_m_s {(vn, ve, vd)!r} cm/s")
-    if (spacing_ms == 0) != (k == 0) or spacing_ms > MAX_PLAN_DT_S * 1000.0:
-        raise WireError("out_of_range", f"knot spacing {spacing_ms} ms with {k} knots")
-    if phase not in _PHASES or mode not in _MODES or flags & ~_ALL_FLAGS:
-        _check_codes(phase, mode, flags)
-    pos = (n, e, d)
-    if k:
-        plan = _knots_from_offsets(np.frombuffer(payload, dtype="<i2", count=3 * k, offset=STATE_FIXED_SIZE)
-                                   .reshape(k, 3), pos)
-        if not (-_SAFE_POS <= n <= _SAFE_POS and -_SAFE_POS <= e <= _SAFE_POS and -_SAFE_POS <= d <= _SAFE_POS) \
-                and float(np.abs(plan).max()) > MAX_ABS_POS_M:
-            raise WireError("out_of_range", "plan_pos_ned_m")
-    else:
-        plan = _NO_PLAN
-    # A frozen dataclass's __init__ sets each field through object.__setattr__ (~2 us for twelve);
-    # the slots' own setters do the same in a tenth of the time. The message is immutable after.
-    msg = _new_state(StateMsg)
-    s = _STATE_SLOTS
-    s[0](msg, sender_id); s[1](msg, seq); s[2](msg, stamp_s); s[3](msg, pos)  # noqa: E702
-    s[4](msg, (vn / _CM, ve / _CM, vd / _CM)); s[5](msg, spacing_ms / 1000.0); s[6](msg, plan)  # noqa: E702
-    s[7](msg, phase); s[8](msg, mode); s[9](msg, flags); s[10](msg, boot_id); s[11](msg, (gn, ge, gd))  # noqa: E702
-    return msg
+def _plan_of(payload: bytes, pos: tuple[float, float, float]) -> NDArray[np.float64]:
+    """The absolute plan knots of a state payload that decode_state accepted."""
+    k = payload[STATE_FIXED_SIZE - 1]
+    return _knots_from_offsets(np.frombuffer(payload, dtype="<i2", count=3 * k, offset=STATE_FIXED_SIZE)
+                               .reshape(k, 3), pos)
+
+
+def decode_state(key_id: int | None, payload: bytes | bytearray | memoryview, allowed_ids: Collection[int],
+                 max_plan_len: int = 200) -> StateMsg:
+    """`decode(key_id, payload, allowed_ids, max_plan_len, expect=MsgType.STATE)` in one function
+    (what a receiver runs on every state it takes): the same checks, in the same order, the same
+    reasons; the plan knots are made when first read (`_WireState`). Raises only WireError."""
+    if type(payload) is not bytes:
+        payload = bytes(payload)
+    try:
+        size = len(payload)
+        if size < _STATE_MIN or not payload.startswith(_STATE_PREFIX):
+            check_frame(key_id, payload, allowed_ids, MsgType.STATE, max_plan_len)  # raises its reason
+            raise WireError("truncated", f"{size} bytes")  # not reached: check_frame refused it
+        (_, _, _, sender_id, boot_id, seq, stamp_s, n, e, d, vn, ve, vd, gn, ge, gd, spacing_ms, phase, mode, flags,
+         k) = _STATE.unpack_from(payload, 0)
+        if key_id is not None and sender_id != key_id:
+            raise WireError("id_mismatch", f"key says {key_id}, payload says {sender_id}")
+        if sender_id not in allowed_ids:
+            raise WireError("unknown_id", f"sender {sender_id}")
+        if k > max_plan_len:
+            raise WireError("out_of_range", f"plan length {k} > {max_plan_len}")
+        if size != _STATE_MIN + _KNOT_BYTES * k:
+            _exact(payload, _STATE_MIN + _KNOT_BYTES * k)
+        if not (_isfinite(stamp_s) and _isfinite(n) and _isfinite(e) and _isfinite(d)):
+            raise WireError("non_finite", "stamp_s or pos_ned_m")
+        if not (_isfinite(gn) and _isfinite(ge) and _isfinite(gd)):
+            raise WireError("non_finite", "goal_ned_m")
+        if not (-_LIM_POS <= n <= _LIM_POS and -_LIM_POS <= e <= _LIM_POS and -_LIM_POS <= d <= _LIM_POS):
+            raise WireError("out_of_range", f"pos_ned_m {(n, e, d)!r}")
+        if not (-_LIM_POS <= gn <= _LIM_POS and -_LIM_POS <= ge <= _LIM_POS and -_LIM_POS <= gd <= _LIM_POS):
+            raise WireError("out_of_range", f"goal_ned_m {(gn, ge, gd)!r}")
+        if not (-_LIM_VEL_CM <= vn <= _LIM_VEL_CM and -_LIM_VEL_CM <= ve <= _LIM_VEL_CM
+                and -_LIM_VEL_CM <= vd <= _LIM_VEL_CM):
+            raise WireError("out_of_range", f"vel_ned_m_s {(vn, ve, vd)!r} cm/s")
+        if (spacing_ms == 0) != (k == 0) or spacing_ms > MAX_PLAN_DT_S * 1000.0:
+            raise WireError("out_of_range", f"knot spacing {spacing_ms} ms with {k} knots")
+        if phase not in _PHASES or mode not in _MODES or flags & ~_ALL_FLAGS:
+            _check_codes(phase, mode, flags)
+        pos = (n, e, d)
+        plan = None if k else _NO_PLAN
+        if k and not (-_SAFE_POS <= n <= _SAFE_POS and -_SAFE_POS <= e <= _SAFE_POS and -_SAFE_POS <= d <= _SAFE_POS):
+            # within a knot's reach of the range's edge: the knots themselves must be checked
+            plan = _plan_of(payload, pos)
+            if float(np.abs(plan).max()) > MAX_ABS_POS_M:
+                raise WireError("out_of_range", "plan_pos_ned_m")
+        # A frozen dataclass's __init__ sets each field through object.__setattr__ (~2 us for
+        # twelve); the slots' own setters do the same in a tenth of the time. Immutable after.
+        msg = _new_state(_WireState)
+        s = _STATE_SLOTS
+        s[0](msg, sender_id); s[1](msg, seq); s[2](msg, stamp_s); s[3](msg, pos)  # noqa: E702
+        s[4](msg, (vn / _CM, ve / _CM, vd / _CM)); s[5](msg, spacing_ms / 1000.0); s[6](msg, plan)  # noqa: E702
+        s[7](msg, phase); s[8](msg, mode); s[9](msg, flags); s[10](msg, boot_id); s[11](msg, (gn, ge, gd))  # noqa: E702
+        _PAYLOAD_SET(msg, payload)
+        return msg
+    except WireError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the contract is "only WireError", as decode()'s
+        raise WireError("bad_body", f"unexpected {type(exc).__name__}: {exc}") from None
 
 
 def _decode(key_id: int | None, payload: bytes, allowed_ids: Collection[int], max_plan_len: int,
             expect: MsgType | None) -> Msg:
+    if expect in (None, MsgType.STATE) and payload.startswith(_STATE_PREFIX):
+        return decode_state(key_id, payload, allowed_ids, max_plan_len)
     mtype = check_frame(key_id, payload, allowed_ids, expect, max_plan_len)
-    if mtype == MsgType.STATE:
-        return _decode_state(payload)
     _, _, _, sender_id, boot_id, seq, stamp_s = _HEADER.unpack_from(payload, 0)
     if not math.isfinite(stamp_s):
         raise WireError("non_finite", "stamp_s")
