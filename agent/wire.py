@@ -631,9 +631,19 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
         if plan.ndim != 2 or plan.shape[1] != 3:
             raise WireError("out_of_range", f"plan_pos_ned_m must be (H, 3), got {plan.shape}")
         pos, vel, goal = _vec3(msg.pos_ned_m), _vec3(msg.vel_ned_m_s), msg.goal()
-        plan_dt_s = float(msg.plan_dt_s)
-        _check_state(pos, vel, plan_dt_s, plan.shape[0], int(msg.phase), int(msg.mode), int(msg.flags), goal)
-        _check_header(sid, bid, sq, float(msg.stamp_s))
+        plan_dt_s, stamp_s = float(msg.plan_dt_s), float(msg.stamp_s)
+        phase, mode, flags = int(msg.phase), int(msg.mode), int(msg.flags)
+        (p0, p1, p2), (v0, v1, v2), (g0, g1, g2) = pos, vel, goal
+        lim, vlim = MAX_ABS_POS_M, MAX_SPEED_M_S
+        # what _check_state and _check_header accept, in one expression (False for NaN too); they
+        # run only to name what is wrong
+        if not (-lim <= p0 <= lim and -lim <= p1 <= lim and -lim <= p2 <= lim and -lim <= g0 <= lim
+                and -lim <= g1 <= lim and -lim <= g2 <= lim and -vlim <= v0 <= vlim and -vlim <= v1 <= vlim
+                and -vlim <= v2 <= vlim and (0.0 < plan_dt_s <= MAX_PLAN_DT_S or (plan_dt_s == 0.0 and not plan.size))
+                and phase in _PHASES and mode in _MODES and not flags & ~_ALL_FLAGS and 0 <= sid <= 0xFFFF
+                and 0 <= bid <= _U32 and 0 <= sq <= _U32 and -math.inf < stamp_s < math.inf):
+            _check_state(pos, vel, plan_dt_s, plan.shape[0], phase, mode, flags, goal)
+            _check_header(sid, bid, sq, stamp_s)
         if not 0.0 < knot_spacing_s <= MAX_PLAN_DT_S:
             raise WireError("out_of_range", f"knot_spacing_s {knot_spacing_s!r}")
         pos32 = _f32x3(pos)
@@ -644,9 +654,8 @@ def encode(msg: Msg, *, sender_id: int | None = None, boot_id: int | None = None
         if spacing_ms > MAX_PLAN_DT_S * 1000.0:
             raise WireError("out_of_range", f"knot spacing {spacing_ms} ms")
         return _state_struct(k).pack(
-            MAGIC, WIRE_VERSION, MsgType.STATE, sid, bid, sq, float(msg.stamp_s), *pos32,
-            round(vel[0] * _CM), round(vel[1] * _CM), round(vel[2] * _CM), *goal, spacing_ms,
-            int(msg.phase), int(msg.mode), int(msg.flags), k, *off)
+            MAGIC, WIRE_VERSION, MsgType.STATE, sid, bid, sq, stamp_s, *pos32,
+            round(v0 * _CM), round(v1 * _CM), round(v2 * _CM), g0, g1, g2, spacing_ms, phase, mode, flags, k, *off)
     if isinstance(msg, HealthMsg):
         _check_health(msg)
         return _header(MsgType.HEALTH, sid, bid, sq, float(msg.stamp_s)) + _HEALTH.pack(

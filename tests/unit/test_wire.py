@@ -507,3 +507,116 @@ def test_check_frame_of_arbitrary_bytes_raises_only_wire_error(data: bytes, expe
         W.check_frame(2, data, IDS, expect)
     except WireError as exc:
         assert exc.reason in W.REASONS
+
+
+# ----------------------------------------------------------------------------- the receiver's state path
+
+
+def _state_or_reason(fn, *args, **kw):  # type: ignore[no-untyped-def]
+    try:
+        return fn(*args, **kw)
+    except WireError as exc:
+        return exc.reason
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 12).flatmap(lambda k: st.tuples(st.just(k), st.binary(min_size=0, max_size=36 + 6 * k + 3))),
+       st.sampled_from([None, 2, 3]), st.integers(0, 5), st.sampled_from([1, 2, 4]))
+def test_decode_state_is_decode_of_a_state_whatever_the_bytes(body, key_id, cut, mtype) -> None:
+    """The one-function path a tick runs refuses with decode()'s reason, in decode()'s order, and
+    decodes what decode() decodes to an equal message."""
+    k, raw = body
+    header = W._HEADER.pack(W.MAGIC, W.WIRE_VERSION, mtype, 2, 1, 1, 0.5)
+    payload = (header + raw[:36] + bytes([k]) + raw[36:])[: max(0, len(header) + len(raw) + 1 - cut)]
+    want = _state_or_reason(decode, key_id, payload, IDS, max_plan_len=10, expect=MsgType.STATE)
+    got = _state_or_reason(W.decode_state, key_id, payload, IDS, 10)
+    assert got == want
+    assert _state_or_reason(W.decode_state, key_id, bytearray(payload), IDS, 10) == want
+
+
+def test_a_decoded_plan_is_made_when_first_read_and_the_message_is_a_plain_state() -> None:
+    import copy
+    import dataclasses
+    import pickle
+
+    msg = _state()
+    payload = encode(msg)
+    out = W.decode_state(2, payload, IDS)
+    assert isinstance(out, StateMsg)
+    assert StateMsg.plan_pos_ned_m.__get__(out) is None  # type: ignore[attr-defined]  # not made yet
+    plan = out.plan_pos_ned_m
+    assert plan is out.plan_pos_ned_m  # made once, then kept
+    assert not plan.flags.writeable and plan.shape == (10, 3)
+    assert out == W.quantise_state(msg)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.plan_pos_ned_m = np.zeros((0, 3))  # type: ignore[misc]
+    for twin in (pickle.loads(pickle.dumps(W.decode_state(2, payload, IDS))), copy.copy(W.decode_state(2, payload, IDS)),
+                 copy.deepcopy(out)):
+        assert twin == out and np.array_equal(twin.plan_pos_ned_m, plan)
+    moved = dataclasses.replace(W.decode_state(2, payload, IDS), seq=8)
+    assert moved.seq == 8 and np.array_equal(moved.plan_pos_ned_m, plan)
+    again = dataclasses.replace(out, plan_pos_ned_m=np.zeros((0, 3)))
+    assert again.plan_pos_ned_m.shape == (0, 3) and out.plan_pos_ned_m is plan
+    assert [f.name for f in dataclasses.fields(out)] == [f.name for f in dataclasses.fields(StateMsg)]
+    assert "plan_pos_ned_m=array(" in repr(W.decode_state(2, payload, IDS))
+
+
+def test_a_state_near_the_range_edge_has_its_knots_checked_at_decode() -> None:
+    edge = W.MAX_ABS_POS_M - 1.0
+    payload = bytearray(encode(_state(pos_ned_m=(edge, 0.0, -5.0), plan_pos_ned_m=np.array([[edge, 0.0, -5.0]] * 4),
+                                      goal_ned_m=(edge, 0.0, -5.0))))
+    assert W.decode_state(2, bytes(payload), IDS).plan_pos_ned_m.shape == (2, 3)
+    struct.pack_into("<h", payload, W.STATE_FIXED_SIZE, 32000)  # the first knot 320 m beyond the edge
+    assert _state_or_reason(W.decode_state, 2, bytes(payload), IDS) == "out_of_range"
+
+
+plan_value = st.floats(allow_nan=True, allow_infinity=True) | st.floats(-400.0, 400.0) | st.sampled_from(
+    [327.67, -327.67, 327.675, 327.665, 327.68, 1e5, -1e5])
+
+
+@settings(max_examples=400, deadline=None)
+@given(pos=st.tuples(*[st.floats(-1.5e5, 1.5e5)] * 3) | st.tuples(*[st.floats(-10.0, 10.0)] * 3),
+       rows=st.lists(st.tuples(plan_value, plan_value, plan_value), max_size=30),
+       dt=st.sampled_from([0.05, 0.1, 0.02, 0.07, 0.3]), spacing=st.sampled_from([0.1, 0.05, 0.2, 0.15]))
+def test_encode_knots_are_the_numpy_knots_exactly(pos, rows, dt, spacing) -> None:
+    """The plain-float knots encode packs are the numpy path's, value for value (or the same error)."""
+    pos32 = W._f32x3(pos)
+    plan = np.asarray(pos32) + np.array(rows, dtype=float).reshape(-1, 3)
+
+    def numpy_path():  # type: ignore[no-untyped-def]
+        spacing_ms, off = W._plan_offsets(pos32, plan, dt, spacing)
+        return spacing_ms, off.ravel().tolist()
+
+    with np.errstate(all="ignore"):
+        want = _state_or_reason(numpy_path)
+        got = _state_or_reason(W._knot_ints, pos32, plan, dt, spacing)
+    assert got == want
+
+
+any_float = st.floats(allow_nan=True, allow_infinity=True) | st.floats(-200.0, 200.0)
+
+
+@settings(max_examples=400, deadline=None)
+@given(pos=st.tuples(any_float, any_float, any_float), vel=st.tuples(any_float, any_float, any_float),
+       goal=st.none() | st.tuples(any_float, any_float, any_float), dt=any_float | st.just(0.0),
+       h=st.sampled_from([0, 4]), phase=st.integers(-1, 12), mode=st.integers(-1, 6), flags=st.integers(-1, 70),
+       sender=st.integers(-1, 70000), seq=st.integers(-1, 2**32), stamp=any_float)
+def test_encode_refuses_a_state_exactly_as_its_checks_do(pos, vel, goal, dt, h, phase, mode, flags, sender, seq,
+                                                         stamp) -> None:
+    """encode's one-expression check of a state's scalars lets through what _check_state and
+    _check_header let through, and names what they name."""
+    plan = np.asarray(pos if all(map(math.isfinite, pos)) else (0.0, 0.0, 0.0)) + np.zeros((h, 3))
+    msg = StateMsg(sender, seq, stamp, pos, vel, dt, plan, phase, mode, flags, 1, goal)
+
+    def checks():  # type: ignore[no-untyped-def]
+        W._check_state(pos, vel, dt, h, phase, mode, flags, goal if goal is not None else pos)
+        W._check_header(sender, 1, seq, stamp)
+
+    want = _state_or_reason(checks)
+    got = _state_or_reason(encode, msg, max_plan_len=255)
+    if want is None:
+        assert isinstance(got, bytes) or got in ("non_finite", "out_of_range")  # then only the knots can fail
+        if isinstance(got, str):
+            assert not all(map(math.isfinite, plan.ravel())) or max(map(abs, pos)) > W._SAFE_POS
+    else:
+        assert got == want
