@@ -341,6 +341,10 @@ class NeighbourSnapshot:
         return self.ids_with(NeighbourStatus.LOST)
 
 
+_NEW_SNAPSHOT = NeighbourSnapshot.__new__
+_SNAPSHOT_SLOTS = tuple(getattr(NeighbourSnapshot, f.name).__set__ for f in dataclasses.fields(NeighbourSnapshot))
+
+
 def _id_from_key(key: str) -> int | None:
     """`swarm/<s>/agent/<id>/<leaf>` -> id, or None."""
     parts = key.split("/")
@@ -1094,6 +1098,7 @@ class SwarmBus(_BusBase):
             dropped = self._dropped_view
             received = self._received
         stale_after_s, lost_after_s = self.stale_after_s, self.lost_after_s
+        fresh_within_s = min(stale_after_s, lost_after_s)
         views: dict[int, NeighbourView] = {}
         for i, slot in slots:
             live = alive.get(i)
@@ -1106,10 +1111,17 @@ class SwarmBus(_BusBase):
             if age < 0.0:
                 age = 0.0  # the clock went backwards (an injected one): never negative
             receipt_age = now - received_s
-            status = neighbour_status(age, sent, live, stale_after_s, lost_after_s, now)
+            if age <= fresh_within_s and (live is None or live[0]):
+                status = NeighbourStatus.FRESH  # neighbour_status's answer, without the call
+            else:
+                status = neighbour_status(age, sent, live, stale_after_s, lost_after_s, now)
             views[i] = _view(i, status, msg, received_s, age, alive_flag,
                              receipt_age if receipt_age > 0.0 else 0.0, now - msg.stamp_s)
-        return NeighbourSnapshot(now, MappingProxyType(views), dropped, received, alive_ids)
+        snap = _NEW_SNAPSHOT(NeighbourSnapshot)
+        s = _SNAPSHOT_SLOTS
+        s[0](snap, now); s[1](snap, MappingProxyType(views)); s[2](snap, dropped)  # noqa: E702
+        s[3](snap, received); s[4](snap, alive_ids)  # noqa: E702
+        return snap
 
     def latest_reference(self) -> ReferenceMsg | None:
         with self._lock:
