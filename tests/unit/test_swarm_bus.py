@@ -17,6 +17,7 @@ from typing import Callable, Iterator
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import given, settings, strategies as st
 
 from agent import wire as W
 from agent.config import NeighboursSection, ZenohSection
@@ -885,3 +886,65 @@ def test_on_the_group_every_arrival_counts_as_heard_though_no_tick_took_it(net: 
     assert len(ring._items) == STATE_RING
     newest = _arrived(b, 1, lambda m: m.pos_ned_m[0] == float(sent - 1))
     assert b.arrivals_by_sender()[1] == (sent, a.boot_id, newest.seq)  # all heard, as its seq says
+
+
+def _datagram_ring_bus(n: Net) -> tuple[SwarmBus, object]:
+    """A bus subscribed to drone 1 whose ring is fed by the test, (payload, receipt) as the state group's."""
+    from agent.swarm_bus import _DatagramRing
+
+    b = n.bus(2)
+    b.subscribe_neighbours([1])
+    ring = _DatagramRing()
+    with b._subs_lock:
+        b._subs[1].undeclare()
+        b._subs[1] = ring
+        b._sub_list = tuple(sorted(b._subs.items()))
+    return b, ring
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.001, 0.5), st.floats(0.0, 0.3), st.integers(1, 3)), min_size=1, max_size=10))
+def test_a_neighbours_sent_time_is_its_stamp_plus_the_offset_estimate_after_every_take(steps) -> None:
+    """What a snapshot reads from the slot (kept by the take) is what it computed every tick before:
+    stamp + the sender's offset estimate as it is now, never after the receipt."""
+    n = Net()
+    try:
+        b, ring = _datagram_ring_bus(n)
+        t, seq, receipt = 100.0, 0, 0.0
+        for gap, transit, burst in steps:
+            for _ in range(burst):
+                t += gap / burst
+                seq += 1
+                receipt = max(receipt, t + transit)  # a receiver's clock does not go back
+                ring.append((W.encode(_state(1.0, stamp_s=t), sender_id=1, boot_id=7, seq=seq), receipt))
+            b._take([(1, ring)])
+            slot = b._slots[1]
+            offset = b._offsets.offset_s(1, 7)
+            assert slot.msg.seq == seq and slot.received_s == receipt
+            assert slot.sent_s == min(slot.received_s, slot.msg.stamp_s + offset)
+            view = b.snapshot(now_s=t + 1.0).neighbours[1]
+            assert view.age_s == t + 1.0 - slot.sent_s and view.receipt_age_s == t + 1.0 - slot.received_s
+    finally:
+        n.close()
+
+
+def test_an_answer_from_memory_that_stays_is_judged_with_the_offset_as_it_is_now() -> None:
+    from agent.swarm_bus import _Slot
+
+    n = Net()
+    try:
+        b, ring = _datagram_ring_bus(n)
+        ring.append((W.encode(_state(1.0, stamp_s=10.0), sender_id=1, boot_id=7, seq=1), 10.5))
+        b._take([(1, ring)])
+        assert b._slots[1].sent_s == 10.5  # its own transit is the only estimate yet
+        remembered = W.decode(1, W.encode(_state(3.0, stamp_s=12.0), sender_id=1, boot_id=7, seq=9), IDS)
+        b._slots[1] = _Slot(remembered, 20.0, None, 12.5)  # newer than what the take brings next
+        ring.append((W.encode(_state(2.0, stamp_s=11.0), sender_id=1, boot_id=7, seq=2), 11.1))
+        b._take([(1, ring)])
+        slot = b._slots[1]
+        assert slot.msg is remembered and slot.received_s == 20.0  # the newer answer stays
+        assert b._offsets.offset_s(1, 7) == pytest.approx(0.1)
+        assert slot.sent_s == pytest.approx(12.1)  # 12.0 + the offset as it is now
+        assert b.snapshot(now_s=21.0).neighbours[1].age_s == pytest.approx(8.9)
+    finally:
+        n.close()
