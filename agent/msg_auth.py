@@ -21,6 +21,7 @@ Pure: no I/O, no clock of its own (docs/swarm_bus.md, "Authenticated states").
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
 import struct
@@ -51,8 +52,22 @@ STATE_MAX_SKEW_S = 2.0
 _SENDER_AT = 4
 
 
+@functools.lru_cache(maxsize=1024)
+def _keyed(key: bytes, context: bytes, swarm: bytes) -> "hmac.HMAC":
+    """The HMAC of one key with the context and swarm already fed: each tag copies it and feeds
+    only the message and stamp (the same digest as one pass over the whole, without the key's
+    schedule and the prefix per message). One per key, context and swarm: a few per drone."""
+    h = hmac.new(key, context, hashlib.sha256)
+    h.update(swarm)
+    h.update(b"\0")
+    return h
+
+
 def _tag(key: bytes, context: bytes, swarm: bytes, message: bytes, stamp: bytes) -> bytes:
-    return hmac.new(key, b"".join((context, swarm, b"\0", message, stamp)), hashlib.sha256).digest()[:TAG_BYTES]
+    h = _keyed(key, context, swarm).copy()
+    h.update(message)
+    h.update(stamp)
+    return h.digest()[:TAG_BYTES]
 
 
 def _sign(context: bytes, message: bytes, key: bytes, swarm: str, wall_ms: int) -> bytes:
