@@ -874,23 +874,11 @@ _STATE_PREFIX = MAGIC + bytes((WIRE_VERSION, MsgType.STATE))
 _STATE_MIN = STATE_FIXED_SIZE
 
 
-_KNOT_STRUCTS: dict[int, struct.Struct] = {}
-
-
 def _plan_of(payload: bytes, pos: tuple[float, float, float]) -> NDArray[np.float64]:
-    """The absolute plan knots of a state payload that decode_state accepted: `_knots_from_offsets`'s
-    arithmetic (each int16 / 100.0, plus the position's float32 value, in float64) in plain floats
-    and one array: a third less than its five numpy calls where the caches are cold (every tick)."""
+    """The absolute plan knots of a state payload that decode_state accepted."""
     k = payload[STATE_FIXED_SIZE - 1]
-    st = _KNOT_STRUCTS.get(k)
-    if st is None:
-        st = _KNOT_STRUCTS[k] = struct.Struct(f"<{3 * k}h")
-    v = st.unpack_from(payload, STATE_FIXED_SIZE)
-    p0, p1, p2 = pos
-    plan = np.array([(v[i] / _CM + p0, v[i + 1] / _CM + p1, v[i + 2] / _CM + p2) for i in range(0, 3 * k, 3)],
-                    dtype=np.float64).reshape(k, 3)
-    plan.flags.writeable = False
-    return plan
+    return _knots_from_offsets(np.frombuffer(payload, dtype="<i2", count=3 * k, offset=STATE_FIXED_SIZE)
+                               .reshape(k, 3), pos)
 
 
 def decode_state(key_id: int | None, payload: bytes | bytearray | memoryview, allowed_ids: Collection[int],

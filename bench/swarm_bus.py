@@ -211,6 +211,9 @@ def _pieces(samples: dict[int, list[Any]], ids: tuple[int, ...]) -> dict[str, An
         "check_frame": _cpu_us(lambda: wire.check_frame(ids[1], payloads[next(it) % n], allowed,
                                                         wire.MsgType.STATE), n)["min"],
         "decode": _cpu_us(lambda: wire.decode(ids[1], payloads[next(it) % n], allowed), n)["min"],
+        # the plan knots are made when first read (a decoded state's plan_pos_ned_m): what the MPC pays
+        "decode_and_plan": _cpu_us(lambda: wire.decode(ids[1], payloads[next(it) % n], allowed).plan_pos_ned_m,
+                                   n)["min"],
         "replay_guard": _cpu_us(guard, n)["min"],
         "clock_offset": _cpu_us(lambda: offs.observe(ids[1], 7, float(next(it)), next(it) + 0.01), n)["min"],
         "clock_call": _cpu_us(time.monotonic, n)["min"],
