@@ -182,7 +182,7 @@ class ControlSection:
     #: Solve the MPC every N ticks (None: every mpc_dt_s); the ticks between fly the latest plan.
     #: 1 (a solve every tick) until the whole traffic battery passes with more (docs/experiments.md
     #: "Multi-rate control").
-    mpc_every_ticks: int | None = _f(1, lo=1, hi=1000)
+    mpc_every_ticks: int | None = _f(None, lo=1, hi=1000)
 
     @property
     def period_s(self) -> float:

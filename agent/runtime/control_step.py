@@ -44,6 +44,7 @@ from agent.control.mpc import DistributedMpc, MpcResult
 from agent.control.overload import cap_speed
 from agent.control.response import VelocityResponse, predict_path
 from agent.control.safety import SafetyCertificate, SafetyFilter
+from agent.control.traffic_rate import in_traffic
 from agent.runtime.clock import Clock
 
 #: Builds the MPC and a safety filter for a vehicle model (called again when the model changes).
@@ -469,7 +470,8 @@ class ControlStep:
                 self._prev_plan = (result.plan_cmd_ned_m_s, result.plan_pos_ned_m, inp.now_s)
                 if period_ticks > 1:
                     requested = self._slew(np.asarray(requested, dtype=float))
-        self._in_traffic = result.avoid_rows > 0
+        if self.solve_every_ticks > 1:
+            self._in_traffic = result.avoid_rows > 0 or self._traffic_near(inp, pred, seen, plan)
 
         filtered = self._filter(self._safety, inp, pred, seen, requested)
         t2 = self._clock.now()
@@ -493,6 +495,16 @@ class ControlStep:
         command = np.asarray(filtered.vel_ned_m_s, dtype=float)
         self._last_command = command
         return self._output(pred, command, requested, plan, source, filtered, "between", filter_s=t1 - t0)
+
+    def _traffic_near(self, inp: StepInput, pred: _Predicted, seen: NeighbourPicture, plan: Any) -> bool:
+        """Some neighbour may come near soon (agent.control.traffic_rate): solve every tick."""
+        if not inp.neighbours:
+            return False
+        radii = self._avoid_radius_m + self._avoid_age_speed_m_s * (seen.age_s + inp.extra_age_s)
+        own_plan = np.asarray(plan, dtype=float)
+        return in_traffic(pred.pos_eff, pred.vel_eff, seen.pos_ned_m, seen.vel_ned_m_s, radii,
+                          own_plan_m=own_plan if own_plan.ndim == 2 and own_plan.shape[0] == self._steps else None,
+                          nb_plans_m=seen.aligned_ned_m)
 
     def _planned(self, inp: StepInput, pred: _Predicted, seen: NeighbourPicture
                  ) -> tuple[np.ndarray, np.ndarray, str]:
