@@ -209,3 +209,46 @@ def test_in_traffic_every_tick_solves_and_out_of_it_one_in_k_again() -> None:
     outs = _run(agent, fc, clock, range(8, 19))
     solved = [i for i, o in outs.items() if o.mpc_status != "between"]
     assert solved == [8, 13, 18], solved
+
+
+def _neighbour_3(bus, start_ned_m: np.ndarray, vel_ned_m_s: np.ndarray) -> None:
+    """Drone 3 (not a graph neighbour of 1: avoided only), flying at a constant velocity from
+    `start_ned_m` at START_S, its state fresh every tick."""
+
+    def snapshot(now_s: float) -> NeighbourSnapshot:
+        pos = start_ned_m + (now_s - START_S) * vel_ned_m_s
+        msg = wire.StateMsg(3, 1, now_s, tuple(pos), tuple(vel_ned_m_s), 0.05, np.zeros((0, 3)))
+        return NeighbourSnapshot(now_s, {3: NeighbourView(3, NeighbourStatus.FRESH, msg, now_s, 0.0, True)}, {}, 0,
+                                 frozenset({3}))
+
+    bus.snapshot = snapshot
+
+
+def test_a_drone_closing_fast_makes_every_tick_solve_before_the_mpc_plans_round_it() -> None:
+    """10 m away closing at 3 m/s: the MPC's 1 s plan does not come near it yet (no avoidance
+    rows), but the traffic test (agent.control.traffic_rate) sees it coming: every tick solves."""
+    agent, fc, bus, clock = _agent(5)
+    here = np.asarray(fc.vehicle.pos_ned_m, dtype=float)
+    _neighbour_3(bus, here + [10.0, 0.0, 0.0], np.array([-3.0, 0.0, 0.0]))
+    rows = []
+    orig_solve = agent.step._mpc.solve
+
+    def solve(*a, **kw):
+        res = orig_solve(*a, **kw)
+        rows.append(res.avoid_rows)
+        return res
+
+    agent.step._mpc.solve = solve
+    outs = _run(agent, fc, clock, range(0, 8))
+    assert all(o.mpc_status != "between" for o in outs.values()), {i: o.mpc_status for i, o in outs.items()}
+    assert rows and rows[0] == 0  # the old rule (avoidance rows) would not have switched on the first solve
+
+
+def test_a_drone_at_a_steady_distance_is_not_traffic() -> None:
+    """4.5 m above, at rest: farther than the radius + margin and not closing: one tick in k."""
+    agent, fc, bus, clock = _agent(5)
+    here = np.asarray(fc.vehicle.pos_ned_m, dtype=float)
+    _neighbour_3(bus, here + [0.0, 0.0, -4.5], np.zeros(3))
+    outs = _run(agent, fc, clock, range(0, 11))
+    solved = [i for i, o in outs.items() if o.mpc_status != "between"]
+    assert solved == [0, 5, 10], solved
