@@ -99,7 +99,10 @@ class StepInput:
 class StepOutput:
     command_vel_ned_m_s: np.ndarray
     requested_vel_ned_m_s: np.ndarray
-    plan_pos_ned_m: np.ndarray  # (H, 3), empty when holding
+    #: The plan to publish, (H, 3) on the wire's time base, empty when holding; or the function
+    #: that makes it: most ticks do not publish (`control.publish_divisor`), so the step leaves
+    #: the resampling to whoever reads `plan_pos_ned_m` (its inputs are immutable: any thread).
+    plan: np.ndarray | Callable[[], np.ndarray]
     source: str  # "mpc" | "shifted" | "consensus" | "hold"
     mpc_status: str
     mpc_iterations: int
@@ -109,6 +112,15 @@ class StepOutput:
     filter_s: float
     #: Own state predicted to now (what is published), None when holding.
     state_now: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def plan_pos_ned_m(self) -> np.ndarray:
+        """The published plan (H, 3), made on first read and kept."""
+        plan = self.plan
+        if callable(plan):
+            plan = plan()
+            object.__setattr__(self, "plan", plan)
+        return plan
 
 
 def hold_output() -> StepOutput:
@@ -177,6 +189,58 @@ def neighbour_picture(nbs: Sequence[NeighbourInput], dt_s: float, steps: int,
     else:
         at, vel_at = pos, vel
     return NeighbourPicture(out[:, :steps], at, vel_at, age)
+
+
+#: Up to this many neighbours `filter_picture` reads them one by one in Python floats (cheaper
+#: than the batch's two dozen array operations); more, the batch.
+_SCALAR_PICTURE_MAX = 8
+
+
+def filter_picture(nbs: Sequence[NeighbourInput], lead_s: float = 0.0) -> NeighbourPicture:
+    """`neighbour_picture(nbs, dt, 0, lead_s)`, bit for bit: only what the safety filter reads
+    (each neighbour at now + lead), for the ticks between solves. Its arithmetic, per neighbour
+    in Python floats (the same IEEE operations in the same order), for a few neighbours."""
+    k = len(nbs)
+    if k == 0 or k > _SCALAR_PICTURE_MAX:
+        return neighbour_picture(nbs, 1.0, 0, lead_s)
+    ages = [float(nb.age_s) for nb in nbs]
+    if not all(math.isfinite(a) for a in ages):
+        return neighbour_picture(nbs, 1.0, 0, lead_s)
+    pos = [nb.pos_ned_m.tolist() for nb in nbs]
+    vel = [nb.vel_ned_m_s.tolist() for nb in nbs]
+    if lead_s <= 0.0:  # as reported: no plan is read
+        return NeighbourPicture(np.empty((k, 0, 3)), np.array(pos, dtype=float), np.array(vel, dtype=float),
+                                np.array(ages, dtype=float))
+    at_rows, vel_rows = [], []
+    for nb, p, v, age in zip(nbs, pos, vel, ages):
+        t0 = age + lead_s
+        times = (t0 + 0.0, t0 + _FD_S)
+        plan = nb.plan_pos_ned_m
+        n = 0 if plan.size == 0 or nb.plan_dt_s <= 0 else plan.shape[0]
+        if n == 0:  # drifts at its velocity; the filter takes the velocity as reported
+            t = times[0]
+            at_rows.append([p[0] + t * v[0], p[1] + t * v[1], p[2] + t * v[2]])
+            vel_rows.append(v)
+            continue
+        plan_dt = float(nb.plan_dt_s)
+        two = []
+        for t in times:
+            x = t / plan_dt
+            if x >= n:  # on or past the last knot: from it at the last known velocity
+                e = plan[n - 1].tolist()
+                dt_end = t - n * plan_dt
+                two.append([e[0] + dt_end * v[0], e[1] + dt_end * v[1], e[2] + dt_end * v[2]])
+                continue
+            i0 = int(x)
+            a = p if i0 == 0 else plan[i0 - 1].tolist()
+            b = plan[i0].tolist()  # i0 + 1 <= n
+            f = x - i0
+            two.append([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), a[2] + f * (b[2] - a[2])])
+        at, fd = two
+        at_rows.append(at)
+        vel_rows.append([(fd[0] - at[0]) / _FD_S, (fd[1] - at[1]) / _FD_S, (fd[2] - at[2]) / _FD_S])
+    return NeighbourPicture(np.empty((k, 0, 3)), np.array(at_rows, dtype=float), np.array(vel_rows, dtype=float),
+                            np.array(ages, dtype=float))
 
 
 def _interpolate(nbs: Sequence[NeighbourInput], lengths: list[int], pos: np.ndarray, vel: np.ndarray,
@@ -254,6 +318,15 @@ def _resampling(lead_s: float, dt_s: float, h: int, m: int) -> _Resampling:
     return _Resampling(*arrays, bool(exact.any()))
 
 
+@functools.lru_cache(maxsize=16)
+def _prediction_offsets(dt_s: float, n_committed: int, lead_s: float) -> np.ndarray:
+    """Times after now a prediction reads: now, the committed steps (j+1) dt, now + lead
+    (now + these is bit for bit the sums formed one by one)."""
+    out = np.concatenate(([0.0], dt_s * np.arange(1, n_committed + 1), [lead_s]))
+    out.flags.writeable = False
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class _Predicted:
     """Own state at now (published), the committed path until now + lead, and the state at now + lead."""
@@ -264,6 +337,12 @@ class _Predicted:
     pos_eff: np.ndarray
     vel_eff: np.ndarray
     lead_s: float
+
+
+def _shifted_plan(plan_steps: np.ndarray, positions: np.ndarray, steps: float) -> np.ndarray:
+    """A solved plan's positions (at plan steps 1..H) read `steps` MPC steps later (the end held)."""
+    query = plan_steps + steps
+    return np.stack([np.interp(query, plan_steps, positions[:, a]) for a in range(3)], axis=1)
 
 
 class ControlStep:
@@ -326,6 +405,7 @@ class ControlStep:
         #: Ticks one MPC solve serves (module docstring, "Multi-rate"); 1: a solve every tick.
         self.solve_every_ticks = solve_every_ticks
         self._plan_steps = np.arange(1, horizon_steps + 1, dtype=float)
+        self._plan_steps.flags.writeable = False  # read by `_shifted_plan` on any thread
         #: The last solve planned round another drone: solve every tick until one does not.
         self._in_traffic = False
         #: The command period (in ticks) the MPC's first slew window is set for.
@@ -388,16 +468,18 @@ class ControlStep:
         n_committed = math.floor(lead / self._dt_s + 1e-9)
         if response is None or (lead == 0.0 and sample == inp.now_s):
             return _Predicted(pos, vel, np.empty((0, 3)), pos, vel, 0.0)
-        query = np.concatenate(([inp.now_s], inp.now_s + self._dt_s * np.arange(1, n_committed + 1),
-                                [inp.now_s + lead]))
+        query = inp.now_s + _prediction_offsets(self._dt_s, n_committed, lead)
         times = inp.command_times_s if inp.command_times_s is not None else np.zeros(0)
         cmds = inp.commands_ned_m_s if inp.commands_ned_m_s is not None else np.zeros((0, 3))
         p, v = predict_path(pos, vel, sample, query, lead, response.tau_ned_s, times, cmds)
         return _Predicted(p[0], v[0], p[1:-1], p[-1], v[-1], lead)
 
-    def _publishable_plan(self, pred: _Predicted, plan: np.ndarray) -> np.ndarray:
+    def _publishable_plan(self, pred: _Predicted, plan: Any) -> np.ndarray:
         """The plan on the wire's time base (points at now + (m+1) dt): the committed path up to
-        now + lead, then the plan from now + lead on, interpolated."""
+        now + lead, then the plan from now + lead on, interpolated. `plan`: on the MPC's time
+        base (from now + lead), or a function that makes it (`_planned`). Called when the plan
+        is read (StepOutput.plan_pos_ned_m), on ticks that publish."""
+        plan = np.asarray(plan() if callable(plan) else plan, dtype=float)
         if pred.lead_s == 0.0 or plan.shape[0] == 0:
             return plan
         h, m = plan.shape[0], pred.committed.shape[0]
@@ -487,7 +569,7 @@ class ControlStep:
         if inp.own_pos_ned_m is None or inp.own_vel_ned_m_s is None:
             return hold_output()
         pred = self._predict(inp, self.response)
-        seen = neighbour_picture(inp.neighbours, self._dt_s, 0, pred.lead_s)  # the filter's states only
+        seen = filter_picture(inp.neighbours, pred.lead_s)  # the filter's states only
         requested, plan, source = self._planned(inp, pred, seen)
         t0 = self._clock.now()
         filtered = self._filter(self._safety, inp, pred, seen, requested)
@@ -507,18 +589,18 @@ class ControlStep:
                           nb_plans_m=seen.aligned_ned_m)
 
     def _planned(self, inp: StepInput, pred: _Predicted, seen: NeighbourPicture
-                 ) -> tuple[np.ndarray, np.ndarray, str]:
+                 ) -> tuple[np.ndarray, np.ndarray | Callable[[], np.ndarray], str]:
         """The latest plan at now: its command for the MPC step now falls in (each is held for one
-        step), slewed, and its positions from now + lead on (interpolated; past the end the last
-        one). None left (the plan is older than its horizon): the consensus rung, as `_fallback`."""
+        step), slewed, and its positions from now + lead on (interpolated, past the end the last
+        one; made only if published: `_shifted_plan`). None left (the plan is older than its
+        horizon): the consensus rung, as `_fallback`."""
         prev = self._prev_plan
         if prev is not None:
             commands, positions, stamp_s = prev
             steps = (inp.now_s - stamp_s) / self._dt_s
             k = math.floor(steps + 1e-9)
             if 0 <= k < len(commands):
-                query = self._plan_steps + steps
-                plan = np.stack([np.interp(query, self._plan_steps, positions[:, a]) for a in range(3)], axis=1)
+                plan = functools.partial(_shifted_plan, self._plan_steps, positions, steps)
                 return self._slew(np.asarray(commands[k], dtype=float)), plan, "mpc"
         coupled, offsets = self._coupled(inp, pred.pos_eff)
         self._prev_plan = None
@@ -578,7 +660,7 @@ class ControlStep:
         return StepOutput(
             command_vel_ned_m_s=command,
             requested_vel_ned_m_s=np.asarray(requested, dtype=float),
-            plan_pos_ned_m=self._publishable_plan(pred, np.asarray(plan, dtype=float)),
+            plan=functools.partial(self._publishable_plan, pred, plan),
             source=source,
             mpc_status=status,
             mpc_iterations=iterations,

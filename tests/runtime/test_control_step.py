@@ -18,7 +18,7 @@ from agent.control.mpc import DistributedMpc, MpcConfig
 from agent.control.safety import SafetyConfig, make_safety_filter
 from agent.runtime.clock import VirtualClock
 from agent.runtime.control_step import (_FD_S, ControlStep, NeighbourInput, StepInput, _Predicted,
-                                        neighbour_picture)
+                                        filter_picture, neighbour_picture)
 
 H, DT = 20, 0.05
 
@@ -208,6 +208,19 @@ def test_the_batched_picture_is_the_per_neighbour_formulation_bit_for_bit(nbs: l
         p, v = _state_at(nb, lead) if lead > 0.0 else (nb.pos_ned_m, nb.vel_ned_m_s)
         assert pic.pos_ned_m[j].tobytes() == p.tobytes() and pic.vel_ned_m_s[j].tobytes() == v.tobytes()
     assert np.array_equal(pic.age_s, [nb.age_s for nb in nbs])
+
+
+@settings(max_examples=300, deadline=None)
+@given(nbs=_neighbours(), lead=st.one_of(st.floats(0.0, 0.6), st.sampled_from([0.0, 0.05, 0.1, 0.38])))
+def test_the_filters_picture_between_solves_is_the_batch_bit_for_bit(nbs: list[NeighbourInput], lead: float) -> None:
+    """filter_picture (the ticks between solves; Python floats for a few neighbours) reads every
+    neighbour at now + lead exactly as neighbour_picture does."""
+    want = neighbour_picture(nbs, DT, 0, lead)
+    got = filter_picture(nbs, lead)
+    for name in ("pos_ned_m", "vel_ned_m_s", "age_s"):
+        a, b = getattr(got, name), getattr(want, name)
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), name
+    assert got.aligned_ned_m.shape == want.aligned_ned_m.shape == (len(nbs), 0, 3)
 
 
 @settings(max_examples=300, deadline=None)
