@@ -20,6 +20,9 @@ traffic: its relative velocities are near zero and its plans keep their offsets.
 
 from __future__ import annotations
 
+import math
+from typing import Sequence
+
 import numpy as np
 
 #: A neighbour's distance from its avoidance radius below which it is traffic: where the MPC's
@@ -32,17 +35,17 @@ TRAFFIC_MARGIN_M = 1.0
 TRAFFIC_WINDOW_S = 3.0
 
 
-def closest_approach_m(rel_pos_m: np.ndarray, rel_vel_m_s: np.ndarray, window_s: float) -> np.ndarray:
-    """(k,) the least distance of each relative motion p + t v over t in [0, window_s]."""
-    p = np.asarray(rel_pos_m, dtype=float).reshape(-1, 3)
-    v = np.asarray(rel_vel_m_s, dtype=float).reshape(-1, 3)
-    vv = np.einsum("ki,ki->k", v, v)
-    pv = np.einsum("ki,ki->k", p, v)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(vv > 0.0, -pv / vv, 0.0)
-    t = np.clip(t, 0.0, window_s)
-    at = p + t[:, None] * v
-    return np.sqrt(np.einsum("ki,ki->k", at, at))
+def closest_approach_m(rel_pos_m: Sequence[float], rel_vel_m_s: Sequence[float], window_s: float) -> float:
+    """The least distance of the relative motion p + t v over t in [0, window_s] (plain floats:
+    a handful of neighbours a solve, cheaper than array operations)."""
+    px, py, pz = rel_pos_m
+    vx, vy, vz = rel_vel_m_s
+    vv = vx * vx + vy * vy + vz * vz
+    t = 0.0
+    if vv > 0.0:
+        t = min(max(-(px * vx + py * vy + pz * vz) / vv, 0.0), window_s)
+    x, y, z = px + t * vx, py + t * vy, pz + t * vz
+    return math.sqrt(x * x + y * y + z * z)
 
 
 def in_traffic(own_pos_m: np.ndarray, own_vel_m_s: np.ndarray, nb_pos_m: np.ndarray, nb_vel_m_s: np.ndarray,
@@ -57,11 +60,13 @@ def in_traffic(own_pos_m: np.ndarray, own_vel_m_s: np.ndarray, nb_pos_m: np.ndar
     nb_pos = np.asarray(nb_pos_m, dtype=float).reshape(-1, 3)
     if nb_pos.shape[0] == 0:
         return False
-    reach = np.asarray(radii_m, dtype=float).reshape(-1) + margin_m
-    own_pos = np.asarray(own_pos_m, dtype=float).reshape(3)
-    rel_vel = np.asarray(nb_vel_m_s, dtype=float).reshape(-1, 3) - np.asarray(own_vel_m_s, dtype=float).reshape(3)
-    if bool((closest_approach_m(nb_pos - own_pos, rel_vel, window_s) < reach).any()):
-        return True
+    reach = (np.asarray(radii_m, dtype=float).reshape(-1) + margin_m).tolist()
+    ox, oy, oz = np.asarray(own_pos_m, dtype=float).reshape(3).tolist()
+    ux, uy, uz = np.asarray(own_vel_m_s, dtype=float).reshape(3).tolist()
+    for (nx, ny, nz), (vx, vy, vz), r in zip(nb_pos.tolist(), np.asarray(nb_vel_m_s, dtype=float).reshape(-1, 3).tolist(),
+                                             reach):
+        if closest_approach_m((nx - ox, ny - oy, nz - oz), (vx - ux, vy - uy, vz - uz), window_s) < r:
+            return True
     if own_plan_m is None or nb_plans_m is None:
         return False
     own_plan = np.asarray(own_plan_m, dtype=float)

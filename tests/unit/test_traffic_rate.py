@@ -62,9 +62,9 @@ def test_plans_that_meet_count_though_the_velocities_do_not() -> None:
 
 
 def test_closest_approach_at_rest_and_head_on() -> None:
-    d = closest_approach_m(np.array([[3.0, 4.0, 0.0], [10.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.0], [-5.0, 0.0, 0.0]]),
-                           1.0)
-    np.testing.assert_allclose(d, [5.0, 5.0])
+    assert closest_approach_m((3.0, 4.0, 0.0), (0.0, 0.0, 0.0), 1.0) == 5.0
+    assert closest_approach_m((10.0, 0.0, 0.0), (-5.0, 0.0, 0.0), 1.0) == 5.0
+    assert closest_approach_m((10.0, 0.0, 0.0), (-5.0, 0.0, 0.0), 10.0) == 0.0
 
 
 vec = st.tuples(*[st.floats(-30.0, 30.0, allow_nan=False)] * 3).map(np.array)
@@ -73,7 +73,7 @@ vec = st.tuples(*[st.floats(-30.0, 30.0, allow_nan=False)] * 3).map(np.array)
 @settings(max_examples=300, deadline=None)
 @given(p=vec, v=vec, window=st.floats(0.0, 10.0))
 def test_closest_approach_is_the_minimum_over_the_window(p, v, window) -> None:
-    d = float(closest_approach_m(p[None], v[None], window)[0])
+    d = closest_approach_m(p.tolist(), v.tolist(), window)
     ts = np.linspace(0.0, window, 2001)
     sampled = np.linalg.norm(p[None] + ts[:, None] * v[None], axis=1)
     assert d <= float(sampled.min()) + 1e-6  # never above any sampled distance
@@ -88,7 +88,7 @@ def test_the_verdict_depends_only_on_the_relative_motion(p, v, shift, common) ->
     flying together) does not change the verdict."""
     a = in_traffic(Z3, Z3, p[None], v[None], np.array([RADIUS_M]))
     b = in_traffic(shift, common, (p + shift)[None], (v + common)[None], np.array([RADIUS_M]))
-    d = float(closest_approach_m(p[None], v[None], TRAFFIC_WINDOW_S)[0])
+    d = closest_approach_m(p.tolist(), v.tolist(), TRAFFIC_WINDOW_S)
     if abs(d - RADIUS_M - TRAFFIC_MARGIN_M) > 1e-6:  # away from the boundary, float rounding aside
         assert a == b
 
