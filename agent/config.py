@@ -179,9 +179,8 @@ class ControlSection:
     stage_budget_s: StageBudget = _f(factory=StageBudget)
     #: Publish own state+plan every N ticks.
     publish_divisor: int = _f(1, lo=1, hi=1000)
-    #: Solve the MPC every N ticks (None: every mpc_dt_s); the ticks between fly the latest plan.
-    #: 1 (a solve every tick) until the whole traffic battery passes with more (docs/experiments.md
-    #: "Multi-rate control").
+    #: Solve the MPC every N ticks (None: every mpc_dt_s), every tick in traffic
+    #: (agent.control.traffic_rate); the ticks between fly the latest plan (docs/control.md "Multi-rate").
     mpc_every_ticks: int | None = _f(None, lo=1, hi=1000)
 
     @property

@@ -25,9 +25,13 @@ through the same safety filter on that tick's own and neighbours' states, and pu
 shifted to now. The MPC's first command may then move by one solve period's worth of command
 acceleration; every tick, the solving one included, moves the sent command by at most one
 tick's worth towards it, so the vehicle sees the same command rate as with a solve every tick.
-In traffic (the last solve planned round another drone: avoidance rows in use) the MPC solves
-every tick again, with a one-tick command period, exactly as with k = 1: in the dense traffic
-battery a plan five ticks old tripled the jams (docs/experiments.md "Multi-rate control").
+In traffic (agent.control.traffic_rate: a neighbour closing to within its avoidance radius +
+1 m in the next 3 s, or whose plan passes that near ours, or avoidance rows in the last solve)
+the MPC solves every tick again, with a one-tick command period, exactly as with k = 1: in the
+dense traffic battery a plan five ticks old tripled the jams, and a test that waited for the
+avoidance rows switched too late (docs/experiments.md "Multi-rate control"). The ticks between
+compute only what the filter needs; the plan they publish is made when it is read
+(StepOutput.plan_pos_ned_m), on the ticks that publish.
 """
 
 from __future__ import annotations
