@@ -181,7 +181,8 @@ class ControlSection:
     publish_divisor: int = _f(1, lo=1, hi=1000)
     #: Solve the MPC every N ticks (None: every mpc_dt_s), every tick in traffic
     #: (agent.control.traffic_rate); the ticks between fly the latest plan (docs/control.md "Multi-rate").
-    mpc_every_ticks: int | None = _f(None, lo=1, hi=1000)
+    #: 1 (a solve every tick) until the whole traffic battery has passed with null (docs/control.md).
+    mpc_every_ticks: int | None = _f(1, lo=1, hi=1000)
 
     @property
     def period_s(self) -> float:
