@@ -61,6 +61,18 @@ async def test_a_polled_datagram_keeps_its_kernel_arrival_age() -> None:
     t.poll(0.0)
     t.poll(0.01)
     assert t.polling
+    # The kernel turns receive stamping on through a deferred work item the first time a socket
+    # asks for it (net_enable_timestamp); a datagram that arrives before then is stamped when
+    # read. Wait until probes carry their arrival time (a fresh-clone run read one at 46 us).
+    for _ in range(100):
+        sender.sendto(b"probe", t.local_address)
+        await asyncio.sleep(0.02)
+        t.poll(0.011)
+        if batches and batches[-1][-1][1] >= 0.015:
+            break
+    else:
+        raise AssertionError("no datagram kept its arrival time in 2 s of probes")
+    batches.clear()
     sender.sendto(b"x", t.local_address)
     await asyncio.sleep(0.12)
     t.poll(0.02)

@@ -553,7 +553,10 @@ def test_float_rows_and_tie_break_match_the_numpy_formulation_and_osqp(kind: str
     if margin < 0.0:                                         # braking: the best minimax command
         assert (rows[:n_hard, :3] @ u - rows[:n_hard, 3]).min() >= -1e-9
         worst = float((rows[n_hard:, 3] - rows[n_hard:, :3] @ u).max())
-        assert worst <= lp_minimax(rows[:, :3], rows[:, 3], n_hard) + 1e-6
+        # 1e-5 m/s: HiGHS holds the hard rows to its 1e-7 feasibility tolerance, where the filter
+        # holds them exactly (above), so with nearly parallel rows (a neighbour 6e-8 m from
+        # another, a fresh-clone run found) the LP's optimum can read 1.6e-6 better than exact
+        assert worst <= lp_minimax(rows[:, :3], rows[:, 3], n_hard) + 1e-5
         event("braking")
         return
     ud = np.asarray(s["des"], float)
