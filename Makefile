@@ -28,11 +28,11 @@ test: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider $(REAL_SIGNING) > .real_signing.log 2>&1 & signing=$$!; \
 	$(PY) -m pytest -q -p no:cacheprovider tests --ignore=tests/unit --ignore=tests/runtime \
 	    --ignore=tests/real_autopilot $(FLIGHTS:%=--ignore=%) > .light.log 2>&1 & light=$$!; \
-	$(PY) -m pytest -q tests/unit tests/runtime; unit=$$?; \
+	$(PY) -m pytest -q --durations=15 tests/unit tests/runtime; unit=$$?; \
 	wait $$light; lightrc=$$?; echo "--- tests/protocol tests/deploy:"; cat .light.log; \
 	wait $$signing; signingrc=$$?; echo "--- $(REAL_SIGNING):"; cat .real_signing.log; \
 	wait $$real; realrc=$$?; echo "--- tests/real_autopilot:"; cat .real_autopilot.log; \
-	$(PY) -m pytest -q -p no:cacheprovider $(FLIGHTS); rest=$$?; \
+	$(PY) -m pytest -q --durations=15 -p no:cacheprovider $(FLIGHTS); rest=$$?; \
 	test $$unit -eq 0 -a $$lightrc -eq 0 -a $$signingrc -eq 0 -a $$realrc -eq 0 -a $$rest -eq 0
 
 demo: $(STAMP)
