@@ -77,6 +77,16 @@ def test_state_decodes_exactly_to_its_quantisation(sender, seq, boot, stamp, pos
     assert np.all(np.abs(out.plan_pos_ned_m - np.asarray(out.pos_ned_m)) <= W.MAX_PLAN_OFFSET_M + 1e-9)
 
 
+def test_knots_never_travel_further_apart_than_the_wire_allows() -> None:
+    # 10 s knots of a 1.5 s plan: the nearest stride (7) is 10.5 s apart, past MAX_PLAN_DT_S,
+    # and encode refused the state (hypothesis found it in a fresh clone); 6 strides, 9 s, travel
+    plan = np.zeros((7, 3))
+    msg = _state(plan_pos_ned_m=plan, plan_dt_s=1.5)
+    out = decode(2, encode(msg, knot_spacing_s=10.0), IDS)
+    assert out.plan_dt_s == 9.0 and out.plan_pos_ned_m.shape == (1, 3)
+    assert out == W.quantise_state(msg, 10.0)
+
+
 def test_the_mpc_plan_travels_as_ten_knots_of_a_tenth_of_a_second_to_the_cm() -> None:
     plan = _plan() + np.array([0.0012, -0.0049, 0.0031])  # off the cm grid
     out = decode(2, encode(_state(plan_pos_ned_m=plan)), IDS)
