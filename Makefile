@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: test demo bench venv clean
+.PHONY: test explore demo bench venv clean
 
 venv: $(STAMP)
 
@@ -21,6 +21,9 @@ $(STAMP): pyproject.toml
 # multi-process swarm flights run alone (SITL, faults, and the network lab's, which fly two labs
 # at once), so the whole suite stays near 15 minutes on 2 cores.
 FLIGHTS := tests/sitl tests/faults tests/net
+# Derandomized property tests (tests/conftest.py): the same examples every run, so CI cannot fail
+# on one nobody has seen; `make explore` looks for new ones.
+test: export HYPOTHESIS_PROFILE = ci
 REAL_SIGNING := tests/real_autopilot/test_real_signing.py
 test: $(STAMP)
 	@rm -f .real_autopilot.log .real_signing.log .light.log; \
@@ -34,6 +37,9 @@ test: $(STAMP)
 	wait $$real; realrc=$$?; echo "--- tests/real_autopilot:"; cat .real_autopilot.log; \
 	$(PY) -m pytest -q --durations=15 -p no:cacheprovider $(FLIGHTS); rest=$$?; \
 	test $$unit -eq 0 -a $$lightrc -eq 0 -a $$signingrc -eq 0 -a $$realrc -eq 0 -a $$rest -eq 0
+
+explore: $(STAMP)
+	HYPOTHESIS_PROFILE=explore $(PY) -m pytest -q -p no:cacheprovider tests/unit -k 'not bench'
 
 demo: $(STAMP)
 	$(VENV)/bin/swarm-sim --drones 5
