@@ -503,9 +503,11 @@ def _knot_grid(plan_dt_s: float, knot_spacing_s: float) -> tuple[int, int]:
     """(stride, spacing_ms): knots are every stride-th plan point when that is a whole number
     of milliseconds apart (the MPC's 0.05 s steps, 0.1 s knots: every 2nd); stride 0: resample."""
     target_s = max(knot_spacing_s, plan_dt_s)
-    # the nearest whole stride, but never knots further apart than the wire allows (a 1.5 s plan
-    # step rounded to 10.5 s for 10 s knots, and encode refused a valid state)
-    stride = max(1, min(int(round(target_s / plan_dt_s)), int(MAX_PLAN_DT_S / plan_dt_s + 1e-9)))
+    stride = max(1, int(round(target_s / plan_dt_s)))
+    if stride > 1 and stride * plan_dt_s > MAX_PLAN_DT_S:
+        # never knots further apart than the wire allows (a 1.5 s plan step rounded to 10.5 s for
+        # 10 s knots, and encode refused a valid state); plan_dt_s > 10 / stride here, no overflow
+        stride = max(1, int(MAX_PLAN_DT_S / plan_dt_s + 1e-9))
     step_ms = stride * plan_dt_s * 1000.0
     if abs(step_ms - round(step_ms)) <= 1e-6 and round(step_ms) >= 1:
         return stride, int(round(step_ms))
