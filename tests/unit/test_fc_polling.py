@@ -25,6 +25,15 @@ async def _udpin() -> tuple[object, list, socket.socket]:
     return t, batches, sender
 
 
+async def _polled_udpin() -> tuple[object, list, socket.socket]:
+    """A transport that two polls 10 ms apart have taken off the event loop's reader."""
+    t, batches, sender = await _udpin()
+    t.poll(0.0)
+    t.poll(0.01)
+    assert t.polling
+    return t, batches, sender
+
+
 @async_test
 async def test_polls_take_the_socket_off_the_reader_and_the_watch_gives_it_back() -> None:
     t, batches, sender = await _udpin()
@@ -57,10 +66,7 @@ async def test_polls_take_the_socket_off_the_reader_and_the_watch_gives_it_back(
 
 @async_test
 async def test_a_polled_datagram_keeps_its_kernel_arrival_age() -> None:
-    t, batches, sender = await _udpin()
-    t.poll(0.0)
-    t.poll(0.01)
-    assert t.polling
+    t, batches, sender = await _polled_udpin()
     # The kernel turns receive stamping on through a deferred work item the first time a socket
     # asks for it (net_enable_timestamp); a datagram that arrives before then is stamped when
     # read. Wait until probes carry their arrival time (a fresh-clone run read one at 46 us).
@@ -84,10 +90,7 @@ async def test_a_polled_datagram_keeps_its_kernel_arrival_age() -> None:
 
 @async_test
 async def test_a_poll_from_another_thread_leaves_the_socket_alone() -> None:
-    t, batches, sender = await _udpin()
-    t.poll(0.0)
-    t.poll(0.01)
-    assert t.polling
+    t, batches, sender = await _polled_udpin()
     sender.sendto(b"x", t.local_address)
     await asyncio.to_thread(t.poll, 0.02)  # e.g. a compute worker reading the state
     assert batches == [] and t.polling
